@@ -1,0 +1,88 @@
+"""The ``aba`` command line. Each subcommand has ``--help``; usage errors exit with code 2."""
+
+from __future__ import annotations
+
+import signal
+import threading
+import zlib
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from .launcher import Launcher, LaunchError, default_specs
+from .transport import DEFAULT_PORT, TransportError
+
+app = typer.Typer(
+    name="aba",
+    help="Adapting by Analogy: OOD generalisation of a visuomotor diffusion policy through expert functional correspondences.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+console = Console(highlight=False)
+_COLOURS = ("cyan", "magenta", "green", "yellow", "blue", "bright_red", "bright_cyan", "bright_magenta")
+
+
+@app.callback()
+def _root() -> None:
+    """Adapting by Analogy: OOD generalisation of a visuomotor diffusion policy through expert functional correspondences."""
+
+
+def _log_sink(name: str, line: str) -> None:
+    colour = _COLOURS[zlib.crc32(name.encode()) % len(_COLOURS)]
+    console.print(f"[{colour}]{name:>10}[/] | ", end="")
+    console.print(line, markup=False)
+
+
+def _status_table(launcher: Launcher) -> Table:
+    table = Table(title=f"live services on {launcher.endpoint} (namespace {launcher.namespace})")
+    for col in ("service", "instance", "pid", "state", "uptime s", "keys"):
+        table.add_column(col)
+    for st in launcher.statuses():
+        table.add_row(st.service, st.instance_id, str(st.pid), st.state, f"{st.uptime_s:.1f}", str(len(st.keys)))
+    return table
+
+
+@app.command()
+def up(
+    check: bool = typer.Option(False, "--check", help="bring everything up, print the live services, shut down, exit 0"),
+    port: int = typer.Option(DEFAULT_PORT, min=1, max=65535, help="loopback TCP port of the embedded hub"),
+    namespace: str = typer.Option("sim0", help="key namespace (aba/<namespace>/...)"),
+    matchers: int = typer.Option(1, min=1, max=64, help="number of matcher worker processes"),
+    router: str | None = typer.Option(None, help="attach to an external zenohd (e.g. tcp/127.0.0.1:7447) instead of the embedded hub"),
+    timeout: float = typer.Option(30.0, min=1.0, help="seconds to wait for every service to announce liveliness"),
+    quiet: bool = typer.Option(False, "--quiet", help="do not stream the services' logs"),
+) -> None:
+    """Launch every service as its own process on loopback and stream their logs (Ctrl-C stops all)."""
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    launcher = Launcher(namespace=namespace, port=port, specs=default_specs(matchers), router=router,
+                        sink=None if quiet else _log_sink)
+    try:
+        with launcher:
+            console.print(f"[bold]hub[/] {launcher.endpoint} — starting {len(launcher.specs)} processes")
+            launcher.wait_ready(timeout)
+            console.print(_status_table(launcher))
+            if check:
+                return
+            console.print("[bold]all services up[/]; Ctrl-C to stop")
+            while not stop.wait(0.5):
+                dead = [n for n, p in launcher.procs.items() if p.poll() is not None]
+                if dead:
+                    console.print(f"[red]process exited: {', '.join(dead)}; stopping[/]")
+                    raise typer.Exit(1)
+    except (LaunchError, TransportError) as exc:
+        console.print(f"[red]error:[/] {exc}")
+        raise typer.Exit(1) from None
+    finally:
+        console.print("[bold]stopped[/] all services")
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

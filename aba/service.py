@@ -1,0 +1,270 @@
+"""The runtime every service shares: session, liveliness token, status queryable, and
+message handlers that validate at the edge and never crash on bad input.
+
+A service subclasses :class:`Service`, declares its keys in :meth:`Service.setup` with
+:meth:`Service.queryable` / :meth:`Service.subscriber`, and keeps its domain logic in plain
+objects the handlers call (testable without Zenoh). Bad payloads are refused with a logged
+reason — logged once per (key, reason), counted always — and queries get an ``ErrorReply``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, TypeVar
+
+import zenoh
+from aba_proto import ErrorReply, Keys, Message, ProtocolError, ServiceStatus, decode
+from aba_proto.keys import DEFAULT_NAMESPACE, check_chunk
+
+from . import __version__
+from .transport import DEFAULT_PORT, LOOPBACK, TransportConfig, TransportError, open_session, tcp_endpoint
+
+log = logging.getLogger(__name__)
+M = TypeVar("M", bound=Message)
+
+
+class RejectLog:
+    """Counts refused messages per reason; logs each distinct (key, reason) once."""
+
+    def __init__(self, logger: logging.Logger) -> None:
+        self._log = logger
+        self._seen: set[tuple[str, str]] = set()
+        self.counts: Counter[str] = Counter()
+        self._lock = threading.Lock()
+
+    def reject(self, key: str, reason: str) -> None:
+        with self._lock:
+            self.counts[reason] += 1
+            first = (key, reason) not in self._seen
+            self._seen.add((key, reason))
+        if first:
+            self._log.warning("rejected message on %s: %s (further identical rejections are only counted)", key, reason)
+
+
+class Service:
+    """Base class of a service process. Subclasses set ``name`` and override :meth:`setup`."""
+
+    name: str = ""
+
+    def __init__(self, transport: TransportConfig, namespace: str = DEFAULT_NAMESPACE, instance_id: str | None = None,
+                 workers: int = 4) -> None:
+        check_chunk(self.name, "service name")
+        self.keys = Keys(namespace)
+        self.instance_id = check_chunk(instance_id or f"{self.name}-{os.getpid()}", "instance id")
+        self.transport = transport
+        self.log = logging.getLogger(f"aba.{self.name}")
+        self.rejects = RejectLog(self.log)
+        self.stats: Counter[str] = Counter()
+        self.state = "starting"
+        self._declared: list[Any] = []
+        self._key_names: list[str] = []
+        self._stop = threading.Event()
+        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix=f"{self.name}-q")
+        self._t0 = time.monotonic()
+        self.session: zenoh.Session | None = None
+
+    # ------------------------------------------------------------------ subclass hooks
+    def setup(self) -> None:
+        """Declare keys and load resources. Called once the session is open."""
+
+    def teardown(self) -> None:
+        """Release resources. Called before the session closes."""
+
+    def extra_stats(self) -> dict[str, float]:
+        """Service-specific numbers for the status reply."""
+        return {}
+
+    # ------------------------------------------------------------------ declarations
+    def queryable(self, key: str, request: type[M] | None, handler: Callable[[M | None], Message],
+                  concurrent: bool = True) -> None:
+        """Answer queries on ``key``: decode the payload as ``request`` (None: no payload expected),
+        call ``handler`` (in a thread pool when ``concurrent``), reply with its message. Bad input
+        and handler errors become an ``ErrorReply``; the service goes on."""
+        assert self.session is not None
+
+        def answer(query: zenoh.Query) -> None:
+            with query:  # the reply is final only once the query object is dropped
+                try:
+                    msg = None
+                    if request is not None:
+                        if query.payload is None:
+                            raise ProtocolError(f"empty payload, expected {request.TYPE}")
+                        msg = decode(query.payload.to_bytes(), request)
+                    reply = handler(msg)
+                    self.stats[f"served:{key.rsplit('/', 1)[-1]}"] += 1
+                    query.reply(query.key_expr, reply.encode())
+                except ProtocolError as exc:
+                    self.rejects.reject(key, str(exc))
+                    query.reply_err(ErrorReply(code="protocol", reason=str(exc), field_path=exc.field).encode())
+                except RequestError as exc:
+                    self.rejects.reject(key, str(exc))
+                    query.reply_err(ErrorReply(code=exc.code, reason=str(exc)).encode())
+                except Exception as exc:  # a bug in a handler must not take the service down
+                    self.log.exception("handler for %s failed", key)
+                    query.reply_err(ErrorReply(code="internal", reason=f"{type(exc).__name__}: {exc}").encode())
+
+        def on_query(query: zenoh.Query) -> None:
+            if concurrent:
+                self._pool.submit(answer, query)
+            else:
+                answer(query)
+
+        self._declared.append(self.session.declare_queryable(key, on_query))
+        self._key_names.append(key)
+
+    def subscriber(self, key: str, message: type[M] | tuple[type[Message], ...], handler: Callable[[M], None]) -> None:
+        """Receive samples on ``key``; only valid ``message`` payloads reach ``handler``."""
+        assert self.session is not None
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                msg = decode(sample.payload.to_bytes(), message)
+            except ProtocolError as exc:
+                self.rejects.reject(str(sample.key_expr), str(exc))
+                return
+            try:
+                handler(msg)
+            except RequestError as exc:
+                self.rejects.reject(str(sample.key_expr), str(exc))
+            except Exception:
+                self.log.exception("handler for %s failed", key)
+
+        self._declared.append(self.session.declare_subscriber(key, on_sample))
+        self._key_names.append(key)
+
+    def publisher(self, key: str) -> Callable[[Message], None]:
+        """A function that publishes messages on ``key``."""
+        assert self.session is not None
+        pub = self.session.declare_publisher(key)
+        self._declared.append(pub)
+        self._key_names.append(key)
+        return lambda msg: pub.put(msg.encode())
+
+    # ------------------------------------------------------------------ lifecycle
+    def status(self) -> ServiceStatus:
+        stats = {k: float(v) for k, v in self.stats.items()}
+        stats.update(self.extra_stats())
+        return ServiceStatus(
+            service=self.name, instance_id=self.instance_id, state=self.state, pid=os.getpid(),
+            uptime_s=time.monotonic() - self._t0, version=__version__, keys=list(self._key_names),
+            stats=stats, rejected=dict(self.rejects.counts),
+        )
+
+    def start(self) -> None:
+        """Open the session, run :meth:`setup`, then announce liveliness."""
+        self.session = open_session(self.transport)
+        self.queryable(self.keys.status(self.name, self.instance_id), None, lambda _msg: self.status(), concurrent=False)
+        self.setup()
+        self.state = "ready"
+        self._token = self.session.liveliness().declare_token(self.keys.alive(self.name, self.instance_id))
+        self.log.info("%s ready as %s (pid %d)", self.name, self.instance_id, os.getpid())
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def close(self) -> None:
+        self.state = "stopping"
+        try:
+            self.teardown()
+        finally:
+            if getattr(self, "_token", None) is not None:
+                self._token.undeclare()
+            for d in self._declared:
+                try:
+                    d.undeclare()
+                except Exception:  # already gone with the session
+                    log.debug("undeclare failed", exc_info=True)
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            if self.session is not None:
+                self.session.close()
+
+    def run_forever(self, max_seconds: float | None = None) -> None:
+        """Block until SIGTERM/SIGINT (or ``max_seconds``), then close cleanly."""
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: self._stop.set())
+        deadline = None if max_seconds is None else time.monotonic() + max_seconds
+        try:
+            while not self._stop.wait(0.2):
+                if deadline is not None and time.monotonic() > deadline:
+                    break
+        finally:
+            self.close()
+
+
+class RequestError(Exception):
+    """A well-formed request that the service cannot serve (e.g. unknown condition)."""
+
+    def __init__(self, reason: str, code: str = "bad-request") -> None:
+        super().__init__(reason)
+        self.code = code
+
+
+# ---------------------------------------------------------------------- entry points
+
+
+def service_arg_parser(name: str, description: str) -> argparse.ArgumentParser:
+    """The flags every ``python -m services.<name>`` accepts."""
+    p = argparse.ArgumentParser(prog=f"python -m services.{name}", description=description)
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help=f"Zenoh endpoint to attach to (repeatable; default {tcp_endpoint(LOOPBACK, DEFAULT_PORT)})")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT", default=[], help="Zenoh endpoint to listen on (peer mode)")
+    p.add_argument("--mode", choices=("client", "peer"), default="client", help="Zenoh session mode (default client)")
+    p.add_argument("--namespace", default=DEFAULT_NAMESPACE, help=f"key namespace: keys are aba/<namespace>/... (default {DEFAULT_NAMESPACE})")
+    p.add_argument("--id", dest="instance_id", default=None, help="instance id (default <service>-<pid>)")
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    p.add_argument("--max-seconds", type=float, default=None, help="exit after this long (for bounded runs)")
+    return p
+
+
+def configure_logging(level: str) -> None:
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+
+
+def run_service(factory: Callable[[argparse.Namespace, TransportConfig], Service], parser: argparse.ArgumentParser,
+                argv: Sequence[str] | None = None) -> int:
+    """Parse flags (usage errors exit 2), build the service, run it until signalled."""
+    args = parser.parse_args(argv)
+    configure_logging(args.log_level)
+    try:
+        check_chunk(args.namespace, "namespace")
+        if args.instance_id is not None:
+            check_chunk(args.instance_id, "instance id")
+        transport = TransportConfig(mode=args.mode, connect=tuple(args.connect or [tcp_endpoint(LOOPBACK, DEFAULT_PORT)]),
+                                    listen=tuple(args.listen))
+    except ValueError as exc:
+        parser.error(str(exc))  # exits 2
+    try:
+        svc = factory(args, transport)
+        svc.start()
+    except (TransportError, ValueError, FileNotFoundError) as exc:
+        logging.getLogger("aba").error("%s", exc)
+        return 1
+    svc.run_forever(args.max_seconds)
+    return 0
+
+
+def service_main(cls: type[Service], description: str,
+                 add_args: Callable[[argparse.ArgumentParser], None] | None = None,
+                 build: Callable[[argparse.Namespace, TransportConfig], Service] | None = None) -> Callable[..., int]:
+    """Build the ``main(argv)`` of ``python -m services.<name>`` for service class ``cls``.
+
+    ``add_args`` adds service-specific flags; ``build`` constructs the service from the parsed
+    flags (default: ``cls(transport, namespace, instance_id)``).
+    """
+
+    def main(argv: Sequence[str] | None = None) -> int:
+        parser = service_arg_parser(cls.name, description)
+        if add_args is not None:
+            add_args(parser)
+        factory = build or (lambda a, t: cls(t, a.namespace, a.instance_id))
+        return run_service(factory, parser, argv)
+
+    return main

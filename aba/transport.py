@@ -1,0 +1,108 @@
+"""Zenoh session configuration: the one place that builds configs for every process.
+
+Two set-ups:
+
+* **Embedded default** — ``aba up`` opens a small Python session in *router* mode (the hub) that
+  listens on ``tcp/127.0.0.1:<port>``; every service attaches to it as a *client*. Multicast and
+  gossip scouting are off, endpoints are explicit, so nothing leaves loopback and parallel test
+  runs on other ports never see each other. (A *peer* without a listen endpoint attached to a hub
+  does not receive other leaves' data — clients avoid that trap.)
+* **External router** — the same client config pointed at a ``zenohd`` (compose, several
+  machines): ``--connect tcp/zenohd:7447``.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+from dataclasses import dataclass, field
+
+import zenoh
+
+DEFAULT_PORT = 7447
+LOOPBACK = "127.0.0.1"
+
+
+class TransportError(RuntimeError):
+    """A session could not be opened (bad endpoint, port in use, router unreachable)."""
+
+
+def tcp_endpoint(host: str, port: int) -> str:
+    return f"tcp/{host}:{port}"
+
+
+@dataclass(frozen=True)
+class TransportConfig:
+    """How a process joins the Zenoh network.
+
+    mode: ``client`` (attach to a router), ``peer`` or ``router``; connect/listen: Zenoh endpoint
+    strings such as ``tcp/127.0.0.1:7447``.
+    """
+
+    mode: str = "client"
+    connect: tuple[str, ...] = (tcp_endpoint(LOOPBACK, DEFAULT_PORT),)
+    listen: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    extra: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("client", "peer", "router"):
+            raise ValueError(f"mode must be client, peer or router, not {self.mode!r}")
+        for ep in (*self.connect, *self.listen):
+            proto, _, addr = ep.partition("/")
+            if proto not in ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream") or not addr:
+                raise ValueError(f"bad Zenoh endpoint {ep!r}: expected e.g. tcp/127.0.0.1:7447")
+        if self.mode == "client" and not self.connect:
+            raise ValueError("a client needs at least one --connect endpoint")
+
+    def to_zenoh(self) -> zenoh.Config:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps(self.mode))
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
+        conf.insert_json5("scouting/gossip/enabled", json.dumps(self.mode != "client" and self.multicast_scouting))
+        conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        for path, value in self.extra.items():
+            conf.insert_json5(path, value)
+        return conf
+
+
+def hub_config(port: int = DEFAULT_PORT, host: str = LOOPBACK) -> TransportConfig:
+    """The embedded hub: a router session listening on loopback."""
+    return TransportConfig(mode="router", connect=(), listen=(tcp_endpoint(host, port),))
+
+
+def client_config(*endpoints: str) -> TransportConfig:
+    """A client attached to the hub or an external router."""
+    return TransportConfig(mode="client", connect=tuple(endpoints) or (tcp_endpoint(LOOPBACK, DEFAULT_PORT),))
+
+
+def port_is_free(port: int, host: str = LOOPBACK) -> bool:
+    """True when ``host:port`` can be bound for TCP right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def free_port(host: str = LOOPBACK) -> int:
+    """An ephemeral TCP port on ``host`` that was free a moment ago (for tests)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def open_session(tc: TransportConfig) -> zenoh.Session:
+    """Open a session; a port already in use or an unreachable router gives a clear TransportError."""
+    for ep in tc.listen:
+        proto, _, addr = ep.partition("/")
+        host, _, port = addr.rpartition(":")
+        if proto == "tcp" and port.isdigit() and int(port) != 0 and not port_is_free(int(port), host or LOOPBACK):
+            raise TransportError(f"port {port} on {host} is already in use (another `aba up`?); choose another with --port")
+    try:
+        return zenoh.open(tc.to_zenoh())
+    except Exception as exc:  # zenoh raises ZError with the reason as text
+        where = ", ".join(tc.listen or tc.connect)
+        raise TransportError(f"cannot open a Zenoh {tc.mode} session on {where}: {exc}") from None

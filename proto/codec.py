@@ -1,0 +1,305 @@
+"""msgpack wire codec with validation at the edge.
+
+Every message travels as one msgpack map::
+
+    {"type": "<MessageClass.TYPE>", "v": <schema version int>, "body": {<field>: <value>, ...}}
+
+numpy arrays are encoded as a map ``{"__nd__": 1, "dtype": "<numpy dtype str>", "shape": [...],
+"data": <raw C-order bytes>}`` — never as nested lists (platform-facts: ~30 ms per image as lists,
+~1 ms as bytes).
+
+:func:`decode` checks, in order: total size, msgpack well-formedness, envelope shape, message
+type, schema version, that every field is present and no unknown field is, each field's type
+(recursively through ``list``, ``dict``, ``Optional`` and nested messages), and for arrays that
+dtype, shape and byte count agree and respect the field's declared constraints and size limits.
+Anything wrong raises exactly one exception type, :class:`ProtocolError`, whose ``field`` names
+the offending field path (e.g. ``Observation.images['front']``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from dataclasses import dataclass
+from typing import Any, ClassVar, TypeVar, Union, get_args, get_origin, get_type_hints
+
+import msgpack
+import numpy as np
+
+#: Upper bound on one encoded message (bytes). Two 640×480 RGB images are ~1.8 MB.
+MAX_MESSAGE_BYTES = 64 * 1024 * 1024
+#: Upper bound on one array's element count.
+MAX_ARRAY_ELEMENTS = 16 * 1024 * 1024
+MAX_ARRAY_NDIM = 6
+MAX_STRING_CHARS = 64 * 1024
+MAX_CONTAINER_ITEMS = 65536
+#: dtypes accepted on the wire (anything else, e.g. object arrays, is refused).
+ALLOWED_DTYPES = frozenset(
+    {"uint8", "int8", "uint16", "int16", "uint32", "int32", "int64", "uint64", "float16", "float32", "float64", "bool"}
+)
+
+
+class ProtocolError(ValueError):
+    """A message could not be encoded or decoded; ``field`` names where (may be empty)."""
+
+    def __init__(self, reason: str, field: str = "") -> None:
+        self.reason = reason
+        self.field = field
+        super().__init__(f"{field}: {reason}" if field else reason)
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    """Constraints of an ndarray field: allowed dtypes and a shape pattern.
+
+    ``shape`` entries are ints (exact) or ``None`` (any size); ``shape=None`` allows any rank.
+    """
+
+    dtypes: tuple[str, ...]
+    shape: tuple[int | None, ...] | None = None
+
+    def check(self, arr: np.ndarray, path: str) -> None:
+        if str(arr.dtype) not in self.dtypes:
+            raise ProtocolError(f"dtype {arr.dtype} not allowed, expected one of {list(self.dtypes)}", path)
+        if self.shape is not None:
+            if arr.ndim != len(self.shape):
+                raise ProtocolError(f"expected {len(self.shape)} dimensions, got shape {arr.shape}", path)
+            for i, (got, want) in enumerate(zip(arr.shape, self.shape, strict=True)):
+                if want is not None and got != want:
+                    raise ProtocolError(f"dimension {i} is {got}, expected {want} (shape {arr.shape})", path)
+
+
+def array(dtypes: str | tuple[str, ...], shape: tuple[int | None, ...] | None = None, **kw: Any) -> Any:
+    """A dataclass field holding an ndarray with the given constraints."""
+    if isinstance(dtypes, str):
+        dtypes = (dtypes,)
+    return dataclasses.field(metadata={"array": ArraySpec(tuple(dtypes), shape)}, **kw)
+
+
+class Message:
+    """Base class of wire messages: a frozen dataclass with ``TYPE`` and ``VERSION``."""
+
+    TYPE: ClassVar[str] = ""
+    VERSION: ClassVar[int] = 1
+
+    def encode(self) -> bytes:
+        return encode(self)
+
+
+_REGISTRY: dict[str, type[Message]] = {}
+M = TypeVar("M", bound=Message)
+
+
+def register(cls: type[M]) -> type[M]:
+    """Class decorator: make a Message dataclass known to :func:`decode`."""
+    if not cls.TYPE:
+        raise TypeError(f"{cls.__name__} has no TYPE")
+    if cls.TYPE in _REGISTRY:
+        raise TypeError(f"message type {cls.TYPE!r} registered twice")
+    _REGISTRY[cls.TYPE] = cls
+    return cls
+
+
+def registered_types() -> dict[str, type[Message]]:
+    """Message type name → class, for every registered message."""
+    return dict(_REGISTRY)
+
+
+# --------------------------------------------------------------------------- encoding
+
+
+def _to_wire(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        if str(value.dtype) not in ALLOWED_DTYPES:
+            raise ProtocolError(f"cannot encode array of dtype {value.dtype}")
+        arr = np.ascontiguousarray(value)
+        return {"__nd__": 1, "dtype": str(arr.dtype), "shape": list(arr.shape), "data": arr.tobytes()}
+    if isinstance(value, Message):
+        return {f.name: _to_wire(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, dict):
+        return {k: _to_wire(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_to_wire(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def encode(msg: Message) -> bytes:
+    """Message → msgpack bytes (the envelope described in the module docstring)."""
+    if not isinstance(msg, Message) or not dataclasses.is_dataclass(msg):
+        raise ProtocolError(f"not a message: {type(msg).__name__}")
+    body = _to_wire(msg)
+    try:
+        data = msgpack.packb({"type": msg.TYPE, "v": msg.VERSION, "body": body}, use_bin_type=True)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise ProtocolError(f"cannot encode: {exc}", msg.TYPE) from None
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise ProtocolError(f"encoded size {len(data)} exceeds {MAX_MESSAGE_BYTES} bytes", msg.TYPE)
+    return data
+
+
+# --------------------------------------------------------------------------- decoding
+
+
+def _from_wire_array(raw: Any, path: str, spec: ArraySpec | None) -> np.ndarray:
+    if not isinstance(raw, dict) or raw.get("__nd__") != 1:
+        raise ProtocolError("expected an encoded ndarray", path)
+    if set(raw) != {"__nd__", "dtype", "shape", "data"}:
+        raise ProtocolError(f"ndarray keys {sorted(map(str, raw))} != [__nd__, data, dtype, shape]", path)
+    dtype, shape, data = raw["dtype"], raw["shape"], raw["data"]
+    if not isinstance(dtype, str) or dtype not in ALLOWED_DTYPES:
+        raise ProtocolError(f"dtype {dtype!r} not allowed", path)
+    if (
+        not isinstance(shape, list)
+        or len(shape) > MAX_ARRAY_NDIM
+        or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape)
+    ):
+        raise ProtocolError(f"bad shape {shape!r}", path)
+    count = math.prod(shape)
+    if count > MAX_ARRAY_ELEMENTS:
+        raise ProtocolError(f"{count} elements exceed the limit of {MAX_ARRAY_ELEMENTS}", path)
+    if not isinstance(data, bytes):
+        raise ProtocolError("array data is not bytes", path)
+    dt = np.dtype(dtype)
+    if len(data) != count * dt.itemsize:
+        raise ProtocolError(f"{len(data)} bytes do not match shape {shape} of {dtype}", path)
+    arr = np.frombuffer(data, dtype=dt).reshape(shape)
+    if spec is not None:
+        spec.check(arr, path)
+    return arr
+
+
+def _is_optional(hint: Any) -> tuple[bool, Any]:
+    origin = get_origin(hint)
+    if origin in (Union, types.UnionType):
+        args = [a for a in get_args(hint) if a is not type(None)]
+        if len(args) == 1 and len(get_args(hint)) == 2:
+            return True, args[0]
+    return False, hint
+
+
+def _from_wire(raw: Any, hint: Any, path: str, spec: ArraySpec | None = None) -> Any:
+    optional, inner = _is_optional(hint)
+    if optional:
+        return None if raw is None else _from_wire(raw, inner, path, spec)
+    hint = inner
+    if hint is np.ndarray:
+        return _from_wire_array(raw, path, spec)
+    if isinstance(hint, type) and issubclass(hint, Message):
+        return _decode_body(hint, raw, path)
+    if hint is bool:
+        if not isinstance(raw, bool):
+            raise ProtocolError(f"expected bool, got {type(raw).__name__}", path)
+        return raw
+    if hint is int:
+        if not isinstance(raw, int) or isinstance(raw, bool):
+            raise ProtocolError(f"expected int, got {type(raw).__name__}", path)
+        return raw
+    if hint is float:
+        if isinstance(raw, bool) or not isinstance(raw, int | float):
+            raise ProtocolError(f"expected float, got {type(raw).__name__}", path)
+        return float(raw)
+    if hint is str:
+        if not isinstance(raw, str):
+            raise ProtocolError(f"expected str, got {type(raw).__name__}", path)
+        if len(raw) > MAX_STRING_CHARS:
+            raise ProtocolError(f"string of {len(raw)} chars exceeds {MAX_STRING_CHARS}", path)
+        return raw
+    if hint is bytes:
+        if not isinstance(raw, bytes):
+            raise ProtocolError(f"expected bytes, got {type(raw).__name__}", path)
+        return raw
+    origin = get_origin(hint)
+    if origin is list:
+        (item,) = get_args(hint)
+        if not isinstance(raw, list):
+            raise ProtocolError(f"expected list, got {type(raw).__name__}", path)
+        if len(raw) > MAX_CONTAINER_ITEMS:
+            raise ProtocolError(f"list of {len(raw)} items exceeds {MAX_CONTAINER_ITEMS}", path)
+        return [_from_wire(v, item, f"{path}[{i}]", spec) for i, v in enumerate(raw)]
+    if origin is dict:
+        kt, vt = get_args(hint)
+        if not isinstance(raw, dict):
+            raise ProtocolError(f"expected map, got {type(raw).__name__}", path)
+        if len(raw) > MAX_CONTAINER_ITEMS:
+            raise ProtocolError(f"map of {len(raw)} items exceeds {MAX_CONTAINER_ITEMS}", path)
+        out = {}
+        for k, v in raw.items():
+            key = _from_wire(k, kt, f"{path}.<key>")
+            out[key] = _from_wire(v, vt, f"{path}[{k!r}]", spec)
+        return out
+    if hint is Any:
+        return raw
+    raise ProtocolError(f"unsupported field type {hint!r}", path)  # a schema bug, reported loudly
+
+
+_HINTS: dict[type, dict[str, Any]] = {}
+
+
+def _hints(cls: type[Message]) -> dict[str, Any]:
+    if cls not in _HINTS:
+        _HINTS[cls] = get_type_hints(cls, include_extras=False, localns=vars(typing))
+    return _HINTS[cls]
+
+
+def _decode_body(cls: type[M], body: Any, path: str) -> M:
+    if not isinstance(body, dict):
+        raise ProtocolError(f"body is {type(body).__name__}, expected a map", path)
+    hints = _hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = [str(k) for k in body if k not in fields]
+    if unknown:
+        raise ProtocolError(f"unknown field(s) {unknown}", path)
+    values = {}
+    for name, f in fields.items():
+        fpath = f"{path}.{name}"
+        if name not in body:
+            if f.default is not dataclasses.MISSING:
+                values[name] = f.default
+                continue
+            if f.default_factory is not dataclasses.MISSING:
+                values[name] = f.default_factory()
+                continue
+            raise ProtocolError("missing field", fpath)
+        values[name] = _from_wire(body[name], hints[name], fpath, f.metadata.get("array"))
+    try:
+        return cls(**values)
+    except (ValueError, TypeError) as exc:  # __post_init__ validation of the message class
+        raise ProtocolError(str(exc), path) from None
+
+
+def decode(data: bytes | bytearray | memoryview, expect: type[M] | tuple[type[Message], ...] | None = None) -> M:
+    """msgpack bytes → validated Message. Raises only :class:`ProtocolError`.
+
+    ``expect`` restricts the accepted message class(es); a valid message of another type is refused.
+    """
+    if not isinstance(data, bytes | bytearray | memoryview):
+        raise ProtocolError(f"payload is {type(data).__name__}, expected bytes")
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise ProtocolError(f"payload of {len(data)} bytes exceeds {MAX_MESSAGE_BYTES}")
+    try:
+        env = msgpack.unpackb(
+            bytes(data),
+            raw=False,
+            strict_map_key=False,
+            max_bin_len=MAX_MESSAGE_BYTES,
+            max_str_len=MAX_MESSAGE_BYTES,
+        )
+    except Exception as exc:  # msgpack raises many types (ExtraData, FormatError, ValueError, ...)
+        raise ProtocolError(f"not valid msgpack ({type(exc).__name__}: {exc})") from None
+    if not isinstance(env, dict) or set(env) != {"type", "v", "body"}:
+        raise ProtocolError("envelope must be a map with exactly the keys type, v, body")
+    mtype, version = env["type"], env["v"]
+    if not isinstance(mtype, str) or mtype not in _REGISTRY:
+        raise ProtocolError(f"unknown message type {mtype!r}; known: {sorted(_REGISTRY)}", "type")
+    cls = _REGISTRY[mtype]
+    if expect is not None:
+        allowed = expect if isinstance(expect, tuple) else (expect,)
+        if cls not in allowed:
+            raise ProtocolError(f"got {mtype}, expected {' or '.join(c.TYPE for c in allowed)}", "type")
+    if not isinstance(version, int) or isinstance(version, bool) or version != cls.VERSION:
+        raise ProtocolError(f"schema version {version!r} of {mtype} is not supported (this build speaks v{cls.VERSION})", "v")
+    return _decode_body(cls, env["body"], mtype)  # type: ignore[return-value]

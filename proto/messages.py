@@ -1,0 +1,251 @@
+"""Wire messages: one frozen dataclass per message, validated on construction and on decode.
+
+Shapes use: H, W image height/width (pixels); T action-chunk length (control steps, 10 Hz);
+D embedding width; K number of retrieval candidates. Action/proprio layouts: :mod:`aba_proto.spaces`.
+Every class has a ``TYPE`` (its name on the wire) and a schema ``VERSION``; a decoder refuses
+other versions. Which key carries which message: :mod:`aba_proto.keys` and ``proto/KEYS.md``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import numpy as np
+
+from .codec import Message, array, register
+from .spaces import ACTION_DIM, PROPRIO_DIM
+
+_IMAGE = ("uint8",)
+
+
+def _require(cond: bool, what: str) -> None:
+    if not cond:
+        raise ValueError(what)
+
+
+def _check_images(images: dict[str, np.ndarray], seg: dict[str, np.ndarray] | None) -> None:
+    _require(len(images) > 0, "images: at least one camera is required")
+    for cam, img in images.items():
+        _require(img.ndim == 3 and img.shape[2] == 3, f"images[{cam!r}]: expected (H, W, 3), got {img.shape}")
+    if seg is not None:
+        for cam, s in seg.items():
+            _require(cam in images, f"segmentation[{cam!r}]: no image for this camera")
+            _require(s.shape == images[cam].shape[:2], f"segmentation[{cam!r}]: shape {s.shape} != image {images[cam].shape[:2]}")
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class Observation(Message):
+    """One control step's sensing. images[cam]: (H, W, 3) uint8 RGB; segmentation[cam]: (H, W)
+    uint8 semantic label ids (table in the sim's label map); proprio: (10,) float32, see spaces."""
+
+    TYPE: ClassVar[str] = "Observation"
+    VERSION: ClassVar[int] = 1
+    episode_id: str
+    step: int
+    sim_time: float
+    proprio: np.ndarray = array("float32", (PROPRIO_DIM,))
+    images: dict[str, np.ndarray] = array(_IMAGE, (None, None, 3))
+    segmentation: dict[str, np.ndarray] | None = array(_IMAGE, (None, None), default=None)
+    task: str = ""
+    condition: str = ""
+    done: bool = False
+
+    def __post_init__(self) -> None:
+        _require(self.step >= 0, "step must be >= 0")
+        _check_images(self.images, self.segmentation)
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class ActionChunk(Message):
+    """A plan of T absolute TCP targets (T, 10) float32 starting at control step ``start_step``;
+    the sim executes the first ``n_execute`` of them."""
+
+    TYPE: ClassVar[str] = "ActionChunk"
+    VERSION: ClassVar[int] = 1
+    episode_id: str
+    start_step: int
+    actions: np.ndarray = array("float32", (None, ACTION_DIM))
+    n_execute: int = 8
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        _require(self.start_step >= 0, "start_step must be >= 0")
+        _require(self.actions.shape[0] >= 1, "actions: at least one step")
+        _require(1 <= self.n_execute <= self.actions.shape[0], f"n_execute {self.n_execute} not in [1, {self.actions.shape[0]}]")
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class Embedding(Message):
+    """z = E(o) of one observation, (D,) float32."""
+
+    TYPE: ClassVar[str] = "Embedding"
+    VERSION: ClassVar[int] = 1
+    episode_id: str
+    step: int
+    z: np.ndarray = array("float32", (None,))
+    source: str = "policy"
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class OODVerdict(Message):
+    """Detector output: nearest-neighbour cosine similarity ``score`` against the ID bank and the
+    calibrated threshold; ``is_ood`` is ``score < threshold``."""
+
+    TYPE: ClassVar[str] = "OODVerdict"
+    VERSION: ClassVar[int] = 1
+    episode_id: str
+    step: int
+    score: float
+    threshold: float
+    is_ood: bool
+    nearest_traj: int = -1
+    nearest_step: int = -1
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class MatchRequest(Message):
+    """One OOD step to match: the current observation and the expert's description l."""
+
+    TYPE: ClassVar[str] = "MatchRequest"
+    VERSION: ClassVar[int] = 1
+    request_id: str
+    episode_id: str
+    step: int
+    task: str
+    description: str
+    proprio: np.ndarray = array("float32", (PROPRIO_DIM,))
+    images: dict[str, np.ndarray] = array(_IMAGE, (None, None, 3))
+    segmentation: dict[str, np.ndarray] | None = array(_IMAGE, (None, None), default=None)
+    top_m: int = 5
+    backend: str = "sim"
+
+    def __post_init__(self) -> None:
+        _require(self.top_m >= 1, "top_m must be >= 1")
+        _check_images(self.images, self.segmentation)
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class MatchReply(Message):
+    """Ranked candidates (best first), K of them: trajectory id, step index within it,
+    functional-alignment score f, behaviour-mode label; ``entropy`` (nats) of the labels of the top-M."""
+
+    TYPE: ClassVar[str] = "MatchReply"
+    VERSION: ClassVar[int] = 1
+    request_id: str
+    worker_id: str
+    traj_ids: np.ndarray = array("int32", (None,))
+    steps: np.ndarray = array("int32", (None,))
+    scores: np.ndarray = array("float32", (None,))
+    mode_labels: np.ndarray = array("int32", (None,))
+    top_m: int = 0
+    entropy: float = 0.0
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        k = self.traj_ids.shape[0]
+        for name in ("steps", "scores", "mode_labels"):
+            _require(getattr(self, name).shape[0] == k, f"{name}: length != traj_ids length {k}")
+        _require(0 <= self.top_m <= k, f"top_m {self.top_m} not in [0, {k}]")
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class FeedbackRequest(Message):
+    """The robot asks the expert for (refined) correspondence text. ``candidate_images`` are the
+    retrieved ID frames, best first; ``candidate_modes`` their behaviour-mode labels."""
+
+    TYPE: ClassVar[str] = "FeedbackRequest"
+    VERSION: ClassVar[int] = 1
+    request_id: str
+    episode_id: str
+    step: int
+    task: str
+    reason: str
+    description: str = ""
+    entropy: float = 0.0
+    images: dict[str, np.ndarray] = array(_IMAGE, (None, None, 3), default_factory=dict)
+    candidate_images: list[np.ndarray] = array(_IMAGE, (None, None, 3), default_factory=list)
+    candidate_modes: np.ndarray | None = array("int32", (None,), default=None)
+    error: str = ""
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class FeedbackReply(Message):
+    """The expert's answer: templated correspondence text (see ``aba expert --templates``)."""
+
+    TYPE: ClassVar[str] = "FeedbackReply"
+    VERSION: ClassVar[int] = 1
+    request_id: str
+    text: str
+    expert: str = ""
+    timed_out: bool = False
+    latency_s: float = 0.0
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class ResetRequest(Message):
+    """Start a new episode of ``task`` under ``condition`` from ``seed``."""
+
+    TYPE: ClassVar[str] = "ResetRequest"
+    VERSION: ClassVar[int] = 1
+    episode_id: str
+    task: str
+    condition: str
+    seed: int
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class EpisodeSummary(Message):
+    """End of an episode: sub-goal results (e.g. {"A": True, "B": False}) and overall success."""
+
+    TYPE: ClassVar[str] = "EpisodeSummary"
+    VERSION: ClassVar[int] = 1
+    episode_id: str
+    task: str
+    condition: str
+    seed: int
+    steps: int
+    subgoals: dict[str, bool]
+    success: bool
+    reason: str = ""
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class ServiceStatus(Message):
+    """A service instance's health: answered on its status key."""
+
+    TYPE: ClassVar[str] = "ServiceStatus"
+    VERSION: ClassVar[int] = 1
+    service: str
+    instance_id: str
+    state: str
+    pid: int
+    uptime_s: float
+    version: str = ""
+    keys: list[str] = field(default_factory=list)
+    stats: dict[str, float] = field(default_factory=dict)
+    rejected: dict[str, int] = field(default_factory=dict)
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class ErrorReply(Message):
+    """A query was refused: ``code`` is a short machine-readable word, ``reason`` says why."""
+
+    TYPE: ClassVar[str] = "ErrorReply"
+    VERSION: ClassVar[int] = 1
+    code: str
+    reason: str
+    field_path: str = ""
+    request_id: str = ""
