@@ -11,6 +11,7 @@ killed launcher leaves no orphans.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import logging
 import os
@@ -58,10 +59,8 @@ def default_specs(matchers: int = 1, extra: dict[str, Sequence[str]] | None = No
 
 
 def _set_pdeathsig() -> None:  # runs in the child between fork and exec
-    try:
+    with contextlib.suppress(OSError):
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-    except OSError:
-        pass
 
 
 @dataclass
@@ -178,10 +177,8 @@ class Launcher:
         """SIGTERM every process we started, SIGKILL what is left after ``grace`` seconds."""
         for proc in self.procs.values():
             if proc.poll() is None:
-                try:
+                with contextlib.suppress(ProcessLookupError):
                     os.kill(proc.pid, signal.SIGTERM)
-                except ProcessLookupError:
-                    pass
         deadline = time.monotonic() + grace
         for name, proc in self.procs.items():
             try:
