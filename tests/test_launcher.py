@@ -1,0 +1,147 @@
+"""The launcher and `aba up`: all services come up, answer status, survive garbage, stop cleanly."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import msgpack
+import pytest
+import zenoh
+from aba_proto import SERVICES, ActionChunk, Keys, ServiceStatus, decode
+from aba_proto.messages import Embedding
+
+from aba.launcher import Launcher, LaunchError, default_specs
+from aba.transport import client_config, free_port, open_session
+
+from .conftest import make_launcher
+
+pytestmark = pytest.mark.integration
+ABA = [sys.executable, "-m", "aba.cli"]
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _gone(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return any(line.startswith("State:") and "Z" in line.split()[1] for line in f)
+    except FileNotFoundError:
+        return True
+
+
+def _statuses(session: zenoh.Session, keys: Keys) -> list[ServiceStatus]:
+    replies = session.get(keys.status_all, target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
+                          timeout=5.0)
+    return [decode(r.ok.payload.to_bytes(), ServiceStatus) for r in replies if r.ok is not None]
+
+
+def test_up_check_brings_up_every_service_and_exits_0() -> None:
+    port, ns = free_port(), f"t{uuid.uuid4().hex[:8]}"
+    t0 = time.monotonic()
+    res = subprocess.run([*ABA, "up", "--check", "--port", str(port), "--namespace", ns], capture_output=True, text=True,
+                         timeout=60, cwd=ROOT)
+    elapsed = time.monotonic() - t0
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert elapsed < 30, f"aba up --check took {elapsed:.1f} s"
+    for name in SERVICES:
+        assert f"{name}-0" in res.stdout
+
+
+def test_sigint_stops_everything_and_leaves_no_process() -> None:
+    port, ns = free_port(), f"t{uuid.uuid4().hex[:8]}"
+    proc = subprocess.Popen([*ABA, "up", "--port", str(port), "--namespace", ns, "--quiet"], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, cwd=ROOT, start_new_session=True)
+    try:
+        assert proc.stdout is not None
+        deadline = time.monotonic() + 60
+        for line in proc.stdout:
+            if "all services up" in line:
+                break
+            assert time.monotonic() < deadline, "aba up did not come up"
+        session = open_session(client_config(f"tcp/127.0.0.1:{port}"))
+        try:
+            pids = [s.pid for s in _statuses(session, Keys(ns))]
+        finally:
+            session.close()
+        assert len(pids) == len(SERVICES)
+        os.kill(proc.pid, signal.SIGINT)
+        proc.wait(timeout=20)
+        assert proc.returncode == 0
+        deadline = time.monotonic() + 10
+        while not all(_gone(p) for p in pids) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert [p for p in pids if not _gone(p)] == []
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_launcher_names_a_service_that_does_not_come_up() -> None:
+    launcher = Launcher(namespace=f"t{uuid.uuid4().hex[:8]}", port=free_port(),
+                        specs=default_specs(1, {"expert": ["--bogus-flag"]}))
+    with launcher, pytest.raises(LaunchError, match="expert-0 exited with code 2"):
+        launcher.wait_ready(30)
+
+
+def test_port_in_use_gives_a_clear_error() -> None:
+    with make_launcher() as first:
+        res = subprocess.run([*ABA, "up", "--check", "--port", str(first.port)], capture_output=True, text=True,
+                             timeout=60, cwd=ROOT)
+    assert res.returncode == 1
+    assert f"port {first.port}" in res.stdout and "already in use" in res.stdout
+
+
+@pytest.mark.parametrize("argv", [["up", "--bogus"], ["up", "--matchers", "0"], ["up", "--port", "notaport"], ["nosuchcommand"]])
+def test_bad_cli_flags_exit_2(argv: list[str]) -> None:
+    res = subprocess.run([*ABA, *argv], capture_output=True, text=True, timeout=30, cwd=ROOT)
+    assert res.returncode == 2, res.stdout + res.stderr
+
+
+@pytest.mark.parametrize("service", SERVICES)
+def test_service_entry_point_rejects_bad_flags(service: str) -> None:
+    for argv in (["--bogus"], ["--mode", "broker"], ["--namespace", "a/b"]):
+        res = subprocess.run([sys.executable, "-m", f"services.{service}", *argv], capture_output=True, text=True,
+                             timeout=30, cwd=ROOT)
+        assert res.returncode == 2, (argv, res.stderr)
+        assert "usage" in res.stderr.lower()
+
+
+GARBAGE = [
+    b"",
+    b"\x00\xff\xfe garbage",
+    msgpack.packb({"type": "Nope", "v": 1, "body": {}}),
+    msgpack.packb([1, 2, 3]),
+    Embedding("e", 0, z=__import__("numpy").zeros(3, "float32")).encode(),  # valid, but the wrong type anywhere
+]
+
+
+def test_every_service_survives_garbage_on_every_key(system: Launcher, client: zenoh.Session) -> None:
+    before = {s.instance_id: s for s in _statuses(client, system.keys)}
+    assert set(before) == {f"{n}-0" for n in SERVICES}
+    sent = 0
+    for status in before.values():
+        for key in status.keys:
+            for payload in GARBAGE:
+                client.put(key, payload)
+                replies = list(client.get(key, payload=payload, timeout=5.0))
+                sent += 1
+                for r in replies:  # a queryable answers garbage with an ErrorReply or (status) ignores the payload
+                    assert r.ok is not None or r.err is not None
+    # a valid ActionChunk for a different, unknown episode on a random service key must not crash anything either
+    chunk = ActionChunk("unknown-episode", 0, actions=__import__("numpy").zeros((4, 10), "float32"), n_execute=2).encode()
+    for status in before.values():
+        for key in status.keys:
+            client.put(key, chunk)
+    time.sleep(0.5)
+    after = {s.instance_id: s for s in _statuses(client, system.keys)}
+    assert set(after) == set(before), "a service stopped answering after garbage"
+    assert sent > 0
+    for iid, st in after.items():
+        assert st.pid == before[iid].pid and st.state == "ready"
+        assert all(p.poll() is None for p in system.procs.values())
