@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 
 import msgpack
@@ -188,27 +189,21 @@ _ENCODED = [m.encode() for m in samples()]
 @settings(max_examples=300, deadline=None)
 @given(st.binary(max_size=2048))
 def test_random_bytes_raise_only_protocol_error(data: bytes) -> None:
-    try:
+    with contextlib.suppress(ProtocolError):
         decode(data)
-    except ProtocolError:
-        pass
 
 
 @settings(max_examples=300, deadline=None)
 @given(st.sampled_from(_ENCODED), st.data())
 def test_truncated_and_corrupted_messages_raise_only_protocol_error(data: bytes, draw: st.DataObject) -> None:
     cut = draw.draw(st.integers(0, len(data) - 1))
-    try:
+    with contextlib.suppress(ProtocolError):
         decode(data[:cut])
-    except ProtocolError:
-        pass
     pos = draw.draw(st.integers(0, len(data) - 1))
     flipped = bytearray(data)
     flipped[pos] ^= draw.draw(st.integers(1, 255))
-    try:
+    with contextlib.suppress(ProtocolError):
         decode(bytes(flipped))
-    except ProtocolError:
-        pass
 
 
 json_like = st.recursive(
@@ -221,7 +216,5 @@ json_like = st.recursive(
 @settings(max_examples=300, deadline=None)
 @given(st.sampled_from(sorted(registered_types())), st.dictionaries(st.text(max_size=12), json_like, max_size=8))
 def test_well_formed_msgpack_with_random_bodies_raise_only_protocol_error(mtype: str, body: dict) -> None:
-    try:
+    with contextlib.suppress(ProtocolError):
         decode(msgpack.packb({"type": mtype, "v": 1, "body": body}, use_bin_type=True))
-    except ProtocolError:
-        pass
