@@ -12,7 +12,9 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import re
 import signal
+import socket
 import threading
 import time
 from collections import Counter
@@ -29,6 +31,12 @@ from .transport import DEFAULT_PORT, LOOPBACK, TransportConfig, TransportError, 
 
 log = logging.getLogger(__name__)
 M = TypeVar("M", bound=Message)
+
+
+def default_instance_id(service: str) -> str:
+    """``<service>-<host>-<pid>``: unique across containers (whose pids repeat) and processes."""
+    host = re.sub(r"[^A-Za-z0-9_-]", "-", socket.gethostname())[:24].strip("-") or "host"
+    return f"{service}-{host}-{os.getpid()}"
 
 
 class RejectLog:
@@ -58,7 +66,7 @@ class Service:
                  workers: int = 4) -> None:
         check_chunk(self.name, "service name")
         self.keys = Keys(namespace)
-        self.instance_id = check_chunk(instance_id or f"{self.name}-{os.getpid()}", "instance id")
+        self.instance_id = check_chunk(instance_id or default_instance_id(self.name), "instance id")
         self.transport = transport
         self.log = logging.getLogger(f"aba.{self.name}")
         self.rejects = RejectLog(self.log)
@@ -218,7 +226,7 @@ def service_arg_parser(name: str, description: str) -> argparse.ArgumentParser:
     p.add_argument("--listen", action="append", metavar="ENDPOINT", default=[], help="Zenoh endpoint to listen on (peer mode)")
     p.add_argument("--mode", choices=("client", "peer"), default="client", help="Zenoh session mode (default client)")
     p.add_argument("--namespace", default=DEFAULT_NAMESPACE, help=f"key namespace: keys are aba/<namespace>/... (default {DEFAULT_NAMESPACE})")
-    p.add_argument("--id", dest="instance_id", default=None, help="instance id (default <service>-<pid>)")
+    p.add_argument("--id", dest="instance_id", default=None, help="instance id (default <service>-<host>-<pid>)")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     p.add_argument("--max-seconds", type=float, default=None, help="exit after this long (for bounded runs)")
     return p

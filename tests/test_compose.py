@@ -1,0 +1,77 @@
+"""compose.yaml and the Dockerfile: no Docker engine runs here, so check the files' consistency."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+import yaml
+
+from aba_proto import SERVICES
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def compose() -> dict:
+    return yaml.safe_load((ROOT / "compose.yaml").read_text())
+
+
+def test_one_container_per_service_plus_the_router(compose: dict) -> None:
+    assert set(compose["services"]) == {"zenohd", *SERVICES}
+    assert compose["services"]["zenohd"]["image"].startswith("eclipse/zenoh")
+
+
+def test_router_config_listens_where_services_connect(compose: dict) -> None:
+    router = compose["services"]["zenohd"]
+    (vol,) = router["volumes"]
+    host_path, container_path = vol.split(":")[:2]
+    assert (ROOT / host_path).is_file()
+    assert router["command"] == ["-c", container_path]
+    conf = (ROOT / host_path).read_text()
+    port = re.search(r'"tcp/\[::\]:(\d+)"', conf).group(1)
+    assert re.search(r"multicast:\s*\{\s*enabled:\s*false", conf)
+    assert router["ports"] == [f"127.0.0.1:{port}:{port}"], "publish the router on the host's loopback only"
+    for name in SERVICES:
+        cmd = compose["services"][name]["command"]
+        assert cmd[:3] == ["python", "-m", f"services.{name}"]
+        assert cmd[cmd.index("--connect") + 1] == f"tcp/zenohd:{port}"
+        assert "zenohd" in compose["services"][name]["depends_on"]
+
+
+def test_services_share_one_buildable_image(compose: dict) -> None:
+    images = {compose["services"][n]["image"] for n in SERVICES}
+    assert len(images) == 1
+    for name in SERVICES:
+        build = compose["services"][name]["build"]
+        assert (ROOT / build["context"] / build["dockerfile"]).is_file()
+    dockerfile = (ROOT / "Dockerfile").read_text()
+    for folder in ("aba", "proto", "services"):
+        assert f"COPY {folder} ./{folder}" in dockerfile
+
+
+def test_matcher_scales_out_with_unique_worker_ids(compose: dict) -> None:
+    matcher = compose["services"]["matcher"]
+    assert matcher["deploy"]["replicas"] >= 2
+    assert "--id" not in matcher["command"], "replicas must derive distinct ids"
+    for name in set(SERVICES) - {"matcher"}:
+        assert "--id" in compose["services"][name]["command"]
+
+
+def test_service_commands_parse(compose: dict) -> None:
+    """Every container's flags are accepted by the real entry point's parser."""
+    from aba.service import service_arg_parser
+
+    for name in SERVICES:
+        args = service_arg_parser(name, "").parse_args(compose["services"][name]["command"][3:])
+        assert args.namespace == "sim0"
+
+
+@pytest.mark.skipif(shutil.which("docker-compose") is None, reason="Debian's docker-compose is not installed")
+def test_docker_compose_config_validates() -> None:
+    res = subprocess.run(["docker-compose", "-f", str(ROOT / "compose.yaml"), "config", "-q"], capture_output=True,
+                         text=True, timeout=60, cwd=ROOT)
+    assert res.returncode == 0, res.stderr
