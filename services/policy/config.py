@@ -109,13 +109,27 @@ class PolicyConfig:
                 raise ValueError(f"PolicyConfig: {msg}")
 
         ints = [
-            "obs_horizon", "pred_horizon", "action_horizon", "action_dim", "proprio_dim",
-            "encoder_stem_width", "num_keypoints", "camera_feature_dim", "unet_kernel_size",
-            "unet_n_groups", "step_embed_dim", "num_train_timesteps", "num_inference_steps", "batch_size",
+            "obs_horizon",
+            "pred_horizon",
+            "action_horizon",
+            "action_dim",
+            "proprio_dim",
+            "encoder_stem_width",
+            "num_keypoints",
+            "camera_feature_dim",
+            "unet_kernel_size",
+            "unet_n_groups",
+            "step_embed_dim",
+            "num_train_timesteps",
+            "num_inference_steps",
+            "batch_size",
         ]
         for name in ints:
             v = getattr(self, name)
-            need(isinstance(v, int) and not isinstance(v, bool) and v > 0, f"{name} must be a positive int, got {v!r}")
+            need(
+                isinstance(v, int) and not isinstance(v, bool) and v > 0,
+                f"{name} must be a positive int, got {v!r}",
+            )
         need(self.warmup_steps >= 0, f"warmup_steps must be >= 0, got {self.warmup_steps}")
         need(
             self.obs_horizon - 1 + self.action_horizon <= self.pred_horizon,
@@ -123,7 +137,10 @@ class PolicyConfig:
             f"<= pred_horizon ({self.pred_horizon})",
         )
         need(len(self.cameras) > 0, "cameras must not be empty")
-        need(all(isinstance(c, str) and c for c in self.cameras), f"cameras must be non-empty strings: {self.cameras}")
+        need(
+            all(isinstance(c, str) and c for c in self.cameras),
+            f"cameras must be non-empty strings: {self.cameras}",
+        )
         need(len(set(self.cameras)) == len(self.cameras), f"cameras must be unique: {self.cameras}")
         need(min(self.image_size) >= 16, f"image_size must be >= 16 pixels, got {self.image_size}")
         need(
@@ -131,7 +148,10 @@ class PolicyConfig:
             f"crop_size {self.crop_size} must be positive and fit in image_size {self.image_size}",
         )
         need(min(self.crop_size) >= 16, f"crop_size must be >= 16 pixels, got {self.crop_size}")
-        need(len(self.encoder_widths) > 0 and all(w > 0 for w in self.encoder_widths), "encoder_widths must be positive")
+        need(
+            len(self.encoder_widths) > 0 and all(w > 0 for w in self.encoder_widths),
+            "encoder_widths must be positive",
+        )
         need(len(self.unet_dims) >= 1 and all(d > 0 for d in self.unet_dims), "unet_dims must be positive")
         need(
             all(d % self.unet_n_groups == 0 for d in self.unet_dims),
@@ -153,7 +173,10 @@ class PolicyConfig:
         )
         need(self.lr > 0, f"lr must be > 0, got {self.lr}")
         need(self.weight_decay >= 0, f"weight_decay must be >= 0, got {self.weight_decay}")
-        need(len(self.betas) == 2 and all(0 <= b < 1 for b in self.betas), f"betas must be two values in [0, 1): {self.betas}")
+        need(
+            len(self.betas) == 2 and all(0 <= b < 1 for b in self.betas),
+            f"betas must be two values in [0, 1): {self.betas}",
+        )
         need(self.grad_clip_norm >= 0, f"grad_clip_norm must be >= 0, got {self.grad_clip_norm}")
         need(self.ema_power > 0 and self.ema_inv_gamma > 0, "ema_power and ema_inv_gamma must be > 0")
         need(0 <= self.ema_max_decay < 1, f"ema_max_decay must be in [0, 1), got {self.ema_max_decay}")

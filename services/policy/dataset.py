@@ -117,10 +117,14 @@ def load_replay(path: str | Path, cameras: tuple[str, ...] | None = None) -> Rep
     images = {cam: read(f"data/img_{cam}") for cam in cams}
     n = state.shape[0]
     if state.ndim != 2 or action.ndim != 2 or action.shape[0] != n:
-        raise DatasetError(f"{path}: data/state {state.shape} and data/action {action.shape} must be (N, dim)")
+        raise DatasetError(
+            f"{path}: data/state {state.shape} and data/action {action.shape} must be (N, dim)"
+        )
     for cam, img in images.items():
         if img.dtype != np.uint8 or img.ndim != 4 or img.shape[0] != n or img.shape[-1] != 3:
-            raise DatasetError(f"{path}: data/img_{cam} must be ({n}, H, W, 3) uint8, got {img.shape} {img.dtype}")
+            raise DatasetError(
+                f"{path}: data/img_{cam} must be ({n}, H, W, 3) uint8, got {img.shape} {img.dtype}"
+            )
     if episode_ends.ndim != 1 or len(episode_ends) == 0:
         raise DatasetError(f"{path}: meta/episode_ends must be a non-empty 1-D array")
     if np.any(np.diff(episode_ends) <= 0) or episode_ends[0] <= 0 or episode_ends[-1] != n:
@@ -145,7 +149,9 @@ class SequenceDataset(torch.utils.data.Dataset):
         if missing:
             raise DatasetError(f"{data.path}: dataset lacks camera(s) {missing} required by the config")
         if data.image_size != config.image_size:
-            raise DatasetError(f"{data.path}: images are {data.image_size}, config expects {config.image_size}")
+            raise DatasetError(
+                f"{data.path}: images are {data.image_size}, config expects {config.image_size}"
+            )
         if data.state.shape[1] != config.proprio_dim or data.action.shape[1] != config.action_dim:
             raise DatasetError(
                 f"{data.path}: state/action dims {data.state.shape[1]}/{data.action.shape[1]} != "

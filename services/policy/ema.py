@@ -20,7 +20,9 @@ class EMA:
     Floating-point parameters and buffers are averaged; other buffers are copied.
     """
 
-    def __init__(self, model: nn.Module, power: float = 0.75, inv_gamma: float = 1.0, max_decay: float = 0.9999):
+    def __init__(
+        self, model: nn.Module, power: float = 0.75, inv_gamma: float = 1.0, max_decay: float = 0.9999
+    ):
         self.averaged = copy.deepcopy(model).eval().requires_grad_(False)
         self.power, self.inv_gamma, self.max_decay = power, inv_gamma, max_decay
         self.num_updates = 0

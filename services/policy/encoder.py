@@ -66,7 +66,9 @@ class ImageEncoder(nn.Module):
     ``feature_dim``. For an 84×84 crop and 3 stages the keypoint map is 6×6.
     """
 
-    def __init__(self, stem_width: int, widths: tuple[int, ...], num_keypoints: int, feature_dim: int) -> None:
+    def __init__(
+        self, stem_width: int, widths: tuple[int, ...], num_keypoints: int, feature_dim: int
+    ) -> None:
         super().__init__()
         layers: list[nn.Module] = [
             nn.Conv2d(3, stem_width, 5, 2, 2, bias=False),
@@ -106,7 +108,9 @@ def center_crop(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     return x[..., top : top + h, left : left + w]
 
 
-def random_crop(x: torch.Tensor, size: tuple[int, int], generator: torch.Generator | None = None) -> torch.Tensor:
+def random_crop(
+    x: torch.Tensor, size: tuple[int, int], generator: torch.Generator | None = None
+) -> torch.Tensor:
     """(N, C, H, W) → (N, C, h, w), an independent uniformly random offset per image."""
     n, _, hh, ww = x.shape
     h, w = size

@@ -45,7 +45,9 @@ class DiffusionPolicy(nn.Module):
         c = config
         self.encoders = nn.ModuleDict(
             {
-                cam: ImageEncoder(c.encoder_stem_width, c.encoder_widths, c.num_keypoints, c.camera_feature_dim)
+                cam: ImageEncoder(
+                    c.encoder_stem_width, c.encoder_widths, c.num_keypoints, c.camera_feature_dim
+                )
                 for cam in c.cameras
             }
         )
@@ -66,7 +68,9 @@ class DiffusionPolicy(nn.Module):
             "prediction_type": c.prediction_type,
         }
         self.train_scheduler = DDPMScheduler(**sched_kwargs)
-        self.inference_scheduler = DDIMScheduler(**sched_kwargs, set_alpha_to_one=True, timestep_spacing="trailing")
+        self.inference_scheduler = DDIMScheduler(
+            **sched_kwargs, set_alpha_to_one=True, timestep_spacing="trailing"
+        )
         self.inference_scheduler.set_timesteps(c.num_inference_steps)
 
     # --- properties --------------------------------------------------------------------------
@@ -137,7 +141,9 @@ class DiffusionPolicy(nn.Module):
         """``images {cam: (B, To, H, W, 3)}``, ``proprio (B, To, 10)`` → ``z_hist (B, To, D)``."""
         q = _tensor(proprio, self.device)
         if q.ndim != 3:
-            raise ValueError(f"proprio history must be (B, To, {self.config.proprio_dim}), got {tuple(q.shape)}")
+            raise ValueError(
+                f"proprio history must be (B, To, {self.config.proprio_dim}), got {tuple(q.shape)}"
+            )
         b, to = q.shape[:2]
         flat = {}
         for cam in self.config.cameras:
@@ -200,7 +206,9 @@ class DiffusionPolicy(nn.Module):
         return self.act_from_embeddings(z, generator=generator, num_inference_steps=num_inference_steps)
 
     # --- training ----------------------------------------------------------------------------
-    def compute_loss(self, batch: Mapping[str, object], generator: torch.Generator | None = None) -> torch.Tensor:
+    def compute_loss(
+        self, batch: Mapping[str, object], generator: torch.Generator | None = None
+    ) -> torch.Tensor:
         """Denoising loss on a batch from :class:`services.policy.dataset.ReplayDataset`.
 
         ``batch = {"images": {cam: (B, To, H, W, 3) uint8}, "proprio": (B, To, 10),

@@ -36,7 +36,11 @@ def write_synthetic_dataset(
     rot6d = np.array([1.0, 0.0, 0.0, 0.0, -1.0, 0.0], dtype=np.float32)  # gripper pointing down
     n = 0
     for ep in range(num_episodes):
-        length = episode_length if isinstance(episode_length, int) else int(rng.integers(*episode_length, endpoint=True))
+        length = (
+            episode_length
+            if isinstance(episode_length, int)
+            else int(rng.integers(*episode_length, endpoint=True))
+        )
         start = np.array([0.4, 0.0, 0.3]) + rng.uniform(-0.05, 0.05, 3)
         goal = np.array([0.5, 0.0, 0.05]) + np.concatenate([rng.uniform(-0.15, 0.15, 2), [0.0]])
         pos = start + (goal - start) * np.linspace(0.0, 1.0, length + 1)[:, None]
@@ -48,7 +52,11 @@ def write_synthetic_dataset(
             actions.append(action)
             imgs["front"].append(_square(image_size, goal[:2], 0.2, (230, 40, 40)))
             dist = float(np.linalg.norm(goal - pos[t]))
-            imgs["wrist"].append(_square(image_size, np.array([0.5, 0.0]), 0.05 + 0.3 * (1 - min(dist / 0.4, 1)), (40, 200, 60)))
+            imgs["wrist"].append(
+                _square(
+                    image_size, np.array([0.5, 0.0]), 0.05 + 0.3 * (1 - min(dist / 0.4, 1)), (40, 200, 60)
+                )
+            )
         n += length
         ends.append(n)
         episodes.append({"index": ep, "length": length, "goal": goal.tolist(), "seed": seed})
@@ -70,7 +78,12 @@ def write_synthetic_dataset(
         chunks = (min(len(arr), 64), *arr.shape[1:]) if arr.ndim > 1 else (len(arr),)
         root.create_array(key, data=arr, chunks=chunks)
     root.attrs.update(
-        {"task": task, "image_size": [image_size, image_size], "cameras": ["front", "wrist"], "episodes": episodes}
+        {
+            "task": task,
+            "image_size": [image_size, image_size],
+            "cameras": ["front", "wrist"],
+            "episodes": episodes,
+        }
     )
     return dataset_path
 

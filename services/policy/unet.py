@@ -103,7 +103,9 @@ class ConditionalUnet1D(nn.Module):
             Conv1dBlock(dims[0], dims[0], kernel_size, n_groups), nn.Conv1d(dims[0], input_dim, 1)
         )
 
-    def forward(self, sample: torch.Tensor, timestep: torch.Tensor | int, global_cond: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, sample: torch.Tensor, timestep: torch.Tensor | int, global_cond: torch.Tensor
+    ) -> torch.Tensor:
         b = sample.shape[0]
         t = torch.as_tensor(timestep, device=sample.device)
         t = t.expand(b) if t.ndim == 0 else t
