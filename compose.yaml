@@ -3,7 +3,6 @@
 # several replicas that share the load (each declares its own worker key and liveliness token).
 # `docker compose up` builds the shared image from ./Dockerfile. The router's port is published on
 # the host's loopback only, so `aba monitor --router tcp/127.0.0.1:7447` can watch from the host.
-name: aba
 
 x-aba-service: &aba-service
   image: aba:latest
