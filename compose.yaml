@@ -2,7 +2,7 @@
 # Services attach to the router in client mode (`--connect tcp/zenohd:7447`); the matcher runs as
 # several replicas that share the load (each declares its own worker key and liveliness token).
 # `docker compose up` builds the shared image from ./Dockerfile. The router's port is published on
-# the host's loopback only, so `aba monitor --router tcp/127.0.0.1:7447` can watch from the host.
+# the host's loopback only, so tools on the host can attach with `--router tcp/127.0.0.1:7447`.
 
 x-aba-service: &aba-service
   image: aba:latest

@@ -145,3 +145,26 @@ def test_every_service_survives_garbage_on_every_key(system: Launcher, client: z
     for iid, st in after.items():
         assert st.pid == before[iid].pid and st.state == "ready"
         assert all(p.poll() is None for p in system.procs.values())
+
+
+def test_services_attach_to_an_external_router() -> None:
+    """`aba up --router`: the launcher is a client too; a separate router process routes."""
+    from aba.transport import hub_config
+
+    port = free_port()
+    router = open_session(hub_config(port))  # stands in for zenohd: a router in another session
+    try:
+        launcher = Launcher(namespace=f"t{uuid.uuid4().hex[:8]}", router=f"tcp/127.0.0.1:{port}",
+                            specs=default_specs(1))
+        with launcher:
+            launcher.wait_ready(60)
+            assert {s.instance_id for s in launcher.statuses()} == {f"{n}-0" for n in SERVICES}
+    finally:
+        router.close()
+
+
+def test_cli_help_lists_subcommands() -> None:
+    res = subprocess.run([*ABA, "--help"], capture_output=True, text=True, timeout=30, cwd=ROOT)
+    assert res.returncode == 0 and "up" in res.stdout
+    res = subprocess.run([*ABA, "up", "--help"], capture_output=True, text=True, timeout=30, cwd=ROOT)
+    assert res.returncode == 0 and "--check" in res.stdout
