@@ -163,6 +163,7 @@ class DiffusionPolicy(nn.Module):
         z_hist: ArrayLike,
         generator: torch.Generator | None = None,
         num_inference_steps: int | None = None,
+        noise: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Sample action chunks by DDIM from embedding histories (one forward pass per step).
 
@@ -170,6 +171,8 @@ class DiffusionPolicy(nn.Module):
             z_hist: ``(B, To, D)`` embeddings, oldest first (``(To, D)`` is treated as B = 1).
             generator: torch RNG for the initial noise; same seed → same actions.
             num_inference_steps: DDIM steps (default ``config.num_inference_steps``).
+            noise: optional initial noise ``(B, Tp, 10)`` (normalised action space); overrides
+                ``generator``. Sharing it across rows makes plans of different histories comparable.
 
         Returns:
             ``(B, Tp, 10)`` float32 absolute actions (unnormalised); execute ``[:, config.action_slice]``.
@@ -185,9 +188,13 @@ class DiffusionPolicy(nn.Module):
         if sched.num_inference_steps != steps:
             sched.set_timesteps(steps)
         cond = z.reshape(z.shape[0], -1)
-        noise_device = generator.device if generator is not None else self.device
-        x = torch.randn((z.shape[0], c.pred_horizon, c.action_dim), generator=generator, device=noise_device)
-        x = x.to(self.device)
+        shape = (z.shape[0], c.pred_horizon, c.action_dim)
+        if noise is None:
+            noise_device = generator.device if generator is not None else self.device
+            noise = torch.randn(shape, generator=generator, device=noise_device)
+        elif tuple(noise.shape) != shape:
+            raise ValueError(f"noise must be {shape}, got {tuple(noise.shape)}")
+        x = noise.to(self.device, torch.float32)
         for t in sched.timesteps:
             out = self.unet(x, t.to(self.device), cond)
             x = sched.step(out, t, x).prev_sample

@@ -12,6 +12,8 @@ from pathlib import Path
 import numpy as np
 from aba_proto.spaces import ACTION_DIM, PROPRIO_DIM
 
+from .config import PolicyConfig
+
 
 def write_synthetic_dataset(
     data_dir: str | Path,
@@ -96,3 +98,22 @@ def _square(size: int, xy: np.ndarray, half: float, color: tuple[int, int, int])
     r = max(1, int(half * size / 2))
     img[max(0, cy - r) : cy + r, max(0, cx - r) : cx + r] = color
     return img
+
+
+def tiny_config(image_size: int = 32, **overrides: object) -> PolicyConfig:
+    """A very small :class:`PolicyConfig` for fast tests (≈ 110 k parameters)."""
+    kwargs: dict[str, object] = {
+        "image_size": image_size,
+        "crop_size": image_size - 4,
+        "encoder_stem_width": 8,
+        "encoder_widths": (8, 16),
+        "num_keypoints": 8,
+        "camera_feature_dim": 16,
+        "unet_dims": (16, 32),
+        "step_embed_dim": 16,
+        "num_inference_steps": 4,
+        "batch_size": 8,
+        "warmup_steps": 2,
+    }
+    kwargs.update(overrides)
+    return PolicyConfig(**kwargs)  # type: ignore[arg-type]
