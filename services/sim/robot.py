@@ -77,6 +77,30 @@ def _finger_pads(finger: ET.Element, sign: int) -> None:
                                    "pos": f"0 {sign * 0.010} 0.052"})
 
 
+#: Wrist camera in the TCP frame (m): behind the fingertips along the approach axis and offset
+#: along −x, looking at a point just ahead of the fingertips; image up ≈ TCP +x.
+WRIST_CAMERA = {"pos": (-0.075, 0.0, -0.115), "target": (0.0, 0.0, 0.05), "fovy": 70.0}
+TCP_IN_LINK7 = np.array([0.0, 0.0, 0.1654 + TCP_Z_IN_FINGER])
+
+
+def _hand_rotation() -> np.ndarray:
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, np.array([float(v) for v in HAND_QUAT.split()]))
+    return mat.reshape(3, 3)
+
+
+def wrist_camera_pose() -> tuple[np.ndarray, np.ndarray]:
+    """Wrist camera position (3,) and ``xyaxes`` (6,) in the link7 frame."""
+    rot = _hand_rotation()
+    pos = np.array(WRIST_CAMERA["pos"])
+    fwd = np.array(WRIST_CAMERA["target"]) - pos
+    fwd /= np.linalg.norm(fwd)
+    right = np.cross(fwd, np.array([1.0, 0.0, 0.0]))
+    right /= np.linalg.norm(right)
+    up = np.cross(right, fwd)
+    return TCP_IN_LINK7 + rot @ pos, np.concatenate([rot @ right, rot @ up])
+
+
 @dataclass(frozen=True)
 class RobotXml:
     """MJCF text pieces of the adapted Panda, to paste into a ``<mujoco>`` document."""
@@ -104,15 +128,16 @@ def robot_xml(fast_visuals: bool = True) -> RobotXml:
     chain = _children(folder / "chain.xml")[0]
     for body in chain.iter("body"):
         body.set("gravcomp", "1")
+        for site in body.findall("site"):  # the wheel's end_effector site would show in images
+            site.set("group", "5")
         if body.get("name") == "panda0_link7":
-            ET.SubElement(body, "site", {"name": "tcp", "pos": f"0 0 {0.1654 + TCP_Z_IN_FINGER}",
+            ET.SubElement(body, "site", {"name": "tcp", "pos": f"0 0 {TCP_IN_LINK7[2]}",
                                          "quat": HAND_QUAT, "size": "0.004", "group": "5",
                                          "rgba": "1 0 0 1"})
-            # Wrist camera on the hand, looking along the approach axis past the fingers. MuJoCo
-            # cameras look along their −z, so flip about x; the image's up is the hand's +x side.
-            ET.SubElement(body, "camera", {"name": "wrist", "pos": "0.055 -0.055 0.13",
-                                           "xyaxes": "0.7071 0.7071 0 0.45 -0.45 -0.77",
-                                           "fovy": "75"})
+            pos, xyaxes = wrist_camera_pose()
+            ET.SubElement(body, "camera", {"name": "wrist", "pos": " ".join(f"{v:.5f}" for v in pos),
+                                           "xyaxes": " ".join(f"{v:.5f}" for v in xyaxes),
+                                           "fovy": str(WRIST_CAMERA["fovy"])})
         if body.get("name") in ("panda0_leftfinger", "panda0_rightfinger"):
             _finger_pads(body, +1 if body.get("name") == "panda0_leftfinger" else -1)
     for geom in chain.iter("geom"):

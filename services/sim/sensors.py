@@ -1,0 +1,53 @@
+"""Camera sensors: RGB images and per-pixel semantic labels for the ``front`` and ``wrist`` cameras.
+
+``CameraRig.render(data)`` returns ``(images, segmentation)``: dicts camera → (H, W, 3) uint8 RGB
+and camera → (H, W) uint8 label ids (the scene's label table; 0 = background). One
+``mujoco.Renderer`` is kept per rig (one image size) and reused for RGB and segmentation.
+Rendering needs an OpenGL backend; the package sets ``MUJOCO_GL=egl`` (headless) by default.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+CAMERAS = ("front", "wrist")
+
+
+class CameraRig:
+    """Renders the scene's cameras at one resolution (``height`` × ``width`` pixels)."""
+
+    def __init__(self, model: mujoco.MjModel, geom_label: np.ndarray, height: int = 96, width: int | None = None,
+                 cameras: tuple[str, ...] = CAMERAS, segmentation: bool = True) -> None:
+        self.model = model
+        self.height, self.width = int(height), int(width or height)
+        self.cameras = tuple(cameras)
+        self.segmentation = segmentation
+        self.renderer = mujoco.Renderer(model, self.height, self.width)
+        # label lookup indexed by geom id + 1 (segmentation reports −1 for "nothing")
+        self._lut = np.concatenate([[0], np.asarray(geom_label, dtype=np.uint8)]).astype(np.uint8)
+
+    def close(self) -> None:
+        self.renderer.close()
+
+    def render_rgb(self, data: mujoco.MjData, camera: str) -> np.ndarray:
+        """(H, W, 3) uint8 image from ``camera``."""
+        self.renderer.update_scene(data, camera)
+        return self.renderer.render().copy()
+
+    def render_labels(self, data: mujoco.MjData, camera: str) -> np.ndarray:
+        """(H, W) uint8 semantic label ids from ``camera``."""
+        self.renderer.enable_segmentation_rendering()
+        try:
+            self.renderer.update_scene(data, camera)
+            seg = self.renderer.render()
+        finally:
+            self.renderer.disable_segmentation_rendering()
+        ids, types = seg[..., 0], seg[..., 1]
+        ids = np.where(types == mujoco.mjtObj.mjOBJ_GEOM, ids, -1)
+        return self._lut[ids + 1]
+
+    def render(self, data: mujoco.MjData) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        images = {cam: self.render_rgb(data, cam) for cam in self.cameras}
+        seg = {cam: self.render_labels(data, cam) for cam in self.cameras} if self.segmentation else {}
+        return images, seg
