@@ -55,7 +55,7 @@ class FiLMResBlock1d(nn.Module):
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         h = self.block1(x)
         scale, bias = self.film(cond).reshape(-1, 2, self.c_out, 1).unbind(dim=1)
-        h = self.block2(h * scale + bias)
+        h = self.block2(h * (1.0 + scale) + bias)
         return h + self.skip(x)
 
 
