@@ -147,7 +147,8 @@ def read_checkpoint_info(ckpt_dir: str | Path, task: str | None = None) -> Check
 def load_policy(
     ckpt_dir: str | Path, task: str | None = None, device: str | torch.device = "cpu"
 ) -> tuple[DiffusionPolicy, CheckpointInfo]:
-    """Validate and load a checkpoint → ``(policy in eval mode, info)``.
+    """Validate and load a checkpoint → ``(policy, info)``; the policy is in eval mode with
+    ``requires_grad`` off (inference only: ``encode`` builds no autograd graph).
 
     Raises:
         CheckpointError: missing files, bad JSON/config, task mismatch, checksum mismatch
@@ -182,7 +183,7 @@ def load_policy(
             f"{tuple(tensors[k].shape)} vs {tuple(expected[k].shape)}"
         )
     policy.load_state_dict(tensors)
-    return policy.to(device).eval(), info
+    return policy.to(device).eval().requires_grad_(False), info
 
 
 # --- resumable training state -------------------------------------------------------------------
