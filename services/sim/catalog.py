@@ -24,7 +24,8 @@ CUP_MODES = ("upright", "flat")
 SPLITS = ("id", "ood")
 #: shape → number of size values (see catalog.toml's header for their meaning)
 SHAPES: dict[str, int] = {"sphere": 1, "box": 3, "ellipsoid": 3, "cylinder": 2, "capsule": 2,
-                          "hexagon": 2, "cone": 2, "triangle": 2}
+                          "hexagon": 2, "octagon": 2, "cone": 2, "triangle": 2}
+PART_ROLES = ("both", "visual", "collision")
 TEXTURES = ("flat", "checker", "gradient")
 MARKS = ("none", "edge", "cross", "random")
 #: Semantic labels every scene has, in id order; object labels follow (catalogue order).
@@ -48,6 +49,7 @@ class Part:
     rgba: tuple[float, float, float, float] = (0.5, 0.5, 0.5, 1.0)
     specular: float = 0.3
     shininess: float = 0.3
+    role: str = "both"  # "both", "visual" (drawn, no contacts, no mass) or "collision" (hidden)
 
 
 @dataclass(frozen=True)
@@ -215,7 +217,7 @@ def _part(ctx: _Ctx, i: int, raw: Any) -> Part:
     p = f"parts[{i}]."
     if not isinstance(raw, Mapping):
         raise ctx.fail(f"parts[{i}]", f"expected a table, got {raw!r}")
-    _known(ctx, raw, ("shape", "size", "pos", "euler", "rgba", "specular", "shininess"), p)
+    _known(ctx, raw, ("shape", "size", "pos", "euler", "rgba", "specular", "shininess", "role"), p)
     shape = _str(ctx, p + "shape", _required(ctx, raw, "shape", p), SHAPES)
     size = _vec(ctx, p + "size", _required(ctx, raw, "size", p), SHAPES[shape], positive=True)
     return Part(
@@ -225,6 +227,7 @@ def _part(ctx: _Ctx, i: int, raw: Any) -> Part:
         rgba=_vec(ctx, p + "rgba", raw.get("rgba", [0.5, 0.5, 0.5, 1]), 4, unit=True),  # type: ignore[arg-type]
         specular=_num(ctx, p + "specular", raw.get("specular", 0.3), lo=0.0),
         shininess=_num(ctx, p + "shininess", raw.get("shininess", 0.3), lo=0.0),
+        role=_str(ctx, p + "role", raw.get("role", "both"), PART_ROLES),
     )
 
 
@@ -235,6 +238,9 @@ def _object(ctx: _Ctx, raw: Mapping[str, Any]) -> ObjectSpec:
     parts_raw = _required(ctx, raw, "parts")
     if not isinstance(parts_raw, list) or not parts_raw:
         raise ctx.fail("parts", "expected a non-empty list of parts")
+    parts = tuple(_part(ctx, i, p) for i, p in enumerate(parts_raw))
+    if all(p.role == "visual" for p in parts):
+        raise ctx.fail("parts", "at least one part must collide (role 'both' or 'collision')")
     category = mode = None
     if task == "sweep-trash":
         category = _str(ctx, "category", _required(ctx, raw, "category"), SWEEP_CATEGORIES)
@@ -257,7 +263,7 @@ def _object(ctx: _Ctx, raw: Mapping[str, Any]) -> ObjectSpec:
         name=ctx.name,
         label=_str(ctx, "label", _required(ctx, raw, "label")),
         task=task,
-        parts=tuple(_part(ctx, i, p) for i, p in enumerate(parts_raw)),
+        parts=parts,
         mass=_num(ctx, "mass", _required(ctx, raw, "mass"), positive=True),
         friction=_vec(ctx, "friction", raw.get("friction", [0.8, 0.01, 0.001]), 3, positive=True),  # type: ignore[arg-type]
         category=category, mode=mode, pieces=pieces,

@@ -34,9 +34,11 @@ FINGER_JOINTS = ("robot:panda0_finger_joint1", "robot:panda0_finger_joint2")
 #: A comfortable arm configuration, TCP pointing down about 0.5 m in front of the base (rad).
 HOME_QPOS = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 1.9 - np.pi / 2, 0.0])
 FINGER_OPEN = 0.04  # m, per finger (joint range 0 … 0.04)
-FINGER_OVERCLOSE = 0.008  # m: a closed command aims this far past closed, to keep squeezing
-#: TCP offset from the finger body origin along the approach axis (m): 7 mm above the pad tips.
-TCP_Z_IN_FINGER = 0.0875
+FINGER_OVERCLOSE = 0.004  # m: a closed command aims this far past closed, to keep squeezing
+FINGER_KP = 1000.0  # N/m: a closed gripper squeezes a 9 mm pen with ~8 N per finger
+#: TCP offset from the finger body origin along the approach axis (m): 4 mm above the pads' tips.
+TCP_Z_IN_FINGER = 0.0905
+PAD_BELOW_TCP = 0.004  # m, how far the pads reach past the TCP
 HAND_QUAT = "0.92388 0 0 -0.382683"  # link7 → hand/finger frame (−45° about z)
 #: Joint damping (N·m·s/rad) and actuator stiffness scale: the wheel's values (100 / 10, ×1) make the
 #: TCP lag ~1 cm behind a 10 cm/s target; these track within ~2 mm and stay well damped.
@@ -71,7 +73,7 @@ def _finger_pads(finger: ET.Element, sign: int) -> None:
     # Pad: inner face at y = 0 in the finger frame (fingers touch when both joints are at 0).
     ET.SubElement(finger, "geom", {**common, "name": f"pad_{'l' if sign > 0 else 'r'}",
                                    "size": "0.0085 0.004 0.011",
-                                   "pos": f"0 {sign * 0.004} {TCP_Z_IN_FINGER - 0.004}"})
+                                   "pos": f"0 {sign * 0.004} {TCP_Z_IN_FINGER + PAD_BELOW_TCP - 0.011}"})
     ET.SubElement(finger, "geom", {**common, "name": f"knuckle_{'l' if sign > 0 else 'r'}",
                                    "size": "0.0085 0.007 0.0180",
                                    "pos": f"0 {sign * 0.010} 0.052"})
@@ -152,8 +154,8 @@ def robot_xml(fast_visuals: bool = True) -> RobotXml:
         if act.get("joint") in ARM_JOINTS:
             act.set("kp", str(float(act.get("kp")) * ARM_KP_SCALE))
         if "gripper" in act.get("name", ""):
-            act.set("kp", "1500")
-            act.set("forcerange", "-40 40")
+            act.set("kp", str(FINGER_KP))
+            act.set("forcerange", "-20 20")
             act.set("ctrlrange", f"{-FINGER_OVERCLOSE} {FINGER_OPEN}")
     act_xml = "".join(ET.tostring(a, encoding="unicode") for a in act_root)
     return RobotXml(meshdir=str(folder / "meshes"), assets=asset_xml, defaults=default_xml,

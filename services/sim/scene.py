@@ -64,6 +64,8 @@ def mesh_vertices(part: Part) -> np.ndarray | None:
     """Vertices (k, 3) of the convex mesh for mesh shapes, ``None`` for MuJoCo primitives."""
     if part.shape == "hexagon":
         return _prism_vertices(6, part.size[0], part.size[1], np.pi / 6)
+    if part.shape == "octagon":  # faces (not edges) at ±x and ±y: lies on a face, grips on faces
+        return _prism_vertices(8, part.size[0], part.size[1], np.pi / 8)
     if part.shape == "triangle":  # equilateral triangle of side s in the xy plane, thickness 2h
         s, h = part.size
         return _prism_vertices(3, s / np.sqrt(3), h, np.pi / 2)
@@ -84,6 +86,7 @@ def part_half_extents(part: Part) -> np.ndarray:
         "cylinder": lambda: np.array([s[0], s[0], s[1]]),
         "capsule": lambda: np.array([s[0], s[0], s[1] + s[0]]),
         "hexagon": lambda: np.array([s[0], s[0], s[1]]),
+        "octagon": lambda: np.array([s[0], s[0], s[1]]),
         "cone": lambda: np.array([s[0], s[0], s[1]]),
         "triangle": lambda: np.array([s[0] / np.sqrt(3), s[0] / 2, s[1]]),
     }[part.shape]()
@@ -99,9 +102,11 @@ def euler_to_matrix(euler_deg: tuple[float, float, float]) -> np.ndarray:
 
 
 def object_aabb(obj: ObjectSpec) -> tuple[np.ndarray, np.ndarray]:
-    """(lo, hi) corners (3,) of one piece's bounding box in its body frame (m)."""
+    """(lo, hi) corners (3,) of one piece's bounding box (colliding parts) in its body frame (m)."""
     lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
     for part in obj.parts:
+        if part.role == "visual":
+            continue
         half = part_half_extents(part)
         rot = euler_to_matrix(part.euler)
         ext = np.abs(rot) @ half
@@ -138,13 +143,14 @@ def _part_geom(name: str, j: int, part: Part, rgba: tuple[float, ...], obj: Obje
         size = part.size[:1] if part.shape == "sphere" else part.size
         shape = f"type='{part.shape}' size='{_f(size)}'"
     solref = f" solref='{_f(obj.solref)}'" if obj.solref else ""
+    role = {"both": "", "visual": " contype='0' conaffinity='0'", "collision": " group='3'"}[part.role]
     return (f"<geom name='{name}' {shape} pos='{_f(part.pos)}' euler='{_f(np.radians(part.euler))}' rgba='{_f(rgba)}' "
-            f"mass='{mass:.6g}' friction='{_f(obj.friction)}' condim='4'{solref} priority='0'/>")
+            f"mass='{mass:.6g}' friction='{_f(obj.friction)}' condim='4'{solref}{role}/>")
 
 
 def object_body_xml(obj: ObjectSpec, piece: int) -> str:
     """One free body for piece ``piece`` of ``obj`` (geoms ``obj{piece}_p{j}``)."""
-    volumes = np.array([np.prod(part_half_extents(p)) for p in obj.parts])
+    volumes = np.array([0.0 if p.role == "visual" else np.prod(part_half_extents(p)) for p in obj.parts])
     masses = obj.mass * volumes / volumes.sum()
     geoms = []
     for j, part in enumerate(obj.parts):

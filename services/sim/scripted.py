@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .core import make_action
+from .robot import PAD_BELOW_TCP
 from .scene import MUG_HEIGHT, TABLE_TOP_Z, WIPER_BLADE_HALF, WIPER_BLADE_Z, object_aabb
 from .tasks import ObjectInCup, SweepTrash, Task, mat_to_quat, rot_z
 
@@ -67,6 +68,7 @@ class Demonstrator:
         pos, rot = self.sim.tcp_pose()
         self._pos, self._rot = pos, rot
         self._grip = float(self.sim.last_target[2]) if self.sim.last_target else 0.0
+        self.finished = False  # True once the plan is done (it then holds the last target)
         self._actions = self._run()
 
     def phases(self) -> Iterator[Callable[[], list[Segment]]]:
@@ -85,6 +87,7 @@ class Demonstrator:
                     noisy = pos + self.rng.normal(0.0, POS_NOISE, 3)
                     yield make_action(noisy, rot, seg.grip)
                 self._pos, self._rot, self._grip = seg.pos, seg.rot, seg.grip
+        self.finished = True
         while True:  # hold the last target
             yield make_action(self._pos, self._rot, self._grip)
 
@@ -109,26 +112,28 @@ class SweepDemonstrator(Demonstrator):
         direction = 1.0 if self.category == "recycling" else -1.0
         rot = task.start_rot
         blade_below_tcp = -(WIPER_BLADE_Z - WIPER_BLADE_HALF[2])
-        z_low = TABLE_TOP_Z + 0.0015 + blade_below_tcp
+        z_low = TABLE_TOP_Z + 0.0008 + blade_below_tcp  # blade skims the table
         z_high = z_low + 0.08 + rng.uniform(-0.01, 0.01)
         speed = rng.uniform(0.9, 1.1)
 
         def approach() -> list[Segment]:
+            look = self.hold(3)
             centre = task.piece_positions()[:, :2].mean(axis=0)
             # The blade's offset from the TCP (the wiper may have settled slightly off-centre).
             offset = task.blade_bottom()[:2] - self.sim.tcp_pose()[0][:2]
             x = centre[0] - offset[0] + rng.uniform(-0.004, 0.004)
             y = centre[1] - offset[1] - direction * (0.072 + rng.uniform(-0.008, 0.008))
             self._target_x, self._offset = x, offset
-            return [Segment(np.array([x, y, z_high]), rot, 1.0, int(13 * speed)),
+            return [look, Segment(np.array([x, y, z_high]), rot, 1.0, int(13 * speed)),
                     Segment(np.array([x, y, z_low]), rot, 1.0, int(9 * speed)),
                     Segment(np.array([x, y, z_low]), rot, 1.0, 2)]
 
         def push() -> list[Segment]:
             y_end = direction * (0.25 + rng.uniform(-0.01, 0.01)) - self._offset[1]
-            n = int(27 * speed)
+            n = int(30 * speed)
+            end = np.array([self._target_x, y_end, z_high])
             return [Segment(np.array([self._target_x, y_end, z_low]), rot, 1.0, n),
-                    Segment(np.array([self._target_x, y_end, z_high]), rot, 1.0, 8)]
+                    Segment(end, rot, 1.0, 8), Segment(end, rot, 1.0, 6)]
 
         yield approach
         yield push
@@ -162,9 +167,10 @@ class CupDemonstrator(Demonstrator):
             g = pos + axis * along
             self._rot_grasp = rot_z(yaw - np.pi / 2) @ task.start_rot
             self._below = along - lo[0]  # length hanging below the grasp point once upright
-            z = max(pos[2], TABLE_TOP_Z + 0.009)
+            # Pads centred on the object's axis as far as the table allows (pad tips 1.5 mm above it).
+            z = max(pos[2] + 0.001, TABLE_TOP_Z + 0.0015 + PAD_BELOW_TCP)
             above = np.array([g[0], g[1], z + 0.09])
-            return [Segment(above, self._rot_grasp, 0.0, int(12 * speed)),
+            return [self.hold(3), Segment(above, self._rot_grasp, 0.0, int(12 * speed)),
                     Segment(np.array([g[0], g[1], z]), self._rot_grasp, 0.0, int(9 * speed)),
                     Segment(np.array([g[0], g[1], z]), self._rot_grasp, 1.0, 5)]
 
@@ -198,11 +204,31 @@ class CupDemonstrator(Demonstrator):
                     Segment(target, rot, 1.0, int(8 * speed)),
                     Segment(target, rot, 1.0, 2),
                     Segment(target, rot, 0.0, 5),
-                    Segment(target + np.array([0.0, 0.0, 0.10]), rot, 0.0, 10)]
+                    Segment(target + np.array([0.0, 0.0, 0.10]), rot, 0.0, 10),
+                    Segment(target + np.array([0.0, 0.0, 0.10]), rot, 0.0, 8)]
 
         yield grasp
         yield carry
         yield place
+
+
+def episode_rngs(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
+    """(layout rng, demonstrator rng) for an episode seed (the env uses the same streams)."""
+    return np.random.default_rng([int(seed), 0]), np.random.default_rng([int(seed), 1])
+
+
+def run_demo(task: Task, seed: int, behaviour: str | None = None, max_steps: int | None = None) -> dict:
+    """Reset ``task`` from ``seed`` and run the scripted demonstrator without rendering.
+    Returns {"subgoals", "success", "steps"} — the same episode ``AbaSimEnv`` gives for that seed."""
+    layout_rng, demo_rng = episode_rngs(seed)
+    task.reset(layout_rng)
+    task.update()
+    demo = make_demonstrator(task, demo_rng, behaviour)
+    limit = max_steps or task.max_steps
+    while not demo.finished and task.sim.step_count < limit:
+        task.sim.step(demo.act())
+        task.update()
+    return {"subgoals": dict(task.subgoals), "success": task.success(), "steps": task.sim.step_count}
 
 
 def make_demonstrator(task: Task, rng: np.random.Generator, behaviour: str | None = None) -> Demonstrator:

@@ -89,7 +89,7 @@ class Task(ABC):
     layout: dict[str, Any] = field(default_factory=dict)
 
     @property
-    def obj(self):  # noqa: ANN201 - ObjectSpec
+    def obj(self):
         return self.sim.scene.obj
 
     def start_qpos(self) -> np.ndarray:
