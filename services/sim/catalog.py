@@ -312,10 +312,8 @@ def _read(path: Path) -> dict[str, Any]:
     except OSError as exc:
         raise CatalogError(f"{path}: cannot read catalogue file: {exc}") from exc
     try:
-        if path.suffix.lower() in (".yaml", ".yml"):
-            data = yaml.safe_load(text) or {}
-        else:
-            data = tomllib.loads(text)
+        is_yaml = path.suffix.lower() in (".yaml", ".yml")
+        data = (yaml.safe_load(text) or {}) if is_yaml else tomllib.loads(text)
     except (tomllib.TOMLDecodeError, yaml.YAMLError) as exc:
         raise CatalogError(f"{path}: not valid {path.suffix.lstrip('.').upper() or 'TOML'}: {exc}") from exc
     if not isinstance(data, dict):

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -40,7 +40,7 @@ log = logging.getLogger(__name__)
 class AbaSimEnv(gym.Env):
     """One task + condition on the simulated Panda (see module docstring for spaces)."""
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": spaces.CONTROL_HZ}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": spaces.CONTROL_HZ}
 
     def __init__(self, task: str, condition: str, image_size: int = 96,
                  catalog: Catalog | Path | str | list[Path] | None = None, render_segmentation: bool = True,

@@ -159,10 +159,8 @@ class CupDemonstrator(Demonstrator):
             pos, rot_obj = sim.body_pose(body)
             axis = rot_obj[:, 0]
             yaw = np.arctan2(axis[1], axis[0])
-            if upright:  # near the +x end; the rest hangs below once turned
-                along = hi[0] - min(0.03, 0.25 * (hi[0] - lo[0]))
-            else:  # at the middle
-                along = 0.5 * (hi[0] + lo[0])
+            # upright: near the +x end (the rest hangs below once turned); flat: at the middle
+            along = hi[0] - min(0.03, 0.25 * (hi[0] - lo[0])) if upright else 0.5 * (hi[0] + lo[0])
             along += rng.uniform(-0.004, 0.004)
             g = pos + axis * along
             self._rot_grasp = rot_z(yaw - np.pi / 2) @ task.start_rot
