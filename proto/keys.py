@@ -101,7 +101,8 @@ KEY_TABLE: tuple[KeySpec, ...] = (
     KeySpec("aba/<ns>/sim/reset", "queryable", "sim", "ResetRequest → Observation",
             "start an episode (task, condition, seed); replies with the first observation"),
     KeySpec("aba/<ns>/sim/action", "subscriber", "sim", "ActionChunk",
-            "executes the chunk's first `n_execute` targets, one per control step"),
+            "executes the chunk's first `n_execute` targets, one per control step; a chunk whose `start_step` "
+            "is not the current step, or for another episode, is refused"),
     KeySpec("aba/<ns>/sim/obs", "publisher", "sim", "Observation", "one per control step, after reset and after each executed target"),
     KeySpec("aba/<ns>/sim/episode", "publisher", "sim", "EpisodeSummary", "at the end of an episode: sub-goals and success"),
 )

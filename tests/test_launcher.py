@@ -144,6 +144,8 @@ def test_every_service_survives_garbage_on_every_key(system: Launcher, client: z
     assert sent > 0
     for iid, st in after.items():
         assert st.pid == before[iid].pid and st.state == "ready"
+        if len(st.keys) > 1:  # a service with keys beyond status decoded, refused and counted the garbage
+            assert sum(st.rejected.values()) > 0, iid
         assert all(p.poll() is None for p in system.procs.values())
 
 

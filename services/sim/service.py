@@ -1,10 +1,156 @@
-"""The sim service's Zenoh adapter (Franka Panda MuJoCo simulator).
+"""The sim service's Zenoh adapter: episodes of the Franka Panda tasks over Zenoh.
 
-It announces liveliness and answers status queries; its keys are listed in proto/KEYS.md.
+Keys (see proto/KEYS.md):
+
+* ``sim/reset`` (queryable, ResetRequest → Observation): build the condition's scene (cached per
+  task and condition), reset from the seed, publish and return the first observation.
+* ``sim/action`` (subscriber, ActionChunk): execute the chunk's first ``n_execute`` targets, one
+  per control step, publishing an Observation on ``sim/obs`` after each. A chunk for another
+  episode, or whose ``start_step`` is not the current step (stale or from the future), is refused
+  with a logged reason. When the episode ends (task done or step limit) the last observation has
+  ``done=True`` and an EpisodeSummary goes out on ``sim/episode``.
+
+Physics and rendering run on one worker thread (MuJoCo's EGL context belongs to the thread
+that made it): Zenoh callbacks only hand work to it.
 """
 
-from aba.service import Service
+from __future__ import annotations
+
+import argparse
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+from aba_proto import ActionChunk, EpisodeSummary, Observation, ResetRequest
+
+from aba.service import RequestError, Service
+from aba.transport import TransportConfig
+
+from .catalog import CatalogError, load_catalog
+from .env import AbaSimEnv
+
+MAX_PENDING_CHUNKS = 4
+RESET_TIMEOUT_S = 60.0
+
+
+def observation_message(obs: dict, episode_id: str, task: str, condition: str, done: bool = False) -> Observation:
+    """The env's observation dict → an Observation message."""
+    return Observation(
+        episode_id=episode_id, step=int(obs["step"]), sim_time=float(obs["sim_time"]),
+        proprio=np.asarray(obs["proprio"], dtype=np.float32), images=dict(obs["images"]),
+        segmentation=dict(obs["segmentation"]) if obs.get("segmentation") else None,
+        task=task, condition=condition, done=done,
+    )
 
 
 class SimService(Service):
     name = "sim"
+
+    def __init__(self, transport: TransportConfig, namespace: str = "sim0", instance_id: str | None = None,
+                 image_size: int = 96, catalog: list[Path] | None = None, segmentation: bool = True) -> None:
+        super().__init__(transport, namespace, instance_id)
+        self.image_size = image_size
+        self.catalog_files = catalog or []
+        self.segmentation = segmentation
+        self.catalog = load_catalog(self.catalog_files)  # a CatalogError stops start-up with the file named
+        self._envs: dict[tuple[str, str], AbaSimEnv] = {}
+        self._env: AbaSimEnv | None = None
+        self._episode: ResetRequest | None = None
+        self._step = 0
+        self._done = False
+        self._physics = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-physics")
+        self._pending = threading.Semaphore(MAX_PENDING_CHUNKS)
+
+    def setup(self) -> None:
+        self._publish_obs = self.publisher(self.keys.sim_obs)
+        self._publish_episode = self.publisher(self.keys.sim_episode)
+        self.queryable(self.keys.sim_reset, ResetRequest, self._on_reset)
+        self.subscriber(self.keys.sim_action, ActionChunk, self._on_action)
+
+    def teardown(self) -> None:
+        self._physics.submit(self._close_envs).result(timeout=10)
+        self._physics.shutdown(wait=True, cancel_futures=True)
+
+    def _close_envs(self) -> None:
+        for env in self._envs.values():
+            env.close()
+
+    def extra_stats(self) -> dict[str, float]:
+        return {"step": float(self._step), "episodes_cached_scenes": float(len(self._envs))}
+
+    # ------------------------------------------------------------------ handlers
+    def _env_for(self, task: str, condition: str) -> AbaSimEnv:
+        key = (task, condition)
+        if key not in self._envs:
+            try:
+                self._envs[key] = AbaSimEnv(task, condition, image_size=self.image_size, catalog=self.catalog,
+                                            render_segmentation=self.segmentation)
+            except (CatalogError, KeyError, ValueError) as exc:
+                raise RequestError(str(exc), code="unknown-name") from None
+        return self._envs[key]
+
+    def _on_reset(self, req: ResetRequest | None) -> Observation:
+        assert req is not None
+        return self._physics.submit(self._reset, req).result(timeout=RESET_TIMEOUT_S)
+
+    def _reset(self, req: ResetRequest) -> Observation:
+        env = self._env_for(req.task, req.condition)
+        obs, _info = env.reset(seed=req.seed)
+        self._env, self._episode, self._step, self._done = env, req, int(obs["step"]), False
+        msg = observation_message(obs, req.episode_id, req.task, req.condition)
+        self.stats["episodes"] += 1
+        self._publish_obs(msg)
+        return msg
+
+    def _on_action(self, chunk: ActionChunk) -> None:
+        if self._episode is None or chunk.episode_id != self._episode.episode_id:
+            raise RequestError(f"ActionChunk for episode {chunk.episode_id!r}, which is not the current episode")
+        if not self._pending.acquire(blocking=False):
+            raise RequestError("action queue full (chunks arrive faster than they execute)")
+        self._physics.submit(self._execute_guarded, chunk)
+
+    def _execute_guarded(self, chunk: ActionChunk) -> None:
+        try:
+            self._execute(chunk)
+        except Exception:
+            self.log.exception("executing chunk for %s failed", chunk.episode_id)
+        finally:
+            self._pending.release()
+
+    def _execute(self, chunk: ActionChunk) -> None:
+        ep, env = self._episode, self._env
+        if ep is None or env is None or chunk.episode_id != ep.episode_id:
+            self.rejects.reject(self.keys.sim_action, "ActionChunk for an episode that was reset meanwhile")
+            return
+        if self._done:
+            self.rejects.reject(self.keys.sim_action, "ActionChunk after the episode ended")
+            return
+        if chunk.start_step != self._step:
+            self.rejects.reject(self.keys.sim_action, f"stale ActionChunk: start_step {chunk.start_step} != current step {self._step}")
+            return
+        for action in chunk.actions[: chunk.n_execute]:
+            obs, _r, terminated, truncated, _info = env.step(action)
+            self._step = int(obs["step"])
+            self._done = bool(terminated or truncated)
+            self._publish_obs(observation_message(obs, ep.episode_id, ep.task, ep.condition, done=self._done))
+            self.stats["steps"] += 1
+            if self._done:
+                summary = env.episode_summary()
+                self._publish_episode(EpisodeSummary(
+                    episode_id=ep.episode_id, task=ep.task, condition=ep.condition, seed=ep.seed,
+                    steps=self._step, subgoals={k: bool(v) for k, v in summary["subgoals"].items()},
+                    success=bool(summary["success"]), reason=str(summary.get("reason", "")),
+                ))
+                break
+
+
+def add_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--image-size", type=int, default=96, help="camera resolution in pixels (square)")
+    parser.add_argument("--catalog", action="append", type=Path, default=[], help="extra catalogue file (TOML/YAML)")
+    parser.add_argument("--no-segmentation", action="store_true", help="do not render segmentation")
+
+
+def build(args: argparse.Namespace, transport: TransportConfig) -> SimService:
+    return SimService(transport, args.namespace, args.instance_id, image_size=args.image_size, catalog=args.catalog,
+                      segmentation=not args.no_segmentation)

@@ -1,0 +1,78 @@
+"""The sim service over real Zenoh: a scripted episode replayed through the service reproduces the
+in-process episode exactly (same seed → same episode, across the process boundary)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import zenoh
+
+from aba.clients import ServiceError, SimClient
+from aba.launcher import Launcher
+from aba_proto import ActionChunk
+from services.sim.env import AbaSimEnv
+
+pytestmark = pytest.mark.integration
+
+
+def _scripted_episode(task: str, condition: str, seed: int) -> tuple[dict, np.ndarray, dict]:
+    env = AbaSimEnv(task, condition)
+    first, _ = env.reset(seed=seed)
+    demo = env.demonstrator()
+    actions = []
+    while True:
+        a = demo.act()
+        actions.append(a)
+        _obs, _r, terminated, truncated, _info = env.step(a)
+        if terminated or truncated:
+            break
+    summary = env.episode_summary()
+    env.close()
+    return first, np.asarray(actions, np.float32), summary
+
+
+@pytest.mark.parametrize(("task", "condition"), [("sweep-trash", "mms"), ("object-in-cup", "pen")])
+def test_replayed_demo_over_zenoh_matches_in_process(system: Launcher, client: zenoh.Session, task: str,
+                                                     condition: str) -> None:
+    first, actions, expected = _scripted_episode(task, condition, seed=11)
+    assert expected["success"]
+    sim = SimClient(client, system.keys)
+    try:
+        obs = sim.reset("ep-1", task, condition, seed=11)
+        for cam, img in first["images"].items():
+            np.testing.assert_array_equal(obs.images[cam], img)
+        np.testing.assert_array_equal(obs.proprio, first["proprio"])
+        step, n = obs.step, 8
+        for start in range(0, len(actions), n):
+            chunk = actions[start:start + n]
+            got = sim.execute(ActionChunk("ep-1", step, actions=chunk, n_execute=len(chunk), source="scripted"))
+            assert [o.step for o in got] == list(range(step + 1, step + 1 + len(got)))
+            step = got[-1].step
+            if got[-1].done:
+                break
+        summary = sim.summary()
+        assert summary.success and summary.subgoals == {k: bool(v) for k, v in expected["subgoals"].items()}
+        assert summary.steps == expected["steps"]
+    finally:
+        sim.close()
+
+
+def test_bad_resets_and_stale_chunks_are_refused(system: Launcher, client: zenoh.Session) -> None:
+    sim = SimClient(client, system.keys, timeout=3.0)
+    try:
+        with pytest.raises(ServiceError, match="paper") as info:  # the error lists valid names
+            sim.reset("ep-x", "sweep-trash", "no-such-condition", seed=0)
+        assert info.value.code == "unknown-name"
+        with pytest.raises(ServiceError):
+            sim.reset("ep-x", "no-such-task", "paper", seed=0)
+        obs = sim.reset("ep-2", "sweep-trash", "paper", seed=0)
+        stale = ActionChunk("ep-2", obs.step + 5, actions=np.zeros((2, 10), np.float32), n_execute=2)
+        with pytest.raises(ServiceError, match="no observation"):
+            sim.execute(stale)
+        nan = np.full((1, 10), np.nan, np.float32)
+        got = sim.execute(ActionChunk("ep-2", obs.step, actions=nan, n_execute=1))  # rejected, target held
+        assert got[0].step == obs.step + 1 and np.all(np.isfinite(got[0].proprio))
+    finally:
+        sim.close()
+    st = {s.service: s for s in system.statuses()}["sim"]
+    assert any("stale" in reason for reason in st.rejected)
