@@ -80,6 +80,17 @@ def up(
         console.print("[bold]stopped[/] all services")
 
 
+# ---------------------------------------------------------------- commands of the services
+from services.policy import commands as policy_commands  # noqa: E402  (light: heavy imports are inside)
+
+app.command("train")(policy_commands.train)
+app.command("bank")(policy_commands.bank)
+
+bench_app = typer.Typer(help="Benchmarks of each part on this machine (prints JSON).", no_args_is_help=True)
+bench_app.command("policy")(policy_commands.bench)
+app.add_typer(bench_app, name="bench")
+
+
 def main() -> None:
     app()
 
