@@ -2,7 +2,8 @@
 
 ``CameraRig.render(data)`` returns ``(images, segmentation)``: dicts camera → (H, W, 3) uint8 RGB
 and camera → (H, W) uint8 label ids (the scene's label table; 0 = background). One
-``mujoco.Renderer`` is kept per rig (one image size) and reused for RGB and segmentation.
+``mujoco.Renderer`` is kept per rig and mode (RGB, segmentation): toggling one renderer between
+the modes costs more than the render itself.
 Rendering needs an OpenGL backend; the package sets ``MUJOCO_GL=egl`` (headless) by default.
 """
 
@@ -12,6 +13,7 @@ import mujoco
 import numpy as np
 
 CAMERAS = ("front", "wrist")
+_GEOM = int(mujoco.mjtObj.mjOBJ_GEOM)  # a plain int: comparing arrays with the enum is slow
 
 
 class CameraRig:
@@ -24,11 +26,17 @@ class CameraRig:
         self.cameras = tuple(cameras)
         self.segmentation = segmentation
         self.renderer = mujoco.Renderer(model, self.height, self.width)
+        self.seg_renderer: mujoco.Renderer | None = None
+        if segmentation:
+            self.seg_renderer = mujoco.Renderer(model, self.height, self.width)
+            self.seg_renderer.enable_segmentation_rendering()
         # label lookup indexed by geom id + 1 (segmentation reports −1 for "nothing")
         self._lut = np.concatenate([[0], np.asarray(geom_label, dtype=np.uint8)]).astype(np.uint8)
 
     def close(self) -> None:
         self.renderer.close()
+        if self.seg_renderer is not None:
+            self.seg_renderer.close()
 
     def render_rgb(self, data: mujoco.MjData, camera: str) -> np.ndarray:
         """(H, W, 3) uint8 image from ``camera``."""
@@ -37,14 +45,13 @@ class CameraRig:
 
     def render_labels(self, data: mujoco.MjData, camera: str) -> np.ndarray:
         """(H, W) uint8 semantic label ids from ``camera``."""
-        self.renderer.enable_segmentation_rendering()
-        try:
-            self.renderer.update_scene(data, camera)
-            seg = self.renderer.render()
-        finally:
-            self.renderer.disable_segmentation_rendering()
+        if self.seg_renderer is None:
+            self.seg_renderer = mujoco.Renderer(self.model, self.height, self.width)
+            self.seg_renderer.enable_segmentation_rendering()
+        self.seg_renderer.update_scene(data, camera)
+        seg = self.seg_renderer.render()
         ids, types = seg[..., 0], seg[..., 1]
-        ids = np.where(types == mujoco.mjtObj.mjOBJ_GEOM, ids, -1)
+        ids = np.where(types == _GEOM, ids, -1)
         return self._lut[ids + 1]
 
     def render(self, data: mujoco.MjData) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
