@@ -1,0 +1,74 @@
+"""Data collection: the documented zarr layout, and resuming after an interruption."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+
+from services.sim.catalog import load_catalog
+from services.sim.collect import collect, load_replay_buffer, resolve_episodes
+
+
+def test_episode_counts() -> None:
+    cat = load_catalog()
+    assert resolve_episodes("sweep-trash", None, cat) == {"paper": 50, "mms": 50}
+    assert resolve_episodes("object-in-cup", None, cat) == {"pen": 100, "marker": 100}
+    assert resolve_episodes("object-in-cup", 5, cat) == {"pen": 3, "marker": 2}
+    with pytest.raises(ValueError, match="valid: pen, marker"):
+        resolve_episodes("object-in-cup", {"paper": 2}, cat)
+
+
+def test_collect_layout_and_resume(tmp_path: Path) -> None:
+    out = tmp_path / "data"
+    # An "interrupted" run: it stops after one finished attempt, leaving no buffer.
+    first = collect("sweep-trash", 2, out=out, workers=2, image_size=32, progress=False, max_new_attempts=1,
+                    keep_parts=True)
+    assert not first.complete and first.new_attempts == 1
+    assert not (out / "sweep-trash.zarr").exists()
+    parts = sorted((out / "sweep-trash.parts").rglob("*.npz")) + sorted((out / "sweep-trash.parts").rglob("*.fail.json"))
+    assert len(parts) == 1
+    done_file = parts[0]
+    # A worker killed mid-write leaves only a temp file: it must be ignored and removed.
+    stray = done_file.parent.parent / "mms" / "000000.tmp.npz"
+    stray.parent.mkdir(exist_ok=True)
+    stray.write_bytes(b"half an episode")
+
+    second = collect("sweep-trash", 2, out=out, workers=2, image_size=32, progress=False)
+    assert second.complete and second.episodes == {"paper": 1, "mms": 1}
+    assert second.new_attempts == 1 + sum(second.failed.values())  # the finished attempt was reused
+    assert not (out / "sweep-trash.parts").exists()  # consolidated and cleaned up
+    assert not stray.exists()
+
+    path = out / "sweep-trash.zarr"
+    root = zarr.open_group(str(path), mode="r")
+    assert root.metadata.zarr_format == 3
+    rb = load_replay_buffer(path)
+    n = rb.n_steps
+    assert rb.n_episodes == 2 and rb.episode_ends.dtype == np.int64 and rb.episode_ends[-1] == n
+    assert 60 <= rb.episode_ends[0] <= 80
+    shapes = {k: (v.shape, v.dtype) for k, v in rb.data.items()}
+    assert shapes == {
+        "img_front": ((n, 32, 32, 3), np.uint8), "img_wrist": ((n, 32, 32, 3), np.uint8),
+        "seg_front": ((n, 32, 32), np.uint8), "seg_wrist": ((n, 32, 32), np.uint8),
+        "state": ((n, 10), np.float32), "action": ((n, 10), np.float32),
+    }
+    attrs = rb.attrs
+    assert attrs["task"] == "sweep-trash" and attrs["image_size"] == 32
+    assert attrs["cameras"] == ["front", "wrist"]
+    assert attrs["labels"]["0"] == "background" and "crumpled paper" in attrs["labels"].values()
+    eps = attrs["episodes"]
+    assert [e["condition"] for e in eps] == ["paper", "mms"]
+    assert [e["mode_or_category"] for e in eps] == ["recycling", "organic"]
+    assert all(e["success"] and set(e["subgoals"]) == {"aligned", "swept"} for e in eps)
+    json.dumps(attrs)  # plain JSON
+    ep = rb.episode(1)
+    assert len(ep["action"]) == rb.episode_ends[1] - rb.episode_ends[0]
+    assert np.all(np.isfinite(ep["state"])) and ep["state"][0, 9] < 0.02  # the wiper is held
+
+    # A third call finds the buffer complete and does nothing.
+    third = collect("sweep-trash", 2, out=out, workers=2, image_size=32, progress=False)
+    assert third.complete and third.new_attempts == 0
