@@ -49,9 +49,13 @@ def _check(task: str, condition: str | None, files: list[Path] | None) -> Catalo
 
 
 def label_colours(n: int = 256) -> np.ndarray:
-    """(n, 3) uint8 colour per label id: black background, then well-separated hues."""
-    rng = np.random.default_rng(7)
-    cols = rng.integers(40, 256, size=(n, 3), dtype=np.int64).astype(np.uint8)
+    """(n, 3) uint8 colour per label id: fixed colours for the base labels, then golden-ratio hues."""
+    import colorsys
+
+    cols = np.zeros((n, 3), np.uint8)
+    for i in range(n):
+        r, g, b = colorsys.hsv_to_rgb((0.13 + i * 0.618034) % 1.0, 0.85, 0.95)
+        cols[i] = (int(255 * r), int(255 * g), int(255 * b))
     fixed = [(0, 0, 0), (150, 120, 90), (200, 200, 200), (40, 90, 220), (30, 170, 170)]
     cols[: len(fixed)] = fixed
     return cols

@@ -22,7 +22,7 @@ TABLE_TOP_Z = 0.0  # m
 TABLE_CENTER = (0.45, 0.0)
 TABLE_HALF = (0.55, 0.6)
 PHYSICS_DT = 0.002  # s
-FRONT_CAMERA = {"pos": (1.25, 0.0, 0.78), "target": (0.47, 0.02, 0.06), "fovy": 45.0}
+FRONT_CAMERA = {"pos": (1.02, 0.0, 0.52), "target": (0.49, 0.0, 0.04), "fovy": 52.0}
 
 # Wiper (sweep-trash): body frame at the grip point; the handle is squeezed along y.
 WIPER_HANDLE_HALF = (0.012, 0.008, 0.040)  # m
@@ -214,7 +214,8 @@ def scene_xml(task: str, obj: ObjectSpec, bg: BackgroundSpec) -> str:
   <asset>{r.assets}{_assets(obj, bg)}
     <mesh name="mugbottom" vertex="{_f(_prism_vertices(MUG_SEGMENTS, MUG_INNER_RADIUS + MUG_WALL, MUG_BOTTOM / 2))}"/>
     <material name="mugmat" rgba="0.20 0.55 0.60 1" specular="0.5" shininess="0.6"/>
-    <material name="floormat" rgba="0.22 0.22 0.24 1"/></asset>
+    <material name="floormat" rgba="0.22 0.22 0.24 1"/>
+    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.62 0.65 0.68" rgb2="0.30 0.32 0.35" width="64" height="64"/></asset>
   <default>{r.defaults}</default>
   <worldbody>
     <light name="top" pos="0.5 0 1.6" dir="0 0 -1" directional="true" diffuse="0.55 0.55 0.55" specular="0.2 0.2 0.2" castshadow="false"/>
