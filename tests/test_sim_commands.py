@@ -1,0 +1,49 @@
+"""The sim CLI commands: output files, and clear errors for bad names."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import imageio.v2 as imageio
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from services.sim import commands
+
+
+@pytest.fixture(scope="module")
+def app() -> typer.Typer:
+    app = typer.Typer()
+    for fn in (commands.collect, commands.render, commands.demo_video, commands.contact_sheet):
+        app.command(fn.__name__.replace("_", "-"))(fn)
+    return app
+
+
+def test_render_png(app: typer.Typer, tmp_path: Path) -> None:
+    out = tmp_path / "r.png"
+    res = CliRunner().invoke(app, ["render", "object-in-cup", "marker", "--out", str(out), "--size", "64"])
+    assert res.exit_code == 0, res.output
+    img = imageio.imread(out)
+    assert img.shape[1] == 128 and img.shape[0] > 128  # two cameras side by side, RGB over segmentation
+
+
+@pytest.mark.parametrize("argv", [
+    ["render", "cooking", "pen"],
+    ["render", "object-in-cup", "paper"],
+    ["demo-video", "sweep-trash", "banana"],
+    ["collect", "juggling"],
+    ["collect", "sweep-trash", "--episodes", "0"],
+])
+def test_bad_names_exit_2(app: typer.Typer, argv: list[str], tmp_path: Path) -> None:
+    res = CliRunner().invoke(app, [*argv, "--out", str(tmp_path / "x")])
+    assert res.exit_code == 2, res.output
+    assert "valid" in res.output or "must be" in res.output
+
+
+def test_bad_catalog_file_exit_2(app: typer.Typer, tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[objects.pen]\nmass = 'heavy'\n")
+    res = CliRunner().invoke(app, ["render", "object-in-cup", "pen", "--catalog", str(bad)])
+    assert res.exit_code == 2
+    assert "mass" in res.output
