@@ -9,9 +9,16 @@ from __future__ import annotations
 import queue
 import time
 
+import numpy as np
 import zenoh
+
 from aba_proto import (
+    ActFromEmbeddingsRequest,
     ActionChunk,
+    ActReply,
+    ActRequest,
+    EncodeReply,
+    EncodeRequest,
     EpisodeSummary,
     ErrorReply,
     Keys,
@@ -117,3 +124,31 @@ class SimClient:
     def close(self) -> None:
         for s in self._subs:
             s.undeclare()
+
+
+class PolicyClient:
+    """The policy service's embedding and action APIs (see services/policy/service.py)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, task: str, timeout: float = 30.0) -> None:
+        self.session, self.keys, self.task, self.timeout = session, keys, task, timeout
+        self._n = 0
+
+    def _rid(self) -> str:
+        self._n += 1
+        return f"{id(self):x}-{self._n}"
+
+    def encode(self, images: dict[str, np.ndarray], proprio: np.ndarray) -> np.ndarray:
+        """(B, H, W, 3) per camera, (B, 10) → z (B, D)."""
+        req = EncodeRequest(self._rid(), self.task, images=images, proprio=np.asarray(proprio, np.float32))
+        return query(self.session, self.keys.policy_encode, req, EncodeReply, self.timeout).z  # type: ignore[attr-defined]
+
+    def act(self, images: dict[str, np.ndarray], proprio: np.ndarray, seed: int = 0) -> ActReply:
+        """One history (To, H, W, 3) per camera, (To, 10) → plan (1, Tp, 10) and its z (1, To, D)."""
+        req = ActRequest(self._rid(), self.task, images=images, proprio=np.asarray(proprio, np.float32), seed=seed)
+        return query(self.session, self.keys.policy_act, req, ActReply, self.timeout)  # type: ignore[return-value]
+
+    def act_from_embeddings(self, z: np.ndarray, seed: int = 0, shared_noise: bool = False) -> ActReply:
+        """(B, To, D) → plans (B, Tp, 10), one batched forward pass."""
+        req = ActFromEmbeddingsRequest(self._rid(), self.task, z=np.asarray(z, np.float32), seed=seed,
+                                       shared_noise=shared_noise)
+        return query(self.session, self.keys.policy_act_from_embeddings, req, ActReply, self.timeout)  # type: ignore[return-value]

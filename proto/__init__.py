@@ -9,8 +9,13 @@
 from .codec import Message, ProtocolError, decode, encode, registered_types
 from .keys import DEFAULT_NAMESPACE, SERVICES, Keys
 from .messages import (
+    ActFromEmbeddingsRequest,
     ActionChunk,
+    ActReply,
+    ActRequest,
     Embedding,
+    EncodeReply,
+    EncodeRequest,
     EpisodeSummary,
     ErrorReply,
     FeedbackReply,
@@ -26,8 +31,13 @@ from .messages import (
 __all__ = [
     "DEFAULT_NAMESPACE",
     "SERVICES",
+    "ActFromEmbeddingsRequest",
+    "ActReply",
+    "ActRequest",
     "ActionChunk",
     "Embedding",
+    "EncodeReply",
+    "EncodeRequest",
     "EpisodeSummary",
     "ErrorReply",
     "FeedbackReply",

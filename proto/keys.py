@@ -83,6 +83,19 @@ class Keys:
     def sim_episode(self) -> str:
         return f"{self.root}/sim/episode"
 
+    # -- policy --
+    @property
+    def policy_encode(self) -> str:
+        return f"{self.root}/policy/encode"
+
+    @property
+    def policy_act(self) -> str:
+        return f"{self.root}/policy/act"
+
+    @property
+    def policy_act_from_embeddings(self) -> str:
+        return f"{self.root}/policy/act_from_embeddings"
+
 
 @dataclass(frozen=True)
 class KeySpec:
@@ -105,6 +118,12 @@ KEY_TABLE: tuple[KeySpec, ...] = (
             "is not the current step, or for another episode, is refused"),
     KeySpec("aba/<ns>/sim/obs", "publisher", "sim", "Observation", "one per control step, after reset and after each executed target"),
     KeySpec("aba/<ns>/sim/episode", "publisher", "sim", "EpisodeSummary", "at the end of an episode: sub-goals and success"),
+    KeySpec("aba/<ns>/policy/encode", "queryable", "policy", "EncodeRequest → EncodeReply",
+            "z = E(o) for a batch of observations (the embedding the detector and matcher use)"),
+    KeySpec("aba/<ns>/policy/act", "queryable", "policy", "ActRequest → ActReply",
+            "an action plan from one observation history (the vanilla policy); the reply carries z"),
+    KeySpec("aba/<ns>/policy/act_from_embeddings", "queryable", "policy", "ActFromEmbeddingsRequest → ActReply",
+            "plans from B embedding histories in one batched pass (intervention; behaviour modes)"),
 )
 
 

@@ -249,3 +249,87 @@ class ErrorReply(Message):
     reason: str
     field_path: str = ""
     request_id: str = ""
+
+
+# ---------------------------------------------------------------------------- policy service
+# B: batch of requests served in one forward pass; To: observation history length (oldest first).
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class EncodeRequest(Message):
+    """Embed B observations: images[cam] (B, H, W, 3) uint8, proprio (B, 10) float32."""
+
+    TYPE: ClassVar[str] = "EncodeRequest"
+    VERSION: ClassVar[int] = 1
+    request_id: str
+    task: str
+    images: dict[str, np.ndarray] = array(_IMAGE, (None, None, None, 3))
+    proprio: np.ndarray = array("float32", (None, PROPRIO_DIM))
+
+    def __post_init__(self) -> None:
+        _require(len(self.images) > 0, "images: at least one camera is required")
+        for cam, img in self.images.items():
+            _require(img.shape[0] == self.proprio.shape[0], f"images[{cam!r}]: batch {img.shape[0]} != proprio batch {self.proprio.shape[0]}")
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class EncodeReply(Message):
+    """z = E(o) for each requested observation, (B, D) float32."""
+
+    TYPE: ClassVar[str] = "EncodeReply"
+    VERSION: ClassVar[int] = 1
+    request_id: str
+    z: np.ndarray = array("float32", (None, None))
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class ActRequest(Message):
+    """Plan from one observation history: images[cam] (To, H, W, 3) uint8, proprio (To, 10)."""
+
+    TYPE: ClassVar[str] = "ActRequest"
+    VERSION: ClassVar[int] = 1
+    request_id: str
+    task: str
+    images: dict[str, np.ndarray] = array(_IMAGE, (None, None, None, 3))
+    proprio: np.ndarray = array("float32", (None, PROPRIO_DIM))
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        _require(len(self.images) > 0, "images: at least one camera is required")
+        for cam, img in self.images.items():
+            _require(img.shape[0] == self.proprio.shape[0], f"images[{cam!r}]: history {img.shape[0]} != proprio history {self.proprio.shape[0]}")
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class ActFromEmbeddingsRequest(Message):
+    """Plan from B embedding histories z (B, To, D) in one batched forward pass (the intervention
+    path and behaviour-mode clustering). ``shared_noise``: every row starts from the same initial
+    noise, so plans differ only through their embeddings."""
+
+    TYPE: ClassVar[str] = "ActFromEmbeddingsRequest"
+    VERSION: ClassVar[int] = 1
+    request_id: str
+    task: str
+    z: np.ndarray = array("float32", (None, None, None))
+    seed: int = 0
+    shared_noise: bool = False
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class ActReply(Message):
+    """Action plans (B, T, 10) float32 (absolute targets, spaces layout); execute rows
+    ``[execute_start, execute_start + execute_len)``. ``z``: the embeddings used, (B, To, D)."""
+
+    TYPE: ClassVar[str] = "ActReply"
+    VERSION: ClassVar[int] = 1
+    request_id: str
+    actions: np.ndarray = array("float32", (None, None, ACTION_DIM))
+    z: np.ndarray = array("float32", (None, None, None))
+    execute_start: int = 0
+    execute_len: int = 8
+    latency_ms: float = 0.0

@@ -9,8 +9,13 @@ import msgpack
 import numpy as np
 import pytest
 from aba_proto import (
+    ActFromEmbeddingsRequest,
     ActionChunk,
+    ActReply,
+    ActRequest,
     Embedding,
+    EncodeReply,
+    EncodeRequest,
     EpisodeSummary,
     ErrorReply,
     FeedbackReply,
@@ -58,6 +63,14 @@ def samples() -> list[Message]:
         EpisodeSummary("ep1", "sweep-trash", "paper", 7, steps=80, subgoals={"A": True, "B": False}, success=False),
         ServiceStatus("sim", "sim-0", "ready", pid=12, uptime_s=3.5, keys=["a/b"], stats={"n": 1.0}, rejected={"x": 2}),
         ErrorReply("protocol", "bad", field_path="Observation.step"),
+        EncodeRequest("r3", "sweep-trash", images={"front": rng.integers(0, 255, (2, 8, 10, 3), dtype=np.uint8)},
+                      proprio=np.zeros((2, 10), np.float32)),
+        EncodeReply("r3", z=rng.random((2, 64), dtype=np.float32)),
+        ActRequest("r4", "sweep-trash", images={"front": rng.integers(0, 255, (2, 8, 10, 3), dtype=np.uint8)},
+                   proprio=np.zeros((2, 10), np.float32), seed=3),
+        ActFromEmbeddingsRequest("r5", "sweep-trash", z=rng.random((3, 2, 64), dtype=np.float32), seed=1, shared_noise=True),
+        ActReply("r5", actions=rng.random((3, 16, 10), dtype=np.float32), z=rng.random((3, 2, 64), dtype=np.float32),
+                 execute_start=1, execute_len=8, latency_ms=12.5),
     ]
 
 

@@ -2,9 +2,9 @@
 
 from aba.service import service_main
 
-from .service import PolicyService
+from .service import PolicyService, add_args, build
 
-main = service_main(PolicyService, "ABA visuomotor diffusion policy server.")
+main = service_main(PolicyService, "ABA visuomotor diffusion policy server.", add_args=add_args, build=build)
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -1,10 +1,146 @@
-"""The policy service's Zenoh adapter (visuomotor diffusion policy server).
+"""The policy service's Zenoh adapter: the diffusion policy's embedding and action APIs.
 
-It announces liveliness and answers status queries; its keys are listed in proto/KEYS.md.
+Keys (proto/KEYS.md): ``policy/encode`` (EncodeRequest → EncodeReply), ``policy/act``
+(ActRequest → ActReply) and ``policy/act_from_embeddings`` (ActFromEmbeddingsRequest →
+ActReply; B histories in one batched pass, which is also the behaviour-mode batch API).
+
+One process serves every task whose checkpoint it finds: ``<checkpoints>/<task>/`` (loaded on
+first use, validated by ``load_policy``; a missing or bad checkpoint is refused with its reason).
+Queries run on a small thread pool, so concurrent callers do not queue behind one another;
+torch releases the GIL inside its kernels.
 """
 
-from aba.service import Service
+from __future__ import annotations
+
+import argparse
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from aba.service import RequestError, Service
+from aba.transport import TransportConfig
+from aba_proto import ActFromEmbeddingsRequest, ActReply, ActRequest, EncodeReply, EncodeRequest
+
+from .checkpoint import CheckpointError, load_policy
+from .model import DiffusionPolicy
+
+DEFAULT_CHECKPOINTS = Path("checkpoints")
+
+
+class PolicyRuntime:
+    """The policies of every task, loaded lazily from ``<root>/<task>/`` (no transport here)."""
+
+    def __init__(self, root: Path, device: str = "cpu") -> None:
+        self.root, self.device = Path(root), device
+        self._policies: dict[str, DiffusionPolicy] = {}
+        self._lock = threading.Lock()
+
+    def available_tasks(self) -> list[str]:
+        return sorted(p.name for p in self.root.glob("*") if (p / "config.json").is_file()) if self.root.is_dir() else []
+
+    def get(self, task: str) -> DiffusionPolicy:
+        with self._lock:
+            if task not in self._policies:
+                ckpt = self.root / task
+                if not (ckpt / "config.json").is_file():
+                    raise RequestError(f"no checkpoint for task {task!r} under {self.root} (have: {self.available_tasks()})",
+                                       code="unknown-task")
+                try:
+                    self._policies[task], _info = load_policy(ckpt, task=task, device=self.device)
+                except CheckpointError as exc:
+                    raise RequestError(str(exc), code="bad-checkpoint") from None
+            return self._policies[task]
+
+    @staticmethod
+    def _generator(seed: int) -> torch.Generator:
+        return torch.Generator().manual_seed(int(seed) & 0x7FFF_FFFF_FFFF_FFFF)
+
+    def encode(self, task: str, images: dict[str, np.ndarray], proprio: np.ndarray) -> np.ndarray:
+        """(B, H, W, 3) images per camera + (B, 10) proprio → (B, D) float32."""
+        policy = self.get(task)
+        try:
+            with torch.inference_mode():
+                return policy.encode(images, proprio).cpu().numpy().astype(np.float32)
+        except ValueError as exc:
+            raise RequestError(str(exc), code="bad-shape") from None
+
+    def act(self, task: str, images: dict[str, np.ndarray], proprio: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """One history (To, H, W, 3) / (To, 10) → (actions (1, Tp, 10), z (1, To, D))."""
+        policy = self.get(task)
+        try:
+            with torch.inference_mode():
+                z = policy.encode_history({c: v[None] for c, v in images.items()}, proprio[None])
+                actions = policy.act_from_embeddings(z, generator=self._generator(seed))
+        except ValueError as exc:
+            raise RequestError(str(exc), code="bad-shape") from None
+        return actions.cpu().numpy().astype(np.float32), z.cpu().numpy().astype(np.float32)
+
+    def act_from_embeddings(self, task: str, z: np.ndarray, seed: int, shared_noise: bool = False) -> np.ndarray:
+        """(B, To, D) → (B, Tp, 10); with ``shared_noise`` every row starts from one noise draw."""
+        policy = self.get(task)
+        c = policy.config
+        noise = None
+        if shared_noise:
+            one = torch.randn((1, c.pred_horizon, c.action_dim), generator=self._generator(seed))
+            noise = one.expand(z.shape[0], -1, -1).contiguous()
+        try:
+            with torch.inference_mode():
+                out = policy.act_from_embeddings(z, generator=self._generator(seed), noise=noise)
+        except ValueError as exc:
+            raise RequestError(str(exc), code="bad-shape") from None
+        return out.cpu().numpy().astype(np.float32)
+
+    def execute_window(self, task: str) -> tuple[int, int]:
+        sl = self.get(task).config.action_slice
+        return int(sl.start), int(sl.stop - sl.start)
 
 
 class PolicyService(Service):
     name = "policy"
+
+    def __init__(self, transport: TransportConfig, namespace: str = "sim0", instance_id: str | None = None,
+                 checkpoints: Path = DEFAULT_CHECKPOINTS, device: str = "cpu", workers: int = 4) -> None:
+        super().__init__(transport, namespace, instance_id, workers=workers)
+        self.runtime = PolicyRuntime(checkpoints, device)
+
+    def setup(self) -> None:
+        self.queryable(self.keys.policy_encode, EncodeRequest, self._encode)
+        self.queryable(self.keys.policy_act, ActRequest, self._act)
+        self.queryable(self.keys.policy_act_from_embeddings, ActFromEmbeddingsRequest, self._act_from_embeddings)
+        self.log.info("checkpoints under %s: %s", self.runtime.root, self.runtime.available_tasks() or "none")
+
+    def _encode(self, req: EncodeRequest | None) -> EncodeReply:
+        assert req is not None
+        return EncodeReply(req.request_id, z=self.runtime.encode(req.task, req.images, req.proprio))
+
+    def _reply(self, request_id: str, task: str, actions: np.ndarray, z: np.ndarray, t0: float) -> ActReply:
+        start, length = self.runtime.execute_window(task)
+        return ActReply(request_id, actions=actions, z=z, execute_start=start, execute_len=length,
+                        latency_ms=(time.perf_counter() - t0) * 1e3)
+
+    def _act(self, req: ActRequest | None) -> ActReply:
+        assert req is not None
+        t0 = time.perf_counter()
+        actions, z = self.runtime.act(req.task, req.images, req.proprio, req.seed)
+        return self._reply(req.request_id, req.task, actions, z, t0)
+
+    def _act_from_embeddings(self, req: ActFromEmbeddingsRequest | None) -> ActReply:
+        assert req is not None
+        t0 = time.perf_counter()
+        actions = self.runtime.act_from_embeddings(req.task, req.z, req.seed, req.shared_noise)
+        return self._reply(req.request_id, req.task, actions, req.z, t0)
+
+
+def add_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoints", type=Path, default=DEFAULT_CHECKPOINTS,
+                        help="folder with one checkpoint folder per task (default ./checkpoints)")
+    parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    parser.add_argument("--workers", type=int, default=4, help="concurrent queries served")
+
+
+def build(args: argparse.Namespace, transport: TransportConfig) -> PolicyService:
+    return PolicyService(transport, args.namespace, args.instance_id, checkpoints=args.checkpoints, device=args.device,
+                         workers=args.workers)
