@@ -33,8 +33,9 @@ def test_observation_layout(cup_env: AbaSimEnv) -> None:
     assert space["proprio"].contains(obs["proprio"])
     labels = cup_env.labels
     assert labels[0] == "background" and {"table", "robot", "mug", "pen"} <= set(labels.values())
-    present = {labels[i] for i in np.unique(obs["segmentation"]["front"])}
-    assert {"table", "robot", "mug", "pen"} <= present
+    front = {labels[i] for i in np.unique(obs["segmentation"]["front"])}
+    wrist = {labels[i] for i in np.unique(obs["segmentation"]["wrist"])}
+    assert {"table", "robot", "mug"} <= front and {"table", "robot", "pen"} <= wrist  # a 9 mm pen: ~1 px in front
     assert info["subgoals"] == {"grasped": False, "mode": False, "in_mug": False}
     # proprio: TCP pose and gripper width as aba_proto.spaces defines them
     pos, rot = cup_env.sim.tcp_pose()
