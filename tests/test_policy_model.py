@@ -167,3 +167,12 @@ def test_config_validation_and_json() -> None:
         PolicyConfig.from_dict({"nonsense": 1})
     with pytest.raises(ValueError, match="batch_size"):
         PolicyConfig(batch_size=0)
+
+
+def test_other_step_count_leaves_shared_scheduler_alone(policy: DiffusionPolicy) -> None:
+    images, proprio = _obs(policy.config)
+    z = policy.encode_history(images, proprio)
+    before = policy.inference_scheduler.timesteps.clone()
+    a = policy.act_from_embeddings(z, generator=torch.Generator().manual_seed(0), num_inference_steps=2)
+    assert a.shape == (B, policy.config.pred_horizon, 10)
+    assert torch.equal(policy.inference_scheduler.timesteps, before)

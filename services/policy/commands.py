@@ -40,6 +40,7 @@ def train(
     time_budget_min: Annotated[
         float | None, typer.Option(help="Stop (resumable) after this many minutes.")
     ] = None,
+    threads: Annotated[int | None, typer.Option(help="torch threads [default: all cores].")] = None,
 ) -> None:
     """Train the diffusion policy for TASK; writes model.safetensors, config.json, train_state.pt."""
     from .checkpoint import CheckpointError
@@ -47,7 +48,12 @@ def train(
     from .train import train as run_train
 
     _check_task(task)
-    for name, value in (("--steps", steps), ("--ckpt-every", ckpt_every), ("--batch-size", batch_size or 1)):
+    for name, value in (
+        ("--steps", steps),
+        ("--ckpt-every", ckpt_every),
+        ("--batch-size", batch_size or 1),
+        ("--threads", threads or 1),
+    ):
         if value <= 0:
             raise typer.BadParameter(f"must be positive, got {value}", param_hint=name)
     if time_budget_min is not None and time_budget_min <= 0:
@@ -57,6 +63,7 @@ def train(
         path = run_train(
             task, data, out, steps, device=device, seed=seed, batch_size=batch_size, resume=resume,
             ckpt_every=ckpt_every, time_budget_s=None if time_budget_min is None else 60.0 * time_budget_min,
+            num_threads=threads,
         )  # fmt: skip
     except DatasetError as exc:
         raise typer.BadParameter(str(exc), param_hint="--data/--task") from exc

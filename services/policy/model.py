@@ -183,9 +183,10 @@ class DiffusionPolicy(nn.Module):
             z = z[None]
         if z.ndim != 3 or z.shape[1:] != (c.obs_horizon, c.embed_dim):
             raise ValueError(f"z_hist must be (B, {c.obs_horizon}, {c.embed_dim}), got {tuple(z.shape)}")
-        sched = self.inference_scheduler
+        sched = self.inference_scheduler  # DDIM's step() is stateless: safe across threads
         steps = num_inference_steps or c.num_inference_steps
-        if sched.num_inference_steps != steps:
+        if steps != sched.num_inference_steps:  # a private copy, so the shared one never changes
+            sched = DDIMScheduler.from_config(sched.config)
             sched.set_timesteps(steps)
         cond = z.reshape(z.shape[0], -1)
         shape = (z.shape[0], c.pred_horizon, c.action_dim)

@@ -43,6 +43,18 @@ def cpu_count() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def _warn_if_busy() -> None:
+    """Log the threading setup; warn when other processes already load the cores."""
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+    policy = os.environ.get("OMP_WAIT_POLICY", "unset")
+    log.info("torch threads %d, OMP_WAIT_POLICY=%s, load average %.2f", torch.get_num_threads(), policy, load)
+    if policy.upper() != "PASSIVE" and load > 0.5:
+        log.warning(
+            "OMP_WAIT_POLICY is not PASSIVE and the machine is busy: multi-threaded steps may be many "
+            "times slower; set OMP_WAIT_POLICY=PASSIVE before torch is imported"
+        )
+
+
 def lr_factor(step: int, total: int, warmup: int) -> float:
     """Multiplier of the base lr at optimizer step ``step``: linear warm-up, cosine decay to 0."""
     if warmup > 0 and step < warmup:
@@ -192,6 +204,7 @@ def train(
     progress: bool = True,
     stop_after: int | None = None,
     time_budget_s: float | None = None,
+    num_threads: int | None = None,
 ) -> Path:
     """Train a diffusion policy on ``<data_dir>/<task>.zarr`` into ``out_dir``; returns ``out_dir``.
 
@@ -203,13 +216,15 @@ def train(
         config: architecture/recipe; default derived from the dataset (image size, cameras).
         stop_after: stop after this many steps *in this call* (checkpointed; resume later).
         time_budget_s: stop (checkpointed) once this much wall time has been spent in this call.
+        num_threads: torch intra-op threads (default: all cores this process may use).
 
     Raises:
         DatasetError, CheckpointError, ValueError: bad inputs, named in the message.
     """
     if steps <= 0 or ckpt_every <= 0:
         raise ValueError(f"steps ({steps}) and ckpt_every ({ckpt_every}) must be positive")
-    torch.set_num_threads(cpu_count())
+    torch.set_num_threads(num_threads or cpu_count())
+    _warn_if_busy()
     dev = torch.device(device)
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device {device!r} requested but CUDA is not available")
