@@ -6,8 +6,8 @@ import logging
 
 import numpy as np
 import pytest
-from aba_proto import spaces
 
+from aba_proto import spaces
 from services.sim.core import WORKSPACE_HI, WORKSPACE_LO, make_action
 from services.sim.env import AbaSimEnv
 from services.sim.tasks import ROT_CUP

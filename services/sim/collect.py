@@ -43,6 +43,7 @@ from typing import Any
 
 import numpy as np
 import zarr
+
 from aba_proto import spaces
 
 from .catalog import Catalog, check_task, resolve_catalog

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+
 from aba_proto import spaces
 
 from .robot import ARM_JOINTS, FINGER_JOINTS, FINGER_OPEN, FINGER_OVERCLOSE, HOME_QPOS, PandaController

@@ -25,6 +25,7 @@ from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
+
 from aba_proto import spaces
 
 from .catalog import Catalog, CatalogError, check_task, resolve_catalog

@@ -203,7 +203,7 @@ class CupDemonstrator(Demonstrator):
                     Segment(target, rot, 1.0, 2),
                     Segment(target, rot, 0.0, 5),
                     Segment(target + np.array([0.0, 0.0, 0.10]), rot, 0.0, 10),
-                    Segment(target + np.array([0.0, 0.0, 0.10]), rot, 0.0, 8)]
+                    Segment(target + np.array([0.0, 0.0, 0.10]), rot, 0.0, 16)]
 
         yield grasp
         yield carry

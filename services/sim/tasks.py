@@ -22,8 +22,9 @@ a 15 cm range; a hollow mug stands on the +y side. Modes (declared per object in
   (B) is the behaviour choice only. The pencil is the OOD object with a physically forced mode.
 
 * (A) ``grasped``: the object is held between both pads with its centre ≥ 3 cm above rest.
-* (B) ``mode``: at the (last) release after the grasp, the object's long axis was within 35°
-  of vertical (upright) or within 20° of horizontal (flat), matching the declared mode.
+* (B) ``mode``: on the last step it was held before its (last) release, the object was in the air (lowest point
+  ≥ 2 cm above the table: dropped, not put down) with its long axis within 35° of vertical
+  (upright) or within 20° of horizontal (flat), matching the declared mode.
 * (C) ``in_mug``: at the end the object's centre is inside the mug's inner radius and below
   the rim, its lowest point is ≥ 2 cm below the rim, and the gripper no longer holds it.
 """
@@ -191,6 +192,7 @@ class ObjectInCup(Task):
         self._rest = float(sim.data.xpos[sim.scene.piece_bodies[0]][2])
         self._obj_geoms = {g for g in range(sim.model.ngeom) if sim.model.geom_bodyid[g] == sim.scene.piece_bodies[0]}
         self._held = False
+        self._snapshot: tuple[np.ndarray, np.ndarray, float] | None = None
         self.release: dict[str, Any] | None = None
         self.subgoals = {"grasped": False, "mode": False, "in_mug": False}
 
@@ -228,12 +230,18 @@ class ObjectInCup(Task):
         held = self.held()
         if held and pos[2] > self._rest + 0.03:
             self.subgoals["grasped"] = True
-        if self._held and not held and self.subgoals["grasped"]:
+        if held:  # the object's state on the last step it was held = its state at release
+            self._snapshot = (self.object_axis(), pos.copy(), self.object_lowest_z())
+        elif self._held and self.subgoals["grasped"]:
+            assert self._snapshot is not None
+            axis, at, lowest = self._snapshot
             mug = self.mug_pos()
-            self.release = {"mode": self.classify(self.object_axis()), "step": self.sim.step_count,
-                            "pos": pos.tolist(), "over_mug": bool(np.linalg.norm(pos[:2] - mug[:2]) < 0.06)}
+            self.release = {"mode": self.classify(axis), "step": self.sim.step_count, "pos": at.tolist(),
+                            "over_mug": bool(np.linalg.norm(at[:2] - mug[:2]) < 0.06),
+                            "in_air": bool(lowest > TABLE_TOP_Z + 0.02)}
         self._held = held
-        self.subgoals["mode"] = bool(self.release is not None and self.release["mode"] == self.obj.mode)
+        self.subgoals["mode"] = bool(self.release is not None and self.release["in_air"]
+                                     and self.release["mode"] == self.obj.mode)
         mug = self.mug_pos()
         radial = float(np.linalg.norm(pos[:2] - mug[:2]))
         rim = mug[2] + MUG_HEIGHT
