@@ -2,18 +2,40 @@
 
 ``CameraRig.render(data)`` returns ``(images, segmentation)``: dicts camera → (H, W, 3) uint8 RGB
 and camera → (H, W) uint8 label ids (the scene's label table; 0 = background). One
-``mujoco.Renderer`` is kept per rig and mode (RGB, segmentation): toggling one renderer between
-the modes costs more than the render itself.
+``mujoco.Renderer`` is kept per rig (one image size) and mode (RGB, segmentation) and reused every
+step; toggling a single renderer between the modes measured ~10 % slower.
 Rendering needs an OpenGL backend; the package sets ``MUJOCO_GL=egl`` (headless) by default.
 """
 
 from __future__ import annotations
 
+import logging
+import os
+
 import mujoco
 import numpy as np
+from mujoco.rendering.classic import gl_context
+
+log = logging.getLogger(__name__)
 
 CAMERAS = ("front", "wrist")
 _GEOM = int(mujoco.mjtObj.mjOBJ_GEOM)  # a plain int: comparing arrays with the enum is slow
+
+
+def ensure_headless_gl() -> None:
+    """Use EGL when MuJoCo was imported before ``MUJOCO_GL`` was set and there is no display.
+
+    ``services.sim`` sets ``MUJOCO_GL=egl`` on import, but a program that imported ``mujoco``
+    first got GLFW, which needs an X display. Swapping in the EGL context class fixes that.
+    """
+    if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
+        return
+    cls = gl_context.GLContext
+    if cls is not None and cls.__module__.startswith("mujoco.glfw"):
+        from mujoco.egl import GLContext as EglContext
+
+        log.info("no display: rendering through EGL instead of GLFW")
+        gl_context.GLContext = EglContext
 
 
 class CameraRig:
@@ -25,6 +47,7 @@ class CameraRig:
         self.height, self.width = int(height), int(width or height)
         self.cameras = tuple(cameras)
         self.segmentation = segmentation
+        ensure_headless_gl()
         self.renderer = mujoco.Renderer(model, self.height, self.width)
         self.seg_renderer: mujoco.Renderer | None = None
         if segmentation:
