@@ -132,6 +132,8 @@ def _assets(obj: ObjectSpec, bg: BackgroundSpec) -> str:
         verts = mesh_vertices(part)
         if verts is not None:
             out.append(f"<mesh name='objmesh{j}' vertex='{_f(verts)}'/>")
+        # geom rgba overrides the material's colour; the material gives the surface finish
+        out.append(f"<material name='objmat{j}' specular='{part.specular:g}' shininess='{part.shininess:g}'/>")
     return "".join(out)
 
 
@@ -144,7 +146,8 @@ def _part_geom(name: str, j: int, part: Part, rgba: tuple[float, ...], obj: Obje
         shape = f"type='{part.shape}' size='{_f(size)}'"
     solref = f" solref='{_f(obj.solref)}'" if obj.solref else ""
     role = {"both": "", "visual": " contype='0' conaffinity='0'", "collision": " group='3'"}[part.role]
-    return (f"<geom name='{name}' {shape} pos='{_f(part.pos)}' euler='{_f(np.radians(part.euler))}' rgba='{_f(rgba)}' "
+    return (f"<geom name='{name}' {shape} pos='{_f(part.pos)}' euler='{_f(np.radians(part.euler))}' "
+            f"material='objmat{j}' rgba='{_f(rgba)}' "
             f"mass='{mass:.6g}' friction='{_f(obj.friction)}' condim='4'{solref}{role}/>")
 
 
