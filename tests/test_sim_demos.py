@@ -54,3 +54,25 @@ def test_trash_swept_the_wrong_way_fails() -> None:
     task = _task("paper")
     r = run_demo(task, 0, behaviour="organic")
     assert r["subgoals"]["aligned"] and not r["subgoals"]["swept"]
+
+
+def test_putting_the_object_down_is_not_a_mode() -> None:
+    """(B) judges drops: a marker lifted, put back on the table flat and released is no 'flat' drop."""
+    from services.sim.core import make_action
+    from services.sim.scripted import episode_rngs, make_demonstrator
+
+    task = _task("marker")
+    layout_rng, demo_rng = episode_rngs(0)
+    task.reset(layout_rng)
+    demo = make_demonstrator(task, demo_rng)
+    while not task.subgoals["grasped"]:
+        task.sim.step(demo.act())
+        task.update()
+    pos, rot = task.sim.tcp_pose()
+    down = np.array([pos[0], pos[1], task.sim.scene.obj.parts[1].size[0] + 0.001])
+    for grip, steps in ((1.0, 12), (0.0, 8)):
+        for _ in range(steps):
+            task.sim.step(make_action(down, rot, grip))
+            task.update()
+    assert task.release is not None and task.release["mode"] == "flat" and not task.release["in_air"]
+    assert not task.subgoals["mode"] and not task.subgoals["in_mug"]
