@@ -24,6 +24,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import zenoh
+
 from aba_proto import SERVICES, Keys, ServiceStatus, decode
 from aba_proto.codec import ProtocolError
 

@@ -23,6 +23,7 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import Any, TypeVar
 
 import zenoh
+
 from aba_proto import ErrorReply, Keys, Message, ProtocolError, ServiceStatus, decode
 from aba_proto.keys import DEFAULT_NAMESPACE, check_chunk
 

@@ -22,10 +22,10 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
-from aba_proto import ActionChunk, EpisodeSummary, Observation, ResetRequest
 
 from aba.service import RequestError, Service
 from aba.transport import TransportConfig
+from aba_proto import ActionChunk, EpisodeSummary, Observation, ResetRequest
 
 from .catalog import CatalogError, load_catalog
 from .env import AbaSimEnv
