@@ -82,12 +82,33 @@ def up(
 
 # ---------------------------------------------------------------- commands of the services
 from services.policy import commands as policy_commands  # noqa: E402  (light: heavy imports are inside)
+from services.sim import commands as sim_commands  # noqa: E402
 
+app.command("collect")(sim_commands.collect)
+app.command("render")(sim_commands.render)
+app.command("demo-video")(sim_commands.demo_video)
+app.command("contact-sheet")(sim_commands.contact_sheet)
 app.command("train")(policy_commands.train)
 app.command("bank")(policy_commands.bank)
 
 bench_app = typer.Typer(help="Benchmarks of each part on this machine (prints JSON).", no_args_is_help=True)
 bench_app.command("policy")(policy_commands.bench)
+
+
+@bench_app.command("sim")
+def bench_sim(
+    demos: int = typer.Option(3, min=1, help="scripted demonstrations timed per task"),
+    image_size: int = typer.Option(96, min=8, max=640, help="camera resolution (square)"),
+    as_json: bool = typer.Option(False, "--json", help="print one JSON document instead of a table"),
+) -> None:
+    """Physics steps/s, renders/s and demonstrations/min of the simulator on this machine."""
+    import json
+
+    from services.sim.bench import run_benchmark
+
+    result = run_benchmark(image_size=image_size, demos=demos, verbose=not as_json)
+    if as_json:
+        typer.echo(json.dumps(result, indent=2))
 app.add_typer(bench_app, name="bench")
 
 
