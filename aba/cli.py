@@ -5,6 +5,7 @@ from __future__ import annotations
 import signal
 import threading
 import zlib
+from pathlib import Path
 
 import typer
 from rich.console import Console
@@ -110,6 +111,94 @@ def bench_sim(
     if as_json:
         typer.echo(json.dumps(result, indent=2))
 app.add_typer(bench_app, name="bench")
+
+
+@app.command()
+def rollout(
+    task: str = typer.Option(..., help="sweep-trash or object-in-cup"),
+    condition: str = typer.Option(..., help="one of the task's conditions (e.g. paper, pen, doritos)"),
+    method: str = typer.Option("vanilla", help="intervention method: vanilla"),
+    episodes: int = typer.Option(1, min=1, max=10_000, help="number of rollouts"),
+    seed: int = typer.Option(0, min=0, help="seed of the first rollout; rollout i uses seed + i"),
+    as_json: bool = typer.Option(False, "--json", help="print one JSON document (episodes, summary) on stdout"),
+    video: Path | None = typer.Option(None, help="write a GIF of the first rollout here"),
+    connect: str | None = typer.Option(None, help="use a running system (e.g. tcp/127.0.0.1:7447) instead of starting one"),
+    namespace: str = typer.Option("sim0", help="key namespace of the system"),
+    checkpoints: Path = typer.Option(Path("checkpoints"), help="policy checkpoints (one folder per task), when starting the system"),
+    catalog: list[Path] | None = typer.Option(None, "--catalog", help="extra catalogue file (TOML/YAML), repeatable"),
+) -> None:
+    """Run closed-loop episodes through the real services (sim ↔ policy over Zenoh) and report sub-goals."""
+    import json
+    import sys
+
+    import numpy as np
+    from rich.progress import Progress
+
+    from aba_proto import Keys
+    from services.sim.catalog import CatalogError, check_task, load_catalog
+
+    from .rollout import METHODS, run_episode, summarise
+    from .transport import client_config, free_port, open_session
+    from .video import caption, upscale, write_gif
+
+    if method not in METHODS:
+        raise typer.BadParameter(f"unknown method {method!r}; choose from {list(METHODS)}", param_hint="--method")
+    try:
+        check_task(task)
+        load_catalog(catalog).condition(condition, task)
+    except CatalogError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    out = Console(stderr=True, highlight=False)
+    frames: list = []
+
+    def record(obs) -> None:
+        if video is not None and not records:
+            img = upscale(np.concatenate([obs.images["front"], obs.images["wrist"]], axis=1), 2)
+            frames.append(caption(img, f"{condition} {method} t={obs.step}"))
+
+    records: list = []
+    launcher = None
+    try:
+        if connect is None:
+            extra = {"policy": ["--checkpoints", str(checkpoints)],
+                     "sim": [a for f in (catalog or []) for a in ("--catalog", str(f))]}
+            launcher = Launcher(namespace=namespace, port=free_port(), specs=default_specs(1, extra))
+            launcher.start()
+            launcher.wait_ready(60)
+            endpoint = launcher.endpoint
+        else:
+            endpoint = connect
+        session = open_session(client_config(endpoint))
+        try:
+            with Progress(console=out, transient=as_json) as bar:
+                job = bar.add_task(f"{task}/{condition} {method}", total=episodes)
+                for i in range(episodes):
+                    rec = run_episode(session, Keys(namespace), task, condition, seed + i, method, on_obs=record)
+                    records.append(rec)
+                    if not as_json:
+                        flags = " ".join(f"{k}={'✓' if v else '✗'}" for k, v in rec.subgoals.items())
+                        out.print(f"seed {rec.seed}: {flags} success={rec.success} steps={rec.steps}")
+                    bar.advance(job)
+        finally:
+            session.close()
+    except (LaunchError, TransportError) as exc:
+        out.print(f"[red]error:[/] {exc}")
+        raise typer.Exit(1) from None
+    finally:
+        if launcher is not None:
+            launcher.stop()
+    summary = summarise(records)
+    if video is not None and frames:
+        write_gif(frames, video)
+        out.print(f"video: {video}")
+    if as_json:
+        doc = {"task": task, "condition": condition, "method": method, "episodes": [r.to_json() for r in records],
+               "summary": {"success_rate": summary.success_rate, **{f"subgoal_{k}": v for k, v in summary.subgoal_rates.items()},
+                           "episodes": summary.episodes, "mean_steps": summary.mean_steps}}
+        sys.stdout.write(json.dumps(doc) + "\n")
+    else:
+        rates = "  ".join(f"{k}: {v:.0%}" for k, v in summary.subgoal_rates.items())
+        out.print(f"[bold]{task}/{condition} {method}[/]: success {summary.success_rate:.0%} over {summary.episodes}  ({rates})")
 
 
 def main() -> None:

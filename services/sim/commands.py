@@ -17,12 +17,14 @@ from typing import Annotated
 import numpy as np
 import typer
 
+from aba.video import caption
+
 from .catalog import Catalog, CatalogError, check_task, resolve_catalog
 
 log = logging.getLogger(__name__)
 
-TaskArg = Annotated[str, typer.Argument(help="task: sweep-trash or object-in-cup")]
-ConditionArg = Annotated[str, typer.Argument(help="condition name, e.g. paper, mms, pen, marker, pen-bg, pencil")]
+TaskArg = Annotated[str, typer.Option("--task", help="task: sweep-trash or object-in-cup")]
+ConditionArg = Annotated[str, typer.Option("--condition", help="condition name, e.g. paper, mms, pen, marker, pen-bg, pencil")]
 CatalogOpt = Annotated[list[Path] | None, typer.Option("--catalog", help="extra catalogue file (TOML/YAML), repeatable")]
 SeedOpt = Annotated[int, typer.Option(help="episode seed")]
 
@@ -66,16 +68,6 @@ def colourise(seg: np.ndarray) -> np.ndarray:
     return label_colours()[seg]
 
 
-def _caption(img: np.ndarray, text: str, scale: float = 0.4) -> np.ndarray:
-    import cv2
-
-    out = np.ascontiguousarray(img.copy())
-    h = max(12, int(26 * scale))
-    cv2.rectangle(out, (0, 0), (out.shape[1], h + 4), (0, 0, 0), -1)
-    cv2.putText(out, text, (3, h), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
-    return out
-
-
 def _legend(labels: dict[int, str], present: set[int], width: int, scale: float = 0.4) -> np.ndarray:
     import cv2
 
@@ -105,7 +97,7 @@ def render(task: TaskArg, condition: ConditionArg,
     env = AbaSimEnv(task, condition, image_size=size, catalog=cat)
     obs, _ = env.reset(seed=seed)
     env.close()
-    top = np.concatenate([_caption(obs["images"][c], f"{condition}: {c}") for c in ("front", "wrist")], axis=1)
+    top = np.concatenate([caption(obs["images"][c], f"{condition}: {c}") for c in ("front", "wrist")], axis=1)
     bottom = np.concatenate([colourise(obs["segmentation"][c]) for c in ("front", "wrist")], axis=1)
     present = set(np.unique(np.concatenate([obs["segmentation"][c].ravel() for c in ("front", "wrist")])).tolist())
     sheet = np.concatenate([top, bottom, _legend(env.labels, present, top.shape[1])], axis=0)
@@ -134,7 +126,7 @@ def demo_video(task: TaskArg, condition: ConditionArg,
     def frame(o: dict, inf: dict) -> np.ndarray:
         status = " ".join(f"{k}:{'Y' if v else '-'}" for k, v in inf["subgoals"].items())
         img = np.concatenate([o["images"]["front"], o["images"]["wrist"]], axis=1)
-        return _caption(img, f"{condition} t={o['step']} {status}", scale=0.33)
+        return caption(img, f"{condition} t={o['step']} {status}", scale=0.33)
 
     frames.append(frame(obs, info))
     while not demo.finished and env.sim.step_count < env.max_steps:
@@ -165,7 +157,7 @@ def contact_sheet(out: Annotated[Path, typer.Option(help="PNG file to write")] =
             env = AbaSimEnv(task, cond.name, image_size=size, catalog=cat, render_segmentation=False)
             obs, _ = env.reset(seed=seed)
             env.close()
-            tiles.append(_caption(obs["images"]["front"], f"{cond.name} ({cond.split})"))
+            tiles.append(caption(obs["images"]["front"], f"{cond.name} ({cond.split})"))
         rows.append(tiles)
     width = max(len(r) for r in rows)
     blank = np.zeros((size, size, 3), np.uint8)
