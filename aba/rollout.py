@@ -37,6 +37,7 @@ class EpisodeRecord:
     method: str
     seed: int
     subgoals: dict[str, bool]
+    subgoal_names: dict[str, str]
     success: bool
     steps: int
     feedback_requests: int = 0
@@ -108,6 +109,9 @@ def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, s
         summary = sim.summary()
     finally:
         sim.close()
-    return EpisodeRecord(task=task, condition=condition, method=method, seed=seed, subgoals=dict(summary.subgoals),
+    # the paper's letters, in the task's sub-goal order (sweep: A aligned, B swept; cup: A grasped, B mode, C in_mug)
+    letters = {chr(ord("A") + i): bool(v) for i, v in enumerate(summary.subgoals.values())}
+    names = {chr(ord("A") + i): k for i, k in enumerate(summary.subgoals)}
+    return EpisodeRecord(task=task, condition=condition, method=method, seed=seed, subgoals=letters, subgoal_names=names,
                          success=summary.success, steps=summary.steps, wall_s=time.monotonic() - t0,
                          policy_ms_p50=float(np.median(latencies)) if latencies else 0.0, reason=summary.reason)
