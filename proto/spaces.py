@@ -1,8 +1,8 @@
 """Action and proprioception vectors: the one place that defines their layout.
 
 Both vectors describe the robot's *tool centre point* (TCP): a site between the fingertips of
-the Franka Panda's parallel gripper. Positions are in the world frame (metres; the table top is
-the plane z = ``TABLE_TOP_Z``), rotations are the "6D" representation of Zhou et al. (2019): the
+the Franka Panda's parallel gripper. Positions are in the world frame (metres; x away from the robot
+base, z up, the table top is the plane z = 0 — ``services.sim.scene.TABLE_TOP_Z``), rotations are the "6D" representation of Zhou et al. (2019): the
 first two columns of the 3×3 rotation matrix that maps TCP-frame vectors to world-frame vectors,
 concatenated column-major as ``[R[:,0], R[:,1]]``. The TCP frame's z axis points out of the
 fingertips (the approach direction) and its y axis joins the two fingers.
