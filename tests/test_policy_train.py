@@ -60,6 +60,15 @@ def test_resume_rejects_other_config(data_dir: Path, tmp_path: Path) -> None:
     assert load_train_state(out / TRAIN_STATE_FILE)["step"] == 1
 
 
+def test_resume_without_config_keeps_the_runs_config(data_dir: Path, tmp_path: Path) -> None:
+    out = train("toy", data_dir, tmp_path / "k", steps=2, config=CFG, progress=False)
+    train("toy", data_dir, out, steps=3, progress=False)  # the default config would differ
+    state = load_train_state(out / TRAIN_STATE_FILE)
+    assert state["step"] == 3 and state["policy_config"] == CFG.to_dict()
+    with pytest.raises(CheckpointError, match="batch size"):
+        train("toy", data_dir, out, steps=4, batch_size=CFG.batch_size + 1, progress=False)
+
+
 def test_bad_inputs(data_dir: Path, tmp_path: Path) -> None:
     with pytest.raises(DatasetError, match="not found"):
         train("no-such-task", data_dir, tmp_path / "x", steps=1, progress=False)

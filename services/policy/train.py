@@ -190,6 +190,29 @@ class _Trainer:
             plot_losses(np.asarray(self.losses), out_dir / LOSS_PLOT_FILE, f"{self.task}: {self.step} steps")
 
 
+def _resolve_config(
+    data: ReplayData,
+    config: PolicyConfig | None,
+    batch_size: int | None,
+    state: dict[str, Any] | None,
+    state_path: Path,
+) -> PolicyConfig:
+    """The explicit config, else the resumed run's own config, else the dataset's default."""
+    if config is not None:
+        return config if batch_size is None else config.replace(batch_size=batch_size)
+    if state is None:
+        return config_for_data(data, batch_size)
+    try:
+        saved = PolicyConfig.from_dict(state["policy_config"])
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{state_path}: invalid policy_config: {exc}") from exc
+    if batch_size is not None and batch_size != saved.batch_size:
+        raise CheckpointError(
+            f"{state_path}: run was started with batch size {saved.batch_size}, not {batch_size}"
+        )
+    return saved
+
+
 def train(
     task: str,
     data_dir: str | Path,
@@ -211,9 +234,11 @@ def train(
     Args:
         steps: total optimizer steps (the cosine schedule spans these).
         batch_size: overrides ``config.batch_size`` (default 64).
-        resume: continue from ``out_dir/train_state.pt`` when present (at its step).
+        resume: continue from ``out_dir/train_state.pt`` when present (at its step, with that
+            run's config unless ``config`` is given, which must then equal it).
         ckpt_every: steps between checkpoints (a final one is always written).
-        config: architecture/recipe; default derived from the dataset (image size, cameras).
+        config: architecture/recipe; default: the resumed run's, else derived from the dataset
+            (image size, cameras).
         stop_after: stop after this many steps *in this call* (checkpointed; resume later).
         time_budget_s: stop (checkpointed) once this much wall time has been spent in this call.
         num_threads: torch intra-op threads (default: all cores this process may use).
@@ -231,16 +256,14 @@ def train(
     data = load_replay(dataset_path(data_dir, task))
     if data.task != task:
         raise DatasetError(f"{data.path}: dataset attrs say task {data.task!r}, expected {task!r}")
-    if config is None:
-        config = config_for_data(data, batch_size)
-    elif batch_size is not None:
-        config = config.replace(batch_size=batch_size)
     out = Path(out_dir)
+    state_path = out / TRAIN_STATE_FILE
+    state = load_train_state(state_path) if resume and state_path.exists() else None
+    config = _resolve_config(data, config, batch_size, state, state_path)
     out.mkdir(parents=True, exist_ok=True)
     trainer = _Trainer(task, data, config, dev, seed)
-    state_path = out / TRAIN_STATE_FILE
-    if resume and state_path.exists():
-        trainer.load_state_dict(load_train_state(state_path), state_path)
+    if state is not None:
+        trainer.load_state_dict(state, state_path)
         log.info("resuming %s from step %d", state_path, trainer.step)
     n_params = trainer.model.num_parameters()
     log.info(
