@@ -96,6 +96,15 @@ class Keys:
     def policy_act_from_embeddings(self) -> str:
         return f"{self.root}/policy/act_from_embeddings"
 
+    # -- detector --
+    @property
+    def detector_score(self) -> str:
+        return f"{self.root}/detector/score"
+
+    @property
+    def detector_verdict(self) -> str:
+        return f"{self.root}/detector/verdict"
+
 
 @dataclass(frozen=True)
 class KeySpec:
@@ -124,6 +133,9 @@ KEY_TABLE: tuple[KeySpec, ...] = (
             "an action plan from one observation history (the vanilla policy); the reply carries z"),
     KeySpec("aba/<ns>/policy/act_from_embeddings", "queryable", "policy", "ActFromEmbeddingsRequest → ActReply",
             "plans from B embedding histories in one batched pass (intervention; behaviour modes)"),
+    KeySpec("aba/<ns>/detector/score", "queryable", "detector", "Embedding → OODVerdict",
+            "nearest-neighbour cosine score of z against the task's ID bank, calibrated threshold λ"),
+    KeySpec("aba/<ns>/detector/verdict", "publisher", "detector", "OODVerdict", "every verdict, for monitors"),
 )
 
 

@@ -88,6 +88,7 @@ class Embedding(Message):
     step: int
     z: np.ndarray = array("float32", (None,))
     source: str = "policy"
+    task: str = ""
 
 
 @register

@@ -1,0 +1,118 @@
+"""OOD detection by nearest-neighbour cosine similarity against the ID embedding bank.
+
+IDScore(ô) = the k-th largest cosine similarity between E(ô) and the bank's embeddings
+(k = 1: the nearest neighbour). ERRATUM: the paper writes ``min`` over ID observations; the
+minimum similarity to *any* ID observation is low for almost every observation (the bank spans
+a whole task), which makes almost everything OOD. The intended score is the nearest-neighbour
+(max) similarity, or a k-th-NN variant for robustness to single outliers.
+
+The threshold λ is **calibrated**, not hand-picked: hold out whole ID episodes, score their
+observations against the bank without them, and take the conformal lower quantile at the
+requested false-alarm rate α — the ⌊α (n + 1)⌋-th smallest of the n held-out scores — so a new
+ID observation is flagged OOD with probability ≤ α (for exchangeable data). The calibration is
+stored next to the bank (``ood_calibration.json``).
+
+Shapes: bank (N, D) float32; queries (B, D) or (D,). Scoring is one matrix product; no Python
+loop over the bank.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+CALIBRATION_FILE = "ood_calibration.json"
+
+
+def _unit(z: np.ndarray) -> np.ndarray:
+    z = np.asarray(z, dtype=np.float32)
+    return z / np.maximum(np.linalg.norm(z, axis=-1, keepdims=True), 1e-12)
+
+
+def knn_similarity(bank_unit: np.ndarray, queries: np.ndarray, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """k-th largest cosine similarity of each query against unit-norm ``bank_unit`` (N, D).
+
+    Returns (scores (B,), index (B,) of the nearest neighbour).
+    """
+    q = _unit(np.atleast_2d(queries))
+    sims = q @ bank_unit.T  # (B, N)
+    nearest = np.argmax(sims, axis=1)
+    if k == 1:
+        return sims[np.arange(len(q)), nearest], nearest
+    kth = np.partition(sims, -k, axis=1)[:, -k]
+    return kth, nearest
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """λ and how it was obtained."""
+
+    threshold: float
+    alpha: float
+    k: int
+    n_calibration: int
+    heldout_episodes: list[int]
+    model_sha256: str = ""
+
+    def save(self, path: Path) -> Path:
+        path.write_text(json.dumps(asdict(self), indent=2))
+        return path
+
+    @classmethod
+    def load(cls, path: Path) -> Calibration:
+        try:
+            raw = json.loads(path.read_text())
+            return cls(**raw)
+        except (OSError, ValueError, TypeError) as exc:
+            raise ValueError(f"{path}: not a valid OOD calibration ({exc})") from None
+
+
+def conformal_lower_quantile(scores: np.ndarray, alpha: float) -> float:
+    """The ⌊α (n + 1)⌋-th smallest score (−inf when n is too small for that α)."""
+    s = np.sort(np.asarray(scores, dtype=np.float64))
+    rank = math.floor(alpha * (len(s) + 1))
+    return float(s[rank - 1]) if rank >= 1 else float("-inf")
+
+
+def calibrate(z: np.ndarray, episode: np.ndarray, alpha: float = 0.05, k: int = 1, heldout_fraction: float = 0.2,
+              seed: int = 0, model_sha256: str = "") -> Calibration:
+    """Hold out a fraction of the ID episodes, score them against the rest, return λ at rate α."""
+    if not 0 < alpha < 1:
+        raise ValueError(f"alpha must be in (0, 1), got {alpha}")
+    episodes = np.unique(episode)
+    if len(episodes) < 2:
+        raise ValueError("calibration needs at least two episodes")
+    rng = np.random.default_rng(seed)
+    n_held = max(1, round(heldout_fraction * len(episodes)))
+    held = np.sort(rng.choice(episodes, size=n_held, replace=False))
+    mask = np.isin(episode, held)
+    scores, _ = knn_similarity(_unit(z[~mask]), z[mask], k)
+    return Calibration(threshold=conformal_lower_quantile(scores, alpha), alpha=alpha, k=k,
+                       n_calibration=int(mask.sum()), heldout_episodes=[int(e) for e in held],
+                       model_sha256=model_sha256)
+
+
+class OODDetector:
+    """Scores embeddings against a bank; ``is_ood`` when the score is below λ."""
+
+    def __init__(self, bank_z: np.ndarray, calibration: Calibration) -> None:
+        self.bank_unit = _unit(bank_z)
+        self.calibration = calibration
+
+    @property
+    def threshold(self) -> float:
+        return self.calibration.threshold
+
+    def score(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """z (B, D) or (D,) → (scores (B,), is_ood (B,) bool, nearest row (B,))."""
+        z = np.atleast_2d(np.asarray(z, dtype=np.float32))
+        if z.shape[1] != self.bank_unit.shape[1]:
+            raise ValueError(f"embedding has {z.shape[1]} dims, the bank {self.bank_unit.shape[1]}")
+        if not np.all(np.isfinite(z)):
+            raise ValueError("embedding has non-finite values")
+        scores, nearest = knn_similarity(self.bank_unit, z, self.calibration.k)
+        return scores, scores < self.threshold, nearest

@@ -1,0 +1,110 @@
+"""OOD detector: nearest-neighbour cosine score, conformal calibration, and the service over Zenoh."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from aba.clients import ServiceError, query
+from aba.transport import client_config, open_session
+from aba_proto import Embedding, OODVerdict
+from services.detector.detector import OODDetector, calibrate, conformal_lower_quantile, knn_similarity
+from services.policy.embedding_bank import EmbeddingBank
+
+from .conftest import make_launcher
+
+D = 32
+
+
+def _trajectories(n_episodes: int, steps: int, seed: int, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Smooth random walks around ``centre``: (n·steps, D) embeddings and their episode ids."""
+    rng = np.random.default_rng(seed)
+    z, ep = [], []
+    for e in range(n_episodes):
+        walk = centre + np.cumsum(rng.normal(0, 0.05, (steps, D)), axis=0) + rng.normal(0, 0.3, D)
+        z.append(walk)
+        ep += [e] * steps
+    return np.concatenate(z).astype(np.float32), np.asarray(ep, np.int32)
+
+
+@pytest.fixture(scope="module")
+def id_data() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    centre = np.random.default_rng(42).normal(0, 1, D)
+    z, ep = _trajectories(60, 40, seed=0, centre=centre)
+    return z, ep, centre
+
+
+def test_calibrated_threshold_keeps_false_alarms_near_alpha(id_data: tuple) -> None:
+    z, ep, centre = id_data
+    cal = calibrate(z, ep, alpha=0.05, seed=0)
+    det = OODDetector(z[~np.isin(ep, cal.heldout_episodes)], cal)
+    fresh, _ = _trajectories(30, 40, seed=7, centre=centre)  # new ID episodes
+    _s, ood, _n = det.score(fresh)
+    assert ood.mean() <= 0.12, f"false-alarm rate {ood.mean():.3f} at alpha 0.05"
+    far = np.random.default_rng(3).normal(0, 1, (200, D)).astype(np.float32)  # another region of the space
+    assert det.score(far)[1].mean() > 0.9
+
+
+def test_the_papers_min_score_would_flag_almost_everything(id_data: tuple) -> None:
+    """The erratum: min over the bank is low for nearly every ID observation; max (NN) is not."""
+    z, ep, _centre = id_data
+    bank, held = z[ep >= 10], z[ep < 10]
+    unit = bank / np.linalg.norm(bank, axis=1, keepdims=True)
+    q = held / np.linalg.norm(held, axis=1, keepdims=True)
+    min_scores, max_scores = (q @ unit.T).min(axis=1), knn_similarity(unit, held)[0]
+    lam_min = np.quantile(min_scores, 0.05)
+    assert np.median(max_scores) > 0.9 and np.median(min_scores) < np.median(max_scores) - 0.2
+    assert lam_min < np.quantile(max_scores, 0.05)
+
+
+def test_knn_and_quantile() -> None:
+    bank = np.eye(4, dtype=np.float32)
+    scores, nearest = knn_similarity(bank, np.array([[1, 0.1, 0, 0], [0, 0, 0, 2]], np.float32))
+    assert list(nearest) == [0, 3] and scores[1] == pytest.approx(1.0)
+    kth, _ = knn_similarity(bank, np.array([[1, 1, 0, 0]], np.float32), k=2)
+    assert kth[0] == pytest.approx(1 / np.sqrt(2))
+    assert conformal_lower_quantile(np.arange(19.0), 0.05) == 0.0
+    assert conformal_lower_quantile(np.arange(10.0), 0.05) == float("-inf")
+
+
+def test_bad_embeddings_are_refused(id_data: tuple) -> None:
+    z, ep, _ = id_data
+    det = OODDetector(z, calibrate(z, ep))
+    with pytest.raises(ValueError, match="dims"):
+        det.score(np.zeros(D + 1, np.float32))
+    with pytest.raises(ValueError, match="non-finite"):
+        det.score(np.full(D, np.nan, np.float32))
+
+
+@pytest.mark.integration
+def test_detector_service_over_zenoh(id_data: tuple, tmp_path: Path) -> None:
+    z, ep, _centre = id_data
+    task_dir = tmp_path / "sweep-trash"
+    task_dir.mkdir()
+    steps = np.concatenate([np.arange((ep == e).sum()) for e in np.unique(ep)]).astype(np.int32)
+    EmbeddingBank(z=z, episode=ep, step=steps, proprio=np.zeros((len(z), 10), np.float32),
+                  action=np.zeros((len(z), 10), np.float32),
+                  meta={"task": "sweep-trash", "obs_horizon": 2, "embed_dim": D, "model_sha256": "abc"}).save(
+        task_dir / "embedding_bank.npz")
+    with make_launcher(extra={"detector": ["--checkpoints", str(tmp_path)]}) as launcher:
+        launcher.wait_ready(60)
+        session = open_session(client_config(launcher.endpoint))
+        try:
+            k = launcher.keys
+            v = query(session, k.detector_score, Embedding("e", 3, z=z[5], task="sweep-trash"), OODVerdict)
+            assert not v.is_ood and v.score == pytest.approx(1.0, abs=1e-5) and (v.nearest_traj, v.nearest_step) == (0, 5)
+            far = np.random.default_rng(1).normal(0, 1, D).astype(np.float32)
+            assert query(session, k.detector_score, Embedding("e", 4, z=far, task="sweep-trash"), OODVerdict).is_ood
+            cal = json.loads((task_dir / "ood_calibration.json").read_text())
+            assert cal["alpha"] == 0.05 and cal["threshold"] == pytest.approx(v.threshold)
+            with pytest.raises(ServiceError) as info:
+                query(session, k.detector_score, Embedding("e", 5, z=far[:5], task="sweep-trash"), OODVerdict)
+            assert info.value.code == "bad-embedding"
+            with pytest.raises(ServiceError) as info:
+                query(session, k.detector_score, Embedding("e", 5, z=far, task="object-in-cup"), OODVerdict)
+            assert info.value.code == "no-bank"
+        finally:
+            session.close()
