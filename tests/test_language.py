@@ -98,7 +98,7 @@ def test_errors(text: str, needle: str) -> None:
     msg = str(exc.value)
     assert needle in msg
     assert "match <ood label> with <id label>" in msg  # the accepted forms are listed
-    if " label" in needle:
+    if needle.startswith(("unknown OOD", "unknown ID", "ambiguous")):
         assert "labels: background, table, robot" in msg  # the known labels are listed
 
 
