@@ -6,10 +6,10 @@ import socket
 from pathlib import Path
 
 import pytest
-from aba_proto import Keys
-from aba_proto.keys import keys_markdown
 
 from aba.transport import TransportConfig, TransportError, hub_config, open_session
+from aba_proto import Keys
+from aba_proto.keys import keys_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
 

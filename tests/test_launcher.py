@@ -13,11 +13,11 @@ from pathlib import Path
 import msgpack
 import pytest
 import zenoh
-from aba_proto import SERVICES, ActionChunk, Keys, ServiceStatus, decode
-from aba_proto.messages import Embedding
 
 from aba.launcher import Launcher, LaunchError, default_specs
 from aba.transport import client_config, free_port, open_session
+from aba_proto import SERVICES, ActionChunk, Keys, ServiceStatus, decode
+from aba_proto.messages import Embedding
 
 from .conftest import make_launcher
 

@@ -8,6 +8,9 @@ import dataclasses
 import msgpack
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
 from aba_proto import (
     ActFromEmbeddingsRequest,
     ActionChunk,
@@ -32,8 +35,6 @@ from aba_proto import (
     registered_types,
 )
 from aba_proto.codec import MAX_ARRAY_ELEMENTS
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 rng = np.random.default_rng(0)
 
