@@ -54,12 +54,16 @@ def up(
     router: str | None = typer.Option(None, help="attach to an external zenohd (e.g. tcp/127.0.0.1:7447) instead of the embedded hub"),
     timeout: float = typer.Option(30.0, min=1.0, help="seconds to wait for every service to announce liveliness"),
     quiet: bool = typer.Option(False, "--quiet", help="do not stream the services' logs"),
+    expert: str = typer.Option("oracle", help="oracle: the simulated expert; none: answer yourself with `aba expert`"),
 ) -> None:
     """Launch every service as its own process on loopback and stream their logs (Ctrl-C stops all)."""
+    if expert not in ("oracle", "none"):
+        raise typer.BadParameter("choose oracle or none", param_hint="--expert")
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    launcher = Launcher(namespace=namespace, port=port, specs=default_specs(matchers), router=router,
+    specs = [s for s in default_specs(matchers) if not (expert == "none" and s.service == "expert")]
+    launcher = Launcher(namespace=namespace, port=port, specs=specs, router=router,
                         sink=None if quiet else _log_sink)
     try:
         with launcher:
@@ -199,6 +203,34 @@ def rollout(
     else:
         rates = "  ".join(f"{k}: {v:.0%}" for k, v in summary.subgoal_rates.items())
         out.print(f"[bold]{task}/{condition} {method}[/]: success {summary.success_rate:.0%} over {summary.episodes}  ({rates})")
+
+
+@app.command()
+def expert(
+    templates: bool = typer.Option(False, "--templates", help="print the correspondence grammar and exit"),
+    connect: str = typer.Option("tcp/127.0.0.1:7447", help="the system's hub or router"),
+    namespace: str = typer.Option("sim0", help="key namespace of the system"),
+    timeout: float = typer.Option(120.0, min=1.0, help="seconds the robot waits for you before its fallback"),
+) -> None:
+    """Answer the robot's correspondence questions yourself (start the system with `aba up --expert none`)."""
+    from aba_proto.language import TEMPLATES_HELP
+
+    if templates:
+        typer.echo(TEMPLATES_HELP)
+        return
+    from services.expert.service import ExpertService
+    from services.expert.terminal import TerminalExpert
+
+    from .transport import client_config
+
+    svc = ExpertService(client_config(connect), namespace, "expert-human", backend=TerminalExpert(), timeout_s=timeout)
+    try:
+        svc.start()
+    except TransportError as exc:
+        console.print(f"[red]error:[/] {exc}")
+        raise typer.Exit(1) from None
+    console.print(f"answering as expert-human on {connect}; Ctrl-C to stop")
+    svc.run_forever()
 
 
 def main() -> None:

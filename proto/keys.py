@@ -105,6 +105,15 @@ class Keys:
     def detector_verdict(self) -> str:
         return f"{self.root}/detector/verdict"
 
+    # -- expert --
+    @property
+    def expert_feedback(self) -> str:
+        return f"{self.root}/expert/feedback"
+
+    @property
+    def expert_log(self) -> str:
+        return f"{self.root}/expert/log"
+
 
 @dataclass(frozen=True)
 class KeySpec:
@@ -136,6 +145,11 @@ KEY_TABLE: tuple[KeySpec, ...] = (
     KeySpec("aba/<ns>/detector/score", "queryable", "detector", "Embedding → OODVerdict",
             "nearest-neighbour cosine score of z against the task's ID bank, calibrated threshold λ"),
     KeySpec("aba/<ns>/detector/verdict", "publisher", "detector", "OODVerdict", "every verdict, for monitors"),
+    KeySpec("aba/<ns>/expert/feedback", "queryable", "expert", "FeedbackRequest → FeedbackReply",
+            "the robot asks for (refined) correspondence text; after `--timeout` s the reply falls back to the "
+            "description in force (or `pass`) with `timed_out`"),
+    KeySpec("aba/<ns>/expert/log", "publisher", "expert", "FeedbackRequest, FeedbackReply",
+            "every question and answer, for monitors and records"),
 )
 
 

@@ -160,7 +160,9 @@ class MatchReply(Message):
 @dataclass(frozen=True, eq=False)
 class FeedbackRequest(Message):
     """The robot asks the expert for (refined) correspondence text. ``candidate_images`` are the
-    retrieved ID frames, best first; ``candidate_modes`` their behaviour-mode labels."""
+    retrieved ID frames, best first; ``candidate_modes`` their behaviour-mode labels; ``labels``
+    the semantic labels segmented in the current observation; ``error`` why the previous answer
+    was not accepted (empty when it was)."""
 
     TYPE: ClassVar[str] = "FeedbackRequest"
     VERSION: ClassVar[int] = 1
@@ -175,6 +177,7 @@ class FeedbackRequest(Message):
     candidate_images: list[np.ndarray] = array(_IMAGE, (None, None, 3), default_factory=list)
     candidate_modes: np.ndarray | None = array("int32", (None,), default=None)
     error: str = ""
+    labels: list[str] = field(default_factory=list)
 
 
 @register

@@ -1,10 +1,80 @@
-"""The expert service's Zenoh adapter (expert gateway (answers the robot's correspondence questions)).
+"""The expert gateway's Zenoh adapter: answers FeedbackRequests with correspondence text.
 
-It announces liveliness and answers status queries; its keys are listed in proto/KEYS.md.
+``expert/feedback`` (FeedbackRequest → FeedbackReply). The backend is the ``oracle`` (a
+simulated human from a correspondence file) or the ``terminal`` (a person at a prompt: run it in
+your own terminal with ``aba expert --connect ...``). Every request and reply is published on
+``expert/log`` for monitors, and requests are counted per episode.
+
+Timeout and fallback: when the backend has not answered within ``--timeout`` seconds the reply
+is sent anyway with ``timed_out=True`` and, as text, the description already in force
+(``request.description``) or ``pass`` when there is none — so the robot keeps its current
+correspondence (or, with ``pass``, ranks its candidates by proprioception alone) and goes on.
 """
 
+from __future__ import annotations
+
+import argparse
+import time
+from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
+from pathlib import Path
+
 from aba.service import Service
+from aba.transport import TransportConfig
+from aba_proto import FeedbackReply, FeedbackRequest
+
+from .oracle import OracleExpert, load_correspondences
+from .terminal import TerminalExpert
 
 
 class ExpertService(Service):
     name = "expert"
+
+    def __init__(self, transport: TransportConfig, namespace: str = "sim0", instance_id: str | None = None,
+                 backend: OracleExpert | TerminalExpert | None = None, timeout_s: float = 30.0) -> None:
+        super().__init__(transport, namespace, instance_id)
+        self.backend = backend or OracleExpert(load_correspondences())
+        self.timeout_s = timeout_s
+        self.per_episode: Counter[str] = Counter()
+        self._answering = ThreadPoolExecutor(max_workers=1, thread_name_prefix="expert")
+
+    def setup(self) -> None:
+        self._log = self.publisher(self.keys.expert_log)
+        self.queryable(self.keys.expert_feedback, FeedbackRequest, self._feedback)
+
+    def extra_stats(self) -> dict[str, float]:
+        return {"episodes": float(len(self.per_episode))}
+
+    def _feedback(self, req: FeedbackRequest | None) -> FeedbackReply:
+        assert req is not None
+        self.per_episode[req.episode_id] += 1
+        self.stats["requests"] += 1
+        self._log(req)
+        t0 = time.monotonic()
+        future = self._answering.submit(self.backend.answer, req)
+        try:
+            text, timed_out = future.result(timeout=self.timeout_s), False
+        except FutureTimeout:
+            text, timed_out = (req.description or "pass"), True
+            self.stats["timeouts"] += 1
+            self.log.warning("expert did not answer %s within %.0f s; falling back to %r", req.request_id,
+                             self.timeout_s, text)
+        reply = FeedbackReply(req.request_id, text=text, expert=self.backend.name, timed_out=timed_out,
+                              latency_s=time.monotonic() - t0)
+        self._log(reply)
+        return reply
+
+
+def add_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--expert", choices=("oracle", "terminal"), default="oracle", help="who answers (default oracle)")
+    parser.add_argument("--expert-file", action="append", type=Path, default=[],
+                        help="extra correspondence file (TOML/YAML) for the oracle, repeatable")
+    parser.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for an answer before the fallback")
+
+
+def build(args: argparse.Namespace, transport: TransportConfig) -> ExpertService:
+    if args.timeout <= 0:
+        raise ValueError("--timeout must be > 0")
+    backend = TerminalExpert() if args.expert == "terminal" else OracleExpert(load_correspondences(args.expert_file))
+    return ExpertService(transport, args.namespace, args.instance_id, backend=backend, timeout_s=args.timeout)

@@ -1,0 +1,142 @@
+"""The oracle expert: plays the human from a correspondence file, answering in the templated
+language (``aba_proto.language``) as a person would.
+
+For a FeedbackRequest it looks at the semantic labels seen in the current observation
+(``request.labels``): the first label with an entry for the request's task decides the answer.
+Within an episode the k-th request in the current phase gets the first k+1 lines of the entry's
+``say`` list (each new question adds a refinement); a phase (``from_step``) replaces the list
+from that control step on. An ID object gets the identity ``match X with X``; with no known
+object in view the oracle says ``pass``. File format: ``services/expert/correspondences.toml``.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections import Counter
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from aba_proto import FeedbackRequest
+from aba_proto.language import LanguageError, parse
+
+
+class ExpertFileError(ValueError):
+    """A correspondence file problem; names the file, the entry and the field."""
+
+
+@dataclass(frozen=True)
+class Phase:
+    from_step: int
+    say: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class ObjectEntry:
+    label: str
+    task: str
+    corresponds_to: str
+    say: tuple[str, ...]
+    phases: tuple[Phase, ...] = ()
+
+    def lines_at(self, step: int) -> tuple[int, tuple[str, ...]]:
+        """(phase index, lines) in force at control ``step``."""
+        idx, lines = 0, self.say
+        for i, ph in enumerate(self.phases, start=1):
+            if step >= ph.from_step:
+                idx, lines = i, ph.say
+        return idx, lines
+
+
+@dataclass
+class Correspondences:
+    id_labels: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    objects: dict[str, ObjectEntry] = field(default_factory=dict)
+
+
+def _read(path: Path) -> dict[str, Any]:
+    try:
+        text = path.read_text()
+        raw = tomllib.loads(text) if path.suffix == ".toml" else yaml.safe_load(text)
+    except (OSError, tomllib.TOMLDecodeError, yaml.YAMLError) as exc:
+        raise ExpertFileError(f"{path}: cannot read ({exc})") from None
+    if not isinstance(raw, dict) or not set(raw) <= {"tasks", "objects"}:
+        raise ExpertFileError(f"{path}: expected top-level tables 'tasks' and/or 'objects'")
+    return raw
+
+
+def _lines(path: Path, where: str, value: Any) -> tuple[str, ...]:
+    if not isinstance(value, list) or not value or not all(isinstance(v, str) and v.strip() for v in value):
+        raise ExpertFileError(f"{path}: {where}: field 'say' must be a non-empty list of texts")
+    for v in value:
+        try:
+            parse(v)
+        except LanguageError as exc:
+            first = str(exc).splitlines()[0]
+            raise ExpertFileError(f"{path}: {where}: field 'say': {v!r} does not parse ({first})") from None
+    return tuple(value)
+
+
+def _merge(into: Correspondences, raw: dict[str, Any], path: Path) -> None:
+    for task, entry in (raw.get("tasks") or {}).items():
+        labels = entry.get("id_labels") if isinstance(entry, dict) else None
+        if not isinstance(labels, list) or not all(isinstance(x, str) for x in labels):
+            raise ExpertFileError(f"{path}: tasks.{task}: field 'id_labels' must be a list of labels")
+        into.id_labels[task] = tuple(labels)
+    for label, entry in (raw.get("objects") or {}).items():
+        where = f"objects.{label}"
+        if not isinstance(entry, dict):
+            raise ExpertFileError(f"{path}: {where}: must be a table")
+        unknown = set(entry) - {"task", "corresponds_to", "say", "phase"}
+        if unknown:
+            raise ExpertFileError(f"{path}: {where}: unknown field(s) {sorted(unknown)}")
+        for key in ("task", "corresponds_to"):
+            if not isinstance(entry.get(key), str):
+                raise ExpertFileError(f"{path}: {where}: field {key!r} is required (text)")
+        phases = []
+        for i, ph in enumerate(entry.get("phase") or []):
+            if not isinstance(ph, dict) or not isinstance(ph.get("from_step"), int) or ph["from_step"] < 0:
+                raise ExpertFileError(f"{path}: {where}.phase[{i}]: field 'from_step' must be an int >= 0")
+            phases.append(Phase(ph["from_step"], _lines(path, f"{where}.phase[{i}]", ph.get("say"))))
+        into.objects[label] = ObjectEntry(label, entry["task"], entry["corresponds_to"],
+                                          _lines(path, where, entry.get("say")),
+                                          tuple(sorted(phases, key=lambda p: p.from_step)))
+
+
+def load_correspondences(extra: list[Path] | None = None) -> Correspondences:
+    """The built-in file, then each user file on top (entries added or replaced whole)."""
+    out = Correspondences()
+    builtin = resources.files("services.expert").joinpath("correspondences.toml")
+    with resources.as_file(builtin) as path:
+        _merge(out, _read(Path(path)), Path(path))
+    for p in extra or []:
+        _merge(out, _read(Path(p)), Path(p))
+    return out
+
+
+class OracleExpert:
+    """Answers FeedbackRequests from :class:`Correspondences`; counts requests per episode."""
+
+    name = "oracle"
+
+    def __init__(self, correspondences: Correspondences) -> None:
+        self.table = correspondences
+        self.asked: Counter[tuple[str, str, int]] = Counter()  # (episode, label, phase) → answers given
+
+    def answer(self, req: FeedbackRequest) -> str:
+        seen = [lbl for lbl in req.labels if lbl]
+        for label in seen:
+            entry = self.table.objects.get(label)
+            if entry is not None and entry.task == req.task:
+                phase, lines = entry.lines_at(req.step)
+                key = (req.episode_id, label, phase)
+                n = self.asked[key] if not req.error else 0  # after a refused answer, start again plainly
+                self.asked[key] += 1
+                return "\n".join(lines[: min(n + 1, len(lines))])
+        for label in seen:
+            if label in self.table.id_labels.get(req.task, ()):
+                return f"match {label} with {label}"
+        return "pass"
