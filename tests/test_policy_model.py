@@ -148,6 +148,9 @@ def test_normalizer_round_trip() -> None:
     torch.testing.assert_close(y[:, 3], torch.zeros(100))
     torch.testing.assert_close(norm.unnormalize(y), x)
     assert set(norm.state_dict()) == {"min", "max"}
+    # a sampled value off the data of a constant dimension (an always-closed gripper) is pinned to it
+    noisy = y + torch.tensor([0.0, 0.0, 0.0, 0.8])
+    torch.testing.assert_close(norm.unnormalize(noisy)[:, 3], torch.full((100,), 0.5))
 
 
 def test_config_validation_and_json() -> None:

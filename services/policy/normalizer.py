@@ -52,9 +52,12 @@ class MinMaxNormalizer(nn.Module):
         return x * scale + offset
 
     def unnormalize(self, y: torch.Tensor) -> torch.Tensor:
-        """Inverse of :meth:`normalize`."""
+        """Inverse of :meth:`normalize`. A constant dimension returns its data value whatever
+        ``y`` is: a sampled action must not wander off a value the data never left (e.g. a
+        gripper that is always closed)."""
         scale, offset = self._scale_offset()
-        return (y - offset) / scale
+        constant = (self.max - self.min) <= _EPS
+        return torch.where(constant, self.min.expand_as(y), (y - offset) / scale)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.normalize(x)
