@@ -226,6 +226,7 @@ def _label_colours(task: str, catalog: Any = None, min_part_share: float = 0.0,
 
 
 _LUT_BITS = 6  # colour LUT resolution: 2**6 levels per channel (bins of 4 RGB levels)
+_LUT_MAX = 64.0  # distances beyond this are stored as 255 ("far"); well above max_residual
 
 
 def _colour_lut(albedos: Sequence[tuple[float, float, float, float]], prm: ColourParams,
@@ -247,7 +248,7 @@ def _colour_lut(albedos: Sequence[tuple[float, float, float, float]], prm: Colou
     step = 256 // n
     centres = (np.arange(n) * step + (step - 1) / 2.0).astype(np.float32)
     grid = np.stack(np.meshgrid(centres, centres, centres, indexing="ij"), -1).reshape(-1, 3)
-    d, _ = tree.query(grid, k=1, distance_upper_bound=255.0)
+    d, _ = tree.query(grid, k=1, distance_upper_bound=_LUT_MAX)
     return np.minimum(d, 255.0).astype(np.uint8)
 
 
@@ -289,6 +290,12 @@ class ColourSegmenter(Segmenter):
         self._ids = {v: k for k, v in self.label_table.items()}
         self._objects = [lb for lb in self.vocabulary if lb not in ("robot", FIXTURES[task])]
         self._luts: dict[str, np.ndarray] = {}
+
+    def warm(self) -> ColourSegmenter:
+        """Build every label's colour LUT now (≈ 0.2–0.7 s each) instead of on first use."""
+        for lb in ("background", *self.vocabulary):
+            self._lut(lb)
+        return self
 
     # -- model pieces
     def _lut(self, label: str) -> np.ndarray:
