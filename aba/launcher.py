@@ -115,7 +115,8 @@ class Launcher:
                 "--namespace", self.namespace, "--id", spec.instance_id, *spec.extra_args]
         if self.cpus:
             argv = ["taskset", "-c", self.cpus, *argv]
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", **self.env}
+        # OpenMP threads wait passively: busy-waiting torch threads starve the other services on 2 cores
+        env = {"OMP_WAIT_POLICY": "PASSIVE", **os.environ, "PYTHONUNBUFFERED": "1", **self.env}
         proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 text=True, env=env, start_new_session=True, preexec_fn=_set_pdeathsig)
         self.procs[spec.instance_id] = proc

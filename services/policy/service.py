@@ -139,8 +139,14 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                         help="folder with one checkpoint folder per task (default ./checkpoints)")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     parser.add_argument("--workers", type=int, default=4, help="concurrent queries served")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch threads per forward pass (default 1: on a shared 2-core machine one thread "
+                             "per query beats two that contend)")
 
 
 def build(args: argparse.Namespace, transport: TransportConfig) -> PolicyService:
+    if args.threads < 1 or args.workers < 1:
+        raise ValueError("--threads and --workers must be >= 1")
+    torch.set_num_threads(args.threads)
     return PolicyService(transport, args.namespace, args.instance_id, checkpoints=args.checkpoints, device=args.device,
                          workers=args.workers)
