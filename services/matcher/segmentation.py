@@ -49,10 +49,11 @@ FIXTURES = {"sweep-trash": "wiper", "object-in-cup": "mug"}
 ROBOT_RGB = ((0.95, 0.99, 0.92, 0.5),)
 WIPER_RGB = ((0.15, 0.35, 0.75, 0.5), (0.12, 0.12, 0.12, 0.5))  # handle + neck, blade
 MUG_RGB = ((0.20, 0.55, 0.60, 0.5),)
-# floor plane and the skybox gradient (rgb1 → rgb2), with two intermediate shades; no highlights
+# the lit floor plane, and the (unlit) skybox gradient rgb1 → rgb2 with two intermediate shades;
+# no highlights. Shading ranges (k) per colour: the floor is lit, the sky is not.
 BACKGROUND_RGB = ((0.22, 0.22, 0.24, 0.0), (0.62, 0.65, 0.68, 0.0), (0.30, 0.32, 0.35, 0.0),
                   (0.46, 0.485, 0.515, 0.0), (0.38, 0.40, 0.43, 0.0))
-BACKGROUND_SHADE = (0.6, 1.6)
+BACKGROUND_SHADE = ((0.6, 1.6), (0.85, 1.15), (0.85, 1.15), (0.85, 1.15), (0.85, 1.15))
 
 
 class SegmentationError(ValueError):
@@ -167,6 +168,7 @@ class ColourParams:
     fill_unknown: int = 1  # unknown pixels take their neighbours' majority label within this radius
     ambiguity: float = 6.0  # labels within this of a pixel's best fit are compatible with it
     context: int = 4  # window radius (px) of the seed vote that resolves ambiguous pixels
+    propagate: int = 1  # rounds of that vote (resolved pixels seed the next round)
 
 
 def task_labels(task: str, catalog: Any = None) -> list[str]:
@@ -230,16 +232,16 @@ _LUT_MAX = 64.0  # distances beyond this are stored as 255 ("far"); well above m
 
 
 def _colour_lut(albedos: Sequence[tuple[float, float, float, float]], prm: ColourParams,
-                shade: tuple[float, float] | None = None) -> np.ndarray:
+                shade: Sequence[tuple[float, float]] | None = None) -> np.ndarray:
     """(64³,) uint8: distance (RGB levels, ≤ 255) from each colour bin's centre to the nearest
     rendered colour min(255, 255·(k·c + s)) of the albedos (r, g, b, specular),
-    k ∈ ``shade`` (default [shade_lo, shade_hi]), s ∈ [0, spec_scale · specular]."""
+    k ∈ ``shade[i]`` (default [shade_lo, shade_hi]), s ∈ [0, spec_scale · specular]."""
     from scipy.spatial import cKDTree
 
-    lo, hi = shade or (prm.shade_lo, prm.shade_hi)
-    ks = np.arange(lo, hi + 1e-6, 0.01)
     model = []
-    for r, g, b, spec in albedos:
+    for i, (r, g, b, spec) in enumerate(albedos):
+        lo, hi = shade[i] if shade is not None else (prm.shade_lo, prm.shade_hi)
+        ks = np.arange(lo, hi + 1e-6, 0.01)
         ss = np.arange(0.0, prm.spec_scale * spec + 1e-6, 0.02)
         c = np.array([r, g, b])
         model.append(np.minimum(255.0, 255.0 * (ks[:, None, None] * c + ss[None, :, None])).reshape(-1, 3))
@@ -362,23 +364,34 @@ class ColourSegmenter(Segmenter):
         flat = lab.ravel()
         flat[fg] = np.where(known, cand_ids[best], unknown)
         # step 3a: an ambiguous pixel takes the compatible label with the most unambiguous pixels
-        # ("seeds") around it (a (2·context+1)² window); without any, its best fit
+        # ("seeds") around it (a (2·context+1)² window); resolved pixels seed the next round, up to
+        # ``propagate`` rounds (region growing); still unresolved ones keep their best fit
         amb = known & ~seed
         if amb.any():
             k = 2 * prm.context + 1
-            amb_px = fg[amb]
-            votes = np.zeros((len(amb_px), len(cand)), dtype=np.float32)
-            for j in range(len(cand)):
-                sel = seed & (best == j)
-                if not sel.any():
-                    continue
-                sj = np.zeros(h * w, dtype=np.float32)
-                sj[fg[sel]] = 1.0
-                dens = cv2.boxFilter(sj.reshape(h, w), -1, (k, k), normalize=False,
-                                     borderType=cv2.BORDER_CONSTANT).ravel()
-                votes[:, j] = np.where(compatible[amb, j], dens[amb_px], 0.0)
-            resolved = votes.max(1) > 0
-            flat[amb_px] = cand_ids[np.where(resolved, votes.argmax(1), best[amb])]
+            cur = np.where(seed, best, -1)  # per fg pixel: resolved candidate index, or -1
+            todo = amb.copy()
+            for _ in range(max(1, prm.propagate)):
+                idx = np.flatnonzero(todo)
+                votes = np.zeros((len(idx), len(cand)), dtype=np.float32)
+                for j in range(len(cand)):
+                    sel = cur == j
+                    if not sel.any():
+                        continue
+                    sj = np.zeros(h * w, dtype=np.float32)
+                    sj[fg[sel]] = 1.0
+                    dens = cv2.boxFilter(sj.reshape(h, w), -1, (k, k), normalize=False,
+                                         borderType=cv2.BORDER_CONSTANT).ravel()
+                    votes[:, j] = np.where(compatible[idx, j], dens[fg[idx]], 0.0)
+                got = votes.max(1) > 0
+                if not got.any():
+                    break
+                cur[idx[got]] = votes[got].argmax(1)
+                todo[idx[got]] = False
+                if not todo.any():
+                    break
+            cur = np.where(cur < 0, best, cur)
+            flat[fg[amb]] = cand_ids[cur[amb]]
         lab = flat.reshape(h, w)
         # step 3b: robot / background regions enter from the image border
         second = np.full(h * w, unknown, dtype=np.uint8)
