@@ -38,7 +38,7 @@
 3. **Behaviour modes** (:func:`behaviour_modes`, :func:`mode_entropy`). The action plans of all
    candidates ``(B, T, 10)`` (from the policy's batch API, passed in) are flattened to
    [positions (T·3), w_rot · rot6d (T·6)] and clustered by K-means (scikit-learn, ``n_c``
-   clusters, fixed seed, n_c ≤ number of distinct plans); the entropy (nats) of the labels among
+   clusters, fixed seed, 3 restarts, one thread, n_c ≤ number of distinct plans); the entropy (nats) of the labels among
    the top-M is H = −Σ_k p_k ln p_k.
 
 4. **Baselines** within O_q: PolicyEmbed — cosine similarity of the policy embeddings z
@@ -306,6 +306,7 @@ def plan_features(plans: np.ndarray, w_rot: float = 0.05) -> np.ndarray:
 def behaviour_modes(plans: np.ndarray, n_clusters: int = 2, seed: int = 0, w_rot: float = 0.05) -> np.ndarray:
     """(B,) int32 K-means mode label per plan (scikit-learn, fixed seed; see module docstring)."""
     from sklearn.cluster import KMeans
+    from threadpoolctl import threadpool_limits
 
     x = plan_features(plans, w_rot)
     b = len(x)
@@ -315,7 +316,8 @@ def behaviour_modes(plans: np.ndarray, n_clusters: int = 2, seed: int = 0, w_rot
     k = max(1, min(int(n_clusters), n_distinct))
     if k == 1:
         return np.zeros(b, dtype=np.int32)
-    with warnings.catch_warnings():
+    # one thread: on a busy 2-core machine OpenMP threads made a 200-plan fit ~30× slower
+    with warnings.catch_warnings(), threadpool_limits(1):
         warnings.simplefilter("ignore")
         km = KMeans(n_clusters=k, n_init=3, random_state=seed, max_iter=100).fit(x)
     # relabel by first appearance, so labels do not depend on K-means' internal numbering

@@ -1,0 +1,164 @@
+"""Matcher benchmarks on the real datasets: per-query latency and the cv backend's mIoU.
+
+``run_benchmark()`` — for each task with a replay buffer under ``data_dir``: build the packed
+mask index (timed), then answer ``queries`` OOD queries at the **full candidate count** (λ_q off:
+one candidate per trajectory, 100 / 200) and report the per-query latency p50 / p99 (ms) and the
+median of each step. The queries are dataset frames matched leave-one-trajectory-out with a
+four-feature correspondence (overlap + left + right edges of the object, overlap of the robot);
+the candidates' plans are the dataset's next 16 actions, passed as an array, so the policy's plan
+computation is excluded while K-means and the entropy are included. Backends: ``sim`` (the
+query's simulator segmentation) and ``cv`` (the query segmented from RGB, LUTs warmed first).
+
+``segmentation_report()`` — the cv backend's IoU against the simulator's masks on dataset frames
+(ID) and, with ``ood=True``, on freshly simulated episodes of every condition (OOD included);
+prompted (the scene's labels) and open-vocabulary (all the task's labels).
+
+``python -m services.matcher.bench [--queries N] [--frames N] [--no-ood]`` prints both as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .index import build_index
+from .matching import Matcher, MatcherConfig
+from .segmentation import FIXTURES, ColourSegmenter, dataset_frames, evaluate_segmenter, sim_frames
+
+TASK_OBJECT = {"sweep-trash": "crumpled paper", "object-in-cup": "pen"}
+
+
+def _plans_from_actions(actions: np.ndarray, episode_ends: np.ndarray, horizon: int = 16):
+    def plans(rows: np.ndarray) -> np.ndarray:
+        ep = np.searchsorted(episode_ends, rows, side="right")
+        idx = np.minimum(rows[:, None] + np.arange(horizon)[None], episode_ends[ep][:, None] - 1)
+        return actions[idx]
+
+    return plans
+
+
+def benchmark_task(dataset: str | Path, queries: int = 50, seed: int = 0, backends: tuple[str, ...] = ("sim", "cv"),
+                   top_m: int = 5) -> dict[str, Any]:
+    from services.sim.collect import load_replay_buffer
+
+    buf = load_replay_buffer(dataset)
+    task = str(buf.attrs["task"])
+    t0 = time.perf_counter()
+    index = build_index(dataset)
+    build_s = time.perf_counter() - t0
+    matcher = Matcher.from_dataset(str(dataset), index=index, config=MatcherConfig(lambda_q=None))
+    if "cv" in backends:
+        seg = matcher.segmenter("cv")
+        if isinstance(seg, ColourSegmenter):
+            seg.warm()
+    actions = np.asarray(buf.data["action"][:])
+    plans_of = _plans_from_actions(actions, buf.episode_ends)
+    obj = TASK_OBJECT.get(task, index.labels[-1])
+    text = f"match {obj} with {obj}; align left and right edges; overlap robot with robot"
+    corr = matcher.parse(text)
+    rng = np.random.default_rng(seed)
+    rows = rng.choice(buf.n_steps, size=queries, replace=False)
+    cams = index.cameras
+    out: dict[str, Any] = {"task": task, "rows": len(index), "trajectories": int(buf.n_episodes),
+                           "index_build_s": round(build_s, 2), "index_mb": round(index.memory_bytes / 1e6, 1),
+                           "correspondence": text, "features": len(corr), "backends": {}}
+    for backend in backends:
+        lat, parts, n_cand = [], {}, []
+        for i, q in enumerate([rows[0], *rows]):  # the first query warms caches and is not counted
+            ep = int(np.searchsorted(buf.episode_ends, q, side="right"))
+            images = {c: np.asarray(buf.data[f"img_{c}"][q]) for c in cams}
+            segs = {c: np.asarray(buf.data[f"seg_{c}"][q]) for c in cams} if backend == "sim" else None
+            proprio = np.asarray(buf.data["state"][q])
+            cands = matcher.candidates(proprio, exclude=[ep])
+            plans = plans_of(cands.rows)  # computed outside the timed call (stands in for the policy)
+            t = time.perf_counter()
+            res = matcher.match(images, segs, proprio, corr, top_m=top_m, plans_fn=plans, backend=backend,
+                                exclude=[ep])
+            dt = (time.perf_counter() - t) * 1e3
+            if i == 0:
+                continue
+            lat.append(dt)
+            n_cand.append(len(res.rows))
+            for k, v in res.timings_ms.items():
+                parts.setdefault(k, []).append(v)
+        out["backends"][backend] = {
+            "queries": len(lat), "candidates": int(np.median(n_cand)),
+            "p50_ms": round(float(np.percentile(lat, 50)), 2), "p99_ms": round(float(np.percentile(lat, 99)), 2),
+            "mean_ms": round(float(np.mean(lat)), 2),
+            "step_median_ms": {k: round(float(np.median(v)), 3) for k, v in parts.items()},
+        }
+    return out
+
+
+def run_benchmark(data_dir: str | Path = "data", queries: int = 50, seed: int = 0,
+                  backends: tuple[str, ...] = ("sim", "cv")) -> dict[str, Any]:
+    """Matcher latency per OOD query at the full candidate count, per task (module docstring)."""
+    import os
+
+    results: dict[str, Any] = {"cpu_count": os.cpu_count(), "tasks": {}}
+    for task in ("sweep-trash", "object-in-cup"):
+        path = Path(data_dir) / f"{task}.zarr"
+        if path.exists():
+            results["tasks"][task] = benchmark_task(path, queries, seed, backends)
+    return results
+
+
+def segmentation_report(data_dir: str | Path = "data", n_frames: int = 64, seed: int = 0, ood: bool = True,
+                        frames_per_episode: int = 8) -> dict[str, Any]:
+    """cv-vs-sim IoU per task: dataset frames (ID) and simulated frames of every condition."""
+    from services.sim.catalog import default_catalog
+
+    cat = default_catalog()
+    out: dict[str, Any] = {}
+    for task in FIXTURES:
+        seg = ColourSegmenter(task).warm()
+        rep: dict[str, Any] = {}
+        path = Path(data_dir) / f"{task}.zarr"
+        sets = {}
+        if path.exists():
+            sets["dataset"] = dataset_frames(path, n=n_frames, seed=seed)
+        if ood:
+            sets["simulated"] = sim_frames(task, [c.name for c in cat.conditions_for(task)], frames_per_episode)
+        for name, frames in sets.items():
+            for prompted in (True, False):
+                t = time.perf_counter()
+                r = evaluate_segmenter(seg, frames, prompted)
+                r["ms_per_image"] = round((time.perf_counter() - t) * 1e3 / (len(frames.rgb) * r["frames"]), 2)
+                rep[f"{name}/{'prompted' if prompted else 'open'}"] = r
+        out[task] = rep
+    return out
+
+
+def _summary(rep: dict[str, Any]) -> dict[str, Any]:
+    return {t: {k: {"frames": v["frames"], "miou": round(v["miou"], 3), "frame_miou": round(v["frame_miou"], 3),
+                    "per_camera": {c: {lb: round(x, 3) for lb, x in cv["iou"].items()} for c, cv in v["cameras"].items()},
+                    "by_condition": {c: round(x, 3) for c, x in v["frame_miou_by_condition"].items()},
+                    "ms_per_image": v["ms_per_image"]}
+                for k, v in r.items()} for t, r in rep.items()}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description="Matcher latency and cv segmentation benchmarks.")
+    ap.add_argument("--data", default="data")
+    ap.add_argument("--queries", type=int, default=50)
+    ap.add_argument("--frames", type=int, default=64)
+    ap.add_argument("--no-ood", action="store_true", help="skip the simulated (OOD) frames")
+    ap.add_argument("--skip-latency", action="store_true")
+    ap.add_argument("--skip-segmentation", action="store_true")
+    args = ap.parse_args(argv)
+    res: dict[str, Any] = {}
+    if not args.skip_latency:
+        res["latency"] = run_benchmark(args.data, args.queries)
+    if not args.skip_segmentation:
+        res["segmentation"] = _summary(segmentation_report(args.data, args.frames, ood=not args.no_ood))
+    print(json.dumps(res, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
