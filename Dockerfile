@@ -11,6 +11,7 @@ COPY pyproject.toml README.md ./
 COPY aba ./aba
 COPY proto ./proto
 COPY services ./services
+COPY checkpoints ./checkpoints
 RUN pip install --no-cache-dir .
 
 ENV MUJOCO_GL=egl PYTHONUNBUFFERED=1

@@ -166,7 +166,11 @@ def rollout(
         if connect is None:
             extra = {"policy": ["--checkpoints", str(checkpoints)],
                      "sim": [a for f in (catalog or []) for a in ("--catalog", str(f))]}
-            launcher = Launcher(namespace=namespace, port=free_port(), specs=default_specs(1, extra))
+            log_path = Path("runs") / "rollout-services.log"
+            log_path.parent.mkdir(parents=True, exist_ok=True)
+            log_file = log_path.open("w")
+            launcher = Launcher(namespace=namespace, port=free_port(), specs=default_specs(1, extra),
+                                sink=lambda name, line: print(f"{name} | {line}", file=log_file, flush=True))
             launcher.start()
             launcher.wait_ready(60)
             endpoint = launcher.endpoint

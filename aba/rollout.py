@@ -22,7 +22,7 @@ import zenoh
 
 from aba_proto import ActionChunk, Keys, Observation
 
-from .clients import PolicyClient, SimClient
+from .clients import PolicyClient, ServiceError, SimClient
 
 log = logging.getLogger(__name__)
 METHODS = ("vanilla",)
@@ -89,6 +89,7 @@ def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, s
     episode_id = f"{task}-{condition}-{seed}-{uuid.uuid4().hex[:6]}"
     t0 = time.monotonic()
     latencies: list[float] = []
+    obs: Observation | None = None
     try:
         obs = sim.reset(episode_id, task, condition, seed)
         if on_obs is not None:
@@ -107,6 +108,11 @@ def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, s
                     on_obs(o)
             obs = got[-1]
         summary = sim.summary()
+    except ServiceError as exc:  # the episode is recorded as failed, with the reason, and the run goes on
+        log.error("episode %s (seed %d) failed: %s", episode_id, seed, exc)
+        return EpisodeRecord(task=task, condition=condition, method=method, seed=seed, subgoals={}, subgoal_names={},
+                             success=False, steps=obs.step if obs is not None else 0, wall_s=time.monotonic() - t0,
+                             reason=f"error: {exc}")
     finally:
         sim.close()
     # the paper's letters, in the task's sub-goal order (sweep: A aligned, B swept; cup: A grasped, B mode, C in_mug)
