@@ -36,3 +36,15 @@ def client(system: Launcher) -> Iterator[zenoh.Session]:
     session = open_session(client_config(system.endpoint))
     yield session
     session.close()
+
+
+@pytest.fixture(scope="session")
+def small_datasets(tmp_path_factory: pytest.TempPathFactory):
+    """Small real datasets from the scripted demonstrators, in the `aba collect` layout
+    (sweep-trash: 12 paper + 12 M&Ms; object-in-cup: 2 pen + 2 marker). The full ones take minutes."""
+    from services.sim.collect import collect
+
+    out = tmp_path_factory.mktemp("data")
+    collect("sweep-trash", episodes=24, out=out, workers=2, progress=False)
+    collect("object-in-cup", episodes=4, out=out, workers=2, progress=False)
+    return out

@@ -10,17 +10,14 @@ import pytest
 from services.matcher.index import build_index
 from services.matcher.matching import Matcher, MatcherConfig
 
-DATA = Path(__file__).resolve().parents[1] / "data" / "sweep-trash.zarr"
-
 
 @pytest.fixture(scope="module")
-def setup():
-    if not DATA.exists():
-        pytest.skip(f"{DATA} missing (aba collect --task sweep-trash --out data)")
+def setup(small_datasets: Path):
     from services.sim.collect import load_replay_buffer
 
-    buf = load_replay_buffer(DATA)
-    matcher = Matcher.from_dataset(str(DATA), index=build_index(DATA), config=MatcherConfig(lambda_q=None))
+    data = small_datasets / "sweep-trash.zarr"
+    buf = load_replay_buffer(data)
+    matcher = Matcher.from_dataset(str(data), index=build_index(data), config=MatcherConfig(lambda_q=None))
     return buf, matcher
 
 
@@ -30,7 +27,9 @@ def test_correspondence_steers_retrieval_at_the_first_step(setup) -> None:
     behaviour = np.array([e["mode_or_category"] for e in eps])
     label = {"paper": "crumpled paper", "mms": "m&ms"}
     agree: dict[str, list[float]] = {"pass": [], "same": [], "swapped": []}
-    for ep in (0, 17, 60, 93):  # two paper and two M&Ms episodes; step 0: the proprioception says nothing
+    objects = [e["object"] for e in eps]
+    picks = [i for o in ("paper", "mms") for i in [j for j, x in enumerate(objects) if x == o][:2]]
+    for ep in picks:  # two paper and two M&Ms episodes; step 0: the proprioception says nothing
         q = buf.episode_slice(ep).start
         images = {c: np.asarray(buf.data[f"img_{c}"][q]) for c in m.index.cameras}
         seg = {c: np.asarray(buf.data[f"seg_{c}"][q]) for c in m.index.cameras}
@@ -41,6 +40,7 @@ def test_correspondence_steers_retrieval_at_the_first_step(setup) -> None:
             r = m.match(images, seg, np.asarray(buf.data["state"][q]), text, top_m=5, exclude=[ep])
             assert len(r.traj_ids) == buf.n_episodes - 1 and ep not in r.traj_ids
             agree[name].append(float((behaviour[r.traj_ids[:5]] == behaviour[ep]).mean()))
-    assert np.mean(agree["same"]) == 1.0
-    assert np.mean(agree["swapped"]) == 0.0  # "the doritos are M&Ms" retrieves the M&Ms behaviour
-    assert 0.0 < np.mean(agree["pass"]) < 1.0  # proprioception alone cannot tell the modes apart
+    # on a 24-episode dataset (the full one gives 1.0 and 0.0 exactly)
+    assert np.mean(agree["same"]) >= 0.8, agree
+    assert np.mean(agree["swapped"]) <= 0.2, agree  # "the doritos are M&Ms" retrieves the M&Ms behaviour
+    assert np.mean(agree["swapped"]) < np.mean(agree["pass"]) < np.mean(agree["same"]), agree  # proprio alone is mixed

@@ -25,7 +25,6 @@ from services.matcher.segmentation import (
     task_labels,
 )
 
-DATA = Path(__file__).resolve().parents[1] / "data"
 TABLE = {0: "background", 1: "table", 2: "robot", 3: "wiper", 4: "mug", 10: "pen", 11: "marker"}
 
 # Measured prompted cv mIoU vs sim masks on these 8 dataset frames (seed 0): sweep-trash 0.81,
@@ -87,10 +86,8 @@ def test_cv_never_reads_the_segmentation_and_validates_input() -> None:
 
 
 @pytest.mark.parametrize("task", ["sweep-trash", "object-in-cup"])
-def test_cv_masks_on_real_frames(task: str) -> None:
-    path = DATA / f"{task}.zarr"
-    if not path.exists():
-        pytest.skip(f"{path} missing (aba collect --task {task} --out data)")
+def test_cv_masks_on_real_frames(task: str, small_datasets: Path) -> None:
+    path = small_datasets / f"{task}.zarr"
     frames = dataset_frames(path, n=8, seed=0)
     report = evaluate_segmenter(ColourSegmenter(task), frames, prompted=True)
     assert report["frames"] == 8
@@ -100,10 +97,8 @@ def test_cv_masks_on_real_frames(task: str) -> None:
         assert report["cameras"][cam]["iou"]["robot"] >= 0.75, report
 
 
-def test_build_index_from_real_dataset() -> None:
-    path = DATA / "sweep-trash.zarr"
-    if not path.exists():
-        pytest.skip(f"{path} missing")
+def test_build_index_from_real_dataset(small_datasets: Path) -> None:
+    path = small_datasets / "sweep-trash.zarr"
     from services.sim.collect import load_replay_buffer
 
     index = build_index(path)
