@@ -101,6 +101,9 @@ def bench(
         Path | None, typer.Option(help="Checkpoint directory (random weights if omitted).")
     ] = None,
     iters: Annotated[int, typer.Option(help="Timed action chunks.")] = 100,
+    threads: Annotated[
+        int, typer.Option(help="torch threads (default 1, as the policy service uses).")
+    ] = 1,
 ) -> None:
     """Time action-chunk inference (encode To observations + DDIM) on CPU; prints JSON."""
     from .bench import run_benchmark
@@ -108,8 +111,10 @@ def bench(
 
     if iters <= 0:
         raise typer.BadParameter("must be positive", param_hint="--iters")
+    if threads <= 0:
+        raise typer.BadParameter("must be positive", param_hint="--threads")
     try:
-        result = run_benchmark(ckpt, iters=iters)
+        result = run_benchmark(ckpt, iters=iters, num_threads=threads)
     except CheckpointError as exc:
         raise typer.BadParameter(str(exc), param_hint="--ckpt") from exc
     typer.echo(json.dumps(result, indent=2))
