@@ -195,6 +195,7 @@ def rollout(
     finally:
         if launcher is not None:
             launcher.stop()
+            log_file.close()
     summary = summarise(records)
     if video is not None and frames:
         write_gif(frames, video)

@@ -259,6 +259,13 @@ class ErrorReply(Message):
 # B: batch of requests served in one forward pass; To: observation history length (oldest first).
 
 
+def _check_leading(images: dict[str, np.ndarray], proprio: np.ndarray, what: str) -> None:
+    """Every camera's stack and the proprio stack agree on their leading (batch / history) size."""
+    _require(len(images) > 0, "images: at least one camera is required")
+    for cam, img in images.items():
+        _require(img.shape[0] == proprio.shape[0], f"images[{cam!r}]: {what} {img.shape[0]} != proprio {what} {proprio.shape[0]}")
+
+
 @register
 @dataclass(frozen=True, eq=False)
 class EncodeRequest(Message):
@@ -272,9 +279,7 @@ class EncodeRequest(Message):
     proprio: np.ndarray = array("float32", (None, PROPRIO_DIM))
 
     def __post_init__(self) -> None:
-        _require(len(self.images) > 0, "images: at least one camera is required")
-        for cam, img in self.images.items():
-            _require(img.shape[0] == self.proprio.shape[0], f"images[{cam!r}]: batch {img.shape[0]} != proprio batch {self.proprio.shape[0]}")
+        _check_leading(self.images, self.proprio, "batch")
 
 
 @register
@@ -302,9 +307,7 @@ class ActRequest(Message):
     seed: int = 0
 
     def __post_init__(self) -> None:
-        _require(len(self.images) > 0, "images: at least one camera is required")
-        for cam, img in self.images.items():
-            _require(img.shape[0] == self.proprio.shape[0], f"images[{cam!r}]: history {img.shape[0]} != proprio history {self.proprio.shape[0]}")
+        _check_leading(self.images, self.proprio, "history")
 
 
 @register
