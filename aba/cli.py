@@ -121,7 +121,7 @@ app.add_typer(bench_app, name="bench")
 def rollout(
     task: str = typer.Option(..., help="sweep-trash or object-in-cup"),
     condition: str = typer.Option(..., help="one of the task's conditions (e.g. paper, pen, doritos)"),
-    method: str = typer.Option("vanilla", help="intervention method: vanilla"),
+    method: str = typer.Option("vanilla", help="vanilla | aba | policy-embed | dino-embed"),
     episodes: int = typer.Option(1, min=1, max=10_000, help="number of rollouts"),
     seed: int = typer.Option(0, min=0, help="seed of the first rollout; rollout i uses seed + i"),
     as_json: bool = typer.Option(False, "--json", help="print one JSON document (episodes, summary) on stdout"),
@@ -130,23 +130,43 @@ def rollout(
     namespace: str = typer.Option("sim0", help="key namespace of the system"),
     checkpoints: Path = typer.Option(Path("checkpoints"), help="policy checkpoints (one folder per task), when starting the system"),
     catalog: list[Path] | None = typer.Option(None, "--catalog", help="extra catalogue file (TOML/YAML), repeatable"),
+    expert_file: list[Path] | None = typer.Option(None, "--expert-file",
+                                                  help="extra oracle correspondence file (TOML/YAML), repeatable"),
+    backend: str = typer.Option("sim", help="aba's OOD-side segmentation: sim (simulator masks) or cv (RGB alone)"),
+    matchers: int = typer.Option(1, min=1, max=64, help="matcher worker processes, when starting the system"),
+    top_m: int = typer.Option(5, min=1, max=100, help="retrieved ID observations averaged into ẑ"),
+    entropy_threshold: float = typer.Option(0.6, min=0.0, help="ask the expert while the mode entropy (nats) is above"),
+    expert_timeout: float = typer.Option(30.0, min=0.1, help="seconds the expert gateway waits before its fallback"),
 ) -> None:
-    """Run closed-loop episodes through the real services (sim ↔ policy over Zenoh) and report sub-goals."""
+    """Run closed-loop episodes through the real services and report sub-goals (and, for aba, feedback)."""
     import json
     import sys
 
-    import numpy as np
     from rich.progress import Progress
 
     from aba_proto import Keys
     from services.sim.catalog import CatalogError, check_task, load_catalog
 
-    from .rollout import METHODS, run_episode, summarise
+    from .clients import MatcherPool, ServiceError
+    from .rollout import INTERVENTIONS, METHODS, AbaConfig, run_episode, summarise
     from .transport import client_config, free_port, open_session
-    from .video import caption, upscale, write_gif
+    from .video import AnnotatedVideo, write_gif
 
     if method not in METHODS:
         raise typer.BadParameter(f"unknown method {method!r}; choose from {list(METHODS)}", param_hint="--method")
+    if backend not in ("sim", "cv"):
+        raise typer.BadParameter(f"unknown backend {backend!r}; choose from sim, cv", param_hint="--backend")
+    for f in [*(catalog or []), *(expert_file or [])]:
+        if not f.is_file():
+            raise typer.BadParameter(f"{f}: no such file", param_hint="--catalog/--expert-file")
+    if expert_file:
+        from services.expert.oracle import ExpertFileError, load_correspondences
+
+        try:
+            load_correspondences(expert_file)
+        except ExpertFileError as exc:
+            raise typer.BadParameter(str(exc), param_hint="--expert-file") from None
+    config = AbaConfig(top_m=top_m, entropy_threshold=entropy_threshold, backend=backend)
     try:
         check_task(task)
         load_catalog(catalog).condition(condition, task)
@@ -155,21 +175,30 @@ def rollout(
     out = Console(stderr=True, highlight=False)
     frames: list = []
 
+    inter = method in INTERVENTIONS
+    overlay = AnnotatedVideo(checkpoints / task, task, condition, method) if video is not None else None
+
     def record(obs) -> None:
-        if video is not None and not records:
-            img = upscale(np.concatenate([obs.images["front"], obs.images["wrist"]], axis=1), 2)
-            frames.append(caption(img, f"{condition} {method} t={obs.step}"))
+        if overlay is not None and not records:
+            frames.append(overlay.frame(obs))
+
+    def on_chunk(info) -> None:
+        if overlay is not None and not records:
+            overlay.update(info)
 
     records: list = []
     launcher = None
     try:
         if connect is None:
-            extra = {"policy": ["--checkpoints", str(checkpoints)],
-                     "sim": [a for f in (catalog or []) for a in ("--catalog", str(f))]}
+            cat_args = [a for f in (catalog or []) for a in ("--catalog", str(f))]
+            extra = {"policy": ["--checkpoints", str(checkpoints)], "detector": ["--checkpoints", str(checkpoints)],
+                     "matcher": ["--checkpoints", str(checkpoints), "--preload", task, *cat_args], "sim": cat_args,
+                     "expert": ["--timeout", str(expert_timeout),
+                                *[a for f in (expert_file or []) for a in ("--expert-file", str(f))]]}
             log_path = Path("runs") / "rollout-services.log"
             log_path.parent.mkdir(parents=True, exist_ok=True)
             log_file = log_path.open("w")
-            launcher = Launcher(namespace=namespace, port=free_port(), specs=default_specs(1, extra),
+            launcher = Launcher(namespace=namespace, port=free_port(), specs=default_specs(matchers, extra),
                                 sink=lambda name, line: print(f"{name} | {line}", file=log_file, flush=True))
             launcher.start()
             launcher.wait_ready(60)
@@ -177,19 +206,27 @@ def rollout(
         else:
             endpoint = connect
         session = open_session(client_config(endpoint))
+        pool = None
         try:
+            if method in INTERVENTIONS:
+                pool = MatcherPool(session, Keys(namespace))
+                pool.wait_for(1, timeout=60)
             with Progress(console=out, transient=as_json) as bar:
                 job = bar.add_task(f"{task}/{condition} {method}", total=episodes)
                 for i in range(episodes):
-                    rec = run_episode(session, Keys(namespace), task, condition, seed + i, method, on_obs=record)
+                    rec = run_episode(session, Keys(namespace), task, condition, seed + i, method, on_obs=record,
+                                      config=config, pool=pool, on_chunk=on_chunk)
                     records.append(rec)
                     if not as_json:
                         flags = " ".join(f"{k}={'✓' if v else '✗'}" for k, v in rec.subgoals.items())
-                        out.print(f"seed {rec.seed}: {flags} success={rec.success} steps={rec.steps}")
+                        fb = f" feedback={rec.feedback_requests} ood={rec.ood_chunks}/{rec.chunks}" if inter else ""
+                        out.print(f"seed {rec.seed}: {flags} success={rec.success} steps={rec.steps}{fb}")
                     bar.advance(job)
         finally:
+            if pool is not None:
+                pool.close()
             session.close()
-    except (LaunchError, TransportError) as exc:
+    except (LaunchError, TransportError, ServiceError) as exc:
         out.print(f"[red]error:[/] {exc}")
         raise typer.Exit(1) from None
     finally:

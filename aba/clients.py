@@ -7,6 +7,7 @@ refused query raises :class:`ServiceError` with the service's ``ErrorReply`` rea
 from __future__ import annotations
 
 import queue
+import threading
 import time
 
 import numpy as np
@@ -17,13 +18,19 @@ from aba_proto import (
     ActionChunk,
     ActReply,
     ActRequest,
+    Embedding,
     EncodeReply,
     EncodeRequest,
     EpisodeSummary,
     ErrorReply,
+    FeedbackReply,
+    FeedbackRequest,
     Keys,
+    MatchReply,
+    MatchRequest,
     Message,
     Observation,
+    OODVerdict,
     ProtocolError,
     ResetRequest,
     decode,
@@ -152,3 +159,112 @@ class PolicyClient:
         req = ActFromEmbeddingsRequest(self._rid(), self.task, z=np.asarray(z, np.float32), seed=seed,
                                        shared_noise=shared_noise)
         return query(self.session, self.keys.policy_act_from_embeddings, req, ActReply, self.timeout)  # type: ignore[return-value]
+
+
+class DetectorClient:
+    """The OOD detector: one verdict per control step."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, task: str, timeout: float = 10.0) -> None:
+        self.session, self.keys, self.task, self.timeout = session, keys, task, timeout
+
+    def score(self, episode_id: str, step: int, z: np.ndarray) -> OODVerdict:
+        msg = Embedding(episode_id, step, z=np.asarray(z, np.float32).reshape(-1), task=self.task)
+        return query(self.session, self.keys.detector_score, msg, OODVerdict, self.timeout)  # type: ignore[return-value]
+
+
+class ExpertClient:
+    """The expert gateway: ask for (refined) correspondence text."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, timeout: float = 120.0) -> None:
+        self.session, self.keys, self.timeout = session, keys, timeout
+
+    def ask(self, request: FeedbackRequest) -> FeedbackReply:
+        return query(self.session, self.keys.expert_feedback, request, FeedbackReply, self.timeout)  # type: ignore[return-value]
+
+
+class MatcherPool:
+    """Spreads MatchRequests over the live matcher workers (a Zenoh ``get`` is not load-balanced).
+
+    Workers are found through their liveliness tokens ``alive/matcher/<id>`` (a liveliness
+    subscriber with history sees the ones already up, later joins, and leaves when a worker's
+    session ends). Each request goes to the next live worker in round-robin order; when that worker
+    does not answer (it died, its session closed, or the query timed out) the request is sent to
+    another live worker, up to ``attempts`` times, so a worker dying mid-request loses nothing. A
+    worker's *refusal* (bad request, unparseable description) is not retried: it raises.
+    Thread-safe: several threads may call :meth:`match` at once (the pool benchmark does).
+    """
+
+    RETRY_CODES = ("unavailable", "timeout")
+
+    def __init__(self, session: zenoh.Session, keys: Keys, timeout: float = 15.0, attempts: int = 4) -> None:
+        self.session, self.keys, self.timeout, self.attempts = session, keys, timeout, attempts
+        self._live: dict[str, None] = {}
+        self._cond = threading.Condition()
+        self._next = 0
+        self.retries = 0
+        self.served: dict[str, int] = {}
+        self._sub = session.liveliness().declare_subscriber(keys.alive_of("matcher"), self._on_alive, history=True)
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        parsed = self.keys.parse_alive(str(sample.key_expr))
+        if parsed is None:
+            return
+        with self._cond:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._live[parsed[1]] = None
+            else:
+                self._live.pop(parsed[1], None)
+            self._cond.notify_all()
+
+    def workers(self) -> list[str]:
+        with self._cond:
+            return sorted(self._live)
+
+    def wait_for(self, n: int = 1, timeout: float = 30.0) -> list[str]:
+        """Block until at least ``n`` workers are live (ServiceError after ``timeout``)."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while len(self._live) < n:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise ServiceError(f"only {len(self._live)} of {n} matcher workers live after {timeout:.0f} s",
+                                       "unavailable")
+                self._cond.wait(min(left, 0.5))
+            return sorted(self._live)
+
+    def _pick(self, avoid: set[str]) -> str | None:
+        with self._cond:
+            ids = sorted(self._live)
+            fresh = [w for w in ids if w not in avoid] or ids
+            if not fresh:
+                return None
+            self._next += 1
+            return fresh[self._next % len(fresh)]
+
+    def match(self, request: MatchRequest) -> MatchReply:
+        tried: set[str] = set()
+        last: ServiceError | None = None
+        for _attempt in range(self.attempts):
+            worker = self._pick(tried)
+            if worker is None:
+                try:
+                    self.wait_for(1, timeout=self.timeout)
+                except ServiceError as exc:
+                    raise ServiceError(f"no matcher worker is live: {exc}", "unavailable") from None
+                continue
+            try:
+                reply = query(self.session, self.keys.matcher_match(worker), request, MatchReply, self.timeout)
+            except ServiceError as exc:
+                if exc.code not in self.RETRY_CODES:
+                    raise
+                last, _ = exc, tried.add(worker)
+                with self._cond:
+                    self.retries += 1
+                continue
+            with self._cond:
+                self.served[worker] = self.served.get(worker, 0) + 1
+            return reply  # type: ignore[return-value]
+        raise ServiceError(f"no matcher worker answered after {self.attempts} attempts ({last})", "unavailable")
+
+    def close(self) -> None:
+        self._sub.undeclare()

@@ -1,11 +1,26 @@
-"""The closed control loop: episodes run through the real services (sim ↔ policy over Zenoh).
+"""The closed control loop: episodes run through the real services over Zenoh.
 
 Per chunk the controller stacks the last ``obs_horizon`` observations (the first one repeated at
-the start of an episode, as in training), asks the policy for a plan, sends the plan's executable
-rows to the sim as an ActionChunk and waits for their observations, until the sim says the
-episode is done. The controller is light: no model and no physics run in it.
+the start of an episode, as in training), gets a plan, sends the plan's executable rows to the sim
+as an ActionChunk and waits for their observations, until the sim says the episode is done. The
+controller is light: no model, no physics and no matching run in it.
 
-``method`` selects the loop: ``vanilla`` is the policy with no intervention.
+``method`` selects the loop (the paper's Sec. 4 and its baselines):
+
+* ``vanilla`` — the policy with no intervention (the detector's verdicts are still recorded).
+* ``aba`` — per chunk: z = E(o) (policy ``encode``), OOD verdict (detector). Nominal: act on z.
+  OOD: match with the description l in force (matcher pool); when there is no l yet, or while the
+  mode entropy of the retrieved set is above ``entropy_threshold``, ask the expert for a (refined)
+  l and match again (at most ``max_refinements`` times per step; an answer that does not parse is
+  sent back with the error, at most ``max_reasks`` times); then act on ẑ, the mean embedding
+  history of the top-M retrieved ID observations (``act_from_embeddings``). l persists across
+  steps and may be refined later in the episode.
+* ``policy-embed`` / ``dino-embed`` — the same intervention on OOD steps, with retrieval by cosine
+  similarity of the policy embedding / of frozen foundation-model features, and no expert.
+
+ẑ keeps the current proprioception by default (``AbaConfig.current_proprio``): the policy's
+embedding is [camera features…, normalised proprioception (10)], and only the camera part comes
+from the analogy; the robot's own state is known, not OOD (see the README for the measured effect).
 """
 
 from __future__ import annotations
@@ -16,16 +31,31 @@ import uuid
 from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import numpy as np
 import zenoh
 
-from aba_proto import ActionChunk, Keys, Observation
+from aba_proto import ActionChunk, FeedbackRequest, Keys, MatchReply, MatchRequest, Observation
+from aba_proto.spaces import PROPRIO_DIM
 
-from .clients import PolicyClient, ServiceError, SimClient
+from .clients import DetectorClient, ExpertClient, MatcherPool, PolicyClient, ServiceError, SimClient
 
 log = logging.getLogger(__name__)
-METHODS = ("vanilla",)
+METHODS = ("vanilla", "aba", "policy-embed", "dino-embed")
+INTERVENTIONS = ("aba", "policy-embed", "dino-embed")
+
+
+@dataclass(frozen=True)
+class AbaConfig:
+    """Knobs of the intervention loop (defaults are the ones the reported results use)."""
+
+    top_m: int = 5
+    entropy_threshold: float = 0.6  # nats; with n_c = 2 modes the maximum is ln 2 ≈ 0.69 (a 3/2 split of M=5 ≈ 0.67)
+    max_refinements: int = 1  # expert refinements per OOD step, after the first description
+    max_reasks: int = 2  # re-asks after an answer that does not parse, per question
+    backend: str = "sim"  # segmentation of the OOD side: sim | cv
+    current_proprio: bool = True  # ẑ's proprioception part = the current one (see module docstring)
 
 
 @dataclass
@@ -44,6 +74,16 @@ class EpisodeRecord:
     wall_s: float = 0.0
     policy_ms_p50: float = 0.0
     reason: str = ""
+    chunks: int = 0
+    ood_chunks: int = 0  # chunks the detector flagged OOD
+    interventions: int = 0  # chunks acted on a retrieved ẑ
+    expert_timeouts: int = 0
+    parse_errors: int = 0  # expert answers that did not parse (each was sent back with the error)
+    matcher_retries: int = 0  # requests re-sent to another matcher worker
+    relaxed_matches: int = 0  # matches where nothing was within λ_q
+    match_ms_p50: float = 0.0
+    descriptions: list[dict[str, Any]] = field(default_factory=list)  # {step, reason, text, timed_out, error}
+    backend: str = ""
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -56,18 +96,24 @@ class Summary:
     subgoal_rates: dict[str, float] = field(default_factory=dict)
     mean_steps: float = 0.0
     mean_feedback_requests: float = 0.0
+    feedback_per_step: float = 0.0  # Σ feedback requests / Σ control steps
+    ood_chunk_rate: float = 0.0
 
 
 def summarise(records: list[EpisodeRecord]) -> Summary:
     if not records:
         return Summary(0, 0.0)
     names = sorted({k for r in records for k in r.subgoals})
+    steps = sum(r.steps for r in records)
+    chunks = sum(r.chunks for r in records)
     return Summary(
         episodes=len(records),
         success_rate=float(np.mean([r.success for r in records])),
         subgoal_rates={k: float(np.mean([r.subgoals.get(k, False) for r in records])) for k in names},
         mean_steps=float(np.mean([r.steps for r in records])),
         mean_feedback_requests=float(np.mean([r.feedback_requests for r in records])),
+        feedback_per_step=float(sum(r.feedback_requests for r in records) / max(1, steps)),
+        ood_chunk_rate=float(sum(r.ood_chunks for r in records) / max(1, chunks)),
     )
 
 
@@ -78,15 +124,124 @@ def _stack(history: deque[Observation]) -> tuple[dict[str, np.ndarray], np.ndarr
             np.stack([o.proprio for o in history]).astype(np.float32))
 
 
+@dataclass
+class ChunkInfo:
+    """What the loop decided for one chunk (for videos and monitors)."""
+
+    step: int
+    ood: bool
+    score: float
+    threshold: float
+    description: str = ""
+    asked: bool = False
+    match: MatchReply | None = None
+
+
+class _Intervention:
+    """Per-episode state of an intervention method: the description l and the counters."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, task: str, method: str, episode_id: str,
+                 config: AbaConfig, pool: MatcherPool, expert: ExpertClient | None, rec: EpisodeRecord) -> None:
+        self.keys, self.task, self.method, self.episode_id = keys, task, method, episode_id
+        self.config, self.pool, self.expert, self.rec = config, pool, expert, rec
+        self.description = ""
+        self._n = 0
+        self.match_ms: list[float] = []
+        self.retries0 = pool.retries
+
+    def _match(self, obs: Observation, z: np.ndarray, text: str) -> MatchReply:
+        self._n += 1
+        req = MatchRequest(f"{self.episode_id}-{self._n}", self.episode_id, obs.step, self.task, text or "pass",
+                           proprio=np.asarray(obs.proprio, np.float32), images=obs.images,
+                           segmentation=obs.segmentation if self.config.backend == "sim" else None,
+                           top_m=self.config.top_m, backend=self.config.backend, method=self.method,
+                           z=np.asarray(z, np.float32) if self.method == "policy-embed" else None)
+        t0 = time.perf_counter()
+        reply = self.pool.match(req)
+        self.match_ms.append((time.perf_counter() - t0) * 1e3)
+        if reply.relaxed:
+            self.rec.relaxed_matches += 1
+        return reply
+
+    def _ask(self, obs: Observation, reason: str, reply: MatchReply, z: np.ndarray) -> MatchReply:
+        """One question to the expert (re-asked with the error while the answer does not parse);
+        adopts the answer as l when it parses. Returns the match under the l in force."""
+        assert self.expert is not None
+        error = ""
+        for _ in range(self.config.max_reasks + 1):
+            self._n += 1
+            req = FeedbackRequest(f"{self.episode_id}-q{self._n}", self.episode_id, obs.step, self.task, reason,
+                                  description=self.description, entropy=float(reply.entropy), images=obs.images,
+                                  candidate_modes=reply.mode_labels[: reply.top_m].astype(np.int32), error=error,
+                                  labels=list(reply.labels))
+            answer = self.expert.ask(req)
+            self.rec.feedback_requests += 1
+            self.rec.expert_timeouts += int(answer.timed_out)
+            entry = {"step": obs.step, "reason": reason, "text": answer.text, "timed_out": answer.timed_out, "error": ""}
+            self.rec.descriptions.append(entry)
+            try:
+                new = self._match(obs, z, answer.text)
+            except ServiceError as exc:
+                if exc.code != "bad-description":
+                    raise
+                self.rec.parse_errors += 1
+                error = str(exc)
+                entry["error"] = error.splitlines()[0]
+                reason = "unparseable"
+                continue
+            self.description = answer.text if answer.text != "pass" or not self.description else self.description
+            return new
+        log.warning("%s step %d: no parseable answer after %d tries; keeping %r", self.episode_id, obs.step,
+                    self.config.max_reasks + 1, self.description or "pass")
+        return reply
+
+    def retrieve(self, obs: Observation, z: np.ndarray) -> tuple[MatchReply, bool]:
+        """The retrieval of one OOD step → (final match, whether the expert was asked)."""
+        reply = self._match(obs, z, self.description)
+        if self.method != "aba" or self.expert is None:
+            return reply, False
+        asked = False
+        if not self.description:
+            reply, asked = self._ask(obs, "no-description", reply, z), True
+        for _ in range(self.config.max_refinements):
+            if not reply.entropy > self.config.entropy_threshold:
+                break
+            before = self.description
+            reply, asked = self._ask(obs, "high-entropy", reply, z), True
+            if self.description == before:  # the expert has nothing to add
+                break
+        return reply, asked
+
+    def finish(self) -> None:
+        self.rec.matcher_retries = self.pool.retries - self.retries0
+        self.rec.match_ms_p50 = float(np.median(self.match_ms)) if self.match_ms else 0.0
+
+
 def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, seed: int, method: str = "vanilla",
                 obs_horizon: int = 2, on_obs: Callable[[Observation], None] | None = None,
-                timeout: float = 60.0) -> EpisodeRecord:
-    """Run one episode to its end; ``on_obs`` sees every observation (e.g. to record a video)."""
+                timeout: float = 60.0, config: AbaConfig | None = None, pool: MatcherPool | None = None,
+                on_chunk: Callable[[ChunkInfo], None] | None = None, use_expert: bool = True) -> EpisodeRecord:
+    """Run one episode to its end; ``on_obs`` sees every observation (e.g. to record a video),
+    ``on_chunk`` every chunk's decision. ``pool``: a shared :class:`MatcherPool` (made here when
+    absent and the method intervenes)."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {list(METHODS)}")
+    config = config or AbaConfig()
     sim = SimClient(session, keys, timeout=timeout)
     policy = PolicyClient(session, keys, task, timeout=timeout)
+    detector = DetectorClient(session, keys, task, timeout=timeout)
+    own_pool = pool is None and method in INTERVENTIONS
+    if own_pool:
+        pool = MatcherPool(session, keys)
+        pool.wait_for(1, timeout=timeout)
     episode_id = f"{task}-{condition}-{seed}-{uuid.uuid4().hex[:6]}"
+    rec = EpisodeRecord(task=task, condition=condition, method=method, seed=seed, subgoals={}, subgoal_names={},
+                        success=False, steps=0, backend=config.backend if method == "aba" else "")
+    inter = None
+    if method in INTERVENTIONS:
+        assert pool is not None
+        inter = _Intervention(session, keys, task, method, episode_id, config, pool,
+                              ExpertClient(session, keys) if (method == "aba" and use_expert) else None, rec)
     t0 = time.monotonic()
     latencies: list[float] = []
     obs: Observation | None = None
@@ -98,8 +253,30 @@ def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, s
         while not obs.done:
             images, proprio = _stack(history)
             t1 = time.perf_counter()
-            plan = policy.act(images, proprio, seed=seed * 100_003 + obs.step)
+            noise_seed = seed * 100_003 + obs.step
+            if inter is None:
+                plan = policy.act(images, proprio, seed=noise_seed)
+                z_now = np.asarray(plan.z)[0, -1]
+            else:
+                z_hist = policy.encode(images, proprio)  # (To, D)
+                z_now = z_hist[-1]
+            verdict = detector.score(episode_id, obs.step, z_now)
+            info = ChunkInfo(obs.step, verdict.is_ood, verdict.score, verdict.threshold)
+            rec.chunks += 1
+            rec.ood_chunks += int(verdict.is_ood)
+            if inter is not None:
+                z_in = z_hist
+                if verdict.is_ood:
+                    reply, info.asked = inter.retrieve(obs, z_now)
+                    z_in = np.asarray(reply.z_hat, np.float32).copy()
+                    if config.current_proprio:
+                        z_in[:, -PROPRIO_DIM:] = z_hist[:, -PROPRIO_DIM:]
+                    rec.interventions += 1
+                    info.match, info.description = reply, inter.description
+                plan = policy.act_from_embeddings(z_in[None], seed=noise_seed)
             latencies.append((time.perf_counter() - t1) * 1e3)
+            if on_chunk is not None:
+                on_chunk(info)
             rows = plan.actions[0, plan.execute_start: plan.execute_start + plan.execute_len]
             got = sim.execute(ActionChunk(episode_id, obs.step, actions=rows, n_execute=len(rows), source=method))
             for o in got:
@@ -110,14 +287,19 @@ def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, s
         summary = sim.summary()
     except ServiceError as exc:  # the episode is recorded as failed, with the reason, and the run goes on
         log.error("episode %s (seed %d) failed: %s", episode_id, seed, exc)
-        return EpisodeRecord(task=task, condition=condition, method=method, seed=seed, subgoals={}, subgoal_names={},
-                             success=False, steps=obs.step if obs is not None else 0, wall_s=time.monotonic() - t0,
-                             reason=f"error: {exc}")
+        rec.steps = obs.step if obs is not None else 0
+        rec.wall_s, rec.reason = time.monotonic() - t0, f"error: {exc}"
+        return rec
     finally:
+        if inter is not None:
+            inter.finish()
+        if own_pool and pool is not None:
+            pool.close()
         sim.close()
     # the paper's letters, in the task's sub-goal order (sweep: A aligned, B swept; cup: A grasped, B mode, C in_mug)
-    letters = {chr(ord("A") + i): bool(v) for i, v in enumerate(summary.subgoals.values())}
-    names = {chr(ord("A") + i): k for i, k in enumerate(summary.subgoals)}
-    return EpisodeRecord(task=task, condition=condition, method=method, seed=seed, subgoals=letters, subgoal_names=names,
-                         success=summary.success, steps=summary.steps, wall_s=time.monotonic() - t0,
-                         policy_ms_p50=float(np.median(latencies)) if latencies else 0.0, reason=summary.reason)
+    rec.subgoals = {chr(ord("A") + i): bool(v) for i, v in enumerate(summary.subgoals.values())}
+    rec.subgoal_names = {chr(ord("A") + i): k for i, k in enumerate(summary.subgoals)}
+    rec.success, rec.steps, rec.reason = summary.success, summary.steps, summary.reason
+    rec.wall_s = time.monotonic() - t0
+    rec.policy_ms_p50 = float(np.median(latencies)) if latencies else 0.0
+    return rec

@@ -105,6 +105,10 @@ class Keys:
     def detector_verdict(self) -> str:
         return f"{self.root}/detector/verdict"
 
+    # -- matcher (a pool: one key per worker, found through the workers' liveliness tokens) --
+    def matcher_match(self, instance: str) -> str:
+        return f"{self.root}/matcher/{check_chunk(instance, 'instance id')}/match"
+
     # -- expert --
     @property
     def expert_feedback(self) -> str:
@@ -145,6 +149,10 @@ KEY_TABLE: tuple[KeySpec, ...] = (
     KeySpec("aba/<ns>/detector/score", "queryable", "detector", "Embedding → OODVerdict",
             "nearest-neighbour cosine score of z against the task's ID bank, calibrated threshold λ"),
     KeySpec("aba/<ns>/detector/verdict", "publisher", "detector", "OODVerdict", "every verdict, for monitors"),
+    KeySpec("aba/<ns>/matcher/<id>/match", "queryable", "each matcher worker", "MatchRequest → MatchReply",
+            "retrieval for one OOD step (aba / policy-embed / dino-embed); one key per worker because a Zenoh `get` "
+            "is not load-balanced: callers pick among the live `alive/matcher/<id>` tokens and retry elsewhere "
+            "when a worker dies"),
     KeySpec("aba/<ns>/expert/feedback", "queryable", "expert", "FeedbackRequest → FeedbackReply",
             "the robot asks for (refined) correspondence text; after `--timeout` s the reply falls back to the "
             "description in force (or `pass`) with `timed_out`"),

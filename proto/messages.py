@@ -17,6 +17,7 @@ from .codec import Message, array, register
 from .spaces import ACTION_DIM, PROPRIO_DIM
 
 _IMAGE = ("uint8",)
+MATCH_METHODS = ("aba", "policy-embed", "dino-embed")
 
 
 def _require(cond: bool, what: str) -> None:
@@ -111,10 +112,15 @@ class OODVerdict(Message):
 @register
 @dataclass(frozen=True, eq=False)
 class MatchRequest(Message):
-    """One OOD step to match: the current observation and the expert's description l."""
+    """One OOD step to match: the current observation and the expert's description l.
+
+    ``method``: ``aba`` (functional alignment from ``description``, segmented by ``backend``
+    ``sim`` | ``cv``), ``policy-embed`` (cosine similarity of the policy embedding ``z`` (D,)) or
+    ``dino-embed`` (cosine similarity of frozen foundation-model features of ``images``). All
+    retrieve within the proprioceptive filter O_q of ``proprio``."""
 
     TYPE: ClassVar[str] = "MatchRequest"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
     request_id: str
     episode_id: str
     step: int
@@ -125,33 +131,47 @@ class MatchRequest(Message):
     segmentation: dict[str, np.ndarray] | None = array(_IMAGE, (None, None), default=None)
     top_m: int = 5
     backend: str = "sim"
+    method: str = "aba"
+    z: np.ndarray | None = array("float32", (None,), default=None)
 
     def __post_init__(self) -> None:
         _require(self.top_m >= 1, "top_m must be >= 1")
+        _require(self.method in MATCH_METHODS, f"method must be one of {', '.join(MATCH_METHODS)}")
+        _require(self.backend in ("sim", "cv"), "backend must be sim or cv")
+        _require(self.method != "policy-embed" or self.z is not None, "policy-embed needs z")
         _check_images(self.images, self.segmentation)
 
 
 @register
 @dataclass(frozen=True, eq=False)
 class MatchReply(Message):
-    """Ranked candidates (best first), K of them: trajectory id, step index within it,
-    functional-alignment score f, behaviour-mode label; ``entropy`` (nats) of the labels of the top-M."""
+    """Ranked candidates (best first), K of them: trajectory id, step index within it, score (f
+    for ``aba``, cosine similarity for the baselines), behaviour-mode label, proprioceptive
+    distance (m); ``entropy`` (nats) of the mode labels of the top-M; ``z_hat`` (To, D) the mean
+    embedding history of the top-M (what the policy is fed); ``labels`` the semantic labels
+    segmented in the query (``aba``); ``relaxed``: nothing was within λ_q, so every trajectory's
+    nearest row was kept."""
 
     TYPE: ClassVar[str] = "MatchReply"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
     request_id: str
     worker_id: str
     traj_ids: np.ndarray = array("int32", (None,))
     steps: np.ndarray = array("int32", (None,))
     scores: np.ndarray = array("float32", (None,))
     mode_labels: np.ndarray = array("int32", (None,))
+    proprio_dist: np.ndarray = array("float32", (None,))
     top_m: int = 0
     entropy: float = 0.0
+    z_hat: np.ndarray | None = array("float32", (None, None), default=None)
+    labels: list[str] = field(default_factory=list)
+    relaxed: bool = False
+    method: str = "aba"
     timings_ms: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         k = self.traj_ids.shape[0]
-        for name in ("steps", "scores", "mode_labels"):
+        for name in ("steps", "scores", "mode_labels", "proprio_dist"):
             _require(getattr(self, name).shape[0] == k, f"{name}: length != traj_ids length {k}")
         _require(0 <= self.top_m <= k, f"top_m {self.top_m} not in [0, {k}]")
 

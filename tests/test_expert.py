@@ -39,7 +39,9 @@ def test_oracle_refines_cumulatively_and_per_episode() -> None:
     second = oracle.answer(_req("object-in-cup", ["pencil"], step=4))
     assert first == "match pencil with pen" and second.startswith(first + "\n") and len(parse(second)) > 1
     assert oracle.answer(_req("object-in-cup", ["pencil"], episode="other")) == first  # a new episode starts afresh
-    assert oracle.answer(_req("object-in-cup", ["pencil"], step=5, error="did not parse")) == first
+    # a refused answer is rephrased: the next line on its own (here the third request → the last line)
+    lines = load_correspondences().objects["pencil"].say
+    assert oracle.answer(_req("object-in-cup", ["pencil"], step=5, error="did not parse")) == lines[-1]
 
 
 def test_oracle_identity_for_id_objects_and_pass_for_nothing_known() -> None:

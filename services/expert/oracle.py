@@ -4,7 +4,8 @@ language (``aba_proto.language``) as a person would.
 For a FeedbackRequest it looks at the semantic labels seen in the current observation
 (``request.labels``): the first label with an entry for the request's task decides the answer.
 Within an episode the k-th request in the current phase gets the first k+1 lines of the entry's
-``say`` list (each new question adds a refinement); a phase (``from_step``) replaces the list
+``say`` list (each new question adds a refinement); after a refused answer (``request.error``)
+it rephrases: the next line of the list on its own; a phase (``from_step``) replaces the list
 from that control step on. An ID object gets the identity ``match X with X``; with no known
 object in view the oracle says ``pass``. File format: ``services/expert/correspondences.toml``.
 """
@@ -133,8 +134,10 @@ class OracleExpert:
             if entry is not None and entry.task == req.task:
                 phase, lines = entry.lines_at(req.step)
                 key = (req.episode_id, label, phase)
-                n = self.asked[key] if not req.error else 0  # after a refused answer, start again plainly
+                n = self.asked[key]
                 self.asked[key] += 1
+                if req.error:  # the last answer was refused: rephrase, i.e. say the next line on its own
+                    return lines[min(n, len(lines) - 1)]
                 return "\n".join(lines[: min(n + 1, len(lines))])
         for label in seen:
             if label in self.table.id_labels.get(req.task, ()):

@@ -2,9 +2,10 @@
 
 from aba.service import service_main
 
-from .service import MatcherService
+from .service import MatcherService, add_args, build
 
-main = service_main(MatcherService, "ABA functional-correspondence matcher worker.")
+main = service_main(MatcherService, "ABA functional-correspondence matcher worker (one of the pool).",
+                    add_args=add_args, build=build)
 
 if __name__ == "__main__":
     raise SystemExit(main())

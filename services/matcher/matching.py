@@ -378,7 +378,8 @@ class MatchResult:
         """Fields of ``aba_proto.MatchReply`` (besides request_id / worker_id)."""
         return {"traj_ids": self.traj_ids.astype(np.int32), "steps": self.steps.astype(np.int32),
                 "scores": self.scores.astype(np.float32), "mode_labels": self.mode_labels.astype(np.int32),
-                "top_m": int(self.top_m), "entropy": float(self.entropy), "timings_ms": dict(self.timings_ms)}
+                "proprio_dist": self.proprio_dist.astype(np.float32), "top_m": int(self.top_m),
+                "entropy": float(self.entropy), "relaxed": bool(self.relaxed), "timings_ms": dict(self.timings_ms)}
 
 
 @dataclass(frozen=True)

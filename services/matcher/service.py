@@ -1,10 +1,173 @@
-"""The matcher service's Zenoh adapter (functional-correspondence matcher worker).
+"""The matcher worker's Zenoh adapter: one worker of the matcher pool.
 
-It announces liveliness and answers status queries; its keys are listed in proto/KEYS.md.
+Each worker answers ``aba/<ns>/matcher/<id>/match`` (MatchRequest → MatchReply) on its own key and
+holds the liveliness token ``aba/<ns>/alive/matcher/<id>``; callers (``aba.clients.MatcherPool``)
+spread requests over the live workers and retry on another when one dies. A worker serves one
+request at a time (``workers=1``): the matching is CPU-bound, so parallelism comes from more
+worker processes (``aba up --matchers N``), not threads.
+
+The ID side of each task (bank, plans, mask indexes) is loaded once per worker
+(``services.matcher.id_side``); ``--preload`` loads it at start-up so the first OOD step is not slow.
+
+Errors (an ``ErrorReply`` with a code; the worker goes on): ``unknown-task``, ``bad-description``
+(the expert's text does not parse; the reason lists the accepted forms), ``bad-request``
+(mismatched image sizes, unknown ID label, missing segmentation for the ``sim`` backend, ...),
+``no-candidates`` (λ_q too tight with ``--on-empty error``), ``unavailable`` (no ID side for the task).
 """
 
-from aba.service import Service
+from __future__ import annotations
+
+import argparse
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from aba.service import RequestError, Service
+from aba.transport import TransportConfig
+from aba_proto import MatchReply, MatchRequest
+from aba_proto.language import TEMPLATES_HELP, LanguageError
+
+from .id_side import TaskSide
+from .matching import MatcherConfig, MatcherError, NoCandidatesError
+from .segmentation import NON_MASK_LABELS
+
+DEFAULT_CHECKPOINTS = Path("checkpoints")
+DEFAULT_DATA = Path("data")
+# labels that are scenery, not objects an expert would talk about
+_SCENERY = {"background", "table", "robot", "wiper", "mug", *NON_MASK_LABELS}
 
 
 class MatcherService(Service):
     name = "matcher"
+
+    def __init__(self, transport: TransportConfig, namespace: str = "sim0", instance_id: str | None = None,
+                 checkpoints: Path = DEFAULT_CHECKPOINTS, data: Path = DEFAULT_DATA,
+                 catalog: list[Path] | None = None, config: MatcherConfig | None = None,
+                 preload: tuple[str, ...] = (), feature_backbone: str = "efficientnet-lite0",
+                 feature_weights: Path | None = None, slow_ms: float = 0.0) -> None:
+        super().__init__(transport, namespace, instance_id, workers=1)
+        from services.sim.catalog import load_catalog
+
+        self.root, self.data = Path(checkpoints), Path(data)
+        self.catalog = load_catalog(catalog or [])  # a CatalogError stops start-up with the file named
+        self.label_table = self.catalog.labels()
+        self.config = config or MatcherConfig()
+        self.preload = preload
+        self.feature_args = (feature_backbone, feature_weights)
+        self.slow_ms = float(slow_ms)
+        self._sides: dict[str, TaskSide] = {}
+        self._lock = threading.Lock()
+        self._latency: list[float] = []
+
+    def setup(self) -> None:
+        for task in self.preload:
+            side = self.side(task)
+            side.matcher("sim")
+        self.queryable(self.keys.matcher_match(self.instance_id), MatchRequest, self._match)
+
+    def extra_stats(self) -> dict[str, float]:
+        lat = self._latency[-200:]
+        return {"match_ms_p50": float(np.median(lat)) if lat else 0.0, "tasks_loaded": float(len(self._sides))}
+
+    def side(self, task: str) -> TaskSide:
+        with self._lock:
+            if task not in self._sides:
+                if not task or "/" in task or task.startswith(".") or not (self.root / task).is_dir():
+                    raise RequestError(f"unknown task {task!r}: no checkpoint folder {self.root / task}",
+                                       code="unknown-task")
+                try:
+                    self._sides[task] = TaskSide(task, self.root / task, self.data, self.label_table, self.config,
+                                                 self.catalog, *self.feature_args)
+                except (ValueError, OSError) as exc:  # BankError / PlanBankError / MatcherError
+                    raise RequestError(f"no usable ID side for {task}: {exc}", code="unavailable") from None
+            return self._sides[task]
+
+    def _labels_seen(self, side: TaskSide, req: MatchRequest) -> list[str]:
+        """Object labels visible in the query (sim: label ids present; cv: non-empty colour masks)."""
+        if req.backend == "sim" and req.segmentation:
+            ids = np.unique(np.concatenate([np.unique(s) for s in req.segmentation.values()]))
+            names = [self.label_table.get(int(i), "") for i in ids]
+        else:
+            seg = side.matcher("cv").segmenter("cv")
+            names = []
+            for img in req.images.values():
+                sm = seg.segment(np.asarray(img), None, None)
+                names += [lb for lb, m in sm.masks.items() if np.asarray(m).any()]
+        return sorted({n for n in names if n and n not in _SCENERY})
+
+    def _match(self, req: MatchRequest | None) -> MatchReply:
+        assert req is not None
+        t0 = time.perf_counter()
+        if self.slow_ms > 0:  # fault injection for tests and benchmarks (--slow-ms)
+            time.sleep(self.slow_ms / 1e3)
+        side = self.side(req.task)
+        try:
+            if req.method == "aba":
+                if req.backend == "sim" and not req.segmentation:
+                    raise RequestError("the sim backend needs the observation's segmentation", code="bad-request")
+                matcher = side.matcher(req.backend)
+                seg = req.segmentation if req.backend == "sim" else None
+                result = matcher.match(req.images, seg, req.proprio, req.description or "pass", req.top_m,
+                                       plans_fn=side.plans_of, backend=req.backend)
+                labels = self._labels_seen(side, req)
+            elif req.method == "policy-embed":
+                result = side.matcher("sim").match_policy_embed(req.z, req.proprio, req.top_m, plans_fn=side.plans_of)
+                labels = []
+            else:  # dino-embed
+                extractor, feats = side.features()
+                cams = sorted(req.images)
+                q = extractor({c: np.asarray(req.images[c])[None] for c in cams})[0]
+                result = side.matcher("sim").match_features(q, lambda rows: feats[rows], req.proprio, req.top_m,
+                                                            plans_fn=side.plans_of, method="dino_embed")
+                labels = []
+        except LanguageError as exc:
+            raise RequestError(f"the description does not parse: {exc}\n{TEMPLATES_HELP}",
+                               code="bad-description") from None
+        except NoCandidatesError as exc:
+            raise RequestError(str(exc), code="no-candidates") from None
+        except (MatcherError, KeyError, ValueError) as exc:
+            raise RequestError(str(exc), code="bad-request") from None
+        z_hat = side.z_hat(result.top_rows)
+        self._latency.append((time.perf_counter() - t0) * 1e3)
+        self.stats[f"method:{req.method}"] += 1
+        if result.relaxed:
+            self.stats["relaxed"] += 1
+        return MatchReply(req.request_id, self.instance_id, **result.reply_fields(), z_hat=z_hat, labels=labels,
+                          method=req.method)
+
+
+def add_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoints", type=Path, default=DEFAULT_CHECKPOINTS,
+                        help="folder with one checkpoint folder per task (bank, plans, mask indexes)")
+    parser.add_argument("--data", type=Path, default=DEFAULT_DATA,
+                        help="folder with <task>.zarr datasets (only for dino-embed and missing indexes)")
+    parser.add_argument("--catalog", action="append", type=Path, default=[], help="extra catalogue file (TOML/YAML)")
+    parser.add_argument("--lambda-q", type=float, default=MatcherConfig.lambda_q,
+                        help="proprioceptive filter radius λ_q in metres (default %(default)s)")
+    parser.add_argument("--on-empty", choices=("relax", "error"), default="relax",
+                        help="empty O_q: keep every trajectory's nearest row (relax) or refuse the request (error)")
+    parser.add_argument("--clusters", type=int, default=MatcherConfig.n_clusters, help="behaviour modes n_c")
+    parser.add_argument("--preload", action="append", default=None,
+                        help="task to load at start-up (repeatable; default: every task with a checkpoint)")
+    parser.add_argument("--no-preload", action="store_true", help="load tasks on first request")
+    parser.add_argument("--features", default="efficientnet-lite0",
+                        help="DINOEmbed backbone: efficientnet-lite0 (offline stand-in) or dinov2:<timm model>")
+    parser.add_argument("--feature-weights", type=Path, default=None, help="weights file for a dinov2 backbone")
+    parser.add_argument("--slow-ms", type=float, default=0.0, help="fault injection: sleep this long per request")
+
+
+def build(args: argparse.Namespace, transport: TransportConfig) -> MatcherService:
+    if args.lambda_q <= 0 or args.clusters < 1 or args.slow_ms < 0:
+        raise ValueError("--lambda-q must be > 0, --clusters >= 1 and --slow-ms >= 0")
+    if args.no_preload:
+        preload: tuple[str, ...] = ()
+    elif args.preload:
+        preload = tuple(args.preload)
+    else:
+        preload = tuple(sorted(p.name for p in args.checkpoints.glob("*") if (p / "plan_bank.npz").is_file()))
+    config = MatcherConfig(lambda_q=args.lambda_q, on_empty=args.on_empty, n_clusters=args.clusters)
+    return MatcherService(transport, args.namespace, args.instance_id, checkpoints=args.checkpoints, data=args.data,
+                          catalog=args.catalog, config=config, preload=preload, feature_backbone=args.features,
+                          feature_weights=args.feature_weights, slow_ms=args.slow_ms)
