@@ -203,6 +203,7 @@ class MatcherPool:
         self._next = 0
         self.retries = 0
         self.served: dict[str, int] = {}
+        self.inflight: dict[str, int] = {}  # requests sent to a worker and not yet answered
         self._sub = session.liveliness().declare_subscriber(keys.alive_of("matcher"), self._on_alive, history=True)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
@@ -252,6 +253,8 @@ class MatcherPool:
                 except ServiceError as exc:
                     raise ServiceError(f"no matcher worker is live: {exc}", "unavailable") from None
                 continue
+            with self._cond:
+                self.inflight[worker] = self.inflight.get(worker, 0) + 1
             try:
                 reply = query(self.session, self.keys.matcher_match(worker), request, MatchReply, self.timeout)
             except ServiceError as exc:
@@ -261,6 +264,9 @@ class MatcherPool:
                 with self._cond:
                     self.retries += 1
                 continue
+            finally:
+                with self._cond:
+                    self.inflight[worker] -= 1
             with self._cond:
                 self.served[worker] = self.served.get(worker, 0) + 1
             return reply  # type: ignore[return-value]

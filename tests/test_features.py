@@ -150,6 +150,10 @@ def test_dinov2_from_file_round_trip(tmp_path: Path) -> None:
     ex2 = make_extractor("dinov2", tmp_path / "tiny.pth", model=VIT, image_size=56, model_kwargs=TINY_VIT)
     np.testing.assert_allclose(ex2(imgs), out, rtol=1e-5, atol=1e-5)
     assert make_extractor("dinov2", path, image_size=70, model_kwargs=TINY_VIT)(imgs).shape == (2, 10, 48)
+    # the original facebookresearch layout (a mask_token, a {"model": …} wrapper) is converted by timm
+    torch.save({"model": {**model.state_dict(), "mask_token": torch.zeros(1, 48)}}, tmp_path / "fb.pth")
+    ex3 = make_extractor("dinov2", tmp_path / "fb.pth", image_size=56, model_kwargs=TINY_VIT)
+    np.testing.assert_allclose(ex3(imgs), out, rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="does not fit"):  # another architecture
         make_extractor("dinov2", path, image_size=56, model_kwargs={**TINY_VIT, "depth": 3})
     with pytest.raises(ValueError, match="multiple of the patch size"):

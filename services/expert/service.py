@@ -9,14 +9,16 @@ Timeout and fallback: when the backend has not answered within ``--timeout`` sec
 is sent anyway with ``timed_out=True`` and, as text, the description already in force
 (``request.description``) or ``pass`` when there is none — so the robot keeps its current
 correspondence (or, with ``pass``, ranks its candidates by proprioception alone) and goes on.
+A backend that fails instead of answering (a terminal whose input closed) gets the same fallback.
 """
 
 from __future__ import annotations
 
 import argparse
+import threading
 import time
 from collections import Counter
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
 from pathlib import Path
 
@@ -37,7 +39,7 @@ class ExpertService(Service):
         self.backend = backend or OracleExpert(load_correspondences())
         self.timeout_s = timeout_s
         self.per_episode: Counter[str] = Counter()
-        self._answering = ThreadPoolExecutor(max_workers=1, thread_name_prefix="expert")
+        self._one_at_a_time = threading.Lock()  # one question at a time (a person answers one at a time)
 
     def setup(self) -> None:
         self._log = self.publisher(self.keys.expert_log)
@@ -46,13 +48,27 @@ class ExpertService(Service):
     def extra_stats(self) -> dict[str, float]:
         return {"episodes": float(len(self.per_episode))}
 
+    def _submit(self, req: FeedbackRequest) -> Future[str]:
+        """Ask the backend in a daemon thread (a person who never answers must not keep the process alive)."""
+        future: Future[str] = Future()
+
+        def work() -> None:
+            with self._one_at_a_time:
+                try:
+                    future.set_result(self.backend.answer(req))
+                except BaseException as exc:  # EOFError from a closed terminal included
+                    future.set_exception(exc)
+
+        threading.Thread(target=work, name="expert-answer", daemon=True).start()
+        return future
+
     def _feedback(self, req: FeedbackRequest | None) -> FeedbackReply:
         assert req is not None
         self.per_episode[req.episode_id] += 1
         self.stats["requests"] += 1
         self._log(req)
         t0 = time.monotonic()
-        future = self._answering.submit(self.backend.answer, req)
+        future = self._submit(req)
         try:
             text, timed_out = future.result(timeout=self.timeout_s), False
         except FutureTimeout:
@@ -60,6 +76,10 @@ class ExpertService(Service):
             self.stats["timeouts"] += 1
             self.log.warning("expert did not answer %s within %.0f s; falling back to %r", req.request_id,
                              self.timeout_s, text)
+        except Exception as exc:  # the backend failed (e.g. the terminal's input closed): same fallback
+            text, timed_out = (req.description or "pass"), True
+            self.stats["backend_errors"] += 1
+            self.rejects.reject(self.keys.expert_feedback, f"expert backend failed: {type(exc).__name__}: {exc}")
         reply = FeedbackReply(req.request_id, text=text, expert=self.backend.name, timed_out=timed_out,
                               latency_s=time.monotonic() - t0)
         self._log(reply)

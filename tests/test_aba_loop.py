@@ -1,0 +1,180 @@
+"""The ABA loop through every real service (sim, policy, detector, matcher pool, expert) over Zenoh,
+with the shipped checkpoints: an OOD rollout with the oracle expert, a matcher worker killed in the
+middle of a request, an expert whose answer does not parse, and an expert that never answers."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from aba.clients import MatcherPool, ServiceError
+from aba.launcher import Launcher, ProcessSpec, default_specs
+from aba.rollout import AbaConfig, run_episode
+from aba.transport import client_config, free_port, open_session
+from aba_proto import Keys, MatchRequest
+
+from .conftest import CPUS
+
+pytestmark = pytest.mark.integration
+ROOT = Path(__file__).resolve().parents[1]
+CKPT = ROOT / "checkpoints"
+TASK, CONDITION, SEED = "sweep-trash", "doritos", 1000
+MATCHER_ARGS = ("--checkpoints", str(CKPT), "--preload", TASK)
+
+
+def _launch(specs: list[ProcessSpec]) -> Launcher:
+    return Launcher(namespace=f"t{uuid.uuid4().hex[:10]}", port=free_port(), specs=specs, cpus=CPUS)
+
+
+def _specs(matchers: int = 1, expert: tuple[str, ...] | None = ()) -> list[ProcessSpec]:
+    extra = {"policy": ["--checkpoints", str(CKPT)], "detector": ["--checkpoints", str(CKPT)],
+             "matcher": list(MATCHER_ARGS), "expert": list(expert or ())}
+    specs = default_specs(matchers, extra)
+    return [s for s in specs if not (expert is None and s.service == "expert")]
+
+
+def _run(launcher: Launcher, **kw) -> tuple:
+    session = open_session(client_config(launcher.endpoint))
+    keys = Keys(launcher.namespace)
+    pool = MatcherPool(session, keys)
+    try:
+        pool.wait_for(1, timeout=30)
+        rec = run_episode(session, keys, TASK, CONDITION, SEED, "aba", pool=pool, timeout=30, **kw)
+        return rec, pool
+    finally:
+        pool.close()
+        session.close()
+
+
+def test_ood_rollout_with_the_oracle_expert() -> None:
+    with _launch(_specs()) as launcher:
+        launcher.wait_ready(90)
+        rec, _ = _run(launcher)
+    assert rec.reason.startswith("error") is False, rec.reason
+    assert rec.ood_chunks > 0 and rec.interventions == rec.ood_chunks
+    assert rec.feedback_requests >= 1 and rec.descriptions[0]["text"].startswith("match doritos with m&ms")
+    assert rec.feedback_requests / rec.steps <= 0.10
+    assert rec.success, rec
+
+
+def test_matcher_worker_killed_mid_request_is_retried_and_the_episode_completes() -> None:
+    specs = [s for s in _specs() if s.service != "matcher"]
+    specs += [ProcessSpec("matcher", "matcher-0", MATCHER_ARGS),
+              ProcessSpec("matcher", "matcher-1", (*MATCHER_ARGS, "--slow-ms", "3000"))]  # slow: easy to catch mid-request
+    killed = threading.Event()
+    with _launch(specs) as launcher:
+        launcher.wait_ready(90)
+        session = open_session(client_config(launcher.endpoint))
+        keys = Keys(launcher.namespace)
+        pool = MatcherPool(session, keys)
+
+        def killer() -> None:
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline:
+                if pool.inflight.get("matcher-1", 0) > 0:
+                    time.sleep(0.3)
+                    launcher.kill("matcher-1")
+                    killed.set()
+                    return
+                time.sleep(0.02)
+
+        try:
+            pool.wait_for(2, timeout=30)
+            t = threading.Thread(target=killer, daemon=True)
+            t.start()
+            rec = run_episode(session, keys, TASK, CONDITION, SEED, "aba", pool=pool, timeout=30)
+            t.join(5)
+            assert killed.is_set(), "the slow worker never got a request"
+            assert launcher.procs["matcher-1"].wait(5) is not None
+            assert not rec.reason.startswith("error"), rec.reason
+            assert rec.matcher_retries >= 1 and pool.served.get("matcher-0", 0) >= 1
+            assert rec.steps > 0 and rec.subgoals  # the episode ran to its end
+            assert pool.workers() == ["matcher-0"]  # the dead worker's token is gone
+        finally:
+            pool.close()
+            session.close()
+
+
+def test_unparseable_expert_text_is_sent_back_and_rephrased(tmp_path: Path) -> None:
+    f = tmp_path / "expert.toml"
+    f.write_text('[objects.doritos]\ntask = "sweep-trash"\ncorresponds_to = "m&ms"\n'
+                 'say = ["match doritos with cheetos", "match doritos with m&ms"]\n')
+    with _launch(_specs(expert=("--expert-file", str(f)))) as launcher:
+        launcher.wait_ready(90)
+        rec, _ = _run(launcher)
+    assert rec.parse_errors >= 1
+    bad = rec.descriptions[0]
+    assert bad["text"] == "match doritos with cheetos" and "cheetos" in bad["error"]
+    assert any(d["text"] == "match doritos with m&ms" and not d["error"] for d in rec.descriptions)
+    assert not rec.reason.startswith("error") and rec.success, rec
+
+
+def test_expert_that_never_answers_times_out_to_the_fallback() -> None:
+    with _launch(_specs(expert=None)) as launcher:
+        launcher.wait_ready(90)
+        # a real person at `aba expert` who never types: the gateway times out after 1 s
+        human = subprocess.Popen([sys.executable, "-m", "aba.cli", "expert", "--connect", launcher.endpoint,
+                                  "--namespace", launcher.namespace, "--timeout", "1"],
+                                 stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
+        try:
+            session = open_session(client_config(launcher.endpoint))
+            try:
+                deadline = time.monotonic() + 30
+                alive = []
+                while time.monotonic() < deadline and not alive:
+                    alive = [k for k in session.liveliness().get(Keys(launcher.namespace).alive_of("expert"))]
+                    time.sleep(0.2)
+                assert alive, "the terminal expert did not come up"
+            finally:
+                session.close()
+            rec, _ = _run(launcher, config=AbaConfig(max_refinements=0))
+        finally:
+            human.terminate()
+            try:
+                human.wait(10)
+            except subprocess.TimeoutExpired:
+                human.kill()
+                raise
+    assert rec.expert_timeouts >= 1 and all(d["timed_out"] for d in rec.descriptions)
+    assert rec.descriptions[0]["text"] == "pass"  # the documented fallback with no description yet
+    assert not rec.reason.startswith("error"), rec.reason
+
+
+def test_bad_match_requests_get_clear_errors_and_the_worker_goes_on() -> None:
+    specs = [s for s in _specs() if s.service in ("matcher",)]
+    with _launch(specs) as launcher:
+        launcher.wait_ready(90)
+        session = open_session(client_config(launcher.endpoint))
+        pool = MatcherPool(session, Keys(launcher.namespace))
+        try:
+            pool.wait_for(1, timeout=30)
+            img = np.zeros((96, 96, 3), np.uint8)
+            seg = np.zeros((96, 96), np.uint8)
+            base = dict(request_id="r", episode_id="e", step=0, task=TASK, proprio=np.zeros(10, np.float32))
+            cases = {
+                "bad-description": MatchRequest(**base, description="doritos are like m&ms",
+                                                images={"front": img, "wrist": img}, segmentation={"front": seg, "wrist": seg}),
+                "bad-request": MatchRequest(**base, description="match doritos with m&ms",
+                                            images={"front": img, "wrist": np.zeros((64, 64, 3), np.uint8)},
+                                            segmentation={"front": seg, "wrist": np.zeros((64, 64), np.uint8)}),
+                "unknown-task": MatchRequest(**{**base, "task": "juggling"}, description="pass",
+                                             images={"front": img}, segmentation={"front": seg}),
+            }
+            for code, req in cases.items():
+                with pytest.raises(ServiceError) as err:
+                    pool.match(req)
+                assert err.value.code == code, (code, err.value)
+            ok = pool.match(MatchRequest(**base, description="match doritos with m&ms",
+                                         images={"front": img, "wrist": img}, segmentation={"front": seg, "wrist": seg}))
+            assert len(ok.traj_ids) > 0 and ok.z_hat is not None and ok.z_hat.shape[0] == 2
+            assert pool.retries == 0  # refusals are not retried
+        finally:
+            pool.close()
+            session.close()
