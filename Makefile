@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/aba up --check
+	$(VENV)/bin/aba demo
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -94,10 +94,39 @@ app.command("render")(sim_commands.render)
 app.command("demo-video")(sim_commands.demo_video)
 app.command("contact-sheet")(sim_commands.contact_sheet)
 app.command("train")(policy_commands.train)
-app.command("bank")(policy_commands.bank)
+
+
+@app.command()
+def bank(
+    task: str = typer.Option(..., help="task name; must match the checkpoint"),
+    ckpt: Path | None = typer.Option(None, help="checkpoint directory [default: runs/policy/<task>]"),
+    data: Path = typer.Option(Path("data"), help="directory holding <task>.zarr replay buffers"),
+    indexes: bool = typer.Option(True, help="also build the matcher's sim and cv mask indexes"),
+) -> None:
+    """Build the ID side of a checkpoint: embedding bank, plan bank, OOD calibration, mask indexes."""
+    from services.detector.detector import CALIBRATION_FILE, calibrate
+    from services.matcher.id_side import mask_index_path
+    from services.matcher.index import build_index
+    from services.policy.embedding_bank import load_bank
+    from services.policy.plan_bank import build_plan_bank
+
+    policy_commands.bank(task=task, ckpt=ckpt, data=data)
+    ckpt = ckpt or Path("runs") / "policy" / task
+    typer.echo(f"plan bank: {build_plan_bank(ckpt)}")
+    b = load_bank(ckpt)
+    cal = calibrate(b.z, b.episode, model_sha256=str(b.meta.get("model_sha256", "")))
+    typer.echo(f"OOD calibration: {cal.save(ckpt / CALIBRATION_FILE)} (λ = {cal.threshold:.4f} at α = {cal.alpha})")
+    if indexes:
+        for backend in ("sim", "cv"):
+            ix = build_index(data / f"{task}.zarr", backend, out=mask_index_path(ckpt, backend))
+            typer.echo(f"{backend} mask index: {mask_index_path(ckpt, backend)} ({len(ix)} rows)")
+
 
 bench_app = typer.Typer(help="Benchmarks of each part on this machine (prints JSON).", no_args_is_help=True)
 bench_app.command("policy")(policy_commands.bench)
+from . import bench_aba  # noqa: E402  (light: heavy imports are inside)
+
+bench_app.command("aba")(bench_aba.command)
 
 
 @bench_app.command("sim")
@@ -144,37 +173,18 @@ def rollout(
 
     from rich.progress import Progress
 
-    from aba_proto import Keys
-    from services.sim.catalog import CatalogError, check_task, load_catalog
-
-    from .clients import MatcherPool, ServiceError
-    from .rollout import INTERVENTIONS, METHODS, AbaConfig, run_episode, summarise
-    from .transport import client_config, free_port, open_session
+    from .clients import ServiceError
+    from .experiment import InputError, System, SystemOptions, check_inputs
+    from .rollout import INTERVENTIONS, AbaConfig, summarise
     from .video import AnnotatedVideo, write_gif
 
-    if method not in METHODS:
-        raise typer.BadParameter(f"unknown method {method!r}; choose from {list(METHODS)}", param_hint="--method")
-    if backend not in ("sim", "cv"):
-        raise typer.BadParameter(f"unknown backend {backend!r}; choose from sim, cv", param_hint="--backend")
-    for f in [*(catalog or []), *(expert_file or [])]:
-        if not f.is_file():
-            raise typer.BadParameter(f"{f}: no such file", param_hint="--catalog/--expert-file")
-    if expert_file:
-        from services.expert.oracle import ExpertFileError, load_correspondences
-
-        try:
-            load_correspondences(expert_file)
-        except ExpertFileError as exc:
-            raise typer.BadParameter(str(exc), param_hint="--expert-file") from None
-    config = AbaConfig(top_m=top_m, entropy_threshold=entropy_threshold, backend=backend)
     try:
-        check_task(task)
-        load_catalog(catalog).condition(condition, task)
-    except CatalogError as exc:
+        check_inputs(task, [condition], [method], backend, catalog or [], expert_file or [])
+    except InputError as exc:
         raise typer.BadParameter(str(exc)) from None
+    config = AbaConfig(top_m=top_m, entropy_threshold=entropy_threshold, backend=backend)
     out = Console(stderr=True, highlight=False)
     frames: list = []
-
     inter = method in INTERVENTIONS
     overlay = AnnotatedVideo(checkpoints / task, task, condition, method) if video is not None else None
 
@@ -187,64 +197,127 @@ def rollout(
             overlay.update(info)
 
     records: list = []
-    launcher = None
+    options = SystemOptions(checkpoints=checkpoints, catalog=catalog or [], expert_file=expert_file or [],
+                            matchers=matchers, expert_timeout=expert_timeout, preload=(task,) if inter else (),
+                            namespace=namespace, connect=connect, log_path=Path("runs") / "rollout-services.log")
     try:
-        if connect is None:
-            cat_args = [a for f in (catalog or []) for a in ("--catalog", str(f))]
-            extra = {"policy": ["--checkpoints", str(checkpoints)], "detector": ["--checkpoints", str(checkpoints)],
-                     "matcher": ["--checkpoints", str(checkpoints), "--preload", task, *cat_args], "sim": cat_args,
-                     "expert": ["--timeout", str(expert_timeout),
-                                *[a for f in (expert_file or []) for a in ("--expert-file", str(f))]]}
-            log_path = Path("runs") / "rollout-services.log"
-            log_path.parent.mkdir(parents=True, exist_ok=True)
-            log_file = log_path.open("w")
-            launcher = Launcher(namespace=namespace, port=free_port(), specs=default_specs(matchers, extra),
-                                sink=lambda name, line: print(f"{name} | {line}", file=log_file, flush=True))
-            launcher.start()
-            launcher.wait_ready(60)
-            endpoint = launcher.endpoint
-        else:
-            endpoint = connect
-        session = open_session(client_config(endpoint))
-        pool = None
-        try:
-            if method in INTERVENTIONS:
-                pool = MatcherPool(session, Keys(namespace))
-                pool.wait_for(1, timeout=60)
-            with Progress(console=out, transient=as_json) as bar:
-                job = bar.add_task(f"{task}/{condition} {method}", total=episodes)
-                for i in range(episodes):
-                    rec = run_episode(session, Keys(namespace), task, condition, seed + i, method, on_obs=record,
-                                      config=config, pool=pool, on_chunk=on_chunk)
-                    records.append(rec)
-                    if not as_json:
-                        flags = " ".join(f"{k}={'✓' if v else '✗'}" for k, v in rec.subgoals.items())
-                        fb = f" feedback={rec.feedback_requests} ood={rec.ood_chunks}/{rec.chunks}" if inter else ""
-                        out.print(f"seed {rec.seed}: {flags} success={rec.success} steps={rec.steps}{fb}")
-                    bar.advance(job)
-        finally:
-            if pool is not None:
-                pool.close()
-            session.close()
+        with System(options) as system, Progress(console=out, transient=as_json) as bar:
+            job = bar.add_task(f"{task}/{condition} {method}", total=episodes)
+            for i in range(episodes):
+                rec = system.episode(task, condition, seed + i, method, config, on_obs=record, on_chunk=on_chunk)
+                records.append(rec)
+                if not as_json:
+                    flags = " ".join(f"{k}={'✓' if v else '✗'}" for k, v in rec.subgoals.items())
+                    fb = f" feedback={rec.feedback_requests} ood={rec.ood_chunks}/{rec.chunks}" if inter else ""
+                    out.print(f"seed {rec.seed}: {flags} success={rec.success} steps={rec.steps}{fb}")
+                bar.advance(job)
     except (LaunchError, TransportError, ServiceError) as exc:
         out.print(f"[red]error:[/] {exc}")
         raise typer.Exit(1) from None
-    finally:
-        if launcher is not None:
-            launcher.stop()
-            log_file.close()
     summary = summarise(records)
     if video is not None and frames:
         write_gif(frames, video)
         out.print(f"video: {video}")
     if as_json:
-        doc = {"task": task, "condition": condition, "method": method, "episodes": [r.to_json() for r in records],
+        from dataclasses import asdict
+
+        doc = {"task": task, "condition": condition, "method": method, "backend": backend if method == "aba" else "",
+               "command": "aba rollout " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "aba rollout",
+               "config": asdict(config), "episodes": [r.to_json() for r in records],
                "summary": {"success_rate": summary.success_rate, **{f"subgoal_{k}": v for k, v in summary.subgoal_rates.items()},
-                           "episodes": summary.episodes, "mean_steps": summary.mean_steps}}
+                           "episodes": summary.episodes, "mean_steps": summary.mean_steps,
+                           "mean_feedback_requests": summary.mean_feedback_requests,
+                           "feedback_per_step": summary.feedback_per_step, "ood_chunk_rate": summary.ood_chunk_rate}}
         sys.stdout.write(json.dumps(doc) + "\n")
     else:
         rates = "  ".join(f"{k}: {v:.0%}" for k, v in summary.subgoal_rates.items())
         out.print(f"[bold]{task}/{condition} {method}[/]: success {summary.success_rate:.0%} over {summary.episodes}  ({rates})")
+
+
+@app.command()
+def demo(
+    episodes: int = typer.Option(5, min=1, max=100, help="episodes per condition and method"),
+    seed: int = typer.Option(1000, min=0, help="seed of the first episode"),
+    out: Path = typer.Option(Path("runs") / "demo", help="folder for demo.json, the GIFs and the services' log"),
+    checkpoints: Path = typer.Option(Path("checkpoints"), help="checkpoints (one folder per task)"),
+) -> None:
+    """The main job: Vanilla vs ABA on one novel-object condition per task, with the oracle expert."""
+    from .clients import ServiceError
+    from .demo import run_demo
+
+    try:
+        run_demo(episodes=episodes, seed=seed, out=out, checkpoints=checkpoints, console=console)
+    except (LaunchError, TransportError, ServiceError) as exc:
+        console.print(f"[red]error:[/] {exc}")
+        raise typer.Exit(1) from None
+
+
+@app.command("eval")
+def evaluate(
+    tasks: list[str] | None = typer.Option(None, "--tasks", help="task(s) [default: both]"),
+    conditions: list[str] | None = typer.Option(None, "--conditions", help="condition(s) [default: all of each task]"),
+    methods: list[str] | None = typer.Option(None, "--methods",
+                                             help="vanilla, policy-embed, dino-embed, aba, aba-cv [default: all]"),
+    episodes: int = typer.Option(10, min=1, max=1000, help="rollouts per condition and method (the paper: 10)"),
+    seed: int = typer.Option(1000, min=0, help="seed of the first rollout (the same seeds for every method)"),
+    workers: int = typer.Option(2, min=1, max=16, help="parallel worker processes, each with its own services"),
+    out: Path = typer.Option(Path("runs") / "eval", help="folder of records.jsonl and the services' logs"),
+    checkpoints: Path = typer.Option(Path("checkpoints"), help="checkpoints (one folder per task)"),
+    catalog: list[Path] | None = typer.Option(None, "--catalog", help="extra catalogue file (TOML/YAML), repeatable"),
+    expert_file: list[Path] | None = typer.Option(None, "--expert-file", help="extra oracle correspondence file"),
+    report: bool = typer.Option(False, "--report", help="then write RESULTS.md, tables and plots from the records"),
+    report_only: bool = typer.Option(False, "--report-only", help="only write the report from existing records"),
+    results_md: Path = typer.Option(Path("RESULTS.md"), help="where --report writes the results report"),
+    figures: Path = typer.Option(Path("docs") / "results" / "eval", help="where --report writes PNGs and CSVs"),
+    max_minutes: float | None = typer.Option(None, min=0.1, help="stop (resumably) after this long"),
+) -> None:
+    """The paper's protocol: every condition × method × N rollouts through the real services; resumable."""
+    from services.sim.catalog import TASKS
+
+    from .evaluate import METHOD_VARIANTS, plan_jobs, read_records, run_eval
+    from .experiment import InputError, check_inputs
+
+    tasks = tasks or list(TASKS)
+    variants = methods or list(METHOD_VARIANTS)
+    try:
+        bad = [m for m in variants if m not in METHOD_VARIANTS]
+        if bad:
+            raise InputError(f"unknown method(s) {bad}; choose from {', '.join(METHOD_VARIANTS)}")
+        for t in tasks:
+            check_inputs(t, [], [], "sim", catalog or [], expert_file or [])
+        from services.sim.catalog import load_catalog
+
+        cat = load_catalog(catalog or [])
+        known = {c.name for t in tasks for c in cat.conditions_for(t)}
+        unknown = [c for c in (conditions or []) if c not in known]
+        if unknown:
+            raise InputError(f"unknown condition(s) {unknown} for {tasks}; valid: {', '.join(sorted(known))}")
+    except InputError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    jobs = plan_jobs(tasks, conditions, variants, episodes, seed, catalog or [])
+    if not report_only:
+        try:
+            records = run_eval(jobs, out, workers, checkpoints, catalog or [], expert_file or [], console=console,
+                               max_wall_s=None if max_minutes is None else max_minutes * 60)
+        except RuntimeError as exc:
+            console.print(f"[red]{exc}[/]")
+            raise typer.Exit(1) from None
+        console.print(f"{len(records)} rollouts in {out / 'records.jsonl'}")
+    if report or report_only:
+        from .report import write_report
+
+        records = [r for r in read_records(out / "records.jsonl") if r["key"] in {j.key for j in jobs}]
+        if not records:
+            raise typer.BadParameter(f"no records in {out / 'records.jsonl'}", param_hint="--out")
+        path = write_report(records, results_md, figures, command=_command_line())
+        console.print(f"report: {path}; figures and tables in {figures}")
+
+
+def _command_line() -> str:
+    import shlex
+    import sys
+
+    return "aba " + " ".join(shlex.quote(a) for a in sys.argv[1:])
 
 
 @app.command()

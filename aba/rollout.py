@@ -56,6 +56,7 @@ class AbaConfig:
     max_reasks: int = 2  # re-asks after an answer that does not parse, per question
     backend: str = "sim"  # segmentation of the OOD side: sim | cv
     current_proprio: bool = True  # ẑ's proprioception part = the current one (see module docstring)
+    shadow_aba: bool = False  # baselines: also compute ABA's retrieval at each OOD step (retrieval analysis)
 
 
 @dataclass
@@ -81,8 +82,10 @@ class EpisodeRecord:
     parse_errors: int = 0  # expert answers that did not parse (each was sent back with the error)
     matcher_retries: int = 0  # requests re-sent to another matcher worker
     relaxed_matches: int = 0  # matches where nothing was within λ_q
+    detector_errors: int = 0  # vanilla: chunks without an OOD verdict (no bank for the checkpoint)
     match_ms_p50: float = 0.0
     descriptions: list[dict[str, Any]] = field(default_factory=list)  # {step, reason, text, timed_out, error}
+    retrievals: list[dict[str, Any]] = field(default_factory=list)  # per OOD chunk: {step, traj (top-M), aba (shadow)}
     backend: str = ""
 
     def to_json(self) -> dict:
@@ -149,13 +152,14 @@ class _Intervention:
         self.match_ms: list[float] = []
         self.retries0 = pool.retries
 
-    def _match(self, obs: Observation, z: np.ndarray, text: str) -> MatchReply:
+    def _match(self, obs: Observation, z: np.ndarray, text: str, method: str | None = None) -> MatchReply:
         self._n += 1
+        method = method or self.method
         req = MatchRequest(f"{self.episode_id}-{self._n}", self.episode_id, obs.step, self.task, text or "pass",
                            proprio=np.asarray(obs.proprio, np.float32), images=obs.images,
                            segmentation=obs.segmentation if self.config.backend == "sim" else None,
-                           top_m=self.config.top_m, backend=self.config.backend, method=self.method,
-                           z=np.asarray(z, np.float32) if self.method == "policy-embed" else None)
+                           top_m=self.config.top_m, backend=self.config.backend, method=method,
+                           z=np.asarray(z, np.float32) if method == "policy-embed" else None)
         t0 = time.perf_counter()
         reply = self.pool.match(req)
         self.match_ms.append((time.perf_counter() - t0) * 1e3)
@@ -195,10 +199,29 @@ class _Intervention:
                     self.config.max_reasks + 1, self.description or "pass")
         return reply
 
+    def _shadow(self, obs: Observation, z: np.ndarray, reply: MatchReply) -> list[int]:
+        """ABA's top-M for this observation, with the expert's description (asked once per episode,
+        not counted as feedback: the baseline itself never asks)."""
+        if self.expert is None:
+            return []
+        if not self.description:
+            first = self._match(obs, z, "pass", method="aba")
+            answer = self.expert.ask(FeedbackRequest(f"{self.episode_id}-s{self._n}", self.episode_id, obs.step,
+                                                     self.task, "shadow", labels=list(first.labels)))
+            self.description = answer.text or "pass"
+        try:
+            aba = self._match(obs, z, self.description, method="aba")
+        except ServiceError:
+            return []
+        return aba.traj_ids[: aba.top_m].tolist()
+
     def retrieve(self, obs: Observation, z: np.ndarray) -> tuple[MatchReply, bool]:
         """The retrieval of one OOD step → (final match, whether the expert was asked)."""
-        reply = self._match(obs, z, self.description)
+        reply = self._match(obs, z, self.description if self.method == "aba" else "pass")
         if self.method != "aba" or self.expert is None:
+            top = reply.traj_ids[: reply.top_m].tolist()
+            shadow = self._shadow(obs, z, reply) if self.config.shadow_aba else []
+            self.rec.retrievals.append({"step": obs.step, "traj": top, "aba": shadow})
             return reply, False
         asked = False
         if not self.description:
@@ -210,6 +233,7 @@ class _Intervention:
             reply, asked = self._ask(obs, "high-entropy", reply, z), True
             if self.description == before:  # the expert has nothing to add
                 break
+        self.rec.retrievals.append({"step": obs.step, "traj": reply.traj_ids[: reply.top_m].tolist(), "aba": []})
         return reply, asked
 
     def finish(self) -> None:
@@ -240,8 +264,9 @@ def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, s
     inter = None
     if method in INTERVENTIONS:
         assert pool is not None
+        wants_expert = use_expert and (method == "aba" or config.shadow_aba)
         inter = _Intervention(session, keys, task, method, episode_id, config, pool,
-                              ExpertClient(session, keys) if (method == "aba" and use_expert) else None, rec)
+                              ExpertClient(session, keys) if wants_expert else None, rec)
     t0 = time.monotonic()
     latencies: list[float] = []
     obs: Observation | None = None
@@ -260,10 +285,18 @@ def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, s
             else:
                 z_hist = policy.encode(images, proprio)  # (To, D)
                 z_now = z_hist[-1]
-            verdict = detector.score(episode_id, obs.step, z_now)
-            info = ChunkInfo(obs.step, verdict.is_ood, verdict.score, verdict.threshold)
+            try:
+                verdict = detector.score(episode_id, obs.step, z_now)
+                info = ChunkInfo(obs.step, verdict.is_ood, verdict.score, verdict.threshold)
+            except ServiceError as exc:
+                if inter is not None:  # the interventions need the verdict
+                    raise
+                rec.detector_errors += 1  # vanilla only records it
+                if rec.detector_errors == 1:
+                    log.warning("no OOD verdicts for %s (vanilla goes on without them): %s", episode_id, exc)
+                info = ChunkInfo(obs.step, False, float("nan"), float("nan"))
             rec.chunks += 1
-            rec.ood_chunks += int(verdict.is_ood)
+            rec.ood_chunks += int(info.ood)
             if inter is not None:
                 z_in = z_hist
                 if verdict.is_ood:

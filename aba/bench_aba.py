@@ -1,0 +1,632 @@
+"""``aba bench aba``: latency and throughput of the ABA core on this machine (issue #5).
+
+What it measures, with the shipped checkpoints (``checkpoints/<task>/``: embedding bank, plan
+bank, mask indexes, OOD calibration; no dataset):
+
+1. **Detector** — ``OODDetector.score`` on one embedding per call (bank rows plus Gaussian noise of
+   ``noise`` × the per-dimension std), p50 / p99 in µs per task; in-process (the vectorised
+   nearest-neighbour scoring) and as a round trip through the detector service over Zenoh
+   (``aba.clients.DetectorClient``). Target: ≤ 1 ms per step (p50).
+2. **Matcher** — one OOD query at the **full candidate count** (λ_q off: one candidate per ID
+   trajectory), for backends ``sim`` (simulator masks) and ``cv`` (masks from RGB). Queries are
+   real OOD observations: the task's OOD condition (sweep-trash/doritos, object-in-cup/pencil)
+   simulated with the scripted demonstrator for a few seeds, an observation every ``stride``
+   steps, matched with the oracle's refined correspondence ("match doritos with m&ms; align left
+   and right edges"). The candidates' plans come from the shipped plan bank through
+   ``TaskSide.plans_of`` — passed exactly as the matcher worker passes them, so K-means runs per
+   query as it does in the service. p50 / p99 ms and the median / p99 of each step
+   (``MatchResult.timings_ms``); in-process, and through one matcher worker over Zenoh
+   (``MatchRequest`` via ``aba.clients.MatcherPool``; the worker's own ``timings_ms`` come back in
+   the reply, the rest is segmentation labels, ẑ, codec and transport). Target: p50 ≤ 50 ms.
+3. **Matcher pool** — requests/s of the pool with 1 and then 2 workers (the system relaunched,
+   ``--lambda-q 1000`` so the worker keeps every trajectory's nearest row = the full candidate
+   count), driven by ``pool_threads`` client threads through one thread-safe ``MatcherPool``, a
+   fixed number of requests, the same invocation. The query is the heaviest realistic one
+   (object-in-cup, 200 candidates). CPU time of every process during the timed window is
+   reported (``/proc``), so a short ratio can be traced to the hub + clients (this process), the
+   workers (a worker above 1.0 core would be using more than one thread), the idle services, or
+   other jobs on the machine. Target: ratio ≥ 1.8.
+
+``run_benchmark(...)`` returns the report (a JSON-able dict); ``command`` is the typer command
+(``aba bench aba --help``). Progress goes to stderr, the JSON to stdout (and ``--out``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import json
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import typer
+
+TASKS = ("sweep-trash", "object-in-cup")
+# the OOD condition of each task and the oracle's refined correspondence for its object
+OOD_QUERY = {
+    "sweep-trash": ("doritos", "match doritos with m&ms; align left and right edges"),
+    "object-in-cup": ("pencil", "match pencil with pen; align left and right edges"),
+}
+BACKENDS = ("sim", "cv")
+TARGETS = {"detector_p50_us": 1000.0, "matcher_p50_ms": 50.0, "pool_ratio": 1.8}
+BUSY_PATTERN = "aba.cli rollout"  # the other long jobs on this machine
+_CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+# ----------------------------------------------------------------------------- small helpers
+def _stats(values: Sequence[float], digits: int = 3) -> dict[str, float | int]:
+    a = np.asarray(values, dtype=np.float64)
+    if a.size == 0:
+        return {"n": 0}
+    return {"n": int(a.size), "p50": round(float(np.percentile(a, 50)), digits),
+            "p99": round(float(np.percentile(a, 99)), digits), "mean": round(float(a.mean()), digits),
+            "min": round(float(a.min()), digits), "max": round(float(a.max()), digits)}
+
+
+def _steps(parts: dict[str, list[float]]) -> dict[str, dict[str, float]]:
+    return {k: {"p50": round(float(np.median(v)), 3), "p99": round(float(np.percentile(v, 99)), 3)}
+            for k, v in parts.items()}
+
+
+def busy_processes() -> list[str]:
+    """Command lines of the other long jobs (``pgrep -af 'aba.cli rollout'``), not this process."""
+    try:
+        out = subprocess.run(["pgrep", "-af", BUSY_PATTERN], capture_output=True, text=True, timeout=10).stdout
+    except (OSError, subprocess.SubprocessError):
+        return []
+    me = os.getpid()
+    return [ln for ln in out.splitlines() if ln and int(ln.split(None, 1)[0]) != me]
+
+
+def wait_until_quiet(max_wait_s: float, poll_s: float = 60.0, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Poll every ``poll_s`` until no other long job runs, at most ``max_wait_s``; what was seen."""
+    t0 = time.monotonic()
+    first = busy_processes()
+    busy = first
+    while busy and time.monotonic() - t0 < max_wait_s:
+        log(f"waiting for {len(busy)} other job(s) to finish ({(time.monotonic() - t0) / 60:.0f} of "
+            f"{max_wait_s / 60:.0f} min): {busy[0][:120]}")
+        time.sleep(min(poll_s, max(0.0, max_wait_s - (time.monotonic() - t0))))
+        busy = busy_processes()
+    return {"waited_s": round(time.monotonic() - t0, 1), "max_wait_s": max_wait_s, "busy_at_start": first,
+            "busy_when_started": busy, "quiet": not busy}
+
+
+def _proc_cpu_s(pid: int) -> float:
+    """utime + stime of process ``pid`` (all its threads), seconds; nan when it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / _CLK_TCK
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
+def _machine_cpu() -> tuple[float, float]:
+    """(busy, total) jiffies of all CPUs from /proc/stat."""
+    try:
+        vals = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    except (OSError, ValueError, IndexError):
+        return float("nan"), float("nan")
+    idle = vals[3] + (vals[4] if len(vals) > 4 else 0)
+    return float(sum(vals[:8]) - idle), float(sum(vals[:8]))
+
+
+def _self_cpu_s() -> float:
+    t = os.times()
+    return t.user + t.system
+
+
+class CpuWindow:
+    """CPU used by this process, each launched process and the whole machine over a window."""
+
+    def __init__(self, procs: dict[str, int]) -> None:
+        self.procs = procs
+
+    def __enter__(self) -> CpuWindow:
+        self.t0 = time.perf_counter()
+        self.self0 = _self_cpu_s()
+        self.p0 = {n: _proc_cpu_s(p) for n, p in self.procs.items()}
+        self.m0 = _machine_cpu()
+        self.load0 = os.getloadavg()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.wall = time.perf_counter() - self.t0
+        self.self_s = _self_cpu_s() - self.self0
+        self.p_s = {n: _proc_cpu_s(p) - self.p0[n] for n, p in self.procs.items()}
+        m1 = _machine_cpu()
+        self.machine = ((m1[0] - self.m0[0]) / (m1[1] - self.m0[1]) * (os.cpu_count() or 1)
+                        if m1[1] > self.m0[1] else float("nan"))
+        self.load1 = os.getloadavg()
+
+    def report(self) -> dict[str, Any]:
+        """Cores used (CPU seconds / wall seconds) during the window."""
+        w = max(self.wall, 1e-9)
+        per = {n: round(s / w, 3) for n, s in self.p_s.items()}
+        ours = self.self_s / w + sum(v for v in per.values() if np.isfinite(v))
+        return {"wall_s": round(self.wall, 3), "hub_and_clients_cores": round(self.self_s / w, 3),
+                "processes_cores": per, "machine_busy_cores": round(self.machine, 3),
+                "other_jobs_cores": round(self.machine - ours, 3), "loadavg_1m": [self.load0[0], self.load1[0]]}
+
+
+class Phases:
+    """A rich progress bar on stderr (or nothing)."""
+
+    def __init__(self, enabled: bool = True) -> None:
+        self.enabled = enabled
+        self._bar = None
+        if enabled:
+            from rich.console import Console
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self.console = Console(stderr=True, highlight=False)
+            self._bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                                 TimeElapsedColumn(), console=self.console)
+
+    def __enter__(self) -> Phases:
+        if self._bar is not None:
+            self._bar.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._bar is not None:
+            self._bar.stop()
+
+    def log(self, text: str) -> None:
+        if self._bar is not None:
+            self._bar.console.print(text, markup=False)
+
+    def phase(self, name: str, total: int) -> Callable[[int], None]:
+        if self._bar is None:
+            return lambda n=1: None
+        job = self._bar.add_task(name, total=total)
+        return lambda n=1: self._bar.advance(job, n)  # type: ignore[union-attr]
+
+
+# ----------------------------------------------------------------------------- queries
+def ood_observations(task: str, condition: str, seeds: int = 3, stride: int = 8, max_per_seed: int | None = None,
+                     catalog: Any = None) -> list[dict[str, Any]]:
+    """Observations of the scripted demonstrator on an OOD condition: every ``stride`` steps of
+    ``seeds`` episodes (images, segmentation, proprio, seed, step)."""
+    from services.sim.env import AbaSimEnv
+
+    env = AbaSimEnv(task, condition, catalog=catalog)
+    out: list[dict[str, Any]] = []
+    try:
+        for seed in range(seeds):
+            obs, _ = env.reset(seed=1000 + seed)
+            demo = env.demonstrator()
+            taken = 0
+            while True:
+                if obs["step"] % stride == 0:
+                    out.append({"images": {c: v.copy() for c, v in obs["images"].items()},
+                                "segmentation": {c: v.copy() for c, v in obs["segmentation"].items()},
+                                "proprio": np.asarray(obs["proprio"], np.float32).copy(), "seed": 1000 + seed,
+                                "step": int(obs["step"])})
+                    taken += 1
+                if demo.finished or env.sim.step_count >= env.max_steps or (max_per_seed and taken >= max_per_seed):
+                    break
+                obs, _r, term, trunc, _i = env.step(demo.act())
+                if term or trunc:
+                    break
+    finally:
+        env.close()
+    return out
+
+
+def _request(task: str, text: str, obs: dict[str, Any], backend: str, top_m: int, tag: str) -> Any:
+    from aba_proto import MatchRequest
+
+    return MatchRequest(f"bench-{tag}", "bench", int(obs["step"]), task, text, proprio=obs["proprio"],
+                        images=obs["images"], segmentation=obs["segmentation"] if backend == "sim" else None,
+                        top_m=top_m, backend=backend, method="aba")
+
+
+# ----------------------------------------------------------------------------- 1. detector
+def detector_queries(bank_z: np.ndarray, n: int, noise: float, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    rows = rng.integers(0, len(bank_z), n)
+    std = bank_z.std(0, keepdims=True)
+    return (bank_z[rows] + noise * std * rng.standard_normal((n, bank_z.shape[1]))).astype(np.float32)
+
+
+def bench_detector_inprocess(ckpt_dir: Path, queries: int, noise: float, warmup: int = 20,
+                             advance: Callable[[int], None] = lambda n=1: None) -> dict[str, Any]:
+    from services.detector.service import load_detector
+
+    det, bank = load_detector(ckpt_dir)
+    zs = detector_queries(bank.z, queries + warmup, noise)
+    lat, flagged = [], 0
+    for i, z in enumerate(zs):
+        t = time.perf_counter_ns()
+        _s, ood, _n = det.score(z)
+        dt = (time.perf_counter_ns() - t) / 1e3
+        if i >= warmup:
+            lat.append(dt)
+            flagged += bool(ood[0])
+            advance(1)
+    return {"bank_rows": len(bank), "dim": int(bank.z.shape[1]), "threshold": round(det.threshold, 5),
+            "k": det.calibration.k, "noise": noise, "ood_fraction": round(flagged / max(1, len(lat)), 3),
+            "latency_us": _stats(lat, 1)}
+
+
+def bench_detector_service(session: Any, keys: Any, task: str, ckpt_dir: Path, queries: int, noise: float,
+                           warmup: int = 10, advance: Callable[[int], None] = lambda n=1: None) -> dict[str, Any]:
+    from services.policy.embedding_bank import load_bank
+
+    from .clients import DetectorClient
+
+    bank = load_bank(ckpt_dir / "embedding_bank.npz")
+    zs = detector_queries(bank.z, queries + warmup, noise, seed=1)
+    client = DetectorClient(session, keys, task)
+    lat, flagged = [], 0
+    for i, z in enumerate(zs):
+        t = time.perf_counter_ns()
+        v = client.score("bench", i, z)
+        dt = (time.perf_counter_ns() - t) / 1e3
+        if i >= warmup:
+            lat.append(dt)
+            flagged += v.is_ood
+            advance(1)
+    return {"ood_fraction": round(flagged / max(1, len(lat)), 3), "round_trip_us": _stats(lat, 1)}
+
+
+# ----------------------------------------------------------------------------- 2. matcher
+def bench_matcher_inprocess(side: Any, task: str, text: str, observations: list[dict[str, Any]], backend: str,
+                            queries: int, top_m: int = 5, warmup: int = 2,
+                            advance: Callable[[int], None] = lambda n=1: None) -> dict[str, Any]:
+    matcher = side.matcher(backend)
+    lat, cpu, n_cand, entropies = [], [], [], []
+    parts: dict[str, list[float]] = {}
+    for i in range(warmup + queries):
+        obs = observations[i % len(observations)]
+        seg = obs["segmentation"] if backend == "sim" else None
+        t, c = time.perf_counter(), time.process_time()
+        # side.plans_of exactly as the worker passes it (services/matcher/service.py)
+        res = matcher.match(obs["images"], seg, obs["proprio"], text, top_m, plans_fn=side.plans_of, backend=backend)
+        dt, dc = (time.perf_counter() - t) * 1e3, (time.process_time() - c) * 1e3
+        if i < warmup:
+            continue
+        lat.append(dt)
+        cpu.append(dc)
+        n_cand.append(len(res.rows))
+        entropies.append(res.entropy)
+        for k, v in res.timings_ms.items():
+            parts.setdefault(k, []).append(v)
+        advance(1)
+    return {"candidates": int(np.median(n_cand)), "candidates_min": int(np.min(n_cand)),
+            "latency_ms": _stats(lat), "cpu_ms_p50": round(float(np.median(cpu)), 3),
+            # process CPU / wall over the queries: above 1 would mean the matching uses more than one thread
+            "cpu_per_wall": round(float(np.sum(cpu) / max(np.sum(lat), 1e-9)), 3),
+            "entropy_mean": round(float(np.nanmean(entropies)), 3), "steps_ms": _steps(parts)}
+
+
+def bench_matcher_service(pool: Any, task: str, text: str, observations: list[dict[str, Any]], backend: str,
+                          queries: int, top_m: int = 5, warmup: int = 2,
+                          advance: Callable[[int], None] = lambda n=1: None) -> dict[str, Any]:
+    lat, worker_total, outside, n_cand = [], [], [], []
+    parts: dict[str, list[float]] = {}
+    for i in range(warmup + queries):
+        obs = observations[i % len(observations)]
+        req = _request(task, text, obs, backend, top_m, f"svc-{backend}-{i}")
+        t = time.perf_counter()
+        reply = pool.match(req)
+        dt = (time.perf_counter() - t) * 1e3
+        if i < warmup:
+            continue
+        lat.append(dt)
+        n_cand.append(len(reply.traj_ids))
+        total = float(reply.timings_ms.get("total", float("nan")))
+        worker_total.append(total)
+        outside.append(dt - total)
+        for k, v in reply.timings_ms.items():
+            parts.setdefault(k, []).append(float(v))
+        advance(1)
+    return {"candidates": int(np.median(n_cand)), "round_trip_ms": _stats(lat),
+            "worker_match_ms": _stats(worker_total),
+            "outside_match_ms": _stats(outside),  # the worker's labels + ẑ, codec, Zenoh (round trip − match)
+            "worker_steps_ms": _steps(parts)}
+
+
+# ----------------------------------------------------------------------------- 3. pool
+def pool_throughput(pool: Any, task: str, text: str, observations: list[dict[str, Any]], backend: str,
+                    requests: int, threads: int, procs: dict[str, int], top_m: int = 5, tag: str = "",
+                    advance: Callable[[int], None] = lambda n=1: None) -> dict[str, Any]:
+    counter = itertools.count()
+    lat: list[float] = []
+    errors: list[str] = []
+    served0 = dict(pool.served)
+    retries0 = pool.retries
+    start = threading.Barrier(threads + 1)
+
+    def client() -> None:
+        start.wait()
+        while True:
+            i = next(counter)
+            if i >= requests:
+                return
+            req = _request(task, text, observations[i % len(observations)], backend, top_m, f"pool{tag}-{i}")
+            t = time.perf_counter()
+            try:
+                pool.match(req)
+            except Exception as exc:  # reported, not hidden: a failed request is not counted as served
+                errors.append(f"{type(exc).__name__}: {exc}")
+                continue
+            lat.append((time.perf_counter() - t) * 1e3)
+            advance(1)
+
+    workers = [threading.Thread(target=client, daemon=True) for _ in range(threads)]
+    for w in workers:
+        w.start()
+    with CpuWindow(procs) as win:
+        start.wait()
+        for w in workers:
+            w.join()
+    served = {k: v - served0.get(k, 0) for k, v in pool.served.items() if v - served0.get(k, 0)}
+    return {"workers": len(pool.workers()), "client_threads": threads, "requests": requests,
+            "completed": len(lat), "errors": len(errors), "first_error": errors[0] if errors else "",
+            "requests_per_s": round(len(lat) / win.wall, 3), "latency_ms": _stats(lat),
+            "served_per_worker": served, "retries": pool.retries - retries0, "cpu": win.report()}
+
+
+# ----------------------------------------------------------------------------- the system
+def _launch(matchers: int, matcher_args: list[str], checkpoints: Path) -> Any:
+    from .launcher import Launcher, default_specs
+    from .transport import free_port
+
+    extra = {"policy": ["--checkpoints", str(checkpoints)], "detector": ["--checkpoints", str(checkpoints)],
+             "matcher": ["--checkpoints", str(checkpoints), *matcher_args]}
+    launcher = Launcher(namespace=f"bench{uuid.uuid4().hex[:8]}", port=free_port(), specs=default_specs(matchers, extra))
+    launcher.start()
+    try:
+        launcher.wait_ready(180)
+    except BaseException:
+        launcher.stop()
+        raise
+    return launcher
+
+
+def _warm_pool(pool: Any, task: str, text: str, obs: dict[str, Any], backend: str, workers: int, top_m: int) -> None:
+    """Every worker answers a few requests first (first cv request warms LUTs, first K-means imports)."""
+    want = {w: 2 for w in pool.workers()}
+    tries = 0
+    while any(v > 0 for v in want.values()) and tries < 8 * workers:
+        before = dict(pool.served)
+        ths = [threading.Thread(target=pool.match, args=(_request(task, text, obs, backend, top_m, f"warm-{tries}-{j}"),))
+               for j in range(workers)]
+        for t in ths:
+            t.start()
+        for t in ths:
+            t.join()
+        for w, v in pool.served.items():
+            if w in want:
+                want[w] -= v - before.get(w, 0)
+        tries += workers
+
+
+def _machine() -> dict[str, Any]:
+    model = ""
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    affinity = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
+    commit = ""
+    with contextlib.suppress(OSError, subprocess.SubprocessError):
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                timeout=10).stdout.strip()
+    pools: dict[str, int] = {}
+    with contextlib.suppress(Exception):  # thread pools as a matcher worker would see them (same imports)
+        import cv2
+        from threadpoolctl import threadpool_info
+
+        import services.matcher.id_side  # noqa: F401
+
+        pools = {f"{i['internal_api']}:{i.get('prefix', '')}": int(i["num_threads"]) for i in threadpool_info()}
+        pools["opencv"] = int(cv2.getNumThreads())
+    return {"cpu_count": os.cpu_count(), "cpu_affinity": affinity, "cpu_model": model, "python": platform.python_version(),
+            "numpy": np.__version__, "platform": platform.platform(), "git_commit": commit,
+            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", ""), "thread_pools": pools}
+
+
+def _targets(rep: dict[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+
+    def add(name: str, value: float, limit: float, op: str) -> None:
+        ok = value <= limit if op == "<=" else value >= limit
+        out[name] = {"value": value, "target": f"{op} {limit:g}", "pass": bool(np.isfinite(value) and ok)}
+
+    for task, d in rep.get("detector", {}).items():
+        if "inprocess" in d:
+            add(f"detector/{task}/inprocess_p50_us", d["inprocess"]["latency_us"]["p50"], TARGETS["detector_p50_us"], "<=")
+        if "service" in d:
+            add(f"detector/{task}/service_p50_us", d["service"]["round_trip_us"]["p50"], TARGETS["detector_p50_us"], "<=")
+    for task, d in rep.get("matcher", {}).items():
+        for backend, b in d.get("inprocess", {}).items():
+            add(f"matcher/{task}/{backend}/inprocess_p50_ms", b["latency_ms"]["p50"], TARGETS["matcher_p50_ms"], "<=")
+        for backend, b in d.get("service", {}).items():
+            add(f"matcher/{task}/{backend}/service_p50_ms", b["round_trip_ms"]["p50"], TARGETS["matcher_p50_ms"], "<=")
+    for backend, p in rep.get("pool", {}).get("backends", {}).items():
+        if "ratio" in p:
+            add(f"pool/{backend}/ratio_2_over_1", p["ratio"], TARGETS["pool_ratio"], ">=")
+    out["all_pass"] = all(v["pass"] for v in out.values())
+    return out
+
+
+def run_benchmark(tasks: Sequence[str] = TASKS, backends: Sequence[str] = BACKENDS,
+                  checkpoints: str | Path = "checkpoints", detector_queries: int = 2000,
+                  detector_service_queries: int = 300, noise: float = 0.5, queries: int = 100,
+                  service_queries: int = 60, seeds: int = 3, stride: int = 8, max_per_seed: int | None = None,
+                  pool_task: str = "object-in-cup", pool_backends: Sequence[str] = BACKENDS,
+                  pool_requests: int = 300, pool_threads: int = 4, pool_workers: Sequence[int] = (1, 2),
+                  top_m: int = 5, services: bool = True, progress: bool = True, command_line: str = "",
+                  quiet: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The ABA core benchmark (module docstring); returns the report."""
+    from services.matcher.id_side import TaskSide
+    from services.matcher.matching import MatcherConfig
+    from services.sim.catalog import check_task, default_catalog
+
+    for t in [*tasks, pool_task]:
+        check_task(t)
+    bad = [b for b in [*backends, *pool_backends] if b not in BACKENDS]
+    if bad:
+        raise ValueError(f"unknown backend(s) {bad}; valid: {', '.join(BACKENDS)}")
+    root = Path(checkpoints)
+    t_start = time.perf_counter()
+    rep: dict[str, Any] = {
+        "benchmark": "aba bench aba", "command": command_line or shlex.join(["python", *sys.argv]),
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "machine": _machine(),
+        "load_before": list(os.getloadavg()), "busy_before": busy_processes(),
+        "settings": {"tasks": list(tasks), "backends": list(backends), "checkpoints": str(root),
+                     "detector_queries": detector_queries, "detector_service_queries": detector_service_queries,
+                     "detector_noise": noise, "matcher_queries": queries, "matcher_service_queries": service_queries,
+                     "obs_seeds": seeds, "obs_stride": stride, "top_m": top_m, "pool_task": pool_task,
+                     "pool_backends": list(pool_backends), "pool_requests": pool_requests,
+                     "pool_threads": pool_threads, "pool_workers": list(pool_workers), "services": services},
+    }
+    if quiet is not None:
+        rep["wait_for_quiet"] = quiet
+    cat = default_catalog()
+    all_tasks = list(dict.fromkeys([*tasks, *([pool_task] if services and pool_workers else [])]))
+    with Phases(progress) as ph:
+        # -- OOD observations from the simulator
+        obs: dict[str, list[dict[str, Any]]] = {}
+        rep["queries"] = {}
+        for task in all_tasks:
+            cond, text = OOD_QUERY[task]
+            ph.log(f"simulating {task}/{cond} ({seeds} seeds) for OOD queries")
+            obs[task] = ood_observations(task, cond, seeds, stride, max_per_seed, cat)
+            rep["queries"][task] = {"condition": cond, "correspondence": text, "observations": len(obs[task]),
+                                    "seeds": sorted({o["seed"] for o in obs[task]}),
+                                    "steps": sorted({o["step"] for o in obs[task]})}
+        # -- in-process
+        rep["detector"] = {t: {} for t in tasks}
+        rep["matcher"] = {t: {} for t in tasks}
+        for task in tasks:
+            adv = ph.phase(f"detector {task} in-process", detector_queries)
+            rep["detector"][task]["inprocess"] = bench_detector_inprocess(root / task, detector_queries, noise,
+                                                                          advance=adv)
+        for task in tasks:
+            cond, text = OOD_QUERY[task]
+            side = TaskSide(task, root / task, Path("data"), cat.labels(), MatcherConfig(lambda_q=None), cat)
+            rep["matcher"][task]["id_rows"] = len(side.bank)
+            rep["matcher"][task]["inprocess"] = {}
+            for backend in backends:
+                adv = ph.phase(f"matcher {task} {backend} in-process", queries)
+                rep["matcher"][task]["inprocess"][backend] = bench_matcher_inprocess(
+                    side, task, text, obs[task], backend, queries, top_m, advance=adv)
+            del side
+        # -- through the services
+        if services:
+            from aba_proto import Keys
+
+            from .clients import MatcherPool
+            from .transport import client_config, open_session
+
+            rep["pool"] = {"task": pool_task, "backends": {b: {} for b in pool_backends},
+                           "matcher_args": ["--lambda-q", "1000"]}
+            for n in sorted(set(pool_workers) | {1}):
+                need = list(dict.fromkeys([*(tasks if n == 1 else []), *([pool_task] if n in pool_workers else [])]))
+                margs = ["--lambda-q", "1000", *[a for t in need for a in ("--preload", t)]]
+                ph.log(f"launching the system with {n} matcher worker(s) ({' '.join(margs)})")
+                launcher = _launch(n, margs, root)
+                session = open_session(client_config(launcher.endpoint))
+                pool = MatcherPool(session, Keys(launcher.namespace), timeout=60)
+                try:
+                    pool.wait_for(n, timeout=60)
+                    procs = {name: p.pid for name, p in launcher.procs.items()}
+                    if n == 1:
+                        rep["services_launched"] = sorted(procs)
+                        for task in tasks:
+                            adv = ph.phase(f"detector {task} over Zenoh", detector_service_queries)
+                            rep["detector"][task]["service"] = bench_detector_service(
+                                session, launcher.keys, task, root / task, detector_service_queries, noise,
+                                advance=adv)
+                        for task in tasks:
+                            cond, text = OOD_QUERY[task]
+                            rep["matcher"][task]["service"] = {}
+                            for backend in backends:
+                                adv = ph.phase(f"matcher {task} {backend} over Zenoh", service_queries)
+                                rep["matcher"][task]["service"][backend] = bench_matcher_service(
+                                    pool, task, text, obs[task], backend, service_queries, top_m, advance=adv)
+                    if n in pool_workers:
+                        _c, text = OOD_QUERY[pool_task]
+                        for backend in pool_backends:
+                            _warm_pool(pool, pool_task, text, obs[pool_task][0], backend, n, top_m)
+                            adv = ph.phase(f"pool {pool_task} {backend} × {n} worker(s)", pool_requests)
+                            rep["pool"]["backends"][backend][str(n)] = pool_throughput(
+                                pool, pool_task, text, obs[pool_task], backend, pool_requests, pool_threads, procs,
+                                top_m, tag=f"{n}{backend}", advance=adv)
+                finally:
+                    pool.close()
+                    session.close()
+                    launcher.stop()
+            for b in rep["pool"]["backends"].values():
+                if "1" in b and "2" in b and b["1"]["requests_per_s"] > 0:
+                    b["ratio"] = round(b["2"]["requests_per_s"] / b["1"]["requests_per_s"], 3)
+    rep["load_after"] = list(os.getloadavg())
+    rep["busy_after"] = busy_processes()
+    rep["duration_s"] = round(time.perf_counter() - t_start, 1)
+    rep["targets"] = _targets(rep)
+    return rep
+
+
+# ----------------------------------------------------------------------------- the command
+def command(
+    task: list[str] | None = typer.Option(None, "--task", help="task to benchmark (repeatable; default both)"),
+    backend: list[str] | None = typer.Option(None, "--backend", help="matcher backend sim | cv (repeatable; default both)"),
+    checkpoints: Path = typer.Option(Path("checkpoints"), help="shipped checkpoints, one folder per task"),
+    detector_queries: int = typer.Option(2000, min=1, help="in-process detector calls timed per task"),
+    detector_service_queries: int = typer.Option(300, min=1, help="detector round trips over Zenoh per task"),
+    queries: int = typer.Option(100, min=1, help="in-process matcher queries per task and backend"),
+    service_queries: int = typer.Option(60, min=1, help="matcher round trips over Zenoh per task and backend"),
+    seeds: int = typer.Option(3, min=1, help="OOD episodes simulated per task for the query observations"),
+    stride: int = typer.Option(8, min=1, help="one query observation every this many control steps"),
+    pool_task: str = typer.Option("object-in-cup", help="task of the pool throughput query"),
+    pool_backend: list[str] | None = typer.Option(None, "--pool-backend", help="pool query backend (repeatable; default both)"),
+    pool_requests: int = typer.Option(300, min=1, help="requests per pool measurement"),
+    pool_threads: int = typer.Option(4, min=1, max=64, help="client threads driving the pool"),
+    no_services: bool = typer.Option(False, "--no-services", help="in-process only (no Zenoh, no pool)"),
+    wait_quiet: float = typer.Option(0.0, min=0.0, help=f"minutes to wait (polling every 60 s) while `{BUSY_PATTERN}` jobs run"),
+    out: Path | None = typer.Option(None, "--out", help="also write the JSON report here"),
+    quiet: bool = typer.Option(False, "--quiet", help="no progress bar on stderr"),
+) -> None:
+    """Detector, matcher and matcher-pool latency / throughput of the ABA core on this machine (JSON)."""
+    from services.sim.catalog import CatalogError
+
+    for b in [*(backend or []), *(pool_backend or [])]:
+        if b not in BACKENDS:
+            raise typer.BadParameter(f"unknown backend {b!r}; choose from {', '.join(BACKENDS)}")
+    for t in [*(task or []), pool_task]:
+        if t not in TASKS:
+            raise typer.BadParameter(f"unknown task {t!r}; choose from {', '.join(TASKS)}")
+    for t in task or TASKS:
+        if not (checkpoints / t / "embedding_bank.npz").is_file():
+            raise typer.BadParameter(f"{checkpoints / t}: no embedding_bank.npz", param_hint="--checkpoints")
+    err = (lambda s: None) if quiet else (lambda s: typer.echo(s, err=True))
+    waited = wait_until_quiet(wait_quiet * 60, log=err) if wait_quiet > 0 else None
+    try:
+        rep = run_benchmark(tuple(task or TASKS), tuple(backend or BACKENDS), checkpoints,
+                            detector_queries=detector_queries, detector_service_queries=detector_service_queries,
+                            queries=queries, service_queries=service_queries, seeds=seeds, stride=stride,
+                            pool_task=pool_task, pool_backends=tuple(pool_backend or BACKENDS),
+                            pool_requests=pool_requests, pool_threads=pool_threads, services=not no_services,
+                            progress=not quiet, command_line=shlex.join(["aba", *sys.argv[1:]]), quiet=waited)
+    except CatalogError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    text = json.dumps(rep, indent=2)
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text + "\n")
+    typer.echo(text)

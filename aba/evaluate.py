@@ -1,0 +1,209 @@
+"""``aba eval``: the paper's evaluation protocol, parallel across processes and resumable.
+
+Every condition × every method × N rollouts, the same seeds (``seed``, ``seed + 1``, …) for every
+method. Methods: ``vanilla``, ``policy-embed``, ``dino-embed``, ``aba`` (segmentation from the
+simulator) and ``aba-cv`` (ABA with the OOD side segmented from RGB alone). The baselines also
+record ABA's retrieved set at each of their OOD steps (``AbaConfig.shadow_aba``) for the retrieval
+analysis.
+
+Parallelism: ``workers`` processes, each with its own complete system (its own services on
+loopback, its own namespace); the parent hands out rollouts and is the only writer of the records.
+
+Records: ``<out>/records.jsonl``, one JSON object per finished rollout — the
+:class:`aba.rollout.EpisodeRecord` fields plus ``key`` (``task/condition/method/seed``), ``group``
+(ID | OOD background | OOD object), ``variant`` (the method name above) and ``worker``. A rollout is
+appended once it has finished, as one line, flushed and fsynced; on start the file is read and
+every key already there is skipped (a torn last line from a crash is dropped), so an interrupted
+evaluation resumes where it stopped and never counts a rollout twice.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import queue
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+METHOD_VARIANTS = ("vanilla", "policy-embed", "dino-embed", "aba", "aba-cv")
+RECORDS_FILE = "records.jsonl"
+
+
+@dataclass(frozen=True)
+class Job:
+    task: str
+    condition: str
+    variant: str
+    seed: int
+    group: str
+
+    @property
+    def key(self) -> str:
+        return f"{self.task}/{self.condition}/{self.variant}/{self.seed}"
+
+    @property
+    def method(self) -> str:
+        return "aba" if self.variant == "aba-cv" else self.variant
+
+    @property
+    def backend(self) -> str:
+        return "cv" if self.variant == "aba-cv" else "sim"
+
+
+def condition_group(catalog: Any, task: str, condition: str) -> str:
+    """ID | OOD background (an ID object on a new background) | OOD object (a novel object)."""
+    c = catalog.condition(condition, task)
+    if c.split == "id":
+        return "ID"
+    id_objects = {x.object for x in catalog.id_conditions(task)}
+    return "OOD background" if c.object in id_objects else "OOD object"
+
+
+def plan_jobs(tasks: Sequence[str], conditions: Sequence[str] | None, variants: Sequence[str], episodes: int,
+              seed: int, catalog_files: Sequence[Path] = ()) -> list[Job]:
+    """Every (task, condition, variant, seed); ``conditions`` None → all of each task's."""
+    from services.sim.catalog import load_catalog
+
+    cat = load_catalog(list(catalog_files))
+    jobs = []
+    for task in tasks:
+        names = [c.name for c in cat.conditions_for(task)]
+        chosen = names if not conditions else [c for c in conditions if c in names]
+        for cond in chosen:
+            group = condition_group(cat, task, cond)
+            for variant in variants:
+                jobs += [Job(task, cond, variant, seed + i, group) for i in range(episodes)]
+    return jobs
+
+
+def read_records(path: Path) -> list[dict[str, Any]]:
+    """The finished rollouts in ``path`` (a torn last line is dropped; duplicates keep the first)."""
+    if not path.is_file():
+        return []
+    out, seen = [], set()
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue  # a line torn by a crash: that rollout runs again
+        if isinstance(rec, dict) and "key" in rec and rec["key"] not in seen:
+            seen.add(rec["key"])
+            out.append(rec)
+    return out
+
+
+def _repair(path: Path) -> None:
+    """Drop a torn last line so new lines start on a fresh one."""
+    if not path.is_file():
+        return
+    data = path.read_bytes()
+    if data and not data.endswith(b"\n"):
+        path.write_bytes(data[: data.rfind(b"\n") + 1])
+
+
+def _worker(index: int, jobs: mp.Queue, results: mp.Queue, opts: dict[str, Any]) -> None:
+    """One worker process: its own system; runs jobs until it gets ``None``."""
+    import logging
+
+    from .experiment import System, SystemOptions
+    from .rollout import AbaConfig
+
+    logging.basicConfig(level=logging.WARNING)
+    options = SystemOptions(checkpoints=Path(opts["checkpoints"]), catalog=[Path(p) for p in opts["catalog"]],
+                            expert_file=[Path(p) for p in opts["expert_file"]], preload=tuple(opts["tasks"]),
+                            namespace=f"eval{index}-{os.getpid()}", log_path=Path(opts["out"]) / f"services-{index}.log")
+    try:
+        with System(options) as system:
+            results.put(("ready", index, None))
+            while True:
+                job = jobs.get()
+                if job is None:
+                    break
+                config = AbaConfig(backend=job.backend, shadow_aba=job.method in ("policy-embed", "dino-embed"))
+                rec = system.episode(job.task, job.condition, job.seed, job.method, config).to_json()
+                rec.update(key=job.key, group=job.group, variant=job.variant, worker=index)
+                results.put(("done", index, rec))
+    except Exception as exc:  # reported to the parent, which stops the run
+        results.put(("failed", index, f"{type(exc).__name__}: {exc}"))
+
+
+def run_eval(jobs: list[Job], out: Path, workers: int = 2, checkpoints: Path = Path("checkpoints"),
+             catalog: Sequence[Path] = (), expert_file: Sequence[Path] = (), console: Any = None,
+             max_wall_s: float | None = None) -> list[dict[str, Any]]:
+    """Run the jobs not yet in ``<out>/records.jsonl``; returns every record of ``jobs``."""
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / RECORDS_FILE
+    _repair(path)
+    done = {r["key"] for r in read_records(path)}
+    pending = [j for j in jobs if j.key not in done]
+    # interleave so every worker sees a mix of tasks and methods (a better ETA)
+    pending.sort(key=lambda j: (j.seed, j.task, j.condition, j.variant))
+    if pending:
+        ctx = mp.get_context("spawn")
+        jq: mp.Queue = ctx.Queue()
+        rq: mp.Queue = ctx.Queue()
+        opts = {"checkpoints": str(checkpoints), "catalog": [str(p) for p in catalog],
+                "expert_file": [str(p) for p in expert_file], "tasks": sorted({j.task for j in pending}),
+                "out": str(out)}
+        n = max(1, min(workers, len(pending)))
+        procs = [ctx.Process(target=_worker, args=(i, jq, rq, opts), daemon=True) for i in range(n)]
+        for p in procs:
+            p.start()
+        for j in pending:
+            jq.put(j)
+        for _ in procs:
+            jq.put(None)
+        t0 = time.monotonic()
+        failed: str | None = None
+        columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                   TextColumn("ETA"), TimeRemainingColumn())
+        try:
+            with Progress(*columns, console=console) as bar, path.open("a") as f:
+                task = bar.add_task(f"eval ({n} workers, {len(done)} already done)", total=len(pending))
+                finished = 0
+                while finished < len(pending):
+                    if max_wall_s is not None and time.monotonic() - t0 > max_wall_s:
+                        failed = f"stopped after {max_wall_s:.0f} s (--max-minutes); run again to resume"
+                        break
+                    try:
+                        kind, idx, payload = rq.get(timeout=5.0)
+                    except queue.Empty:
+                        if not any(p.is_alive() for p in procs):
+                            failed = "every worker exited"
+                            break
+                        continue
+                    if kind == "failed":
+                        failed = f"worker {idx}: {payload}"
+                        break
+                    if kind == "done" and payload["key"] not in done:
+                        f.write(json.dumps(payload) + "\n")
+                        f.flush()
+                        os.fsync(f.fileno())
+                        done.add(payload["key"])
+                        finished += 1
+                        bar.advance(task)
+        finally:
+            for p in procs:
+                if p.is_alive():
+                    p.terminate()
+            for p in procs:
+                p.join(15)
+                if p.is_alive():
+                    p.kill()
+        if failed:
+            raise RuntimeError(f"evaluation incomplete: {failed} (records so far in {path}; rerun to resume)")
+    wanted = {j.key for j in jobs}
+    return [r for r in read_records(path) if r["key"] in wanted]

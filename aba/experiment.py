@@ -1,0 +1,134 @@
+"""A running system for experiments: the services launched on loopback (or an existing system
+joined), one client session, one matcher pool — shared by ``aba rollout``, ``aba demo`` and
+``aba eval``.
+
+    with System(SystemOptions(preload=("sweep-trash",))) as system:
+        rec = system.episode("sweep-trash", "doritos", seed=1000, method="aba")
+
+The services' logs go to ``SystemOptions.log_path`` (the console stays readable); the processes
+are ended by pid when the block exits.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
+
+from aba_proto import Keys, Observation
+
+from .clients import MatcherPool
+from .launcher import Launcher, default_specs
+from .rollout import INTERVENTIONS, METHODS, AbaConfig, ChunkInfo, EpisodeRecord, run_episode
+from .transport import client_config, free_port, open_session
+
+
+class InputError(ValueError):
+    """A bad task, condition, method, backend or user file, found before anything starts."""
+
+
+@dataclass(frozen=True)
+class SystemOptions:
+    checkpoints: Path = Path("checkpoints")
+    catalog: Sequence[Path] = ()
+    expert_file: Sequence[Path] = ()
+    matchers: int = 1
+    expert_timeout: float = 30.0
+    preload: Sequence[str] = ()  # tasks the matcher workers load at start-up
+    namespace: str = "sim0"
+    connect: str | None = None  # join a running system instead of starting one
+    log_path: Path = field(default_factory=lambda: Path("runs") / "services.log")
+    ready_timeout: float = 90.0
+
+
+def check_inputs(task: str, conditions: Sequence[str], methods: Sequence[str] = (), backend: str = "sim",
+                 catalog: Sequence[Path] = (), expert_file: Sequence[Path] = ()) -> None:
+    """Raise :class:`InputError` naming the first bad argument or file."""
+    from services.expert.oracle import ExpertFileError, load_correspondences
+    from services.sim.catalog import CatalogError, check_task, load_catalog
+
+    for m in methods:
+        if m not in METHODS:
+            raise InputError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
+    if backend not in ("sim", "cv"):
+        raise InputError(f"unknown backend {backend!r}; choose from sim, cv")
+    for f in [*catalog, *expert_file]:
+        if not Path(f).is_file():
+            raise InputError(f"{f}: no such file")
+    try:
+        load_correspondences(list(expert_file))
+        check_task(task)
+        cat = load_catalog(list(catalog))
+        for c in conditions:
+            cat.condition(c, task)
+    except (CatalogError, ExpertFileError) as exc:
+        raise InputError(str(exc)) from None
+
+
+class System:
+    """Context manager: the services (started or joined), a session and a matcher pool."""
+
+    def __init__(self, options: SystemOptions | None = None) -> None:
+        self.options = options or SystemOptions()
+        self.launcher: Launcher | None = None
+        self._log: IO[str] | None = None
+        self.session = None
+        self.pool: MatcherPool | None = None
+        self.keys = Keys(self.options.namespace)
+
+    def _specs(self) -> list:
+        o = self.options
+        ck = ["--checkpoints", str(o.checkpoints)]
+        cat = [a for f in o.catalog for a in ("--catalog", str(f))]
+        preload = [a for t in o.preload for a in ("--preload", t)] or ["--no-preload"]
+        extra = {"policy": ck, "detector": ck, "sim": cat, "matcher": [*ck, *preload, *cat],
+                 "expert": ["--timeout", str(o.expert_timeout), *[a for f in o.expert_file for a in ("--expert-file", str(f))]]}
+        return default_specs(o.matchers, extra)
+
+    def __enter__(self) -> System:
+        o = self.options
+        try:
+            if o.connect is None:
+                o.log_path.parent.mkdir(parents=True, exist_ok=True)
+                self._log = o.log_path.open("w")
+                log = self._log
+                self.launcher = Launcher(namespace=o.namespace, port=free_port(), specs=self._specs(),
+                                         sink=lambda name, line: print(f"{name} | {line}", file=log, flush=True))
+                self.launcher.start()
+                self.launcher.wait_ready(o.ready_timeout)
+                endpoint = self.launcher.endpoint
+            else:
+                endpoint = o.connect
+            self.session = open_session(client_config(endpoint))
+            self.pool = MatcherPool(self.session, self.keys)
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def episode(self, task: str, condition: str, seed: int, method: str = "vanilla", config: AbaConfig | None = None,
+                on_obs: Callable[[Observation], None] | None = None,
+                on_chunk: Callable[[ChunkInfo], None] | None = None) -> EpisodeRecord:
+        assert self.session is not None and self.pool is not None, "use System as a context manager"
+        if method in INTERVENTIONS:
+            self.pool.wait_for(1, timeout=self.options.ready_timeout)
+        return run_episode(self.session, self.keys, task, condition, seed, method, config=config, pool=self.pool,
+                           on_obs=on_obs, on_chunk=on_chunk)
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.close()
+            self.pool = None
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+        if self.launcher is not None:
+            self.launcher.stop()
+            self.launcher = None
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

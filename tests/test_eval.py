@@ -1,0 +1,82 @@
+"""`aba eval`: the protocol runner end to end (2 conditions × 2 methods × 1 rollout) through the
+real services, its records, the report, and resuming after an interruption."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from aba.evaluate import Job, _repair, plan_jobs, read_records
+
+ROOT = Path(__file__).resolve().parents[1]
+ARGS = ["--tasks", "sweep-trash", "--conditions", "paper", "--conditions", "doritos", "--methods", "vanilla",
+        "--methods", "aba", "--episodes", "1", "--workers", "1"]
+KEYS = {f"sweep-trash/{c}/{m}/1000" for c in ("paper", "doritos") for m in ("vanilla", "aba")}
+
+
+def _eval(out: Path, *extra: str) -> subprocess.Popen:
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), OMP_WAIT_POLICY="PASSIVE")
+    return subprocess.Popen([sys.executable, "-m", "aba.cli", "eval", *ARGS, "--out", str(out), *extra], cwd=ROOT,
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+
+
+def test_plan_jobs_same_seeds_for_every_method_and_groups() -> None:
+    jobs = plan_jobs(["object-in-cup"], None, ["vanilla", "aba"], 3, 50)
+    assert len(jobs) == 7 * 2 * 3 and len({j.key for j in jobs}) == len(jobs)
+    seeds = {m: sorted(j.seed for j in jobs if j.variant == m and j.condition == "pencil") for m in ("vanilla", "aba")}
+    assert seeds["vanilla"] == seeds["aba"] == [50, 51, 52]
+    groups = {j.condition: j.group for j in jobs}
+    assert groups["pen"] == "ID" and groups["pen-bg"] == "OOD background" and groups["pencil"] == "OOD object"
+    assert Job("sweep-trash", "paper", "aba-cv", 1, "ID").backend == "cv"
+
+
+def test_a_torn_last_line_is_dropped_and_repaired(tmp_path: Path) -> None:
+    p = tmp_path / "records.jsonl"
+    p.write_text(json.dumps({"key": "a"}) + "\n" + json.dumps({"key": "a"}) + "\n" + '{"key": "b", "succ')
+    assert [r["key"] for r in read_records(p)] == ["a"]  # duplicate and torn line ignored
+    _repair(p)
+    assert p.read_text().endswith("\n") and "succ" not in p.read_text()
+
+
+@pytest.mark.integration
+def test_eval_end_to_end_with_resume_after_interruption(tmp_path: Path) -> None:
+    out = tmp_path / "eval"
+    proc = _eval(out)
+    records = out / "records.jsonl"
+    deadline = time.monotonic() + 400
+    while time.monotonic() < deadline and proc.poll() is None:
+        if records.is_file() and records.read_text().count("\n") >= 1:
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, proc.communicate()[0][-3000:]
+    os.killpg(proc.pid, signal.SIGINT)  # interrupt, as Ctrl-C would (only the group we started)
+    try:
+        proc.wait(60)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+    first = read_records(records)
+    assert 1 <= len(first) < len(KEYS)
+    resumed = _eval(out, "--report", "--results-md", str(tmp_path / "RESULTS.md"), "--figures", str(tmp_path / "fig"))
+    log, _ = resumed.communicate(timeout=600)
+    assert resumed.returncode == 0, log[-3000:]
+    recs = read_records(records)
+    lines = [json.loads(x)["key"] for x in records.read_text().splitlines()]
+    assert sorted(lines) == sorted(KEYS)  # nothing repeated, nothing dropped
+    assert {r["key"] for r in first} <= {r["key"] for r in recs}
+    for r in recs:
+        assert set(r["subgoals"]) == {"A", "B"} and r["steps"] > 0 and not r["reason"].startswith("error")
+        assert r["group"] == ("ID" if r["condition"] == "paper" else "OOD object")
+        if r["variant"] == "aba" and r["condition"] == "doritos":
+            assert r["feedback_requests"] >= 1 and r["retrievals"]
+    md = (tmp_path / "RESULTS.md").read_text()
+    assert "doritos" in md and "aba eval" in md
+    assert any((tmp_path / "fig").glob("*.png"))
