@@ -86,6 +86,8 @@ class EpisodeRecord:
     match_ms_p50: float = 0.0
     descriptions: list[dict[str, Any]] = field(default_factory=list)  # {step, reason, text, timed_out, error}
     retrievals: list[dict[str, Any]] = field(default_factory=list)  # per OOD chunk: {step, traj (top-M), aba (shadow)}
+    ood_scores: list[float] = field(default_factory=list)  # the detector's score per chunk (threshold: ood_threshold)
+    ood_threshold: float = float("nan")
     backend: str = ""
 
     def to_json(self) -> dict:
@@ -297,6 +299,8 @@ def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, s
                 info = ChunkInfo(obs.step, False, float("nan"), float("nan"))
             rec.chunks += 1
             rec.ood_chunks += int(info.ood)
+            rec.ood_scores.append(round(float(info.score), 5))
+            rec.ood_threshold = float(info.threshold)
             if inter is not None:
                 z_in = z_hist
                 if verdict.is_ood:

@@ -62,9 +62,13 @@ class MatcherService(Service):
         self._latency: list[float] = []
 
     def setup(self) -> None:
-        for task in self.preload:
-            side = self.side(task)
-            side.matcher("sim")
+        for task in self.preload:  # a task that cannot load is reported and answered with errors later
+            try:
+                self.side(task).matcher("sim")
+            except (RequestError, ValueError, OSError) as exc:
+                self.log.error("preloading %s failed: %s", task, exc)
+                with self._lock:
+                    self._sides.pop(task, None)
         self.queryable(self.keys.matcher_match(self.instance_id), MatchRequest, self._match)
 
     def extra_stats(self) -> dict[str, float]:
