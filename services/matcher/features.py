@@ -45,6 +45,13 @@ Inference: eval mode, ``torch.no_grad``, CPU, float32; EfficientNet's batch norm
 convolutions and it runs channels-last (2–3× faster on CPU, same output to ~1e-5). The module never
 changes torch's thread count (callers set it; the measurements below used 2 threads).
 
+Measured on this 2-core machine, torch threads = 2, shared with other jobs (so wall-clock rates vary
+2–3×; "CPU" = rows per 2 CPU-seconds, i.e. the uncontended rate): EfficientNet-Lite0 at 128 px
+37–67 rows/s wall when lightly loaded, 17–19 under load average 5–9, ~85 CPU (a row = 2 camera
+frames); at 96 px ~2.5× faster (99–116 wall, ~165 CPU) with slightly worse temporal retrieval;
+ViT-S/14 at 224 px ~5–7 rows/s, at 112 px 13–31 rows/s. The sweep-trash bank (7 034 rows, 45 MB)
+took 425 s under heavy load (≈ 2 min unloaded); object-in-cup (20 644 rows, 132 MB) ≈ 4–6 min unloaded.
+
 ``build_feature_bank`` runs the extractor over every row of a replay buffer
 (``services.sim.collect.load_replay_buffer``: ``data/img_<cam>``) in chunks and returns
 ``(N, P, D)`` float16 in dataset order; ``load_or_build_feature_bank`` caches it next to the dataset
