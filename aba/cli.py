@@ -166,6 +166,8 @@ def rollout(
     top_m: int = typer.Option(5, min=1, max=100, help="retrieved ID observations averaged into ẑ"),
     entropy_threshold: float = typer.Option(0.6, min=0.0, help="ask the expert while the mode entropy (nats) is above"),
     expert_timeout: float = typer.Option(30.0, min=0.1, help="seconds the expert gateway waits before its fallback"),
+    splice_proprio: bool = typer.Option(False, "--splice-proprio",
+                                        help="ablation: ẑ with the current proprioception instead of the retrieved"),
 ) -> None:
     """Run closed-loop episodes through the real services and report sub-goals (and, for aba, feedback)."""
     import json
@@ -182,7 +184,7 @@ def rollout(
         check_inputs(task, [condition], [method], backend, catalog or [], expert_file or [])
     except InputError as exc:
         raise typer.BadParameter(str(exc)) from None
-    config = AbaConfig(top_m=top_m, entropy_threshold=entropy_threshold, backend=backend)
+    config = AbaConfig(top_m=top_m, entropy_threshold=entropy_threshold, backend=backend, current_proprio=splice_proprio)
     out = Console(stderr=True, highlight=False)
     frames: list = []
     inter = method in INTERVENTIONS
@@ -306,7 +308,12 @@ def evaluate(
     if report or report_only:
         from .report import write_report
 
-        records = [r for r in read_records(out / "records.jsonl") if r["key"] in {j.key for j in jobs}]
+        # --report-only: every record of the chosen tasks/conditions/methods, whatever its seed
+        # (e.g. 20 rollouts for some methods, 10 for others, from two invocations into one --out)
+        cells = {(j.task, j.condition, j.variant) for j in jobs}
+        wanted = {j.key for j in jobs}
+        records = [r for r in read_records(out / "records.jsonl")
+                   if (r["key"] in wanted) or (report_only and (r["task"], r["condition"], r["variant"]) in cells)]
         if not records:
             raise typer.BadParameter(f"no records in {out / 'records.jsonl'}", param_hint="--out")
         path = write_report(records, results_md, figures, command=_command_line())

@@ -18,9 +18,11 @@ controller is light: no model, no physics and no matching run in it.
 * ``policy-embed`` / ``dino-embed`` — the same intervention on OOD steps, with retrieval by cosine
   similarity of the policy embedding / of frozen foundation-model features, and no expert.
 
-ẑ keeps the current proprioception by default (``AbaConfig.current_proprio``): the policy's
-embedding is [camera features…, normalised proprioception (10)], and only the camera part comes
-from the analogy; the robot's own state is known, not OOD (see the README for the measured effect).
+ẑ is the mean of the retrieved E(o) *whole*, as in the paper: the policy's embedding is [camera
+features…, normalised proprioception (10)], and the retrieved rows' proprioception comes along
+with their images. ``AbaConfig.current_proprio=True`` splices in the robot's current
+proprioception instead; on hard object-in-cup placements that made grasps miss (the averaged
+images and the current pose disagree), so it is off by default (README, "The ABA loop").
 """
 
 from __future__ import annotations
@@ -55,7 +57,7 @@ class AbaConfig:
     max_refinements: int = 1  # expert refinements per OOD step, after the first description
     max_reasks: int = 2  # re-asks after an answer that does not parse, per question
     backend: str = "sim"  # segmentation of the OOD side: sim | cv
-    current_proprio: bool = True  # ẑ's proprioception part = the current one (see module docstring)
+    current_proprio: bool = False  # True: ẑ's proprioception part = the current one (see module docstring)
     shadow_aba: bool = False  # baselines: also compute ABA's retrieval at each OOD step (retrieval analysis)
 
 
