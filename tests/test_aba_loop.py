@@ -178,3 +178,27 @@ def test_bad_match_requests_get_clear_errors_and_the_worker_goes_on() -> None:
         finally:
             pool.close()
             session.close()
+
+
+def test_empty_candidate_set_relaxes_by_default_and_errors_when_asked() -> None:
+    specs = [ProcessSpec("matcher", "matcher-relax", (*MATCHER_ARGS, "--lambda-q", "0.0001")),
+             ProcessSpec("matcher", "matcher-strict", (*MATCHER_ARGS, "--lambda-q", "0.0001", "--on-empty", "error"))]
+    with _launch(specs) as launcher:
+        launcher.wait_ready(90)
+        session = open_session(client_config(launcher.endpoint))
+        keys = Keys(launcher.namespace)
+        try:
+            from aba.clients import query
+            from aba_proto import MatchReply
+
+            img, seg = np.zeros((96, 96, 3), np.uint8), np.zeros((96, 96), np.uint8)
+            far = np.array([5, 5, 5, 1, 0, 0, 0, 1, 0, 0.04], np.float32)  # 5 m away from every ID pose
+            req = MatchRequest("r", "e", 0, TASK, "match doritos with m&ms", proprio=far,
+                               images={"front": img, "wrist": img}, segmentation={"front": seg, "wrist": seg})
+            reply = query(session, keys.matcher_match("matcher-relax"), req, MatchReply)
+            assert reply.relaxed and len(reply.traj_ids) > 0  # every trajectory's nearest row, flagged
+            with pytest.raises(ServiceError) as err:
+                query(session, keys.matcher_match("matcher-strict"), req, MatchReply)
+            assert err.value.code == "no-candidates" and "λ_q" in str(err.value)
+        finally:
+            session.close()
