@@ -88,18 +88,52 @@ def busy_processes() -> list[str]:
     return [ln for ln in out.splitlines() if ln and int(ln.split(None, 1)[0]) != me]
 
 
-def wait_until_quiet(max_wait_s: float, poll_s: float = 60.0, log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Poll every ``poll_s`` until no other long job runs, at most ``max_wait_s``; what was seen."""
+def activity(sample_s: float = 5.0, top: int = 5) -> dict[str, Any]:
+    """CPU the *other* processes use over ``sample_s`` seconds: machine busy cores (from /proc/stat)
+    and the busiest processes (not this one) with their command lines."""
+    me = os.getpid()
+
+    def snap() -> dict[int, float]:
+        out = {}
+        for d in Path("/proc").iterdir():
+            if d.name.isdigit() and int(d.name) != me:
+                v = _proc_cpu_s(int(d.name))
+                if np.isfinite(v):
+                    out[int(d.name)] = v
+        return out
+
+    m0, p0, t0 = _machine_cpu(), snap(), time.perf_counter()
+    time.sleep(sample_s)
+    m1, p1, wall = _machine_cpu(), snap(), time.perf_counter() - t0
+    ncpu = os.cpu_count() or 1
+    machine = (m1[0] - m0[0]) / (m1[1] - m0[1]) * ncpu if m1[1] > m0[1] else float("nan")
+    procs = sorted(((p1[p] - p0[p]) / wall, p) for p in p1 if p in p0 and p1[p] > p0[p])[::-1][:top]
+    busiest = []
+    for cores, pid in procs:
+        with contextlib.suppress(OSError):
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
+            busiest.append({"pid": pid, "cores": round(cores, 3), "cmd": cmd[:160]})
+    return {"sample_s": sample_s, "busy_cores": round(machine, 3), "busiest": busiest}
+
+
+def wait_until_quiet(max_wait_s: float, poll_s: float = 60.0, log: Callable[[str], None] = print,
+                     max_busy_cores: float = 0.3) -> dict[str, Any]:
+    """Poll every ``poll_s`` until no other long job runs (no ``aba.cli rollout`` process and the
+    other processes use at most ``max_busy_cores``), at most ``max_wait_s``; what was seen."""
     t0 = time.monotonic()
     first = busy_processes()
+    act = activity()
+    first_act = act
     busy = first
-    while busy and time.monotonic() - t0 < max_wait_s:
-        log(f"waiting for {len(busy)} other job(s) to finish ({(time.monotonic() - t0) / 60:.0f} of "
-            f"{max_wait_s / 60:.0f} min): {busy[0][:120]}")
+    while (busy or act["busy_cores"] > max_busy_cores) and time.monotonic() - t0 < max_wait_s:
+        what = busy[0] if busy else (act["busiest"][0]["cmd"] if act["busiest"] else "?")
+        log(f"waiting for the machine to be quiet ({(time.monotonic() - t0) / 60:.0f} of {max_wait_s / 60:.0f} min; "
+            f"others use {act['busy_cores']:.2f} cores): {what[:110]}")
         time.sleep(min(poll_s, max(0.0, max_wait_s - (time.monotonic() - t0))))
-        busy = busy_processes()
-    return {"waited_s": round(time.monotonic() - t0, 1), "max_wait_s": max_wait_s, "busy_at_start": first,
-            "busy_when_started": busy, "quiet": not busy}
+        busy, act = busy_processes(), activity()
+    return {"waited_s": round(time.monotonic() - t0, 1), "max_wait_s": max_wait_s, "max_busy_cores": max_busy_cores,
+            "busy_at_start": first, "activity_at_start": first_act, "busy_when_started": busy,
+            "activity_when_started": act, "quiet": not busy and act["busy_cores"] <= max_busy_cores}
 
 
 def _proc_cpu_s(pid: int) -> float:
@@ -488,6 +522,7 @@ def run_benchmark(tasks: Sequence[str] = TASKS, backends: Sequence[str] = BACKEN
         "benchmark": "aba bench aba", "command": command_line or shlex.join(["python", *sys.argv]),
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "machine": _machine(),
         "load_before": list(os.getloadavg()), "busy_before": busy_processes(),
+        "others_before": activity(2.0),
         "settings": {"tasks": list(tasks), "backends": list(backends), "checkpoints": str(root),
                      "detector_queries": detector_queries, "detector_service_queries": detector_service_queries,
                      "detector_noise": noise, "matcher_queries": queries, "matcher_service_queries": service_queries,
@@ -577,6 +612,7 @@ def run_benchmark(tasks: Sequence[str] = TASKS, backends: Sequence[str] = BACKEN
                     b["ratio"] = round(b["2"]["requests_per_s"] / b["1"]["requests_per_s"], 3)
     rep["load_after"] = list(os.getloadavg())
     rep["busy_after"] = busy_processes()
+    rep["others_after"] = activity(2.0)
     rep["duration_s"] = round(time.perf_counter() - t_start, 1)
     rep["targets"] = _targets(rep)
     return rep

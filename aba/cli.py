@@ -52,7 +52,7 @@ def up(
     namespace: str = typer.Option("sim0", help="key namespace (aba/<namespace>/...)"),
     matchers: int = typer.Option(1, min=1, max=64, help="number of matcher worker processes"),
     router: str | None = typer.Option(None, help="attach to an external zenohd (e.g. tcp/127.0.0.1:7447) instead of the embedded hub"),
-    timeout: float = typer.Option(30.0, min=1.0, help="seconds to wait for every service to announce liveliness"),
+    timeout: float = typer.Option(60.0, min=1.0, help="seconds to wait for every service to announce liveliness"),
     quiet: bool = typer.Option(False, "--quiet", help="do not stream the services' logs"),
     expert: str = typer.Option("oracle", help="oracle: the simulated expert; none: answer yourself with `aba expert`"),
 ) -> None:

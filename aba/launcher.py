@@ -175,7 +175,7 @@ class Launcher:
         if proc.poll() is None:
             os.kill(proc.pid, sig)
 
-    def stop(self, grace: float = 5.0) -> None:
+    def stop(self, grace: float = 10.0) -> None:
         """SIGTERM every process we started, SIGKILL what is left after ``grace`` seconds."""
         for proc in self.procs.values():
             if proc.poll() is None:

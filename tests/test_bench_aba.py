@@ -52,6 +52,7 @@ def test_in_process_report_on_shipped_checkpoints() -> None:
 def test_wait_until_quiet_returns_at_once_without_waiting() -> None:
     seen = wait_until_quiet(0.0)
     assert seen["waited_s"] < 30 and isinstance(seen["busy_at_start"], list)
+    assert seen["activity_at_start"]["busy_cores"] >= 0 and isinstance(seen["quiet"], bool)
 
 
 @pytest.mark.integration
