@@ -272,11 +272,12 @@ def evaluate(
     results_md: Path = typer.Option(Path("RESULTS.md"), help="where --report writes the results report"),
     figures: Path = typer.Option(Path("docs") / "results" / "eval", help="where --report writes PNGs and CSVs"),
     max_minutes: float | None = typer.Option(None, min=0.1, help="stop (resumably) after this long"),
+    lambda_q: float | None = typer.Option(None, min=0.001, help="the matcher's proprioceptive filter radius λ_q (m)"),
 ) -> None:
     """The paper's protocol: every condition × method × N rollouts through the real services; resumable."""
     from services.sim.catalog import TASKS
 
-    from .evaluate import METHOD_VARIANTS, plan_jobs, read_records, run_eval
+    from .evaluate import METHOD_VARIANTS, plan_jobs, read_invocations, read_records, run_eval
     from .experiment import InputError, check_inputs
 
     tasks = tasks or list(TASKS)
@@ -300,7 +301,7 @@ def evaluate(
     if not report_only:
         try:
             records = run_eval(jobs, out, workers, checkpoints, catalog or [], expert_file or [], console=console,
-                               max_wall_s=None if max_minutes is None else max_minutes * 60)
+                               max_wall_s=None if max_minutes is None else max_minutes * 60, lambda_q=lambda_q)
         except RuntimeError as exc:
             console.print(f"[red]{exc}[/]")
             raise typer.Exit(1) from None
@@ -316,7 +317,8 @@ def evaluate(
                    if (r["key"] in wanted) or (report_only and (r["task"], r["condition"], r["variant"]) in cells)]
         if not records:
             raise typer.BadParameter(f"no records in {out / 'records.jsonl'}", param_hint="--out")
-        path = write_report(records, results_md, figures, command=_command_line())
+        path = write_report(records, results_md, figures, command=_command_line(),
+                            invocations=read_invocations(out))
         console.print(f"report: {path}; figures and tables in {figures}")
 
 

@@ -115,7 +115,8 @@ def _worker(index: int, jobs: mp.Queue, results: mp.Queue, opts: dict[str, Any])
     logging.basicConfig(level=logging.WARNING)
     options = SystemOptions(checkpoints=Path(opts["checkpoints"]), catalog=[Path(p) for p in opts["catalog"]],
                             expert_file=[Path(p) for p in opts["expert_file"]], preload=tuple(opts["tasks"]),
-                            namespace=f"eval{index}-{os.getpid()}", log_path=Path(opts["out"]) / f"services-{index}.log")
+                            namespace=f"eval{index}-{os.getpid()}", log_path=Path(opts["out"]) / f"services-{index}.log",
+                            lambda_q=opts.get("lambda_q"))
     try:
         with System(options) as system:
             results.put(("ready", index, None))
@@ -125,15 +126,54 @@ def _worker(index: int, jobs: mp.Queue, results: mp.Queue, opts: dict[str, Any])
                     break
                 config = AbaConfig(backend=job.backend, shadow_aba=job.method in ("policy-embed", "dino-embed"))
                 rec = system.episode(job.task, job.condition, job.seed, job.method, config).to_json()
-                rec.update(key=job.key, group=job.group, variant=job.variant, worker=index)
+                rec.update(key=job.key, group=job.group, variant=job.variant, worker=index,
+                           lambda_q=opts.get("lambda_q"))
                 results.put(("done", index, rec))
     except Exception as exc:  # reported to the parent, which stops the run
         results.put(("failed", index, f"{type(exc).__name__}: {exc}"))
 
 
+INVOCATIONS_FILE = "invocations.jsonl"
+
+
+def _log_invocation(out: Path, t0: float, finished: int, workers: int, lambda_q: float | None,
+                    failed: str | None) -> None:
+    """Append this run's command line, commit and wall time to ``<out>/invocations.jsonl``."""
+    import datetime
+    import shlex
+    import subprocess
+    import sys
+
+    try:
+        git = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10,
+                             check=False).stdout.strip()
+    except OSError:
+        git = ""
+    wall = time.monotonic() - t0
+    started = datetime.datetime.now(datetime.UTC) - datetime.timedelta(seconds=wall)
+    entry = {"command": "aba " + " ".join(shlex.quote(a) for a in sys.argv[1:]), "git": git,
+             "started": started.strftime("%Y-%m-%d %H:%M"), "wall_s": round(wall, 1), "rollouts_run": finished,
+             "workers": workers, "lambda_q": lambda_q, "cpus": os.cpu_count(), "incomplete": failed or ""}
+    with (out / INVOCATIONS_FILE).open("a") as f:
+        f.write(json.dumps(entry) + "\n")
+
+
+def read_invocations(out: Path) -> list[dict[str, Any]]:
+    path = out / INVOCATIONS_FILE
+    if not path.is_file():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return rows
+
+
 def run_eval(jobs: list[Job], out: Path, workers: int = 2, checkpoints: Path = Path("checkpoints"),
              catalog: Sequence[Path] = (), expert_file: Sequence[Path] = (), console: Any = None,
-             max_wall_s: float | None = None) -> list[dict[str, Any]]:
+             max_wall_s: float | None = None, lambda_q: float | None = None) -> list[dict[str, Any]]:
     """Run the jobs not yet in ``<out>/records.jsonl``; returns every record of ``jobs``."""
     from rich.progress import (
         BarColumn,
@@ -157,7 +197,7 @@ def run_eval(jobs: list[Job], out: Path, workers: int = 2, checkpoints: Path = P
         rq: mp.Queue = ctx.Queue()
         opts = {"checkpoints": str(checkpoints), "catalog": [str(p) for p in catalog],
                 "expert_file": [str(p) for p in expert_file], "tasks": sorted({j.task for j in pending}),
-                "out": str(out)}
+                "out": str(out), "lambda_q": lambda_q}
         n = max(1, min(workers, len(pending)))
         procs = [ctx.Process(target=_worker, args=(i, jq, rq, opts), daemon=True) for i in range(n)]
         for p in procs:
@@ -168,12 +208,12 @@ def run_eval(jobs: list[Job], out: Path, workers: int = 2, checkpoints: Path = P
             jq.put(None)
         t0 = time.monotonic()
         failed: str | None = None
+        finished = 0
         columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                    TextColumn("ETA"), TimeRemainingColumn())
         try:
             with Progress(*columns, console=console) as bar, path.open("a") as f:
                 task = bar.add_task(f"eval ({n} workers, {len(done)} already done)", total=len(pending))
-                finished = 0
                 while finished < len(pending):
                     if max_wall_s is not None and time.monotonic() - t0 > max_wall_s:
                         failed = f"stopped after {max_wall_s:.0f} s (--max-minutes); run again to resume"
@@ -203,6 +243,7 @@ def run_eval(jobs: list[Job], out: Path, workers: int = 2, checkpoints: Path = P
                 p.join(15)
                 if p.is_alive():
                     p.kill()
+        _log_invocation(out, t0, finished, n, lambda_q, failed)
         if failed:
             raise RuntimeError(f"evaluation incomplete: {failed} (records so far in {path}; rerun to resume)")
     wanted = {j.key for j in jobs}

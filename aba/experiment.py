@@ -40,6 +40,7 @@ class SystemOptions:
     connect: str | None = None  # join a running system instead of starting one
     log_path: Path = field(default_factory=lambda: Path("runs") / "services.log")
     ready_timeout: float = 90.0
+    lambda_q: float | None = None  # the matcher's proprioceptive filter radius (m); None: the matcher's default
 
 
 def check_inputs(task: str, conditions: Sequence[str], methods: Sequence[str] = (), backend: str = "sim",
@@ -82,7 +83,8 @@ class System:
         ck = ["--checkpoints", str(o.checkpoints)]
         cat = [a for f in o.catalog for a in ("--catalog", str(f))]
         preload = [a for t in o.preload for a in ("--preload", t)] or ["--no-preload"]
-        extra = {"policy": ck, "detector": ck, "sim": cat, "matcher": [*ck, *preload, *cat],
+        lq = [] if o.lambda_q is None else ["--lambda-q", str(o.lambda_q)]
+        extra = {"policy": ck, "detector": ck, "sim": cat, "matcher": [*ck, *preload, *cat, *lq],
                  "expert": ["--timeout", str(o.expert_timeout), *[a for f in o.expert_file for a in ("--expert-file", str(f))]]}
         return default_specs(o.matchers, extra)
 

@@ -900,8 +900,10 @@ def _expected_missing(d: Data) -> list[str]:
     return missing
 
 
-def write_report(records: list[dict], results_md: Path, figures: Path, command: str) -> Path:
-    """Write RESULTS.md at ``results_md`` and the CSVs and PNGs into ``figures``; returns ``results_md``."""
+def write_report(records: list[dict], results_md: Path, figures: Path, command: str,
+                 invocations: list[dict] | None = None) -> Path:
+    """Write RESULTS.md at ``results_md`` and the CSVs and PNGs into ``figures``; returns ``results_md``.
+    ``invocations``: the ``aba eval`` runs that wrote the records (``<out>/invocations.jsonl``)."""
     results_md, figures = Path(results_md), Path(figures)
     figures.mkdir(parents=True, exist_ok=True)
     results_md.parent.mkdir(parents=True, exist_ok=True)
@@ -968,6 +970,14 @@ def write_report(records: list[dict], results_md: Path, figures: Path, command: 
     add(f"- Machine: {prov['machine']}")
     add(f"- Date: {prov['date']}; rollout wall time summed over rollouts {wall / 3600:.2f} h")
     add("- Intervals: Wilson score 95 % intervals of the success proportion; feedback: mean ± standard error.\n")
+    if invocations:
+        add("The evaluation runs that wrote these records (from `invocations.jsonl`, wall-clock on this machine):\n")
+        add("| started (UTC) | command | git | workers | rollouts run | wall |")
+        add("|---|---|---|---:|---:|---:|")
+        for inv in invocations:
+            add(f"| {inv.get('started', '')} | `{inv.get('command', '')}` | {inv.get('git', '')} | "
+                f"{inv.get('workers', '')} | {inv.get('rollouts_run', '')} | {float(inv.get('wall_s', 0)) / 60:.1f} min |")
+        add("")
     add("Methods:\n")
     for v in d.variants:
         add(f"- **{LABELS.get(v, v)}** (`{v}`): {DESCRIPTIONS.get(v, 'unknown variant')}")
