@@ -298,6 +298,11 @@ def evaluate(
     except InputError as exc:
         raise typer.BadParameter(str(exc)) from None
     jobs = plan_jobs(tasks, conditions, variants, episodes, seed, catalog or [])
+
+    def _interrupt(*_: object) -> None:
+        raise KeyboardInterrupt  # SIGTERM stops the evaluation like Ctrl-C: workers ended, records kept
+
+    signal.signal(signal.SIGTERM, _interrupt)
     if not report_only:
         try:
             records = run_eval(jobs, out, workers, checkpoints, catalog or [], expert_file or [], console=console,

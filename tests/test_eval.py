@@ -57,7 +57,9 @@ def test_eval_end_to_end_with_resume_after_interruption(tmp_path: Path) -> None:
             break
         time.sleep(0.2)
     assert proc.poll() is None, proc.communicate()[0][-3000:]
-    os.killpg(proc.pid, signal.SIGINT)  # interrupt, as Ctrl-C would (only the group we started)
+    # interrupt (SIGTERM: a background job may have SIGINT ignored; `aba eval` treats both alike),
+    # signalling only the process group we started
+    os.killpg(proc.pid, signal.SIGTERM)
     try:
         proc.wait(60)
     except subprocess.TimeoutExpired:
