@@ -116,13 +116,13 @@ def test_unparseable_expert_text_is_sent_back_and_rephrased(tmp_path: Path) -> N
     assert not rec.reason.startswith("error") and rec.success, rec
 
 
-def test_expert_that_never_answers_times_out_to_the_fallback() -> None:
+def test_expert_that_never_answers_times_out_to_the_fallback(tmp_path: Path) -> None:
     with _launch(_specs(expert=None)) as launcher:
         launcher.wait_ready(90)
         # a real person at `aba expert` who never types: the gateway times out after 1 s
         human = subprocess.Popen([sys.executable, "-m", "aba.cli", "expert", "--connect", launcher.endpoint,
                                   "--namespace", launcher.namespace, "--timeout", "1"],
-                                 stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
+                                 stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tmp_path)
         try:
             session = open_session(client_config(launcher.endpoint))
             try:
