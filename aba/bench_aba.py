@@ -111,7 +111,8 @@ def activity(sample_s: float = 5.0, top: int = 5) -> dict[str, Any]:
     busiest = []
     for cores, pid in procs:
         with contextlib.suppress(OSError):
-            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            cmd = " ".join(cmd.split())
             busiest.append({"pid": pid, "cores": round(cores, 3), "cmd": cmd[:160]})
     return {"sample_s": sample_s, "busy_cores": round(machine, 3), "busiest": busiest}
 
@@ -145,6 +146,19 @@ def _proc_cpu_s(pid: int) -> float:
         return float("nan")
 
 
+def _threads_cpu_s(pid: int) -> dict[str, float]:
+    """Per thread of ``pid``: '<tid> <name>' → utime + stime seconds."""
+    out = {}
+    with contextlib.suppress(OSError):
+        for d in Path(f"/proc/{pid}/task").iterdir():
+            with contextlib.suppress(OSError, IndexError, ValueError):
+                raw = (d / "stat").read_text()
+                name = raw[raw.index("(") + 1: raw.rindex(")")]
+                f = raw.rsplit(")", 1)[1].split()
+                out[f"{d.name} {name}"] = (int(f[11]) + int(f[12])) / _CLK_TCK
+    return out
+
+
 def _machine_cpu() -> tuple[float, float]:
     """(busy, total) jiffies of all CPUs from /proc/stat."""
     try:
@@ -163,13 +177,15 @@ def _self_cpu_s() -> float:
 class CpuWindow:
     """CPU used by this process, each launched process and the whole machine over a window."""
 
-    def __init__(self, procs: dict[str, int]) -> None:
+    def __init__(self, procs: dict[str, int], thread_detail: Sequence[str] = ()) -> None:
         self.procs = procs
+        self.detail = [n for n in thread_detail if n in procs]
 
     def __enter__(self) -> CpuWindow:
         self.t0 = time.perf_counter()
         self.self0 = _self_cpu_s()
         self.p0 = {n: _proc_cpu_s(p) for n, p in self.procs.items()}
+        self.th0 = {n: _threads_cpu_s(self.procs[n]) for n in self.detail}
         self.m0 = _machine_cpu()
         self.load0 = os.getloadavg()
         return self
@@ -178,6 +194,8 @@ class CpuWindow:
         self.wall = time.perf_counter() - self.t0
         self.self_s = _self_cpu_s() - self.self0
         self.p_s = {n: _proc_cpu_s(p) - self.p0[n] for n, p in self.procs.items()}
+        th1 = {n: _threads_cpu_s(self.procs[n]) for n in self.detail}
+        self.th_s = {n: {t: v - self.th0[n].get(t, 0.0) for t, v in th1[n].items()} for n in self.detail}
         m1 = _machine_cpu()
         self.machine = ((m1[0] - self.m0[0]) / (m1[1] - self.m0[1]) * (os.cpu_count() or 1)
                         if m1[1] > self.m0[1] else float("nan"))
@@ -188,9 +206,13 @@ class CpuWindow:
         w = max(self.wall, 1e-9)
         per = {n: round(s / w, 3) for n, s in self.p_s.items()}
         ours = self.self_s / w + sum(v for v in per.values() if np.isfinite(v))
+        threads = {n: {t: round(v / w, 3) for t, v in sorted(d.items(), key=lambda kv: -kv[1]) if v / w >= 0.005}
+                   for n, d in self.th_s.items()}
         return {"wall_s": round(self.wall, 3), "hub_and_clients_cores": round(self.self_s / w, 3),
                 "processes_cores": per, "machine_busy_cores": round(self.machine, 3),
-                "other_jobs_cores": round(self.machine - ours, 3), "loadavg_1m": [self.load0[0], self.load1[0]]}
+                "other_jobs_cores": round(self.machine - ours, 3), "loadavg_1m": [self.load0[0], self.load1[0]],
+                # per thread ('<tid> <name>') of each matcher worker, threads above 0.005 cores
+                "worker_threads_cores": threads}
 
 
 class Phases:
@@ -271,27 +293,41 @@ def detector_queries(bank_z: np.ndarray, n: int, noise: float, seed: int = 0) ->
     rng = np.random.default_rng(seed)
     rows = rng.integers(0, len(bank_z), n)
     std = bank_z.std(0, keepdims=True)
-    return (bank_z[rows] + noise * std * rng.standard_normal((n, bank_z.shape[1]))).astype(np.float32)
+    scale = rng.uniform(0.0, noise, (n, 1))  # from exact bank rows (ID) to far off (OOD)
+    return (bank_z[rows] + scale * std * rng.standard_normal((n, bank_z.shape[1]))).astype(np.float32)
 
 
 def bench_detector_inprocess(ckpt_dir: Path, queries: int, noise: float, warmup: int = 20,
                              advance: Callable[[int], None] = lambda n=1: None) -> dict[str, Any]:
+    from threadpoolctl import threadpool_limits
+
     from services.detector.service import load_detector
 
     det, bank = load_detector(ckpt_dir)
     zs = detector_queries(bank.z, queries + warmup, noise)
-    lat, flagged = [], 0
-    for i, z in enumerate(zs):
-        t = time.perf_counter_ns()
-        _s, ood, _n = det.score(z)
-        dt = (time.perf_counter_ns() - t) / 1e3
-        if i >= warmup:
-            lat.append(dt)
-            flagged += bool(ood[0])
-            advance(1)
+
+    def timed(count: bool) -> tuple[list[float], list[float], int]:
+        lat, cpu, flagged = [], [], 0
+        for i, z in enumerate(zs):
+            t, c = time.perf_counter_ns(), time.process_time_ns()
+            _s, ood, _n = det.score(z)
+            dt, dc = (time.perf_counter_ns() - t) / 1e3, (time.process_time_ns() - c) / 1e3
+            if i >= warmup:
+                lat.append(dt)
+                cpu.append(dc)
+                flagged += bool(ood[0])
+                if count:
+                    advance(1)
+        return lat, cpu, flagged
+
+    lat, cpu, flagged = timed(True)  # as the detector service runs it (numpy's default BLAS threads)
+    with threadpool_limits(1, user_api="blas"):
+        lat1, cpu1, _f = timed(False)
     return {"bank_rows": len(bank), "dim": int(bank.z.shape[1]), "threshold": round(det.threshold, 5),
-            "k": det.calibration.k, "noise": noise, "ood_fraction": round(flagged / max(1, len(lat)), 3),
-            "latency_us": _stats(lat, 1)}
+            "k": det.calibration.k, "noise_max": noise, "ood_fraction": round(flagged / max(1, len(lat)), 3),
+            "latency_us": _stats(lat, 1), "cpu_us_p50": round(float(np.median(cpu)), 1),
+            # the same calls with BLAS limited to one thread (threadpoolctl), for comparison
+            "blas_1_thread": {"latency_us": _stats(lat1, 1), "cpu_us_p50": round(float(np.median(cpu1)), 1)}}
 
 
 def bench_detector_service(session: Any, keys: Any, task: str, ckpt_dir: Path, queries: int, noise: float,
@@ -402,7 +438,7 @@ def pool_throughput(pool: Any, task: str, text: str, observations: list[dict[str
     workers = [threading.Thread(target=client, daemon=True) for _ in range(threads)]
     for w in workers:
         w.start()
-    with CpuWindow(procs) as win:
+    with CpuWindow(procs, [n for n in procs if n.startswith("matcher")]) as win:
         start.wait()
         for w in workers:
             w.join()
@@ -411,6 +447,26 @@ def pool_throughput(pool: Any, task: str, text: str, observations: list[dict[str
             "completed": len(lat), "errors": len(errors), "first_error": errors[0] if errors else "",
             "requests_per_s": round(len(lat) / win.wall, 3), "latency_ms": _stats(lat),
             "served_per_worker": served, "retries": pool.retries - retries0, "cpu": win.report()}
+
+
+def pool_diagnosis(one: dict[str, Any], two: dict[str, Any]) -> dict[str, Any]:
+    """Where the 2-worker throughput went: CPU granted to the workers, requests per worker-core
+    second (the pool's efficiency, independent of how much CPU the machine could give), and the CPU
+    taken by the hub + clients and by other jobs."""
+    def cores(r: dict[str, Any]) -> float:
+        return float(sum(v for k, v in r["cpu"]["processes_cores"].items() if k.startswith("matcher")))
+
+    c1, c2 = cores(one), cores(two)
+    e1 = one["requests_per_s"] / c1 if c1 > 0 else float("nan")
+    e2 = two["requests_per_s"] / c2 if c2 > 0 else float("nan")
+    others = max(one["cpu"]["other_jobs_cores"], two["cpu"]["other_jobs_cores"])
+    hub = two["cpu"]["hub_and_clients_cores"]
+    return {"worker_cores": [round(c1, 3), round(c2, 3)],
+            "requests_per_worker_core_s": [round(e1, 2), round(e2, 2)],
+            "per_core_efficiency_2_over_1": round(e2 / e1, 3) if e1 > 0 else float("nan"),
+            "hub_and_clients_cores_at_2": hub, "other_jobs_cores_max": others,
+            "cores_left_for_2_workers": round((os.cpu_count() or 1) - hub - max(others, 0.0), 3),
+            "limited_by_other_jobs": bool(others > 0.3)}
 
 
 # ----------------------------------------------------------------------------- the system
@@ -610,6 +666,7 @@ def run_benchmark(tasks: Sequence[str] = TASKS, backends: Sequence[str] = BACKEN
             for b in rep["pool"]["backends"].values():
                 if "1" in b and "2" in b and b["1"]["requests_per_s"] > 0:
                     b["ratio"] = round(b["2"]["requests_per_s"] / b["1"]["requests_per_s"], 3)
+                    b["diagnosis"] = pool_diagnosis(b["1"], b["2"])
     rep["load_after"] = list(os.getloadavg())
     rep["busy_after"] = busy_processes()
     rep["others_after"] = activity(2.0)
