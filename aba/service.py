@@ -208,6 +208,28 @@ class Service:
             self.close()
 
 
+def single_threaded_numerics() -> None:
+    """One thread for BLAS/OpenMP, OpenCV and torch in this process: a CPU-bound service scales by
+    processes, and idle spin-waiting pool threads slow everything down on a busy 2-core machine."""
+    from threadpoolctl import threadpool_limits
+
+    global _THREAD_LIMITS
+    _THREAD_LIMITS = threadpool_limits(limits=1)  # kept alive for the life of the process
+    try:
+        import cv2
+
+        cv2.setNumThreads(1)
+    except ImportError:  # pragma: no cover - opencv is a dependency
+        pass
+    import sys
+
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
+
+
+_THREAD_LIMITS: object = None
+
+
 class RequestError(Exception):
     """A well-formed request that the service cannot serve (e.g. unknown condition)."""
 

@@ -12,7 +12,7 @@ import argparse
 import threading
 from pathlib import Path
 
-from aba.service import RequestError, Service
+from aba.service import RequestError, Service, single_threaded_numerics
 from aba.transport import TransportConfig
 from aba_proto import Embedding, OODVerdict
 from services.policy.embedding_bank import BankError, EmbeddingBank, load_bank
@@ -54,6 +54,7 @@ class DetectorService(Service):
         self._lock = threading.Lock()
 
     def setup(self) -> None:
+        single_threaded_numerics()  # one query at a time is fastest; BLAS threads spin-wait on a busy core
         self._publish = self.publisher(self.keys.detector_verdict)
         self.queryable(self.keys.detector_score, Embedding, self._score)
 

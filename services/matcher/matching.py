@@ -499,7 +499,7 @@ class Matcher:
         key = tuple(cands.rows.tolist())
         if callable(plans):
             hit = self._modes.get(key)
-            if hit is not None and hit[0] is plans:
+            if hit is not None and hit[0] == plans:  # == : a bound method is a new object per access
                 self._modes.move_to_end(key)
                 return hit[1]
         a = np.asarray(plans(cands.rows) if callable(plans) else plans)

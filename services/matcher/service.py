@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from aba.service import RequestError, Service
+from aba.service import RequestError, Service, single_threaded_numerics
 from aba.transport import TransportConfig
 from aba_proto import MatchReply, MatchRequest
 from aba_proto.language import TEMPLATES_HELP, LanguageError
@@ -62,6 +62,9 @@ class MatcherService(Service):
         self._latency: list[float] = []
 
     def setup(self) -> None:
+        import torch  # noqa: F401  (the DINOEmbed features; imported here so its threads are limited too)
+
+        single_threaded_numerics()
         for task in self.preload:  # a task that cannot load is reported and answered with errors later
             try:
                 self.side(task).matcher("sim")
