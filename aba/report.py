@@ -704,7 +704,12 @@ def compute_checks(d: Data) -> list[Check]:
                         continue
                     compared += 1
                     if ra < rb:
-                        bad.append(f"{t} / {g}: {la} {_r(ra)} < {LABELS[b]} {_r(rb)}")
+                        ka, na = d.rate(d.group_cells.get((t, g, a), []))
+                        kb, nb = d.rate(d.group_cells.get((t, g, b), []))
+                        (_, hi_a), (lo_b, _) = wilson(ka, na), wilson(kb, nb)
+                        why = ("the 95 % intervals overlap: not a significant difference at these counts"
+                               if hi_a >= lo_b else "the 95 % intervals do not overlap")
+                        bad.append(f"{t} / {g}: {la} {_r(ra)} ({ka}/{na}) < {LABELS[b]} {_r(rb)} ({kb}/{nb}); {why}")
         checks.append(Check(f"{la} ≥ every baseline on every condition group (task success)",
                             None if compared == 0 else not bad, bad))
         # 2. ABA ≥ 80 % on every OOD condition

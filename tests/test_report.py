@@ -210,7 +210,8 @@ def test_checks_flag_planted_violations(report: tuple[Path, Path, str]) -> None:
 
     b = block("ABA ≥ every baseline")
     assert "**FAIL**" in b[0]
-    assert any("sweep-trash / OOD object: ABA 75 % < Vanilla 100 %" in line for line in b[1:])
+    assert any("sweep-trash / OOD object: ABA 75 % (" in line and "< Vanilla 100 % (" in line and "intervals" in line
+               for line in b[1:])
     assert not any("object-in-cup" in line for line in b[1:])
     b = block("ABA ≥ 80 %")
     assert "**FAIL**" in b[0] and any("sweep-trash / doritos: 75 %" in line for line in b[1:]) and len(b) == 2
