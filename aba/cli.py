@@ -104,7 +104,7 @@ def bank(
     indexes: bool = typer.Option(True, help="also build the matcher's sim and cv mask indexes"),
 ) -> None:
     """Build the ID side of a checkpoint: embedding bank, plan bank, OOD calibration, mask indexes."""
-    from services.detector.detector import CALIBRATION_FILE, calibrate
+    from services.detector.detector import CALIBRATION_FILE, calibrate_bank
     from services.matcher.id_side import mask_index_path
     from services.matcher.index import build_index
     from services.policy.embedding_bank import load_bank
@@ -114,7 +114,7 @@ def bank(
     ckpt = ckpt or Path("runs") / "policy" / task
     typer.echo(f"plan bank: {build_plan_bank(ckpt)}")
     b = load_bank(ckpt)
-    cal = calibrate(b.z, b.episode, model_sha256=str(b.meta.get("model_sha256", "")))
+    cal = calibrate_bank(b)
     typer.echo(f"OOD calibration: {cal.save(ckpt / CALIBRATION_FILE)} (λ = {cal.threshold:.4f} at α = {cal.alpha})")
     if indexes:
         for backend in ("sim", "cv"):
@@ -176,7 +176,7 @@ def rollout(
     from rich.progress import Progress
 
     from .clients import ServiceError
-    from .experiment import InputError, System, SystemOptions, check_inputs
+    from .experiment import InputError, System, SystemOptions, check_inputs, command_line
     from .rollout import INTERVENTIONS, AbaConfig, summarise
     from .video import AnnotatedVideo, write_gif
 
@@ -224,7 +224,7 @@ def rollout(
         from dataclasses import asdict
 
         doc = {"task": task, "condition": condition, "method": method, "backend": backend if method == "aba" else "",
-               "command": "aba rollout " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "aba rollout",
+               "command": command_line(),
                "config": asdict(config), "episodes": [r.to_json() for r in records],
                "summary": {"success_rate": summary.success_rate, **{f"subgoal_{k}": v for k, v in summary.subgoal_rates.items()},
                            "episodes": summary.episodes, "mean_steps": summary.mean_steps,
@@ -278,7 +278,7 @@ def evaluate(
     from services.sim.catalog import TASKS
 
     from .evaluate import METHOD_VARIANTS, plan_jobs, read_invocations, read_records, run_eval
-    from .experiment import InputError, check_inputs
+    from .experiment import InputError, check_inputs, command_line
 
     tasks = tasks or list(TASKS)
     variants = methods or list(METHOD_VARIANTS)
@@ -322,16 +322,9 @@ def evaluate(
                    if (r["key"] in wanted) or (report_only and (r["task"], r["condition"], r["variant"]) in cells)]
         if not records:
             raise typer.BadParameter(f"no records in {out / 'records.jsonl'}", param_hint="--out")
-        path = write_report(records, results_md, figures, command=_command_line(),
+        path = write_report(records, results_md, figures, command=command_line(),
                             invocations=read_invocations(out))
         console.print(f"report: {path}; figures and tables in {figures}")
-
-
-def _command_line() -> str:
-    import shlex
-    import sys
-
-    return "aba " + " ".join(shlex.quote(a) for a in sys.argv[1:])
 
 
 @app.command()

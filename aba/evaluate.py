@@ -140,9 +140,9 @@ def _log_invocation(out: Path, t0: float, finished: int, workers: int, lambda_q:
                     failed: str | None) -> None:
     """Append this run's command line, commit and wall time to ``<out>/invocations.jsonl``."""
     import datetime
-    import shlex
     import subprocess
-    import sys
+
+    from .experiment import command_line
 
     try:
         git = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10,
@@ -151,7 +151,7 @@ def _log_invocation(out: Path, t0: float, finished: int, workers: int, lambda_q:
         git = ""
     wall = time.monotonic() - t0
     started = datetime.datetime.now(datetime.UTC) - datetime.timedelta(seconds=wall)
-    entry = {"command": "aba " + " ".join(shlex.quote(a) for a in sys.argv[1:]), "git": git,
+    entry = {"command": command_line(), "git": git,
              "started": started.strftime("%Y-%m-%d %H:%M"), "wall_s": round(wall, 1), "rollouts_run": finished,
              "workers": workers, "lambda_q": lambda_q, "cpus": os.cpu_count(), "incomplete": failed or ""}
     with (out / INVOCATIONS_FILE).open("a") as f:

@@ -24,6 +24,14 @@ from .rollout import INTERVENTIONS, METHODS, AbaConfig, ChunkInfo, EpisodeRecord
 from .transport import client_config, free_port, open_session
 
 
+def command_line() -> str:
+    """This process's ``aba`` command line, shell-quoted (for records and reports)."""
+    import shlex
+    import sys
+
+    return shlex.join(["aba", *sys.argv[1:]])
+
+
 class InputError(ValueError):
     """A bad task, condition, method, backend or user file, found before anything starts."""
 

@@ -22,6 +22,7 @@ import json
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -116,3 +117,9 @@ class OODDetector:
             raise ValueError("embedding has non-finite values")
         scores, nearest = knn_similarity(self.bank_unit, z, self.calibration.k)
         return scores, scores < self.threshold, nearest
+
+
+def calibrate_bank(bank: Any, alpha: float = 0.05, k: int = 1) -> Calibration:
+    """:func:`calibrate` on an embedding bank (``services.policy.embedding_bank``), tagged with its
+    checkpoint's sha256."""
+    return calibrate(bank.z, bank.episode, alpha=alpha, k=k, model_sha256=str(bank.meta.get("model_sha256", "")))

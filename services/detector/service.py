@@ -17,7 +17,7 @@ from aba.transport import TransportConfig
 from aba_proto import Embedding, OODVerdict
 from services.policy.embedding_bank import BankError, EmbeddingBank, load_bank
 
-from .detector import CALIBRATION_FILE, Calibration, OODDetector, calibrate
+from .detector import CALIBRATION_FILE, Calibration, OODDetector, calibrate_bank
 
 DEFAULT_CHECKPOINTS = Path("checkpoints")
 BANK_FILE = "embedding_bank.npz"
@@ -38,7 +38,7 @@ def load_detector(ckpt_dir: Path, alpha: float = 0.05, k: int = 1) -> tuple[OODD
             raise RequestError(f"{cal_path} was calibrated for another checkpoint; delete it to recalibrate",
                                code="stale-calibration")
     else:
-        cal = calibrate(bank.z, bank.episode, alpha=alpha, k=k, model_sha256=sha)
+        cal = calibrate_bank(bank, alpha=alpha, k=k)
         cal.save(cal_path)
     return OODDetector(bank.z, cal), bank
 
