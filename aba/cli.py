@@ -273,6 +273,10 @@ def evaluate(
     figures: Path = typer.Option(Path("docs") / "results" / "eval", help="where --report writes PNGs and CSVs"),
     max_minutes: float | None = typer.Option(None, min=0.1, help="stop (resumably) after this long"),
     lambda_q: float | None = typer.Option(None, min=0.001, help="the matcher's proprioceptive filter radius λ_q (m)"),
+    top_m: int | None = typer.Option(None, min=1, max=100,
+                                     help="ablation: retrieved ID observations averaged into ẑ [default: 5]"),
+    entropy_threshold: float | None = typer.Option(None, min=0.0,
+                                                   help="ablation: mode entropy (nats) above which ABA asks [default: 0.6]"),
 ) -> None:
     """The paper's protocol: every condition × method × N rollouts through the real services; resumable."""
     from services.sim.catalog import TASKS
@@ -306,7 +310,8 @@ def evaluate(
     if not report_only:
         try:
             records = run_eval(jobs, out, workers, checkpoints, catalog or [], expert_file or [], console=console,
-                               max_wall_s=None if max_minutes is None else max_minutes * 60, lambda_q=lambda_q)
+                               max_wall_s=None if max_minutes is None else max_minutes * 60, lambda_q=lambda_q,
+                               top_m=top_m, entropy_threshold=entropy_threshold)
         except RuntimeError as exc:
             console.print(f"[red]{exc}[/]")
             raise typer.Exit(1) from None

@@ -187,7 +187,8 @@ class MatcherPool:
 
     Workers are found through their liveliness tokens ``alive/matcher/<id>`` (a liveliness
     subscriber with history sees the ones already up, later joins, and leaves when a worker's
-    session ends). Each request goes to the next live worker in round-robin order; when that worker
+    session ends). Each request goes to the live worker with the fewest requests in flight (ties
+    round-robin), so a slow or busy worker is not handed more than its share; when that worker
     does not answer (it died, its session closed, or the query timed out) the request is sent to
     another live worker, up to ``attempts`` times, so a worker dying mid-request loses nothing. A
     worker's *refusal* (bad request, unparseable description) is not retried: it raises.
@@ -234,13 +235,20 @@ class MatcherPool:
             return sorted(self._live)
 
     def _pick(self, avoid: set[str]) -> str | None:
+        """The live worker (not in ``avoid``, unless all are) with the fewest requests in flight;
+        ties go round-robin, so a lone caller still spreads its requests over every worker. The
+        pick counts as in flight at once (under the lock), so concurrent callers spread too."""
         with self._cond:
             ids = sorted(self._live)
             fresh = [w for w in ids if w not in avoid] or ids
             if not fresh:
                 return None
             self._next += 1
-            return fresh[self._next % len(fresh)]
+            least = min(self.inflight.get(w, 0) for w in fresh)
+            idle = [w for w in fresh if self.inflight.get(w, 0) == least]
+            worker = idle[self._next % len(idle)]
+            self.inflight[worker] = least + 1
+            return worker
 
     def match(self, request: MatchRequest) -> MatchReply:
         tried: set[str] = set()
@@ -253,8 +261,6 @@ class MatcherPool:
                 except ServiceError as exc:
                     raise ServiceError(f"no matcher worker is live: {exc}", "unavailable") from None
                 continue
-            with self._cond:
-                self.inflight[worker] = self.inflight.get(worker, 0) + 1
             try:
                 reply = query(self.session, self.keys.matcher_match(worker), request, MatchReply, self.timeout)
             except ServiceError as exc:

@@ -124,10 +124,11 @@ def _worker(index: int, jobs: mp.Queue, results: mp.Queue, opts: dict[str, Any])
                 job = jobs.get()
                 if job is None:
                     break
-                config = AbaConfig(backend=job.backend, shadow_aba=job.method in ("policy-embed", "dino-embed"))
+                config = AbaConfig(backend=job.backend, shadow_aba=job.method in ("policy-embed", "dino-embed"),
+                                   **opts["aba"])
                 rec = system.episode(job.task, job.condition, job.seed, job.method, config).to_json()
                 rec.update(key=job.key, group=job.group, variant=job.variant, worker=index,
-                           lambda_q=opts.get("lambda_q"))
+                           lambda_q=opts.get("lambda_q"), **opts["aba"])
                 results.put(("done", index, rec))
     except Exception as exc:  # reported to the parent, which stops the run
         results.put(("failed", index, f"{type(exc).__name__}: {exc}"))
@@ -173,8 +174,13 @@ def read_invocations(out: Path) -> list[dict[str, Any]]:
 
 def run_eval(jobs: list[Job], out: Path, workers: int = 2, checkpoints: Path = Path("checkpoints"),
              catalog: Sequence[Path] = (), expert_file: Sequence[Path] = (), console: Any = None,
-             max_wall_s: float | None = None, lambda_q: float | None = None) -> list[dict[str, Any]]:
-    """Run the jobs not yet in ``<out>/records.jsonl``; returns every record of ``jobs``."""
+             max_wall_s: float | None = None, lambda_q: float | None = None, top_m: int | None = None,
+             entropy_threshold: float | None = None) -> list[dict[str, Any]]:
+    """Run the jobs not yet in ``<out>/records.jsonl``; returns every record of ``jobs``.
+
+    ``lambda_q`` / ``top_m`` / ``entropy_threshold``: ablation settings (None: the defaults of
+    ``MatcherConfig`` / ``AbaConfig``), written into every record they produce. Records are
+    keyed by task/condition/method/seed, so give each setting its own ``out``."""
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -197,7 +203,8 @@ def run_eval(jobs: list[Job], out: Path, workers: int = 2, checkpoints: Path = P
         rq: mp.Queue = ctx.Queue()
         opts = {"checkpoints": str(checkpoints), "catalog": [str(p) for p in catalog],
                 "expert_file": [str(p) for p in expert_file], "tasks": sorted({j.task for j in pending}),
-                "out": str(out), "lambda_q": lambda_q}
+                "out": str(out), "lambda_q": lambda_q,
+                "aba": {k: v for k, v in (("top_m", top_m), ("entropy_threshold", entropy_threshold)) if v is not None}}
         n = max(1, min(workers, len(pending)))
         procs = [ctx.Process(target=_worker, args=(i, jq, rq, opts), daemon=True) for i in range(n)]
         for p in procs:
