@@ -18,6 +18,13 @@ bank, mask indexes, OOD calibration; no dataset):
    (``MatchResult.timings_ms``); in-process, and through one matcher worker over Zenoh
    (``MatchRequest`` via ``aba.clients.MatcherPool``; the worker's own ``timings_ms`` come back in
    the reply, the rest is segmentation labels, ẑ, codec and transport). Target: p50 ≤ 50 ms.
+   **Queries are distinct.** The matcher caches the mode labels of its last ``mode_cache`` (16)
+   candidate sets (a refinement at the same step reuses them). The queries cycle through the
+   observations, so with few of them a worker would answer from that cache — and with 2 workers
+   each sees half the observations, so the cache would make a pool scale better than linearly (an
+   earlier version of this benchmark, 3 seeds × stride 8, measured 2.45× that way). The defaults
+   (10 seeds, stride 4: 100+ observations per task) keep every worker's cycle longer than the
+   cache; the report says so per task (``queries.<task>.cache_hits_possible``, false).
 3. **Matcher pool** — requests/s of the pool with 1 and then 2 workers (the system relaunched,
    ``--lambda-q 1000`` so the worker keeps every trajectory's nearest row = the full candidate
    count), driven by ``pool_threads`` client threads through one thread-safe ``MatcherPool``, a
@@ -277,6 +284,19 @@ def ood_observations(task: str, condition: str, seeds: int = 3, stride: int = 8,
                     break
     finally:
         env.close()
+    return out
+
+
+def distinct_by_proprio(observations: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The first observation of each distinct proprioception (every episode starts at the same
+    pose), so that no two queries share a candidate set."""
+    seen: set[bytes] = set()
+    out = []
+    for o in observations:
+        key = np.asarray(o["proprio"], np.float32).tobytes()
+        if key not in seen:
+            seen.add(key)
+            out.append(o)
     return out
 
 
@@ -557,7 +577,7 @@ def _targets(rep: dict[str, Any]) -> dict[str, Any]:
 def run_benchmark(tasks: Sequence[str] = TASKS, backends: Sequence[str] = BACKENDS,
                   checkpoints: str | Path = "checkpoints", detector_queries: int = 2000,
                   detector_service_queries: int = 300, noise: float = 0.5, queries: int = 100,
-                  service_queries: int = 60, seeds: int = 3, stride: int = 8, max_per_seed: int | None = None,
+                  service_queries: int = 60, seeds: int = 10, stride: int = 4, max_per_seed: int | None = None,
                   pool_task: str = "object-in-cup", pool_backends: Sequence[str] = BACKENDS,
                   pool_requests: int = 300, pool_threads: int = 4, pool_workers: Sequence[int] = (1, 2),
                   top_m: int = 5, services: bool = True, progress: bool = True, command_line: str = "",
@@ -597,8 +617,13 @@ def run_benchmark(tasks: Sequence[str] = TASKS, backends: Sequence[str] = BACKEN
         for task in all_tasks:
             cond, text = OOD_QUERY[task]
             ph.log(f"simulating {task}/{cond} ({seeds} seeds) for OOD queries")
-            obs[task] = ood_observations(task, cond, seeds, stride, max_per_seed, cat)
+            obs[task] = distinct_by_proprio(ood_observations(task, cond, seeds, stride, max_per_seed, cat))
             rep["queries"][task] = {"condition": cond, "correspondence": text, "observations": len(obs[task]),
+                                    # queries cycle through the observations: with more distinct ones per
+                                    # matcher than its mode cache holds, no query hits the cache (module doc)
+                                    "mode_cache": MatcherConfig().mode_cache,
+                                    "cache_hits_possible": len(obs[task]) // max(1, max(pool_workers or (1,)))
+                                    <= MatcherConfig().mode_cache,
                                     "seeds": sorted({o["seed"] for o in obs[task]}),
                                     "steps": sorted({o["step"] for o in obs[task]})}
         # -- in-process
@@ -684,8 +709,8 @@ def command(
     detector_service_queries: int = typer.Option(300, min=1, help="detector round trips over Zenoh per task"),
     queries: int = typer.Option(100, min=1, help="in-process matcher queries per task and backend"),
     service_queries: int = typer.Option(60, min=1, help="matcher round trips over Zenoh per task and backend"),
-    seeds: int = typer.Option(3, min=1, help="OOD episodes simulated per task for the query observations"),
-    stride: int = typer.Option(8, min=1, help="one query observation every this many control steps"),
+    seeds: int = typer.Option(10, min=1, help="OOD episodes simulated per task for the query observations"),
+    stride: int = typer.Option(4, min=1, help="one query observation every this many control steps"),
     pool_task: str = typer.Option("object-in-cup", help="task of the pool throughput query"),
     pool_backend: list[str] | None = typer.Option(None, "--pool-backend", help="pool query backend (repeatable; default both)"),
     pool_requests: int = typer.Option(300, min=1, help="requests per pool measurement"),
