@@ -25,14 +25,18 @@ bank, mask indexes, OOD calibration; no dataset):
    earlier version of this benchmark, 3 seeds × stride 8, measured 2.45× that way). The defaults
    (10 seeds, stride 4: 100+ observations per task) keep every worker's cycle longer than the
    cache; the report says so per task (``queries.<task>.cache_hits_possible``, false).
-3. **Matcher pool** — requests/s of the pool with 1 and then 2 workers (the system relaunched,
-   ``--lambda-q 1000`` so the worker keeps every trajectory's nearest row = the full candidate
-   count), driven by ``pool_threads`` client threads through one thread-safe ``MatcherPool``, a
-   fixed number of requests, the same invocation. The query is the heaviest realistic one
-   (object-in-cup, 200 candidates). CPU time of every process during the timed window is
-   reported (``/proc``), so a short ratio can be traced to the hub + clients (this process), the
-   workers (a worker above 1.0 core would be using more than one thread), the idle services, or
-   other jobs on the machine. Target: ratio ≥ 1.8.
+3. **Matcher pool** — requests/s of the pool with 1 and with 2 workers of **one** running system
+   (2 matcher workers launched with ``--lambda-q 1000``, so a worker keeps every trajectory's
+   nearest row = the full candidate count; the 1-worker pool is ``MatcherPool(only=[first
+   worker])``, the other worker idles), driven by ``pool_threads`` client threads through one
+   thread-safe ``MatcherPool``, ``pool_requests`` requests per measurement. The measurements are
+   interleaved — 1, 2, 1, 2, … for ``pool_repeats`` rounds — and the ratio is the median of the
+   per-round ratios, so a drift of the machine's speed during the run hits both sides (the
+   round with the median throughput is reported per worker count, with every round's figure).
+   The query is the heaviest realistic one (object-in-cup, 200 candidates). CPU time of every
+   process during the timed window is reported (``/proc``), so a short ratio can be traced to
+   the hub + clients (this process), the workers (a worker above 1.0 core would be using more
+   than one thread), the idle services, or other jobs on the machine. Target: ratio ≥ 1.8.
 
 ``run_benchmark(...)`` returns the report (a JSON-able dict); ``command`` is the typer command
 (``aba bench aba --help``). Progress goes to stderr, the JSON to stdout (and ``--out``).
@@ -579,7 +583,8 @@ def run_benchmark(tasks: Sequence[str] = TASKS, backends: Sequence[str] = BACKEN
                   detector_service_queries: int = 300, noise: float = 0.5, queries: int = 100,
                   service_queries: int = 60, seeds: int = 10, stride: int = 4, max_per_seed: int | None = None,
                   pool_task: str = "object-in-cup", pool_backends: Sequence[str] = BACKENDS,
-                  pool_requests: int = 300, pool_threads: int = 4, pool_workers: Sequence[int] = (1, 2),
+                  pool_requests: int = 600, pool_threads: int = 4, pool_workers: Sequence[int] = (1, 2),
+                  pool_repeats: int = 3,
                   top_m: int = 5, services: bool = True, progress: bool = True, command_line: str = "",
                   quiet: dict[str, Any] | None = None) -> dict[str, Any]:
     """The ABA core benchmark (module docstring); returns the report."""
@@ -604,7 +609,8 @@ def run_benchmark(tasks: Sequence[str] = TASKS, backends: Sequence[str] = BACKEN
                      "detector_noise": noise, "matcher_queries": queries, "matcher_service_queries": service_queries,
                      "obs_seeds": seeds, "obs_stride": stride, "top_m": top_m, "pool_task": pool_task,
                      "pool_backends": list(pool_backends), "pool_requests": pool_requests,
-                     "pool_threads": pool_threads, "pool_workers": list(pool_workers), "services": services},
+                     "pool_threads": pool_threads, "pool_workers": list(pool_workers),
+                     "pool_repeats": pool_repeats, "services": services},
     }
     if quiet is not None:
         rep["wait_for_quiet"] = quiet
@@ -650,48 +656,67 @@ def run_benchmark(tasks: Sequence[str] = TASKS, backends: Sequence[str] = BACKEN
             from .clients import MatcherPool
             from .transport import client_config, open_session
 
-            rep["pool"] = {"task": pool_task, "backends": {b: {} for b in pool_backends},
-                           "matcher_args": ["--lambda-q", "1000"]}
-            for n in sorted(set(pool_workers) | {1}):
-                need = list(dict.fromkeys([*(tasks if n == 1 else []), *([pool_task] if n in pool_workers else [])]))
-                margs = ["--lambda-q", "1000", *[a for t in need for a in ("--preload", t)]]
-                ph.log(f"launching the system with {n} matcher worker(s) ({' '.join(margs)})")
-                launcher = _launch(n, margs, root)
-                session = open_session(client_config(launcher.endpoint))
-                pool = MatcherPool(session, Keys(launcher.namespace), timeout=60)
-                try:
-                    pool.wait_for(n, timeout=60)
-                    procs = {name: p.pid for name, p in launcher.procs.items()}
-                    if n == 1:
-                        rep["services_launched"] = sorted(procs)
-                        for task in tasks:
-                            adv = ph.phase(f"detector {task} over Zenoh", detector_service_queries)
-                            rep["detector"][task]["service"] = bench_detector_service(
-                                session, launcher.keys, task, root / task, detector_service_queries, noise,
-                                advance=adv)
-                        for task in tasks:
-                            cond, text = OOD_QUERY[task]
-                            rep["matcher"][task]["service"] = {}
-                            for backend in backends:
-                                adv = ph.phase(f"matcher {task} {backend} over Zenoh", service_queries)
-                                rep["matcher"][task]["service"][backend] = bench_matcher_service(
-                                    pool, task, text, obs[task], backend, service_queries, top_m, advance=adv)
-                    if n in pool_workers:
-                        _c, text = OOD_QUERY[pool_task]
-                        for backend in pool_backends:
-                            _warm_pool(pool, pool_task, text, obs[pool_task][0], backend, n, top_m)
-                            adv = ph.phase(f"pool {pool_task} {backend} × {n} worker(s)", pool_requests)
-                            rep["pool"]["backends"][backend][str(n)] = pool_throughput(
-                                pool, pool_task, text, obs[pool_task], backend, pool_requests, pool_threads, procs,
-                                top_m, tag=f"{n}{backend}", advance=adv)
-                finally:
-                    pool.close()
-                    session.close()
-                    launcher.stop()
-            for b in rep["pool"]["backends"].values():
-                if "1" in b and "2" in b and b["1"]["requests_per_s"] > 0:
-                    b["ratio"] = round(b["2"]["requests_per_s"] / b["1"]["requests_per_s"], 3)
-                    b["diagnosis"] = pool_diagnosis(b["1"], b["2"])
+            n_max = max([1, *pool_workers])
+            need = list(dict.fromkeys([*tasks, *([pool_task] if pool_workers else [])]))
+            margs = ["--lambda-q", "1000", *[a for t in need for a in ("--preload", t)]]
+            rep["pool"] = {"task": pool_task, "backends": {b: {} for b in pool_backends}, "matcher_args": margs,
+                           "repeats": pool_repeats}
+            ph.log(f"launching the system with {n_max} matcher worker(s) ({' '.join(margs)})")
+            launcher = _launch(n_max, margs, root)
+            session = open_session(client_config(launcher.endpoint))
+            pools: list[Any] = []
+            try:
+                ids = MatcherPool(session, Keys(launcher.namespace), timeout=60).wait_for(n_max, timeout=60)
+                # one pool per worker count, over the first n workers of the same running system
+                sub = {n: MatcherPool(session, Keys(launcher.namespace), timeout=60, only=ids[:n])
+                       for n in sorted({1, *pool_workers})}
+                pools = list(sub.values())
+                for n, p in sub.items():
+                    p.wait_for(n, timeout=60)
+                procs = {name: p.pid for name, p in launcher.procs.items()}
+                rep["services_launched"] = sorted(procs)
+                for task in tasks:
+                    adv = ph.phase(f"detector {task} over Zenoh", detector_service_queries)
+                    rep["detector"][task]["service"] = bench_detector_service(
+                        session, launcher.keys, task, root / task, detector_service_queries, noise, advance=adv)
+                for task in tasks:
+                    cond, text = OOD_QUERY[task]
+                    rep["matcher"][task]["service"] = {}
+                    for backend in backends:
+                        adv = ph.phase(f"matcher {task} {backend} over Zenoh", service_queries)
+                        rep["matcher"][task]["service"][backend] = bench_matcher_service(
+                            sub[1], task, text, obs[task], backend, service_queries, top_m, advance=adv)
+                _c, text = OOD_QUERY[pool_task]
+                runs: dict[str, dict[int, list[dict[str, Any]]]] = {b: {n: [] for n in pool_workers}
+                                                                    for b in pool_backends}
+                for backend in pool_backends:
+                    for n in pool_workers:
+                        _warm_pool(sub[n], pool_task, text, obs[pool_task][0], backend, n, top_m)
+                    adv = ph.phase(f"pool {pool_task} {backend} × {list(pool_workers)} worker(s), "
+                                   f"{pool_repeats} rounds", pool_requests * len(pool_workers) * pool_repeats)
+                    for r in range(pool_repeats):  # interleaved: 1, 2, 1, 2, ... on the same system
+                        for n in pool_workers:
+                            runs[backend][n].append(pool_throughput(
+                                sub[n], pool_task, text, obs[pool_task], backend, pool_requests, pool_threads,
+                                procs, top_m, tag=f"{n}{backend}{r}", advance=adv))
+            finally:
+                for p in pools:
+                    p.close()
+                session.close()
+                launcher.stop()
+            for backend, by_n in runs.items():
+                b = rep["pool"]["backends"][backend]
+                for n, rs in by_n.items():
+                    # the round with the median throughput stands for n; every round is kept
+                    b[str(n)] = dict(sorted(rs, key=lambda x: x["requests_per_s"])[len(rs) // 2],
+                                     rounds_requests_per_s=[x["requests_per_s"] for x in rs])
+                if 1 in by_n and 2 in by_n:
+                    ratios = [two["requests_per_s"] / one["requests_per_s"]
+                              for one, two in zip(by_n[1], by_n[2], strict=True) if one["requests_per_s"] > 0]
+                    if ratios:
+                        b["ratio"] = round(float(np.median(ratios)), 3)  # median over the rounds
+                        b["rounds_ratio"] = [round(x, 3) for x in ratios]
+                        b["diagnosis"] = pool_diagnosis(b["1"], b["2"])
     rep["load_after"] = list(os.getloadavg())
     rep["busy_after"] = busy_processes()
     rep["others_after"] = activity(2.0)
@@ -713,7 +738,8 @@ def command(
     stride: int = typer.Option(4, min=1, help="one query observation every this many control steps"),
     pool_task: str = typer.Option("object-in-cup", help="task of the pool throughput query"),
     pool_backend: list[str] | None = typer.Option(None, "--pool-backend", help="pool query backend (repeatable; default both)"),
-    pool_requests: int = typer.Option(300, min=1, help="requests per pool measurement"),
+    pool_requests: int = typer.Option(600, min=1, help="requests per pool measurement"),
+    pool_repeats: int = typer.Option(3, min=1, help="rounds of (1 worker, 2 workers) measurements, interleaved"),
     pool_threads: int = typer.Option(4, min=1, max=64, help="client threads driving the pool"),
     no_services: bool = typer.Option(False, "--no-services", help="in-process only (no Zenoh, no pool)"),
     wait_quiet: float = typer.Option(0.0, min=0.0, help=f"minutes to wait (polling every 60 s) while `{BUSY_PATTERN}` jobs run"),
@@ -739,7 +765,8 @@ def command(
                             detector_queries=detector_queries, detector_service_queries=detector_service_queries,
                             queries=queries, service_queries=service_queries, seeds=seeds, stride=stride,
                             pool_task=pool_task, pool_backends=tuple(pool_backend or BACKENDS),
-                            pool_requests=pool_requests, pool_threads=pool_threads, services=not no_services,
+                            pool_requests=pool_requests, pool_threads=pool_threads, pool_repeats=pool_repeats,
+                            services=not no_services,
                             progress=not quiet, command_line=shlex.join(["aba", *sys.argv[1:]]), quiet=waited)
     except CatalogError as exc:
         raise typer.BadParameter(str(exc)) from None

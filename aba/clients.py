@@ -9,6 +9,7 @@ from __future__ import annotations
 import queue
 import threading
 import time
+from collections.abc import Iterable
 
 import numpy as np
 import zenoh
@@ -197,8 +198,12 @@ class MatcherPool:
 
     RETRY_CODES = ("unavailable", "timeout")
 
-    def __init__(self, session: zenoh.Session, keys: Keys, timeout: float = 15.0, attempts: int = 4) -> None:
+    def __init__(self, session: zenoh.Session, keys: Keys, timeout: float = 15.0, attempts: int = 4,
+                 only: Iterable[str] | None = None) -> None:
+        """``only``: use just these worker ids (others are ignored even when live), e.g. to
+        measure one worker of a running pool."""
         self.session, self.keys, self.timeout, self.attempts = session, keys, timeout, attempts
+        self.only = None if only is None else frozenset(only)
         self._live: dict[str, None] = {}
         self._cond = threading.Condition()
         self._next = 0
@@ -209,7 +214,7 @@ class MatcherPool:
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         parsed = self.keys.parse_alive(str(sample.key_expr))
-        if parsed is None:
+        if parsed is None or (self.only is not None and parsed[1] not in self.only):
             return
         with self._cond:
             if sample.kind == zenoh.SampleKind.PUT:

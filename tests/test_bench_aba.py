@@ -79,6 +79,10 @@ def test_cli_through_the_services_and_the_pool(tmp_path: Path) -> None:
         assert p["cpu"]["wall_s"] > 0 and set(p["cpu"]["processes_cores"]) >= {f"matcher-{i}" for i in range(int(n))}
     assert len(pool["2"]["served_per_worker"]) == 2  # both workers served
     assert pool["ratio"] > 0 and "pool/sim/ratio_2_over_1" in rep["targets"]
+    # interleaved rounds on one system (default 3): the ratio is their median
+    assert len(pool["rounds_ratio"]) == 3 and len(pool["1"]["rounds_requests_per_s"]) == 3
+    assert sorted(pool["rounds_ratio"])[1] == pytest.approx(pool["ratio"], abs=1e-3)
+    assert rep["queries"]["sweep-trash"]["cache_hits_possible"] in (True, False)
 
 
 @pytest.mark.parametrize("argv", [["--backend", "gpu"], ["--task", "nope"], ["--pool-threads", "0"],
