@@ -14,7 +14,9 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
+
+import numpy as np
 
 from aba_proto import Keys, Observation
 
@@ -85,6 +87,7 @@ class System:
         self.session = None
         self.pool: MatcherPool | None = None
         self.keys = Keys(self.options.namespace)
+        self._frames: dict[str, Any] = {}
 
     def _specs(self) -> list:
         o = self.options
@@ -124,7 +127,16 @@ class System:
         if method in INTERVENTIONS:
             self.pool.wait_for(1, timeout=self.options.ready_timeout)
         return run_episode(self.session, self.keys, task, condition, seed, method, config=config, pool=self.pool,
-                           on_obs=on_obs, on_chunk=on_chunk)
+                           on_obs=on_obs, on_chunk=on_chunk, id_frames=self._id_frames(task))
+
+    def _id_frames(self, task: str) -> Callable[[int, int], np.ndarray]:
+        """Draws retrieved ID frames for the expert's questions, from the local checkpoint's mask
+        index (or the dataset's RGB when ``data/<task>.zarr`` is there); loaded on first use."""
+        from .video import IdFrames
+
+        if task not in self._frames:
+            self._frames[task] = IdFrames(self.options.checkpoints / task, task)
+        return self._frames[task].frame
 
     def close(self) -> None:
         if self.pool is not None:

@@ -45,6 +45,7 @@ from .clients import DetectorClient, ExpertClient, MatcherPool, PolicyClient, Se
 
 log = logging.getLogger(__name__)
 METHODS = ("vanilla", "aba", "policy-embed", "dino-embed")
+IdFrameFn = Callable[[int, int], np.ndarray]  # (trajectory id, step) → (H, W, 3) uint8 ID frame
 INTERVENTIONS = ("aba", "policy-embed", "dino-embed")
 
 
@@ -148,9 +149,11 @@ class _Intervention:
     """Per-episode state of an intervention method: the description l and the counters."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, task: str, method: str, episode_id: str,
-                 config: AbaConfig, pool: MatcherPool, expert: ExpertClient | None, rec: EpisodeRecord) -> None:
+                 config: AbaConfig, pool: MatcherPool, expert: ExpertClient | None, rec: EpisodeRecord,
+                 id_frames: IdFrameFn | None = None) -> None:
         self.keys, self.task, self.method, self.episode_id = keys, task, method, episode_id
         self.config, self.pool, self.expert, self.rec = config, pool, expert, rec
+        self.id_frames = id_frames
         self.description = ""
         self._n = 0
         self.match_ms: list[float] = []
@@ -171,6 +174,19 @@ class _Intervention:
             self.rec.relaxed_matches += 1
         return reply
 
+    def _candidate_images(self, reply: MatchReply) -> list[np.ndarray]:
+        """The top-M retrieved ID frames for the expert to look at (none without ``id_frames``, or
+        when they cannot be drawn: the question goes out without them, logged once)."""
+        if self.id_frames is None:
+            return []
+        try:
+            return [np.ascontiguousarray(self.id_frames(int(t), int(s)), dtype=np.uint8)
+                    for t, s in zip(reply.traj_ids[: reply.top_m], reply.steps[: reply.top_m], strict=True)]
+        except Exception as exc:  # only the pictures are lost
+            log.warning("%s: no ID frames for the expert (%s: %s)", self.task, type(exc).__name__, exc)
+            self.id_frames = None
+            return []
+
     def _ask(self, obs: Observation, reason: str, reply: MatchReply, z: np.ndarray) -> MatchReply:
         """One question to the expert (re-asked with the error while the answer does not parse);
         adopts the answer as l when it parses. Returns the match under the l in force."""
@@ -180,6 +196,7 @@ class _Intervention:
             self._n += 1
             req = FeedbackRequest(f"{self.episode_id}-q{self._n}", self.episode_id, obs.step, self.task, reason,
                                   description=self.description, entropy=float(reply.entropy), images=obs.images,
+                                  candidate_images=self._candidate_images(reply),
                                   candidate_modes=reply.mode_labels[: reply.top_m].astype(np.int32), error=error,
                                   labels=list(reply.labels))
             answer = self.expert.ask(req)
@@ -248,10 +265,13 @@ class _Intervention:
 def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, seed: int, method: str = "vanilla",
                 obs_horizon: int = 2, on_obs: Callable[[Observation], None] | None = None,
                 timeout: float = 60.0, config: AbaConfig | None = None, pool: MatcherPool | None = None,
-                on_chunk: Callable[[ChunkInfo], None] | None = None, use_expert: bool = True) -> EpisodeRecord:
+                on_chunk: Callable[[ChunkInfo], None] | None = None, use_expert: bool = True,
+                id_frames: IdFrameFn | None = None) -> EpisodeRecord:
     """Run one episode to its end; ``on_obs`` sees every observation (e.g. to record a video),
     ``on_chunk`` every chunk's decision. ``pool``: a shared :class:`MatcherPool` (made here when
-    absent and the method intervenes)."""
+    absent and the method intervenes). ``id_frames(traj, step)`` → (H, W, 3) uint8 draws a
+    retrieved ID frame (``aba.video.IdFrames.frame``): with it, every question to the expert
+    carries the top-M retrieved frames (``FeedbackRequest.candidate_images``)."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {list(METHODS)}")
     config = config or AbaConfig()
@@ -270,7 +290,7 @@ def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, s
         assert pool is not None
         wants_expert = use_expert and (method == "aba" or config.shadow_aba)
         inter = _Intervention(session, keys, task, method, episode_id, config, pool,
-                              ExpertClient(session, keys) if wants_expert else None, rec)
+                              ExpertClient(session, keys) if wants_expert else None, rec, id_frames)
     t0 = time.monotonic()
     latencies: list[float] = []
     obs: Observation | None = None

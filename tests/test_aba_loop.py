@@ -18,6 +18,7 @@ from aba.clients import MatcherPool, ServiceError
 from aba.launcher import Launcher, ProcessSpec, default_specs
 from aba.rollout import AbaConfig, run_episode
 from aba.transport import client_config, free_port, open_session
+from aba.video import IdFrames
 from aba_proto import Keys, MatchRequest
 
 from .conftest import CPUS
@@ -134,7 +135,8 @@ def test_expert_that_never_answers_times_out_to_the_fallback(tmp_path: Path) -> 
                 assert alive, "the terminal expert did not come up"
             finally:
                 session.close()
-            rec, _ = _run(launcher, config=AbaConfig(max_refinements=0))
+            frames = IdFrames(CKPT / TASK, TASK)  # the retrieved ID frames go with each question
+            rec, _ = _run(launcher, config=AbaConfig(max_refinements=0), id_frames=frames.frame)
         finally:
             human.terminate()
             try:
@@ -145,6 +147,12 @@ def test_expert_that_never_answers_times_out_to_the_fallback(tmp_path: Path) -> 
     assert rec.expert_timeouts >= 1 and all(d["timed_out"] for d in rec.descriptions)
     assert rec.descriptions[0]["text"] == "pass"  # the documented fallback with no description yet
     assert not rec.reason.startswith("error"), rec.reason
+    # what the person was shown: the two cameras, then the top-M (5) retrieved ID frames
+    sheets = sorted((tmp_path / "expert_view").glob("*.png"))
+    assert sheets, "the terminal expert wrote no image sheet"
+    import imageio.v3 as iio
+
+    assert iio.imread(sheets[0]).shape[1] == 96 * (2 + AbaConfig().top_m)
 
 
 def test_bad_match_requests_get_clear_errors_and_the_worker_goes_on() -> None:
