@@ -105,6 +105,16 @@ def _repair(path: Path) -> None:
         path.write_bytes(data[: data.rfind(b"\n") + 1])
 
 
+def policy_identity(ckpt_dir: Path) -> dict[str, Any]:
+    """Which policy a record ran with: ``{"sha256": first 12 hex digits of the weights' hash,
+    "step": training step}`` from the checkpoint's ``config.json`` (empty when it is unreadable)."""
+    try:
+        cfg = json.loads((Path(ckpt_dir) / "config.json").read_text())
+        return {"sha256": str(cfg.get("model_sha256", ""))[:12], "step": int(cfg.get("step", -1))}
+    except (OSError, ValueError):
+        return {}
+
+
 def _worker(index: int, jobs: mp.Queue, results: mp.Queue, opts: dict[str, Any]) -> None:
     """One worker process: its own system; runs jobs until it gets ``None``."""
     import logging
@@ -128,7 +138,8 @@ def _worker(index: int, jobs: mp.Queue, results: mp.Queue, opts: dict[str, Any])
                                    **opts["aba"])
                 rec = system.episode(job.task, job.condition, job.seed, job.method, config).to_json()
                 rec.update(key=job.key, group=job.group, variant=job.variant, worker=index,
-                           lambda_q=opts.get("lambda_q"), **opts["aba"])
+                           lambda_q=opts.get("lambda_q"), policy=policy_identity(options.checkpoints / job.task),
+                           **opts["aba"])
                 results.put(("done", index, rec))
     except Exception as exc:  # reported to the parent, which stops the run
         results.put(("failed", index, f"{type(exc).__name__}: {exc}"))

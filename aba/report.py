@@ -972,6 +972,11 @@ def write_report(records: list[dict], results_md: Path, figures: Path, command: 
         add(f"- Variants not in these records: {', '.join(absent)}")
     wall = sum(float(r.raw.get("wall_s", 0.0) or 0.0) for r in d.rolls)
     add(f"- Code: git {prov['git']}")
+    policies = sorted({(r.raw.get("task", ""), p.get("sha256", ""), p.get("step", ""))
+                       for r in d.rolls if (p := r.raw.get("policy"))})
+    if policies:
+        add("- Policies (weights sha256 prefix, training step, from each record): "
+            + "; ".join(f"{t} `{sha}` step {step}" for t, sha, step in policies))
     add(f"- Machine: {prov['machine']}")
     add(f"- Date: {prov['date']}; rollout wall time summed over rollouts {wall / 3600:.2f} h")
     add("- Intervals: Wilson score 95 % intervals of the success proportion; feedback: mean ± standard error.\n")

@@ -79,6 +79,8 @@ def test_eval_end_to_end_with_resume_after_interruption(tmp_path: Path) -> None:
         assert r["group"] == ("ID" if r["condition"] == "paper" else "OOD object")
         if r["variant"] == "aba" and r["condition"] == "doritos":
             assert r["feedback_requests"] >= 1 and r["retrievals"]
+    shipped = json.loads((ROOT / "checkpoints" / "sweep-trash" / "config.json").read_text())
+    assert {(r["policy"]["sha256"], r["policy"]["step"]) for r in recs} == {(shipped["model_sha256"][:12], shipped["step"])}
     md = (tmp_path / "RESULTS.md").read_text()
-    assert "doritos" in md and "aba eval" in md
+    assert "doritos" in md and "aba eval" in md and shipped["model_sha256"][:12] in md
     assert any((tmp_path / "fig").glob("*.png"))
