@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import signal
-import threading
+import time
 import zlib
 from pathlib import Path
 
@@ -12,6 +12,7 @@ from rich.console import Console
 from rich.table import Table
 
 from .launcher import Launcher, LaunchError, default_specs
+from .service import StopSignals
 from .transport import DEFAULT_PORT, TransportError
 
 app = typer.Typer(
@@ -59,9 +60,7 @@ def up(
     """Launch every service as its own process on loopback and stream their logs (Ctrl-C stops all)."""
     if expert not in ("oracle", "none"):
         raise typer.BadParameter("choose oracle or none", param_hint="--expert")
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    signals = StopSignals()  # Ctrl-C / SIGTERM: a flag only (see aba.service.StopSignals)
     specs = [s for s in default_specs(matchers) if not (expert == "none" and s.service == "expert")]
     launcher = Launcher(namespace=namespace, port=port, specs=specs, router=router,
                         sink=None if quiet else _log_sink)
@@ -73,7 +72,8 @@ def up(
             if check:
                 return
             console.print("[bold]all services up[/]; Ctrl-C to stop")
-            while not stop.wait(0.5):
+            while not signals.received:
+                time.sleep(0.5)
                 dead = [n for n, p in launcher.procs.items() if p.poll() is not None]
                 if dead:
                     console.print(f"[red]process exited: {', '.join(dead)}; stopping[/]")

@@ -58,6 +58,28 @@ class RejectLog:
             self._log.warning("rejected message on %s: %s (further identical rejections are only counted)", key, reason)
 
 
+class StopSignals:
+    """Installs SIGTERM/SIGINT handlers that only record the signal; poll :attr:`received`.
+
+    A handler runs in the main thread between two bytecodes, wherever it is, so it must not take
+    a lock: one that calls ``threading.Event.set`` deadlocks when a second signal arrives while the
+    first handler holds the event's lock (a launcher's SIGTERM followed by the parent-death
+    SIGTERM does that), and the process never exits.
+    """
+
+    def __init__(self, signals: Sequence[int] = (signal.SIGTERM, signal.SIGINT)) -> None:
+        self.signum = 0
+        for sig in signals:
+            signal.signal(sig, self._on_signal)
+
+    def _on_signal(self, signum: int, _frame: object) -> None:
+        self.signum = signum  # a plain assignment: safe however the handler is nested
+
+    @property
+    def received(self) -> bool:
+        return self.signum != 0
+
+
 class Service:
     """Base class of a service process. Subclasses set ``name`` and override :meth:`setup`."""
 
@@ -196,14 +218,14 @@ class Service:
                 self.session.close()
 
     def run_forever(self, max_seconds: float | None = None) -> None:
-        """Block until SIGTERM/SIGINT (or ``max_seconds``), then close cleanly."""
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, lambda *_: self._stop.set())
+        """Block until SIGTERM/SIGINT, :meth:`stop` (or ``max_seconds``), then close cleanly."""
+        signals = StopSignals()
         deadline = None if max_seconds is None else time.monotonic() + max_seconds
         try:
-            while not self._stop.wait(0.2):
+            while not (signals.received or self._stop.is_set()):
                 if deadline is not None and time.monotonic() > deadline:
                     break
+                time.sleep(0.2)
         finally:
             self.close()
 

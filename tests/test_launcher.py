@@ -171,3 +171,34 @@ def test_cli_help_lists_subcommands() -> None:
     assert res.returncode == 0 and "up" in res.stdout
     res = subprocess.run([*ABA, "up", "--help"], capture_output=True, text=True, timeout=30, cwd=ROOT)
     assert res.returncode == 0 and "--check" in res.stdout
+
+
+def test_a_burst_of_sigterms_still_ends_a_service() -> None:
+    """The stop handler only records the signal: one that took a lock (Event.set) deadlocked when
+    a second SIGTERM landed inside the first handler — a launcher's SIGTERM then the parent-death
+    one — and the process never exited (seen as leftover services after `aba eval` was stopped)."""
+    from aba.transport import hub_config
+
+    port = free_port()
+    hub = open_session(hub_config(port))
+    try:
+        for trial in range(5):
+            ns = f"burst{uuid.uuid4().hex[:6]}"
+            p = subprocess.Popen([sys.executable, "-m", "services.expert", "--connect", f"tcp/127.0.0.1:{port}",
+                                  "--namespace", ns], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            try:
+                deadline = time.monotonic() + 30
+                while time.monotonic() < deadline and not list(hub.liveliness().get(Keys(ns).alive_of("expert"))):
+                    time.sleep(0.1)
+                for _ in range(200):  # only the process started here, by its pid
+                    try:
+                        os.kill(p.pid, signal.SIGTERM)
+                    except ProcessLookupError:
+                        break
+                assert p.wait(15) == 0, f"trial {trial}: exit code {p.returncode}"
+            finally:
+                if p.poll() is None:
+                    p.kill()
+                    p.wait(10)
+    finally:
+        hub.close()
