@@ -666,11 +666,13 @@ def run_benchmark(tasks: Sequence[str] = TASKS, backends: Sequence[str] = BACKEN
             session = open_session(client_config(launcher.endpoint))
             pools: list[Any] = []
             try:
-                ids = MatcherPool(session, Keys(launcher.namespace), timeout=60).wait_for(n_max, timeout=60)
+                every = MatcherPool(session, Keys(launcher.namespace), timeout=60)
+                pools.append(every)
+                ids = every.wait_for(n_max, timeout=60)
                 # one pool per worker count, over the first n workers of the same running system
                 sub = {n: MatcherPool(session, Keys(launcher.namespace), timeout=60, only=ids[:n])
                        for n in sorted({1, *pool_workers})}
-                pools = list(sub.values())
+                pools += list(sub.values())
                 for n, p in sub.items():
                     p.wait_for(n, timeout=60)
                 procs = {name: p.pid for name, p in launcher.procs.items()}
