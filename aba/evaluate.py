@@ -107,7 +107,9 @@ def _repair(path: Path) -> None:
 
 def policy_identity(ckpt_dir: Path) -> dict[str, Any]:
     """Which policy a record ran with: ``{"sha256": first 12 hex digits of the weights' hash,
-    "step": training step}`` from the checkpoint's ``config.json`` (empty when it is unreadable)."""
+    "step": training step}`` from the checkpoint's ``config.json`` (empty when it is unreadable).
+    Read here rather than with ``services.policy.checkpoint.read_checkpoint_info``, which imports
+    torch: the eval worker runs only the light control loop."""
     try:
         cfg = json.loads((Path(ckpt_dir) / "config.json").read_text())
         return {"sha256": str(cfg.get("model_sha256", ""))[:12], "step": int(cfg.get("step", -1))}

@@ -45,8 +45,8 @@ from .clients import DetectorClient, ExpertClient, MatcherPool, PolicyClient, Se
 
 log = logging.getLogger(__name__)
 METHODS = ("vanilla", "aba", "policy-embed", "dino-embed")
-IdFrameFn = Callable[[int, int], np.ndarray]  # (trajectory id, step) → (H, W, 3) uint8 ID frame
 INTERVENTIONS = ("aba", "policy-embed", "dino-embed")
+IdFrameFn = Callable[[int, int], np.ndarray]  # (trajectory id, step) → (H, W, 3) uint8 ID frame
 
 
 @dataclass(frozen=True)
@@ -192,11 +192,12 @@ class _Intervention:
         adopts the answer as l when it parses. Returns the match under the l in force."""
         assert self.expert is not None
         error = ""
+        candidates = self._candidate_images(reply)  # the same retrieval for every re-ask
         for _ in range(self.config.max_reasks + 1):
             self._n += 1
             req = FeedbackRequest(f"{self.episode_id}-q{self._n}", self.episode_id, obs.step, self.task, reason,
                                   description=self.description, entropy=float(reply.entropy), images=obs.images,
-                                  candidate_images=self._candidate_images(reply),
+                                  candidate_images=candidates,
                                   candidate_modes=reply.mode_labels[: reply.top_m].astype(np.int32), error=error,
                                   labels=list(reply.labels))
             answer = self.expert.ask(req)

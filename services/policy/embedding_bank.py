@@ -16,13 +16,17 @@ import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 
-from .checkpoint import load_policy
-from .dataset import ReplayData, dataset_path, load_replay
+if TYPE_CHECKING:
+    import torch
+
+    from .dataset import ReplayData
+
+# torch, the checkpoint and dataset loaders are imported where embeddings are computed: reading a
+# bank (load_bank) needs only numpy, so the control loop and the detector need not load torch.
 
 log = logging.getLogger(__name__)
 BANK_FILE = "embedding_bank.npz"
@@ -112,14 +116,16 @@ def load_bank(path: str | Path, expect_model_sha256: str | None = None) -> Embed
     return bank
 
 
-@torch.no_grad()
 def compute_embeddings(policy: torch.nn.Module, data: ReplayData, batch_size: int = 256) -> np.ndarray:
     """``(N, D)`` float32 embeddings of every frame (policy must be in eval mode)."""
+    import torch
+
     out = np.empty((data.num_frames, policy.embed_dim), dtype=np.float32)
-    for lo in range(0, data.num_frames, batch_size):
-        hi = min(lo + batch_size, data.num_frames)
-        images = {cam: torch.from_numpy(data.images[cam][lo:hi]) for cam in policy.config.cameras}
-        out[lo:hi] = policy.encode(images, torch.from_numpy(data.state[lo:hi])).cpu().numpy()
+    with torch.no_grad():
+        for lo in range(0, data.num_frames, batch_size):
+            hi = min(lo + batch_size, data.num_frames)
+            images = {cam: torch.from_numpy(data.images[cam][lo:hi]) for cam in policy.config.cameras}
+            out[lo:hi] = policy.encode(images, torch.from_numpy(data.state[lo:hi])).cpu().numpy()
     return out
 
 
@@ -134,6 +140,10 @@ def build_bank(
 
     ``task`` defaults to the checkpoint's and must match it (``CheckpointError`` otherwise).
     """
+    import torch
+
+    from .checkpoint import load_policy
+    from .dataset import dataset_path, load_replay
     from .train import cpu_count
 
     torch.set_num_threads(cpu_count())
