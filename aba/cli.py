@@ -168,6 +168,11 @@ def rollout(
     expert_timeout: float = typer.Option(30.0, min=0.1, help="seconds the expert gateway waits before its fallback"),
     splice_proprio: bool = typer.Option(False, "--splice-proprio",
                                         help="ablation: ẑ with the current proprioception instead of the retrieved"),
+    execute: int | None = typer.Option(None, min=1, max=64,
+                                       help="actions executed per plan, every method [default: the policy's Ta]"),
+    execute_intervened: int | None = typer.Option(None, min=1, max=64,
+                                                  help="actions executed per plan acted on ẑ (OOD chunks of the "
+                                                       "interventions) [default: 4]"),
 ) -> None:
     """Run closed-loop episodes through the real services and report sub-goals (and, for aba, feedback)."""
     import json
@@ -184,7 +189,8 @@ def rollout(
         check_inputs(task, [condition], [method], backend, catalog or [], expert_file or [])
     except InputError as exc:
         raise typer.BadParameter(str(exc)) from None
-    config = AbaConfig(top_m=top_m, entropy_threshold=entropy_threshold, backend=backend, current_proprio=splice_proprio)
+    config = AbaConfig(top_m=top_m, entropy_threshold=entropy_threshold, backend=backend, current_proprio=splice_proprio,
+                       execute=execute, **({} if execute_intervened is None else {"execute_intervened": execute_intervened}))
     out = Console(stderr=True, highlight=False)
     frames: list = []
     inter = method in INTERVENTIONS
@@ -277,6 +283,11 @@ def evaluate(
                                      help="ablation: retrieved ID observations averaged into ẑ [default: 5]"),
     entropy_threshold: float | None = typer.Option(None, min=0.0,
                                                    help="ablation: mode entropy (nats) above which ABA asks [default: 0.6]"),
+    execute: int | None = typer.Option(None, min=1, max=64,
+                                       help="actions executed per plan, every method [default: the policy's Ta]"),
+    execute_intervened: int | None = typer.Option(None, min=1, max=64,
+                                                  help="actions executed per plan acted on ẑ (OOD chunks of the "
+                                                       "interventions) [default: 4]"),
 ) -> None:
     """The paper's protocol: every condition × method × N rollouts through the real services; resumable."""
     from services.sim.catalog import TASKS
@@ -311,7 +322,8 @@ def evaluate(
         try:
             records = run_eval(jobs, out, workers, checkpoints, catalog or [], expert_file or [], console=console,
                                max_wall_s=None if max_minutes is None else max_minutes * 60, lambda_q=lambda_q,
-                               top_m=top_m, entropy_threshold=entropy_threshold)
+                               top_m=top_m, entropy_threshold=entropy_threshold, execute=execute,
+                               execute_intervened=execute_intervened)
         except RuntimeError as exc:
             console.print(f"[red]{exc}[/]")
             raise typer.Exit(1) from None

@@ -117,6 +117,9 @@ def policy_identity(ckpt_dir: Path) -> dict[str, Any]:
         return {}
 
 
+RECORDED_LOOP_SETTINGS = ("top_m", "entropy_threshold", "execute", "execute_intervened")  # AbaConfig fields
+
+
 def _worker(index: int, jobs: mp.Queue, results: mp.Queue, opts: dict[str, Any]) -> None:
     """One worker process: its own system; runs jobs until it gets ``None``."""
     import logging
@@ -141,7 +144,7 @@ def _worker(index: int, jobs: mp.Queue, results: mp.Queue, opts: dict[str, Any])
                 rec = system.episode(job.task, job.condition, job.seed, job.method, config).to_json()
                 rec.update(key=job.key, group=job.group, variant=job.variant, worker=index,
                            lambda_q=opts.get("lambda_q"), policy=policy_identity(options.checkpoints / job.task),
-                           **opts["aba"])
+                           **{k: getattr(config, k) for k in RECORDED_LOOP_SETTINGS})
                 results.put(("done", index, rec))
     except Exception as exc:  # reported to the parent, which stops the run
         results.put(("failed", index, f"{type(exc).__name__}: {exc}"))
@@ -188,11 +191,13 @@ def read_invocations(out: Path) -> list[dict[str, Any]]:
 def run_eval(jobs: list[Job], out: Path, workers: int = 2, checkpoints: Path = Path("checkpoints"),
              catalog: Sequence[Path] = (), expert_file: Sequence[Path] = (), console: Any = None,
              max_wall_s: float | None = None, lambda_q: float | None = None, top_m: int | None = None,
-             entropy_threshold: float | None = None) -> list[dict[str, Any]]:
+             entropy_threshold: float | None = None, execute: int | None = None,
+             execute_intervened: int | None = None) -> list[dict[str, Any]]:
     """Run the jobs not yet in ``<out>/records.jsonl``; returns every record of ``jobs``.
 
-    ``lambda_q`` / ``top_m`` / ``entropy_threshold``: ablation settings (None: the defaults of
-    ``MatcherConfig`` / ``AbaConfig``), written into every record they produce. Records are
+    ``lambda_q`` / ``top_m`` / ``entropy_threshold`` / ``execute`` / ``execute_intervened``: ablation
+    settings (None: the defaults of ``MatcherConfig`` / ``AbaConfig``); every record names the loop
+    settings it ran with. Records are
     keyed by task/condition/method/seed, so give each setting its own ``out``."""
     from rich.progress import (
         BarColumn,
@@ -217,7 +222,9 @@ def run_eval(jobs: list[Job], out: Path, workers: int = 2, checkpoints: Path = P
         opts = {"checkpoints": str(checkpoints), "catalog": [str(p) for p in catalog],
                 "expert_file": [str(p) for p in expert_file], "tasks": sorted({j.task for j in pending}),
                 "out": str(out), "lambda_q": lambda_q,
-                "aba": {k: v for k, v in (("top_m", top_m), ("entropy_threshold", entropy_threshold)) if v is not None}}
+                "aba": {k: v for k, v in (("top_m", top_m), ("entropy_threshold", entropy_threshold),
+                                         ("execute", execute), ("execute_intervened", execute_intervened))
+                        if v is not None}}
         n = max(1, min(workers, len(pending)))
         procs = [ctx.Process(target=_worker, args=(i, jq, rq, opts), daemon=True) for i in range(n)]
         for p in procs:

@@ -14,7 +14,11 @@ controller is light: no model, no physics and no matching run in it.
   l and match again (at most ``max_refinements`` times per step; an answer that does not parse is
   sent back with the error, at most ``max_reasks`` times); then act on ẑ, the mean embedding
   history of the top-M retrieved ID observations (``act_from_embeddings``). l persists across
-  steps and may be refined later in the episode.
+  steps and may be refined later in the episode. A chunk acted on ẑ executes
+  ``execute_intervened`` actions (default 4 of the policy's Ta = 8) before the next detect/match:
+  ẑ stands in for an observation the policy never saw, so the plan is re-grounded twice as often
+  (on object-in-cup tuning seeds this turned most ABA grasp misses into grasps; Vanilla, which
+  never acts on ẑ, executes Ta as trained — with 4 its ID pen success fell from 14/20 to 9/20).
 * ``policy-embed`` / ``dino-embed`` — the same intervention on OOD steps, with retrieval by cosine
   similarity of the policy embedding / of frozen foundation-model features, and no expert.
 
@@ -60,6 +64,8 @@ class AbaConfig:
     backend: str = "sim"  # segmentation of the OOD side: sim | cv
     current_proprio: bool = False  # True: ẑ's proprioception part = the current one (see module docstring)
     shadow_aba: bool = False  # baselines: also compute ABA's retrieval at each OOD step (retrieval analysis)
+    execute: int | None = None  # every method: actions executed per plan, ≤ the policy's Ta (None: Ta)
+    execute_intervened: int | None = 4  # on chunks acted on ẑ (OOD, interventions): replan after this many
 
 
 @dataclass
@@ -263,6 +269,13 @@ class _Intervention:
         self.rec.match_ms_p50 = float(np.median(self.match_ms)) if self.match_ms else 0.0
 
 
+def _executed(ta: int, config: AbaConfig, intervened: bool) -> int:
+    """Actions of a plan to execute: ``execute_intervened`` on a chunk acted on ẑ, else ``execute``;
+    never more than the policy's Ta."""
+    n = config.execute_intervened if intervened and config.execute_intervened is not None else config.execute
+    return ta if n is None else max(1, min(int(n), ta))
+
+
 def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, seed: int, method: str = "vanilla",
                 obs_horizon: int = 2, on_obs: Callable[[Observation], None] | None = None,
                 timeout: float = 60.0, config: AbaConfig | None = None, pool: MatcherPool | None = None,
@@ -276,6 +289,9 @@ def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, s
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {list(METHODS)}")
     config = config or AbaConfig()
+    for name in ("execute", "execute_intervened"):
+        if getattr(config, name) is not None and getattr(config, name) < 1:
+            raise ValueError(f"{name} must be >= 1 (actions per plan), got {getattr(config, name)}")
     sim = SimClient(session, keys, timeout=timeout)
     policy = PolicyClient(session, keys, task, timeout=timeout)
     detector = DetectorClient(session, keys, task, timeout=timeout)
@@ -337,7 +353,8 @@ def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, s
             latencies.append((time.perf_counter() - t1) * 1e3)
             if on_chunk is not None:
                 on_chunk(info)
-            rows = plan.actions[0, plan.execute_start: plan.execute_start + plan.execute_len]
+            n_exec = _executed(plan.execute_len, config, intervened=inter is not None and info.ood)
+            rows = plan.actions[0, plan.execute_start: plan.execute_start + n_exec]
             got = sim.execute(ActionChunk(episode_id, obs.step, actions=rows, n_execute=len(rows), source=method))
             for o in got:
                 history.append(o)

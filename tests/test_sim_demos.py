@@ -76,3 +76,46 @@ def test_putting_the_object_down_is_not_a_mode() -> None:
             task.update()
     assert task.release is not None and task.release["mode"] == "flat" and not task.release["in_air"]
     assert not task.subgoals["mode"] and not task.subgoals["in_mug"]
+
+
+
+def _place_in_mug(task: Task, tilt_deg: float, height: float, settle_s: float) -> None:
+    """Reset, put the object's long axis ``tilt_deg`` from vertical (tip down) with its lowest point
+    ``height`` m above the mug's bottom, centred over the mug; simulate ``settle_s`` seconds."""
+    import mujoco
+
+    from services.sim.scene import MUG_BOTTOM
+    from services.sim.scripted import episode_rngs
+
+    layout_rng, _ = episode_rngs(0)
+    task.reset(layout_rng)
+    sim = task.sim
+    body = sim.scene.piece_bodies[0]
+    mug = task.mug_pos()
+    a = np.radians(90.0 - tilt_deg)  # body x = long axis; about y by 90° − tilt puts the tip (−x end) down
+    quat = np.array([np.cos(a / 2), 0.0, np.sin(a / 2), 0.0])
+    sim.set_free_body(body, np.array([mug[0], mug[1], mug[2] + 0.5]), quat)
+    mujoco.mj_forward(sim.model, sim.data)
+    lift = mug[2] + MUG_BOTTOM + height - task.object_lowest_z()
+    sim.set_free_body(body, np.array([mug[0], mug[1], mug[2] + 0.5 + lift]), quat)
+    mujoco.mj_forward(sim.model, sim.data)
+    for _ in range(int(settle_s / sim.model.opt.timestep)):
+        mujoco.mj_step(sim.model, sim.data)
+    task.update()
+
+
+def test_a_pencil_standing_in_the_mug_is_in_it() -> None:
+    """(C): the pencil upright on the mug's bottom (as when the open fingers prop it) sticks out with
+    its centre above the rim, and counts; left alone it leans on the wall and counts too."""
+    task = _task("pencil")
+    _place_in_mug(task, tilt_deg=0.0, height=0.0, settle_s=0.0)
+    assert task.final is not None and task.final["centre_above_rim_m"] > 0, task.final
+    assert task.subgoals["in_mug"], task.why_not("in_mug")
+    _place_in_mug(task, tilt_deg=3.0, height=0.005, settle_s=2.0)
+    assert task.final["tilt_deg"] > 10 and task.subgoals["in_mug"], task.final
+
+
+def test_an_object_on_the_rim_is_not_in_the_mug() -> None:
+    task = _task("pen")
+    _place_in_mug(task, tilt_deg=90.0, height=0.09, settle_s=1.0)  # dropped flat onto the rim
+    assert not task.subgoals["in_mug"] and "lowest point" in task.why_not("in_mug"), task.final

@@ -140,6 +140,10 @@ class AbaSimEnv(gym.Env):
             raise RuntimeError("call reset() before demonstrator()")
         return make_demonstrator(self.task, self._demo_rng, behaviour)
 
+    def _why(self, subgoal: str) -> str:
+        why = self.task.why_not(subgoal) if hasattr(self.task, "why_not") else ""
+        return f"{subgoal} ({why})" if why else subgoal
+
     def episode_summary(self) -> dict[str, Any]:
         """Sub-goal results and success of the episode so far (usually called at its end)."""
         subgoals = dict(self.task.subgoals)
@@ -149,13 +153,16 @@ class AbaSimEnv(gym.Env):
             "label": self.obj.label, "behaviour": self.obj.behaviour, "split": self.condition.split,
             "seed": self.seed_value, "steps": self.sim.step_count, "subgoals": subgoals,
             "success": self.task.success(),
-            "reason": "" if not failed else "sub-goal(s) not reached: " + ", ".join(failed),
+            "reason": "" if not failed else "sub-goal(s) not reached: " + ", ".join(self._why(k) for k in failed),
             "actions_rejected": self._rejected, "actions_clipped": self._clipped,
             "layout": self.task.layout,
         }
         release = getattr(self.task, "release", None)
         if release is not None:
             summary["release"] = release
+        final = getattr(self.task, "final", None)
+        if final is not None:
+            summary["final"] = final
         if hasattr(self.task, "fraction_correct"):
             summary["fraction_correct"] = self.task.fraction_correct
         return summary

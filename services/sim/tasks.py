@@ -25,8 +25,14 @@ a 15 cm range; a hollow mug stands on the +y side. Modes (declared per object in
 * (B) ``mode``: on the last step it was held before its (last) release, the object was in the air (lowest point
   ≥ 2 cm above the table: dropped, not put down) with its long axis within 35° of vertical
   (upright) or within 20° of horizontal (flat), matching the declared mode.
-* (C) ``in_mug``: at the end the object's centre is inside the mug's inner radius and below
-  the rim, its lowest point is ≥ 2 cm below the rim, and the gripper no longer holds it.
+* (C) ``in_mug``: at the end the object's centre is inside the mug's inner radius, its lowest
+  point is ≥ 2 cm below the rim, and the gripper no longer holds it (both pads). The centre may
+  be above the rim: the 15.2 cm pencil standing tip-down on the mug's bottom has its body origin
+  0.7 cm above the 8.5 cm rim. An earlier version also required the centre below the rim; it
+  failed ABA rollouts whose released pencil stood in the mug propped nearly upright by the open
+  fingers (centre 0.3–0.4 cm above the rim, lowest point 7.7 cm below it). Left alone, the pencil
+  leans on the wall at ~31° with its centre below the rim. Something lying across the rim still
+  fails: its lowest point is not 2 cm below the rim. ``why_not("in_mug")`` says which part failed.
 """
 
 from __future__ import annotations
@@ -194,6 +200,7 @@ class ObjectInCup(Task):
         self._held = False
         self._snapshot: tuple[np.ndarray, np.ndarray, float] | None = None
         self.release: dict[str, Any] | None = None
+        self.final: dict[str, Any] | None = None  # the object's state at the last update (see ``why_not``)
         self.subgoals = {"grasped": False, "mode": False, "in_mug": False}
 
     def mug_pos(self) -> np.ndarray:
@@ -245,9 +252,26 @@ class ObjectInCup(Task):
         mug = self.mug_pos()
         radial = float(np.linalg.norm(pos[:2] - mug[:2]))
         rim = mug[2] + MUG_HEIGHT
-        self.subgoals["in_mug"] = bool(radial < MUG_INNER_RADIUS and pos[2] < rim
-                                       and self.object_lowest_z() < rim - 0.02 and not held)
+        lowest = self.object_lowest_z()
+        self.subgoals["in_mug"] = bool(radial < MUG_INNER_RADIUS and lowest < rim - 0.02 and not held)
+        self.final = {"radial_m": round(radial, 4), "centre_above_rim_m": round(float(pos[2] - rim), 4),
+                      "lowest_above_rim_m": round(lowest - rim, 4), "held": bool(held),
+                      "tilt_deg": round(float(np.degrees(np.arccos(min(1.0, abs(self.object_axis()[2]))))), 1)}
         return dict(self.subgoals)
+
+    def why_not(self, subgoal: str) -> str:
+        """Why ``in_mug`` is not met, from the object's last state (empty for the other sub-goals)."""
+        f = getattr(self, "final", None)
+        if subgoal != "in_mug" or f is None:
+            return ""
+        parts = []
+        if f["held"]:
+            parts.append("still held")
+        if f["radial_m"] >= MUG_INNER_RADIUS:
+            parts.append(f"centre {f['radial_m'] * 100:.1f} cm from the mug axis (inner radius {MUG_INNER_RADIUS * 100:.1f})")
+        if f["lowest_above_rim_m"] >= -0.02:
+            parts.append(f"lowest point {f['lowest_above_rim_m'] * 100:+.1f} cm from the rim (needs ≤ -2)")
+        return "; ".join(parts)
 
 
 TASK_CLASSES: dict[str, type[Task]] = {"sweep-trash": SweepTrash, "object-in-cup": ObjectInCup}
