@@ -189,6 +189,13 @@ def rollout(
         check_inputs(task, [condition], [method], backend, catalog or [], expert_file or [])
     except InputError as exc:
         raise typer.BadParameter(str(exc)) from None
+    if method == "dino-embed":  # before the system starts: a matcher building them on request stalls it
+        from services.matcher.features import FeatureError, ensure_feature_banks
+
+        try:
+            ensure_feature_banks([task])
+        except FeatureError as exc:
+            raise typer.BadParameter(str(exc), param_hint="--method") from None
     config = AbaConfig(top_m=top_m, entropy_threshold=entropy_threshold, backend=backend, current_proprio=splice_proprio,
                        execute=execute, **({} if execute_intervened is None else {"execute_intervened": execute_intervened}))
     out = Console(stderr=True, highlight=False)

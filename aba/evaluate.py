@@ -215,6 +215,14 @@ def run_eval(jobs: list[Job], out: Path, workers: int = 2, checkpoints: Path = P
     pending = [j for j in jobs if j.key not in done]
     # interleave so every worker sees a mix of tasks and methods (a better ETA)
     pending.sort(key=lambda j: (j.seed, j.task, j.condition, j.variant))
+    dino_tasks = sorted({j.task for j in pending if j.method == "dino-embed"})
+    if dino_tasks:  # once, here: a worker that built them on its first request held every request behind it
+        from services.matcher.features import FeatureError, ensure_feature_banks
+
+        try:
+            ensure_feature_banks(dino_tasks)
+        except FeatureError as exc:
+            raise RuntimeError(str(exc)) from None
     if pending:
         ctx = mp.get_context("spawn")
         jq: mp.Queue = ctx.Queue()

@@ -67,6 +67,7 @@ import logging
 import os
 import re
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -461,6 +462,25 @@ def load_or_build_feature_bank(dataset: str | Path, extractor: FeatureExtractor,
     return build_feature_bank(dataset, extractor, out=cache, progress=progress)
 
 
+def ensure_feature_banks(tasks: Sequence[str], data: Path | str = Path("data"), backbone: str = "efficientnet-lite0",
+                         weights: Path | str | None = None, progress: bool = True) -> dict[str, Path]:
+    """Build (or check) the DINOEmbed ID feature bank of each task's dataset once, before any
+    matcher worker needs it: a worker builds it lazily on its first dino-embed request, which
+    holds that single-threaded worker for minutes (every request behind it times out) and, with
+    several workers, builds it once per worker. Returns task → cache path. Raises ``FeatureError``
+    when a dataset is missing (run ``aba collect``)."""
+    extractor = make_extractor(backbone, weights)
+    out = {}
+    for task in tasks:
+        dataset = Path(data) / f"{task}.zarr"
+        if not dataset.exists():
+            raise FeatureError(f"dino-embed needs the dataset {dataset} to compute ID features (run `aba collect "
+                               f"--task {task}`)")
+        load_or_build_feature_bank(dataset, extractor, progress=progress)
+        out[task] = default_cache_path(dataset, extractor)
+    return out
+
+
 __all__ = [
     "BACKBONES",
     "STANDIN_NAME",
@@ -471,6 +491,7 @@ __all__ = [
     "build_feature_bank",
     "dataset_cameras",
     "default_cache_path",
+    "ensure_feature_banks",
     "load_feature_bank",
     "load_or_build_feature_bank",
     "make_extractor",
