@@ -278,6 +278,9 @@ def run_eval(jobs: list[Job], out: Path, workers: int = 2, checkpoints: Path = P
                 p.join(15)
                 if p.is_alive():
                     p.kill()
+            # the jobs nobody took are still in the pipe: without this the interpreter's exit waits for
+            # the queue's feeder thread to flush them to readers that are gone (an interrupted eval hung)
+            jq.cancel_join_thread()
         _log_invocation(out, t0, finished, n, lambda_q, failed)
         if failed:
             raise RuntimeError(f"evaluation incomplete: {failed} (records so far in {path}; rerun to resume)")

@@ -65,6 +65,7 @@ def test_eval_end_to_end_with_resume_after_interruption(tmp_path: Path) -> None:
     except subprocess.TimeoutExpired:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(10)
+        pytest.fail("aba eval did not exit within 60 s of SIGTERM")
     first = read_records(records)
     assert 1 <= len(first) < len(KEYS)
     resumed = _eval(out, "--report", "--results-md", str(tmp_path / "RESULTS.md"), "--figures", str(tmp_path / "fig"))
