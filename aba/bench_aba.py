@@ -654,7 +654,7 @@ def run_benchmark(tasks: Sequence[str] = TASKS, backends: Sequence[str] = BACKEN
             from aba_proto import Keys
 
             from .clients import MatcherPool
-            from .transport import open_session
+            from .transport import client_config, open_session
 
             n_max = max([1, *pool_workers])
             need = list(dict.fromkeys([*tasks, *([pool_task] if pool_workers else [])]))
@@ -663,7 +663,7 @@ def run_benchmark(tasks: Sequence[str] = TASKS, backends: Sequence[str] = BACKEN
                            "repeats": pool_repeats}
             ph.log(f"launching the system with {n_max} matcher worker(s) ({' '.join(margs)})")
             launcher = _launch(n_max, margs, root)
-            session = open_session(launcher.leaf_config())
+            session = open_session(client_config(launcher.endpoint))
             pools: list[Any] = []
             try:
                 every = MatcherPool(session, Keys(launcher.namespace), timeout=60)

@@ -110,10 +110,10 @@ class System:
                                          sink=lambda name, line: print(f"{name} | {line}", file=log, flush=True))
                 self.launcher.start()
                 self.launcher.wait_ready(o.ready_timeout)
-                transport = self.launcher.leaf_config()
+                endpoint = self.launcher.endpoint
             else:
-                transport = client_config(o.connect)
-            self.session = open_session(transport)
+                endpoint = o.connect
+            self.session = open_session(client_config(endpoint))
             self.pool = MatcherPool(self.session, self.keys)
         except BaseException:
             self.close()

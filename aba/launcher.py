@@ -2,8 +2,7 @@
 
 The launcher process itself holds the embedded hub (a Zenoh session in router mode on
 ``tcp/127.0.0.1:<port>``), or attaches as a client to an external router (``--router``). It
-spawns each service with ``python -m services.<name> --connect <hub> --mode peer --namespace <ns>
---id <id>`` (peers with direct loopback links, ``aba.transport``; clients of an external router),
+spawns each service with ``python -m services.<name> --connect <hub> --namespace <ns> --id <id>``,
 streams their output with a service prefix, and waits until every instance has declared its
 liveliness token ``aba/<ns>/alive/<service>/<id>``. On stop it sends SIGTERM to the processes it
 started (by pid), waits, then SIGKILLs stragglers. Children also get ``PR_SET_PDEATHSIG`` so a
@@ -29,15 +28,7 @@ import zenoh
 from aba_proto import SERVICES, Keys, ServiceStatus, decode
 from aba_proto.codec import ProtocolError
 
-from .transport import (
-    LOOPBACK,
-    TransportConfig,
-    client_config,
-    hub_config,
-    open_session,
-    peer_config,
-    tcp_endpoint,
-)
+from .transport import LOOPBACK, client_config, hub_config, open_session, tcp_endpoint
 
 log = logging.getLogger(__name__)
 _PR_SET_PDEATHSIG = 1
@@ -84,7 +75,6 @@ class Launcher:
     sink: Callable[[str, str], None] | None = None
     env: dict[str, str] = field(default_factory=dict)
     cpus: str | None = None
-    peer_links: bool = True  # embedded hub: services are peers with direct loopback links (aba.transport)
 
     def __post_init__(self) -> None:
         self.keys = Keys(self.namespace)
@@ -99,16 +89,6 @@ class Launcher:
     @property
     def endpoint(self) -> str:
         return self.router or tcp_endpoint(LOOPBACK, self.port)
-
-    @property
-    def peers(self) -> bool:
-        """Whether the services join as peers (embedded hub with ``peer_links``), else as clients."""
-        return self.peer_links and self.router is None
-
-    def leaf_config(self) -> TransportConfig:
-        """How another process of this machine (a controller, a benchmark) should join the system:
-        as a peer of the embedded hub, or a client of the external router."""
-        return peer_config(self.endpoint) if self.peers else client_config(self.endpoint)
 
     # ------------------------------------------------------------------ start
     def start(self) -> None:
@@ -131,8 +111,7 @@ class Launcher:
             self._alive_changed.notify_all()
 
     def _spawn(self, spec: ProcessSpec) -> None:
-        mode = ["--mode", "peer"] if self.peers else []
-        argv = [sys.executable, "-u", "-m", f"services.{spec.service}", "--connect", self.endpoint, *mode,
+        argv = [sys.executable, "-u", "-m", f"services.{spec.service}", "--connect", self.endpoint,
                 "--namespace", self.namespace, "--id", spec.instance_id, *spec.extra_args]
         if self.cpus:
             argv = ["taskset", "-c", self.cpus, *argv]

@@ -28,15 +28,7 @@ from aba_proto import ErrorReply, Keys, Message, ProtocolError, ServiceStatus, d
 from aba_proto.keys import DEFAULT_NAMESPACE, check_chunk
 
 from . import __version__
-from .transport import (
-    DEFAULT_PORT,
-    LOOPBACK,
-    PEER_LISTEN,
-    TransportConfig,
-    TransportError,
-    open_session,
-    tcp_endpoint,
-)
+from .transport import DEFAULT_PORT, LOOPBACK, TransportConfig, TransportError, open_session, tcp_endpoint
 
 log = logging.getLogger(__name__)
 M = TypeVar("M", bound=Message)
@@ -276,11 +268,8 @@ def service_arg_parser(name: str, description: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=f"python -m services.{name}", description=description)
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help=f"Zenoh endpoint to attach to (repeatable; default {tcp_endpoint(LOOPBACK, DEFAULT_PORT)})")
-    p.add_argument("--listen", action="append", metavar="ENDPOINT", default=None,
-                   help=f"Zenoh endpoint to listen on, peer mode (default {PEER_LISTEN})")
-    p.add_argument("--mode", choices=("client", "peer"), default="client",
-                   help="Zenoh session mode: client (through the router) or peer (direct links to the other "
-                        "peers, learnt by gossip; what `aba up` uses on loopback). Default client")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT", default=[], help="Zenoh endpoint to listen on (peer mode)")
+    p.add_argument("--mode", choices=("client", "peer"), default="client", help="Zenoh session mode (default client)")
     p.add_argument("--namespace", default=DEFAULT_NAMESPACE, help=f"key namespace: keys are aba/<namespace>/... (default {DEFAULT_NAMESPACE})")
     p.add_argument("--id", dest="instance_id", default=None, help="instance id (default <service>-<host>-<pid>)")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
@@ -301,12 +290,8 @@ def run_service(factory: Callable[[argparse.Namespace, TransportConfig], Service
         check_chunk(args.namespace, "namespace")
         if args.instance_id is not None:
             check_chunk(args.instance_id, "instance id")
-        peer = args.mode == "peer"
-        listen = tuple(args.listen or ([PEER_LISTEN] if peer else []))
-        if listen and not peer:
-            raise ValueError("--listen needs --mode peer")
         transport = TransportConfig(mode=args.mode, connect=tuple(args.connect or [tcp_endpoint(LOOPBACK, DEFAULT_PORT)]),
-                                    listen=listen, gossip=peer)
+                                    listen=tuple(args.listen))
     except ValueError as exc:
         parser.error(str(exc))  # exits 2
     try:

@@ -3,19 +3,12 @@
 Two set-ups:
 
 * **Embedded default** — ``aba up`` opens a small Python session in *router* mode (the hub) that
-  listens on ``tcp/127.0.0.1:<port>``. Every service, and the controller's session, attaches to
-  it as a *peer* that also listens on ``tcp/127.0.0.1:0`` (an ephemeral loopback port) with
-  gossip scouting on (:func:`peer_config`): the hub tells each peer the others' loopback
-  locators, the peers link directly, and data (e.g. a 74 KB MatchRequest) goes one hop, peer to
-  peer, instead of through the hub's Python process. Multicast scouting stays off, gossip only
-  runs over the links already open, every locator is 127.0.0.1, so nothing leaves loopback and
-  parallel runs on other ports never see each other. Two traps this avoids: a peer *without* a
-  listen endpoint does not receive other leaves' data, and a hub without gossip does not route
-  between peers at all (measured: 0 of 2000 queries answered). A *client* still works beside the
-  peers (the hub routes for it), which is what ``--connect`` to a running system uses.
-* **External router** — clients attached to a ``zenohd`` (compose, several machines):
-  ``--connect tcp/zenohd:7447``. No peer links there: a loopback locator means nothing on
-  another machine or container.
+  listens on ``tcp/127.0.0.1:<port>``; every service attaches to it as a *client*. Multicast and
+  gossip scouting are off, endpoints are explicit, so nothing leaves loopback and parallel test
+  runs on other ports never see each other. (A *peer* without a listen endpoint attached to a hub
+  does not receive other leaves' data — clients avoid that trap.)
+* **External router** — the same client config pointed at a ``zenohd`` (compose, several
+  machines): ``--connect tcp/zenohd:7447``.
 """
 
 from __future__ import annotations
@@ -50,7 +43,6 @@ class TransportConfig:
     connect: tuple[str, ...] = (tcp_endpoint(LOOPBACK, DEFAULT_PORT),)
     listen: tuple[str, ...] = ()
     multicast_scouting: bool = False
-    gossip: bool = False  # gossip scouting over the open links (peers and the hub of peer links)
     extra: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -67,8 +59,7 @@ class TransportConfig:
         conf = zenoh.Config()
         conf.insert_json5("mode", json.dumps(self.mode))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
-        gossip = self.mode != "client" and (self.gossip or self.multicast_scouting)
-        conf.insert_json5("scouting/gossip/enabled", json.dumps(gossip))
+        conf.insert_json5("scouting/gossip/enabled", json.dumps(self.mode != "client" and self.multicast_scouting))
         conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
         conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         for path, value in self.extra.items():
@@ -76,19 +67,9 @@ class TransportConfig:
         return conf
 
 
-PEER_LISTEN = tcp_endpoint(LOOPBACK, 0)  # a peer's own loopback listener, port chosen by the OS
-
-
 def hub_config(port: int = DEFAULT_PORT, host: str = LOOPBACK) -> TransportConfig:
-    """The embedded hub: a router session listening on loopback, gossiping so its peers link directly."""
-    return TransportConfig(mode="router", connect=(), listen=(tcp_endpoint(host, port),), gossip=True)
-
-
-def peer_config(*endpoints: str) -> TransportConfig:
-    """A peer of the embedded hub: attaches to it, listens on an ephemeral loopback port and links
-    directly to the other peers it learns of by gossip (module docstring)."""
-    return TransportConfig(mode="peer", connect=tuple(endpoints) or (tcp_endpoint(LOOPBACK, DEFAULT_PORT),),
-                           listen=(PEER_LISTEN,), gossip=True)
+    """The embedded hub: a router session listening on loopback."""
+    return TransportConfig(mode="router", connect=(), listen=(tcp_endpoint(host, port),))
 
 
 def client_config(*endpoints: str) -> TransportConfig:

@@ -17,7 +17,7 @@ import pytest
 from aba.clients import MatcherPool, ServiceError
 from aba.launcher import Launcher, ProcessSpec, default_specs
 from aba.rollout import AbaConfig, run_episode
-from aba.transport import free_port, open_session
+from aba.transport import client_config, free_port, open_session
 from aba.video import IdFrames
 from aba_proto import Keys, MatchRequest
 
@@ -42,7 +42,7 @@ def _specs(matchers: int = 1, expert: tuple[str, ...] | None = ()) -> list[Proce
 
 
 def _run(launcher: Launcher, **kw) -> tuple:
-    session = open_session(launcher.leaf_config())
+    session = open_session(client_config(launcher.endpoint))
     keys = Keys(launcher.namespace)
     pool = MatcherPool(session, keys)
     try:
@@ -72,7 +72,7 @@ def test_matcher_worker_killed_mid_request_is_retried_and_the_episode_completes(
     killed = threading.Event()
     with _launch(specs) as launcher:
         launcher.wait_ready(90)
-        session = open_session(launcher.leaf_config())
+        session = open_session(client_config(launcher.endpoint))
         keys = Keys(launcher.namespace)
         pool = MatcherPool(session, keys)
 
@@ -125,7 +125,7 @@ def test_expert_that_never_answers_times_out_to_the_fallback(tmp_path: Path) -> 
                                   "--namespace", launcher.namespace, "--timeout", "1"],
                                  stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tmp_path)
         try:
-            session = open_session(launcher.leaf_config())
+            session = open_session(client_config(launcher.endpoint))
             try:
                 deadline = time.monotonic() + 30
                 alive = []
@@ -159,7 +159,7 @@ def test_bad_match_requests_get_clear_errors_and_the_worker_goes_on() -> None:
     specs = [s for s in _specs() if s.service in ("matcher",)]
     with _launch(specs) as launcher:
         launcher.wait_ready(90)
-        session = open_session(launcher.leaf_config())
+        session = open_session(client_config(launcher.endpoint))
         pool = MatcherPool(session, Keys(launcher.namespace))
         try:
             pool.wait_for(1, timeout=30)
@@ -193,7 +193,7 @@ def test_empty_candidate_set_relaxes_by_default_and_errors_when_asked() -> None:
              ProcessSpec("matcher", "matcher-strict", (*MATCHER_ARGS, "--lambda-q", "0.0001", "--on-empty", "error"))]
     with _launch(specs) as launcher:
         launcher.wait_ready(90)
-        session = open_session(launcher.leaf_config())
+        session = open_session(client_config(launcher.endpoint))
         keys = Keys(launcher.namespace)
         try:
             from aba.clients import query

@@ -3,21 +3,11 @@
 from __future__ import annotations
 
 import socket
-import time
 from pathlib import Path
 
 import pytest
 
-from aba.transport import (
-    PEER_LISTEN,
-    TransportConfig,
-    TransportError,
-    client_config,
-    free_port,
-    hub_config,
-    open_session,
-    peer_config,
-)
+from aba.transport import TransportConfig, TransportError, hub_config, open_session
 from aba_proto import Keys
 from aba_proto.keys import keys_markdown
 
@@ -85,35 +75,3 @@ def test_matcher_pool_sends_to_the_least_loaded_worker() -> None:
         pool.close()
     finally:
         session.close()
-
-
-def _answered(session, key: str) -> int:
-    return sum(r.ok is not None for r in session.get(key, timeout=1.0))
-
-
-@pytest.mark.parametrize("leaf", ["peer", "client"])
-def test_peers_of_the_hub_link_directly_and_clients_go_through_it(leaf: str) -> None:
-    """Two leaves of the embedded hub; the hub then closes. Peers still reach each other (a direct
-    loopback link, found by gossip); clients do not (their only path was the hub)."""
-    assert PEER_LISTEN == "tcp/127.0.0.1:0" and peer_config("tcp/127.0.0.1:1").gossip
-    port = free_port()
-    hub = open_session(hub_config(port))
-    conf = peer_config if leaf == "peer" else client_config
-    a = open_session(conf(f"tcp/127.0.0.1:{port}"))
-    b = open_session(conf(f"tcp/127.0.0.1:{port}"))
-    try:
-        q = b.declare_queryable("t/echo", lambda query: query.reply("t/echo", b"ok"))
-        deadline = time.monotonic() + 10
-        while _answered(a, "t/echo") == 0 and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert _answered(a, "t/echo") == 1  # through the hub or directly
-        if leaf == "peer":
-            while str(b.info.zid()) not in {str(z) for z in a.info.peers_zid()} and time.monotonic() < deadline:
-                time.sleep(0.1)
-        hub.close()
-        time.sleep(0.5)
-        assert _answered(a, "t/echo") == (1 if leaf == "peer" else 0)
-        q.undeclare()
-    finally:
-        for s in (a, b, hub):
-            s.close()
