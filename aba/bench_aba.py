@@ -180,6 +180,16 @@ def _machine_cpu() -> tuple[float, float]:
     return float(sum(vals[:8]) - idle), float(sum(vals[:8]))
 
 
+def _steal_s() -> float:
+    """CPU time the hypervisor gave to other guests while this VM wanted it (all CPUs, seconds;
+    /proc/stat's ``steal``): a round with a lot of it was measured on a machine that stalled."""
+    try:
+        vals = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+        return vals[7] / _CLK_TCK if len(vals) > 7 else float("nan")
+    except (OSError, ValueError, IndexError):
+        return float("nan")
+
+
 def _self_cpu_s() -> float:
     t = os.times()
     return t.user + t.system
@@ -198,6 +208,7 @@ class CpuWindow:
         self.p0 = {n: _proc_cpu_s(p) for n, p in self.procs.items()}
         self.th0 = {n: _threads_cpu_s(self.procs[n]) for n in self.detail}
         self.m0 = _machine_cpu()
+        self.steal0 = _steal_s()
         self.load0 = os.getloadavg()
         return self
 
@@ -208,6 +219,7 @@ class CpuWindow:
         th1 = {n: _threads_cpu_s(self.procs[n]) for n in self.detail}
         self.th_s = {n: {t: v - self.th0[n].get(t, 0.0) for t, v in th1[n].items()} for n in self.detail}
         m1 = _machine_cpu()
+        self.steal = _steal_s() - self.steal0
         self.machine = ((m1[0] - self.m0[0]) / (m1[1] - self.m0[1]) * (os.cpu_count() or 1)
                         if m1[1] > self.m0[1] else float("nan"))
         self.load1 = os.getloadavg()
@@ -222,6 +234,8 @@ class CpuWindow:
         return {"wall_s": round(self.wall, 3), "hub_and_clients_cores": round(self.self_s / w, 3),
                 "processes_cores": per, "machine_busy_cores": round(self.machine, 3),
                 "other_jobs_cores": round(self.machine - ours, 3), "loadavg_1m": [self.load0[0], self.load1[0]],
+                # cores' worth of time the hypervisor gave other guests (counted in machine_busy_cores)
+                "steal_cores": round(self.steal / w, 3),
                 # per thread ('<tid> <name>') of each matcher worker, threads above 0.005 cores
                 "worker_threads_cores": threads}
 
@@ -484,11 +498,12 @@ def pool_diagnosis(one: dict[str, Any], two: dict[str, Any]) -> dict[str, Any]:
     e1 = one["requests_per_s"] / c1 if c1 > 0 else float("nan")
     e2 = two["requests_per_s"] / c2 if c2 > 0 else float("nan")
     others = max(one["cpu"]["other_jobs_cores"], two["cpu"]["other_jobs_cores"])
+    steal = max(one["cpu"].get("steal_cores", 0.0), two["cpu"].get("steal_cores", 0.0))
     hub = two["cpu"]["hub_and_clients_cores"]
     return {"worker_cores": [round(c1, 3), round(c2, 3)],
             "requests_per_worker_core_s": [round(e1, 2), round(e2, 2)],
             "per_core_efficiency_2_over_1": round(e2 / e1, 3) if e1 > 0 else float("nan"),
-            "hub_and_clients_cores_at_2": hub, "other_jobs_cores_max": others,
+            "hub_and_clients_cores_at_2": hub, "other_jobs_cores_max": others, "steal_cores_max": steal,
             "cores_left_for_2_workers": round((os.cpu_count() or 1) - hub - max(others, 0.0), 3),
             "limited_by_other_jobs": bool(others > 0.3)}
 
@@ -711,7 +726,8 @@ def run_benchmark(tasks: Sequence[str] = TASKS, backends: Sequence[str] = BACKEN
                 for n, rs in by_n.items():
                     # the round with the median throughput stands for n; every round is kept
                     b[str(n)] = dict(sorted(rs, key=lambda x: x["requests_per_s"])[len(rs) // 2],
-                                     rounds_requests_per_s=[x["requests_per_s"] for x in rs])
+                                     rounds_requests_per_s=[x["requests_per_s"] for x in rs],
+                                     rounds_steal_cores=[x["cpu"]["steal_cores"] for x in rs])
                 if 1 in by_n and 2 in by_n:
                     ratios = [two["requests_per_s"] / one["requests_per_s"]
                               for one, two in zip(by_n[1], by_n[2], strict=True) if one["requests_per_s"] > 0]

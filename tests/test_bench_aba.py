@@ -81,6 +81,8 @@ def test_cli_through_the_services_and_the_pool(tmp_path: Path) -> None:
     assert pool["ratio"] > 0 and "pool/sim/ratio_2_over_1" in rep["targets"]
     # interleaved rounds on one system (default 3): the ratio is their median
     assert len(pool["rounds_ratio"]) == 3 and len(pool["1"]["rounds_requests_per_s"]) == 3
+    assert len(pool["2"]["rounds_steal_cores"]) == 3 and all(x >= 0 for x in pool["2"]["rounds_steal_cores"])
+    assert pool["diagnosis"]["steal_cores_max"] >= 0
     assert sorted(pool["rounds_ratio"])[1] == pytest.approx(pool["ratio"], abs=1e-3)
     assert rep["queries"]["sweep-trash"]["cache_hits_possible"] in (True, False)
 
