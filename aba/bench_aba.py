@@ -727,7 +727,11 @@ def run_benchmark(tasks: Sequence[str] = TASKS, backends: Sequence[str] = BACKEN
                     # the round with the median throughput stands for n; every round is kept
                     b[str(n)] = dict(sorted(rs, key=lambda x: x["requests_per_s"])[len(rs) // 2],
                                      rounds_requests_per_s=[x["requests_per_s"] for x in rs],
-                                     rounds_steal_cores=[x["cpu"]["steal_cores"] for x in rs])
+                                     rounds_steal_cores=[x["cpu"]["steal_cores"] for x in rs],
+                                     # a round far below the others: one request waited out the pool's
+                                     # timeout and was retried (retries, latency max) or the machine stalled
+                                     rounds_retries=[x["retries"] for x in rs],
+                                     rounds_latency_max_ms=[x["latency_ms"].get("max", float("nan")) for x in rs])
                 if 1 in by_n and 2 in by_n:
                     ratios = [two["requests_per_s"] / one["requests_per_s"]
                               for one, two in zip(by_n[1], by_n[2], strict=True) if one["requests_per_s"] > 0]
