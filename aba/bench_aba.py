@@ -170,11 +170,19 @@ def _threads_cpu_s(pid: int) -> dict[str, float]:
     return out
 
 
+def _cpu_jiffies() -> list[int]:
+    """The all-CPUs line of /proc/stat (user, nice, system, idle, iowait, irq, softirq, steal, …);
+    empty when unreadable."""
+    try:
+        return [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    except (OSError, ValueError, IndexError):
+        return []
+
+
 def _machine_cpu() -> tuple[float, float]:
     """(busy, total) jiffies of all CPUs from /proc/stat."""
-    try:
-        vals = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
-    except (OSError, ValueError, IndexError):
+    vals = _cpu_jiffies()
+    if len(vals) < 4:
         return float("nan"), float("nan")
     idle = vals[3] + (vals[4] if len(vals) > 4 else 0)
     return float(sum(vals[:8]) - idle), float(sum(vals[:8]))
@@ -183,11 +191,8 @@ def _machine_cpu() -> tuple[float, float]:
 def _steal_s() -> float:
     """CPU time the hypervisor gave to other guests while this VM wanted it (all CPUs, seconds;
     /proc/stat's ``steal``): a round with a lot of it was measured on a machine that stalled."""
-    try:
-        vals = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
-        return vals[7] / _CLK_TCK if len(vals) > 7 else float("nan")
-    except (OSError, ValueError, IndexError):
-        return float("nan")
+    vals = _cpu_jiffies()
+    return vals[7] / _CLK_TCK if len(vals) > 7 else float("nan")
 
 
 def _self_cpu_s() -> float:

@@ -67,6 +67,12 @@ class AbaConfig:
     execute: int | None = None  # every method: actions executed per plan, ≤ the policy's Ta (None: Ta)
     execute_intervened: int | None = 4  # on chunks acted on ẑ (OOD, interventions): replan after this many
 
+    def __post_init__(self) -> None:
+        for name in ("execute", "execute_intervened"):
+            n = getattr(self, name)
+            if n is not None and n < 1:
+                raise ValueError(f"{name} must be >= 1 (actions per plan), got {n}")
+
 
 @dataclass
 class EpisodeRecord:
@@ -273,7 +279,7 @@ def _executed(ta: int, config: AbaConfig, intervened: bool) -> int:
     """Actions of a plan to execute: ``execute_intervened`` on a chunk acted on ẑ, else ``execute``;
     never more than the policy's Ta."""
     n = config.execute_intervened if intervened and config.execute_intervened is not None else config.execute
-    return ta if n is None else max(1, min(int(n), ta))
+    return ta if n is None else min(n, ta)
 
 
 def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, seed: int, method: str = "vanilla",
@@ -289,9 +295,6 @@ def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, s
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {list(METHODS)}")
     config = config or AbaConfig()
-    for name in ("execute", "execute_intervened"):
-        if getattr(config, name) is not None and getattr(config, name) < 1:
-            raise ValueError(f"{name} must be >= 1 (actions per plan), got {getattr(config, name)}")
     sim = SimClient(session, keys, timeout=timeout)
     policy = PolicyClient(session, keys, task, timeout=timeout)
     detector = DetectorClient(session, keys, task, timeout=timeout)

@@ -78,7 +78,6 @@ def test_putting_the_object_down_is_not_a_mode() -> None:
     assert not task.subgoals["mode"] and not task.subgoals["in_mug"]
 
 
-
 def _place_in_mug(task: Task, tilt_deg: float, height: float, settle_s: float) -> None:
     """Reset, put the object's long axis ``tilt_deg`` from vertical (tip down) with its lowest point
     ``height`` m above the mug's bottom, centred over the mug; simulate ``settle_s`` seconds."""

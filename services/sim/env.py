@@ -141,7 +141,7 @@ class AbaSimEnv(gym.Env):
         return make_demonstrator(self.task, self._demo_rng, behaviour)
 
     def _why(self, subgoal: str) -> str:
-        why = self.task.why_not(subgoal) if hasattr(self.task, "why_not") else ""
+        why = self.task.why_not(subgoal)
         return f"{subgoal} ({why})" if why else subgoal
 
     def episode_summary(self) -> dict[str, Any]:

@@ -121,6 +121,10 @@ class Task(ABC):
     def success(self) -> bool:
         return all(self.subgoals.values())
 
+    def why_not(self, subgoal: str) -> str:
+        """Why ``subgoal`` is not met, from the current state ("" when the task cannot say)."""
+        return ""
+
     def piece_positions(self) -> np.ndarray:
         """(pieces, 3) world positions of the object pieces (m)."""
         return np.array([self.sim.data.xpos[b] for b in self.sim.scene.piece_bodies])
@@ -200,7 +204,6 @@ class ObjectInCup(Task):
         self._held = False
         self._snapshot: tuple[np.ndarray, np.ndarray, float] | None = None
         self.release: dict[str, Any] | None = None
-        self.final: dict[str, Any] | None = None  # the object's state at the last update (see ``why_not``)
         self.subgoals = {"grasped": False, "mode": False, "in_mug": False}
 
     def mug_pos(self) -> np.ndarray:
@@ -252,18 +255,26 @@ class ObjectInCup(Task):
         mug = self.mug_pos()
         radial = float(np.linalg.norm(pos[:2] - mug[:2]))
         rim = mug[2] + MUG_HEIGHT
-        lowest = self.object_lowest_z()
-        self.subgoals["in_mug"] = bool(radial < MUG_INNER_RADIUS and lowest < rim - 0.02 and not held)
-        self.final = {"radial_m": round(radial, 4), "centre_above_rim_m": round(float(pos[2] - rim), 4),
-                      "lowest_above_rim_m": round(lowest - rim, 4), "held": bool(held),
-                      "tilt_deg": round(float(np.degrees(np.arccos(min(1.0, abs(self.object_axis()[2]))))), 1)}
+        self.subgoals["in_mug"] = bool(radial < MUG_INNER_RADIUS and self.object_lowest_z() < rim - 0.02 and not held)
         return dict(self.subgoals)
 
+    @property
+    def final(self) -> dict[str, Any]:
+        """The object's state now (after the last update): the quantities ``in_mug`` tests, in metres
+        relative to the mug, plus its tilt from vertical (degrees). Computed on demand, not per step."""
+        pos = self.sim.data.xpos[self.sim.scene.piece_bodies[0]]
+        mug = self.mug_pos()
+        rim = mug[2] + MUG_HEIGHT
+        return {"radial_m": round(float(np.linalg.norm(pos[:2] - mug[:2])), 4),
+                "centre_above_rim_m": round(float(pos[2] - rim), 4),
+                "lowest_above_rim_m": round(self.object_lowest_z() - rim, 4), "held": bool(self.held()),
+                "tilt_deg": round(float(np.degrees(np.arccos(min(1.0, abs(self.object_axis()[2]))))), 1)}
+
     def why_not(self, subgoal: str) -> str:
-        """Why ``in_mug`` is not met, from the object's last state (empty for the other sub-goals)."""
-        f = getattr(self, "final", None)
-        if subgoal != "in_mug" or f is None:
+        """Why ``in_mug`` is not met, from the object's current state (empty for the other sub-goals)."""
+        if subgoal != "in_mug":
             return ""
+        f = self.final
         parts = []
         if f["held"]:
             parts.append("still held")
