@@ -18,7 +18,7 @@ controller is light: no model, no physics and no matching run in it.
   ``execute_intervened`` actions (default 4 of the policy's Ta = 8) before the next detect/match:
   ẑ stands in for an observation the policy never saw, so the plan is re-grounded twice as often
   (on object-in-cup tuning seeds this turned most ABA grasp misses into grasps; Vanilla, which
-  never acts on ẑ, executes Ta as trained — with 4 its ID pen success fell from 14/20 to 9/20).
+  never acts on ẑ, executes Ta as trained — it was worse with 4; records: ``docs/results/tuning/``).
 * ``policy-embed`` / ``dino-embed`` — the same intervention on OOD steps, with retrieval by cosine
   similarity of the policy embedding / of frozen foundation-model features, and no expert.
 

@@ -28,10 +28,11 @@ a 15 cm range; a hollow mug stands on the +y side. Modes (declared per object in
 * (C) ``in_mug``: at the end the object's centre is inside the mug's inner radius, its lowest
   point is ≥ 2 cm below the rim, and the gripper no longer holds it (both pads). The centre may
   be above the rim: the 15.2 cm pencil standing tip-down on the mug's bottom has its body origin
-  0.7 cm above the 8.5 cm rim. An earlier version also required the centre below the rim; it
-  failed ABA rollouts whose released pencil stood in the mug propped nearly upright by the open
-  fingers (centre 0.3–0.4 cm above the rim, lowest point 7.7 cm below it). Left alone, the pencil
-  leans on the wall at ~31° with its centre below the rim. Something lying across the rim still
+  above the 8.5 cm rim (``tests/test_sim_demos.py``). An earlier version also required the centre
+  below the rim; it failed ABA rollouts whose released pencil stood in the mug propped nearly
+  upright by the open fingers (centre a few mm above the rim, lowest point far below it; see
+  ``docs/results/tuning/README.md``). Left alone, the pencil leans on the wall with its centre
+  below the rim. Something lying across the rim still
   fails: its lowest point is not 2 cm below the rim. ``why_not("in_mug")`` says which part failed.
 """
 
