@@ -93,7 +93,7 @@ class Service:
         self.transport = transport
         self.log = logging.getLogger(f"aba.{self.name}")
         self.rejects = RejectLog(self.log)
-        self.stats: Counter[str] = Counter()
+        self.stats: Counter[str] = Counter()  # counts, and service seconds per key (served_s:<key>)
         self.state = "starting"
         self._declared: list[Any] = []
         self._key_names: list[str] = []
@@ -115,13 +115,23 @@ class Service:
 
     # ------------------------------------------------------------------ declarations
     def queryable(self, key: str, request: type[M] | None, handler: Callable[[M | None], Message],
-                  concurrent: bool = True) -> None:
+                  concurrent: bool = True, after_reply: Callable[[Message], None] | None = None) -> None:
         """Answer queries on ``key``: decode the payload as ``request`` (None: no payload expected),
-        call ``handler`` (in a thread pool when ``concurrent``), reply with its message. Bad input
-        and handler errors become an ``ErrorReply``; the service goes on."""
+        call ``handler``, reply with its message. Bad input and handler errors become an
+        ``ErrorReply``; the service goes on.
+
+        ``concurrent``: run the handler in the service's thread pool (a slow handler does not hold
+        Zenoh's callback thread); False answers on that thread, which saves the hand-off to a pool
+        thread (a wake-up on a busy core) for a handler that takes well under a millisecond. ``after_reply(reply)`` runs once the
+        reply has gone out (e.g. publishing it for monitors off the caller's critical path).
+        """
         assert self.session is not None
 
+        short = key.rsplit("/", 1)[-1]
+
         def answer(query: zenoh.Query) -> None:
+            sent: Message | None = None
+            t0 = time.perf_counter()
             with query:  # the reply is final only once the query object is dropped
                 try:
                     msg = None
@@ -130,8 +140,8 @@ class Service:
                             raise ProtocolError(f"empty payload, expected {request.TYPE}")
                         msg = decode(query.payload.to_bytes(), request)
                     reply = handler(msg)
-                    self.stats[f"served:{key.rsplit('/', 1)[-1]}"] += 1
                     query.reply(query.key_expr, reply.encode())
+                    sent = reply
                 except ProtocolError as exc:
                     self.rejects.reject(key, str(exc))
                     query.reply_err(ErrorReply(code="protocol", reason=str(exc), field_path=exc.field).encode())
@@ -141,6 +151,16 @@ class Service:
                 except Exception as exc:  # a bug in a handler must not take the service down
                     self.log.exception("handler for %s failed", key)
                     query.reply_err(ErrorReply(code="internal", reason=f"{type(exc).__name__}: {exc}").encode())
+            if sent is not None:
+                # service time: payload in → reply final sent (decode, handler, encode), for
+                # telling a service's own work from the transport's in a round trip
+                self.stats[f"served:{short}"] += 1
+                self.stats[f"served_s:{short}"] += time.perf_counter() - t0
+            if sent is not None and after_reply is not None:
+                try:
+                    after_reply(sent)
+                except Exception:
+                    self.log.exception("after-reply hook for %s failed", key)
 
         def on_query(query: zenoh.Query) -> None:
             if concurrent:
@@ -182,6 +202,10 @@ class Service:
     # ------------------------------------------------------------------ lifecycle
     def status(self) -> ServiceStatus:
         stats = {k: float(v) for k, v in self.stats.items()}
+        for k, total in list(stats.items()):
+            if k.startswith("served_s:"):
+                name = k.partition(":")[2]
+                stats[f"served_mean_ms:{name}"] = 1e3 * total / max(1.0, stats.get(f"served:{name}", 0.0))
         stats.update(self.extra_stats())
         return ServiceStatus(
             service=self.name, instance_id=self.instance_id, state=self.state, pid=os.getpid(),

@@ -18,6 +18,7 @@ the offending field path (e.g. ``Observation.images['front']``).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import types
@@ -39,6 +40,10 @@ MAX_CONTAINER_ITEMS = 65536
 ALLOWED_DTYPES = frozenset(
     {"uint8", "int8", "uint16", "int16", "uint32", "int32", "int64", "uint64", "float16", "float32", "float64", "bool"}
 )
+# numpy dtype ↔ its wire name, looked up instead of ``str(dtype)`` (a Python-level call in numpy,
+# several µs per array, paid on every message)
+_WIRE_NAME: dict[np.dtype, str] = {np.dtype(n): n for n in ALLOWED_DTYPES}
+_DTYPE_OF: dict[str, np.dtype] = {n: np.dtype(n) for n in ALLOWED_DTYPES}
 
 
 class ProtocolError(ValueError):
@@ -60,8 +65,11 @@ class ArraySpec:
     dtypes: tuple[str, ...]
     shape: tuple[int | None, ...] | None = None
 
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_allowed", frozenset(np.dtype(d) for d in self.dtypes))
+
     def check(self, arr: np.ndarray, path: str) -> None:
-        if str(arr.dtype) not in self.dtypes:
+        if arr.dtype not in self._allowed:  # type: ignore[attr-defined]
             raise ProtocolError(f"dtype {arr.dtype} not allowed, expected one of {list(self.dtypes)}", path)
         if self.shape is not None:
             if arr.ndim != len(self.shape):
@@ -112,12 +120,13 @@ def registered_types() -> dict[str, type[Message]]:
 
 def _to_wire(value: Any) -> Any:
     if isinstance(value, np.ndarray):
-        if str(value.dtype) not in ALLOWED_DTYPES:
+        name = _WIRE_NAME.get(value.dtype)
+        if name is None:
             raise ProtocolError(f"cannot encode array of dtype {value.dtype}")
         arr = np.ascontiguousarray(value)
-        return {"__nd__": 1, "dtype": str(arr.dtype), "shape": list(arr.shape), "data": arr.tobytes()}
+        return {"__nd__": 1, "dtype": name, "shape": list(arr.shape), "data": arr.tobytes()}
     if isinstance(value, Message):
-        return {f.name: _to_wire(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        return {name: _to_wire(getattr(value, name)) for name, *_rest in _schema(type(value))}
     if isinstance(value, dict):
         return {k: _to_wire(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
@@ -150,7 +159,8 @@ def _from_wire_array(raw: Any, path: str, spec: ArraySpec | None) -> np.ndarray:
     if set(raw) != {"__nd__", "dtype", "shape", "data"}:
         raise ProtocolError(f"ndarray keys {sorted(map(str, raw))} != [__nd__, data, dtype, shape]", path)
     dtype, shape, data = raw["dtype"], raw["shape"], raw["data"]
-    if not isinstance(dtype, str) or dtype not in ALLOWED_DTYPES:
+    dt = _DTYPE_OF.get(dtype) if isinstance(dtype, str) else None
+    if dt is None:
         raise ProtocolError(f"dtype {dtype!r} not allowed", path)
     if (
         not isinstance(shape, list)
@@ -163,7 +173,6 @@ def _from_wire_array(raw: Any, path: str, spec: ArraySpec | None) -> np.ndarray:
         raise ProtocolError(f"{count} elements exceed the limit of {MAX_ARRAY_ELEMENTS}", path)
     if not isinstance(data, bytes):
         raise ProtocolError("array data is not bytes", path)
-    dt = np.dtype(dtype)
     if len(data) != count * dt.itemsize:
         raise ProtocolError(f"{len(data)} bytes do not match shape {shape} of {dtype}", path)
     arr = np.frombuffer(data, dtype=dt).reshape(shape)
@@ -172,13 +181,23 @@ def _from_wire_array(raw: Any, path: str, spec: ArraySpec | None) -> np.ndarray:
     return arr
 
 
+_OPTIONAL: dict[Any, tuple[bool, Any]] = {}
+
+
 def _is_optional(hint: Any) -> tuple[bool, Any]:
-    origin = get_origin(hint)
-    if origin in (Union, types.UnionType):
+    """(True, T) for ``T | None``, else (False, hint); memoised (hints are few and hashable)."""
+    try:
+        return _OPTIONAL[hint]
+    except (KeyError, TypeError):
+        pass
+    out: tuple[bool, Any] = (False, hint)
+    if get_origin(hint) in (Union, types.UnionType):
         args = [a for a in get_args(hint) if a is not type(None)]
         if len(args) == 1 and len(get_args(hint)) == 2:
-            return True, args[0]
-    return False, hint
+            out = (True, args[0])
+    with contextlib.suppress(TypeError):  # an unhashable hint is not memoised
+        _OPTIONAL[hint] = out
+    return out
 
 
 def _from_wire(raw: Any, hint: Any, path: str, spec: ArraySpec | None = None) -> Any:
@@ -236,26 +255,31 @@ def _from_wire(raw: Any, hint: Any, path: str, spec: ArraySpec | None = None) ->
     raise ProtocolError(f"unsupported field type {hint!r}", path)  # a schema bug, reported loudly
 
 
-_HINTS: dict[type, dict[str, Any]] = {}
+#: per message class: (name, type hint, ArraySpec or None, dataclasses.Field) of each field
+_SCHEMAS: dict[type, tuple[tuple[str, Any, ArraySpec | None, dataclasses.Field], ...]] = {}
+_FIELD_NAMES: dict[type, frozenset[str]] = {}
 
 
-def _hints(cls: type[Message]) -> dict[str, Any]:
-    if cls not in _HINTS:
-        _HINTS[cls] = get_type_hints(cls, include_extras=False, localns=vars(typing))
-    return _HINTS[cls]
+def _schema(cls: type[Message]) -> tuple[tuple[str, Any, ArraySpec | None, dataclasses.Field], ...]:
+    try:
+        return _SCHEMAS[cls]
+    except KeyError:
+        hints = get_type_hints(cls, include_extras=False, localns=vars(typing))
+        out = tuple((f.name, hints[f.name], f.metadata.get("array"), f) for f in dataclasses.fields(cls))
+        _FIELD_NAMES[cls] = frozenset(name for name, *_ in out)
+        _SCHEMAS[cls] = out
+        return out
 
 
 def _decode_body(cls: type[M], body: Any, path: str) -> M:
     if not isinstance(body, dict):
         raise ProtocolError(f"body is {type(body).__name__}, expected a map", path)
-    hints = _hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = [str(k) for k in body if k not in fields]
+    schema = _schema(cls)
+    unknown = [str(k) for k in body if k not in _FIELD_NAMES[cls]]
     if unknown:
         raise ProtocolError(f"unknown field(s) {unknown}", path)
     values = {}
-    for name, f in fields.items():
-        fpath = f"{path}.{name}"
+    for name, hint, spec, f in schema:
         if name not in body:
             if f.default is not dataclasses.MISSING:
                 values[name] = f.default
@@ -263,8 +287,8 @@ def _decode_body(cls: type[M], body: Any, path: str) -> M:
             if f.default_factory is not dataclasses.MISSING:
                 values[name] = f.default_factory()
                 continue
-            raise ProtocolError("missing field", fpath)
-        values[name] = _from_wire(body[name], hints[name], fpath, f.metadata.get("array"))
+            raise ProtocolError("missing field", f"{path}.{name}")
+        values[name] = _from_wire(body[name], hint, f"{path}.{name}", spec)
     try:
         return cls(**values)
     except (ValueError, TypeError) as exc:  # __post_init__ validation of the message class

@@ -11,7 +11,13 @@ import pytest
 from aba.clients import ServiceError, query
 from aba.transport import client_config, open_session
 from aba_proto import Embedding, OODVerdict
-from services.detector.detector import OODDetector, calibrate, conformal_lower_quantile, knn_similarity
+from services.detector.detector import (
+    CosineIndex,
+    OODDetector,
+    calibrate,
+    conformal_lower_quantile,
+    knn_similarity,
+)
 from services.policy.embedding_bank import EmbeddingBank
 
 from .conftest import make_launcher
@@ -68,6 +74,45 @@ def test_knn_and_quantile() -> None:
     assert kth[0] == pytest.approx(1 / np.sqrt(2))
     assert conformal_lower_quantile(np.arange(19.0), 0.05) == 0.0
     assert conformal_lower_quantile(np.arange(10.0), 0.05) == float("-inf")
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_pruned_index_matches_the_full_product_on_the_shipped_bank(k: int) -> None:
+    """The two-stage search is exact: the same k-th score and nearest row as one full product,
+    for ID queries (bank rows, slightly moved) and OOD ones (far off, where the bound prunes less)."""
+    path = Path("checkpoints/object-in-cup/embedding_bank.npz")
+    if not path.is_file():
+        pytest.skip("shipped checkpoint missing")
+    z = np.load(path)["z"].astype(np.float32)
+    index = CosineIndex(z)
+    assert len(index) > 2048  # single queries take the pruned path
+    rng = np.random.default_rng(k)
+    rows = rng.integers(0, len(z), 60)
+    scale = np.linspace(0.0, 2.0, 60)[:, None] * z.std(0)
+    queries = z[rows] + scale * rng.standard_normal((60, z.shape[1])).astype(np.float32)
+    want_s, want_n = knn_similarity(index.unit, queries, k)
+    for q, ws, wn in zip(queries, want_s, want_n, strict=True):
+        (got_s,), (got_n,) = index.search(q, k)
+        assert got_s == pytest.approx(ws, abs=1e-5)
+        # the same row, or another one just as similar (a tie up to rounding)
+        assert got_n == wn or float(index.unit[got_n] @ (q / np.linalg.norm(q))) == pytest.approx(
+            float(index.unit[wn] @ (q / np.linalg.norm(q))), abs=1e-5)
+    batch_s, batch_n = index.search(queries, k)  # a batch: one product
+    np.testing.assert_allclose(batch_s, want_s, atol=1e-6)
+    assert np.array_equal(batch_n, want_n)
+
+
+def test_pruned_search_with_fewer_rows_than_dims() -> None:
+    """The rotation is completed to a full basis when the bank has fewer rows than dimensions."""
+    rng = np.random.default_rng(0)
+    bank = rng.normal(size=(10, 24)).astype(np.float32)
+    index = CosineIndex(bank, head_dims=4)
+    np.testing.assert_allclose(index.rotation.T @ index.rotation, np.eye(24), atol=1e-5)
+    for q in rng.normal(size=(20, 24)).astype(np.float32):
+        qu = q / np.linalg.norm(q)
+        score, row = index._one(qu @ index.rotation, 2)
+        want_s, want_n = knn_similarity(index.unit, q[None], 2)
+        assert score == pytest.approx(want_s[0], abs=1e-5) and row == want_n[0]
 
 
 def test_bad_embeddings_are_refused(id_data: tuple) -> None:

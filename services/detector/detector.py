@@ -12,8 +12,10 @@ requested false-alarm rate α — the ⌊α (n + 1)⌋-th smallest of the n held
 ID observation is flagged OOD with probability ≤ α (for exchangeable data). The calibration is
 stored next to the bank (``ood_calibration.json``).
 
-Shapes: bank (N, D) float32; queries (B, D) or (D,). Scoring is one matrix product; no Python
-loop over the bank.
+Shapes: bank (N, D) float32; queries (B, D) or (D,). No Python loop over the bank: a batch is
+one matrix product (:func:`knn_similarity`); a single control-step query goes through
+:class:`CosineIndex`, an *exact* two-stage search (a bound prunes most of the bank, the rest is
+scored in full) that reads a fraction of the bank's bytes.
 """
 
 from __future__ import annotations
@@ -46,6 +48,73 @@ def knn_similarity(bank_unit: np.ndarray, queries: np.ndarray, k: int = 1) -> tu
         return sims[np.arange(len(q)), nearest], nearest
     kth = np.partition(sims, -k, axis=1)[:, -k]
     return kth, nearest
+
+
+class CosineIndex:
+    """Exact k-th nearest-neighbour cosine similarity, fast for one query at a time.
+
+    A matrix–vector product over the whole bank is bound by memory bandwidth (20 k × 138 float32
+    = 11 MB per query for object-in-cup). The index rotates the unit bank into its principal
+    axes (an orthonormal rotation R from the SVD: dot products are unchanged) and splits each
+    rotated vector into a ``head`` (first ``d`` axes, which carry almost all the energy) and a
+    tail. By Cauchy–Schwarz, for unit q and b:
+
+        q·b = q_h·b_h + q_t·b_t  ≤  q_h·b_h + ‖q_t‖ ‖b_t‖   (the upper bound)
+
+    Stage 1 computes the bound for every row from the (N, d) head alone. A lower bound ℓ on the
+    k-th largest similarity comes from scoring the k rows with the largest head products
+    exactly. Every row whose upper bound is below ℓ cannot be among the k nearest; stage 2
+    scores the remaining rows exactly. The result equals :func:`knn_similarity` up to float
+    rounding (a margin of ``eps`` keeps rounding from pruning a true neighbour).
+
+    Shapes: bank (N, D); ``search`` queries (B, D) → scores (B,), nearest row (B,).
+    """
+
+    def __init__(self, bank_z: np.ndarray, head_dims: int = 16, eps: float = 1e-5) -> None:
+        self.unit = np.ascontiguousarray(_unit(bank_z))
+        n, dim = self.unit.shape
+        self.d = max(1, min(head_dims, dim))
+        self.eps = eps
+        if n == 0:
+            raise ValueError("empty bank")
+        _u, _s, vt = np.linalg.svd(self.unit, full_matrices=False)
+        self.rotation = np.ascontiguousarray(vt.T.astype(np.float32))  # (D, r), r = min(N, D)
+        if self.rotation.shape[1] < dim:  # fewer rows than dims: complete the basis (QR of the rest)
+            q, _r = np.linalg.qr(np.concatenate([self.rotation, np.eye(dim, dtype=np.float32)], axis=1))
+            self.rotation = np.ascontiguousarray(q[:, :dim].astype(np.float32))
+        rotated = self.unit @ self.rotation
+        self.rotated = np.ascontiguousarray(rotated)
+        self.head = np.ascontiguousarray(rotated[:, : self.d])
+        self.tail_norm = np.linalg.norm(rotated[:, self.d:], axis=1).astype(np.float32)
+
+    def __len__(self) -> int:
+        return len(self.unit)
+
+    def search(self, queries: np.ndarray, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """k-th largest cosine similarity and nearest row of each query (as :func:`knn_similarity`)."""
+        q = _unit(np.atleast_2d(queries))
+        if len(q) > 4 or len(self.unit) < 4 * k or len(self.unit) <= 2048:
+            return knn_similarity(self.unit, q, k)  # a batch or a small bank: one matrix product is cheaper
+        scores = np.empty(len(q), np.float32)
+        nearest = np.empty(len(q), np.int64)
+        for i, qi in enumerate(q):  # at most 4 queries; each is vectorised over the bank
+            scores[i], nearest[i] = self._one(qi @ self.rotation, k)
+        return scores, nearest
+
+    def _one(self, qr: np.ndarray, k: int) -> tuple[float, int]:
+        head = self.head @ qr[: self.d]  # (N,)
+        upper = head + float(np.linalg.norm(qr[self.d:])) * self.tail_norm
+        seed = np.argpartition(head, -k)[-k:] if k > 1 else np.array([int(np.argmax(head))])
+        lower = float(np.min(self.rotated[seed] @ qr))  # ≤ the true k-th largest similarity
+        rows = np.flatnonzero(upper >= lower - self.eps)  # ⊇ the k nearest rows (includes seed)
+        if 4 * len(rows) > len(self.rotated):  # a query far from the bank's span: the bound prunes
+            rows = np.arange(len(self.rotated))  # little, and gathering rows costs more than all of them
+            sims = self.rotated @ qr
+        else:
+            sims = self.rotated[rows] @ qr
+        best = int(np.argmax(sims))
+        kth = sims[best] if k == 1 else np.partition(sims, -k)[-k]
+        return float(kth), int(rows[best])
 
 
 @dataclass(frozen=True)
@@ -101,7 +170,8 @@ class OODDetector:
     """Scores embeddings against a bank; ``is_ood`` when the score is below λ."""
 
     def __init__(self, bank_z: np.ndarray, calibration: Calibration) -> None:
-        self.bank_unit = _unit(bank_z)
+        self.index = CosineIndex(bank_z)
+        self.bank_unit = self.index.unit
         self.calibration = calibration
 
     @property
@@ -115,7 +185,7 @@ class OODDetector:
             raise ValueError(f"embedding has {z.shape[1]} dims, the bank {self.bank_unit.shape[1]}")
         if not np.all(np.isfinite(z)):
             raise ValueError("embedding has non-finite values")
-        scores, nearest = knn_similarity(self.bank_unit, z, self.calibration.k)
+        scores, nearest = self.index.search(z, self.calibration.k)
         return scores, scores < self.threshold, nearest
 
 

@@ -56,7 +56,15 @@ class DetectorService(Service):
     def setup(self) -> None:
         single_threaded_numerics()  # one query at a time is fastest; BLAS threads spin-wait on a busy core
         self._publish = self.publisher(self.keys.detector_verdict)
-        self.queryable(self.keys.detector_score, Embedding, self._score)
+        for bank in sorted(self.root.glob(f"*/{BANK_FILE}")):  # load now, not on a control step
+            try:
+                self.detector(bank.parent.name)
+            except RequestError as exc:
+                self.log.warning("%s", exc)
+        # scoring takes well under a millisecond: answer on Zenoh's callback thread (no hand-off to
+        # a pool thread), and publish the verdict for monitors only once the reply is out
+        self.queryable(self.keys.detector_score, Embedding, self._score, concurrent=False,
+                       after_reply=self._publish)
 
     def detector(self, task: str) -> tuple[OODDetector, EmbeddingBank]:
         with self._lock:
@@ -79,7 +87,6 @@ class DetectorService(Service):
         verdict = OODVerdict(msg.episode_id, msg.step, score=float(scores[0]), threshold=det.threshold,
                              is_ood=bool(ood[0]), nearest_traj=int(bank.episode[row]), nearest_step=int(bank.step[row]))
         self.stats["ood" if verdict.is_ood else "nominal"] += 1
-        self._publish(verdict)
         return verdict
 
 
