@@ -30,9 +30,11 @@ bank, mask indexes, OOD calibration; no dataset):
    nearest row = the full candidate count; the 1-worker pool is ``MatcherPool(only=[first
    worker])``, the other worker idles), driven by ``pool_threads`` client threads through one
    thread-safe ``MatcherPool``, ``pool_requests`` requests per measurement. The measurements are
-   interleaved — 1, 2, 1, 2, … for ``pool_repeats`` rounds — and the ratio is the median of the
-   per-round ratios, so a drift of the machine's speed during the run hits both sides (the
-   round with the median throughput is reported per worker count, with every round's figure).
+   interleaved in rounds whose order alternates — (1, 2), (2, 1), (1, 2), … for ``pool_repeats``
+   rounds, so a steady drift of the machine's speed favours neither side — and the ratio is the
+   median of the per-round ratios (the round with the median throughput is reported per worker
+   count, with every round's figure). The benchmark queries through the hub's own session, as
+   ``aba rollout``'s controller does.
    The query is the heaviest realistic one (object-in-cup, 200 candidates). CPU time of every
    process during the timed window is reported (``/proc``), so a short ratio can be traced to
    the hub + clients (this process), the workers (a worker above 1.0 core would be using more
@@ -604,7 +606,7 @@ def run_benchmark(tasks: Sequence[str] = TASKS, backends: Sequence[str] = BACKEN
                   service_queries: int = 60, seeds: int = 10, stride: int = 4, max_per_seed: int | None = None,
                   pool_task: str = "object-in-cup", pool_backends: Sequence[str] = BACKENDS,
                   pool_requests: int = 600, pool_threads: int = 4, pool_workers: Sequence[int] = (1, 2),
-                  pool_repeats: int = 3,
+                  pool_repeats: int = 8,
                   top_m: int = 5, services: bool = True, progress: bool = True, command_line: str = "",
                   quiet: dict[str, Any] | None = None) -> dict[str, Any]:
     """The ABA core benchmark (module docstring); returns the report."""
@@ -674,7 +676,6 @@ def run_benchmark(tasks: Sequence[str] = TASKS, backends: Sequence[str] = BACKEN
             from aba_proto import Keys
 
             from .clients import MatcherPool
-            from .transport import client_config, open_session
 
             n_max = max([1, *pool_workers])
             need = list(dict.fromkeys([*tasks, *([pool_task] if pool_workers else [])]))
@@ -683,7 +684,7 @@ def run_benchmark(tasks: Sequence[str] = TASKS, backends: Sequence[str] = BACKEN
                            "repeats": pool_repeats}
             ph.log(f"launching the system with {n_max} matcher worker(s) ({' '.join(margs)})")
             launcher = _launch(n_max, margs, root)
-            session = open_session(client_config(launcher.endpoint))
+            session = launcher.session  # as `aba rollout` queries: through the hub's own session
             pools: list[Any] = []
             try:
                 every = MatcherPool(session, Keys(launcher.namespace), timeout=60)
@@ -716,15 +717,14 @@ def run_benchmark(tasks: Sequence[str] = TASKS, backends: Sequence[str] = BACKEN
                         _warm_pool(sub[n], pool_task, text, obs[pool_task][0], backend, n, top_m)
                     adv = ph.phase(f"pool {pool_task} {backend} × {list(pool_workers)} worker(s), "
                                    f"{pool_repeats} rounds", pool_requests * len(pool_workers) * pool_repeats)
-                    for r in range(pool_repeats):  # interleaved: 1, 2, 1, 2, ... on the same system
-                        for n in pool_workers:
+                    for r in range(pool_repeats):  # interleaved on the same system: 1, 2 | 2, 1 | 1, 2 | ...
+                        for n in (pool_workers if r % 2 == 0 else pool_workers[::-1]):
                             runs[backend][n].append(pool_throughput(
                                 sub[n], pool_task, text, obs[pool_task], backend, pool_requests, pool_threads,
                                 procs, top_m, tag=f"{n}{backend}{r}", advance=adv))
             finally:
                 for p in pools:
                     p.close()
-                session.close()
                 launcher.stop()
             for backend, by_n in runs.items():
                 b = rep["pool"]["backends"][backend]
@@ -766,7 +766,8 @@ def command(
     pool_task: str = typer.Option("object-in-cup", help="task of the pool throughput query"),
     pool_backend: list[str] | None = typer.Option(None, "--pool-backend", help="pool query backend (repeatable; default both)"),
     pool_requests: int = typer.Option(600, min=1, help="requests per pool measurement"),
-    pool_repeats: int = typer.Option(3, min=1, help="rounds of (1 worker, 2 workers) measurements, interleaved"),
+    pool_repeats: int = typer.Option(8, min=1, help="rounds of (1 worker, 2 workers) measurements, interleaved, "
+                                                  "the order alternating"),
     pool_threads: int = typer.Option(4, min=1, max=64, help="client threads driving the pool"),
     no_services: bool = typer.Option(False, "--no-services", help="in-process only (no Zenoh, no pool)"),
     wait_quiet: float = typer.Option(0.0, min=0.0, help=f"minutes to wait (polling every 60 s) while `{BUSY_PATTERN}` jobs run"),

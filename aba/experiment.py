@@ -85,6 +85,7 @@ class System:
         self.launcher: Launcher | None = None
         self._log: IO[str] | None = None
         self.session = None
+        self._own_session = False
         self.pool: MatcherPool | None = None
         self.keys = Keys(self.options.namespace)
         self._frames: dict[str, Any] = {}
@@ -110,10 +111,12 @@ class System:
                                          sink=lambda name, line: print(f"{name} | {line}", file=log, flush=True))
                 self.launcher.start()
                 self.launcher.wait_ready(o.ready_timeout)
-                endpoint = self.launcher.endpoint
+                # the controller queries through the hub's own session: a client session to a hub
+                # in this very process would add a loopback hop to every request and reply
+                self.session = self.launcher.session
             else:
-                endpoint = o.connect
-            self.session = open_session(client_config(endpoint))
+                self.session = open_session(client_config(o.connect))
+                self._own_session = True
             self.pool = MatcherPool(self.session, self.keys)
         except BaseException:
             self.close()
@@ -143,7 +146,8 @@ class System:
             self.pool.close()
             self.pool = None
         if self.session is not None:
-            self.session.close()
+            if self._own_session:
+                self.session.close()  # the hub's session closes with the launcher
             self.session = None
         if self.launcher is not None:
             self.launcher.stop()
