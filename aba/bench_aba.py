@@ -532,6 +532,15 @@ def _launch(matchers: int, matcher_args: list[str], checkpoints: Path) -> Any:
     return launcher
 
 
+def _served(launcher: Any, service: str, key: str) -> tuple[float, float]:
+    """(requests served, seconds spent serving them) on ``key`` by the first ``service`` instance,
+    from its status reply (``aba.service.Service.status``); nan when it does not answer."""
+    for st in launcher.statuses():
+        if st.service == service:
+            return st.stats.get(f"served:{key}", 0.0), st.stats.get(f"served_s:{key}", 0.0)
+    return float("nan"), float("nan")
+
+
 def _warm_pool(pool: Any, task: str, text: str, obs: dict[str, Any], backend: str, workers: int, top_m: int) -> None:
     """Every worker answers a few requests first (first cv request warms LUTs, first K-means imports)."""
     want = {w: 2 for w in pool.workers()}
@@ -700,8 +709,15 @@ def run_benchmark(tasks: Sequence[str] = TASKS, backends: Sequence[str] = BACKEN
                 rep["services_launched"] = sorted(procs)
                 for task in tasks:
                     adv = ph.phase(f"detector {task} over Zenoh", detector_service_queries)
+                    before = _served(launcher, "detector", "score")
                     rep["detector"][task]["service"] = bench_detector_service(
                         session, launcher.keys, task, root / task, detector_service_queries, noise, advance=adv)
+                    after = _served(launcher, "detector", "score")
+                    # the detector's own time per query (payload in → reply sent; its status), the
+                    # rest of the round trip is transport and the client
+                    n_served = after[0] - before[0]
+                    rep["detector"][task]["service"]["service_time_us_mean"] = (
+                        round((after[1] - before[1]) / n_served * 1e6, 1) if n_served > 0 else float("nan"))
                 for task in tasks:
                     cond, text = OOD_QUERY[task]
                     rep["matcher"][task]["service"] = {}
@@ -712,13 +728,15 @@ def run_benchmark(tasks: Sequence[str] = TASKS, backends: Sequence[str] = BACKEN
                 _c, text = OOD_QUERY[pool_task]
                 runs: dict[str, dict[int, list[dict[str, Any]]]] = {b: {n: [] for n in pool_workers}
                                                                     for b in pool_backends}
+                rep["pool"]["round_order"] = [list(pool_workers if r % 2 == 0 else pool_workers[::-1])
+                                              for r in range(pool_repeats)]
                 for backend in pool_backends:
                     for n in pool_workers:
                         _warm_pool(sub[n], pool_task, text, obs[pool_task][0], backend, n, top_m)
                     adv = ph.phase(f"pool {pool_task} {backend} × {list(pool_workers)} worker(s), "
                                    f"{pool_repeats} rounds", pool_requests * len(pool_workers) * pool_repeats)
                     for r in range(pool_repeats):  # interleaved on the same system: 1, 2 | 2, 1 | 1, 2 | ...
-                        for n in (pool_workers if r % 2 == 0 else pool_workers[::-1]):
+                        for n in rep["pool"]["round_order"][r]:
                             runs[backend][n].append(pool_throughput(
                                 sub[n], pool_task, text, obs[pool_task], backend, pool_requests, pool_threads,
                                 procs, top_m, tag=f"{n}{backend}{r}", advance=adv))

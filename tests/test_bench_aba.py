@@ -62,7 +62,7 @@ def test_cli_through_the_services_and_the_pool(tmp_path: Path) -> None:
     argv = ["bench", "aba", "--task", "sweep-trash", "--backend", "sim", "--checkpoints", str(CKPT),
             "--detector-queries", "10", "--detector-service-queries", "5", "--queries", "2", "--service-queries", "2",
             "--seeds", "1", "--stride", "20", "--pool-task", "sweep-trash", "--pool-backend", "sim",
-            "--pool-requests", "6", "--pool-threads", "2", "--quiet", "--out", str(out)]
+            "--pool-requests", "6", "--pool-threads", "2", "--pool-repeats", "3", "--quiet", "--out", str(out)]
     r = CliRunner().invoke(_app(), argv)
     assert r.exit_code == 0, r.output
     rep = json.loads(out.read_text())
@@ -79,7 +79,11 @@ def test_cli_through_the_services_and_the_pool(tmp_path: Path) -> None:
         assert p["cpu"]["wall_s"] > 0 and set(p["cpu"]["processes_cores"]) >= {f"matcher-{i}" for i in range(int(n))}
     assert len(pool["2"]["served_per_worker"]) == 2  # both workers served
     assert pool["ratio"] > 0 and "pool/sim/ratio_2_over_1" in rep["targets"]
-    # interleaved rounds on one system (default 3): the ratio is their median
+    # the detector's own time per query (from its status) is part of the round trip
+    det = rep["detector"]["sweep-trash"]["service"]
+    assert 0 < det["service_time_us_mean"] < det["round_trip_us"]["max"]
+    # interleaved rounds on one system, the order alternating: the ratio is their median
+    assert rep["pool"]["round_order"] == [[1, 2], [2, 1], [1, 2]]
     assert len(pool["rounds_ratio"]) == 3 and len(pool["1"]["rounds_requests_per_s"]) == 3
     assert len(pool["2"]["rounds_steal_cores"]) == 3 and all(x >= 0 for x in pool["2"]["rounds_steal_cores"])
     assert pool["diagnosis"]["steal_cores_max"] >= 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +11,7 @@ import pytest
 
 from aba.clients import ServiceError, query
 from aba.transport import client_config, open_session
-from aba_proto import Embedding, OODVerdict
+from aba_proto import Embedding, OODVerdict, decode
 from services.detector.detector import (
     CosineIndex,
     OODDetector,
@@ -137,8 +138,12 @@ def test_detector_service_over_zenoh(id_data: tuple, tmp_path: Path) -> None:
     with make_launcher(extra={"detector": ["--checkpoints", str(tmp_path)]}) as launcher:
         launcher.wait_ready(60)
         session = open_session(client_config(launcher.endpoint))
+        published: list[OODVerdict] = []
         try:
             k = launcher.keys
+            sub = session.declare_subscriber(k.detector_verdict,
+                                             lambda s: published.append(decode(s.payload.to_bytes(), OODVerdict)))
+            time.sleep(0.5)  # the subscription reaches the hub
             v = query(session, k.detector_score, Embedding("e", 3, z=z[5], task="sweep-trash"), OODVerdict)
             assert not v.is_ood and v.score == pytest.approx(1.0, abs=1e-5) and (v.nearest_traj, v.nearest_step) == (0, 5)
             far = np.random.default_rng(1).normal(0, 1, D).astype(np.float32)
@@ -151,5 +156,14 @@ def test_detector_service_over_zenoh(id_data: tuple, tmp_path: Path) -> None:
             with pytest.raises(ServiceError) as info:
                 query(session, k.detector_score, Embedding("e", 5, z=far, task="object-in-cup"), OODVerdict)
             assert info.value.code == "no-bank"
+            # monitors get every verdict (published once the reply is out); refusals publish none
+            deadline = time.monotonic() + 10
+            while len(published) < 2 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert [(m.step, m.is_ood) for m in published] == [(3, False), (4, True)]
+            sub.undeclare()
+            # the status reports how many queries were served and the mean time serving one
+            (st,) = [s for s in launcher.statuses() if s.service == "detector"]
+            assert st.stats["served:score"] == 2 and 0 < st.stats["served_mean_ms:score"] < 1000
         finally:
             session.close()
