@@ -494,14 +494,16 @@ def pool_throughput(pool: Any, task: str, text: str, observations: list[dict[str
             "served_per_worker": served, "retries": pool.retries - retries0, "cpu": win.report()}
 
 
+def _worker_cores(r: dict[str, Any]) -> float:
+    """Cores used by the matcher workers during one pool measurement."""
+    return float(sum(v for k, v in r["cpu"]["processes_cores"].items() if k.startswith("matcher")))
+
+
 def pool_diagnosis(one: dict[str, Any], two: dict[str, Any]) -> dict[str, Any]:
     """Where the 2-worker throughput went: CPU granted to the workers, requests per worker-core
     second (the pool's efficiency, independent of how much CPU the machine could give), and the CPU
     taken by the hub + clients and by other jobs."""
-    def cores(r: dict[str, Any]) -> float:
-        return float(sum(v for k, v in r["cpu"]["processes_cores"].items() if k.startswith("matcher")))
-
-    c1, c2 = cores(one), cores(two)
+    c1, c2 = _worker_cores(one), _worker_cores(two)
     e1 = one["requests_per_s"] / c1 if c1 > 0 else float("nan")
     e2 = two["requests_per_s"] / c2 if c2 > 0 else float("nan")
     others = max(one["cpu"]["other_jobs_cores"], two["cpu"]["other_jobs_cores"])
@@ -754,7 +756,15 @@ def run_benchmark(tasks: Sequence[str] = TASKS, backends: Sequence[str] = BACKEN
                                      # a round far below the others: one request waited out the pool's
                                      # timeout and was retried (retries, latency max) or the machine stalled
                                      rounds_retries=[x["retries"] for x in rs],
-                                     rounds_latency_max_ms=[x["latency_ms"].get("max", float("nan")) for x in rs])
+                                     rounds_latency_max_ms=[x["latency_ms"].get("max", float("nan")) for x in rs],
+                                     # where each round's CPU went: the workers, this process (hub +
+                                     # clients), other jobs; and the requests per worker-core second
+                                     rounds_worker_cores=[round(_worker_cores(x), 3) for x in rs],
+                                     rounds_hub_and_clients_cores=[x["cpu"]["hub_and_clients_cores"] for x in rs],
+                                     rounds_other_jobs_cores=[x["cpu"]["other_jobs_cores"] for x in rs],
+                                     rounds_requests_per_worker_core_s=[
+                                         round(x["requests_per_s"] / _worker_cores(x), 2) if _worker_cores(x) > 0
+                                         else float("nan") for x in rs])
                 if 1 in by_n and 2 in by_n:
                     ratios = [two["requests_per_s"] / one["requests_per_s"]
                               for one, two in zip(by_n[1], by_n[2], strict=True) if one["requests_per_s"] > 0]

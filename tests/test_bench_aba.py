@@ -88,6 +88,8 @@ def test_cli_through_the_services_and_the_pool(tmp_path: Path) -> None:
     assert len(pool["2"]["rounds_steal_cores"]) == 3 and all(x >= 0 for x in pool["2"]["rounds_steal_cores"])
     assert pool["diagnosis"]["steal_cores_max"] >= 0
     assert pool["2"]["rounds_retries"] == [0, 0, 0] and len(pool["2"]["rounds_latency_max_ms"]) == 3
+    assert len(pool["2"]["rounds_worker_cores"]) == 3 and all(c > 0 for c in pool["2"]["rounds_worker_cores"])
+    assert len(pool["1"]["rounds_requests_per_worker_core_s"]) == 3
     assert sorted(pool["rounds_ratio"])[1] == pytest.approx(pool["ratio"], abs=1e-3)
     assert rep["queries"]["sweep-trash"]["cache_hits_possible"] in (True, False)
 
