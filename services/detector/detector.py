@@ -92,18 +92,20 @@ class CosineIndex:
 
     def search(self, queries: np.ndarray, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """k-th largest cosine similarity and nearest row of each query (as :func:`knn_similarity`)."""
-        q = _unit(np.atleast_2d(queries))
+        q = np.atleast_2d(np.asarray(queries, dtype=np.float32))
         if len(q) > 4 or len(self.unit) < 4 * k or len(self.unit) <= 2048:
             return knn_similarity(self.unit, q, k)  # a batch or a small bank: one matrix product is cheaper
         scores = np.empty(len(q), np.float32)
         nearest = np.empty(len(q), np.int64)
         for i, qi in enumerate(q):  # at most 4 queries; each is vectorised over the bank
-            scores[i], nearest[i] = self._one(qi @ self.rotation, k)
+            qr = qi @ self.rotation  # rotating first and normalising after: fewer passes per query
+            scores[i], nearest[i] = self._one(qr / max(math.sqrt(float(qr @ qr)), 1e-12), k)
         return scores, nearest
 
     def _one(self, qr: np.ndarray, k: int) -> tuple[float, int]:
         head = self.head @ qr[: self.d]  # (N,)
-        upper = head + float(np.linalg.norm(qr[self.d:])) * self.tail_norm
+        tail = qr[self.d:]
+        upper = head + math.sqrt(float(tail @ tail)) * self.tail_norm
         seed = np.argpartition(head, -k)[-k:] if k > 1 else np.array([int(np.argmax(head))])
         lower = float(np.min(self.rotated[seed] @ qr))  # ≤ the true k-th largest similarity
         rows = np.flatnonzero(upper >= lower - self.eps)  # ⊇ the k nearest rows (includes seed)
