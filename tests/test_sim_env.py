@@ -114,3 +114,20 @@ def test_same_seed_same_episode() -> None:
         assert np.array_equal(x, y)
     assert a[3] == b[3]
     assert not np.array_equal(a[1], c[1])
+
+
+def test_rendering_then_building_the_policy_stack_in_one_process_does_not_crash() -> None:
+    """Mesa's llvmpipe (headless EGL) and triton's LLVM crash a process that loads triton after
+    the first render (diffusers imports it); ``CameraRig`` loads triton first. In a fresh process,
+    because this one may have loaded both already."""
+    import subprocess
+    import sys
+
+    pytest.importorskip("triton")
+    code = ("from services.sim.env import AbaSimEnv\n"
+            "env = AbaSimEnv('object-in-cup', 'pen', image_size=48); env.reset(seed=0); env.close()\n"
+            "import triton._C.libtriton\n"
+            "from diffusers import DDIMScheduler\n"
+            "print('ok')\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and r.stdout.strip().endswith("ok"), (r.returncode, r.stderr[-2000:])

@@ -38,6 +38,32 @@ def ensure_headless_gl() -> None:
         gl_context.GLContext = EglContext
 
 
+_LLVM_ORDERED = False
+
+
+def load_llvm_users_first() -> None:
+    """Load triton's native library (its own LLVM) before the first EGL context, once per process.
+
+    Headless EGL here is Mesa's llvmpipe, which links the system's LLVM. Loading triton's LLVM
+    *after* it — torch imports triton when diffusers or ``torch._dynamo`` is first imported —
+    crashes the process with a segmentation fault (two LLVMs' symbols resolve against each
+    other); loading it before is fine. A process that renders and later builds the policy (the
+    test suite, a notebook, a script that collects then trains) would otherwise crash depending
+    on import order. Costs a fraction of a second, once; nothing when triton is not installed.
+    """
+    global _LLVM_ORDERED
+    if _LLVM_ORDERED:
+        return
+    _LLVM_ORDERED = True
+    import importlib.util
+
+    try:
+        if importlib.util.find_spec("triton") is not None:
+            import triton._C.libtriton  # noqa: F401
+    except Exception as exc:  # a broken triton must not stop rendering
+        log.debug("triton not preloaded: %s", exc)
+
+
 class CameraRig:
     """Renders the scene's cameras at one resolution (``height`` × ``width`` pixels)."""
 
@@ -48,6 +74,7 @@ class CameraRig:
         self.cameras = tuple(cameras)
         self.segmentation = segmentation
         ensure_headless_gl()
+        load_llvm_users_first()
         self.renderer = mujoco.Renderer(model, self.height, self.width)
         self.seg_renderer: mujoco.Renderer | None = None
         if segmentation:
