@@ -123,6 +123,8 @@ def test_bad_embeddings_are_refused(id_data: tuple) -> None:
         det.score(np.zeros(D + 1, np.float32))
     with pytest.raises(ValueError, match="non-finite"):
         det.score(np.full(D, np.nan, np.float32))
+    with pytest.raises(ValueError, match="non-empty"):
+        CosineIndex(np.zeros((0, D), np.float32))
 
 
 @pytest.mark.integration

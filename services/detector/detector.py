@@ -72,11 +72,11 @@ class CosineIndex:
 
     def __init__(self, bank_z: np.ndarray, head_dims: int = 16, eps: float = 1e-5) -> None:
         self.unit = np.ascontiguousarray(_unit(bank_z))
-        n, dim = self.unit.shape
+        if self.unit.ndim != 2 or len(self.unit) == 0:
+            raise ValueError(f"the bank must be a non-empty (N, D) array, got shape {self.unit.shape}")
+        dim = self.unit.shape[1]
         self.d = max(1, min(head_dims, dim))
         self.eps = eps
-        if n == 0:
-            raise ValueError("empty bank")
         _u, _s, vt = np.linalg.svd(self.unit, full_matrices=False)
         self.rotation = np.ascontiguousarray(vt.T.astype(np.float32))  # (D, r), r = min(N, D)
         if self.rotation.shape[1] < dim:  # fewer rows than dims: complete the basis (QR of the rest)
