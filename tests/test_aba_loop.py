@@ -4,6 +4,7 @@ middle of a request, an expert whose answer does not parse, and an expert that n
 
 from __future__ import annotations
 
+import itertools
 import subprocess
 import sys
 import threading
@@ -55,10 +56,18 @@ def _run(launcher: Launcher, **kw) -> tuple:
 
 
 def test_ood_rollout_with_the_oracle_expert() -> None:
+    events: list[bool | None] = []  # a chunk (its OOD flag), or None for an observation
     with _launch(_specs()) as launcher:
         launcher.wait_ready(90)
-        rec, _ = _run(launcher)
+        rec, _ = _run(launcher, on_chunk=lambda info: events.append(info.ood), on_obs=lambda _o: events.append(None))
     assert rec.reason.startswith("error") is False, rec.reason
+    # execution horizons: a chunk acted on ẑ runs execute_intervened actions, a nominal one the
+    # policy's Ta (8) — counted as the observations the sim sent back before the next chunk
+    config = AbaConfig()
+    starts = [i for i, e in enumerate(events) if e is not None]
+    ran = [(events[i], sum(1 for e in events[i + 1: j] if e is None)) for i, j in itertools.pairwise(starts)]
+    assert ran and {n for ood, n in ran if ood} == {config.execute_intervened}
+    assert {n for ood, n in ran if not ood} <= {8}
     assert rec.ood_chunks > 0 and rec.interventions == rec.ood_chunks
     assert rec.feedback_requests >= 1 and rec.descriptions[0]["text"].startswith("match doritos with m&ms")
     assert rec.feedback_requests / rec.steps <= 0.10
