@@ -85,7 +85,6 @@ class System:
         self.launcher: Launcher | None = None
         self._log: IO[str] | None = None
         self.session = None
-        self._own_session = False
         self.pool: MatcherPool | None = None
         self.keys = Keys(self.options.namespace)
         self._frames: dict[str, Any] = {}
@@ -116,7 +115,6 @@ class System:
                 self.session = self.launcher.session
             else:
                 self.session = open_session(client_config(o.connect))
-                self._own_session = True
             self.pool = MatcherPool(self.session, self.keys)
         except BaseException:
             self.close()
@@ -146,8 +144,8 @@ class System:
             self.pool.close()
             self.pool = None
         if self.session is not None:
-            if self._own_session:
-                self.session.close()  # the hub's session closes with the launcher
+            if self.launcher is None or self.session is not self.launcher.session:
+                self.session.close()  # the hub's own session closes with the launcher
             self.session = None
         if self.launcher is not None:
             self.launcher.stop()

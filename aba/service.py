@@ -122,8 +122,9 @@ class Service:
 
         ``concurrent``: run the handler in the service's thread pool (a slow handler does not hold
         Zenoh's callback thread); False answers on that thread, which saves the hand-off to a pool
-        thread (a wake-up on a busy core) for a handler that takes well under a millisecond. ``after_reply(reply)`` runs once the
-        reply has gone out (e.g. publishing it for monitors off the caller's critical path).
+        thread (a wake-up on a busy core) for a handler that takes well under a millisecond.
+        ``after_reply(reply)`` runs once the reply has gone out (e.g. publishing it for monitors,
+        off the caller's critical path).
         """
         assert self.session is not None
 
@@ -151,12 +152,13 @@ class Service:
                 except Exception as exc:  # a bug in a handler must not take the service down
                     self.log.exception("handler for %s failed", key)
                     query.reply_err(ErrorReply(code="internal", reason=f"{type(exc).__name__}: {exc}").encode())
-            if sent is not None:
-                # service time: payload in → reply final sent (decode, handler, encode), for
-                # telling a service's own work from the transport's in a round trip
-                self.stats[f"served:{short}"] += 1
-                self.stats[f"served_s:{short}"] += time.perf_counter() - t0
-            if sent is not None and after_reply is not None:
+            if sent is None:
+                return
+            # service time: payload in → reply final sent (decode, handler, encode), for telling a
+            # service's own work from the transport's in a round trip
+            self.stats[f"served:{short}"] += 1
+            self.stats[f"served_s:{short}"] += time.perf_counter() - t0
+            if after_reply is not None:
                 try:
                     after_reply(sent)
                 except Exception:

@@ -81,10 +81,7 @@ def test_knn_and_quantile() -> None:
 def test_pruned_index_matches_the_full_product_on_the_shipped_bank(k: int) -> None:
     """The two-stage search is exact: the same k-th score and nearest row as one full product,
     for ID queries (bank rows, slightly moved) and OOD ones (far off, where the bound prunes less)."""
-    path = Path("checkpoints/object-in-cup/embedding_bank.npz")
-    if not path.is_file():
-        pytest.skip("shipped checkpoint missing")
-    z = np.load(path)["z"].astype(np.float32)
+    z = np.load(Path("checkpoints/object-in-cup/embedding_bank.npz"))["z"].astype(np.float32)
     index = CosineIndex(z)
     assert len(index) > 2048  # single queries take the pruned path
     rng = np.random.default_rng(k)

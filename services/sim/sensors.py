@@ -9,6 +9,7 @@ Rendering needs an OpenGL backend; the package sets ``MUJOCO_GL=egl`` (headless)
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 import os
 
@@ -55,8 +56,6 @@ def load_llvm_users_first() -> None:
     if _LLVM_ORDERED:
         return
     _LLVM_ORDERED = True
-    import importlib.util
-
     try:
         if importlib.util.find_spec("triton") is not None:
             import triton._C.libtriton  # noqa: F401

@@ -61,6 +61,7 @@ SWEEP_FRACTION = 0.7
 CUP_X_RANGE = (0.43, 0.58)  # m, object centre (15 cm)
 CUP_OBJECT_Y = -0.07
 MUG_XY = (0.52, 0.17)
+IN_MUG_DEPTH = 0.02  # m: in_mug needs the object's lowest point this far below the rim
 ROT_DOWN = np.diag([1.0, -1.0, -1.0])  # TCP approach −z, fingers joined along world y
 
 
@@ -253,22 +254,25 @@ class ObjectInCup(Task):
         self._held = held
         self.subgoals["mode"] = bool(self.release is not None and self.release["in_air"]
                                      and self.release["mode"] == self.obj.mode)
-        mug = self.mug_pos()
-        radial = float(np.linalg.norm(pos[:2] - mug[:2]))
-        rim = mug[2] + MUG_HEIGHT
-        self.subgoals["in_mug"] = bool(radial < MUG_INNER_RADIUS and self.object_lowest_z() < rim - 0.02 and not held)
+        radial, _centre, lowest_above_rim = self._in_mug_geometry()
+        self.subgoals["in_mug"] = bool(radial < MUG_INNER_RADIUS and lowest_above_rim < -IN_MUG_DEPTH and not held)
         return dict(self.subgoals)
+
+    def _in_mug_geometry(self) -> tuple[float, float, float]:
+        """(object centre's distance from the mug axis, centre above the rim, lowest point above
+        the rim), metres: what ``in_mug`` tests."""
+        pos = self.sim.data.xpos[self.sim.scene.piece_bodies[0]]
+        mug = self.mug_pos()
+        rim = mug[2] + MUG_HEIGHT
+        return float(np.linalg.norm(pos[:2] - mug[:2])), float(pos[2] - rim), self.object_lowest_z() - rim
 
     @property
     def final(self) -> dict[str, Any]:
         """The object's state now (after the last update): the quantities ``in_mug`` tests, in metres
         relative to the mug, plus its tilt from vertical (degrees). Computed on demand, not per step."""
-        pos = self.sim.data.xpos[self.sim.scene.piece_bodies[0]]
-        mug = self.mug_pos()
-        rim = mug[2] + MUG_HEIGHT
-        return {"radial_m": round(float(np.linalg.norm(pos[:2] - mug[:2])), 4),
-                "centre_above_rim_m": round(float(pos[2] - rim), 4),
-                "lowest_above_rim_m": round(self.object_lowest_z() - rim, 4), "held": bool(self.held()),
+        radial, centre, lowest = self._in_mug_geometry()
+        return {"radial_m": round(radial, 4), "centre_above_rim_m": round(centre, 4),
+                "lowest_above_rim_m": round(lowest, 4), "held": bool(self.held()),
                 "tilt_deg": round(float(np.degrees(np.arccos(min(1.0, abs(self.object_axis()[2]))))), 1)}
 
     def why_not(self, subgoal: str) -> str:
@@ -281,8 +285,9 @@ class ObjectInCup(Task):
             parts.append("still held")
         if f["radial_m"] >= MUG_INNER_RADIUS:
             parts.append(f"centre {f['radial_m'] * 100:.1f} cm from the mug axis (inner radius {MUG_INNER_RADIUS * 100:.1f})")
-        if f["lowest_above_rim_m"] >= -0.02:
-            parts.append(f"lowest point {f['lowest_above_rim_m'] * 100:+.1f} cm from the rim (needs ≤ -2)")
+        if f["lowest_above_rim_m"] >= -IN_MUG_DEPTH:
+            parts.append(f"lowest point {f['lowest_above_rim_m'] * 100:+.1f} cm from the rim "
+                         f"(needs ≤ {-IN_MUG_DEPTH * 100:.0f})")
         return "; ".join(parts)
 
 
