@@ -37,12 +37,19 @@ class TransportConfig:
 
     mode: ``client`` (attach to a router), ``peer`` or ``router``; connect/listen: Zenoh endpoint
     strings such as ``tcp/127.0.0.1:7447``.
+
+    shared_memory: Zenoh's shared-memory transport (``transport/shared_memory/enabled``). Off by
+    default: every payload here is plain ``bytes`` (msgpack), which Zenoh sends over the link
+    anyway, while an enabled SHM extension keeps a hand-off task ticking on each process's ``net``
+    runtime, idle or not (``aba bench aba`` records the CPU of every process). ``extra`` entries
+    (Zenoh config paths → JSON5 values) are applied last and can override anything.
     """
 
     mode: str = "client"
     connect: tuple[str, ...] = (tcp_endpoint(LOOPBACK, DEFAULT_PORT),)
     listen: tuple[str, ...] = ()
     multicast_scouting: bool = False
+    shared_memory: bool = False
     extra: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -62,6 +69,7 @@ class TransportConfig:
         conf.insert_json5("scouting/gossip/enabled", json.dumps(self.mode != "client" and self.multicast_scouting))
         conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
         conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        conf.insert_json5("transport/shared_memory/enabled", json.dumps(self.shared_memory))
         for path, value in self.extra.items():
             conf.insert_json5(path, value)
         return conf
