@@ -64,6 +64,8 @@ from typing import Any
 import numpy as np
 import typer
 
+from .transport import TransportConfig, use_runtime_layout
+
 TASKS = ("sweep-trash", "object-in-cup")
 # the OOD condition of each task and the oracle's refined correspondence for its object
 OOD_QUERY = {
@@ -584,7 +586,9 @@ def _machine() -> dict[str, Any]:
         pools["opencv"] = int(cv2.getNumThreads())
     return {"cpu_count": os.cpu_count(), "cpu_affinity": affinity, "cpu_model": model, "python": platform.python_version(),
             "numpy": np.__version__, "platform": platform.platform(), "git_commit": commit,
-            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", ""), "thread_pools": pools}
+            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", ""), "thread_pools": pools,
+            # what every launched process runs Zenoh with (aba.transport)
+            "zenoh": {"runtime": use_runtime_layout(), "shared_memory": TransportConfig().shared_memory}}
 
 
 def _targets(rep: dict[str, Any]) -> dict[str, Any]:

@@ -9,11 +9,14 @@ Two set-ups:
   does not receive other leaves' data — clients avoid that trap.)
 * **External router** — the same client config pointed at a ``zenohd`` (compose, several
   machines): ``--connect tcp/zenohd:7447``.
+
+Every process also gets the same layout of Zenoh's internal runtimes (:data:`ZENOH_RUNTIME`).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import socket
 from dataclasses import dataclass, field
 
@@ -21,6 +24,25 @@ import zenoh
 
 DEFAULT_PORT = 7447
 LOOPBACK = "127.0.0.1"
+
+#: Zenoh's runtime layout (RON, the ``ZENOH_RUNTIME`` environment variable, read once per process
+#: when Zenoh starts its first runtime): the ``net`` runtime (among its tasks: one timeout task per
+#: query) and the acceptor are handed over to the two ``rx`` threads, which are awake anyway while
+#: replies come in. With their own threads, each query woke a sleeping thread or two more on both
+#: ends; on 2 cores that cost the matcher pool's 2-worker speed-up its last few percent (`aba bench
+#: aba` records the layout it ran with). An explicit, non-empty ``ZENOH_RUNTIME`` is left alone.
+ZENOH_RUNTIME = "(net: (handover: rx), acc: (handover: rx))"
+
+
+def use_runtime_layout() -> str:
+    """Set ``ZENOH_RUNTIME`` to :data:`ZENOH_RUNTIME` unless the user chose one; the value in force.
+    Runs on import of this module, so the processes the launcher starts inherit it too."""
+    if not os.environ.get("ZENOH_RUNTIME", "").strip():
+        os.environ["ZENOH_RUNTIME"] = ZENOH_RUNTIME
+    return os.environ["ZENOH_RUNTIME"]
+
+
+use_runtime_layout()
 
 
 class TransportError(RuntimeError):
@@ -109,8 +131,14 @@ def open_session(tc: TransportConfig) -> zenoh.Session:
         host, _, port = addr.rpartition(":")
         if proto == "tcp" and port.isdigit() and int(port) != 0 and not port_is_free(int(port), host or LOOPBACK):
             raise TransportError(f"port {port} on {host} is already in use (another `aba up`?); choose another with --port")
+    layout = use_runtime_layout()
     try:
         return zenoh.open(tc.to_zenoh())
     except Exception as exc:  # zenoh raises ZError with the reason as text
         where = ", ".join(tc.listen or tc.connect)
         raise TransportError(f"cannot open a Zenoh {tc.mode} session on {where}: {exc}") from None
+    except BaseException as exc:  # a Rust panic (pyo3's PanicException), e.g. from a bad ZENOH_RUNTIME
+        if isinstance(exc, KeyboardInterrupt | SystemExit):
+            raise
+        raise TransportError(f"Zenoh could not start its runtimes: {exc}. ZENOH_RUNTIME is {layout!r}; it must be "
+                             f"a RON map such as {ZENOH_RUNTIME!r} (or unset, for that default)") from None

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import socket
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -45,6 +48,53 @@ def test_shared_memory_is_off_unless_asked_for() -> None:
     assert TransportConfig(shared_memory=True).to_zenoh().get_json("transport/shared_memory/enabled") == "true"
     extra = TransportConfig(extra={"transport/shared_memory/enabled": "true"})  # extra is applied last
     assert extra.to_zenoh().get_json("transport/shared_memory/enabled") == "true"
+
+
+_THREADS_OF_A_SESSION = """
+import os
+from aba.transport import TransportError, free_port, hub_config, open_session
+try:
+    s = open_session(hub_config(free_port()))
+except TransportError as exc:
+    print("TransportError:", exc)
+    raise SystemExit(3)
+print(os.environ["ZENOH_RUNTIME"])
+print(" ".join(sorted({open(f"/proc/self/task/{t}/comm").read().strip() for t in os.listdir("/proc/self/task")})))
+s.close()
+"""
+
+
+def _session_in_a_fresh_process(layout: str | None) -> subprocess.CompletedProcess[str]:
+    """Zenoh reads its runtime layout once per process, so each case needs its own."""
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    if layout is not None:
+        env["ZENOH_RUNTIME"] = layout
+    return subprocess.run([sys.executable, "-c", _THREADS_OF_A_SESSION], env=env, cwd=ROOT, capture_output=True,
+                          text=True, timeout=60)
+
+
+@pytest.mark.parametrize("layout", [None, "", "  "])
+def test_the_runtime_layout_runs_net_and_acceptor_tasks_on_the_rx_threads(layout: str | None) -> None:
+    from aba.transport import ZENOH_RUNTIME
+
+    out = _session_in_a_fresh_process(layout)
+    assert out.returncode == 0, out.stderr
+    value, threads = out.stdout.splitlines()
+    assert value == ZENOH_RUNTIME
+    names = threads.split()
+    assert any(n.startswith("rx-") for n in names), names
+    assert not any(n.startswith(("net-", "acc-")) for n in names), names
+
+
+def test_a_runtime_layout_the_user_set_is_kept_and_a_bad_one_is_named() -> None:
+    own = _session_in_a_fresh_process("(rx: (worker_threads: 1))")
+    assert own.returncode == 0, own.stderr
+    value, threads = own.stdout.splitlines()
+    assert value == "(rx: (worker_threads: 1))"
+    assert "net-0" in threads.split() and "rx-1" not in threads.split()
+    bad = _session_in_a_fresh_process("(bogus")
+    assert bad.returncode == 3, bad.stdout + bad.stderr
+    assert "Zenoh could not start its runtimes" in bad.stdout and "ZENOH_RUNTIME is '(bogus'" in bad.stdout
 
 
 def test_port_in_use_is_named() -> None:
