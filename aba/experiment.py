@@ -88,6 +88,7 @@ class System:
         self.pool: MatcherPool | None = None
         self.keys = Keys(self.options.namespace)
         self._frames: dict[str, Any] = {}
+        self._label_table: dict[int, str] | None = None  # the catalogue's, loaded on first use
 
     def _specs(self) -> list:
         o = self.options
@@ -128,7 +129,17 @@ class System:
         if method in INTERVENTIONS:
             self.pool.wait_for(1, timeout=self.options.ready_timeout)
         return run_episode(self.session, self.keys, task, condition, seed, method, config=config, pool=self.pool,
-                           on_obs=on_obs, on_chunk=on_chunk, id_frames=self._id_frames(task))
+                           on_obs=on_obs, on_chunk=on_chunk, id_frames=self._id_frames(task),
+                           scene_labels=self._scene_labels)
+
+    def _scene_labels(self, obs: Observation) -> list[str]:
+        """The object labels in view, from the simulator's segmentation and the catalogue's label
+        table (the sim service's, same catalogue files); told to the expert (aba/rollout.py)."""
+        from services.sim.catalog import labels_in_view, load_catalog
+
+        if self._label_table is None:
+            self._label_table = load_catalog(list(self.options.catalog)).labels()
+        return labels_in_view(obs.segmentation, self._label_table)
 
     def _id_frames(self, task: str) -> Callable[[int, int], np.ndarray]:
         """Draws retrieved ID frames for the expert's questions, from the local checkpoint's mask

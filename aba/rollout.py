@@ -51,6 +51,8 @@ log = logging.getLogger(__name__)
 METHODS = ("vanilla", "aba", "policy-embed", "dino-embed")
 INTERVENTIONS = ("aba", "policy-embed", "dino-embed")
 IdFrameFn = Callable[[int, int], np.ndarray]  # (trajectory id, step) → (H, W, 3) uint8 ID frame
+# observation → the object labels a person watching the scene sees (the simulator's segmentation)
+SceneLabelFn = Callable[[Observation], list[str]]
 
 
 @dataclass(frozen=True)
@@ -162,10 +164,11 @@ class _Intervention:
 
     def __init__(self, session: zenoh.Session, keys: Keys, task: str, method: str, episode_id: str,
                  config: AbaConfig, pool: MatcherPool, expert: ExpertClient | None, rec: EpisodeRecord,
-                 id_frames: IdFrameFn | None = None) -> None:
+                 id_frames: IdFrameFn | None = None, scene_labels: SceneLabelFn | None = None) -> None:
         self.keys, self.task, self.method, self.episode_id = keys, task, method, episode_id
         self.config, self.pool, self.expert, self.rec = config, pool, expert, rec
         self.id_frames = id_frames
+        self.scene_labels = scene_labels
         self.description = ""
         self._n = 0
         self.match_ms: list[float] = []
@@ -199,6 +202,17 @@ class _Intervention:
             self.id_frames = None
             return []
 
+    def _labels_for_expert(self, obs: Observation, reply: MatchReply) -> list[str]:
+        """What the expert is told is in view. The expert stands for a person watching the scene,
+        who sees the objects as they are: with ``scene_labels`` (in simulation), the simulator's
+        segmentation names them, whichever backend the matcher segments with; without it, the
+        labels the matcher segmented (``MatchReply.labels``). With the ``cv`` backend those are
+        the robot's own guesses from RGB, and an expert told a pen is a jenga block would answer
+        about the wrong object."""
+        if self.scene_labels is not None and obs.segmentation:
+            return self.scene_labels(obs)
+        return list(reply.labels)
+
     def _ask(self, obs: Observation, reason: str, reply: MatchReply, z: np.ndarray) -> MatchReply:
         """One question to the expert (re-asked with the error while the answer does not parse);
         adopts the answer as l when it parses. Returns the match under the l in force."""
@@ -211,7 +225,7 @@ class _Intervention:
                                   description=self.description, entropy=float(reply.entropy), images=obs.images,
                                   candidate_images=candidates,
                                   candidate_modes=reply.mode_labels[: reply.top_m].astype(np.int32), error=error,
-                                  labels=list(reply.labels))
+                                  labels=self._labels_for_expert(obs, reply))
             answer = self.expert.ask(req)
             self.rec.feedback_requests += 1
             self.rec.expert_timeouts += int(answer.timed_out)
@@ -241,7 +255,7 @@ class _Intervention:
         if not self.description:
             first = self._match(obs, z, "pass", method="aba")
             answer = self.expert.ask(FeedbackRequest(f"{self.episode_id}-s{self._n}", self.episode_id, obs.step,
-                                                     self.task, "shadow", labels=list(first.labels)))
+                                                     self.task, "shadow", labels=self._labels_for_expert(obs, first)))
             self.description = answer.text or "pass"
         try:
             aba = self._match(obs, z, self.description, method="aba")
@@ -286,12 +300,14 @@ def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, s
                 obs_horizon: int = 2, on_obs: Callable[[Observation], None] | None = None,
                 timeout: float = 60.0, config: AbaConfig | None = None, pool: MatcherPool | None = None,
                 on_chunk: Callable[[ChunkInfo], None] | None = None, use_expert: bool = True,
-                id_frames: IdFrameFn | None = None) -> EpisodeRecord:
+                id_frames: IdFrameFn | None = None, scene_labels: SceneLabelFn | None = None) -> EpisodeRecord:
     """Run one episode to its end; ``on_obs`` sees every observation (e.g. to record a video),
     ``on_chunk`` every chunk's decision. ``pool``: a shared :class:`MatcherPool` (made here when
     absent and the method intervenes). ``id_frames(traj, step)`` → (H, W, 3) uint8 draws a
     retrieved ID frame (``aba.video.IdFrames.frame``): with it, every question to the expert
-    carries the top-M retrieved frames (``FeedbackRequest.candidate_images``)."""
+    carries the top-M retrieved frames (``FeedbackRequest.candidate_images``).
+    ``scene_labels(obs)``: the labels the expert is told are in view (see
+    ``_Intervention._labels_for_expert``); without it, the matcher's."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {list(METHODS)}")
     config = config or AbaConfig()
@@ -310,7 +326,7 @@ def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, s
         assert pool is not None
         wants_expert = use_expert and (method == "aba" or config.shadow_aba)
         inter = _Intervention(session, keys, task, method, episode_id, config, pool,
-                              ExpertClient(session, keys) if wants_expert else None, rec, id_frames)
+                              ExpertClient(session, keys) if wants_expert else None, rec, id_frames, scene_labels)
     t0 = time.monotonic()
     latencies: list[float] = []
     obs: Observation | None = None

@@ -181,7 +181,8 @@ class MatchReply(Message):
 class FeedbackRequest(Message):
     """The robot asks the expert for (refined) correspondence text. ``candidate_images`` are the
     retrieved ID frames, best first; ``candidate_modes`` their behaviour-mode labels; ``labels``
-    the semantic labels segmented in the current observation; ``error`` why the previous answer
+    the object labels in view (in simulation the simulator's segmentation, what a person watching
+    sees; otherwise those the matcher segmented); ``error`` why the previous answer
     was not accepted (empty when it was)."""
 
     TYPE: ClassVar[str] = "FeedbackRequest"

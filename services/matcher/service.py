@@ -28,6 +28,7 @@ from aba.service import RequestError, Service, single_threaded_numerics
 from aba.transport import TransportConfig
 from aba_proto import MatchReply, MatchRequest
 from aba_proto.language import TEMPLATES_HELP, LanguageError
+from services.sim.catalog import BASE_LABELS, labels_in_view
 
 from .id_side import TaskSide
 from .matching import MatcherConfig, MatcherError, NoCandidatesError
@@ -36,7 +37,7 @@ from .segmentation import NON_MASK_LABELS
 DEFAULT_CHECKPOINTS = Path("checkpoints")
 DEFAULT_DATA = Path("data")
 # labels that are scenery, not objects an expert would talk about
-_SCENERY = {"background", "table", "robot", "wiper", "mug", *NON_MASK_LABELS}
+_SCENERY = {*BASE_LABELS, *NON_MASK_LABELS}
 
 
 class MatcherService(Service):
@@ -94,14 +95,12 @@ class MatcherService(Service):
     def _labels_seen(self, side: TaskSide, req: MatchRequest) -> list[str]:
         """Object labels visible in the query (sim: label ids present; cv: non-empty colour masks)."""
         if req.backend == "sim" and req.segmentation:
-            ids = np.unique(np.concatenate([np.unique(s) for s in req.segmentation.values()]))
-            names = [self.label_table.get(int(i), "") for i in ids]
-        else:
-            seg = side.matcher("cv").segmenter("cv")
-            names = []
-            for img in req.images.values():
-                sm = seg.segment(np.asarray(img), None, None)
-                names += [lb for lb, m in sm.masks.items() if np.asarray(m).any()]
+            return labels_in_view(req.segmentation, self.label_table)
+        seg = side.matcher("cv").segmenter("cv")
+        names = []
+        for img in req.images.values():
+            sm = seg.segment(np.asarray(img), None, None)
+            names += [lb for lb, m in sm.masks.items() if np.asarray(m).any()]
         return sorted({n for n in names if n and n not in _SCENERY})
 
     def _match(self, req: MatchRequest | None) -> MatchReply:

@@ -1,0 +1,58 @@
+"""What the expert is told is in view: the simulator's labels, whichever backend the matcher uses."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+
+from aba.experiment import System, SystemOptions
+from aba.rollout import AbaConfig, EpisodeRecord, _Intervention
+from aba_proto import Keys, MatchReply, Observation
+from services.sim.catalog import default_catalog, labels_in_view
+
+CAT = default_catalog()
+
+
+def _obs(labels: list[str], segmentation: bool = True) -> Observation:
+    seg = np.zeros((8, 8), np.uint8)
+    seg[0, :] = CAT.label_id("robot")
+    seg[1, :] = CAT.label_id("mug")
+    for i, lb in enumerate(labels):
+        seg[2 + i, :] = CAT.label_id(lb)
+    img = np.zeros((8, 8, 3), np.uint8)
+    return Observation("e", 0, 0.0, proprio=np.zeros(10, np.float32), images={"front": img, "wrist": img},
+                       segmentation={"front": seg, "wrist": np.zeros_like(seg)} if segmentation else None)
+
+
+def _reply(labels: list[str]) -> MatchReply:
+    n = 3
+    z = np.zeros(n, np.int32)
+    return MatchReply("r", "matcher-0", traj_ids=z, steps=z, scores=np.zeros(n, np.float32), mode_labels=z,
+                      proprio_dist=np.zeros(n, np.float32), top_m=1, labels=labels)
+
+
+def _intervention(scene_labels: object) -> _Intervention:
+    rec = EpisodeRecord(task="object-in-cup", condition="pen", method="aba", seed=0, subgoals={}, subgoal_names={},
+                        success=False, steps=0)
+    pool = SimpleNamespace(retries=0)
+    return _Intervention(None, Keys("t"), "object-in-cup", "aba", "e", AbaConfig(backend="cv"), pool,  # type: ignore[arg-type]
+                         None, rec, scene_labels=scene_labels)  # type: ignore[arg-type]
+
+
+def test_labels_in_view_names_objects_not_scenery() -> None:
+    obs = _obs(["pen"])
+    assert labels_in_view(obs.segmentation, CAT.labels()) == ["pen"]
+    assert labels_in_view(_obs([]).segmentation, CAT.labels()) == []
+    assert labels_in_view(None, CAT.labels()) == []
+
+
+def test_the_expert_hears_what_is_in_view_not_the_matchers_guess() -> None:
+    """cv segmented the pen as a jenga block; a person watching sees a pen (the oracle answers
+    about the object it is told of, so this decides whether it pairs the right objects)."""
+    system = System(SystemOptions())
+    inter = _intervention(system._scene_labels)
+    assert inter._labels_for_expert(_obs(["pen"]), _reply(["jenga block"])) == ["pen"]
+    # no segmentation (e.g. a real robot) or no scene labels: the matcher's labels
+    assert inter._labels_for_expert(_obs(["pen"], segmentation=False), _reply(["jenga block"])) == ["jenga block"]
+    assert _intervention(None)._labels_for_expert(_obs(["pen"]), _reply(["jenga block"])) == ["jenga block"]
