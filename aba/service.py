@@ -193,10 +193,15 @@ class Service:
         self._declared.append(self.session.declare_subscriber(key, on_sample))
         self._key_names.append(key)
 
-    def publisher(self, key: str) -> Callable[[Message], None]:
-        """A function that publishes messages on ``key``."""
+    def publisher(self, key: str, must_deliver: bool = False) -> Callable[[Message], None]:
+        """A function that publishes messages on ``key``. ``must_deliver``: a stream a consumer
+        waits for sample by sample (the sim's observations): sent with blocking congestion
+        control, so a full transmission queue delays it instead of dropping it (Zenoh's default
+        for puts drops a sample it cannot queue within 1 ms; right for monitors, which only want
+        the newest, wrong for a controller that waits 60 s for a step that never comes)."""
         assert self.session is not None
-        pub = self.session.declare_publisher(key)
+        cc = zenoh.CongestionControl.BLOCK if must_deliver else zenoh.CongestionControl.DROP
+        pub = self.session.declare_publisher(key, congestion_control=cc)
         self._declared.append(pub)
         self._key_names.append(key)
         return lambda msg: pub.put(msg.encode())

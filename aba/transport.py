@@ -60,18 +60,19 @@ class TransportConfig:
     mode: ``client`` (attach to a router), ``peer`` or ``router``; connect/listen: Zenoh endpoint
     strings such as ``tcp/127.0.0.1:7447``.
 
-    shared_memory: Zenoh's shared-memory transport (``transport/shared_memory/enabled``). Off by
-    default: every payload here is plain ``bytes`` (msgpack), which Zenoh sends over the link
-    anyway, while an enabled SHM extension keeps a hand-off task ticking on each process's ``net``
-    runtime, idle or not (``aba bench aba`` records the CPU of every process). ``extra`` entries
-    (Zenoh config paths → JSON5 values) are applied last and can override anything.
+    shared_memory: Zenoh's shared-memory transport (``transport/shared_memory/enabled``), on as in
+    Zenoh's defaults: between processes on one host, its transport optimisation moves every put,
+    query and reply above 3 KB (images: observations, match requests) into shared memory and sends
+    only a reference over the link. Off, those payloads go through the link's queues, where Zenoh
+    drops a publication it cannot queue within 1 ms on a busy machine. ``extra`` entries (Zenoh
+    config paths → JSON5 values) are applied last and can override anything.
     """
 
     mode: str = "client"
     connect: tuple[str, ...] = (tcp_endpoint(LOOPBACK, DEFAULT_PORT),)
     listen: tuple[str, ...] = ()
     multicast_scouting: bool = False
-    shared_memory: bool = False
+    shared_memory: bool = True
     extra: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:

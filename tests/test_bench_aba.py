@@ -35,7 +35,7 @@ def test_in_process_report_on_shipped_checkpoints() -> None:
     rep = run_benchmark(tasks=("sweep-trash",), backends=("sim",), checkpoints=CKPT, detector_queries=20, queries=3,
                         seeds=1, stride=10, max_per_seed=3, services=False, progress=False)
     assert rep["machine"]["cpu_count"] >= 1 and len(rep["load_before"]) == len(rep["load_after"]) == 3
-    assert rep["machine"]["zenoh"] == {"runtime": os.environ["ZENOH_RUNTIME"], "shared_memory": False}
+    assert rep["machine"]["zenoh"] == {"runtime": os.environ["ZENOH_RUNTIME"], "shared_memory": True}
     q = rep["queries"]["sweep-trash"]
     assert q["condition"] == "doritos" and q["observations"] == 3
     det = rep["detector"]["sweep-trash"]["inprocess"]

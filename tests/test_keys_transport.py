@@ -42,12 +42,12 @@ def test_bad_endpoint_and_mode_are_refused() -> None:
         TransportConfig(mode="broker")
 
 
-def test_shared_memory_is_off_unless_asked_for() -> None:
-    """Every payload is plain bytes, so the SHM extension would only add a ticking task per process."""
-    assert hub_config(7447).to_zenoh().get_json("transport/shared_memory/enabled") == "false"
-    assert TransportConfig(shared_memory=True).to_zenoh().get_json("transport/shared_memory/enabled") == "true"
-    extra = TransportConfig(extra={"transport/shared_memory/enabled": "true"})  # extra is applied last
-    assert extra.to_zenoh().get_json("transport/shared_memory/enabled") == "true"
+def test_shared_memory_stays_on_unless_turned_off() -> None:
+    """Large payloads travel through shared memory between local processes; off is a choice."""
+    assert hub_config(7447).to_zenoh().get_json("transport/shared_memory/enabled") == "true"
+    assert TransportConfig(shared_memory=False).to_zenoh().get_json("transport/shared_memory/enabled") == "false"
+    extra = TransportConfig(extra={"transport/shared_memory/enabled": "false"})  # extra is applied last
+    assert extra.to_zenoh().get_json("transport/shared_memory/enabled") == "false"
 
 
 _THREADS_OF_A_SESSION = """

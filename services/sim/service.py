@@ -63,8 +63,9 @@ class SimService(Service):
         self._pending = threading.Semaphore(MAX_PENDING_CHUNKS)
 
     def setup(self) -> None:
-        self._publish_obs = self.publisher(self.keys.sim_obs)
-        self._publish_episode = self.publisher(self.keys.sim_episode)
+        # the controller waits for every observation of a chunk and for the episode's summary
+        self._publish_obs = self.publisher(self.keys.sim_obs, must_deliver=True)
+        self._publish_episode = self.publisher(self.keys.sim_episode, must_deliver=True)
         self.queryable(self.keys.sim_reset, ResetRequest, self._on_reset)
         self.subscriber(self.keys.sim_action, ActionChunk, self._on_action)
 
