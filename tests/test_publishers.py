@@ -17,8 +17,7 @@ def test_the_sims_observation_and_episode_streams_block_and_monitor_streams_drop
         pubs = {str(p.key_expr): p for p in sim._declared if isinstance(p, zenoh.Publisher)}
         assert pubs[sim.keys.sim_obs].congestion_control == zenoh.CongestionControl.BLOCK
         assert pubs[sim.keys.sim_episode].congestion_control == zenoh.CongestionControl.BLOCK
-        monitor = sim.publisher("aba/pubtest/monitor")  # the default: a monitor wants the newest sample
-        assert monitor is not None
+        sim.publisher("aba/pubtest/monitor")  # the default: a monitor wants the newest sample
         last = [p for p in sim._declared if isinstance(p, zenoh.Publisher)][-1]
         assert last.congestion_control == zenoh.CongestionControl.DROP
     finally:

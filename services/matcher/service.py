@@ -32,12 +32,9 @@ from services.sim.catalog import BASE_LABELS, labels_in_view
 
 from .id_side import TaskSide
 from .matching import MatcherConfig, MatcherError, NoCandidatesError
-from .segmentation import NON_MASK_LABELS
 
 DEFAULT_CHECKPOINTS = Path("checkpoints")
 DEFAULT_DATA = Path("data")
-# labels that are scenery, not objects an expert would talk about
-_SCENERY = {*BASE_LABELS, *NON_MASK_LABELS}
 
 
 class MatcherService(Service):
@@ -101,7 +98,7 @@ class MatcherService(Service):
         for img in req.images.values():
             sm = seg.segment(np.asarray(img), None, None)
             names += [lb for lb, m in sm.masks.items() if np.asarray(m).any()]
-        return sorted({n for n in names if n and n not in _SCENERY})
+        return sorted({n for n in names if n and n not in BASE_LABELS})  # scenery, not objects an expert talks about
 
     def _match(self, req: MatchRequest | None) -> MatchReply:
         assert req is not None

@@ -16,6 +16,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
 TASKS = ("sweep-trash", "object-in-cup")
@@ -35,12 +36,11 @@ BASE_LABELS = ("background", "table", "robot", "wiper", "mug")
 def labels_in_view(segmentation: Mapping[str, Any] | None, table: Mapping[int, str]) -> list[str]:
     """The object labels (not :data:`BASE_LABELS`) whose ids appear in any camera of a simulator
     segmentation render (``{camera: (H, W) uint8 ids}``), named with ``table``; sorted, [] for none."""
-    import numpy as np
-
     if not segmentation:
         return []
     ids = np.unique(np.concatenate([np.unique(np.asarray(s)) for s in segmentation.values()]))
     return sorted({n for n in (table.get(int(i), "") for i in ids) if n and n not in BASE_LABELS})
+
 
 _SECTIONS = ("objects", "backgrounds", "conditions")
 
