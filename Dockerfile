@@ -16,4 +16,4 @@ RUN pip install --no-cache-dir .
 
 ENV MUJOCO_GL=egl PYTHONUNBUFFERED=1
 # Default command: show the flags; compose.yaml gives each container its service.
-CMD ["python", "-m", "aba.cli", "--help"]
+CMD ["python", "-m", "aba.app.cli", "--help"]

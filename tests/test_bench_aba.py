@@ -10,15 +10,15 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from aba import bench_aba
-from aba.bench_aba import run_benchmark, wait_until_quiet
+from aba.app import bench_aba
+from aba.app.bench_aba import run_benchmark, wait_until_quiet
 
 ROOT = Path(__file__).resolve().parents[1]
 CKPT = ROOT / "checkpoints"
 
 
 def _app() -> typer.Typer:
-    """``bench aba`` as aba/cli.py registers it (``bench_app.command("aba")(bench_aba.command)``)."""
+    """``bench aba`` as aba/app/cli.py registers it (``bench_app.command("aba")(bench_aba.command)``)."""
     app, bench = typer.Typer(), typer.Typer()
     bench.command("aba")(bench_aba.command)
     bench.command("noop")(lambda: None)  # a second command keeps "aba" a subcommand

@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from aba.clients import ServiceError, query
-from aba.transport import client_config, open_session
+from aba.domain.embedding_bank import EmbeddingBank
+from aba.runtime.clients import ServiceError, query
+from aba.runtime.transport import client_config, open_session
 from aba_proto import Embedding, OODVerdict, decode
 from services.detector.detector import (
     CosineIndex,
@@ -19,7 +20,6 @@ from services.detector.detector import (
     conformal_lower_quantile,
     knn_similarity,
 )
-from services.policy.embedding_bank import EmbeddingBank
 
 from .conftest import make_launcher
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from aba.evaluate import Job, _repair, plan_jobs, read_records
+from aba.app.evaluate import Job, _repair, plan_jobs, read_records
 
 ROOT = Path(__file__).resolve().parents[1]
 ARGS = ["--tasks", "sweep-trash", "--conditions", "paper", "--conditions", "doritos", "--methods", "vanilla",
@@ -23,7 +23,7 @@ KEYS = {f"sweep-trash/{c}/{m}/1000" for c in ("paper", "doritos") for m in ("van
 
 def _eval(out: Path, *extra: str) -> subprocess.Popen:
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), OMP_WAIT_POLICY="PASSIVE")
-    return subprocess.Popen([sys.executable, "-m", "aba.cli", "eval", *ARGS, "--out", str(out), *extra], cwd=ROOT,
+    return subprocess.Popen([sys.executable, "-m", "aba.app.cli", "eval", *ARGS, "--out", str(out), *extra], cwd=ROOT,
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             start_new_session=True)
 

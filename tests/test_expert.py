@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from aba.clients import query
-from aba.transport import client_config, free_port, hub_config, open_session
+from aba.runtime.clients import query
+from aba.runtime.transport import client_config, free_port, hub_config, open_session
 from aba_proto import FeedbackReply, FeedbackRequest
 from aba_proto.language import parse
 from services.expert.oracle import ExpertFileError, OracleExpert, load_correspondences

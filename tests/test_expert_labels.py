@@ -6,10 +6,10 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from aba.experiment import System, SystemOptions
-from aba.rollout import AbaConfig, EpisodeRecord, _Intervention
+from aba.app.experiment import System, SystemOptions
+from aba.app.rollout import AbaConfig, EpisodeRecord, _Intervention
+from aba.domain.catalog import default_catalog, labels_in_view
 from aba_proto import Keys, MatchReply, Observation
-from services.sim.catalog import default_catalog, labels_in_view
 
 CAT = default_catalog()
 

@@ -162,10 +162,10 @@ def test_dinov2_from_file_round_trip(tmp_path: Path) -> None:
 
 def test_feature_bank_cache_round_trip(tmp_path: Path, standin: FeatureExtractor,
                                        monkeypatch: pytest.MonkeyPatch) -> None:
-    from services.sim.collect import load_replay_buffer
+    from aba.domain.replay_buffer import ReplayBuffer
 
     ds = write_synthetic_dataset(tmp_path, num_episodes=2, episode_length=(5, 7), image_size=32)
-    buf = load_replay_buffer(ds)
+    buf = ReplayBuffer.open(ds)
     n = buf.n_steps
     bank = load_or_build_feature_bank(ds, standin, progress=False)
     cache = default_cache_path(ds, standin)
@@ -186,7 +186,7 @@ def test_feature_bank_cache_round_trip(tmp_path: Path, standin: FeatureExtractor
 
     # another dataset at the same path: the episodes digest / rows differ → rebuilt
     write_synthetic_dataset(tmp_path, num_episodes=3, episode_length=(5, 7), image_size=32, seed=1)
-    n3 = load_replay_buffer(ds).n_steps
+    n3 = ReplayBuffer.open(ds).n_steps
     assert load_or_build_feature_bank(ds, standin, progress=False).shape == (n3, 10, 320)
     assert load_feature_bank(cache)[1]["rows"] == n3
     # another extractor configuration (grid) → rebuilt, through an explicit cache path

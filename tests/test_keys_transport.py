@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from aba.transport import TransportConfig, TransportError, hub_config, open_session
+from aba.runtime.transport import TransportConfig, TransportError, hub_config, open_session
 from aba_proto import Keys
 from aba_proto.keys import keys_markdown
 
@@ -52,7 +52,7 @@ def test_shared_memory_stays_on_unless_turned_off() -> None:
 
 _THREADS_OF_A_SESSION = """
 import os
-from aba.transport import TransportError, free_port, hub_config, open_session
+from aba.runtime.transport import TransportError, free_port, hub_config, open_session
 try:
     s = open_session(hub_config(free_port()))
 except TransportError as exc:
@@ -75,7 +75,7 @@ def _session_in_a_fresh_process(layout: str | None) -> subprocess.CompletedProce
 
 @pytest.mark.parametrize("layout", [None, "", "  "])
 def test_the_runtime_layout_runs_net_and_acceptor_tasks_on_the_rx_threads(layout: str | None) -> None:
-    from aba.transport import ZENOH_RUNTIME
+    from aba.runtime.transport import ZENOH_RUNTIME
 
     out = _session_in_a_fresh_process(layout)
     assert out.returncode == 0, out.stderr
@@ -109,8 +109,8 @@ def test_port_in_use_is_named() -> None:
 def test_matcher_pool_sends_to_the_least_loaded_worker() -> None:
     """Dispatch rule of MatcherPool: fewest requests in flight first, ties round-robin, a pick
     counts as in flight at once; a worker to avoid (it failed) is skipped while others are live."""
-    from aba.clients import MatcherPool
-    from aba.transport import free_port
+    from aba.runtime.clients import MatcherPool
+    from aba.runtime.transport import free_port
 
     session = open_session(hub_config(free_port()))
     try:

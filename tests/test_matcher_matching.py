@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
+from aba.domain.mask_index import index_from_label_images
 from aba_proto.language import Correspondence, Feature
-from services.matcher.index import index_from_label_images
 from services.matcher.matching import (
     BandMasks,
     Matcher,

@@ -13,10 +13,10 @@ from services.matcher.matching import Matcher, MatcherConfig
 
 @pytest.fixture(scope="module")
 def setup(small_datasets: Path):
-    from services.sim.collect import load_replay_buffer
+    from aba.domain.replay_buffer import ReplayBuffer
 
     data = small_datasets / "sweep-trash.zarr"
-    buf = load_replay_buffer(data)
+    buf = ReplayBuffer.open(data)
     matcher = Matcher.from_dataset(str(data), index=build_index(data), config=MatcherConfig(lambda_q=None))
     return buf, matcher
 

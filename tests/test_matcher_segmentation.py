@@ -7,20 +7,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.matcher.index import (
-    IndexError_,
-    bbox_of,
-    build_index,
-    index_from_label_images,
-    load_index,
-)
+from aba.app.bench_matcher import dataset_frames, evaluate_segmenter
+from aba.domain.mask_index import MaskIndexError, bbox_of, index_from_label_images, load_index
+from services.matcher.index import build_index
 from services.matcher.segmentation import (
     ColourSegmenter,
     SegmentationError,
     SegmentMap,
     SimSegmenter,
-    dataset_frames,
-    evaluate_segmenter,
     make_segmenter,
     task_labels,
 )
@@ -65,7 +59,7 @@ def test_bbox_and_index_round_trip(tmp_path: Path) -> None:
     path = index.save(tmp_path / "idx.npz")
     again = load_index(path, expect={"rows": 3})
     assert again.labels == index.labels and np.array_equal(again.bits["wrist"], index.bits["wrist"])
-    with pytest.raises(IndexError_, match="another dataset"):
+    with pytest.raises(MaskIndexError, match="another dataset"):
         load_index(path, expect={"rows": 4})
     with pytest.raises(KeyError, match="ID labels: pen, marker"):
         index.label_index("pencil")
@@ -99,10 +93,10 @@ def test_cv_masks_on_real_frames(task: str, small_datasets: Path) -> None:
 
 def test_build_index_from_real_dataset(small_datasets: Path) -> None:
     path = small_datasets / "sweep-trash.zarr"
-    from services.sim.collect import load_replay_buffer
+    from aba.domain.replay_buffer import ReplayBuffer
 
     index = build_index(path)
-    buf = load_replay_buffer(path)
+    buf = ReplayBuffer.open(path)
     assert len(index) == buf.n_steps and index.labels == ["robot", "wiper", "crumpled paper", "m&ms"]
     rows = np.array([0, 100, buf.n_steps - 1])
     seg = np.asarray(buf.data["seg_wrist"].get_orthogonal_selection((rows,)))

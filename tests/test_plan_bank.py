@@ -8,11 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from aba.domain.embedding_bank import load_bank
+from aba.domain.plan_bank import PLAN_FILE, PlanBankError, load_plans
 from services.matcher.id_side import TaskSide, bank_episode_ends
 from services.matcher.matching import MatcherError
+from services.policy.bank_builder import build_bank, build_plan_bank, compute_plans
 from services.policy.checkpoint import load_policy
-from services.policy.embedding_bank import build_bank, load_bank
-from services.policy.plan_bank import PLAN_FILE, PlanBankError, build_plan_bank, compute_plans, load_plans
 from services.policy.synthetic import tiny_config, write_synthetic_dataset
 from services.policy.train import train
 
@@ -60,7 +61,7 @@ def test_plan_bank_errors(ckpt: Path, tmp_path: Path) -> None:
 
 
 def test_task_side_from_the_shipped_checkpoint() -> None:
-    from services.sim.catalog import load_catalog
+    from aba.domain.catalog import load_catalog
 
     side = TaskSide("sweep-trash", ROOT / "checkpoints" / "sweep-trash", ROOT / "no-data", load_catalog().labels())
     bank = side.bank

@@ -10,10 +10,11 @@ import torch
 import typer
 from typer.testing import CliRunner
 
+from aba.domain.embedding_bank import BANK_FILE, BankError, load_bank
 from services.policy import commands
+from services.policy.bank_builder import build_bank
 from services.policy.bench import run_benchmark
 from services.policy.checkpoint import CheckpointError, load_policy
-from services.policy.embedding_bank import BANK_FILE, BankError, build_bank, load_bank
 from services.policy.synthetic import tiny_config, write_synthetic_dataset
 from services.policy.train import train
 
@@ -46,9 +47,9 @@ def test_bank_rows_and_histories(trained: tuple[Path, Path]) -> None:
     assert bank.episode.shape == bank.step.shape == (n,) and bank.proprio.shape == (n, 10)
     assert bank.num_episodes == 3 and bank.step[0] == 0
     # rows are E(o) of single observations in eval mode
-    from services.policy.dataset import load_replay
+    from aba.domain.replay_buffer import ReplayBuffer
 
-    d = load_replay(data / "toy.zarr")
+    d = ReplayBuffer.open(data / "toy.zarr").load()
     z5 = policy.encode({c: torch.from_numpy(d.images[c][5:6]) for c in policy.config.cameras}, d.state[5:6])
     np.testing.assert_allclose(bank.z[5], z5[0].numpy(), rtol=1e-4, atol=1e-5)
     hist = bank.history([0, 5])

@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.policy.dataset import DatasetError, SequenceDataset, load_replay
+from aba.domain.replay_buffer import DatasetError, ReplayBuffer
+from services.policy.dataset import SequenceDataset
 from services.policy.synthetic import tiny_config, write_synthetic_dataset
 
 
@@ -17,18 +18,18 @@ def zarr_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_load(zarr_path: Path) -> None:
-    d = load_replay(zarr_path)
+    d = ReplayBuffer.open(zarr_path).load()
     assert d.task == "toy" and d.cameras == ("front", "wrist")
-    assert d.images["front"].shape == (d.num_frames, 32, 32, 3)
-    assert d.state.shape == d.action.shape == (d.num_frames, 10)
+    assert d.images["front"].shape == (d.n_steps, 32, 32, 3)
+    assert d.state.shape == d.action.shape == (d.n_steps, 10)
     ep, step = d.episode_index()
-    assert ep[0] == 0 and ep[-1] == d.num_episodes - 1 and step[0] == 0
+    assert ep[0] == 0 and ep[-1] == d.n_episodes - 1 and step[0] == 0
     assert step[d.episode_ends[0]] == 0 and step[d.episode_ends[0] - 1] == d.episode_ends[0] - 1
-    assert d.fingerprint() == load_replay(zarr_path).fingerprint()
+    assert d.fingerprint() == ReplayBuffer.open(zarr_path).load().fingerprint()
 
 
 def test_padding_convention(zarr_path: Path) -> None:
-    d = load_replay(zarr_path)
+    d = ReplayBuffer.open(zarr_path).load()
     cfg = tiny_config()
     ds = SequenceDataset(d, cfg)
     lengths = np.diff(np.concatenate([[0], d.episode_ends]))
@@ -39,7 +40,7 @@ def test_padding_convention(zarr_path: Path) -> None:
     assert obs.tolist() == [[0, 0]]  # history padded at the start
     assert act[0, 0] == 0 and act[0, -1] == 14
     obs, act = ds.indices(np.array([len(ds) - 1]))
-    last = d.num_frames - 1
+    last = d.n_steps - 1
     assert obs[0, -1] == last - 7
     assert (act[0, 8:] == last).all() and act[0, 8 - 1] == last - 1  # actions padded at the end
     # executable rows [To-1, To-1+Ta) are all real actions
@@ -47,7 +48,7 @@ def test_padding_convention(zarr_path: Path) -> None:
 
 
 def test_batch_tensors(zarr_path: Path) -> None:
-    ds = SequenceDataset(load_replay(zarr_path), tiny_config())
+    ds = SequenceDataset(ReplayBuffer.open(zarr_path).load(), tiny_config())
     b = ds.batch(np.array([0, 3, 5]))
     assert b["images"]["front"].shape == (3, 2, 32, 32, 3)
     assert b["proprio"].shape == (3, 2, 10) and b["action"].shape == (3, 16, 10)
@@ -59,15 +60,15 @@ def test_batch_tensors(zarr_path: Path) -> None:
 def test_missing_key_is_named(tmp_path: Path, key: str) -> None:
     path = write_synthetic_dataset(tmp_path, num_episodes=2, skip_keys=(key,))
     with pytest.raises(DatasetError) as info:
-        load_replay(path)
+        ReplayBuffer.open(path).load()
     assert str(path) in str(info.value) and key in str(info.value)
 
 
 def test_missing_file(tmp_path: Path) -> None:
     with pytest.raises(DatasetError, match="not found"):
-        load_replay(tmp_path / "nope.zarr")
+        ReplayBuffer.open(tmp_path / "nope.zarr").load()
 
 
 def test_image_size_mismatch(zarr_path: Path) -> None:
     with pytest.raises(DatasetError, match="config expects"):
-        SequenceDataset(load_replay(zarr_path), tiny_config(image_size=48))
+        SequenceDataset(ReplayBuffer.open(zarr_path).load(), tiny_config(image_size=48))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import zenoh
 
-from aba.transport import client_config, free_port, hub_config, open_session, tcp_endpoint
+from aba.runtime.transport import client_config, free_port, hub_config, open_session, tcp_endpoint
 from services.sim.service import SimService
 
 

@@ -1,4 +1,4 @@
-"""aba/report.py: RESULTS.md, CSVs and PNGs from synthetic rollout records with known outcomes."""
+"""aba/app/report.py: RESULTS.md, CSVs and PNGs from synthetic rollout records with known outcomes."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from typing import Any
 
 import pytest
 
-from aba.report import mean_se, retrieval_precision, wilson, write_report
+from aba.app.report import mean_se, retrieval_precision, wilson, write_report
 
 SUBGOALS = {"sweep-trash": {"A": "aligned", "B": "swept"},
             "object-in-cup": {"A": "grasped", "B": "mode", "C": "in mug"}}

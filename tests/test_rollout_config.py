@@ -6,8 +6,8 @@ import dataclasses
 
 import pytest
 
-from aba.evaluate import RECORDED_LOOP_SETTINGS
-from aba.rollout import AbaConfig, _executed
+from aba.app.evaluate import RECORDED_LOOP_SETTINGS
+from aba.app.rollout import AbaConfig, _executed
 
 
 def test_chunks_acted_on_z_hat_replan_after_execute_intervened_actions() -> None:

@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 import zarr
 
-from services.sim.catalog import load_catalog
-from services.sim.collect import collect, load_replay_buffer, resolve_episodes
+from aba.domain.catalog import load_catalog
+from aba.domain.replay_buffer import ReplayBuffer
+from services.sim.collect import collect, resolve_episodes
 
 
 def test_episode_counts() -> None:
@@ -46,7 +47,7 @@ def test_collect_layout_and_resume(tmp_path: Path) -> None:
     path = out / "sweep-trash.zarr"
     root = zarr.open_group(str(path), mode="r")
     assert root.metadata.zarr_format == 3
-    rb = load_replay_buffer(path)
+    rb = ReplayBuffer.open(path)
     n = rb.n_steps
     assert rb.n_episodes == 2 and rb.episode_ends.dtype == np.int64 and rb.episode_ends[-1] == n
     assert 60 <= rb.episode_ends[0] <= 80

@@ -15,7 +15,7 @@ from services.sim import commands
 @pytest.fixture(scope="module")
 def app() -> typer.Typer:
     """The real `aba` CLI, where the sim commands are registered."""
-    from aba.cli import app
+    from aba.app.cli import app
 
     for fn in (commands.collect, commands.render, commands.demo_video, commands.contact_sheet):
         assert any(c.callback is fn for c in app.registered_commands), fn.__name__

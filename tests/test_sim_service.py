@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import zenoh
 
-from aba.clients import ServiceError, SimClient
-from aba.launcher import Launcher
+from aba.runtime.clients import ServiceError, SimClient
+from aba.runtime.launcher import Launcher
 from aba_proto import ActionChunk
 from services.sim.env import AbaSimEnv
 

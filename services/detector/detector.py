@@ -20,15 +20,12 @@ scored in full) that reads a fraction of the bank's bytes.
 
 from __future__ import annotations
 
-import json
 import math
-from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-CALIBRATION_FILE = "ood_calibration.json"
+from aba.domain.ood_calibration import Calibration
 
 
 def _unit(z: np.ndarray) -> np.ndarray:
@@ -119,30 +116,6 @@ class CosineIndex:
         return float(kth), int(rows[best])
 
 
-@dataclass(frozen=True)
-class Calibration:
-    """λ and how it was obtained."""
-
-    threshold: float
-    alpha: float
-    k: int
-    n_calibration: int
-    heldout_episodes: list[int]
-    model_sha256: str = ""
-
-    def save(self, path: Path) -> Path:
-        path.write_text(json.dumps(asdict(self), indent=2))
-        return path
-
-    @classmethod
-    def load(cls, path: Path) -> Calibration:
-        try:
-            raw = json.loads(path.read_text())
-            return cls(**raw)
-        except (OSError, ValueError, TypeError) as exc:
-            raise ValueError(f"{path}: not a valid OOD calibration ({exc})") from None
-
-
 def conformal_lower_quantile(scores: np.ndarray, alpha: float) -> float:
     """The ⌊α (n + 1)⌋-th smallest score (−inf when n is too small for that α)."""
     s = np.sort(np.asarray(scores, dtype=np.float64))
@@ -192,6 +165,6 @@ class OODDetector:
 
 
 def calibrate_bank(bank: Any, alpha: float = 0.05, k: int = 1) -> Calibration:
-    """:func:`calibrate` on an embedding bank (``services.policy.embedding_bank``), tagged with its
+    """:func:`calibrate` on an embedding bank (:class:`aba.domain.embedding_bank.EmbeddingBank`), tagged with its
     checkpoint's sha256."""
     return calibrate(bank.z, bank.episode, alpha=alpha, k=k, model_sha256=str(bank.meta.get("model_sha256", "")))

@@ -12,12 +12,13 @@ import argparse
 import threading
 from pathlib import Path
 
-from aba.service import RequestError, Service, single_threaded_numerics
-from aba.transport import TransportConfig
+from aba.domain.embedding_bank import BankError, EmbeddingBank, load_bank
+from aba.domain.ood_calibration import CALIBRATION_FILE, Calibration
+from aba.runtime.service import RequestError, Service, single_threaded_numerics
+from aba.runtime.transport import TransportConfig
 from aba_proto import Embedding, OODVerdict
-from services.policy.embedding_bank import BankError, EmbeddingBank, load_bank
 
-from .detector import CALIBRATION_FILE, Calibration, OODDetector, calibrate_bank
+from .detector import OODDetector, calibrate_bank
 
 DEFAULT_CHECKPOINTS = Path("checkpoints")
 BANK_FILE = "embedding_bank.npz"

@@ -1,6 +1,6 @@
 """Entry point: `python -m services.expert --help`."""
 
-from aba.service import service_main
+from aba.runtime.service import service_main
 
 from .service import ExpertService, add_args, build
 

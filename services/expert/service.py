@@ -22,8 +22,8 @@ from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
 from pathlib import Path
 
-from aba.service import Service
-from aba.transport import TransportConfig
+from aba.runtime.service import Service
+from aba.runtime.transport import TransportConfig
 from aba_proto import FeedbackReply, FeedbackRequest
 
 from .oracle import OracleExpert, load_correspondences

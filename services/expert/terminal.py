@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from aba.video import caption
+from aba.runtime.images import caption
 from aba_proto import FeedbackRequest
 from aba_proto.language import LanguageError, parse
 

@@ -76,7 +76,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .index import episode_digest
+from aba.domain.mask_index import episode_digest
 
 log = logging.getLogger(__name__)
 
@@ -375,11 +375,11 @@ def build_feature_bank(dataset: str | Path, extractor: FeatureExtractor, out: Pa
     Reads ``data/img_<cam>`` in chunks of ``batch_size`` rows; ``out``: also save there (``.npz``,
     see ``save_feature_bank``); ``progress``: a rich progress bar.
     """
-    from services.sim.collect import load_replay_buffer
+    from aba.domain.replay_buffer import ReplayBuffer
 
     t0 = time.perf_counter()
     dataset = Path(dataset)
-    buf = load_replay_buffer(dataset)
+    buf = ReplayBuffer.open(dataset)
     cams = dataset_cameras(buf)
     if not cams:
         raise FeatureError(f"{dataset}: no data/img_<camera> arrays")
@@ -449,11 +449,11 @@ def load_or_build_feature_bank(dataset: str | Path, extractor: FeatureExtractor,
     """The ID feature bank of ``dataset`` from ``cache`` (default ``<dataset>.<slug(backbone)>-features.npz``
     next to it) when its meta matches the dataset (rows, episode-ends digest, cameras) and the
     extractor (name, configuration, weights), else built and written there."""
-    from services.sim.collect import load_replay_buffer
+    from aba.domain.replay_buffer import ReplayBuffer
 
     dataset = Path(dataset)
     cache = Path(cache) if cache is not None else default_cache_path(dataset, extractor)
-    expect = _expect(load_replay_buffer(dataset), extractor)
+    expect = _expect(ReplayBuffer.open(dataset), extractor)
     if cache.is_file():
         try:
             return load_feature_bank(cache, expect)[0]

@@ -4,7 +4,7 @@ From the task's checkpoint folder (``<checkpoints>/<task>/``):
 
 * ``embedding_bank.npz`` — z (N, D), trajectory/step layout, proprioception (``services.policy``);
 * ``plan_bank.npz`` — the policy's plan (N, Tp, 10) for every row, one shared noise
-  (``services.policy.plan_bank``), for the behaviour modes;
+  (``aba.domain.plan_bank``), for the behaviour modes;
 * ``masks-<backend>.npz`` — the packed ID segmentation index of that backend (``sim`` or ``cv``,
   ``services.matcher.index``), built by ``aba bank``; when it is absent the index is built from the
   dataset ``<data>/<task>.zarr`` (and cached next to it).
@@ -26,10 +26,11 @@ from typing import Any
 
 import numpy as np
 
-from services.policy.embedding_bank import EmbeddingBank, load_bank
-from services.policy.plan_bank import load_plans
+from aba.domain.embedding_bank import EmbeddingBank, load_bank
+from aba.domain.mask_index import MaskIndexError, episode_digest, load_index
+from aba.domain.plan_bank import load_plans
 
-from .index import IndexError_, episode_digest, load_index, load_or_build_index
+from .index import load_or_build_index
 from .matching import Matcher, MatcherConfig, MatcherError
 
 log = logging.getLogger(__name__)
@@ -88,7 +89,7 @@ class TaskSide:
                 path = mask_index_path(self.ckpt_dir, backend)
                 try:
                     index = load_index(path, self._expect)
-                except (IndexError_, FileNotFoundError, OSError) as exc:
+                except (MaskIndexError, FileNotFoundError, OSError) as exc:
                     if not self.dataset.exists():
                         raise MatcherError(f"no usable {backend} mask index for {self.task} ({exc}) and no dataset "
                                            f"{self.dataset} to build it from (run `aba collect` and `aba bank`)") from None

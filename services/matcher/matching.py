@@ -61,11 +61,12 @@ from typing import Any
 
 import numpy as np
 
+from aba.domain.catalog import FIXTURES
+from aba.domain.mask_index import MaskIndex
 from aba_proto.language import KINDS, Correspondence, Feature, LanguageError, parse
 from aba_proto.spaces import PROPRIO_FIELDS
 
-from .index import MaskIndex
-from .segmentation import FIXTURES, Segmenter, SegmentMap, make_segmenter
+from .segmentation import Segmenter, SegmentMap, make_segmenter
 
 log = logging.getLogger(__name__)
 
@@ -245,7 +246,7 @@ class QueryMasks:
 
     @classmethod
     def from_segments(cls, segments: Mapping[str, SegmentMap]) -> QueryMasks:
-        from .index import bbox_of
+        from aba.domain.mask_index import bbox_of
 
         bits: dict[str, dict[str, np.ndarray]] = {}
         boxes: dict[str, dict[str, np.ndarray]] = {}
@@ -429,11 +430,11 @@ class Matcher:
                      cache: str | None = None, config: MatcherConfig | None = None) -> Matcher:
         """Index a replay buffer (or load ``cache``); proprio/episode/step from the bank when
         given (its rows must be the dataset's), else from the buffer."""
-        from services.sim.collect import load_replay_buffer
+        from aba.domain.replay_buffer import ReplayBuffer
 
         from .index import load_or_build_index
 
-        buf = load_replay_buffer(dataset)
+        buf = ReplayBuffer.open(dataset)
         index = index or load_or_build_index(dataset, cache)
         if bank is not None:
             proprio, episode, step, z = bank.proprio, bank.episode, bank.step, bank.z

@@ -19,10 +19,7 @@ looks for its whole vocabulary (``cv``: every label of the task).
 ``segment_batch`` returns a label-id image per frame (``(N, H, W) uint8`` in the backend's
 ``label_table``), the compact form the ID index (``services.matcher.index``) is built from.
 
-``evaluate_segmenter`` measures a backend against ``sim`` masks (dataset-level IoU per label,
-accumulated over frames, and their mean); ``dataset_frames`` / ``sim_frames`` give frames to
-evaluate on (a replay buffer's rows, or freshly simulated episodes of any condition, OOD ones
-included).
+How well ``cv`` matches ``sim`` is measured by ``aba bench matcher`` (:mod:`aba.app.bench_matcher`).
 """
 
 from __future__ import annotations
@@ -31,28 +28,24 @@ import abc
 import logging
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
+from aba.domain import palette
+from aba.domain.catalog import FIXTURES, NON_MASK_LABELS, resolve_catalog
+
 log = logging.getLogger(__name__)
 
-#: labels that are never returned as masks
-NON_MASK_LABELS = ("background", "table")
-FIXTURES = {"sweep-trash": "wiper", "object-in-cup": "mug"}
-
-# Colours (0…1 RGB, MuJoCo specular) of scene parts that are not in the catalogue, from
-# services/sim/scene.py and the Panda model (gymnasium-robotics' kitchen_franka assets.xml: visual
-# meshes rgba .95 .99 .92); geoms without a material have MuJoCo's default specular 0.5.
-ROBOT_RGB = ((0.95, 0.99, 0.92, 0.5),)
-WIPER_RGB = ((0.15, 0.35, 0.75, 0.5), (0.12, 0.12, 0.12, 0.5))  # handle + neck, blade
-MUG_RGB = ((0.20, 0.55, 0.60, 0.5),)
-# the lit floor plane, and the (unlit) skybox gradient rgb1 → rgb2 with two intermediate shades;
-# no highlights. Shading ranges (k) per colour: the floor is lit, the sky is not.
-BACKGROUND_RGB = ((0.22, 0.22, 0.24, 0.0), (0.62, 0.65, 0.68, 0.0), (0.30, 0.32, 0.35, 0.0),
-                  (0.46, 0.485, 0.515, 0.0), (0.38, 0.40, 0.43, 0.0))
+# colour models (0…1 RGB + the material's specular) of the scene parts that are not catalogue
+# entries; the floor is lit, the (unlit) sky gradient has no highlights. Shading ranges (k) per
+# background colour: the floor is lit, the sky is not.
+ROBOT_RGB = ((*palette.ROBOT_RGB, palette.DEFAULT_SPECULAR),)
+WIPER_RGB = ((*palette.WIPER_HANDLE_RGB, palette.DEFAULT_SPECULAR), (*palette.WIPER_BLADE_RGB, palette.DEFAULT_SPECULAR))
+MUG_RGB = ((*palette.MUG_RGB, palette.DEFAULT_SPECULAR),)
+BACKGROUND_RGB = ((*palette.FLOOR_RGB, 0.0), (*palette.SKY_RGB[0], 0.0), (*palette.SKY_RGB[1], 0.0),
+                  (*palette.SKY_MID_RGB[0], 0.0), (*palette.SKY_MID_RGB[1], 0.0))
 BACKGROUND_SHADE = ((0.6, 1.6), (0.85, 1.15), (0.85, 1.15), (0.85, 1.15), (0.85, 1.15))
 
 
@@ -174,8 +167,6 @@ class ColourParams:
 def task_labels(task: str, catalog: Any = None) -> list[str]:
     """The labels the ``cv`` backend looks for in a task: robot, the fixture and every catalogue
     object of the task (ID and OOD)."""
-    from services.sim.catalog import resolve_catalog
-
     cat = resolve_catalog(catalog)
     objs = list(dict.fromkeys(o.label for o in cat.objects.values() if o.task == task))
     return ["robot", FIXTURES[task], *objs]
@@ -206,8 +197,6 @@ def _label_colours(task: str, catalog: Any = None, min_part_share: float = 0.0,
                    ) -> dict[str, list[tuple[float, float, float, float]]]:
     """Albedos per label: the catalogue's visible part colours of each task object (parts under
     ``min_part_share`` of the object's surface left out), and the scene's own colours."""
-    from services.sim.catalog import resolve_catalog
-
     cat = resolve_catalog(catalog)
     colours: dict[str, list[tuple[float, float, float, float]]] = {
         "robot": list(ROBOT_RGB), "background": list(BACKGROUND_RGB),
@@ -278,8 +267,6 @@ class ColourSegmenter(Segmenter):
     name = "cv"
 
     def __init__(self, task: str, catalog: Any = None, params: ColourParams | None = None) -> None:
-        from services.sim.catalog import resolve_catalog
-
         if task not in FIXTURES:
             raise SegmentationError(f"unknown task {task!r}; valid: {', '.join(FIXTURES)}")
         self.task = task
@@ -473,113 +460,3 @@ def make_segmenter(name: str, *, task: str | None = None, label_table: Mapping[i
             raise SegmentationError("the 'cv' backend needs the task")
         return ColourSegmenter(task, catalog, params)
     raise SegmentationError(f"unknown segmentation backend {name!r}; valid: sim, cv")
-
-
-# ----------------------------------------------------------------------------- evaluation
-@dataclass
-class Frames:
-    """Evaluation frames of one camera set: rgb[cam] (N, H, W, 3), seg[cam] (N, H, W), the label
-    table, and per frame the labels that should be present (``scene_labels``, for prompting)."""
-
-    task: str
-    rgb: dict[str, np.ndarray]
-    seg: dict[str, np.ndarray]
-    label_table: dict[int, str]
-    scene_labels: list[tuple[str, ...]]
-    condition: list[str]
-
-
-def dataset_frames(path: str | Path, n: int = 64, seed: int = 0, episodes: Sequence[int] | None = None) -> Frames:
-    """``n`` rows drawn uniformly (fixed seed) from a replay buffer (``services.sim.collect``)."""
-    from services.sim.collect import load_replay_buffer
-
-    buf = load_replay_buffer(path)
-    task = str(buf.attrs["task"])
-    rng = np.random.default_rng(seed)
-    if episodes is None:
-        rows = np.sort(rng.choice(buf.n_steps, size=min(n, buf.n_steps), replace=False))
-    else:
-        pool = np.concatenate([np.arange(buf.episode_slice(e).start, buf.episode_slice(e).stop) for e in episodes])
-        rows = np.sort(rng.choice(pool, size=min(n, len(pool)), replace=False))
-    cams = list(buf.attrs.get("cameras", ["front", "wrist"]))
-    rgb = {c: np.asarray(buf.data[f"img_{c}"].get_orthogonal_selection((rows,))) for c in cams}
-    seg = {c: np.asarray(buf.data[f"seg_{c}"].get_orthogonal_selection((rows,))) for c in cams}
-    ep_of_row = np.searchsorted(buf.episode_ends, rows, side="right")
-    episodes_meta = buf.attrs.get("episodes", [])
-    cat_objects = _object_labels()
-    conds, scene = [], []
-    for e in ep_of_row:
-        meta = episodes_meta[int(e)] if int(e) < len(episodes_meta) else {}
-        obj = cat_objects.get(meta.get("object", ""), "")
-        conds.append(str(meta.get("condition", "")))
-        scene.append(tuple(x for x in ("robot", FIXTURES[task], obj) if x))
-    return Frames(task, rgb, seg, buf.labels, scene, conds)
-
-
-def _object_labels() -> dict[str, str]:
-    from services.sim.catalog import default_catalog
-
-    return {name: o.label for name, o in default_catalog().objects.items()}
-
-
-def sim_frames(task: str, conditions: Sequence[str], frames_per_episode: int = 8, seed: int = 123,
-               image_size: int = 96) -> Frames:
-    """Frames of one scripted episode per condition (any condition, OOD included), evenly spaced."""
-    from services.sim.collect import record_demo
-    from services.sim.env import AbaSimEnv
-
-    rgb: dict[str, list[np.ndarray]] = {"front": [], "wrist": []}
-    seg: dict[str, list[np.ndarray]] = {"front": [], "wrist": []}
-    scene, conds, table = [], [], {}
-    for cond in conditions:
-        env = AbaSimEnv(task, cond, image_size=image_size)
-        try:
-            arrays, _ = record_demo(env, seed=seed)
-            table = dict(env.labels)
-            idx = np.linspace(0, len(arrays["state"]) - 1, frames_per_episode).astype(int)
-            for cam in rgb:
-                rgb[cam].append(arrays[f"img_{cam}"][idx])
-                seg[cam].append(arrays[f"seg_{cam}"][idx])
-            scene += [("robot", FIXTURES[task], env.obj.label)] * len(idx)
-            conds += [cond] * len(idx)
-        finally:
-            env.close()
-    return Frames(task, {c: np.concatenate(v) for c, v in rgb.items()}, {c: np.concatenate(v) for c, v in seg.items()},
-                  table, scene, conds)
-
-
-def evaluate_segmenter(segmenter: Segmenter, frames: Frames, prompted: bool = True) -> dict[str, Any]:
-    """IoU of ``segmenter`` against the simulator's masks, per camera and label (intersection and
-    union summed over all frames), ``miou`` per camera (mean over the labels seen), ``miou`` overall
-    (mean over cameras) and ``frame_miou`` (mean over frames of the per-frame mean IoU over the
-    labels present in the frame's sim masks or prediction). ``prompted``: segment each frame
-    with its scene's labels (robot, fixture, object) instead of the whole vocabulary."""
-    sim = SimSegmenter(frames.label_table)
-    out: dict[str, Any] = {"backend": segmenter.name, "task": frames.task, "frames": 0, "prompted": prompted,
-                           "cameras": {}}
-    per_frame: list[float] = []
-    by_cond: dict[str, list[float]] = {}
-    for cam, rgbs in frames.rgb.items():
-        inter: dict[str, int] = {}
-        union: dict[str, int] = {}
-        for i in range(len(rgbs)):
-            labels = frames.scene_labels[i] if prompted else None
-            pred = segmenter.segment(rgbs[i], None, labels)
-            gt = sim.segment(rgbs[i], frames.seg[cam][i], frames.scene_labels[i])
-            ious = []
-            for lb in set(gt.labels) | set(pred.labels):
-                a, b = gt.mask(lb), pred.mask(lb)
-                it, un = int((a & b).sum()), int((a | b).sum())
-                inter[lb] = inter.get(lb, 0) + it
-                union[lb] = union.get(lb, 0) + un
-                ious.append(it / un)
-            if ious:
-                per_frame.append(float(np.mean(ious)))
-                by_cond.setdefault(frames.condition[i], []).append(float(np.mean(ious)))
-        per_label = {lb: inter[lb] / union[lb] for lb in sorted(union) if union[lb]}
-        out["cameras"][cam] = {"iou": per_label, "miou": float(np.mean(list(per_label.values()))) if per_label else 0.0}
-        out["frames"] = len(rgbs)
-    out["miou"] = float(np.mean([c["miou"] for c in out["cameras"].values()]))
-    out["frame_miou"] = float(np.mean(per_frame)) if per_frame else 0.0
-    out["frame_miou_by_condition"] = {k: float(np.mean(v)) for k, v in by_cond.items()}
-    return out

@@ -1,7 +1,7 @@
 """The matcher worker's Zenoh adapter: one worker of the matcher pool.
 
 Each worker answers ``aba/<ns>/matcher/<id>/match`` (MatchRequest → MatchReply) on its own key and
-holds the liveliness token ``aba/<ns>/alive/matcher/<id>``; callers (``aba.clients.MatcherPool``)
+holds the liveliness token ``aba/<ns>/alive/matcher/<id>``; callers (``aba.runtime.clients.MatcherPool``)
 spread requests over the live workers and retry on another when one dies. A worker serves one
 request at a time (``workers=1``): the matching is CPU-bound, so parallelism comes from more
 worker processes (``aba up --matchers N``), not threads.
@@ -24,11 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-from aba.service import RequestError, Service, single_threaded_numerics
-from aba.transport import TransportConfig
+from aba.domain.catalog import BASE_LABELS, labels_in_view
+from aba.runtime.service import RequestError, Service, single_threaded_numerics
+from aba.runtime.transport import TransportConfig
 from aba_proto import MatchReply, MatchRequest
 from aba_proto.language import TEMPLATES_HELP, LanguageError
-from services.sim.catalog import BASE_LABELS, labels_in_view
 
 from .id_side import TaskSide
 from .matching import MatcherConfig, MatcherError, NoCandidatesError
@@ -46,7 +46,7 @@ class MatcherService(Service):
                  preload: tuple[str, ...] = (), feature_backbone: str = "efficientnet-lite0",
                  feature_weights: Path | None = None, slow_ms: float = 0.0) -> None:
         super().__init__(transport, namespace, instance_id, workers=1)
-        from services.sim.catalog import load_catalog
+        from aba.domain.catalog import load_catalog
 
         self.root, self.data = Path(checkpoints), Path(data)
         self.catalog = load_catalog(catalog or [])  # a CatalogError stops start-up with the file named

@@ -43,8 +43,9 @@ def train(
     threads: Annotated[int | None, typer.Option(help="torch threads [default: all cores].")] = None,
 ) -> None:
     """Train the diffusion policy for TASK; writes model.safetensors, config.json, train_state.pt."""
+    from aba.domain.replay_buffer import DatasetError
+
     from .checkpoint import CheckpointError
-    from .dataset import DatasetError
     from .train import train as run_train
 
     _check_task(task)
@@ -82,9 +83,10 @@ def bank(
     data: Annotated[Path, typer.Option(help="Directory holding <task>.zarr replay buffers.")] = DEFAULT_DATA,
 ) -> None:
     """Embed every observation of <data>/<task>.zarr into <ckpt>/embedding_bank.npz."""
+    from aba.domain.replay_buffer import DatasetError
+
+    from .bank_builder import build_bank
     from .checkpoint import CheckpointError
-    from .dataset import DatasetError
-    from .embedding_bank import build_bank
 
     _check_task(task)
     try:

@@ -1,12 +1,5 @@
-"""In-memory replay buffer (zarr v3) and the diffusion_policy sequence sampler.
-
-Layout of ``<data_dir>/<task>.zarr``::
-
-    data/img_<cam>     (N, H, W, 3) uint8     one per camera in attrs["cameras"]
-    data/state         (N, 10) float32        proprioception (aba_proto.spaces)
-    data/action        (N, 10) float32        absolute TCP targets
-    meta/episode_ends  (E,) int64             exclusive end index of each episode
-    attrs: task, image_size, cameras, episodes
+"""The diffusion_policy sequence sampler over a replay buffer loaded in memory
+(:class:`aba.domain.replay_buffer.ReplayBuffer`).
 
 Sampling (To = obs_horizon, Tp = pred_horizon, Ta = action_horizon): a sample is anchored at the
 current step ``t`` of an episode of length L; observations ``t-To+1 .. t`` (indices before the
@@ -17,133 +10,26 @@ diffusion_policy convention with pad_before = To-1, pad_after = Ta-1.
 
 from __future__ import annotations
 
-import hashlib
 import logging
-from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
+
+from aba.domain.replay_buffer import DatasetError, ReplayBuffer
 
 from .config import PolicyConfig
 
 log = logging.getLogger(__name__)
 
 
-class DatasetError(ValueError):
-    """The replay buffer is missing, malformed or inconsistent (message names the file)."""
-
-
-def dataset_path(data_dir: str | Path, task: str) -> Path:
-    """``<data_dir>/<task>.zarr``."""
-    return Path(data_dir) / f"{task}.zarr"
-
-
-@dataclass
-class ReplayData:
-    """Whole replay buffer in memory. ``images[cam]`` (N, H, W, 3) uint8; ``state``/``action``
-    (N, 10) float32; ``episode_ends`` (E,) int64 (exclusive)."""
-
-    path: Path
-    task: str
-    cameras: tuple[str, ...]
-    images: dict[str, np.ndarray]
-    state: np.ndarray
-    action: np.ndarray
-    episode_ends: np.ndarray
-
-    @property
-    def num_frames(self) -> int:
-        return int(self.state.shape[0])
-
-    @property
-    def num_episodes(self) -> int:
-        return int(self.episode_ends.shape[0])
-
-    @property
-    def image_size(self) -> tuple[int, int]:
-        first = self.images[self.cameras[0]]
-        return (int(first.shape[1]), int(first.shape[2]))
-
-    @property
-    def episode_starts(self) -> np.ndarray:
-        return np.concatenate([[0], self.episode_ends[:-1]]).astype(np.int64)
-
-    def episode_index(self) -> tuple[np.ndarray, np.ndarray]:
-        """Per frame: ``(episode id (N,) int64, step within the episode (N,) int64)``."""
-        lengths = np.diff(np.concatenate([[0], self.episode_ends]))
-        episode = np.repeat(np.arange(self.num_episodes), lengths)
-        step = np.arange(self.num_frames) - np.repeat(self.episode_starts, lengths)
-        return episode, step
-
-    def fingerprint(self) -> str:
-        """sha256 (hex, first 16 chars) over task, cameras, episode ends, state, action, images."""
-        h = hashlib.sha256()
-        h.update(repr((self.task, self.cameras)).encode())
-        for arr in (self.episode_ends, self.state, self.action, *(self.images[c] for c in self.cameras)):
-            h.update(repr((arr.dtype.str, arr.shape)).encode())
-            h.update(np.ascontiguousarray(arr).data)
-        return h.hexdigest()[:16]
-
-
-def load_replay(path: str | Path, cameras: tuple[str, ...] | None = None) -> ReplayData:
-    """Read a replay buffer fully into memory, checking keys, dtypes and shapes.
-
-    Raises:
-        DatasetError: missing file, missing key, or inconsistent shapes (message names both).
-    """
-    import zarr
-
-    path = Path(path)
-    if not path.exists():
-        raise DatasetError(f"{path}: dataset not found")
-    try:
-        root = zarr.open_group(str(path), mode="r")
-    except Exception as exc:  # zarr raises several types for a non-group path
-        raise DatasetError(f"{path}: not a zarr group ({exc})") from exc
-    attrs = dict(root.attrs)
-    cams = tuple(cameras or attrs.get("cameras") or ("front", "wrist"))
-    task = str(attrs.get("task", path.stem.removesuffix(".zarr")))
-
-    def read(key: str) -> np.ndarray:
-        try:
-            return np.asarray(root[key][...])
-        except KeyError:
-            raise DatasetError(f"{path}: missing key '{key}'") from None
-
-    episode_ends = read("meta/episode_ends").astype(np.int64)
-    state = read("data/state").astype(np.float32)
-    action = read("data/action").astype(np.float32)
-    images = {cam: read(f"data/img_{cam}") for cam in cams}
-    n = state.shape[0]
-    if state.ndim != 2 or action.ndim != 2 or action.shape[0] != n:
-        raise DatasetError(
-            f"{path}: data/state {state.shape} and data/action {action.shape} must be (N, dim)"
-        )
-    for cam, img in images.items():
-        if img.dtype != np.uint8 or img.ndim != 4 or img.shape[0] != n or img.shape[-1] != 3:
-            raise DatasetError(
-                f"{path}: data/img_{cam} must be ({n}, H, W, 3) uint8, got {img.shape} {img.dtype}"
-            )
-    if episode_ends.ndim != 1 or len(episode_ends) == 0:
-        raise DatasetError(f"{path}: meta/episode_ends must be a non-empty 1-D array")
-    if np.any(np.diff(episode_ends) <= 0) or episode_ends[0] <= 0 or episode_ends[-1] != n:
-        raise DatasetError(
-            f"{path}: meta/episode_ends must increase strictly and end at N={n}, got last={episode_ends[-1]}"
-        )
-    if not (np.isfinite(state).all() and np.isfinite(action).all()):
-        raise DatasetError(f"{path}: data/state or data/action contains NaN or inf")
-    return ReplayData(path, task, cams, images, state, action, episode_ends)
-
-
 class SequenceDataset(torch.utils.data.Dataset):
-    """Padded (obs history, action chunk) windows over a :class:`ReplayData`.
+    """Padded (obs history, action chunk) windows over a loaded :class:`ReplayBuffer`.
 
     ``dataset[i]`` and :meth:`batch` return ``{"images": {cam: (To, H, W, 3) uint8},
     "proprio": (To, 10) float32, "action": (Tp, 10) float32}`` (with a leading B for batch).
     """
 
-    def __init__(self, data: ReplayData, config: PolicyConfig) -> None:
+    def __init__(self, data: ReplayBuffer, config: PolicyConfig) -> None:
         self.data, self.config = data, config
         missing = [c for c in config.cameras if c not in data.images]
         if missing:

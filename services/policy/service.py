@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from aba.service import RequestError, Service
-from aba.transport import TransportConfig
+from aba.runtime.service import RequestError, Service
+from aba.runtime.transport import TransportConfig
 from aba_proto import ActFromEmbeddingsRequest, ActReply, ActRequest, EncodeReply, EncodeRequest
 
 from .checkpoint import CheckpointError, load_policy

@@ -19,6 +19,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from aba.domain.replay_buffer import DatasetError, ReplayBuffer, dataset_path
+
 from .checkpoint import (
     TRAIN_STATE_FILE,
     CheckpointError,
@@ -27,7 +29,7 @@ from .checkpoint import (
     save_train_state,
 )
 from .config import PolicyConfig, default_crop
-from .dataset import DatasetError, ReplayData, SequenceDataset, dataset_path, load_replay
+from .dataset import SequenceDataset
 from .ema import EMA
 from .model import DiffusionPolicy
 
@@ -64,7 +66,7 @@ def lr_factor(step: int, total: int, warmup: int) -> float:
     return 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
-def config_for_data(data: ReplayData, batch_size: int | None = None, **overrides: Any) -> PolicyConfig:
+def config_for_data(data: ReplayBuffer, batch_size: int | None = None, **overrides: Any) -> PolicyConfig:
     """Default config adapted to a dataset's image size and cameras."""
     size = data.image_size
     kwargs: dict[str, Any] = {"image_size": size, "crop_size": default_crop(size), "cameras": data.cameras}
@@ -102,7 +104,7 @@ def plot_losses(losses: np.ndarray, path: Path, title: str = "") -> None:
 class _Trainer:
     """State of one training run (model, EMA, optimizer, RNG, losses) and its persistence."""
 
-    def __init__(self, task: str, data: ReplayData, config: PolicyConfig, device: torch.device, seed: int):
+    def __init__(self, task: str, data: ReplayBuffer, config: PolicyConfig, device: torch.device, seed: int):
         self.task, self.data, self.config, self.device = task, data, config, device
         self.fingerprint = data.fingerprint()
         self.dataset = SequenceDataset(data, config)
@@ -191,7 +193,7 @@ class _Trainer:
 
 
 def _resolve_config(
-    data: ReplayData,
+    data: ReplayBuffer,
     config: PolicyConfig | None,
     batch_size: int | None,
     state: dict[str, Any] | None,
@@ -253,7 +255,7 @@ def train(
     dev = torch.device(device)
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device {device!r} requested but CUDA is not available")
-    data = load_replay(dataset_path(data_dir, task))
+    data = ReplayBuffer.open(dataset_path(data_dir, task)).load()
     if data.task != task:
         raise DatasetError(f"{data.path}: dataset attrs say task {data.task!r}, expected {task!r}")
     out = Path(out_dir)
@@ -268,7 +270,7 @@ def train(
     n_params = trainer.model.num_parameters()
     log.info(
         "task %s: %d frames, %d episodes, %d samples; params %s; batch %d; %d threads",
-        task, data.num_frames, data.num_episodes, len(trainer.dataset), n_params, config.batch_size,
+        task, data.n_steps, data.n_episodes, len(trainer.dataset), n_params, config.batch_size,
         torch.get_num_threads(),
     )  # fmt: skip
     if trainer.step >= steps:

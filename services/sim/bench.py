@@ -17,7 +17,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from .catalog import default_catalog
+from aba.domain.catalog import default_catalog
 
 
 def _timeit(fn: Any, min_time: float) -> float:

@@ -2,24 +2,7 @@
 
 ``collect(task, ...)`` runs the scripted demonstrator on the task's ID conditions in parallel
 worker processes (multiprocessing *spawn*), keeps only successful demonstrations, and writes
-``<out>/<task>.zarr``:
-
-=========================  =====================  ============================================
-path                       shape, dtype           meaning
-=========================  =====================  ============================================
-``data/img_front``         (N, H, W, 3) uint8     front camera RGB, one row per control step
-``data/img_wrist``         (N, H, W, 3) uint8     wrist camera RGB
-``data/seg_front``         (N, H, W) uint8        front camera semantic label ids
-``data/seg_wrist``         (N, H, W) uint8        wrist camera semantic label ids
-``data/state``             (N, 10) float32        proprioception (``aba_proto.spaces``)
-``data/action``            (N, 10) float32        action taken from that observation
-``meta/episode_ends``      (E,) int64             exclusive end row of each episode
-=========================  =====================  ============================================
-
-Root attributes: ``task``, ``image_size``, ``cameras``, ``labels`` ({"id": name}),
-``control_hz``, ``seed``, ``requested`` ({condition: count}), ``failed`` ({condition: count}) and
-``episodes`` (one {condition, object, mode_or_category, seed, success, subgoals, steps} per
-episode, in row order).
+``<out>/<task>.zarr`` in the layout of :mod:`aba.domain.replay_buffer`.
 
 Robustness: every attempt is written to ``<out>/<task>.parts/<condition>/<attempt>.npz`` (or a
 ``.fail.json`` marker) through a temporary file and an atomic rename, so an interrupted run
@@ -36,6 +19,7 @@ import logging
 import multiprocessing as mp
 import os
 import shutil
+from collections.abc import Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,9 +28,10 @@ from typing import Any
 import numpy as np
 import zarr
 
+from aba.domain.catalog import Catalog, check_task, resolve_catalog
+from aba.domain.replay_buffer import ARRAYS, ReplayBuffer
 from aba_proto import spaces
 
-from .catalog import Catalog, check_task, resolve_catalog
 from .sensors import CAMERAS
 
 log = logging.getLogger(__name__)
@@ -57,7 +42,6 @@ PAPER_EPISODES: dict[str, dict[str, int]] = {
     "object-in-cup": {"pen": 100, "marker": 100},
 }
 SEED_STRIDE = 100003
-ARRAYS = ("img_front", "img_wrist", "seg_front", "seg_wrist", "state", "action")
 
 
 @dataclass
@@ -258,38 +242,20 @@ def _failed(state: dict) -> int:
 def _consolidate(task: str, cat: Catalog, state: dict, wanted: dict[str, int], parts: Path, final: Path,
                  key_attrs: dict, failed: dict[str, int]) -> None:
     files = [parts / name / f"{a:06d}.npz" for name in wanted for a in sorted(state[name]["ok"])[: wanted[name]]]
-    tmp = final.with_name(final.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    root = zarr.open_group(str(tmp), mode="w", zarr_format=3)
-    data = root.create_group("data")
-    meta_g = root.create_group("meta")
-    lengths = []
-    for f in files:
-        with np.load(f) as z:
-            lengths.append(len(z["action"]))
-            if not lengths[1:]:
-                shapes = {k: (z[k].shape[1:], z[k].dtype) for k in ARRAYS}
-    total = int(np.sum(lengths))
-    arrays: dict[str, Any] = {}
-    for k, (shape, dtype) in shapes.items():
-        frame = max(1, int(np.prod(shape)) * np.dtype(dtype).itemsize)
-        chunk = (max(1, min(256, 2**20 // frame)), *shape)
-        arrays[k] = data.create_array(k, shape=(total, *shape), dtype=dtype, chunks=chunk)
-    ends: list[int] = []
     episodes: list[dict] = []
-    n = 0
-    for f, t in zip(files, lengths, strict=True):
+    for f in files:  # an .npz member is read on access: this reads the metadata only
         with np.load(f) as z:
-            for k in ARRAYS:
-                arrays[k][n:n + t] = z[k]
             meta = json.loads(str(z["meta"]))
-        n += t
-        ends.append(n)
         meta.pop("attempt", None)
         episodes.append(meta)
-    meta_g.create_array("episode_ends", data=np.asarray(ends, dtype=np.int64))
+
+    def arrays() -> Iterator[dict[str, np.ndarray]]:
+        for f in files:
+            with np.load(f) as z:
+                yield {k: z[k] for k in ARRAYS}
+
     image_size = int(key_attrs["image_size"])
-    root.attrs.update({
+    buf = ReplayBuffer.write(final, arrays(), {
         **key_attrs,
         "cameras": list(CAMERAS),
         "labels": {str(k): v for k, v in cat.labels().items()},
@@ -298,9 +264,7 @@ def _consolidate(task: str, cat: Catalog, state: dict, wanted: dict[str, int], p
         "failed": failed,
         "episodes": episodes,
     })
-    shutil.rmtree(final, ignore_errors=True)
-    os.replace(tmp, final)
-    log.info("wrote %s: %d episodes, %d steps", final, len(ends), n)
+    log.info("wrote %s: %d episodes, %d steps", final, buf.n_episodes, buf.n_steps)
 
 
 class _Progress:
@@ -323,43 +287,3 @@ class _Progress:
     def close(self) -> None:
         if self.enabled:
             self.p.stop()
-
-
-# ----------------------------------------------------------------------------- reading
-@dataclass
-class ReplayBuffer:
-    """A read-only view of a collected buffer: ``data[name]`` are zarr arrays (N, …)."""
-
-    path: Path
-    data: dict[str, Any]
-    episode_ends: np.ndarray
-    attrs: dict[str, Any]
-
-    @property
-    def n_episodes(self) -> int:
-        return len(self.episode_ends)
-
-    @property
-    def n_steps(self) -> int:
-        return int(self.episode_ends[-1]) if len(self.episode_ends) else 0
-
-    @property
-    def labels(self) -> dict[int, str]:
-        return {int(k): v for k, v in self.attrs["labels"].items()}
-
-    def episode_slice(self, i: int) -> slice:
-        start = int(self.episode_ends[i - 1]) if i > 0 else 0
-        return slice(start, int(self.episode_ends[i]))
-
-    def episode(self, i: int) -> dict[str, np.ndarray]:
-        """All arrays of episode ``i`` as numpy arrays (T, …)."""
-        sl = self.episode_slice(i)
-        return {k: np.asarray(v[sl]) for k, v in self.data.items()}
-
-
-def load_replay_buffer(path: Path | str) -> ReplayBuffer:
-    """Open a buffer written by ``collect`` (``<out>/<task>.zarr``)."""
-    root = zarr.open_group(str(path), mode="r")
-    data = {k: root["data"][k] for k in ARRAYS if k in root["data"]}
-    return ReplayBuffer(Path(path), data, np.asarray(root["meta"]["episode_ends"][:], dtype=np.int64),
-                        dict(root.attrs))

@@ -26,9 +26,9 @@ from typing import Any, ClassVar
 import gymnasium as gym
 import numpy as np
 
+from aba.domain.catalog import Catalog, CatalogError, check_task, resolve_catalog
 from aba_proto import spaces
 
-from .catalog import Catalog, CatalogError, check_task, resolve_catalog
 from .core import WORKSPACE_HI, WORKSPACE_LO, Simulation
 from .scene import build_scene
 from .scripted import Demonstrator, episode_rngs, make_demonstrator

@@ -15,7 +15,16 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from .catalog import BackgroundSpec, Catalog, ObjectSpec, Part
+from aba.domain.catalog import BackgroundSpec, Catalog, ObjectSpec, Part
+from aba.domain.palette import (
+    DEFAULT_SPECULAR,
+    FLOOR_RGB,
+    MUG_RGB,
+    SKY_RGB,
+    WIPER_BLADE_RGB,
+    WIPER_HANDLE_RGB,
+)
+
 from .robot import robot_xml
 
 TABLE_TOP_Z = 0.0  # m
@@ -167,11 +176,11 @@ def object_body_xml(obj: ObjectSpec, piece: int) -> str:
 def wiper_xml() -> str:
     h, b = WIPER_HANDLE_HALF, WIPER_BLADE_HALF
     return (f"<body name='wiper' pos='0.5 0 0.3'><freejoint name='wiper_free'/>"
-            f"<geom name='wiper_handle' type='box' size='{_f(h)}' pos='0 0 {WIPER_HANDLE_Z}' rgba='0.15 0.35 0.75 1' "
+            f"<geom name='wiper_handle' type='box' size='{_f(h)}' pos='0 0 {WIPER_HANDLE_Z}' rgba='{_f((*WIPER_HANDLE_RGB, 1))}' "
             f"mass='{WIPER_MASS[0]}' friction='1.2 0.01 0.001' condim='4'/>"
             f"<geom name='wiper_neck' type='box' size='0.008 0.006 0.006' pos='0 0 {WIPER_BLADE_Z + b[2] + 0.002}' "
-            f"rgba='0.15 0.35 0.75 1' mass='0.002' contype='0' conaffinity='0'/>"
-            f"<geom name='wiper_blade' type='box' size='{_f(b)}' pos='0 0 {WIPER_BLADE_Z}' rgba='0.12 0.12 0.12 1' "
+            f"rgba='{_f((*WIPER_HANDLE_RGB, 1))}' mass='0.002' contype='0' conaffinity='0'/>"
+            f"<geom name='wiper_blade' type='box' size='{_f(b)}' pos='0 0 {WIPER_BLADE_Z}' rgba='{_f((*WIPER_BLADE_RGB, 1))}' "
             f"mass='{WIPER_MASS[1]}' friction='0.15 0.005 0.0001' condim='3'/>"
             f"<site name='blade' pos='0 0 {WIPER_BLADE_Z - b[2]}' size='0.003' group='5'/></body>")
 
@@ -216,9 +225,9 @@ def scene_xml(task: str, obj: ObjectSpec, bg: BackgroundSpec) -> str:
   <statistic center="0.5 0 0.1" extent="0.6"/>
   <asset>{r.assets}{_assets(obj, bg)}
     <mesh name="mugbottom" vertex="{_f(_prism_vertices(MUG_SEGMENTS, MUG_INNER_RADIUS + MUG_WALL, MUG_BOTTOM / 2))}"/>
-    <material name="mugmat" rgba="0.20 0.55 0.60 1" specular="0.5" shininess="0.6"/>
-    <material name="floormat" rgba="0.22 0.22 0.24 1"/>
-    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.62 0.65 0.68" rgb2="0.30 0.32 0.35" width="64" height="64"/></asset>
+    <material name="mugmat" rgba="{_f((*MUG_RGB, 1))}" specular="{DEFAULT_SPECULAR}" shininess="0.6"/>
+    <material name="floormat" rgba="{_f((*FLOOR_RGB, 1))}"/>
+    <texture name="sky" type="skybox" builtin="gradient" rgb1="{_f(SKY_RGB[0])}" rgb2="{_f(SKY_RGB[1])}" width="64" height="64"/></asset>
   <default>{r.defaults}</default>
   <worldbody>
     <light name="top" pos="0.5 0 1.6" dir="0 0 -1" directional="true" diffuse="0.55 0.55 0.55" specular="0.2 0.2 0.2" castshadow="false"/>

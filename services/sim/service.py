@@ -23,11 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
-from aba.service import RequestError, Service
-from aba.transport import TransportConfig
+from aba.domain.catalog import CatalogError, load_catalog
+from aba.runtime.service import RequestError, Service
+from aba.runtime.transport import TransportConfig
 from aba_proto import ActionChunk, EpisodeSummary, Observation, ResetRequest
 
-from .catalog import CatalogError, load_catalog
 from .env import AbaSimEnv
 
 MAX_PENDING_CHUNKS = 4

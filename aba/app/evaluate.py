@@ -10,7 +10,7 @@ Parallelism: ``workers`` processes, each with its own complete system (its own s
 loopback, its own namespace); the parent hands out rollouts and is the only writer of the records.
 
 Records: ``<out>/records.jsonl``, one JSON object per finished rollout — the
-:class:`aba.rollout.EpisodeRecord` fields plus ``key`` (``task/condition/method/seed``), ``group``
+:class:`aba.app.rollout.EpisodeRecord` fields plus ``key`` (``task/condition/method/seed``), ``group``
 (ID | OOD background | OOD object), ``variant`` (the method name above) and ``worker``. A rollout is
 appended once it has finished, as one line, flushed and fsynced; on start the file is read and
 every key already there is skipped (a torn last line from a crash is dropped), so an interrupted
@@ -66,7 +66,7 @@ def condition_group(catalog: Any, task: str, condition: str) -> str:
 def plan_jobs(tasks: Sequence[str], conditions: Sequence[str] | None, variants: Sequence[str], episodes: int,
               seed: int, catalog_files: Sequence[Path] = ()) -> list[Job]:
     """Every (task, condition, variant, seed); ``conditions`` None → all of each task's."""
-    from services.sim.catalog import load_catalog
+    from aba.domain.catalog import load_catalog
 
     cat = load_catalog(list(catalog_files))
     jobs = []

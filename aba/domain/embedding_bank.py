@@ -1,7 +1,8 @@
-"""Embedding bank: z = E(o) for every dataset observation, for ABA's retrieval.
+"""The embedding bank's format: z = E(o) for every dataset observation, for ABA's retrieval.
 
-Computed in eval mode (center crop) with the checkpoint's EMA weights; rows follow the dataset's
-frame order. Saved as ``<ckpt_dir>/embedding_bank.npz`` with arrays
+Computed by the policy (``services.policy.bank_builder``) in eval mode (center crop) with the
+checkpoint's EMA weights; rows follow the dataset's frame order. Reading one needs only numpy.
+Saved as ``<ckpt_dir>/embedding_bank.npz`` with arrays
 
 * ``z`` (N, D) float32, D = ``config.embed_dim``;
 * ``episode`` (N,) int32 trajectory id and ``step`` (N,) int32 index within it;
@@ -12,23 +13,13 @@ frame order. Saved as ``<ckpt_dir>/embedding_bank.npz`` with arrays
 from __future__ import annotations
 
 import json
-import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-if TYPE_CHECKING:
-    import torch
-
-    from .dataset import ReplayData
-
-# torch, the checkpoint and dataset loaders are imported where embeddings are computed: reading a
-# bank (load_bank) needs only numpy, so the control loop and the detector need not load torch.
-
-log = logging.getLogger(__name__)
 BANK_FILE = "embedding_bank.npz"
 _ARRAYS = ("z", "episode", "step", "proprio", "action", "meta")
 
@@ -114,65 +105,3 @@ def load_bank(path: str | Path, expect_model_sha256: str | None = None) -> Embed
     if expect_model_sha256 is not None and meta.get("model_sha256") != expect_model_sha256:
         raise BankError(f"{path}: made by another checkpoint (model sha256 {meta.get('model_sha256')!r})")
     return bank
-
-
-def compute_embeddings(policy: torch.nn.Module, data: ReplayData, batch_size: int = 256) -> np.ndarray:
-    """``(N, D)`` float32 embeddings of every frame (policy must be in eval mode)."""
-    import torch
-
-    out = np.empty((data.num_frames, policy.embed_dim), dtype=np.float32)
-    with torch.no_grad():
-        for lo in range(0, data.num_frames, batch_size):
-            hi = min(lo + batch_size, data.num_frames)
-            images = {cam: torch.from_numpy(data.images[cam][lo:hi]) for cam in policy.config.cameras}
-            out[lo:hi] = policy.encode(images, torch.from_numpy(data.state[lo:hi])).cpu().numpy()
-    return out
-
-
-def build_bank(
-    ckpt_dir: str | Path,
-    data_dir: str | Path,
-    task: str | None = None,
-    batch_size: int = 256,
-    out_path: str | Path | None = None,
-) -> Path:
-    """Embed ``<data_dir>/<task>.zarr`` with the checkpoint; returns the written ``.npz`` path.
-
-    ``task`` defaults to the checkpoint's and must match it (``CheckpointError`` otherwise).
-    """
-    import torch
-
-    from .checkpoint import load_policy
-    from .dataset import dataset_path, load_replay
-    from .train import cpu_count
-
-    torch.set_num_threads(cpu_count())
-    policy, info = load_policy(ckpt_dir, task=task)
-    data = load_replay(dataset_path(data_dir, info.task), cameras=info.config.cameras)
-    fingerprint = data.fingerprint()
-    if fingerprint != info.dataset_fingerprint:
-        log.warning(
-            "%s differs from the training data of %s (fingerprint %s != %s)",
-            data.path, info.path, fingerprint, info.dataset_fingerprint,
-        )  # fmt: skip
-    z = compute_embeddings(policy, data, batch_size)
-    episode, step = data.episode_index()
-    bank = EmbeddingBank(
-        z=z,
-        episode=episode.astype(np.int32),
-        step=step.astype(np.int32),
-        proprio=data.state.astype(np.float32),
-        action=data.action.astype(np.float32),
-        meta={
-            "task": info.task,
-            "dataset_fingerprint": fingerprint,
-            "dataset_path": str(data.path),
-            "model_sha256": info.model_sha256,
-            "checkpoint_step": info.step,
-            "obs_horizon": info.config.obs_horizon,
-            "embed_dim": info.config.embed_dim,
-        },
-    )
-    path = bank.save(Path(out_path) if out_path else Path(ckpt_dir) / BANK_FILE)
-    log.info("wrote %s: %d embeddings of dim %d", path, len(bank), bank.embed_dim)
-    return path

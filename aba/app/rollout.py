@@ -42,10 +42,16 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from aba.runtime.clients import (
+    DetectorClient,
+    ExpertClient,
+    MatcherPool,
+    PolicyClient,
+    ServiceError,
+    SimClient,
+)
 from aba_proto import ActionChunk, FeedbackRequest, Keys, MatchReply, MatchRequest, Observation
 from aba_proto.spaces import PROPRIO_DIM
-
-from .clients import DetectorClient, ExpertClient, MatcherPool, PolicyClient, ServiceError, SimClient
 
 log = logging.getLogger(__name__)
 METHODS = ("vanilla", "aba", "policy-embed", "dino-embed")
@@ -304,7 +310,7 @@ def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, s
     """Run one episode to its end; ``on_obs`` sees every observation (e.g. to record a video),
     ``on_chunk`` every chunk's decision. ``pool``: a shared :class:`MatcherPool` (made here when
     absent and the method intervenes). ``id_frames(traj, step)`` → (H, W, 3) uint8 draws a
-    retrieved ID frame (``aba.video.IdFrames.frame``): with it, every question to the expert
+    retrieved ID frame (``aba.app.video.IdFrames.frame``): with it, every question to the expert
     carries the top-M retrieved frames (``FeedbackRequest.candidate_images``).
     ``scene_labels(obs)``: the labels the expert is told are in view (see
     ``_Intervention._labels_for_expert``); without it, the matcher's."""

@@ -1,6 +1,6 @@
 """The simulation catalogue: objects, backgrounds and conditions, read from TOML/YAML data.
 
-The built-in catalogue is ``services/sim/catalog.toml`` (package data). ``load_catalog(extra)``
+The built-in catalogue is ``aba/domain/catalog.toml`` (package data). ``load_catalog(extra)``
 merges user files on top of it, in order: a user entry with a new name is added; one with an
 existing name overrides the fields it gives (a ``parts`` list replaces the whole list). Every
 entry is validated into a frozen dataclass; a problem raises ``CatalogError`` naming the file,
@@ -31,6 +31,10 @@ TEXTURES = ("flat", "checker", "gradient")
 MARKS = ("none", "edge", "cross", "random")
 #: Semantic labels every scene has, in id order; object labels follow (catalogue order).
 BASE_LABELS = ("background", "table", "robot", "wiper", "mug")
+#: the fixture each task's scene has (its label)
+FIXTURES = {"sweep-trash": "wiper", "object-in-cup": "mug"}
+#: labels that are never a segment of their own (what the objects stand on and in front of)
+NON_MASK_LABELS = ("background", "table")
 
 
 def labels_in_view(segmentation: Mapping[str, Any] | None, table: Mapping[int, str]) -> list[str]:
@@ -340,7 +344,7 @@ def _read(path: Path) -> dict[str, Any]:
 
 
 def builtin_catalog_path() -> Path:
-    return Path(str(resources.files("services.sim").joinpath("catalog.toml")))
+    return Path(str(resources.files("aba.domain").joinpath("catalog.toml")))
 
 
 def load_catalog(extra: list[Path] | None = None) -> Catalog:

@@ -1,7 +1,7 @@
 """``aba eval --report``: RESULTS.md, CSV tables and PNG plots, generated from the rollout records.
 
-Input: the records of :mod:`aba.evaluate` (``records.jsonl``; one dict per rollout: the
-:class:`aba.rollout.EpisodeRecord` fields plus ``key``, ``group``, ``variant``, ``worker``).
+Input: the records of :mod:`aba.app.evaluate` (``records.jsonl``; one dict per rollout: the
+:class:`aba.app.rollout.EpisodeRecord` fields plus ``key``, ``group``, ``variant``, ``worker``).
 Every number in the report is computed from them; the only typed-in numbers are the paper's
 real-robot results in :data:`PAPER`, shown next to the measured ones.
 
@@ -180,7 +180,7 @@ def _variant(rec: dict[str, Any]) -> str:
 def _catalog_info() -> tuple[dict[str, list[str]], Any]:
     """Each task's conditions in catalogue order (for ordering), and the catalogue (for missing groups)."""
     try:
-        from services.sim.catalog import TASKS, load_catalog
+        from aba.domain.catalog import TASKS, load_catalog
 
         cat = load_catalog([])
         return {t: [c.name for c in cat.conditions_for(t)] for t in TASKS}, cat
@@ -1200,7 +1200,7 @@ def main(argv: Sequence[str] | None = None) -> None:  # pragma: no cover - a con
     p.add_argument("--results-md", type=Path, default=Path("RESULTS.md"))
     p.add_argument("--figures", type=Path, default=Path("docs/results/eval"))
     a = p.parse_args(argv)
-    print(write_report(read_records(a.records), a.results_md, a.figures, "python -m aba.report " + " ".join(sys.argv[1:])))
+    print(write_report(read_records(a.records), a.results_md, a.figures, "python -m aba.app.report " + " ".join(sys.argv[1:])))
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,41 +1,12 @@
-"""Frames and GIFs for people to look at: captions drawn with OpenCV, GIFs written by imageio."""
+"""Frames for people to look at: retrieved ID frames and annotated episode videos."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-
-def caption(img: np.ndarray, text: str, scale: float = 0.4, colour: tuple[int, int, int] = (255, 255, 255),
-            background: tuple[int, int, int] = (0, 0, 0)) -> np.ndarray:
-    """A copy of (H, W, 3) uint8 ``img`` with ``text`` on a band across its top."""
-    import cv2
-
-    out = np.ascontiguousarray(img.copy())
-    h = max(12, int(26 * scale))
-    cv2.rectangle(out, (0, 0), (out.shape[1], h + 4), background, -1)
-    cv2.putText(out, text, (3, h), cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
-    return out
-
-
-def upscale(img: np.ndarray, factor: int) -> np.ndarray:
-    """Nearest-neighbour enlargement of an (H, W, 3) image by an integer factor."""
-    return img if factor <= 1 else np.repeat(np.repeat(img, factor, axis=0), factor, axis=1)
-
-
-def write_gif(frames: Sequence[np.ndarray], path: Path, fps: float = 10.0, hold_last: int = 5) -> Path:
-    """Write equally sized (H, W, 3) uint8 frames as a looping GIF; the last frame is held a little."""
-    import imageio.v2 as imageio
-
-    if not frames:
-        raise ValueError("no frames to write")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    imageio.mimsave(path, [*frames, *[frames[-1]] * hold_last], duration=1.0 / fps, loop=0)
-    return path
-
+from aba.runtime.images import caption, upscale
 
 _MASK_COLOURS = np.array([[0, 0, 0], [230, 90, 60], [90, 200, 90], [80, 140, 240], [240, 210, 70], [200, 90, 220]],
                          dtype=np.uint8)
@@ -52,17 +23,17 @@ class IdFrames:
         self.kind = ""
 
     def _load(self) -> None:
-        from services.policy.embedding_bank import load_bank
+        from aba.domain.embedding_bank import load_bank
 
         bank = load_bank(self.ckpt_dir)
         n_traj = int(bank.episode.max()) + 1
         self._first = np.searchsorted(bank.episode, np.arange(n_traj))
         if self.dataset.exists():
-            from services.sim.collect import load_replay_buffer
+            from aba.domain.replay_buffer import ReplayBuffer
 
-            self._rgb, self.kind = load_replay_buffer(self.dataset).data["img_front"], "RGB"
+            self._rgb, self.kind = ReplayBuffer.open(self.dataset).data["img_front"], "RGB"
         else:
-            from services.matcher.index import load_index
+            from aba.domain.mask_index import load_index
 
             self._index, self.kind = load_index(self.ckpt_dir / "masks-sim.npz"), "masks"
 
@@ -91,7 +62,7 @@ class AnnotatedVideo:
         self.info = None
         self._retrieved: np.ndarray | None = None
 
-    def update(self, info) -> None:  # info: aba.rollout.ChunkInfo
+    def update(self, info) -> None:  # info: aba.app.rollout.ChunkInfo
         self.info = info
         m = info.match
         if m is not None and len(m.traj_ids):

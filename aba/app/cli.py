@@ -11,9 +11,9 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from .launcher import Launcher, LaunchError, default_specs
-from .service import StopSignals
-from .transport import DEFAULT_PORT, TransportError
+from aba.runtime.launcher import Launcher, LaunchError, default_specs
+from aba.runtime.service import StopSignals
+from aba.runtime.transport import DEFAULT_PORT, TransportError
 
 app = typer.Typer(
     name="aba",
@@ -60,7 +60,7 @@ def up(
     """Launch every service as its own process on loopback and stream their logs (Ctrl-C stops all)."""
     if expert not in ("oracle", "none"):
         raise typer.BadParameter("choose oracle or none", param_hint="--expert")
-    signals = StopSignals()  # Ctrl-C / SIGTERM: a flag only (see aba.service.StopSignals)
+    signals = StopSignals()  # Ctrl-C / SIGTERM: a flag only (see aba.runtime.service.StopSignals)
     specs = [s for s in default_specs(matchers) if not (expert == "none" and s.service == "expert")]
     launcher = Launcher(namespace=namespace, port=port, specs=specs, router=router,
                         sink=None if quiet else _log_sink)
@@ -104,11 +104,12 @@ def bank(
     indexes: bool = typer.Option(True, help="also build the matcher's sim and cv mask indexes"),
 ) -> None:
     """Build the ID side of a checkpoint: embedding bank, plan bank, OOD calibration, mask indexes."""
-    from services.detector.detector import CALIBRATION_FILE, calibrate_bank
+    from aba.domain.embedding_bank import load_bank
+    from aba.domain.ood_calibration import CALIBRATION_FILE
+    from services.detector.detector import calibrate_bank
     from services.matcher.id_side import mask_index_path
     from services.matcher.index import build_index
-    from services.policy.embedding_bank import load_bank
-    from services.policy.plan_bank import build_plan_bank
+    from services.policy.bank_builder import build_plan_bank
 
     policy_commands.bank(task=task, ckpt=ckpt, data=data)
     ckpt = ckpt or Path("runs") / "policy" / task
@@ -180,7 +181,8 @@ def rollout(
 
     from rich.progress import Progress
 
-    from .clients import ServiceError
+    from aba.runtime.clients import ServiceError
+
     from .experiment import InputError, System, SystemOptions, check_inputs, command_line
     from .rollout import INTERVENTIONS, AbaConfig, summarise
     from .video import AnnotatedVideo, write_gif
@@ -257,7 +259,8 @@ def demo(
     checkpoints: Path = typer.Option(Path("checkpoints"), help="checkpoints (one folder per task)"),
 ) -> None:
     """The main job: Vanilla vs ABA on one novel-object condition per task, with the oracle expert."""
-    from .clients import ServiceError
+    from aba.runtime.clients import ServiceError
+
     from .demo import run_demo
 
     try:
@@ -297,7 +300,7 @@ def evaluate(
                                                        "interventions) [default: 4]"),
 ) -> None:
     """The paper's protocol: every condition × method × N rollouts through the real services; resumable."""
-    from services.sim.catalog import TASKS
+    from aba.domain.catalog import TASKS
 
     from .evaluate import METHOD_VARIANTS, plan_jobs, read_invocations, read_records, run_eval
     from .experiment import InputError, check_inputs, command_line
@@ -310,7 +313,7 @@ def evaluate(
             raise InputError(f"unknown method(s) {bad}; choose from {', '.join(METHOD_VARIANTS)}")
         for t in tasks:
             check_inputs(t, [], [], "sim", catalog or [], expert_file or [])
-        from services.sim.catalog import load_catalog
+        from aba.domain.catalog import load_catalog
 
         cat = load_catalog(catalog or [])
         known = {c.name for t in tasks for c in cat.conditions_for(t)}
@@ -364,10 +367,9 @@ def expert(
     if templates:
         typer.echo(TEMPLATES_HELP)
         return
+    from aba.runtime.transport import client_config
     from services.expert.service import ExpertService
     from services.expert.terminal import TerminalExpert
-
-    from .transport import client_config
 
     svc = ExpertService(client_config(connect), namespace, "expert-human", backend=TerminalExpert(), timeout_s=timeout)
     try:

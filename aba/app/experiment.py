@@ -18,12 +18,12 @@ from typing import IO, Any
 
 import numpy as np
 
+from aba.runtime.clients import MatcherPool
+from aba.runtime.launcher import Launcher, default_specs
+from aba.runtime.transport import client_config, free_port, open_session
 from aba_proto import Keys, Observation
 
-from .clients import MatcherPool
-from .launcher import Launcher, default_specs
 from .rollout import INTERVENTIONS, METHODS, AbaConfig, ChunkInfo, EpisodeRecord, run_episode
-from .transport import client_config, free_port, open_session
 
 
 def command_line() -> str:
@@ -56,8 +56,8 @@ class SystemOptions:
 def check_inputs(task: str, conditions: Sequence[str], methods: Sequence[str] = (), backend: str = "sim",
                  catalog: Sequence[Path] = (), expert_file: Sequence[Path] = ()) -> None:
     """Raise :class:`InputError` naming the first bad argument or file."""
+    from aba.domain.catalog import CatalogError, check_task, load_catalog
     from services.expert.oracle import ExpertFileError, load_correspondences
-    from services.sim.catalog import CatalogError, check_task, load_catalog
 
     for m in methods:
         if m not in METHODS:
@@ -134,8 +134,8 @@ class System:
 
     def _scene_labels(self, obs: Observation) -> list[str]:
         """The object labels in view, from the simulator's segmentation and the catalogue's label
-        table (the sim service's, same catalogue files); told to the expert (aba/rollout.py)."""
-        from services.sim.catalog import labels_in_view, load_catalog
+        table (the sim service's, same catalogue files); told to the expert (aba/app/rollout.py)."""
+        from aba.domain.catalog import labels_in_view, load_catalog
 
         if self._label_table is None:
             self._label_table = load_catalog(list(self.options.catalog)).labels()

@@ -6,7 +6,7 @@ bank, mask indexes, OOD calibration; no dataset):
 1. **Detector** — ``OODDetector.score`` on one embedding per call (bank rows plus Gaussian noise of
    ``noise`` × the per-dimension std), p50 / p99 in µs per task; in-process (the vectorised
    nearest-neighbour scoring) and as a round trip through the detector service over Zenoh
-   (``aba.clients.DetectorClient``). Target: ≤ 1 ms per step (p50).
+   (``aba.runtime.clients.DetectorClient``). Target: ≤ 1 ms per step (p50).
 2. **Matcher** — one OOD query at the **full candidate count** (λ_q off: one candidate per ID
    trajectory), for backends ``sim`` (simulator masks) and ``cv`` (masks from RGB). Queries are
    real OOD observations: the task's OOD condition (sweep-trash/doritos, object-in-cup/pencil)
@@ -16,7 +16,7 @@ bank, mask indexes, OOD calibration; no dataset):
    ``TaskSide.plans_of`` — passed exactly as the matcher worker passes them, so K-means runs per
    query as it does in the service. p50 / p99 ms and the median / p99 of each step
    (``MatchResult.timings_ms``); in-process, and through one matcher worker over Zenoh
-   (``MatchRequest`` via ``aba.clients.MatcherPool``; the worker's own ``timings_ms`` come back in
+   (``MatchRequest`` via ``aba.runtime.clients.MatcherPool``; the worker's own ``timings_ms`` come back in
    the reply, the rest is segmentation labels, ẑ, codec and transport). Target: p50 ≤ 50 ms.
    **Queries are distinct.** The matcher caches the mode labels of its last ``mode_cache`` (16)
    candidate sets (a refinement at the same step reuses them). The queries cycle through the
@@ -64,7 +64,7 @@ from typing import Any
 import numpy as np
 import typer
 
-from .transport import TransportConfig, use_runtime_layout
+from aba.runtime.transport import TransportConfig, use_runtime_layout
 
 TASKS = ("sweep-trash", "object-in-cup")
 # the OOD condition of each task and the oracle's refined correspondence for its object
@@ -74,7 +74,7 @@ OOD_QUERY = {
 }
 BACKENDS = ("sim", "cv")
 TARGETS = {"detector_p50_us": 1000.0, "matcher_p50_ms": 50.0, "pool_ratio": 1.8}
-BUSY_PATTERN = "aba.cli rollout"  # the other long jobs on this machine
+BUSY_PATTERN = "aba.app.cli rollout"  # the other long jobs on this machine
 _CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
@@ -94,7 +94,7 @@ def _steps(parts: dict[str, list[float]]) -> dict[str, dict[str, float]]:
 
 
 def busy_processes() -> list[str]:
-    """Command lines of the other long jobs (``pgrep -af 'aba.cli rollout'``), not this process."""
+    """Command lines of the other long jobs (``pgrep -af 'aba.app.cli rollout'``), not this process."""
     try:
         out = subprocess.run(["pgrep", "-af", BUSY_PATTERN], capture_output=True, text=True, timeout=10).stdout
     except (OSError, subprocess.SubprocessError):
@@ -134,7 +134,7 @@ def activity(sample_s: float = 5.0, top: int = 5) -> dict[str, Any]:
 
 def wait_until_quiet(max_wait_s: float, poll_s: float = 60.0, log: Callable[[str], None] = print,
                      max_busy_cores: float = 0.3) -> dict[str, Any]:
-    """Poll every ``poll_s`` until no other long job runs (no ``aba.cli rollout`` process and the
+    """Poll every ``poll_s`` until no other long job runs (no ``aba.app.cli rollout`` process and the
     other processes use at most ``max_busy_cores``), at most ``max_wait_s``; what was seen."""
     t0 = time.monotonic()
     first = busy_processes()
@@ -379,9 +379,8 @@ def bench_detector_inprocess(ckpt_dir: Path, queries: int, noise: float, warmup:
 
 def bench_detector_service(session: Any, keys: Any, task: str, ckpt_dir: Path, queries: int, noise: float,
                            warmup: int = 10, advance: Callable[[int], None] = lambda n=1: None) -> dict[str, Any]:
-    from services.policy.embedding_bank import load_bank
-
-    from .clients import DetectorClient
+    from aba.domain.embedding_bank import load_bank
+    from aba.runtime.clients import DetectorClient
 
     bank = load_bank(ckpt_dir / "embedding_bank.npz")
     zs = detector_queries(bank.z, queries + warmup, noise, seed=1)
@@ -521,8 +520,8 @@ def pool_diagnosis(one: dict[str, Any], two: dict[str, Any]) -> dict[str, Any]:
 
 # ----------------------------------------------------------------------------- the system
 def _launch(matchers: int, matcher_args: list[str], checkpoints: Path) -> Any:
-    from .launcher import Launcher, default_specs
-    from .transport import free_port
+    from aba.runtime.launcher import Launcher, default_specs
+    from aba.runtime.transport import free_port
 
     extra = {"policy": ["--checkpoints", str(checkpoints)], "detector": ["--checkpoints", str(checkpoints)],
              "matcher": ["--checkpoints", str(checkpoints), *matcher_args]}
@@ -538,7 +537,7 @@ def _launch(matchers: int, matcher_args: list[str], checkpoints: Path) -> Any:
 
 def _served(launcher: Any, service: str, key: str) -> tuple[float, float]:
     """(requests served, seconds spent serving them) on ``key`` by the first ``service`` instance,
-    from its status reply (``aba.service.Service.status``); nan when it does not answer."""
+    from its status reply (``aba.runtime.service.Service.status``); nan when it does not answer."""
     for st in launcher.statuses():
         if st.service == service:
             return st.stats.get(f"served:{key}", 0.0), st.stats.get(f"served_s:{key}", 0.0)
@@ -587,7 +586,7 @@ def _machine() -> dict[str, Any]:
     return {"cpu_count": os.cpu_count(), "cpu_affinity": affinity, "cpu_model": model, "python": platform.python_version(),
             "numpy": np.__version__, "platform": platform.platform(), "git_commit": commit,
             "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", ""), "thread_pools": pools,
-            # what every launched process runs Zenoh with (aba.transport)
+            # what every launched process runs Zenoh with (aba.runtime.transport)
             "zenoh": {"runtime": use_runtime_layout(), "shared_memory": TransportConfig().shared_memory}}
 
 
@@ -625,9 +624,9 @@ def run_benchmark(tasks: Sequence[str] = TASKS, backends: Sequence[str] = BACKEN
                   top_m: int = 5, services: bool = True, progress: bool = True, command_line: str = "",
                   quiet: dict[str, Any] | None = None) -> dict[str, Any]:
     """The ABA core benchmark (module docstring); returns the report."""
+    from aba.domain.catalog import check_task, default_catalog
     from services.matcher.id_side import TaskSide
     from services.matcher.matching import MatcherConfig
-    from services.sim.catalog import check_task, default_catalog
 
     for t in [*tasks, pool_task]:
         check_task(t)
@@ -688,9 +687,8 @@ def run_benchmark(tasks: Sequence[str] = TASKS, backends: Sequence[str] = BACKEN
             del side
         # -- through the services
         if services:
+            from aba.runtime.clients import MatcherPool
             from aba_proto import Keys
-
-            from .clients import MatcherPool
 
             n_max = max([1, *pool_workers])
             need = list(dict.fromkeys([*tasks, *([pool_task] if pool_workers else [])]))
@@ -807,7 +805,7 @@ def command(
     quiet: bool = typer.Option(False, "--quiet", help="no progress bar on stderr"),
 ) -> None:
     """Detector, matcher and matcher-pool latency / throughput of the ABA core on this machine (JSON)."""
-    from services.sim.catalog import CatalogError
+    from aba.domain.catalog import CatalogError
 
     for b in [*(backend or []), *(pool_backend or [])]:
         if b not in BACKENDS:

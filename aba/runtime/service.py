@@ -24,10 +24,10 @@ from typing import Any, TypeVar
 
 import zenoh
 
+from aba import __version__
 from aba_proto import ErrorReply, Keys, Message, ProtocolError, ServiceStatus, decode
 from aba_proto.keys import DEFAULT_NAMESPACE, check_chunk
 
-from . import __version__
 from .transport import DEFAULT_PORT, LOOPBACK, TransportConfig, TransportError, open_session, tcp_endpoint
 
 log = logging.getLogger(__name__)
