@@ -19,11 +19,10 @@ from aba.runtime.transport import client_config, free_port, open_session
 from aba_proto import SERVICES, ActionChunk, Keys, ServiceStatus, decode
 from aba_proto.messages import Embedding
 
-from .conftest import make_launcher
+from ..conftest import make_launcher
 
-pytestmark = pytest.mark.integration
 ABA = [sys.executable, "-m", "aba.app.cli"]
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _gone(pid: int) -> bool:

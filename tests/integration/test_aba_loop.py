@@ -22,10 +22,9 @@ from aba.runtime.launcher import Launcher, ProcessSpec, default_specs
 from aba.runtime.transport import client_config, free_port, open_session
 from aba_proto import Keys, MatchRequest
 
-from .conftest import CPUS
+from ..conftest import CPUS
 
-pytestmark = pytest.mark.integration
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CKPT = ROOT / "checkpoints"
 TASK, CONDITION, SEED = "sweep-trash", "doritos", 1000
 MATCHER_ARGS = ("--checkpoints", str(CKPT), "--preload", TASK)

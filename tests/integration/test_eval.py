@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from aba.app.evaluate import Job, _repair, plan_jobs, read_records
+from aba.app.evaluate import read_records
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 ARGS = ["--tasks", "sweep-trash", "--conditions", "paper", "--conditions", "doritos", "--methods", "vanilla",
         "--methods", "aba", "--episodes", "1", "--workers", "1"]
 KEYS = {f"sweep-trash/{c}/{m}/1000" for c in ("paper", "doritos") for m in ("vanilla", "aba")}
@@ -28,25 +28,6 @@ def _eval(out: Path, *extra: str) -> subprocess.Popen:
                             start_new_session=True)
 
 
-def test_plan_jobs_same_seeds_for_every_method_and_groups() -> None:
-    jobs = plan_jobs(["object-in-cup"], None, ["vanilla", "aba"], 3, 50)
-    assert len(jobs) == 7 * 2 * 3 and len({j.key for j in jobs}) == len(jobs)
-    seeds = {m: sorted(j.seed for j in jobs if j.variant == m and j.condition == "pencil") for m in ("vanilla", "aba")}
-    assert seeds["vanilla"] == seeds["aba"] == [50, 51, 52]
-    groups = {j.condition: j.group for j in jobs}
-    assert groups["pen"] == "ID" and groups["pen-bg"] == "OOD background" and groups["pencil"] == "OOD object"
-    assert Job("sweep-trash", "paper", "aba-cv", 1, "ID").backend == "cv"
-
-
-def test_a_torn_last_line_is_dropped_and_repaired(tmp_path: Path) -> None:
-    p = tmp_path / "records.jsonl"
-    p.write_text(json.dumps({"key": "a"}) + "\n" + json.dumps({"key": "a"}) + "\n" + '{"key": "b", "succ')
-    assert [r["key"] for r in read_records(p)] == ["a"]  # duplicate and torn line ignored
-    _repair(p)
-    assert p.read_text().endswith("\n") and "succ" not in p.read_text()
-
-
-@pytest.mark.integration
 def test_eval_end_to_end_with_resume_after_interruption(tmp_path: Path) -> None:
     out = tmp_path / "eval"
     proc = _eval(out)

@@ -12,8 +12,6 @@ from aba.runtime.launcher import Launcher
 from aba_proto import ActionChunk
 from services.sim.env import AbaSimEnv
 
-pytestmark = pytest.mark.integration
-
 
 def _scripted_episode(task: str, condition: str, seed: int) -> tuple[dict, np.ndarray, dict]:
     env = AbaSimEnv(task, condition)

@@ -16,9 +16,8 @@ from services.policy.checkpoint import save_checkpoint
 from services.policy.model import DiffusionPolicy
 from services.policy.synthetic import tiny_config
 
-from .conftest import make_launcher
+from ..conftest import make_launcher
 
-pytestmark = pytest.mark.integration
 TASK = "sweep-trash"
 
 

@@ -14,8 +14,7 @@ from services.policy.checkpoint import save_checkpoint
 from services.policy.config import PolicyConfig
 from services.policy.model import DiffusionPolicy
 
-pytestmark = pytest.mark.integration
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,52 @@
+"""Helpers shared by unit and integration tests (plain functions; fixtures live in conftest.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import typer
+
+from aba.app import bench_aba
+from aba_proto import FeedbackRequest
+
+#: embedding dimension of the detector's synthetic ID data
+EMBED_DIM = 32
+OOD_LABELS = {"sweep-trash": ["doritos", "crumpled napkin", "thumb tacks"],
+              "object-in-cup": ["pencil", "battery", "jenga block"]}
+
+
+def trajectories(n_episodes: int, steps: int, seed: int, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Smooth random walks around ``centre``: (n·steps, D) embeddings and their episode ids."""
+    rng = np.random.default_rng(seed)
+    z, ep = [], []
+    for e in range(n_episodes):
+        walk = centre + np.cumsum(rng.normal(0, 0.05, (steps, EMBED_DIM)), axis=0) + rng.normal(0, 0.3, EMBED_DIM)
+        z.append(walk)
+        ep += [e] * steps
+    return np.concatenate(z).astype(np.float32), np.asarray(ep, np.int32)
+
+
+def id_embeddings() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(z (N, D), episode (N,), centre (D,)) of 60 synthetic ID episodes."""
+    centre = np.random.default_rng(42).normal(0, 1, EMBED_DIM)
+    z, ep = trajectories(60, 40, seed=0, centre=centre)
+    return z, ep, centre
+
+
+def feedback_request(task: str, labels: list[str], step: int = 0, episode: str = "ep", error: str = "",
+                     description: str = "") -> FeedbackRequest:
+    return FeedbackRequest(f"r{step}", episode, step, task, reason="ood", labels=labels, error=error,
+                           description=description, images={"front": np.zeros((8, 8, 3), np.uint8)})
+
+
+def bench_cli() -> typer.Typer:
+    """``bench aba`` as aba/app/cli.py registers it (``bench_app.command("aba")(bench_aba.command)``)."""
+    app, bench = typer.Typer(), typer.Typer()
+    bench.command("aba")(bench_aba.command)
+    bench.command("noop")(lambda: None)  # a second command keeps "aba" a subcommand
+    app.add_typer(bench, name="bench")
+    app.command("noop")(lambda: None)
+    return app
+
+
+def assert_positive_stats(s: dict) -> None:
+    assert s["n"] > 0 and 0 < s["p50"] <= s["p99"] <= s["max"]

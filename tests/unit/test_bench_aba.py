@@ -1,0 +1,56 @@
+"""``aba bench aba`` with tiny counts: the report's structure and sanity, never its speed."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from aba.app.bench_aba import run_benchmark, wait_until_quiet
+
+from ..support import assert_positive_stats, bench_cli
+
+ROOT = Path(__file__).resolve().parents[2]
+CKPT = ROOT / "checkpoints"
+
+
+
+
+
+
+def test_in_process_report_on_shipped_checkpoints() -> None:
+    rep = run_benchmark(tasks=("sweep-trash",), backends=("sim",), checkpoints=CKPT, detector_queries=20, queries=3,
+                        seeds=1, stride=10, max_per_seed=3, services=False, progress=False)
+    assert rep["machine"]["cpu_count"] >= 1 and len(rep["load_before"]) == len(rep["load_after"]) == 3
+    assert rep["machine"]["zenoh"] == {"runtime": os.environ["ZENOH_RUNTIME"], "shared_memory": True}
+    q = rep["queries"]["sweep-trash"]
+    assert q["condition"] == "doritos" and q["observations"] == 3
+    det = rep["detector"]["sweep-trash"]["inprocess"]
+    assert det["bank_rows"] > 0 and det["dim"] > 0 and 0 <= det["ood_fraction"] <= 1
+    assert_positive_stats(det["latency_us"])
+    m = rep["matcher"]["sweep-trash"]["inprocess"]["sim"]
+    assert m["candidates"] == 100  # λ_q off: one candidate per shipped ID trajectory
+    assert_positive_stats(m["latency_ms"])
+    assert {"proprio_filter", "segment", "align", "modes", "total"} <= set(m["steps_ms"])
+    t = rep["targets"]
+    assert set(t) == {"detector/sweep-trash/inprocess_p50_us", "matcher/sweep-trash/sim/inprocess_p50_ms", "all_pass"}
+    assert all(isinstance(v["pass"], bool) for k, v in t.items() if k != "all_pass")
+    json.dumps(rep)  # the report is JSON as it is
+
+
+def test_wait_until_quiet_returns_at_once_without_waiting() -> None:
+    seen = wait_until_quiet(0.0)
+    assert seen["waited_s"] < 30 and isinstance(seen["busy_at_start"], list)
+    assert seen["activity_at_start"]["busy_cores"] >= 0 and isinstance(seen["quiet"], bool)
+
+
+
+
+@pytest.mark.parametrize("argv", [["--backend", "gpu"], ["--task", "nope"], ["--pool-threads", "0"],
+                                  ["--checkpoints", "/nonexistent"]])
+def test_cli_refuses_bad_options(argv: list[str]) -> None:
+    r = CliRunner().invoke(bench_cli(), ["bench", "aba", *argv, "--no-services", "--quiet"])
+    assert r.exit_code == 2, r.output
