@@ -182,10 +182,11 @@ def rollout(
     from rich.progress import Progress
 
     from aba.runtime.clients import ServiceError
+    from aba.runtime.images import write_gif
 
     from .experiment import InputError, System, SystemOptions, check_inputs, command_line
     from .rollout import INTERVENTIONS, AbaConfig, summarise
-    from .video import AnnotatedVideo, write_gif
+    from .video import AnnotatedVideo
 
     try:
         check_inputs(task, [condition], [method], backend, catalog or [], expert_file or [])

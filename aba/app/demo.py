@@ -19,9 +19,11 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
+from aba.runtime.images import write_gif
+
 from .experiment import System, SystemOptions
 from .rollout import AbaConfig, EpisodeRecord, summarise
-from .video import AnnotatedVideo, write_gif
+from .video import AnnotatedVideo
 
 DEMO_CONDITIONS = (("sweep-trash", "doritos"), ("object-in-cup", "pencil"))
 DEMO_METHODS = ("vanilla", "aba")
