@@ -21,8 +21,8 @@ from rich.table import Table
 
 from aba.runtime.images import write_gif
 
+from .episode import AbaConfig, EpisodeRecord, summarise
 from .experiment import System, SystemOptions
-from .rollout import AbaConfig, EpisodeRecord, summarise
 from .video import AnnotatedVideo
 
 DEMO_CONDITIONS = (("sweep-trash", "doritos"), ("object-in-cup", "pencil"))

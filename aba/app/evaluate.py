@@ -1,17 +1,17 @@
 """``aba eval``: the paper's evaluation protocol, parallel across processes and resumable.
 
 Every condition × every method × N rollouts, the same seeds (``seed``, ``seed + 1``, …) for every
-method. Methods: ``vanilla``, ``policy-embed``, ``dino-embed``, ``aba`` (segmentation from the
-simulator) and ``aba-cv`` (ABA with the OOD side segmented from RGB alone). The baselines also
-record ABA's retrieved set at each of their OOD steps (``AbaConfig.shadow_aba``) for the retrieval
-analysis.
+method. Methods: those of :mod:`aba.domain.methods`; the baselines that say so
+(``Method.records_aba_set``) also record ABA's retrieved set at each of their OOD steps, for the
+retrieval analysis.
 
 Parallelism: ``workers`` processes, each with its own complete system (its own services on
 loopback, its own namespace); the parent hands out rollouts and is the only writer of the records.
 
 Records: ``<out>/records.jsonl``, one JSON object per finished rollout — the
 :class:`aba.app.rollout.EpisodeRecord` fields plus ``key`` (``task/condition/method/seed``), ``group``
-(ID | OOD background | OOD object), ``variant`` (the method name above) and ``worker``. A rollout is
+(ID | OOD background | OOD object), ``variant`` (the method's registry name; ``method`` and
+``backend`` are its family and segmentation backend) and ``worker``. A rollout is
 appended once it has finished, as one line, flushed and fsynced; on start the file is read and
 every key already there is skipped (a torn last line from a crash is dropped), so an interrupted
 evaluation resumes where it stopped and never counts a rollout twice.
@@ -29,29 +29,24 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-METHOD_VARIANTS = ("vanilla", "policy-embed", "dino-embed", "aba", "aba-cv")
+from aba.domain import methods
+
 RECORDS_FILE = "records.jsonl"
 
 
 @dataclass(frozen=True)
 class Job:
+    """One rollout of the protocol; ``method`` is a registry name (:mod:`aba.domain.methods`)."""
+
     task: str
     condition: str
-    variant: str
+    method: str
     seed: int
     group: str
 
     @property
     def key(self) -> str:
-        return f"{self.task}/{self.condition}/{self.variant}/{self.seed}"
-
-    @property
-    def method(self) -> str:
-        return "aba" if self.variant == "aba-cv" else self.variant
-
-    @property
-    def backend(self) -> str:
-        return "cv" if self.variant == "aba-cv" else "sim"
+        return f"{self.task}/{self.condition}/{self.method}/{self.seed}"
 
 
 def condition_group(catalog: Any, task: str, condition: str) -> str:
@@ -63,9 +58,9 @@ def condition_group(catalog: Any, task: str, condition: str) -> str:
     return "OOD background" if c.object in id_objects else "OOD object"
 
 
-def plan_jobs(tasks: Sequence[str], conditions: Sequence[str] | None, variants: Sequence[str], episodes: int,
+def plan_jobs(tasks: Sequence[str], conditions: Sequence[str] | None, method_names: Sequence[str], episodes: int,
               seed: int, catalog_files: Sequence[Path] = ()) -> list[Job]:
-    """Every (task, condition, variant, seed); ``conditions`` None → all of each task's."""
+    """Every (task, condition, method, seed); ``conditions`` None → all of each task's."""
     from aba.domain.catalog import load_catalog
 
     cat = load_catalog(list(catalog_files))
@@ -75,8 +70,8 @@ def plan_jobs(tasks: Sequence[str], conditions: Sequence[str] | None, variants: 
         chosen = names if not conditions else [c for c in conditions if c in names]
         for cond in chosen:
             group = condition_group(cat, task, cond)
-            for variant in variants:
-                jobs += [Job(task, cond, variant, seed + i, group) for i in range(episodes)]
+            for name in method_names:
+                jobs += [Job(task, cond, methods.get(name).name, seed + i, group) for i in range(episodes)]
     return jobs
 
 
@@ -96,7 +91,7 @@ def read_records(path: Path) -> list[dict[str, Any]]:
     return out
 
 
-def _repair(path: Path) -> None:
+def repair_records(path: Path) -> None:
     """Drop a torn last line so new lines start on a fresh one."""
     if not path.is_file():
         return
@@ -124,8 +119,8 @@ def _worker(index: int, jobs: mp.Queue, results: mp.Queue, opts: dict[str, Any])
     """One worker process: its own system; runs jobs until it gets ``None``."""
     import logging
 
+    from .episode import AbaConfig
     from .experiment import System, SystemOptions
-    from .rollout import AbaConfig
 
     logging.basicConfig(level=logging.WARNING)
     options = SystemOptions(checkpoints=Path(opts["checkpoints"]), catalog=[Path(p) for p in opts["catalog"]],
@@ -139,10 +134,9 @@ def _worker(index: int, jobs: mp.Queue, results: mp.Queue, opts: dict[str, Any])
                 job = jobs.get()
                 if job is None:
                     break
-                config = AbaConfig(backend=job.backend, shadow_aba=job.method in ("policy-embed", "dino-embed"),
-                                   **opts["aba"])
+                config = AbaConfig(**opts["aba"])
                 rec = system.episode(job.task, job.condition, job.seed, job.method, config).to_json()
-                rec.update(key=job.key, group=job.group, variant=job.variant, worker=index,
+                rec.update(key=job.key, group=job.group, variant=job.method, worker=index,
                            lambda_q=opts.get("lambda_q"), policy=policy_identity(options.checkpoints / job.task),
                            **{k: getattr(config, k) for k in RECORDED_LOOP_SETTINGS})
                 results.put(("done", index, rec))
@@ -190,14 +184,12 @@ def read_invocations(out: Path) -> list[dict[str, Any]]:
 
 def run_eval(jobs: list[Job], out: Path, workers: int = 2, checkpoints: Path = Path("checkpoints"),
              catalog: Sequence[Path] = (), expert_file: Sequence[Path] = (), console: Any = None,
-             max_wall_s: float | None = None, lambda_q: float | None = None, top_m: int | None = None,
-             entropy_threshold: float | None = None, execute: int | None = None,
-             execute_intervened: int | None = None) -> list[dict[str, Any]]:
+             max_wall_s: float | None = None, lambda_q: float | None = None,
+             loop: dict[str, Any] | None = None) -> list[dict[str, Any]]:
     """Run the jobs not yet in ``<out>/records.jsonl``; returns every record of ``jobs``.
 
-    ``lambda_q`` / ``top_m`` / ``entropy_threshold`` / ``execute`` / ``execute_intervened``: ablation
-    settings (None: the defaults of ``MatcherConfig`` / ``AbaConfig``); every record names the loop
-    settings it ran with. Records are
+    ``lambda_q`` (None: the matcher's default) and ``loop`` (``AbaConfig`` fields; unset: their
+    defaults) are ablation settings; every record names the loop settings it ran with. Records are
     keyed by task/condition/method/seed, so give each setting its own ``out``."""
     from rich.progress import (
         BarColumn,
@@ -210,12 +202,12 @@ def run_eval(jobs: list[Job], out: Path, workers: int = 2, checkpoints: Path = P
 
     out.mkdir(parents=True, exist_ok=True)
     path = out / RECORDS_FILE
-    _repair(path)
+    repair_records(path)
     done = {r["key"] for r in read_records(path)}
     pending = [j for j in jobs if j.key not in done]
     # interleave so every worker sees a mix of tasks and methods (a better ETA)
-    pending.sort(key=lambda j: (j.seed, j.task, j.condition, j.variant))
-    dino_tasks = sorted({j.task for j in pending if j.method == "dino-embed"})
+    pending.sort(key=lambda j: (j.seed, j.task, j.condition, j.method))
+    dino_tasks = sorted({j.task for j in pending if methods.get(j.method).needs_features})
     if dino_tasks:  # once, here: a worker that built them on its first request held every request behind it
         from services.matcher.features import FeatureError, ensure_feature_banks
 
@@ -230,9 +222,7 @@ def run_eval(jobs: list[Job], out: Path, workers: int = 2, checkpoints: Path = P
         opts = {"checkpoints": str(checkpoints), "catalog": [str(p) for p in catalog],
                 "expert_file": [str(p) for p in expert_file], "tasks": sorted({j.task for j in pending}),
                 "out": str(out), "lambda_q": lambda_q,
-                "aba": {k: v for k, v in (("top_m", top_m), ("entropy_threshold", entropy_threshold),
-                                         ("execute", execute), ("execute_intervened", execute_intervened))
-                        if v is not None}}
+                "aba": dict(loop or {})}
         n = max(1, min(workers, len(pending)))
         procs = [ctx.Process(target=_worker, args=(i, jq, rq, opts), daemon=True) for i in range(n)]
         for p in procs:

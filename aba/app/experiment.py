@@ -18,12 +18,14 @@ from typing import IO, Any
 
 import numpy as np
 
+from aba.domain import methods
 from aba.runtime.clients import MatcherPool
 from aba.runtime.launcher import Launcher, default_specs
 from aba.runtime.transport import client_config, free_port, open_session
 from aba_proto import Keys, Observation
 
-from .rollout import INTERVENTIONS, METHODS, AbaConfig, ChunkInfo, EpisodeRecord, run_episode
+from .episode import AbaConfig, ChunkInfo, EpisodeRecord
+from .rollout import run_episode
 
 
 def command_line() -> str:
@@ -35,7 +37,7 @@ def command_line() -> str:
 
 
 class InputError(ValueError):
-    """A bad task, condition, method, backend or user file, found before anything starts."""
+    """A bad task, condition, method or user file, found before anything starts."""
 
 
 @dataclass(frozen=True)
@@ -53,17 +55,17 @@ class SystemOptions:
     lambda_q: float | None = None  # the matcher's proprioceptive filter radius (m); None: the matcher's default
 
 
-def check_inputs(task: str, conditions: Sequence[str], methods: Sequence[str] = (), backend: str = "sim",
+def check_inputs(task: str, conditions: Sequence[str], method_names: Sequence[str] = (),
                  catalog: Sequence[Path] = (), expert_file: Sequence[Path] = ()) -> None:
     """Raise :class:`InputError` naming the first bad argument or file."""
     from aba.domain.catalog import CatalogError, check_task, load_catalog
     from services.expert.oracle import ExpertFileError, load_correspondences
 
-    for m in methods:
-        if m not in METHODS:
-            raise InputError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
-    if backend not in ("sim", "cv"):
-        raise InputError(f"unknown backend {backend!r}; choose from sim, cv")
+    for m in method_names:
+        try:
+            methods.get(m)
+        except ValueError as exc:
+            raise InputError(str(exc)) from None
     for f in [*catalog, *expert_file]:
         if not Path(f).is_file():
             raise InputError(f"{f}: no such file")
@@ -126,13 +128,13 @@ class System:
                 on_obs: Callable[[Observation], None] | None = None,
                 on_chunk: Callable[[ChunkInfo], None] | None = None) -> EpisodeRecord:
         assert self.session is not None and self.pool is not None, "use System as a context manager"
-        if method in INTERVENTIONS:
+        if methods.get(method).intervenes:
             self.pool.wait_for(1, timeout=self.options.ready_timeout)
         return run_episode(self.session, self.keys, task, condition, seed, method, config=config, pool=self.pool,
                            on_obs=on_obs, on_chunk=on_chunk, id_frames=self._id_frames(task),
-                           scene_labels=self._scene_labels)
+                           scene_labels=self.scene_labels)
 
-    def _scene_labels(self, obs: Observation) -> list[str]:
+    def scene_labels(self, obs: Observation) -> list[str]:
         """The object labels in view, from the simulator's segmentation and the catalogue's label
         table (the sim service's, same catalogue files); told to the expert (aba/app/rollout.py)."""
         from aba.domain.catalog import labels_in_view, load_catalog

@@ -6,10 +6,12 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from aba.app.episode import AbaConfig, EpisodeRecord
 from aba.app.experiment import System, SystemOptions
-from aba.app.rollout import AbaConfig, EpisodeRecord, _Intervention
+from aba.app.intervention import Intervention
+from aba.domain import methods
 from aba.domain.catalog import default_catalog, labels_in_view
-from aba_proto import Keys, MatchReply, Observation
+from aba_proto import MatchReply, Observation
 
 CAT = default_catalog()
 
@@ -32,12 +34,12 @@ def _reply(labels: list[str]) -> MatchReply:
                       proprio_dist=np.zeros(n, np.float32), top_m=1, labels=labels)
 
 
-def _intervention(scene_labels: object) -> _Intervention:
+def _intervention(scene_labels: object) -> Intervention:
     rec = EpisodeRecord(task="object-in-cup", condition="pen", method="aba", seed=0, subgoals={}, subgoal_names={},
                         success=False, steps=0)
     pool = SimpleNamespace(retries=0)
-    return _Intervention(None, Keys("t"), "object-in-cup", "aba", "e", AbaConfig(backend="cv"), pool,  # type: ignore[arg-type]
-                         None, rec, scene_labels=scene_labels)  # type: ignore[arg-type]
+    return Intervention("object-in-cup", methods.get("aba-cv"), "e", AbaConfig(), pool,  # type: ignore[arg-type]
+                        None, rec, scene_labels=scene_labels)  # type: ignore[arg-type]
 
 
 def test_labels_in_view_names_objects_not_scenery() -> None:
@@ -51,8 +53,8 @@ def test_the_expert_hears_what_is_in_view_not_the_matchers_guess() -> None:
     """cv segmented the pen as a jenga block; a person watching sees a pen (the oracle answers
     about the object it is told of, so this decides whether it pairs the right objects)."""
     system = System(SystemOptions())
-    inter = _intervention(system._scene_labels)
-    assert inter._labels_for_expert(_obs(["pen"]), _reply(["jenga block"])) == ["pen"]
+    inter = _intervention(system.scene_labels)
+    assert inter.labels_for_expert(_obs(["pen"]), _reply(["jenga block"])) == ["pen"]
     # no segmentation (e.g. a real robot) or no scene labels: the matcher's labels
-    assert inter._labels_for_expert(_obs(["pen"], segmentation=False), _reply(["jenga block"])) == ["jenga block"]
-    assert _intervention(None)._labels_for_expert(_obs(["pen"]), _reply(["jenga block"])) == ["jenga block"]
+    assert inter.labels_for_expert(_obs(["pen"], segmentation=False), _reply(["jenga block"])) == ["jenga block"]
+    assert _intervention(None).labels_for_expert(_obs(["pen"]), _reply(["jenga block"])) == ["jenga block"]

@@ -6,14 +6,15 @@ import dataclasses
 
 import pytest
 
+from aba.app.episode import AbaConfig
 from aba.app.evaluate import RECORDED_LOOP_SETTINGS
-from aba.app.rollout import AbaConfig, _executed
+from aba.app.rollout import actions_to_execute
 
 
 def test_chunks_acted_on_z_hat_replan_after_execute_intervened_actions() -> None:
     cfg = AbaConfig()
-    assert _executed(8, cfg, intervened=True) == 4  # the default: re-grounded twice per Ta
-    assert _executed(8, cfg, intervened=False) == 8  # nominal chunks and Vanilla: the trained Ta
+    assert actions_to_execute(8, cfg, intervened=True) == 4  # the default: re-grounded twice per Ta
+    assert actions_to_execute(8, cfg, intervened=False) == 8  # nominal chunks and Vanilla: the trained Ta
 
 
 @pytest.mark.parametrize(("execute", "intervened_n", "nominal", "intervened"),
@@ -21,8 +22,8 @@ def test_chunks_acted_on_z_hat_replan_after_execute_intervened_actions() -> None
 def test_execute_settings_and_their_cap(execute: int | None, intervened_n: int | None, nominal: int,
                                         intervened: int) -> None:
     cfg = AbaConfig(execute=execute, execute_intervened=intervened_n)
-    assert _executed(8, cfg, intervened=False) == nominal
-    assert _executed(8, cfg, intervened=True) == intervened  # never more than Ta
+    assert actions_to_execute(8, cfg, intervened=False) == nominal
+    assert actions_to_execute(8, cfg, intervened=True) == intervened  # never more than Ta
 
 
 def test_eval_records_name_loop_settings_that_exist() -> None:

@@ -1,0 +1,214 @@
+"""The experiment commands of the ``aba`` CLI: ``rollout``, ``demo`` and ``eval``.
+
+The control loop's options come from :class:`aba.app.episode.AbaConfig` (:mod:`aba.app.options`),
+the method names from :mod:`aba.domain.methods`.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import typer
+from rich.console import Console
+
+from aba.domain import methods
+from aba.domain.catalog import TASKS, load_catalog
+from aba.runtime.clients import ServiceError
+from aba.runtime.launcher import LaunchError
+from aba.runtime.transport import TransportError
+
+from .episode import AbaConfig, EpisodeRecord, summarise
+from .evaluate import RECORDED_LOOP_SETTINGS, plan_jobs, read_invocations, read_records, run_eval
+from .experiment import InputError, System, SystemOptions, check_inputs, command_line
+from .options import with_settings
+
+console = Console(highlight=False)
+METHOD_HELP = ", ".join(methods.NAMES)
+
+
+def _ensure_features(method: str, task: str) -> None:
+    """Build the frozen-feature ID bank before the system starts: a matcher building it on its
+    first request would hold every request behind it."""
+    if methods.get(method).needs_features:
+        from services.matcher.features import FeatureError, ensure_feature_banks
+
+        try:
+            ensure_feature_banks([task])
+        except FeatureError as exc:
+            raise typer.BadParameter(str(exc), param_hint="--method") from None
+
+
+def _rollout_document(task: str, condition: str, method: str, config: AbaConfig, records: list[EpisodeRecord]) -> dict:
+    s = summarise(records)
+    return {"task": task, "condition": condition, "method": method, "backend": methods.get(method).backend,
+            "command": command_line(), "config": asdict(config), "episodes": [r.to_json() for r in records],
+            "summary": {"success_rate": s.success_rate, **{f"subgoal_{k}": v for k, v in s.subgoal_rates.items()},
+                        "episodes": s.episodes, "mean_steps": s.mean_steps,
+                        "mean_feedback_requests": s.mean_feedback_requests, "feedback_per_step": s.feedback_per_step,
+                        "ood_chunk_rate": s.ood_chunk_rate}}
+
+
+@with_settings(AbaConfig)
+def rollout(
+    task: str = typer.Option(..., help="sweep-trash or object-in-cup"),
+    condition: str = typer.Option(..., help="one of the task's conditions (e.g. paper, pen, doritos)"),
+    method: str = typer.Option("vanilla", help=METHOD_HELP),
+    episodes: int = typer.Option(1, min=1, max=10_000, help="number of rollouts"),
+    seed: int = typer.Option(0, min=0, help="seed of the first rollout; rollout i uses seed + i"),
+    as_json: bool = typer.Option(False, "--json", help="print one JSON document (episodes, summary) on stdout"),
+    video: Path | None = typer.Option(None, help="write a GIF of the first rollout here"),
+    connect: str | None = typer.Option(None, help="use a running system (e.g. tcp/127.0.0.1:7447) instead of starting one"),
+    namespace: str = typer.Option("sim0", help="key namespace of the system"),
+    checkpoints: Path = typer.Option(Path("checkpoints"), help="policy checkpoints (one folder per task), when starting the system"),
+    catalog: list[Path] | None = typer.Option(None, "--catalog", help="extra catalogue file (TOML/YAML), repeatable"),
+    expert_file: list[Path] | None = typer.Option(None, "--expert-file",
+                                                  help="extra oracle correspondence file (TOML/YAML), repeatable"),
+    matchers: int = typer.Option(1, min=1, max=64, help="matcher worker processes, when starting the system"),
+    expert_timeout: float = typer.Option(30.0, min=0.1, help="seconds the expert gateway waits before its fallback"),
+    config: AbaConfig = AbaConfig(),
+) -> None:
+    """Run closed-loop episodes through the real services and report sub-goals (and, for aba, feedback)."""
+    from rich.progress import Progress
+
+    from aba.runtime.images import write_gif
+
+    from .video import AnnotatedVideo
+
+    try:
+        check_inputs(task, [condition], [method], catalog or [], expert_file or [])
+    except InputError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    _ensure_features(method, task)
+    out = Console(stderr=True, highlight=False)
+    inter = methods.get(method).intervenes
+    overlay = AnnotatedVideo(checkpoints / task, task, condition, method) if video is not None else None
+    frames: list = []
+    records: list[EpisodeRecord] = []
+    options = SystemOptions(checkpoints=checkpoints, catalog=catalog or [], expert_file=expert_file or [],
+                            matchers=matchers, expert_timeout=expert_timeout, preload=(task,) if inter else (),
+                            namespace=namespace, connect=connect, log_path=Path("runs") / "rollout-services.log")
+
+    def first() -> bool:  # the video shows the first rollout
+        return overlay is not None and not records
+
+    try:
+        with System(options) as system, Progress(console=out, transient=as_json) as bar:
+            job = bar.add_task(f"{task}/{condition} {method}", total=episodes)
+            for i in range(episodes):
+                rec = system.episode(task, condition, seed + i, method, config,
+                                     on_obs=lambda o: frames.append(overlay.frame(o)) if first() else None,
+                                     on_chunk=lambda c: overlay.update(c) if first() else None)
+                records.append(rec)
+                if not as_json:
+                    flags = " ".join(f"{k}={'✓' if v else '✗'}" for k, v in rec.subgoals.items())
+                    fb = f" feedback={rec.feedback_requests} ood={rec.ood_chunks}/{rec.chunks}" if inter else ""
+                    out.print(f"seed {rec.seed}: {flags} success={rec.success} steps={rec.steps}{fb}")
+                bar.advance(job)
+    except (LaunchError, TransportError, ServiceError) as exc:
+        out.print(f"[red]error:[/] {exc}")
+        raise typer.Exit(1) from None
+    if video is not None and frames:
+        write_gif(frames, video)
+        out.print(f"video: {video}")
+    if as_json:
+        sys.stdout.write(json.dumps(_rollout_document(task, condition, method, config, records)) + "\n")
+    else:
+        s = summarise(records)
+        rates = "  ".join(f"{k}: {v:.0%}" for k, v in s.subgoal_rates.items())
+        out.print(f"[bold]{task}/{condition} {method}[/]: success {s.success_rate:.0%} over {s.episodes}  ({rates})")
+
+
+def demo(
+    episodes: int = typer.Option(5, min=1, max=100, help="episodes per condition and method"),
+    seed: int = typer.Option(1000, min=0, help="seed of the first episode"),
+    out: Path = typer.Option(Path("runs") / "demo", help="folder for demo.json, the GIFs and the services' log"),
+    checkpoints: Path = typer.Option(Path("checkpoints"), help="checkpoints (one folder per task)"),
+) -> None:
+    """The main job: Vanilla vs ABA on one novel-object condition per task, with the oracle expert."""
+    from .demo import run_demo
+
+    try:
+        run_demo(episodes=episodes, seed=seed, out=out, checkpoints=checkpoints, console=console)
+    except (LaunchError, TransportError, ServiceError) as exc:
+        console.print(f"[red]error:[/] {exc}")
+        raise typer.Exit(1) from None
+
+
+def _check_eval_inputs(tasks: list[str], conditions: list[str] | None, names: list[str], catalog: list[Path],
+                       expert_file: list[Path]) -> None:
+    try:
+        for name in names:
+            methods.get(name)
+        for t in tasks:
+            check_inputs(t, [], [], catalog, expert_file)
+        known = {c.name for t in tasks for c in load_catalog(catalog).conditions_for(t)}
+        unknown = [c for c in (conditions or []) if c not in known]
+        if unknown:
+            raise InputError(f"unknown condition(s) {unknown} for {tasks}; valid: {', '.join(sorted(known))}")
+    except (InputError, ValueError) as exc:
+        raise typer.BadParameter(str(exc)) from None
+
+
+def _report(jobs: list, out: Path, report_only: bool, results_md: Path, figures: Path) -> None:
+    """RESULTS.md and the figures from the records. ``report_only``: every record of the chosen
+    tasks, conditions and methods, whatever its seed (e.g. 20 rollouts for some methods and 10 for
+    others, from two invocations into one ``--out``)."""
+    from .report import write_report
+
+    cells = {(j.task, j.condition, j.method) for j in jobs}
+    wanted = {j.key for j in jobs}
+    records = [r for r in read_records(out / "records.jsonl")
+               if (r["key"] in wanted) or (report_only and (r["task"], r["condition"], r["variant"]) in cells)]
+    if not records:
+        raise typer.BadParameter(f"no records in {out / 'records.jsonl'}", param_hint="--out")
+    path = write_report(records, results_md, figures, command=command_line(), invocations=read_invocations(out))
+    console.print(f"report: {path}; figures and tables in {figures}")
+
+
+@with_settings(AbaConfig, only=RECORDED_LOOP_SETTINGS)
+def evaluate(
+    tasks: list[str] | None = typer.Option(None, "--tasks", help="task(s) [default: both]"),
+    conditions: list[str] | None = typer.Option(None, "--conditions", help="condition(s) [default: all of each task]"),
+    method_names: list[str] | None = typer.Option(None, "--methods", help=f"{METHOD_HELP} [default: all]"),
+    episodes: int = typer.Option(10, min=1, max=1000, help="rollouts per condition and method (the paper: 10)"),
+    seed: int = typer.Option(1000, min=0, help="seed of the first rollout (the same seeds for every method)"),
+    workers: int = typer.Option(2, min=1, max=16, help="parallel worker processes, each with its own services"),
+    out: Path = typer.Option(Path("runs") / "eval", help="folder of records.jsonl and the services' logs"),
+    checkpoints: Path = typer.Option(Path("checkpoints"), help="checkpoints (one folder per task)"),
+    catalog: list[Path] | None = typer.Option(None, "--catalog", help="extra catalogue file (TOML/YAML), repeatable"),
+    expert_file: list[Path] | None = typer.Option(None, "--expert-file", help="extra oracle correspondence file"),
+    report: bool = typer.Option(False, "--report", help="then write RESULTS.md, tables and plots from the records"),
+    report_only: bool = typer.Option(False, "--report-only", help="only write the report from existing records"),
+    results_md: Path = typer.Option(Path("RESULTS.md"), help="where --report writes the results report"),
+    figures: Path = typer.Option(Path("docs") / "results" / "eval", help="where --report writes PNGs and CSVs"),
+    max_minutes: float | None = typer.Option(None, min=0.1, help="stop (resumably) after this long"),
+    lambda_q: float | None = typer.Option(None, min=0.001, help="the matcher's proprioceptive filter radius λ_q (m)"),
+    config: AbaConfig = AbaConfig(),
+) -> None:
+    """The paper's protocol: every condition × method × N rollouts through the real services; resumable."""
+    tasks = tasks or list(TASKS)
+    names = method_names or list(methods.NAMES)
+    _check_eval_inputs(tasks, conditions, names, catalog or [], expert_file or [])
+    jobs = plan_jobs(tasks, conditions, names, episodes, seed, catalog or [])
+
+    def _interrupt(*_: object) -> None:
+        raise KeyboardInterrupt  # SIGTERM stops the evaluation like Ctrl-C: workers ended, records kept
+
+    signal.signal(signal.SIGTERM, _interrupt)
+    if not report_only:
+        loop: dict[str, Any] = {k: getattr(config, k) for k in RECORDED_LOOP_SETTINGS}
+        try:
+            records = run_eval(jobs, out, workers, checkpoints, catalog or [], expert_file or [], console=console,
+                               max_wall_s=None if max_minutes is None else max_minutes * 60, lambda_q=lambda_q,
+                               loop=loop)
+        except RuntimeError as exc:
+            console.print(f"[red]{exc}[/]")
+            raise typer.Exit(1) from None
+        console.print(f"{len(records)} rollouts in {out / 'records.jsonl'}")
+    if report or report_only:
+        _report(jobs, out, report_only, results_md, figures)
