@@ -1,9 +1,11 @@
 """The runtime every service shares: session, liveliness token, status queryable, and
 message handlers that validate at the edge and never crash on bad input.
 
-A service subclasses :class:`Service`, declares its keys in :meth:`Service.setup` with
-:meth:`Service.queryable` / :meth:`Service.subscriber`, and keeps its domain logic in plain
-objects the handlers call (testable without Zenoh). Bad payloads are refused with a logged
+A service subclasses :class:`Service`, declares its keys in :meth:`Service.setup` from the
+entries of the key table (``aba_proto.keys.KEY_TABLE``: the entry gives the key, the message
+classes and the delivery policy) with :meth:`Service.queryable` / :meth:`Service.subscriber` /
+:meth:`Service.publisher`, and keeps its domain logic in plain objects the handlers call
+(testable without Zenoh). Bad payloads are refused with a logged
 reason — logged once per (key, reason), counted always — and queries get an ``ErrorReply``.
 """
 
@@ -26,7 +28,7 @@ import zenoh
 
 from aba import __version__
 from aba_proto import ErrorReply, Keys, Message, ProtocolError, ServiceStatus, decode
-from aba_proto.keys import DEFAULT_NAMESPACE, check_chunk
+from aba_proto.keys import DEFAULT_NAMESPACE, SPEC, KeySpec, check_chunk
 
 from .transport import DEFAULT_PORT, LOOPBACK, TransportConfig, TransportError, open_session, tcp_endpoint
 
@@ -97,6 +99,7 @@ class Service:
         self.state = "starting"
         self._declared: list[Any] = []
         self._key_names: list[str] = []
+        self.publishers: dict[str, zenoh.Publisher] = {}  # key → publisher, as declared
         self._stop = threading.Event()
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix=f"{self.name}-q")
         self._t0 = time.monotonic()
@@ -114,11 +117,16 @@ class Service:
         return {}
 
     # ------------------------------------------------------------------ declarations
-    def queryable(self, key: str, request: type[M] | None, handler: Callable[[M | None], Message],
-                  concurrent: bool = True, after_reply: Callable[[Message], None] | None = None) -> None:
-        """Answer queries on ``key``: decode the payload as ``request`` (None: no payload expected),
-        call ``handler``, reply with its message. Bad input and handler errors become an
-        ``ErrorReply``; the service goes on.
+    def _key(self, spec: KeySpec, kind: str, params: dict[str, str]) -> str:
+        if spec.kind != kind:
+            raise ValueError(f"key {spec.name} is a {spec.kind}, not a {kind}")
+        return self.keys.expr(spec, **params)
+
+    def queryable(self, spec: KeySpec, handler: Callable[[M | None], Message], concurrent: bool = True,
+                  after_reply: Callable[[Message], None] | None = None, **params: str) -> None:
+        """Answer queries on ``spec``'s key (``params``: its ``<service>``/``<id>``): decode the
+        payload as the entry's request class (None: no payload expected), call ``handler``, reply
+        with its message. Bad input and handler errors become an ``ErrorReply``; the service goes on.
 
         ``concurrent``: run the handler in the service's thread pool (a slow handler does not hold
         Zenoh's callback thread); False answers on that thread, which saves the hand-off to a pool
@@ -127,7 +135,8 @@ class Service:
         off the caller's critical path).
         """
         assert self.session is not None
-
+        key = self._key(spec, "queryable", params)
+        request = spec.request
         short = key.rsplit("/", 1)[-1]
 
         def answer(query: zenoh.Query) -> None:
@@ -173,9 +182,12 @@ class Service:
         self._declared.append(self.session.declare_queryable(key, on_query))
         self._key_names.append(key)
 
-    def subscriber(self, key: str, message: type[M] | tuple[type[Message], ...], handler: Callable[[M], None]) -> None:
-        """Receive samples on ``key``; only valid ``message`` payloads reach ``handler``."""
+    def subscriber(self, spec: KeySpec, handler: Callable[[M], None], **params: str) -> None:
+        """Receive samples on ``spec``'s key; only payloads of the entry's message classes reach
+        ``handler``."""
         assert self.session is not None
+        key = self._key(spec, "subscriber", params)
+        message = spec.messages[0] if len(spec.messages) == 1 else spec.messages
 
         def on_sample(sample: zenoh.Sample) -> None:
             try:
@@ -193,18 +205,27 @@ class Service:
         self._declared.append(self.session.declare_subscriber(key, on_sample))
         self._key_names.append(key)
 
-    def publisher(self, key: str, must_deliver: bool = False) -> Callable[[Message], None]:
-        """A function that publishes messages on ``key``. ``must_deliver``: a stream a consumer
-        waits for sample by sample (the sim's observations): sent with blocking congestion
-        control, so a full transmission queue delays it instead of dropping it (Zenoh's default
-        for puts drops a sample it cannot queue within 1 ms; right for monitors, which only want
-        the newest, wrong for a controller that waits 60 s for a step that never comes)."""
+    def publisher(self, spec: KeySpec, **params: str) -> Callable[[Message], None]:
+        """A function that publishes messages on ``spec``'s key, with the entry's delivery policy:
+        ``block`` for a stream a consumer waits for sample by sample (the sim's observations) — a
+        full transmission queue delays it instead of dropping it; ``drop`` (Zenoh's default for
+        puts, which drops a sample it cannot queue within 1 ms) for monitors, which only want the
+        newest. A controller waiting for a dropped observation would wait out its timeout."""
         assert self.session is not None
-        cc = zenoh.CongestionControl.BLOCK if must_deliver else zenoh.CongestionControl.DROP
+        key = self._key(spec, "publisher", params)
+        cc = zenoh.CongestionControl.BLOCK if spec.delivery == "block" else zenoh.CongestionControl.DROP
         pub = self.session.declare_publisher(key, congestion_control=cc)
         self._declared.append(pub)
         self._key_names.append(key)
-        return lambda msg: pub.put(msg.encode())
+        self.publishers[key] = pub
+        kinds = spec.messages
+
+        def publish(msg: Message) -> None:
+            if not isinstance(msg, kinds):
+                raise TypeError(f"{key} carries {', '.join(m.TYPE for m in kinds)}, not {type(msg).__name__}")
+            pub.put(msg.encode())
+
+        return publish
 
     # ------------------------------------------------------------------ lifecycle
     def status(self) -> ServiceStatus:
@@ -223,7 +244,8 @@ class Service:
     def start(self) -> None:
         """Open the session, run :meth:`setup`, then announce liveliness."""
         self.session = open_session(self.transport)
-        self.queryable(self.keys.status(self.name, self.instance_id), None, lambda _msg: self.status(), concurrent=False)
+        self.queryable(SPEC.status, lambda _msg: self.status(), concurrent=False, service=self.name,
+                       id=self.instance_id)
         self.setup()
         self.state = "ready"
         self._token = self.session.liveliness().declare_token(self.keys.alive(self.name, self.instance_id))

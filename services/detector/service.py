@@ -17,6 +17,7 @@ from aba.domain.ood_calibration import CALIBRATION_FILE, Calibration
 from aba.runtime.service import RequestError, Service, single_threaded_numerics
 from aba.runtime.transport import TransportConfig
 from aba_proto import Embedding, OODVerdict
+from aba_proto.keys import SPEC
 
 from .detector import OODDetector, calibrate_bank
 
@@ -56,7 +57,7 @@ class DetectorService(Service):
 
     def setup(self) -> None:
         single_threaded_numerics()  # one query at a time is fastest; BLAS threads spin-wait on a busy core
-        self._publish = self.publisher(self.keys.detector_verdict)
+        self._publish = self.publisher(SPEC.detector_verdict)
         for bank in sorted(self.root.glob(f"*/{BANK_FILE}")):  # load now, not on a control step
             try:
                 self.detector(bank.parent.name)
@@ -64,8 +65,7 @@ class DetectorService(Service):
                 self.log.warning("%s", exc)
         # scoring takes well under a millisecond: answer on Zenoh's callback thread (no hand-off to
         # a pool thread), and publish the verdict for monitors only once the reply is out
-        self.queryable(self.keys.detector_score, Embedding, self._score, concurrent=False,
-                       after_reply=self._publish)
+        self.queryable(SPEC.detector_score, self._score, concurrent=False, after_reply=self._publish)
 
     def detector(self, task: str) -> tuple[OODDetector, EmbeddingBank]:
         with self._lock:

@@ -25,6 +25,7 @@ from pathlib import Path
 from aba.runtime.service import Service
 from aba.runtime.transport import TransportConfig
 from aba_proto import FeedbackReply, FeedbackRequest
+from aba_proto.keys import SPEC
 
 from .oracle import OracleExpert, load_correspondences
 from .terminal import TerminalExpert
@@ -42,8 +43,8 @@ class ExpertService(Service):
         self._one_at_a_time = threading.Lock()  # one question at a time (a person answers one at a time)
 
     def setup(self) -> None:
-        self._log = self.publisher(self.keys.expert_log)
-        self.queryable(self.keys.expert_feedback, FeedbackRequest, self._feedback)
+        self._log = self.publisher(SPEC.expert_log)
+        self.queryable(SPEC.expert_feedback, self._feedback)
 
     def extra_stats(self) -> dict[str, float]:
         return {"episodes": float(len(self.per_episode))}

@@ -23,6 +23,7 @@ import torch
 from aba.runtime.service import RequestError, Service
 from aba.runtime.transport import TransportConfig
 from aba_proto import ActFromEmbeddingsRequest, ActReply, ActRequest, EncodeReply, EncodeRequest
+from aba_proto.keys import SPEC
 
 from .checkpoint import CheckpointError, load_policy
 from .model import DiffusionPolicy
@@ -107,9 +108,9 @@ class PolicyService(Service):
         self.runtime = PolicyRuntime(checkpoints, device)
 
     def setup(self) -> None:
-        self.queryable(self.keys.policy_encode, EncodeRequest, self._encode)
-        self.queryable(self.keys.policy_act, ActRequest, self._act)
-        self.queryable(self.keys.policy_act_from_embeddings, ActFromEmbeddingsRequest, self._act_from_embeddings)
+        self.queryable(SPEC.policy_encode, self._encode)
+        self.queryable(SPEC.policy_act, self._act)
+        self.queryable(SPEC.policy_act_from_embeddings, self._act_from_embeddings)
         self.log.info("checkpoints under %s: %s", self.runtime.root, self.runtime.available_tasks() or "none")
 
     def _encode(self, req: EncodeRequest | None) -> EncodeReply:

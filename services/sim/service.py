@@ -27,6 +27,7 @@ from aba.domain.catalog import CatalogError, load_catalog
 from aba.runtime.service import RequestError, Service
 from aba.runtime.transport import TransportConfig
 from aba_proto import ActionChunk, EpisodeSummary, Observation, ResetRequest
+from aba_proto.keys import SPEC
 
 from .env import AbaSimEnv
 
@@ -63,11 +64,10 @@ class SimService(Service):
         self._pending = threading.Semaphore(MAX_PENDING_CHUNKS)
 
     def setup(self) -> None:
-        # the controller waits for every observation of a chunk and for the episode's summary
-        self._publish_obs = self.publisher(self.keys.sim_obs, must_deliver=True)
-        self._publish_episode = self.publisher(self.keys.sim_episode, must_deliver=True)
-        self.queryable(self.keys.sim_reset, ResetRequest, self._on_reset)
-        self.subscriber(self.keys.sim_action, ActionChunk, self._on_action)
+        self._publish_obs = self.publisher(SPEC.sim_obs)
+        self._publish_episode = self.publisher(SPEC.sim_episode)
+        self.queryable(SPEC.sim_reset, self._on_reset)
+        self.subscriber(SPEC.sim_action, self._on_action)
 
     def teardown(self) -> None:
         self._physics.submit(self._close_envs).result(timeout=10)

@@ -1,25 +1,30 @@
-"""Congestion control of the services' publications: must-deliver streams block, monitors drop."""
+"""Congestion control of the services' publications follows the key table: the streams a
+consumer waits for block, the monitor streams drop."""
 
 from __future__ import annotations
 
 import zenoh
 
 from aba.runtime.transport import client_config, free_port, hub_config, open_session, tcp_endpoint
+from aba_proto.keys import SPEC
+from services.detector.service import DetectorService
 from services.sim.service import SimService
 
 
-def test_the_sims_observation_and_episode_streams_block_and_monitor_streams_drop() -> None:
+def test_each_publisher_has_the_delivery_of_its_key_table_entry() -> None:
     port = free_port()
     hub = open_session(hub_config(port))
     sim = SimService(client_config(tcp_endpoint("127.0.0.1", port)), namespace="pubtest")
+    det = DetectorService(client_config(tcp_endpoint("127.0.0.1", port)), namespace="pubtest", checkpoints="nowhere")
     try:
         sim.start()
-        pubs = {str(p.key_expr): p for p in sim._declared if isinstance(p, zenoh.Publisher)}
-        assert pubs[sim.keys.sim_obs].congestion_control == zenoh.CongestionControl.BLOCK
-        assert pubs[sim.keys.sim_episode].congestion_control == zenoh.CongestionControl.BLOCK
-        sim.publisher("aba/pubtest/monitor")  # the default: a monitor wants the newest sample
-        last = [p for p in sim._declared if isinstance(p, zenoh.Publisher)][-1]
-        assert last.congestion_control == zenoh.CongestionControl.DROP
+        det.start()
+        block, drop = zenoh.CongestionControl.BLOCK, zenoh.CongestionControl.DROP
+        assert sim.publishers[sim.keys.sim_obs].congestion_control == block
+        assert sim.publishers[sim.keys.sim_episode].congestion_control == block
+        assert det.publishers[det.keys.detector_verdict].congestion_control == drop
+        assert SPEC.sim_obs.delivery == "block" and SPEC.expert_log.delivery == "drop"
     finally:
         sim.close()
+        det.close()
         hub.close()

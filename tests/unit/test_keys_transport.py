@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 
 from aba.runtime.transport import TransportConfig, hub_config
-from aba_proto import Keys
-from aba_proto.keys import keys_markdown
+from aba_proto import Keys, OODVerdict
+from aba_proto.keys import KEY_TABLE, SERVICES, SPEC, KeySpec, keys_markdown
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -23,6 +23,21 @@ def test_key_layout_and_parsing() -> None:
     assert k.parse_alive("aba/robot7/alive/matcher/matcher-3") == ("matcher", "matcher-3")
     assert k.parse_alive("aba/other/alive/matcher/matcher-3") is None
     assert k.status("sim", "sim-0") == "aba/robot7/sim/sim-0/status"
+    assert k.matcher_match("m-1") == k.expr(SPEC.matcher_match, id="m-1") == "aba/robot7/matcher/m-1/match"
+    assert k.sim_obs == "aba/robot7/sim/obs"
+    with pytest.raises(ValueError, match="invalid instance id"):
+        k.matcher_match("a/b")
+    with pytest.raises(TypeError, match="takes parameters"):
+        k.expr(SPEC.status, "sim")
+
+
+def test_every_key_table_entry_is_complete_and_each_service_declares_its_own() -> None:
+    for spec in KEY_TABLE:
+        assert spec.kind != "queryable" or spec.reply is not None
+        assert spec.kind != "publisher" or spec.delivery in ("block", "drop")
+        assert spec.declared_by in SERVICES or spec.declared_by.startswith(("every", "each"))
+    with pytest.raises(ValueError, match="delivery"):
+        KeySpec("x", "aba/<ns>/x", "publisher", "sim", "a stream without a policy", messages=(OODVerdict,))
 
 
 @pytest.mark.parametrize("bad", ["", "a/b", "*", "**", "$x", "@v", "a b", "x" * 80])
