@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -39,6 +40,10 @@ def test_cli_through_the_services_and_the_pool(tmp_path: Path) -> None:
         assert p["workers"] == int(n) and p["completed"] == 6 and p["errors"] == 0 and p["requests_per_s"] > 0
         assert sum(p["served_per_worker"].values()) == 6
         assert p["cpu"]["wall_s"] > 0 and set(p["cpu"]["processes_cores"]) >= {f"matcher-{i}" for i in range(int(n))}
+        # per thread ('<tid> <name>') of every matcher worker, the idle one's too
+        threads = p["cpu"]["worker_threads_cores"]
+        assert set(threads) == {"matcher-0", "matcher-1"} and threads["matcher-0"]
+        assert all(re.fullmatch(r"\d+ .+", t) and c >= 0.005 for d in threads.values() for t, c in d.items())
     assert len(pool["2"]["served_per_worker"]) == 2  # both workers served
     assert pool["ratio"] > 0 and "pool/sim/ratio_2_over_1" in rep["targets"]
     # the detector's own time per query (from its status) is part of the round trip

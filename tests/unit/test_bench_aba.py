@@ -3,13 +3,19 @@
 from __future__ import annotations
 
 import json
+import math
 import os
+import re
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
 
 from aba.app.bench_aba import run_benchmark, wait_until_quiet
+from aba.app.bench_aba.machine import BUSY_PATTERN, CpuWindow, busy_processes, process_cpu_s
 
 from ..support import assert_positive_stats, bench_cli
 
@@ -47,6 +53,42 @@ def test_wait_until_quiet_returns_at_once_without_waiting() -> None:
     assert seen["activity_at_start"]["busy_cores"] >= 0 and isinstance(seen["quiet"], bool)
 
 
+def test_busy_processes_lists_other_long_jobs_not_this_one() -> None:
+    job = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)", BUSY_PATTERN])
+    try:
+        busy = busy_processes()
+        assert any(line.split(None, 1)[0] == str(job.pid) for line in busy), busy
+        assert not any(line.split(None, 1)[0] == str(os.getpid()) for line in busy)
+    finally:
+        job.kill()
+        job.wait()
+
+
+def test_cpu_window_counts_this_process_each_process_and_its_threads() -> None:
+    idle = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    spin = subprocess.Popen([sys.executable, "-c", "import time\nt = time.time() + 30\nwhile time.time() < t: pass"])
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()
+    try:
+        time.sleep(0.5)  # the interpreters' start-up is over
+        with CpuWindow({"idle": idle.pid, "spin": spin.pid, "gone": gone.pid}, thread_detail=["idle", "spin"]) as win:
+            t_end = time.perf_counter() + 1.0
+            while time.perf_counter() < t_end:
+                pass
+        rep = win.report()
+    finally:
+        for p in (idle, spin):
+            p.kill()
+            p.wait()
+    cores = rep["processes_cores"]
+    assert rep["wall_s"] >= 1.0 and rep["hub_and_clients_cores"] > 0.2  # this process spun
+    assert 0 <= cores["idle"] < 0.1 and cores["spin"] > 0.2 and math.isnan(cores["gone"])
+    assert rep["steal_cores"] >= 0 and rep["machine_busy_cores"] > 0.4 and len(rep["loadavg_1m"]) == 2
+    threads = rep["worker_threads_cores"]
+    assert threads["idle"] == {}  # none above 0.005 cores
+    (name, used), = threads["spin"].items()  # its one thread, keyed '<tid> <name>'
+    assert re.fullmatch(r"\d+ \S+", name) and used == pytest.approx(cores["spin"], abs=0.05)
+    assert math.isnan(process_cpu_s(gone.pid)) and process_cpu_s(os.getpid()) > 0
 
 
 @pytest.mark.parametrize("argv", [["--backend", "gpu"], ["--task", "nope"], ["--pool-threads", "0"],
