@@ -50,10 +50,6 @@ class EmbeddingBank:
     def num_episodes(self) -> int:
         return int(self.episode.max()) + 1 if len(self) else 0
 
-    def rows_of_episode(self, episode: int) -> np.ndarray:
-        """Row indices (ascending step) of one trajectory."""
-        return np.flatnonzero(self.episode == episode)
-
     def history(self, rows: np.ndarray | list[int], obs_horizon: int | None = None) -> np.ndarray:
         """Embedding histories ending at ``rows`` (M,) → ``(M, To, D)``, oldest first, padded at
         each episode's start by repeating its first embedding (the training convention)."""

@@ -1,4 +1,4 @@
-"""A small synthetic replay buffer in the sim's zarr layout, for tests and benchmarks.
+"""A small synthetic replay buffer (the layout of :mod:`aba.domain.replay_buffer`), for tests and benchmarks.
 
 Each episode moves the TCP in a straight line towards a goal whose position is drawn as a
 coloured square in the front image (the wrist image shows a square whose size follows the
@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from aba.domain.replay_buffer import ReplayBuffer, dataset_path
 from aba_proto.spaces import ACTION_DIM, PROPRIO_DIM
 
 from .config import PolicyConfig
@@ -64,31 +65,26 @@ def write_synthetic_dataset(
         ends.append(n)
         episodes.append({"index": ep, "length": length, "goal": goal.tolist(), "seed": seed})
 
-    root = zarr.open_group(str(dataset_path := Path(data_dir) / f"{task}.zarr"), mode="w")
     arrays = {
-        "data/img_front": np.stack(imgs["front"]),
-        "data/img_wrist": np.stack(imgs["wrist"]),
-        "data/seg_front": np.zeros((n, image_size, image_size), np.uint8),
-        "data/seg_wrist": np.zeros((n, image_size, image_size), np.uint8),
-        "data/state": np.stack(states),
-        "data/action": np.stack(actions),
-        "meta/episode_ends": np.asarray(ends, dtype=np.int64),
+        "img_front": np.stack(imgs["front"]),
+        "img_wrist": np.stack(imgs["wrist"]),
+        "seg_front": np.zeros((n, image_size, image_size), np.uint8),
+        "seg_wrist": np.zeros((n, image_size, image_size), np.uint8),
+        "state": np.stack(states),
+        "action": np.stack(actions),
     }
-    assert arrays["data/state"].shape[1] == PROPRIO_DIM and arrays["data/action"].shape[1] == ACTION_DIM
-    for key, arr in arrays.items():
-        if key in skip_keys:
-            continue
-        chunks = (min(len(arr), 64), *arr.shape[1:]) if arr.ndim > 1 else (len(arr),)
-        root.create_array(key, data=arr, chunks=chunks)
-    root.attrs.update(
-        {
-            "task": task,
-            "image_size": [image_size, image_size],
-            "cameras": ["front", "wrist"],
-            "episodes": episodes,
-        }
-    )
-    return dataset_path
+    assert arrays["state"].shape[1] == PROPRIO_DIM and arrays["action"].shape[1] == ACTION_DIM
+    starts = [0, *ends[:-1]]
+    path = dataset_path(data_dir, task)
+    ReplayBuffer.write(path, ({k: v[a:b] for k, v in arrays.items()} for a, b in zip(starts, ends, strict=True)),
+                       {"task": task, "image_size": [image_size, image_size], "cameras": ["front", "wrist"],
+                        "episodes": episodes})
+    if skip_keys:  # a malformed buffer, for the readers' error handling
+        root = zarr.open_group(str(path), mode="r+")
+        for key in skip_keys:
+            group, name = key.split("/")
+            del root[group][name]
+    return path
 
 
 def _square(size: int, xy: np.ndarray, half: float, color: tuple[int, int, int]) -> np.ndarray:
@@ -118,65 +114,3 @@ def tiny_config(image_size: int = 32, **overrides: object) -> PolicyConfig:
     }
     kwargs.update(overrides)
     return PolicyConfig(**kwargs)  # type: ignore[arg-type]
-
-
-def write_bimodal_dataset(
-    data_dir: str | Path,
-    task: str = "toy-bimodal",
-    num_episodes: int = 100,
-    image_size: int = 96,
-    seed: int = 0,
-) -> Path:
-    """A sweep-like task for learning checks: reach the object, then sweep it +y if it is red,
-    −y if it is blue (half the episodes each). 30 reach steps + 30 sweep steps per episode.
-
-    ``attrs["episodes"][i]["mode"]`` is +1 (red) or −1 (blue).
-    """
-    import zarr
-
-    rng = np.random.default_rng(seed)
-    rot6d = np.array([1.0, 0.0, 0.0, 0.0, -1.0, 0.0], dtype=np.float32)
-    front, wrist, states, actions, ends, episodes = [], [], [], [], [], []
-    n = 0
-    for ep in range(num_episodes):
-        mode = 1 if ep % 2 == 0 else -1
-        color = (220, 40, 40) if mode > 0 else (40, 60, 220)
-        obj = np.array([0.5 + rng.uniform(-0.08, 0.08), rng.uniform(-0.08, 0.08), 0.02])
-        start = np.array([0.4, 0.0, 0.25]) + rng.uniform(-0.03, 0.03, 3)
-        reach = start + (obj + np.array([0.0, -0.06 * mode, 0.01]) - start) * np.linspace(0, 1, 31)[:, None]
-        sweep = reach[-1] + np.outer(np.linspace(0, 1, 31), [0.0, 0.15 * mode, 0.0])
-        path = np.concatenate([reach, sweep[1:]])  # (61, 3)
-        for t in range(60):
-            obj_now = obj + ([0.0, path[t, 1] - reach[-1, 1] + 0.06 * mode, 0.0] if t > 30 else 0.0)
-            states.append(np.concatenate([path[t], rot6d, [0.04]]).astype(np.float32))
-            actions.append(np.concatenate([path[t + 1], rot6d, [0.0]]).astype(np.float32))
-            img = _square(image_size, obj_now[:2], 0.06, color)
-            tool = _square(image_size, path[t, :2], 0.03, (240, 240, 240))
-            mask = tool.sum(-1) == 720
-            img[mask] = tool[mask]
-            front.append(img)
-            rel = (obj_now[:2] - path[t, :2]) + np.array([0.5, 0.0])
-            wrist.append(_square(image_size, rel, 0.1, color))
-        n += 60
-        ends.append(n)
-        episodes.append({"index": ep, "length": 60, "mode": mode, "object": obj.tolist()})
-    root = zarr.open_group(str(path_out := Path(data_dir) / f"{task}.zarr"), mode="w")
-    arrays = {
-        "data/img_front": np.stack(front),
-        "data/img_wrist": np.stack(wrist),
-        "data/state": np.stack(states),
-        "data/action": np.stack(actions),
-        "meta/episode_ends": np.asarray(ends, dtype=np.int64),
-    }
-    for key, arr in arrays.items():
-        chunks = (min(len(arr), 256), *arr.shape[1:]) if arr.ndim > 1 else (len(arr),)
-        root.create_array(key, data=arr, chunks=chunks)
-    root.attrs.update(
-        {
-            "task": task,
-            "image_size": [image_size, image_size],
-            "cameras": ["front", "wrist"],
-            "episodes": episodes,
-        }
-    )
-    return path_out

@@ -82,7 +82,6 @@ class Simulation:
         self.data = mujoco.MjData(self.model)
         m = self.model
         self.arm_qadr = np.array([m.jnt_qposadr[m.joint(j).id] for j in ARM_JOINTS])
-        self.arm_dadr = np.array([m.jnt_dofadr[m.joint(j).id] for j in ARM_JOINTS])
         self.finger_qadr = np.array([m.jnt_qposadr[m.joint(j).id] for j in FINGER_JOINTS])
         self.arm_act = np.array([i for i in range(m.nu) if m.actuator_trnid[i, 0] in
                                  [m.joint(j).id for j in ARM_JOINTS]])

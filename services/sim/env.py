@@ -78,7 +78,6 @@ class AbaSimEnv(gym.Env):
         hi = np.concatenate([WORKSPACE_HI, np.ones(6), [1.0]]).astype(np.float32)
         self.action_space = gym.spaces.Box(lo, hi, (spaces.ACTION_DIM,), np.float32)
         self.seed_value: int | None = None
-        self._last_obs: dict[str, Any] | None = None
         self._rejected = 0
         self._clipped = 0
 
@@ -120,10 +119,8 @@ class AbaSimEnv(gym.Env):
     # ------------------------------------------------------------------ helpers
     def _observe(self) -> dict[str, Any]:
         images, seg = self.rig.render(self.sim.data)
-        obs = {"images": images, "segmentation": seg, "proprio": self.sim.proprio(),
-               "sim_time": self.sim.time, "step": self.sim.step_count}
-        self._last_obs = obs
-        return obs
+        return {"images": images, "segmentation": seg, "proprio": self.sim.proprio(),
+                "sim_time": self.sim.time, "step": self.sim.step_count}
 
     def _info(self, checked: Any) -> dict[str, Any]:
         return {
