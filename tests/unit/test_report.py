@@ -1,4 +1,4 @@
-"""aba/app/report.py: RESULTS.md, CSVs and PNGs from synthetic rollout records with known outcomes."""
+"""aba/app/report: RESULTS.md, CSVs and PNGs from synthetic rollout records with known outcomes."""
 
 from __future__ import annotations
 

@@ -141,10 +141,6 @@ class Data:
         k, n = self.rate(self.group_cells.get((task, group, variant), []))
         return k / n if n else None
 
-    def condition_rate(self, task: str, cond: str, variant: str) -> float | None:
-        k, n = self.rate(self.cells.get((task, cond, variant), []))
-        return k / n if n else None
-
     def sg_label(self, task: str, sg: str) -> str:
         name = self.subgoal_names[task].get(sg)
         return f"{sg} {name}" if name else sg
