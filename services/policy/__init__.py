@@ -15,8 +15,8 @@ Modules (import them directly; this package imports nothing heavy):
 import os as _os
 
 # libgomp (torch's OpenMP) busy-waits between parallel regions by default. On a shared 2-core
-# machine that makes a 2-thread training step ~20x slower whenever another process holds a core
-# (measured: 10 s instead of 0.35-0.6 s). Passive waiting avoids it. It only takes effect if set
+# machine that makes a 2-thread training step many times slower whenever another process holds a
+# core. Passive waiting avoids it. It only takes effect if set
 # before torch is first imported, so entry points should import this package (or set the
 # variable) first; an explicit user setting wins.
 _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")

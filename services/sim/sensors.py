@@ -3,7 +3,7 @@
 ``CameraRig.render(data)`` returns ``(images, segmentation)``: dicts camera → (H, W, 3) uint8 RGB
 and camera → (H, W) uint8 label ids (the scene's label table; 0 = background). One
 ``mujoco.Renderer`` is kept per rig (one image size) and mode (RGB, segmentation) and reused every
-step; toggling a single renderer between the modes measured ~10 % slower.
+step (toggling one renderer between the modes is slower).
 Rendering needs an OpenGL backend; the package sets ``MUJOCO_GL=egl`` (headless) by default.
 """
 

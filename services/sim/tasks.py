@@ -28,12 +28,10 @@ a 15 cm range; a hollow mug stands on the +y side. Modes (declared per object in
 * (C) ``in_mug``: at the end the object's centre is inside the mug's inner radius, its lowest
   point is ≥ 2 cm below the rim, and the gripper no longer holds it (both pads). The centre may
   be above the rim: the 15.2 cm pencil standing tip-down on the mug's bottom has its body origin
-  above the 8.5 cm rim (``tests/test_sim_demos.py``). An earlier version also required the centre
-  below the rim; it failed ABA rollouts whose released pencil stood in the mug propped nearly
-  upright by the open fingers (centre a few mm above the rim, lowest point far below it; see
-  ``docs/results/tuning/README.md``). Left alone, the pencil leans on the wall with its centre
-  below the rim. Something lying across the rim still
-  fails: its lowest point is not 2 cm below the rim. ``why_not("in_mug")`` says which part failed.
+  above the 8.5 cm rim (``tests/unit/test_sim_demos.py``), and a released pencil propped nearly
+  upright by the open fingers has its centre a few mm above the rim with its lowest point far
+  below it — in the mug. Something lying across the rim fails: its lowest point is not 2 cm below
+  the rim. ``why_not("in_mug")`` says which part failed.
 """
 
 from __future__ import annotations
