@@ -182,15 +182,37 @@ def read_invocations(out: Path) -> list[dict[str, Any]]:
     return rows
 
 
-def run_eval(jobs: list[Job], out: Path, workers: int = 2, checkpoints: Path = Path("checkpoints"),
-             catalog: Sequence[Path] = (), expert_file: Sequence[Path] = (), console: Any = None,
-             max_wall_s: float | None = None, lambda_q: float | None = None,
-             loop: dict[str, Any] | None = None) -> list[dict[str, Any]]:
-    """Run the jobs not yet in ``<out>/records.jsonl``; returns every record of ``jobs``.
+def _build_feature_banks(pending: list[Job]) -> None:
+    """The frozen-feature ID banks the pending jobs need, built once here: a worker that built them
+    on its first request would hold every request behind it."""
+    tasks = sorted({j.task for j in pending if methods.get(j.method).needs_features})
+    if tasks:
+        from services.matcher.features import FeatureError, ensure_feature_banks
 
-    ``lambda_q`` (None: the matcher's default) and ``loop`` (``AbaConfig`` fields; unset: their
-    defaults) are ablation settings; every record names the loop settings it ran with. Records are
-    keyed by task/condition/method/seed, so give each setting its own ``out``."""
+        try:
+            ensure_feature_banks(tasks)
+        except FeatureError as exc:
+            raise RuntimeError(str(exc)) from None
+
+
+def _stop(procs: list, jq: mp.Queue) -> None:
+    """End the worker processes (terminate, then kill after 15 s)."""
+    for p in procs:
+        if p.is_alive():
+            p.terminate()
+    for p in procs:
+        p.join(15)
+        if p.is_alive():
+            p.kill()
+    # the jobs nobody took are still in the pipe: without this the interpreter's exit waits for the
+    # queue's feeder thread to flush them to readers that are gone
+    jq.cancel_join_thread()
+
+
+def _collect(procs: list, rq: mp.Queue, path: Path, done: set[str], total: int, console: Any,
+             max_wall_s: float | None, t0: float) -> tuple[int, str | None]:
+    """Append each finished record to ``path`` (one line, flushed and fsynced) as the workers
+    report them → (records written, why the run stopped early or None)."""
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -200,6 +222,41 @@ def run_eval(jobs: list[Job], out: Path, workers: int = 2, checkpoints: Path = P
         TimeRemainingColumn,
     )
 
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+               TextColumn("ETA"), TimeRemainingColumn())
+    finished = 0
+    with Progress(*columns, console=console) as bar, path.open("a") as f:
+        task = bar.add_task(f"eval ({len(procs)} workers, {len(done)} already done)", total=total)
+        while finished < total:
+            if max_wall_s is not None and time.monotonic() - t0 > max_wall_s:
+                return finished, f"stopped after {max_wall_s:.0f} s (--max-minutes); run again to resume"
+            try:
+                kind, idx, payload = rq.get(timeout=5.0)
+            except queue.Empty:
+                if not any(p.is_alive() for p in procs):
+                    return finished, "every worker exited"
+                continue
+            if kind == "failed":
+                return finished, f"worker {idx}: {payload}"
+            if kind == "done" and payload["key"] not in done:
+                f.write(json.dumps(payload) + "\n")
+                f.flush()
+                os.fsync(f.fileno())
+                done.add(payload["key"])
+                finished += 1
+                bar.advance(task)
+    return finished, None
+
+
+def run_eval(jobs: list[Job], out: Path, workers: int = 2, checkpoints: Path = Path("checkpoints"),
+             catalog: Sequence[Path] = (), expert_file: Sequence[Path] = (), console: Any = None,
+             max_wall_s: float | None = None, lambda_q: float | None = None,
+             loop: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+    """Run the jobs not yet in ``<out>/records.jsonl``; returns every record of ``jobs``.
+
+    ``lambda_q`` (None: the matcher's default) and ``loop`` (``AbaConfig`` fields; unset: their
+    defaults) are ablation settings; every record names the loop settings it ran with. Records are
+    keyed by task/condition/method/seed, so give each setting its own ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     path = out / RECORDS_FILE
     repair_records(path)
@@ -207,22 +264,14 @@ def run_eval(jobs: list[Job], out: Path, workers: int = 2, checkpoints: Path = P
     pending = [j for j in jobs if j.key not in done]
     # interleave so every worker sees a mix of tasks and methods (a better ETA)
     pending.sort(key=lambda j: (j.seed, j.task, j.condition, j.method))
-    dino_tasks = sorted({j.task for j in pending if methods.get(j.method).needs_features})
-    if dino_tasks:  # once, here: a worker that built them on its first request held every request behind it
-        from services.matcher.features import FeatureError, ensure_feature_banks
-
-        try:
-            ensure_feature_banks(dino_tasks)
-        except FeatureError as exc:
-            raise RuntimeError(str(exc)) from None
+    _build_feature_banks(pending)
     if pending:
         ctx = mp.get_context("spawn")
         jq: mp.Queue = ctx.Queue()
         rq: mp.Queue = ctx.Queue()
         opts = {"checkpoints": str(checkpoints), "catalog": [str(p) for p in catalog],
                 "expert_file": [str(p) for p in expert_file], "tasks": sorted({j.task for j in pending}),
-                "out": str(out), "lambda_q": lambda_q,
-                "aba": dict(loop or {})}
+                "out": str(out), "lambda_q": lambda_q, "aba": dict(loop or {})}
         n = max(1, min(workers, len(pending)))
         procs = [ctx.Process(target=_worker, args=(i, jq, rq, opts), daemon=True) for i in range(n)]
         for p in procs:
@@ -232,45 +281,11 @@ def run_eval(jobs: list[Job], out: Path, workers: int = 2, checkpoints: Path = P
         for _ in procs:
             jq.put(None)
         t0 = time.monotonic()
-        failed: str | None = None
-        finished = 0
-        columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                   TextColumn("ETA"), TimeRemainingColumn())
+        finished, failed = 0, None
         try:
-            with Progress(*columns, console=console) as bar, path.open("a") as f:
-                task = bar.add_task(f"eval ({n} workers, {len(done)} already done)", total=len(pending))
-                while finished < len(pending):
-                    if max_wall_s is not None and time.monotonic() - t0 > max_wall_s:
-                        failed = f"stopped after {max_wall_s:.0f} s (--max-minutes); run again to resume"
-                        break
-                    try:
-                        kind, idx, payload = rq.get(timeout=5.0)
-                    except queue.Empty:
-                        if not any(p.is_alive() for p in procs):
-                            failed = "every worker exited"
-                            break
-                        continue
-                    if kind == "failed":
-                        failed = f"worker {idx}: {payload}"
-                        break
-                    if kind == "done" and payload["key"] not in done:
-                        f.write(json.dumps(payload) + "\n")
-                        f.flush()
-                        os.fsync(f.fileno())
-                        done.add(payload["key"])
-                        finished += 1
-                        bar.advance(task)
+            finished, failed = _collect(procs, rq, path, done, len(pending), console, max_wall_s, t0)
         finally:
-            for p in procs:
-                if p.is_alive():
-                    p.terminate()
-            for p in procs:
-                p.join(15)
-                if p.is_alive():
-                    p.kill()
-            # the jobs nobody took are still in the pipe: without this the interpreter's exit waits for
-            # the queue's feeder thread to flush them to readers that are gone (an interrupted eval hung)
-            jq.cancel_join_thread()
+            _stop(procs, jq)
         _log_invocation(out, t0, finished, n, lambda_q, failed)
         if failed:
             raise RuntimeError(f"evaluation incomplete: {failed} (records so far in {path}; rerun to resume)")
