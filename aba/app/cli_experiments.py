@@ -23,7 +23,14 @@ from aba.runtime.launcher import LaunchError
 from aba.runtime.transport import TransportError
 
 from .episode import AbaConfig, EpisodeRecord, summarise
-from .evaluate import RECORDED_LOOP_SETTINGS, plan_jobs, read_invocations, read_records, run_eval
+from .evaluate import (
+    RECORDED_LOOP_SETTINGS,
+    EvalSettings,
+    plan_jobs,
+    read_invocations,
+    read_records,
+    run_eval,
+)
 from .experiment import InputError, System, SystemOptions, check_inputs, command_line
 from .options import with_settings
 
@@ -170,14 +177,12 @@ def _report(jobs: list, out: Path, report_only: bool, results_md: Path, figures:
     console.print(f"report: {path}; figures and tables in {figures}")
 
 
+@with_settings(EvalSettings, param="settings")
 @with_settings(AbaConfig, only=RECORDED_LOOP_SETTINGS)
 def evaluate(
     tasks: list[str] | None = typer.Option(None, "--tasks", help="task(s) [default: both]"),
     conditions: list[str] | None = typer.Option(None, "--conditions", help="condition(s) [default: all of each task]"),
     method_names: list[str] | None = typer.Option(None, "--methods", help=f"{METHOD_HELP} [default: all]"),
-    episodes: int = typer.Option(10, min=1, max=1000, help="rollouts per condition and method (the paper: 10)"),
-    seed: int = typer.Option(1000, min=0, help="seed of the first rollout (the same seeds for every method)"),
-    workers: int = typer.Option(2, min=1, max=16, help="parallel worker processes, each with its own services"),
     out: Path = typer.Option(Path("runs") / "eval", help="folder of records.jsonl and the services' logs"),
     checkpoints: Path = typer.Option(Path("checkpoints"), help="checkpoints (one folder per task)"),
     catalog: list[Path] | None = typer.Option(None, "--catalog", help="extra catalogue file (TOML/YAML), repeatable"),
@@ -186,15 +191,14 @@ def evaluate(
     report_only: bool = typer.Option(False, "--report-only", help="only write the report from existing records"),
     results_md: Path = typer.Option(Path("RESULTS.md"), help="where --report writes the results report"),
     figures: Path = typer.Option(Path("docs") / "results" / "eval", help="where --report writes PNGs and CSVs"),
-    max_minutes: float | None = typer.Option(None, min=0.1, help="stop (resumably) after this long"),
-    lambda_q: float | None = typer.Option(None, min=0.001, help="the matcher's proprioceptive filter radius λ_q (m)"),
+    settings: EvalSettings = EvalSettings(),
     config: AbaConfig = AbaConfig(),
 ) -> None:
     """The paper's protocol: every condition × method × N rollouts through the real services; resumable."""
     tasks = tasks or list(TASKS)
     names = method_names or list(methods.NAMES)
     _check_eval_inputs(tasks, conditions, names, catalog or [], expert_file or [])
-    jobs = plan_jobs(tasks, conditions, names, episodes, seed, catalog or [])
+    jobs = plan_jobs(tasks, conditions, names, settings.episodes, settings.seed, catalog or [])
 
     def _interrupt(*_: object) -> None:
         raise KeyboardInterrupt  # SIGTERM stops the evaluation like Ctrl-C: workers ended, records kept
@@ -203,8 +207,7 @@ def evaluate(
     if not report_only:
         loop: dict[str, Any] = {k: getattr(config, k) for k in RECORDED_LOOP_SETTINGS}
         try:
-            records = run_eval(jobs, out, workers, checkpoints, catalog or [], expert_file or [], console=console,
-                               max_wall_s=None if max_minutes is None else max_minutes * 60, lambda_q=lambda_q,
+            records = run_eval(jobs, out, settings, checkpoints, catalog or [], expert_file or [], console=console,
                                loop=loop)
         except RuntimeError as exc:
             console.print(f"[red]{exc}[/]")

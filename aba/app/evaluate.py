@@ -30,8 +30,24 @@ from pathlib import Path
 from typing import Any
 
 from aba.domain import methods
+from aba.runtime.settings import setting, validate
 
 RECORDS_FILE = "records.jsonl"
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    """How a protocol run runs, validated on construction."""
+
+    episodes: int = setting(10, "rollouts per condition and method (the paper: 10)", min=1, max=1000)
+    seed: int = setting(1000, "seed of the first rollout (the same seeds for every method)", min=0)
+    workers: int = setting(2, "parallel worker processes, each with its own services", min=1, max=16)
+    max_minutes: float | None = setting(None, "stop (resumably) after this long", min=0.1)
+    lambda_q: float | None = setting(None, "ablation: the matcher's proprioceptive filter radius λ_q (m) "
+                                           "(unset: the matcher's)", min=0.001)
+
+    def __post_init__(self) -> None:
+        validate(self)
 
 
 @dataclass(frozen=True)
@@ -248,15 +264,17 @@ def _collect(procs: list, rq: mp.Queue, path: Path, done: set[str], total: int, 
     return finished, None
 
 
-def run_eval(jobs: list[Job], out: Path, workers: int = 2, checkpoints: Path = Path("checkpoints"),
+def run_eval(jobs: list[Job], out: Path, settings: EvalSettings | None = None, checkpoints: Path = Path("checkpoints"),
              catalog: Sequence[Path] = (), expert_file: Sequence[Path] = (), console: Any = None,
-             max_wall_s: float | None = None, lambda_q: float | None = None,
              loop: dict[str, Any] | None = None) -> list[dict[str, Any]]:
     """Run the jobs not yet in ``<out>/records.jsonl``; returns every record of ``jobs``.
 
-    ``lambda_q`` (None: the matcher's default) and ``loop`` (``AbaConfig`` fields; unset: their
-    defaults) are ablation settings; every record names the loop settings it ran with. Records are
-    keyed by task/condition/method/seed, so give each setting its own ``out``."""
+    ``settings.lambda_q`` and ``loop`` (``AbaConfig`` fields; unset: their defaults) are ablation
+    settings; every record names the loop settings it ran with. Records are keyed by
+    task/condition/method/seed, so give each setting its own ``out``."""
+    settings = settings or EvalSettings()
+    lambda_q, workers = settings.lambda_q, settings.workers
+    max_wall_s = None if settings.max_minutes is None else settings.max_minutes * 60
     out.mkdir(parents=True, exist_ok=True)
     path = out / RECORDS_FILE
     repair_records(path)
