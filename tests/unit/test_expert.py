@@ -3,12 +3,10 @@ service over real Zenoh (answers, per-episode counts, timeout fallback)."""
 
 from __future__ import annotations
 
-import threading
 from pathlib import Path
 
 import pytest
 
-from aba_proto import FeedbackRequest
 from aba_proto.language import parse
 from services.expert.oracle import ExpertFileError, OracleExpert, load_correspondences
 from services.expert.terminal import TerminalExpert
@@ -73,16 +71,3 @@ def test_terminal_expert_asks_again_after_unparseable_text(tmp_path: Path) -> No
     assert expert.answer(feedback_request("sweep-trash", ["doritos"], step=7)) == "match doritos with m&ms"
     assert any("match <ood label> with <id label>" in s for s in said)  # the grammar was shown
     assert (tmp_path / "ep-7.png").is_file()
-
-
-class _SlowExpert:
-    name = "slow"
-
-    def __init__(self) -> None:
-        self.release = threading.Event()
-
-    def answer(self, req: FeedbackRequest) -> str:
-        self.release.wait(10)
-        return "match pencil with pen"
-
-
