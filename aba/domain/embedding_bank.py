@@ -12,16 +12,16 @@ Saved as ``<ckpt_dir>/embedding_bank.npz`` with arrays
 
 from __future__ import annotations
 
-import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from .npz import load_npz, save_npz
+
 BANK_FILE = "embedding_bank.npz"
-_ARRAYS = ("z", "episode", "step", "proprio", "action", "meta")
+_ARRAYS = ("z", "episode", "step", "proprio", "action")
 
 
 class BankError(ValueError):
@@ -60,41 +60,15 @@ class EmbeddingBank:
         return self.z[idx]
 
     def save(self, path: str | Path) -> Path:
-        """Write ``path`` (.npz, uncompressed) atomically."""
-        path = Path(path)
-        tmp = path.with_name(path.name + ".tmp.npz")
-        np.savez(
-            tmp,
-            z=self.z,
-            episode=self.episode,
-            step=self.step,
-            proprio=self.proprio,
-            action=self.action,
-            meta=np.array(json.dumps(self.meta)),
-        )
-        os.replace(tmp, path)
-        return path
+        """Write ``path`` (.npz, uncompressed: the detector reads it at start-up) atomically."""
+        arrays = {"z": self.z, "episode": self.episode, "step": self.step, "proprio": self.proprio, "action": self.action}
+        return save_npz(path, arrays, self.meta, compress=False)
 
 
 def load_bank(path: str | Path, expect_model_sha256: str | None = None) -> EmbeddingBank:
     """Read a bank; with ``expect_model_sha256``, check it was made by that checkpoint."""
-    path = Path(path)
-    if path.is_dir():
-        path = path / BANK_FILE
-    if not path.is_file():
-        raise BankError(f"{path}: embedding bank not found")
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            missing = [k for k in _ARRAYS if k not in f.files]
-            if missing:
-                raise BankError(f"{path}: missing array(s) {missing}")
-            arrays = {k: f[k] for k in _ARRAYS}
-    except BankError:
-        raise
-    except Exception as exc:  # zipfile / ValueError on a damaged file
-        raise BankError(f"{path}: unreadable ({exc})") from exc
-    meta = json.loads(str(arrays.pop("meta")))
-    bank = EmbeddingBank(meta=meta, **arrays)
+    path, arrays, meta = load_npz(path, "embedding bank", BankError, _ARRAYS, default_name=BANK_FILE)
+    bank = EmbeddingBank(meta=meta, **{k: arrays[k] for k in _ARRAYS})
     n = len(bank)
     if any(len(getattr(bank, k)) != n for k in ("episode", "step", "proprio", "action")):
         raise BankError(f"{path}: arrays have inconsistent lengths")

@@ -16,8 +16,6 @@ refuses a file made from another dataset when ``expect`` is given. The matcher b
 from __future__ import annotations
 
 import hashlib
-import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from .catalog import NON_MASK_LABELS
+from .npz import load_npz, save_npz
 
 INDEX_VERSION = 1
 
@@ -92,29 +91,20 @@ class MaskIndex:
         return int(sum(b.nbytes for b in self.bits.values()) + self.area.nbytes + self.bbox.nbytes)
 
     def save(self, path: str | Path) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp.npz")
-        arrays = {f"bits_{c}": b for c, b in self.bits.items()}
+        arrays = {"area": self.area, "bbox": self.bbox, **{f"bits_{c}": b for c, b in self.bits.items()}}
         meta = dict(self.meta, labels=self.labels, cameras=self.cameras, shape=list(self.shape),
                     version=INDEX_VERSION)
-        np.savez_compressed(tmp, area=self.area, bbox=self.bbox, meta=np.array(json.dumps(meta)), **arrays)
-        os.replace(tmp, path)
-        return path
+        return save_npz(path, arrays, meta)
 
 
 def load_index(path: str | Path, expect: dict[str, Any] | None = None) -> MaskIndex:
     """Read an index; ``expect`` (e.g. ``{"rows": N, "episodes_digest": d}``) must match its meta."""
-    path = Path(path)
-    if not path.is_file():
-        raise MaskIndexError(f"{path}: mask index not found")
+    path, arrays, meta = load_npz(path, "mask index", MaskIndexError, ("area", "bbox"))
     try:
-        with np.load(path, allow_pickle=False) as f:
-            meta = json.loads(str(f["meta"]))
-            bits = {c: f[f"bits_{c}"] for c in meta["cameras"]}
-            area, bbox = f["area"], f["bbox"]
-    except Exception as exc:
-        raise MaskIndexError(f"{path}: unreadable mask index ({exc})") from exc
+        bits = {c: arrays[f"bits_{c}"] for c in meta["cameras"]}
+    except KeyError as exc:
+        raise MaskIndexError(f"{path}: unreadable mask index (no masks for camera {exc})") from None
+    area, bbox = arrays["area"], arrays["bbox"]
     if meta.get("version") != INDEX_VERSION:
         raise MaskIndexError(f"{path}: index version {meta.get('version')} != {INDEX_VERSION}")
     for k, v in (expect or {}).items():

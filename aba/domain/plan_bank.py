@@ -8,12 +8,12 @@ JSON ``meta`` (model sha256, rows, noise seed, DDIM steps).
 
 from __future__ import annotations
 
-import json
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from .npz import load_npz, save_npz
 
 PLAN_FILE = "plan_bank.npz"
 
@@ -24,24 +24,14 @@ class PlanBankError(ValueError):
 
 def save_plans(path: Path, plans: np.ndarray, meta: dict[str, Any]) -> Path:
     """Write ``plans`` (N, Tp, A) and ``meta`` to ``path`` atomically."""
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez_compressed(tmp, plans=plans, meta=np.array(json.dumps(meta)))
-    os.replace(tmp, path)
-    return path
+    return save_npz(path, {"plans": plans}, meta)
 
 
 def load_plans(path: str | Path, expect_rows: int | None = None, expect_model_sha256: str | None = None) -> np.ndarray:
     """(N, Tp, 10) float16 plans; checks the row count and checkpoint when given."""
-    path = Path(path)
-    if path.is_dir():
-        path = path / PLAN_FILE
-    if not path.is_file():
-        raise PlanBankError(f"{path}: plan bank not found (build it with `aba bank`)")
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            plans, meta = f["plans"], json.loads(str(f["meta"]))
-    except Exception as exc:  # zipfile / KeyError / ValueError on a damaged file
-        raise PlanBankError(f"{path}: unreadable ({exc})") from exc
+    path, arrays, meta = load_npz(path, "plan bank", PlanBankError, ("plans",), default_name=PLAN_FILE,
+                                  hint=" (build it with `aba bank`)")
+    plans = arrays["plans"]
     if plans.ndim != 3:
         raise PlanBankError(f"{path}: plans must be (N, Tp, A), got {plans.shape}")
     if expect_rows is not None and len(plans) != expect_rows:
