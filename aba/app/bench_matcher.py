@@ -14,13 +14,11 @@ query's simulator segmentation) and ``cv`` (the query segmented from RGB, LUTs w
 (ID) and, with ``ood=True``, on freshly simulated episodes of every condition (OOD included);
 prompted (the scene's labels) and open-vocabulary (all the task's labels).
 
-``python -m aba.app.bench_matcher [--queries N] [--frames N] [--no-ood]`` prints both as JSON.
+``aba bench matcher [--queries N] [--frames N] [--no-ood]`` prints both as JSON.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import time
 from collections.abc import Sequence
@@ -247,23 +245,12 @@ def _summary(rep: dict[str, Any]) -> dict[str, Any]:
                 for k, v in r.items()} for t, r in rep.items()}
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description="Matcher latency and cv segmentation benchmarks.")
-    ap.add_argument("--data", default="data")
-    ap.add_argument("--queries", type=int, default=50)
-    ap.add_argument("--frames", type=int, default=64)
-    ap.add_argument("--no-ood", action="store_true", help="skip the simulated (OOD) frames")
-    ap.add_argument("--skip-latency", action="store_true")
-    ap.add_argument("--skip-segmentation", action="store_true")
-    args = ap.parse_args(argv)
+def run(data_dir: str | Path = "data", queries: int = 50, frames: int = 64, ood: bool = True, latency: bool = True,
+        segmentation: bool = True) -> dict[str, Any]:
+    """Both benchmarks (``aba bench matcher``): latency per task and the segmentation summary."""
     res: dict[str, Any] = {}
-    if not args.skip_latency:
-        res["latency"] = run_benchmark(args.data, args.queries)
-    if not args.skip_segmentation:
-        res["segmentation"] = _summary(segmentation_report(args.data, args.frames, ood=not args.no_ood))
-    print(json.dumps(res, indent=2))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+    if latency:
+        res["latency"] = run_benchmark(data_dir, queries)
+    if segmentation:
+        res["segmentation"] = _summary(segmentation_report(data_dir, frames, ood=ood))
+    return res

@@ -143,6 +143,25 @@ def bench_sim(
     result = run_benchmark(image_size=image_size, demos=demos, verbose=not as_json)
     if as_json:
         typer.echo(json.dumps(result, indent=2))
+
+
+@bench_app.command("matcher")
+def bench_matcher(
+    data: Path = typer.Option(Path("data"), help="folder of the <task>.zarr datasets"),
+    queries: int = typer.Option(50, min=1, max=10_000, help="OOD queries timed per task and backend"),
+    frames: int = typer.Option(64, min=1, max=10_000, help="dataset frames the cv segmentation is scored on"),
+    ood: bool = typer.Option(True, help="also score the cv segmentation on simulated frames of every condition"),
+    latency: bool = typer.Option(True, help="time the matcher at the full candidate count"),
+    segmentation: bool = typer.Option(True, help="score the cv backend against the simulator's masks"),
+) -> None:
+    """Matcher latency at the full candidate count and the cv backend's mIoU, on the datasets."""
+    import json
+
+    from .bench_matcher import run
+
+    typer.echo(json.dumps(run(data, queries, frames, ood, latency, segmentation), indent=2))
+
+
 app.add_typer(bench_app, name="bench")
 
 from . import cli_experiments  # noqa: E402  (the experiment commands: rollout, demo, eval)
