@@ -183,6 +183,29 @@ class ExpertClient:
         return query(self.session, self.keys.expert_feedback, request, FeedbackReply, self.timeout)  # type: ignore[return-value]
 
 
+class LeastLoaded:
+    """The pool's dispatch rule: the worker (not in ``avoid``, unless all are) with the fewest
+    requests in flight; ties go round-robin, so a lone caller still spreads its requests over
+    every worker. A pick counts as in flight at once, so concurrent callers spread too (the
+    caller holds the pool's lock around :meth:`pick` and decrements ``inflight`` on the answer)."""
+
+    def __init__(self) -> None:
+        self.inflight: dict[str, int] = {}
+        self._next = 0
+
+    def pick(self, live: Iterable[str], avoid: set[str]) -> str | None:
+        ids = sorted(live)
+        fresh = [w for w in ids if w not in avoid] or ids
+        if not fresh:
+            return None
+        self._next += 1
+        least = min(self.inflight.get(w, 0) for w in fresh)
+        idle = [w for w in fresh if self.inflight.get(w, 0) == least]
+        worker = idle[self._next % len(idle)]
+        self.inflight[worker] = least + 1
+        return worker
+
+
 class MatcherPool:
     """Spreads MatchRequests over the live matcher workers (a Zenoh ``get`` is not load-balanced).
 
@@ -206,10 +229,10 @@ class MatcherPool:
         self.only = None if only is None else frozenset(only)
         self._live: dict[str, None] = {}
         self._cond = threading.Condition()
-        self._next = 0
+        self._dispatch = LeastLoaded()
+        self.inflight = self._dispatch.inflight  # requests sent to a worker and not yet answered
         self.retries = 0
         self.served: dict[str, int] = {}
-        self.inflight: dict[str, int] = {}  # requests sent to a worker and not yet answered
         self._sub = session.liveliness().declare_subscriber(keys.alive_of("matcher"), self._on_alive, history=True)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
@@ -240,20 +263,8 @@ class MatcherPool:
             return sorted(self._live)
 
     def _pick(self, avoid: set[str]) -> str | None:
-        """The live worker (not in ``avoid``, unless all are) with the fewest requests in flight;
-        ties go round-robin, so a lone caller still spreads its requests over every worker. The
-        pick counts as in flight at once (under the lock), so concurrent callers spread too."""
         with self._cond:
-            ids = sorted(self._live)
-            fresh = [w for w in ids if w not in avoid] or ids
-            if not fresh:
-                return None
-            self._next += 1
-            least = min(self.inflight.get(w, 0) for w in fresh)
-            idle = [w for w in fresh if self.inflight.get(w, 0) == least]
-            worker = idle[self._next % len(idle)]
-            self.inflight[worker] = least + 1
-            return worker
+            return self._dispatch.pick(self._live, avoid)
 
     def match(self, request: MatchRequest) -> MatchReply:
         tried: set[str] = set()

@@ -96,10 +96,12 @@ class CosineIndex:
         nearest = np.empty(len(q), np.int64)
         for i, qi in enumerate(q):  # at most 4 queries; each is vectorised over the bank
             qr = qi @ self.rotation  # rotating first and normalising after: fewer passes per query
-            scores[i], nearest[i] = self._one(qr / max(math.sqrt(float(qr @ qr)), 1e-12), k)
+            scores[i], nearest[i] = self.search_rotated(qr / max(math.sqrt(float(qr @ qr)), 1e-12), k)
         return scores, nearest
 
-    def _one(self, qr: np.ndarray, k: int) -> tuple[float, int]:
+    def search_rotated(self, qr: np.ndarray, k: int) -> tuple[float, int]:
+        """The pruned two-stage search of one unit query already rotated into the principal axes
+        (``q @ rotation``, (D,)) → (k-th largest similarity, nearest row)."""
         head = self.head @ qr[: self.d]  # (N,)
         tail = qr[self.d:]
         upper = head + math.sqrt(float(tail @ tail)) * self.tail_norm

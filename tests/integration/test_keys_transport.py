@@ -11,7 +11,6 @@ from pathlib import Path
 import pytest
 
 from aba.runtime.transport import TransportError, hub_config, open_session
-from aba_proto import Keys
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -70,32 +69,3 @@ def test_port_in_use_is_named() -> None:
         port = s.getsockname()[1]
         with pytest.raises(TransportError, match=f"port {port} .*already in use"):
             open_session(hub_config(port))
-
-
-def test_matcher_pool_sends_to_the_least_loaded_worker() -> None:
-    """Dispatch rule of MatcherPool: fewest requests in flight first, ties round-robin, a pick
-    counts as in flight at once; a worker to avoid (it failed) is skipped while others are live."""
-    from aba.runtime.clients import MatcherPool
-    from aba.runtime.transport import free_port
-
-    session = open_session(hub_config(free_port()))
-    try:
-        pool = MatcherPool(session, Keys("pooltest"))
-        pool._live.update({"m0": None, "m1": None, "m2": None})
-        first = [pool._pick(set()) for _ in range(3)]
-        assert sorted(first) == ["m0", "m1", "m2"]  # three concurrent callers land on three workers
-        assert pool.inflight == {"m0": 1, "m1": 1, "m2": 1}
-        pool.inflight["m1"] = 0  # m1 answered
-        assert pool._pick(set()) == "m1"
-        pool.inflight.update({"m0": 0, "m1": 0, "m2": 0})
-        assert pool._pick({"m0", "m1"}) == "m2"
-        pool.inflight.update({"m0": 0, "m1": 0, "m2": 0})
-        lone = []
-        for _ in range(6):  # one caller at a time still spreads over every worker
-            w = pool._pick(set())
-            pool.inflight[w] -= 1
-            lone.append(w)
-        assert sorted(lone) == ["m0", "m0", "m1", "m1", "m2", "m2"]
-        pool.close()
-    finally:
-        session.close()

@@ -88,7 +88,7 @@ def test_pruned_search_with_fewer_rows_than_dims() -> None:
     np.testing.assert_allclose(index.rotation.T @ index.rotation, np.eye(24), atol=1e-5)
     for q in rng.normal(size=(20, 24)).astype(np.float32):
         qu = q / np.linalg.norm(q)
-        score, row = index._one(qu @ index.rotation, 2)
+        score, row = index.search_rotated(qu @ index.rotation, 2)
         want_s, want_n = knn_similarity(index.unit, q[None], 2)
         assert score == pytest.approx(want_s[0], abs=1e-5) and row == want_n[0]
 

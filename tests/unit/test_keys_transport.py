@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 
+from aba.runtime.clients import LeastLoaded
 from aba.runtime.transport import TransportConfig, hub_config
 from aba_proto import Keys, OODVerdict
 from aba_proto.keys import KEY_TABLE, SERVICES, SPEC, KeySpec, keys_markdown
@@ -61,9 +62,23 @@ def test_shared_memory_stays_on_unless_turned_off() -> None:
     assert extra.to_zenoh().get_json("transport/shared_memory/enabled") == "false"
 
 
-
-
-
-
-
-
+def test_the_pool_sends_to_the_least_loaded_worker() -> None:
+    """Dispatch rule of MatcherPool: fewest requests in flight first, ties round-robin, a pick
+    counts as in flight at once; a worker to avoid (it failed) is skipped while others are live."""
+    rule, live = LeastLoaded(), ["m0", "m1", "m2"]
+    first = [rule.pick(live, set()) for _ in range(3)]
+    assert sorted(first) == ["m0", "m1", "m2"]  # three concurrent callers land on three workers
+    assert rule.inflight == {"m0": 1, "m1": 1, "m2": 1}
+    rule.inflight["m1"] = 0  # m1 answered
+    assert rule.pick(live, set()) == "m1"
+    rule.inflight.update({"m0": 0, "m1": 0, "m2": 0})
+    assert rule.pick(live, {"m0", "m1"}) == "m2"
+    assert rule.pick(["m0"], {"m0"}) == "m0"  # every worker failed once: try them again
+    assert rule.pick([], set()) is None
+    rule.inflight.update({"m0": 0, "m1": 0, "m2": 0})
+    lone = []
+    for _ in range(6):  # one caller at a time still spreads over every worker
+        w = rule.pick(live, set())
+        rule.inflight[w] -= 1
+        lone.append(w)
+    assert sorted(lone) == ["m0", "m0", "m1", "m1", "m2", "m2"]
