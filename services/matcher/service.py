@@ -20,21 +20,72 @@ from __future__ import annotations
 import argparse
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-from aba.domain.catalog import BASE_LABELS, labels_in_view
+from aba.domain.catalog import BASE_LABELS, labels_in_view, load_catalog
 from aba.runtime.service import RequestError, Service, single_threaded_numerics
 from aba.runtime.transport import TransportConfig
 from aba_proto import MatchReply, MatchRequest
+from aba_proto.keys import SPEC
 from aba_proto.language import TEMPLATES_HELP, LanguageError
+from aba_proto.messages import MATCH_METHODS
 
+from .errors import MatcherError, NoCandidatesError
 from .id_side import TaskSide
-from .matching import MatcherConfig, MatcherError, NoCandidatesError
+from .matching import MatcherConfig, MatchResult
 
 DEFAULT_CHECKPOINTS = Path("checkpoints")
 DEFAULT_DATA = Path("data")
+
+
+def labels_seen(side: TaskSide, req: MatchRequest) -> list[str]:
+    """Object labels visible in the query (sim: label ids present; cv: non-empty colour masks)."""
+    if req.backend == "sim" and req.segmentation:
+        return labels_in_view(req.segmentation, side.label_table)
+    seg = side.matcher("cv").segmenter("cv")
+    names = []
+    for img in req.images.values():
+        sm = seg.segment(np.asarray(img), None, None)
+        names += [lb for lb, m in sm.masks.items() if np.asarray(m).any()]
+    return sorted({n for n in names if n and n not in BASE_LABELS})  # scenery, not objects an expert talks about
+
+
+def match_aba(side: TaskSide, req: MatchRequest) -> tuple[MatchResult, list[str]]:
+    """ABA: functional alignment from the expert's description, segmented by ``req.backend``."""
+    if req.backend == "sim" and not req.segmentation:
+        raise RequestError("the sim backend needs the observation's segmentation", code="bad-request")
+    seg = req.segmentation if req.backend == "sim" else None
+    result = side.matcher(req.backend).match(req.images, seg, req.proprio, req.description or "pass", req.top_m,
+                                             plans_fn=side.plans_of, backend=req.backend)
+    return result, labels_seen(side, req)
+
+
+def match_policy_embed(side: TaskSide, req: MatchRequest) -> tuple[MatchResult, list[str]]:
+    """PolicyEmbed: cosine similarity of the policy embedding ``req.z`` within O_q."""
+    return side.matcher("sim").match_policy_embed(req.z, req.proprio, req.top_m, plans_fn=side.plans_of), []
+
+
+def match_dino_embed(side: TaskSide, req: MatchRequest) -> tuple[MatchResult, list[str]]:
+    """DINOEmbed: cosine similarity of frozen image features of ``req.images`` within O_q."""
+    extractor, feats = side.features()
+    q = extractor({c: np.asarray(req.images[c])[None] for c in sorted(req.images)})[0]
+    result = side.matcher("sim").match_features(q, lambda rows: feats[rows], req.proprio, req.top_m,
+                                                plans_fn=side.plans_of)
+    return result, []
+
+
+#: a ``MatchRequest.method``'s handler: (the ranked candidates, the object labels in view)
+Handler = Callable[[TaskSide, MatchRequest], tuple[MatchResult, list[str]]]
+HANDLERS: dict[str, Handler] = {
+    "aba": match_aba,
+    "policy-embed": match_policy_embed,
+    "dino-embed": match_dino_embed,
+}
+if set(HANDLERS) != set(MATCH_METHODS):
+    raise RuntimeError(f"the matcher's handlers {sorted(HANDLERS)} must be exactly MATCH_METHODS {MATCH_METHODS}")
 
 
 class MatcherService(Service):
@@ -46,8 +97,6 @@ class MatcherService(Service):
                  preload: tuple[str, ...] = (), feature_backbone: str = "efficientnet-lite0",
                  feature_weights: Path | None = None, slow_ms: float = 0.0) -> None:
         super().__init__(transport, namespace, instance_id, workers=1)
-        from aba.domain.catalog import load_catalog
-
         self.root, self.data = Path(checkpoints), Path(data)
         self.catalog = load_catalog(catalog or [])  # a CatalogError stops start-up with the file named
         self.label_table = self.catalog.labels()
@@ -70,7 +119,7 @@ class MatcherService(Service):
                 self.log.error("preloading %s failed: %s", task, exc)
                 with self._lock:
                     self._sides.pop(task, None)
-        self.queryable(self.keys.matcher_match(self.instance_id), MatchRequest, self._match)
+        self.queryable(SPEC.matcher_match, self._match, id=self.instance_id)
 
     def extra_stats(self) -> dict[str, float]:
         lat = self._latency[-200:]
@@ -89,17 +138,6 @@ class MatcherService(Service):
                     raise RequestError(f"no usable ID side for {task}: {exc}", code="unavailable") from None
             return self._sides[task]
 
-    def _labels_seen(self, side: TaskSide, req: MatchRequest) -> list[str]:
-        """Object labels visible in the query (sim: label ids present; cv: non-empty colour masks)."""
-        if req.backend == "sim" and req.segmentation:
-            return labels_in_view(req.segmentation, self.label_table)
-        seg = side.matcher("cv").segmenter("cv")
-        names = []
-        for img in req.images.values():
-            sm = seg.segment(np.asarray(img), None, None)
-            names += [lb for lb, m in sm.masks.items() if np.asarray(m).any()]
-        return sorted({n for n in names if n and n not in BASE_LABELS})  # scenery, not objects an expert talks about
-
     def _match(self, req: MatchRequest | None) -> MatchReply:
         assert req is not None
         t0 = time.perf_counter()
@@ -107,24 +145,7 @@ class MatcherService(Service):
             time.sleep(self.slow_ms / 1e3)
         side = self.side(req.task)
         try:
-            if req.method == "aba":
-                if req.backend == "sim" and not req.segmentation:
-                    raise RequestError("the sim backend needs the observation's segmentation", code="bad-request")
-                matcher = side.matcher(req.backend)
-                seg = req.segmentation if req.backend == "sim" else None
-                result = matcher.match(req.images, seg, req.proprio, req.description or "pass", req.top_m,
-                                       plans_fn=side.plans_of, backend=req.backend)
-                labels = self._labels_seen(side, req)
-            elif req.method == "policy-embed":
-                result = side.matcher("sim").match_policy_embed(req.z, req.proprio, req.top_m, plans_fn=side.plans_of)
-                labels = []
-            else:  # dino-embed
-                extractor, feats = side.features()
-                cams = sorted(req.images)
-                q = extractor({c: np.asarray(req.images[c])[None] for c in cams})[0]
-                result = side.matcher("sim").match_features(q, lambda rows: feats[rows], req.proprio, req.top_m,
-                                                            plans_fn=side.plans_of, method="dino_embed")
-                labels = []
+            result, labels = HANDLERS[req.method](side, req)  # MatchRequest checks method ∈ MATCH_METHODS
         except LanguageError as exc:
             raise RequestError(f"the description does not parse: {exc}\n{TEMPLATES_HELP}",
                                code="bad-description") from None

@@ -10,23 +10,12 @@ import pytest
 
 from aba.domain.mask_index import index_from_label_images
 from aba_proto.language import Correspondence, Feature
-from services.matcher.matching import (
-    BandMasks,
-    Matcher,
-    MatcherConfig,
-    MatcherError,
-    NoCandidatesError,
-    ProprioMetric,
-    QueryMasks,
-    TrajectoryTable,
-    alignment_scores,
-    behaviour_modes,
-    cosine_scores,
-    iou,
-    mode_entropy,
-    proprio_filter,
-    region_mask,
-)
+from services.matcher.alignment import BandMasks, QueryMasks, alignment_scores, iou, region_mask
+from services.matcher.baselines import cosine_scores
+from services.matcher.errors import MatcherError, NoCandidatesError
+from services.matcher.matching import Matcher, MatcherConfig
+from services.matcher.modes import behaviour_modes, mode_entropy
+from services.matcher.proprio import ProprioMetric, TrajectoryTable, proprio_filter
 from services.matcher.segmentation import SegmentMap
 
 TABLE = {0: "background", 1: "table", 2: "robot", 3: "wiper", 4: "mug", 10: "pen", 11: "marker", 12: "pencil"}
@@ -249,14 +238,14 @@ def test_baselines_within_o_q() -> None:
     m = Matcher(_index(rows), proprio, np.arange(n), np.zeros(n, int), task="object-in-cup", label_table=TABLE,
                 z=z, config=MatcherConfig(lambda_q=0.05))
     r = m.match_policy_embed(np.array([0.0, 1.0, 0.0]), proprio_at(0.0), top_m=1)
-    assert r.method == "policy_embed" and list(r.traj_ids) == [2, 1, 0]  # 3 is outside λ_q
+    assert r.method == "policy-embed" and list(r.traj_ids) == [2, 1, 0]  # 3 is outside λ_q
     assert r.scores[0] == pytest.approx(1.0) and r.scores[1] == pytest.approx(0.8)
     tokens = np.zeros((n, 3, 2), dtype=np.float32)  # class token + 2 patch tokens
     tokens[:, :, 0] = 1.0
     tokens[1, 1:] = (0.0, 1.0)
     q = tokens[1].copy()
     r = m.match_features(q, tokens, proprio_at(0.0))
-    assert r.method == "dino_embed" and r.traj_ids[0] == 1 and r.scores[0] == pytest.approx(1.0)
+    assert r.method == "dino-embed" and r.traj_ids[0] == 1 and r.scores[0] == pytest.approx(1.0)
     assert r.scores[1] == pytest.approx(1 / 3)  # class token alike, patches orthogonal
     assert cosine_scores(np.array([1.0, 0.0]), np.array([[2.0, 0.0], [0.0, 3.0]])).tolist() == [1.0, 0.0]
     with pytest.raises(MatcherError):
