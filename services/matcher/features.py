@@ -1,5 +1,5 @@
-"""Frozen foundation-model features for the DINOEmbed baseline (paper: cosine retrieval of frozen DINOv2
-class-token + patch features within the proprio-filtered candidate set O_q).
+"""Frozen foundation-model image features for the DINOEmbed baseline (paper: cosine retrieval of
+frozen DINOv2 class-token + patch features within the proprio-filtered candidate set O_q).
 
 DINOv2 weights cannot be downloaded here, so there are two backbones:
 
@@ -15,11 +15,11 @@ DINOv2 weights cannot be downloaded here, so there are two backbones:
   timm only builds the architecture (``pretrained=False``; nothing is ever downloaded). Features: the
   final-norm class token and patch tokens (register tokens dropped). D = 384 for ViT-S/14.
 
-Token layout (compatible with ``services.matcher.matching.cosine_scores``, the mean over tokens of
-the per-token cosine). For each camera, in sorted camera order (``front``, ``wrist``), ``1 + g²``
-tokens: a global token (EfficientNet: the spatial mean of the map; DINOv2: the class token), then
-the ``g × g`` grid (default g = 2) of area-average-pooled patch tokens in row-major order (top-left
-first). ``P = n_cams · (1 + g²)``:
+Token layout (compatible with ``services.matcher.baselines.cosine_scores``, the mean over tokens
+of the per-token cosine). For each camera, in sorted camera order (``front``, ``wrist``),
+``1 + g²`` tokens: a global token (EfficientNet: the spatial mean of the map; DINOv2: the class
+token), then the ``g × g`` grid (default g = 2) of area-average-pooled patch tokens in row-major
+order (top-left first). ``P = n_cams · (1 + g²)``:
 
 ===================================  ============  ====  =========================================
 backbone (defaults)                  input         map   tokens (B, P, D)
@@ -28,46 +28,28 @@ efficientnet-lite0 (stand-in)        96→128 px     4×4   (B, 10, 320): 2 cams
 dinov2 ViT-S/14                      96→224 px     16×16 (B, 10, 384): 2 cams × (class + 2×2)
 ===================================  ============  ====  =========================================
 
-Why 320 × (1 + 2×2) per camera: the bank is float16 and must stay ≤ ~150 MB for object-in-cup
-(20 644 rows): 20 644 · 10 · 320 · 2 B = 132 MB (sweep-trash, 7 034 rows: 45 MB). The 1 280-d head
-would only allow one token per camera, and a 3×3 grid of 320-d tokens would need 264 MB. (ViT-S/14:
-158 MB for cup; a ViT-B (768-d) bank would need ``grid=1``.)
+Why 320 × (1 + 2×2) per camera: the ID bank (``services.matcher.feature_bank``) is float16 and
+must stay ≤ ~150 MB for object-in-cup (20 644 rows): 20 644 · 10 · 320 · 2 B = 132 MB
+(sweep-trash, 7 034 rows: 45 MB). The 1 280-d head would only allow one token per camera, and a
+3×3 grid of 320-d tokens would need 264 MB. (ViT-S/14: 158 MB for cup; a ViT-B (768-d) bank
+would need ``grid=1``.)
 
 Preprocessing: the 96×96 uint8 RGB frames are resized bilinearly (antialiased) to the backbone's
-input size: 128 px for EfficientNet-Lite0 (the net is trained at 224; 128 gives a clean 4×4 stride-32
-map that pools into 2×2 quadrants, at ~3× the cost of 96 px — 224 px would be another 3×), 224 px
-(16×16 patches of 14) for DINOv2. Normalisation: DINOv2 uses the ImageNet mean/std; the EfficientNet-Lite
-weights are a conversion of Google's TF-Lite models, whose ImageNet training preprocessing is
-(x − 127) / 128 (``efficientnet_lite_builder.MEAN_RGB/STDDEV_RGB``), so that is used for them (checked
-on natural images: it gives the more confident correct ImageNet labels of the two).
+input size: 128 px for EfficientNet-Lite0 (the net is trained at 224; 128 gives a clean 4×4
+stride-32 map that pools into 2×2 quadrants, at a fraction of the cost of 224 px), 224 px
+(16×16 patches of 14) for DINOv2. Normalisation: DINOv2 uses the ImageNet mean/std; the
+EfficientNet-Lite weights are a conversion of Google's TF-Lite models, whose ImageNet training
+preprocessing is (x − 127) / 128 (``efficientnet_lite_builder.MEAN_RGB/STDDEV_RGB``), so that is
+used for them.
 
-Inference: eval mode, ``torch.no_grad``, CPU, float32; EfficientNet's batch norms are folded into the
-convolutions and it runs channels-last (2–3× faster on CPU, same output to ~1e-5). The module never
-changes torch's thread count (callers set it; the measurements below used 2 threads).
-
-Measured on this 2-core machine, torch threads = 2, shared with other jobs (so wall-clock rates vary
-2–3×; "CPU" = rows per 2 CPU-seconds, i.e. the uncontended rate): EfficientNet-Lite0 at 128 px
-37–67 rows/s wall when lightly loaded, 17–19 under load average 5–9, ~85 CPU (a row = 2 camera
-frames); at 96 px ~2.5× faster (99–116 wall, ~165 CPU) with slightly worse temporal retrieval;
-ViT-S/14 at 224 px ~5–7 rows/s, at 112 px 13–31 rows/s. The sweep-trash bank (7 034 rows, 45 MB)
-took 425 s under heavy load (≈ 2 min unloaded); object-in-cup (20 644 rows, 132 MB) ≈ 4–6 min unloaded.
-
-``build_feature_bank`` runs the extractor over every row of a replay buffer
-(``services.sim.collect.load_replay_buffer``: ``data/img_<cam>``) in chunks and returns
-``(N, P, D)`` float16 in dataset order; ``load_or_build_feature_bank`` caches it next to the dataset
-(``<dataset>.<slug(backbone)>-features.npz``, uncompressed, JSON meta: rows, episode-ends digest, the
-extractor's name and configuration, weights sha256, cameras) and rebuilds when any of those differ.
+Inference: eval mode, ``torch.no_grad``, CPU, float32; EfficientNet's batch norms are folded into
+the convolutions and it runs channels-last (faster on CPU, the same output to ~1e-5). The module
+never changes torch's thread count (callers set it).
 """
 
 from __future__ import annotations
 
 import hashlib
-import json
-import logging
-import os
-import re
-import time
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -76,11 +58,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from aba.domain.mask_index import episode_digest
-
-log = logging.getLogger(__name__)
-
-FEATURES_VERSION = 1
 STANDIN_NAME = "efficientnet-lite0 (ImageNet; stand-in for DINOv2)"
 DEFAULT_DINOV2 = "vit_small_patch14_dinov2"
 BACKBONES = ("efficientnet-lite0", "dinov2", "dinov2:<timm-model-name>")
@@ -92,11 +69,6 @@ TFLITE_STD = (128.0 / 255, 128.0 / 255, 128.0 / 255)
 
 class FeatureError(ValueError):
     """Unknown backbone, unusable weights file, bad input images, or a feature bank of another dataset."""
-
-
-def slug(text: str) -> str:
-    """``"dinov2:vit_small_patch14_dinov2"`` → ``"dinov2-vit-small-patch14-dinov2"``."""
-    return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")
 
 
 def _sha256(path: Path) -> str:
@@ -131,7 +103,6 @@ def _read_state_dict(path: Path) -> dict[str, torch.Tensor]:
     return dict(sd)
 
 
-# ----------------------------------------------------------------------------- extractors
 class FeatureExtractor:
     """Frozen image features: ``extractor({cam: (B, H, W, 3) uint8}) -> (B, P, D) float32``.
 
@@ -336,151 +307,6 @@ def make_extractor(backbone: str = "efficientnet-lite0", weights: Path | str | N
     raise FeatureError(f"unknown backbone {spec!r}; known: {', '.join(BACKBONES)}")
 
 
-# ----------------------------------------------------------------------------- the ID feature bank
-def dataset_cameras(buf: Any) -> list[str]:
-    """The cameras of a replay buffer (``data/img_<cam>`` arrays), sorted."""
-    return sorted(k[len("img_"):] for k in buf.data if k.startswith("img_"))
-
-
-def _expect(buf: Any, extractor: FeatureExtractor) -> dict[str, Any]:
-    cams = dataset_cameras(buf)
-    return {"version": FEATURES_VERSION, "rows": int(buf.n_steps), "episodes_digest": episode_digest(buf.episode_ends),
-            "cameras": cams, "shape": [len(cams) * extractor.tokens_per_camera, extractor.dim], **extractor.config}
-
-
-def _progress(enabled: bool, description: str, total: int) -> Any:
-    if not enabled:
-        return None
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
-    p = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                 TextColumn("{task.fields[rate]} rows/s"),
-                 TimeElapsedColumn(), TimeRemainingColumn())
-    p.start()
-    p.add_task(description, total=total, rate="  -")
-    return p
-
-
-def build_feature_bank(dataset: str | Path, extractor: FeatureExtractor, out: Path | str | None = None,
-                       batch_size: int = 64, progress: bool = True) -> np.ndarray:
-    """Features of every row of a replay buffer, in dataset order: ``(N, P, D)`` float16.
-
-    Reads ``data/img_<cam>`` in chunks of ``batch_size`` rows; ``out``: also save there (``.npz``,
-    see ``save_feature_bank``); ``progress``: a rich progress bar.
-    """
-    from aba.domain.replay_buffer import ReplayBuffer
-
-    t0 = time.perf_counter()
-    dataset = Path(dataset)
-    buf = ReplayBuffer.open(dataset)
-    cams = dataset_cameras(buf)
-    if not cams:
-        raise FeatureError(f"{dataset}: no data/img_<camera> arrays")
-    n = buf.n_steps
-    bank = np.empty((n, len(cams) * extractor.tokens_per_camera, extractor.dim), dtype=np.float16)
-    bar = _progress(progress, f"features {dataset.name}", n)
-    try:
-        for lo in range(0, n, max(1, int(batch_size))):
-            hi = min(n, lo + max(1, int(batch_size)))
-            bank[lo:hi] = extractor({c: np.asarray(buf.data[f"img_{c}"][lo:hi]) for c in cams})
-            if bar is not None:
-                rate = hi / max(time.perf_counter() - t0, 1e-9)
-                bar.update(bar.task_ids[0], completed=hi, rate=f"{rate:5.0f}")
-    finally:
-        if bar is not None:
-            bar.stop()
-    build_s = time.perf_counter() - t0
-    log.info("features of %s: %d rows → %s float16 (%.1f MB) with %s in %.1f s (%.0f rows/s)", dataset, n,
-             bank.shape, bank.nbytes / 1e6, extractor.name, build_s, n / max(build_s, 1e-9))
-    if out is not None:
-        meta = dict(_expect(buf, extractor), dataset=str(dataset), build_s=round(build_s, 2))
-        save_feature_bank(out, bank, meta)
-    return bank
-
-
-def save_feature_bank(path: Path | str, bank: np.ndarray, meta: dict[str, Any]) -> Path:
-    """Write ``bank`` and its JSON ``meta`` to one uncompressed ``.npz`` (atomically)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            np.savez(f, features=np.asarray(bank, dtype=np.float16), meta=np.array(json.dumps(meta)))
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
-
-
-def load_feature_bank(path: Path | str, expect: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
-    """``(features, meta)`` of a saved bank; ``FeatureError`` if it is missing, unreadable, or any key of
-    ``expect`` differs from its meta."""
-    path = Path(path)
-    if not path.is_file():
-        raise FeatureError(f"{path}: feature bank not found")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            meta = json.loads(str(z["meta"]))
-            feats = z["features"]
-    except Exception as exc:
-        raise FeatureError(f"{path}: unreadable feature bank ({exc})") from exc
-    for k, v in (expect or {}).items():
-        if meta.get(k) != v:
-            raise FeatureError(f"{path}: made for something else ({k} {meta.get(k)!r} != {v!r})")
-    if list(feats.shape[1:]) != list(meta.get("shape", feats.shape[1:])) or len(feats) != meta.get("rows", len(feats)):
-        raise FeatureError(f"{path}: features {feats.shape} disagree with the meta")
-    return feats, meta
-
-
-def default_cache_path(dataset: str | Path, extractor: FeatureExtractor) -> Path:
-    dataset = Path(dataset)
-    return dataset.with_name(f"{dataset.name}.{slug(extractor.backbone)}-features.npz")
-
-
-def load_or_build_feature_bank(dataset: str | Path, extractor: FeatureExtractor, cache: Path | str | None = None,
-                               progress: bool = True) -> np.ndarray:
-    """The ID feature bank of ``dataset`` from ``cache`` (default ``<dataset>.<slug(backbone)>-features.npz``
-    next to it) when its meta matches the dataset (rows, episode-ends digest, cameras) and the
-    extractor (name, configuration, weights), else built and written there."""
-    from aba.domain.replay_buffer import ReplayBuffer
-
-    dataset = Path(dataset)
-    cache = Path(cache) if cache is not None else default_cache_path(dataset, extractor)
-    expect = _expect(ReplayBuffer.open(dataset), extractor)
-    if cache.is_file():
-        try:
-            return load_feature_bank(cache, expect)[0]
-        except FeatureError as exc:
-            log.warning("rebuilding the feature bank: %s", exc)
-    return build_feature_bank(dataset, extractor, out=cache, progress=progress)
-
-
-def ensure_feature_banks(tasks: Sequence[str], data: Path | str = Path("data"), backbone: str = "efficientnet-lite0",
-                         weights: Path | str | None = None, progress: bool = True) -> dict[str, Path]:
-    """Build (or check) the DINOEmbed ID feature bank of each task's dataset once, before any
-    matcher worker needs it: a worker builds it lazily on its first dino-embed request, which
-    holds that single-threaded worker for minutes (every request behind it times out) and, with
-    several workers, builds it once per worker. Returns task → cache path. Raises ``FeatureError``
-    when a dataset is missing (run ``aba collect``)."""
-    extractor = make_extractor(backbone, weights)
-    out = {}
-    for task in tasks:
-        dataset = Path(data) / f"{task}.zarr"
-        if not dataset.exists():
-            raise FeatureError(f"dino-embed needs the dataset {dataset} to compute ID features (run `aba collect "
-                               f"--task {task}`)")
-        load_or_build_feature_bank(dataset, extractor, progress=progress)
-        out[task] = default_cache_path(dataset, extractor)
-    return out
-
-
 __all__ = [
     "BACKBONES",
     "STANDIN_NAME",
@@ -488,13 +314,5 @@ __all__ = [
     "EfficientNetLiteExtractor",
     "FeatureError",
     "FeatureExtractor",
-    "build_feature_bank",
-    "dataset_cameras",
-    "default_cache_path",
-    "ensure_feature_banks",
-    "load_feature_bank",
-    "load_or_build_feature_bank",
     "make_extractor",
-    "save_feature_bank",
-    "slug",
 ]

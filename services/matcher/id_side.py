@@ -9,8 +9,9 @@ From the task's checkpoint folder (``<checkpoints>/<task>/``):
   ``services.matcher.index``), built by ``aba bank``; when it is absent the index is built from the
   dataset ``<data>/<task>.zarr`` (and cached next to it).
 
-The DINOEmbed features (``services.matcher.features``) are computed from the dataset's images on
-first use and cached next to the dataset (they are too large to ship).
+The DINOEmbed features (``services.matcher.features``, ``services.matcher.feature_bank``) are
+computed from the dataset's images on first use and cached next to the dataset (they are too
+large to ship).
 
 ``z_hat(rows)`` is the intervention's ẑ: the mean over the retrieved rows of their embedding
 histories (To, D), oldest first.
@@ -30,8 +31,10 @@ from aba.domain.embedding_bank import EmbeddingBank, load_bank
 from aba.domain.mask_index import MaskIndexError, episode_digest, load_index
 from aba.domain.plan_bank import load_plans
 
+from .errors import MatcherError
 from .index import load_or_build_index
-from .matching import Matcher, MatcherConfig, MatcherError
+from .matching import Matcher, MatcherConfig
+from .segmentation import make_segmenter
 
 log = logging.getLogger(__name__)
 BACKENDS = ("sim", "cv")
@@ -97,8 +100,6 @@ class TaskSide:
                     index = load_or_build_index(self.dataset, backend=backend)
                     if len(index) != len(self.bank):
                         raise MatcherError(f"{self.dataset} has {len(index)} rows, the bank {len(self.bank)}") from None
-                from .segmentation import make_segmenter
-
                 seg = make_segmenter(backend, task=self.task, label_table=self.label_table, catalog=self.catalog)
                 self._matchers[backend] = Matcher(index, self.bank.proprio, self.bank.episode, self.bank.step,
                                                   task=self.task, label_table=self.label_table, z=self.bank.z,
@@ -110,7 +111,9 @@ class TaskSide:
         """(extractor, ID features (N, P, D)) for DINOEmbed; computed from the dataset on first use."""
         with self._lock:
             if self._features is None:
-                from .features import load_or_build_feature_bank, make_extractor
+                # torch and the backbones load with the first dino-embed request, not with this module
+                from .feature_bank import load_or_build_feature_bank
+                from .features import make_extractor
 
                 if not self.dataset.exists():
                     raise MatcherError(f"dino-embed needs the dataset {self.dataset} to compute ID features "

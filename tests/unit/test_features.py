@@ -1,4 +1,5 @@
-"""Frozen features for the DINOEmbed baseline (services.matcher.features): small synthetic images only."""
+"""Frozen features for the DINOEmbed baseline (services.matcher.features, services.matcher.feature_bank):
+small synthetic images only."""
 
 from __future__ import annotations
 
@@ -8,18 +9,16 @@ import numpy as np
 import pytest
 import torch
 
+from services.matcher import feature_bank
 from services.matcher import features as fx
-from services.matcher.features import (
-    STANDIN_NAME,
-    FeatureError,
-    FeatureExtractor,
+from services.matcher.baselines import cosine_scores
+from services.matcher.feature_bank import (
     build_feature_bank,
     default_cache_path,
     load_feature_bank,
     load_or_build_feature_bank,
-    make_extractor,
 )
-from services.matcher.matching import cosine_scores
+from services.matcher.features import STANDIN_NAME, FeatureError, FeatureExtractor, make_extractor
 from services.policy.synthetic import write_synthetic_dataset
 
 TINY_VIT = {"embed_dim": 48, "depth": 2, "num_heads": 2}
@@ -181,7 +180,7 @@ def test_feature_bank_cache_round_trip(tmp_path: Path, standin: FeatureExtractor
         raise AssertionError("rebuilt a valid cache")
 
     with monkeypatch.context() as m:
-        m.setattr(fx, "build_feature_bank", no_build)
+        m.setattr(feature_bank, "build_feature_bank", no_build)
         assert np.array_equal(load_or_build_feature_bank(ds, standin, progress=False), bank)
 
     # another dataset at the same path: the episodes digest / rows differ → rebuilt
