@@ -9,6 +9,7 @@ import pytest
 
 from aba.app.bench_matcher import dataset_frames, evaluate_segmenter
 from aba.domain.mask_index import MaskIndexError, bbox_of, index_from_label_images, load_index
+from services.matcher.colour_model import task_labels
 from services.matcher.index import build_index
 from services.matcher.segmentation import (
     ColourSegmenter,
@@ -16,7 +17,6 @@ from services.matcher.segmentation import (
     SegmentMap,
     SimSegmenter,
     make_segmenter,
-    task_labels,
 )
 
 TABLE = {0: "background", 1: "table", 2: "robot", 3: "wiper", 4: "mug", 10: "pen", 11: "marker"}
