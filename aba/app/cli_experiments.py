@@ -42,7 +42,8 @@ def _ensure_features(method: str, task: str) -> None:
     """Build the frozen-feature ID bank before the system starts: a matcher building it on its
     first request would hold every request behind it."""
     if methods.get(method).needs_features:
-        from services.matcher.features import FeatureError, ensure_feature_banks
+        from services.matcher.feature_bank import ensure_feature_banks
+        from services.matcher.features import FeatureError
 
         try:
             ensure_feature_banks([task])

@@ -203,7 +203,8 @@ def _build_feature_banks(pending: list[Job]) -> None:
     on its first request would hold every request behind it."""
     tasks = sorted({j.task for j in pending if methods.get(j.method).needs_features})
     if tasks:
-        from services.matcher.features import FeatureError, ensure_feature_banks
+        from services.matcher.feature_bank import ensure_feature_banks
+        from services.matcher.features import FeatureError
 
         try:
             ensure_feature_banks(tasks)

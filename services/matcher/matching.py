@@ -31,6 +31,7 @@ import numpy as np
 from aba.domain.catalog import FIXTURES
 from aba.domain.mask_index import MaskIndex
 from aba.domain.replay_buffer import ReplayBuffer
+from aba.runtime.settings import setting, validate
 from aba_proto.language import Correspondence, parse
 
 from .alignment import BandMasks, QueryMasks, alignment_scores, rank
@@ -75,17 +76,22 @@ class MatchResult:
 
 @dataclass(frozen=True)
 class MatcherConfig:
-    """The matcher's parameters (see the step modules for their meaning)."""
+    """The matcher's parameters (see the step modules for their meaning), validated on construction."""
 
-    lambda_q: float | None = 0.10  # m; None = no threshold
+    lambda_q: float | None = setting(0.10, "proprioceptive filter radius λ_q in metres (unset: no filter)",
+                                     min=0.001, max=10.0)
     metric: ProprioMetric = field(default_factory=ProprioMetric)
-    on_empty: str = "relax"  # or "error"
-    edge_band: float = 1.0 / 16.0  # band width b as a fraction of the image width
+    on_empty: str = setting("relax", "an empty O_q: keep every trajectory's nearest row (relax) or refuse the "
+                            "request (error)", choices=("relax", "error"))
+    edge_band: float = setting(1.0 / 16.0, "edge band width b as a fraction of the image width", min=1e-3, max=0.5)
     camera_weights: Mapping[str, float] | None = None  # None: every indexed camera, weight 1
-    n_clusters: int = 2
-    kmeans_seed: int = 0
-    plan_w_rot: float = 0.05
-    mode_cache: int = 16  # cached mode labelings (keyed by the candidate rows)
+    n_clusters: int = setting(2, "behaviour modes n_c", min=1, max=16, flag="--clusters")
+    kmeans_seed: int = setting(0, "K-means seed of the behaviour modes", min=0)
+    plan_w_rot: float = setting(0.05, "weight of the plans' rotation against their position in the modes", min=0.0)
+    mode_cache: int = setting(16, "cached mode labelings (keyed by the candidate rows)", min=0, max=4096)
+
+    def __post_init__(self) -> None:
+        validate(self)
 
 
 class Matcher:
@@ -125,9 +131,7 @@ class Matcher:
         buf = ReplayBuffer.open(dataset)
         index = index or load_or_build_index(dataset)
         proprio = np.asarray(buf.data["state"][:])
-        episode = np.searchsorted(buf.episode_ends, np.arange(buf.n_steps), side="right")
-        starts = np.concatenate([[0], buf.episode_ends[:-1]])
-        step = np.arange(buf.n_steps) - starts[episode]
+        episode, step = buf.episode_index()
         return cls(index, proprio, episode, step, task=str(buf.attrs["task"]), label_table=buf.labels,
                    config=config)
 

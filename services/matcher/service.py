@@ -27,6 +27,7 @@ import numpy as np
 
 from aba.domain.catalog import BASE_LABELS, labels_in_view, load_catalog
 from aba.runtime.service import RequestError, Service, single_threaded_numerics
+from aba.runtime.settings import add_arguments, from_arguments
 from aba.runtime.transport import TransportConfig
 from aba_proto import MatchReply, MatchRequest
 from aba_proto.keys import SPEC
@@ -168,11 +169,7 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA,
                         help="folder with <task>.zarr datasets (only for dino-embed and missing indexes)")
     parser.add_argument("--catalog", action="append", type=Path, default=[], help="extra catalogue file (TOML/YAML)")
-    parser.add_argument("--lambda-q", type=float, default=MatcherConfig.lambda_q,
-                        help="proprioceptive filter radius λ_q in metres (default %(default)s)")
-    parser.add_argument("--on-empty", choices=("relax", "error"), default="relax",
-                        help="empty O_q: keep every trajectory's nearest row (relax) or refuse the request (error)")
-    parser.add_argument("--clusters", type=int, default=MatcherConfig.n_clusters, help="behaviour modes n_c")
+    add_arguments(parser, MatcherConfig, only=("lambda_q", "on_empty", "n_clusters"))
     parser.add_argument("--preload", action="append", default=None,
                         help="task to load at start-up (repeatable; default: every task with a checkpoint)")
     parser.add_argument("--no-preload", action="store_true", help="load tasks on first request")
@@ -183,15 +180,15 @@ def add_args(parser: argparse.ArgumentParser) -> None:
 
 
 def build(args: argparse.Namespace, transport: TransportConfig) -> MatcherService:
-    if args.lambda_q <= 0 or args.clusters < 1 or args.slow_ms < 0:
-        raise ValueError("--lambda-q must be > 0, --clusters >= 1 and --slow-ms >= 0")
+    if args.slow_ms < 0:
+        raise ValueError("--slow-ms must be >= 0")
     if args.no_preload:
         preload: tuple[str, ...] = ()
     elif args.preload:
         preload = tuple(args.preload)
     else:
         preload = tuple(sorted(p.name for p in args.checkpoints.glob("*") if (p / "plan_bank.npz").is_file()))
-    config = MatcherConfig(lambda_q=args.lambda_q, on_empty=args.on_empty, n_clusters=args.clusters)
+    config = from_arguments(MatcherConfig, args)
     return MatcherService(transport, args.namespace, args.instance_id, checkpoints=args.checkpoints, data=args.data,
                           catalog=args.catalog, config=config, preload=preload, feature_backbone=args.features,
                           feature_weights=args.feature_weights, slow_ms=args.slow_ms)

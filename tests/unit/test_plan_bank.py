@@ -10,8 +10,8 @@ import pytest
 
 from aba.domain.embedding_bank import load_bank
 from aba.domain.plan_bank import PLAN_FILE, PlanBankError, load_plans
+from services.matcher.errors import MatcherError
 from services.matcher.id_side import TaskSide, bank_episode_ends
-from services.matcher.matching import MatcherError
 from services.policy.bank_builder import build_bank, build_plan_bank, compute_plans
 from services.policy.checkpoint import load_policy
 from services.policy.synthetic import tiny_config, write_synthetic_dataset
