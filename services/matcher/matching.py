@@ -79,7 +79,7 @@ class MatcherConfig:
     """The matcher's parameters (see the step modules for their meaning), validated on construction."""
 
     lambda_q: float | None = setting(0.10, "proprioceptive filter radius λ_q in metres (unset: no filter)",
-                                     min=0.001, max=10.0)
+                                     min=1e-6)
     metric: ProprioMetric = field(default_factory=ProprioMetric)
     on_empty: str = setting("relax", "an empty O_q: keep every trajectory's nearest row (relax) or refuse the "
                             "request (error)", choices=("relax", "error"))
