@@ -171,6 +171,29 @@ app.command()(cli_experiments.demo)
 app.command("eval")(cli_experiments.evaluate)
 
 
+@app.command("release-check")
+def release_check(
+    records: Path = typer.Option(Path("docs") / "results" / "eval" / "records.jsonl", help="RESULTS.md's records"),
+    results_md: Path = typer.Option(Path("RESULTS.md"), help="the results report"),
+    checkpoints: Path = typer.Option(Path("checkpoints"), help="the shipped checkpoints (one folder per task)"),
+) -> None:
+    """Fail unless RESULTS.md was written from test-split rollouts of the shipped checkpoints."""
+    from .evaluate import read_records
+    from .release import release_problems
+
+    for path in (records, results_md):
+        if not path.is_file():
+            raise typer.BadParameter(f"{path}: no such file")
+    problems = release_problems(read_records(records), results_md.read_text(), checkpoints)
+    for p in problems[:20]:
+        console.print(f"[red]✗[/] {p}", markup=True)
+    if len(problems) > 20:
+        console.print(f"… and {len(problems) - 20} more")
+    if problems:
+        raise typer.Exit(1)
+    console.print(f"[green]✓[/] {results_md} comes from {records}: test-split rollouts of the shipped checkpoints")
+
+
 @app.command()
 def expert(
     templates: bool = typer.Option(False, "--templates", help="print the correspondence grammar and exit"),

@@ -25,6 +25,7 @@ from aba.runtime.transport import TransportError
 from .episode import AbaConfig, EpisodeRecord, summarise
 from .evaluate import (
     RECORDED_LOOP_SETTINGS,
+    TEST_LEDGER,
     EvalSettings,
     plan_jobs,
     read_invocations,
@@ -33,6 +34,7 @@ from .evaluate import (
 )
 from .experiment import InputError, System, SystemOptions, check_inputs, command_line
 from .options import with_settings
+from .release import ReleaseError
 
 console = Console(highlight=False)
 METHOD_HELP = ", ".join(methods.NAMES)
@@ -174,7 +176,11 @@ def _report(jobs: list, out: Path, report_only: bool, results_md: Path, figures:
                if (r["key"] in wanted) or (report_only and (r["task"], r["condition"], r["variant"]) in cells)]
     if not records:
         raise typer.BadParameter(f"no records in {out / 'records.jsonl'}", param_hint="--out")
-    path = write_report(records, results_md, figures, command=command_line(), invocations=read_invocations(out))
+    try:
+        path = write_report(records, results_md, figures, command=command_line(), invocations=read_invocations(out))
+    except ReleaseError as exc:
+        console.print(f"[red]error:[/] {exc}")
+        raise typer.Exit(1) from None
     console.print(f"report: {path}; figures and tables in {figures}")
 
 
@@ -192,6 +198,7 @@ def evaluate(
     report_only: bool = typer.Option(False, "--report-only", help="only write the report from existing records"),
     results_md: Path = typer.Option(Path("RESULTS.md"), help="where --report writes the results report"),
     figures: Path = typer.Option(Path("docs") / "results" / "eval", help="where --report writes PNGs and CSVs"),
+    ledger: Path = typer.Option(TEST_LEDGER, help="the test-split ledger: each test seed once per checkpoint"),
     settings: EvalSettings = EvalSettings(),
     config: AbaConfig = AbaConfig(),
 ) -> None:
@@ -199,7 +206,7 @@ def evaluate(
     tasks = tasks or list(TASKS)
     names = method_names or list(methods.NAMES)
     _check_eval_inputs(tasks, conditions, names, catalog or [], expert_file or [])
-    jobs = plan_jobs(tasks, conditions, names, settings.episodes, settings.seed, catalog or [])
+    jobs = plan_jobs(tasks, conditions, names, settings.episodes, settings.first_seed, catalog or [])
 
     def _interrupt(*_: object) -> None:
         raise KeyboardInterrupt  # SIGTERM stops the evaluation like Ctrl-C: workers ended, records kept
@@ -209,7 +216,7 @@ def evaluate(
         loop: dict[str, Any] = {k: getattr(config, k) for k in RECORDED_LOOP_SETTINGS}
         try:
             records = run_eval(jobs, out, settings, checkpoints, catalog or [], expert_file or [], console=console,
-                               loop=loop)
+                               loop=loop, ledger=ledger)
         except RuntimeError as exc:
             console.print(f"[red]{exc}[/]")
             raise typer.Exit(1) from None

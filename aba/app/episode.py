@@ -64,6 +64,7 @@ class EpisodeRecord:
     ood_scores: list[float] = field(default_factory=list)  # the detector's score per chunk (threshold: ood_threshold)
     ood_threshold: float = float("nan")
     backend: str = ""
+    split: str = ""  # the seed's split (aba.domain.seeds): validation, test or other
 
     def to_json(self) -> dict:
         return asdict(self)

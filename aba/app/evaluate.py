@@ -30,9 +30,12 @@ from pathlib import Path
 from typing import Any
 
 from aba.domain import methods
+from aba.domain.seeds import ROLLOUT_SPLITS, TEST, get_split, split_of
 from aba.runtime.settings import setting, validate
 
 RECORDS_FILE = "records.jsonl"
+#: every test-split rollout ever run, per checkpoint: a test seed is used once per checkpoint
+TEST_LEDGER = Path("docs") / "results" / "test-ledger.jsonl"
 
 
 @dataclass(frozen=True)
@@ -40,7 +43,10 @@ class EvalSettings:
     """How a protocol run runs, validated on construction."""
 
     episodes: int = setting(10, "rollouts per condition and method (the paper: 10)", min=1, max=1000)
-    seed: int = setting(1000, "seed of the first rollout (the same seeds for every method)", min=0)
+    split: str = setting("validation", "seed split: validation (every choice) or test (the report only, once "
+                         "per checkpoint)", choices=tuple(ROLLOUT_SPLITS))
+    seed: int | None = setting(None, "seed of the first rollout, inside the split (unset: the split's first); "
+                               "the same seeds for every method", min=0)
     workers: int = setting(2, "parallel worker processes, each with its own services", min=1, max=16)
     max_minutes: float | None = setting(None, "stop (resumably) after this long", min=0.1)
     lambda_q: float | None = setting(None, "ablation: the matcher's proprioceptive filter radius λ_q (m) "
@@ -48,6 +54,11 @@ class EvalSettings:
 
     def __post_init__(self) -> None:
         validate(self)
+        get_split(self.split).check(self.first_seed, self.episodes)
+
+    @property
+    def first_seed(self) -> int:
+        return get_split(self.split).start if self.seed is None else self.seed
 
 
 @dataclass(frozen=True)
@@ -226,10 +237,42 @@ def _stop(procs: list, jq: mp.Queue) -> None:
     jq.cancel_join_thread()
 
 
+def read_ledger(path: Path) -> set[tuple[str, str]]:
+    """(policy sha256 prefix, job key) of every test-split rollout in the ledger at ``path``."""
+    if not path.is_file():
+        return set()
+    out = set()
+    for line in path.read_text().splitlines():
+        try:
+            e = json.loads(line)
+            out.add((str(e["policy"]["sha256"]), str(e["key"])))
+        except (ValueError, KeyError, TypeError):
+            continue  # a torn last line
+    return out
+
+
+def refuse_reused_test_seeds(pending: list[Job], ledger: Path, checkpoints: Path) -> None:
+    """A test seed runs once per checkpoint: refuse jobs the ledger has for the same policy."""
+    used = read_ledger(ledger)
+    again = [j.key for j in pending if split_of(j.seed) == TEST.name
+             and (policy_identity(checkpoints / j.task).get("sha256", ""), j.key) in used]
+    if again:
+        raise RuntimeError(f"{len(again)} test rollouts were already run with these checkpoints ({ledger}), e.g. "
+                           f"{again[0]}: the test seeds are used once per checkpoint (tune on --split validation)")
+
+
+def _append_line(path: Path, entry: dict[str, Any]) -> None:
+    with path.open("a") as f:
+        f.write(json.dumps(entry) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
 def _collect(procs: list, rq: mp.Queue, path: Path, done: set[str], total: int, console: Any,
-             max_wall_s: float | None, t0: float) -> tuple[int, str | None]:
+             max_wall_s: float | None, t0: float, ledger: Path) -> tuple[int, str | None]:
     """Append each finished record to ``path`` (one line, flushed and fsynced) as the workers
-    report them → (records written, why the run stopped early or None)."""
+    report them, and a test-split one to the ``ledger`` → (records written, why the run stopped
+    early or None)."""
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -259,6 +302,9 @@ def _collect(procs: list, rq: mp.Queue, path: Path, done: set[str], total: int, 
                 f.write(json.dumps(payload) + "\n")
                 f.flush()
                 os.fsync(f.fileno())
+                if payload.get("split") == TEST.name:
+                    ledger.parent.mkdir(parents=True, exist_ok=True)
+                    _append_line(ledger, {k: payload.get(k) for k in ("key", "policy", "success")})
                 done.add(payload["key"])
                 finished += 1
                 bar.advance(task)
@@ -267,12 +313,13 @@ def _collect(procs: list, rq: mp.Queue, path: Path, done: set[str], total: int, 
 
 def run_eval(jobs: list[Job], out: Path, settings: EvalSettings | None = None, checkpoints: Path = Path("checkpoints"),
              catalog: Sequence[Path] = (), expert_file: Sequence[Path] = (), console: Any = None,
-             loop: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+             loop: dict[str, Any] | None = None, ledger: Path = TEST_LEDGER) -> list[dict[str, Any]]:
     """Run the jobs not yet in ``<out>/records.jsonl``; returns every record of ``jobs``.
 
     ``settings.lambda_q`` and ``loop`` (``AbaConfig`` fields; unset: their defaults) are ablation
     settings; every record names the loop settings it ran with. Records are keyed by
-    task/condition/method/seed, so give each setting its own ``out``."""
+    task/condition/method/seed, so give each setting its own ``out``. Test-split rollouts are
+    refused when the ``ledger`` already has them for the same checkpoint, and appended to it."""
     settings = settings or EvalSettings()
     lambda_q, workers = settings.lambda_q, settings.workers
     max_wall_s = None if settings.max_minutes is None else settings.max_minutes * 60
@@ -283,6 +330,7 @@ def run_eval(jobs: list[Job], out: Path, settings: EvalSettings | None = None, c
     pending = [j for j in jobs if j.key not in done]
     # interleave so every worker sees a mix of tasks and methods (a better ETA)
     pending.sort(key=lambda j: (j.seed, j.task, j.condition, j.method))
+    refuse_reused_test_seeds(pending, ledger, checkpoints)
     _build_feature_banks(pending)
     if pending:
         ctx = mp.get_context("spawn")
@@ -302,7 +350,7 @@ def run_eval(jobs: list[Job], out: Path, settings: EvalSettings | None = None, c
         t0 = time.monotonic()
         finished, failed = 0, None
         try:
-            finished, failed = _collect(procs, rq, path, done, len(pending), console, max_wall_s, t0)
+            finished, failed = _collect(procs, rq, path, done, len(pending), console, max_wall_s, t0, ledger)
         finally:
             _stop(procs, jq)
         _log_invocation(out, t0, finished, n, lambda_q, failed)

@@ -42,6 +42,7 @@ import zenoh
 
 from aba.domain import methods
 from aba.domain.methods import Method
+from aba.domain.seeds import split_of
 from aba.runtime.clients import (
     DetectorClient,
     ExpertClient,
@@ -149,7 +150,7 @@ def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, s
         pool.wait_for(1, timeout=timeout)
     episode_id = f"{task}-{condition}-{seed}-{uuid.uuid4().hex[:6]}"
     rec = EpisodeRecord(task=task, condition=condition, method=m.family, seed=seed, subgoals={}, subgoal_names={},
-                        success=False, steps=0, backend=m.backend if m.is_aba else "")
+                        success=False, steps=0, backend=m.backend if m.is_aba else "", split=split_of(seed))
     inter = None
     if m.intervenes:
         assert pool is not None

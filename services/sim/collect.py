@@ -8,7 +8,8 @@ Robustness: every attempt is written to ``<out>/<task>.parts/<condition>/<attemp
 ``.fail.json`` marker) through a temporary file and an atomic rename, so an interrupted run
 leaves no half-written episode; calling ``collect`` again resumes from the finished attempts.
 The buffer itself is written to ``<task>.zarr.tmp`` and renamed into place. Attempt ``a`` of
-condition number ``c`` uses seed ``seed + 100003 * c + a``; the buffer keeps the first ``n``
+condition number ``c`` uses seed ``seed + 100003 * c + a`` (never a rollout seed:
+:mod:`aba.domain.seeds`); the buffer keeps the first ``n``
 successful attempts per condition, so the result does not depend on the number of workers.
 """
 
@@ -30,6 +31,7 @@ import zarr
 
 from aba.domain.catalog import Catalog, check_task, resolve_catalog
 from aba.domain.replay_buffer import ARRAYS, ReplayBuffer
+from aba.domain.seeds import check_demonstration_seed
 from aba_proto import spaces
 
 from .sensors import CAMERAS
@@ -199,8 +201,9 @@ def collect(task: str, episodes: int | dict[str, int] | None = None, out: Path =
                     attempt = s["next"]
                     s["next"] += 1
                     s["inflight"] += 1
-                    fut = pool.submit(_attempt, task, name, attempt, seed + SEED_STRIDE * cond_index[name] + attempt,
-                                      image_size, catalog_files, str(parts / name))
+                    attempt_seed = check_demonstration_seed(seed + SEED_STRIDE * cond_index[name] + attempt)
+                    fut = pool.submit(_attempt, task, name, attempt, attempt_seed, image_size, catalog_files,
+                                      str(parts / name))
                     inflight[fut] = name
             if not inflight:
                 break

@@ -17,7 +17,7 @@ SUBGOALS = {"sweep-trash": {"A": "aligned", "B": "swept"},
 CONDITIONS = {"sweep-trash": [("paper", "ID"), ("paper-bg", "OOD background"), ("doritos", "OOD object")],
               "object-in-cup": [("pen", "ID"), ("pen-bg", "OOD background"), ("pencil", "OOD object")]}
 VARIANTS = ("vanilla", "policy-embed", "dino-embed", "aba", "aba-cv")
-N = 4  # rollouts per cell, seeds 100..103
+N = 4  # rollouts per cell, test seeds 10100..10103
 # successes out of N per (task, condition) and variant, in VARIANTS order
 SUCCESSES = {
     ("sweep-trash", "paper"): (3, 4, 4, 4, 4),
@@ -77,7 +77,7 @@ def synthetic_records() -> list[dict[str, Any]]:
                     if variant in ("aba", "aba-cv"):
                         fb = 20 if (task, cond) == PLANTED_FEEDBACK else FEEDBACK[i]
                     # baselines: successful rollouts retrieve ABA's set exactly, failed ones 1 of 5
-                    out.append(make_record(task, cond, group, variant, 100 + i, success, feedback=fb, steps=steps,
+                    out.append(make_record(task, cond, group, variant, 10100 + i, success, feedback=fb, steps=steps,
                                            precision_hit=5 if success else 1))
     return out
 
@@ -140,7 +140,7 @@ def test_success_and_subgoal_csv_match_truth(report: tuple[Path, Path, str]) -> 
             assert float(r["ci_high_pct"]) == pytest.approx(100 * hi, abs=1e-3)
     assert float(rows[("sweep-trash", "doritos", "aba")]["rate_pct"]) == 75.0
     sg = {(r["task"], r["condition"], r["variant"], r["subgoal"]): r for r in read_csv(figures / "subgoals.csv")}
-    # sweep-trash / paper-bg / vanilla: 2 successes (seeds 100, 101) + failures at seeds 102 (A met), 103
+    # sweep-trash / paper-bg / vanilla: 2 successes (seeds 10100, 10101) + failures at 10102 (A met), 10103
     assert float(sg[("sweep-trash", "paper-bg", "vanilla", "A")]["rate_pct"]) == 75.0
     assert float(sg[("sweep-trash", "paper-bg", "vanilla", "B")]["rate_pct"]) == 50.0
     assert sg[("object-in-cup", "pen", "aba", "C")]["subgoal_name"] == "in mug"
@@ -178,7 +178,7 @@ def test_markdown_content(report: tuple[Path, Path, str]) -> None:
     assert md.startswith("# Results")
     assert "`aba eval --episodes 4 --report`" in md
     assert "4 rollout(s) per condition × variant cell" in md
-    assert "Seeds: 100–103" in md
+    assert "Seeds: 10100–10103" in md and "Records digest: `" in md
     assert re.search(r"Code: git (`[0-9a-f]+`|unknown)", md)
     assert "DINOEmbed (EfficientNet-Lite0 stand-in)" in md
     # main table cell: 3/4 → 75 % with its Wilson interval
@@ -239,7 +239,7 @@ def test_partial_records_still_report(tmp_path: Path) -> None:
         for step in r["retrievals"]:
             step.pop("aba", None)  # records from before the shadow lists existed
         r.pop("group")  # and without the group field
-    recs = [r for r in recs if not (r["condition"] == "paper" and r["variant"] == "aba" and r["seed"] > 101)]
+    recs = [r for r in recs if not (r["condition"] == "paper" and r["variant"] == "aba" and r["seed"] > 10101)]
     md_path = write_report(recs, tmp_path / "RESULTS.md", tmp_path / "fig", command="aba eval --report-only")
     md = md_path.read_text()
     assert "Variants not in these records: DINOEmbed (EfficientNet-Lite0 stand-in)" in md

@@ -10,7 +10,9 @@ from pathlib import Path
 from typing import Any
 
 from aba.domain.methods import ABA_METHODS, METHODS, NAMES, SHADOW_BASELINES
+from aba.domain.seeds import TEST
 
+from ..release import records_digest, refuse_non_test
 from .checks import compute_checks
 from .discussion import discussion
 from .paper import CAVEATS, PAPER, PAPER_BASELINE_COLUMNS
@@ -62,6 +64,9 @@ def _how_produced(d: Data, command: str, prov: dict[str, str], invocations: Sequ
         span = f"{seeds[0]}" if len(seeds) == 1 else f"{seeds[0]}–{seeds[-1]}"
         lines.append(f"- Seeds: {span} ({len(seeds)} distinct; the same seeds for every method, so the same object "
                      "placements)")
+        lines.append(f"- Split: every record is from the **test** seeds {TEST} — no choice was made on them "
+                     "(checkpoints, settings and the demo were chosen on validation seeds), and each was run once "
+                     "per checkpoint (`aba eval --split test` keeps the ledger `docs/results/test-ledger.jsonl`)")
     missing = _expected_missing(d)
     if missing:
         shown = ", ".join(f"`{m}`" for m in missing[:12]) + (f" and {len(missing) - 12} more" if len(missing) > 12 else "")
@@ -70,6 +75,7 @@ def _how_produced(d: Data, command: str, prov: dict[str, str], invocations: Sequ
     if absent:
         lines.append(f"- Variants not in these records: {', '.join(absent)}")
     wall = sum(float(r.raw.get("wall_s", 0.0) or 0.0) for r in d.rolls)
+    lines.append(f"- Records digest: `{records_digest(r.raw for r in d.rolls)}` (checked by `aba release-check`)")
     lines.append(f"- Code: git {prov['git']}")
     policies = sorted({(r.raw.get("task", ""), p.get("sha256", ""), p.get("step", ""))
                        for r in d.rolls if (p := r.raw.get("policy"))})
@@ -279,6 +285,7 @@ def write_report(records: list[dict], results_md: Path, figures: Path, command: 
     results_md, figures = Path(results_md), Path(figures)
     figures.mkdir(parents=True, exist_ok=True)
     results_md.parent.mkdir(parents=True, exist_ok=True)
+    refuse_non_test(records)
     d = Data(records)
     fb_rows = write_tables(d, figures)["feedback"]
     figs = write_plots(d, fb_rows, figures, _rel(figures, results_md.parent))
