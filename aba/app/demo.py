@@ -1,5 +1,11 @@
-"""The main job (``make demo`` → ``aba demo``): Vanilla and ABA side by side on one novel-object
-condition per task, with the oracle expert, through the real services on loopback.
+"""The main job (``make demo`` → ``aba demo``): Vanilla and ABA side by side on one OOD condition per
+task, with the oracle expert, through the real services on loopback.
+
+The conditions are ones where Vanilla fails and ABA succeeds, chosen on **validation** seeds
+(``docs/results/validation/``: sweep-trash/mms-bg, a new background, and object-in-cup/pencil, a
+new object, Vanilla 0/20 and ABA 20/20 each on seeds 1000–1019); the demo's own episodes use
+validation seeds too. Next to its own rates it prints the test-seed interval of the same cell
+from the committed report (``docs/results/eval/success.csv``, behind RESULTS.md).
 
 Everything it needs ships with the checkpoints (policy, embedding bank, plan bank, OOD
 calibration, mask indexes), so a fresh machine generates no data first. It prints one row per
@@ -10,6 +16,7 @@ condition with the OOD flag, the expert's text and the retrieved ID frame drawn 
 
 from __future__ import annotations
 
+import csv
 import json
 import time
 from dataclasses import asdict
@@ -25,8 +32,22 @@ from .episode import AbaConfig, EpisodeRecord, summarise
 from .experiment import System, SystemOptions
 from .video import AnnotatedVideo
 
-DEMO_CONDITIONS = (("sweep-trash", "doritos"), ("object-in-cup", "pencil"))
+DEMO_CONDITIONS = (("sweep-trash", "mms-bg"), ("object-in-cup", "pencil"))
 DEMO_METHODS = ("vanilla", "aba")
+SUCCESS_TABLE = Path("docs") / "results" / "eval" / "success.csv"
+
+
+def reported_intervals(path: Path = SUCCESS_TABLE) -> dict[tuple[str, str, str], str]:
+    """(task, condition, method) → "k/n, p % [lo–hi]" from the report's success table ({} without it)."""
+    if not path.is_file():
+        return {}
+    out = {}
+    with path.open() as f:
+        for row in csv.DictReader(f):
+            out[(row["task"], row["condition"], row["variant"])] = (
+                f"{row['successes']}/{row['n']}, {float(row['rate_pct']):.0f} % "
+                f"[{float(row['ci_low_pct']):.0f}–{float(row['ci_high_pct']):.0f}]")
+    return out
 
 
 def run_demo(episodes: int = 5, seed: int = 1000, out: Path = Path("runs") / "demo",
@@ -60,15 +81,18 @@ def run_demo(episodes: int = 5, seed: int = 1000, out: Path = Path("runs") / "de
                     bar.advance(job)
                 results[(task, condition, method)] = recs
     table = Table(title=f"Vanilla vs ABA, {episodes} episodes each (seeds {seed}…{seed + episodes - 1}), oracle expert")
-    for col in ("task", "condition", "method", "success", "sub-goals", "feedback / episode", "feedback / step"):
+    for col in ("task", "condition", "method", "success", "RESULTS.md (test seeds)", "sub-goals",
+                "feedback / episode", "feedback / step"):
         table.add_column(col)
+    reported = reported_intervals()
     rows = []
     for (task, condition, method), recs in results.items():
         s = summarise(recs)
         sub = " ".join(f"{k} {v:.0%}" for k, v in s.subgoal_rates.items())
         fb = f"{s.mean_feedback_requests:.1f}" if method == "aba" else "—"
         fbs = f"{s.feedback_per_step:.1%}" if method == "aba" else "—"
-        table.add_row(task, condition, method, f"{s.success_rate:.0%}", sub, fb, fbs)
+        table.add_row(task, condition, method, f"{s.success_rate:.0%}", reported.get((task, condition, method), "—"),
+                      sub, fb, fbs)
         rows.append({"task": task, "condition": condition, "method": method, "summary": asdict(s),
                      "episodes": [r.to_json() for r in recs]})
     console.print(table)

@@ -18,7 +18,7 @@ def test_demo_runs_vanilla_and_aba_and_writes_records_and_gifs(tmp_path: Path) -
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     doc = json.loads((tmp_path / "demo.json").read_text())
     cells = {(r["task"], r["condition"], r["method"]) for r in doc["results"]}
-    assert cells == {(t, c, m) for t, c in (("sweep-trash", "doritos"), ("object-in-cup", "pencil"))
+    assert cells == {(t, c, m) for t, c in (("sweep-trash", "mms-bg"), ("object-in-cup", "pencil"))
                      for m in ("vanilla", "aba")}
     for r in doc["results"]:
         (ep,) = r["episodes"]
