@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from aba.app.evaluate import EvalSettings, policy_identity
-from aba.app.release import ReleaseError, records_digest, refuse_non_test, release_problems
+from aba.app.evaluate import EvalSettings, policy_identity, read_records
+from aba.app.release import RECORDS, ReleaseError, records_digest, refuse_non_test, release_problems
 from aba.app.report import write_report
 from aba.domain.seeds import TEST, VALIDATION, check_demonstration_seed, split_of
 
@@ -55,3 +55,11 @@ def test_release_check_names_each_problem(tmp_path: Path) -> None:
     other = [*good[:2], {**good[2], "policy": {"sha256": "0123456789ab", "step": 1}}]
     assert any("shipped sweep-trash checkpoint" in p for p in release_problems(other, md, CKPT))
     assert any("other records" in p for p in release_problems(good[:2], md, CKPT))
+
+
+def test_the_committed_results_are_a_release_of_the_shipped_checkpoints() -> None:
+    """RESULTS.md and its records as committed: test seeds, the shipped checkpoints, these records."""
+    root = CKPT.parent
+    records = read_records(root / RECORDS)
+    assert records, f"no records in {RECORDS}"
+    assert release_problems(records, (root / "RESULTS.md").read_text(), CKPT) == []
