@@ -1,5 +1,6 @@
 """`aba eval`: the protocol runner end to end (2 conditions × 2 methods × 1 rollout) through the
-real services, its records, the report, and resuming after an interruption."""
+real services on test seeds, its records, the report, resuming after an interruption, and the test
+ledger refusing the same test seeds for the same checkpoint again."""
 
 from __future__ import annotations
 
@@ -17,13 +18,15 @@ from aba.app.evaluate import read_records
 
 ROOT = Path(__file__).resolve().parents[2]
 ARGS = ["--tasks", "sweep-trash", "--conditions", "paper", "--conditions", "doritos", "--methods", "vanilla",
-        "--methods", "aba", "--episodes", "1", "--workers", "1"]
-KEYS = {f"sweep-trash/{c}/{m}/1000" for c in ("paper", "doritos") for m in ("vanilla", "aba")}
+        "--methods", "aba", "--episodes", "1", "--workers", "1", "--split", "test"]
+KEYS = {f"sweep-trash/{c}/{m}/10000" for c in ("paper", "doritos") for m in ("vanilla", "aba")}
 
 
 def _eval(out: Path, *extra: str) -> subprocess.Popen:
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), OMP_WAIT_POLICY="PASSIVE")
-    return subprocess.Popen([sys.executable, "-m", "aba.app.cli", "eval", *ARGS, "--out", str(out), *extra], cwd=ROOT,
+    ledger = out.parent / "test-ledger.jsonl"  # never the repository's ledger
+    return subprocess.Popen([sys.executable, "-m", "aba.app.cli", "eval", *ARGS, "--out", str(out), "--ledger",
+                             str(ledger), *extra], cwd=ROOT,
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             start_new_session=True)
 
@@ -66,3 +69,8 @@ def test_eval_end_to_end_with_resume_after_interruption(tmp_path: Path) -> None:
     md = (tmp_path / "RESULTS.md").read_text()
     assert "doritos" in md and "aba eval" in md and shipped["model_sha256"][:12] in md
     assert any((tmp_path / "fig").glob("*.png"))
+    ledger = [json.loads(x) for x in (tmp_path / "test-ledger.jsonl").read_text().splitlines()]
+    assert sorted(e["key"] for e in ledger) == sorted(KEYS)
+    again = _eval(tmp_path / "again")  # the same test seeds, the same checkpoints, a fresh --out
+    log, _ = again.communicate(timeout=120)
+    assert again.returncode == 1 and "already run with these checkpoints" in log, log[-2000:]
