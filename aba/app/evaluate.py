@@ -261,11 +261,11 @@ def refuse_reused_test_seeds(pending: list[Job], ledger: Path, checkpoints: Path
                            f"{again[0]}: the test seeds are used once per checkpoint (tune on --split validation)")
 
 
-def _append_line(path: Path, entry: dict[str, Any]) -> None:
-    with path.open("a") as f:
-        f.write(json.dumps(entry) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
+def _write_line(f: Any, entry: dict[str, Any]) -> None:
+    """One JSON line, flushed and fsynced (a crash loses at most the line being written)."""
+    f.write(json.dumps(entry) + "\n")
+    f.flush()
+    os.fsync(f.fileno())
 
 
 def _collect(procs: list, rq: mp.Queue, path: Path, done: set[str], total: int, console: Any,
@@ -299,12 +299,11 @@ def _collect(procs: list, rq: mp.Queue, path: Path, done: set[str], total: int, 
             if kind == "failed":
                 return finished, f"worker {idx}: {payload}"
             if kind == "done" and payload["key"] not in done:
-                f.write(json.dumps(payload) + "\n")
-                f.flush()
-                os.fsync(f.fileno())
+                _write_line(f, payload)
                 if payload.get("split") == TEST.name:
                     ledger.parent.mkdir(parents=True, exist_ok=True)
-                    _append_line(ledger, {k: payload.get(k) for k in ("key", "policy", "success")})
+                    with ledger.open("a") as lf:
+                        _write_line(lf, {k: payload.get(k) for k in ("key", "policy", "success")})
                 done.add(payload["key"])
                 finished += 1
                 bar.advance(task)

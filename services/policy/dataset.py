@@ -10,16 +10,12 @@ diffusion_policy convention with pad_before = To-1, pad_after = Ta-1.
 
 from __future__ import annotations
 
-import logging
-
 import numpy as np
 import torch
 
 from aba.domain.replay_buffer import DatasetError, ReplayBuffer
 
 from .config import PolicyConfig
-
-log = logging.getLogger(__name__)
 
 
 class SequenceDataset(torch.utils.data.Dataset):
