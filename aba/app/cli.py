@@ -88,11 +88,13 @@ def up(
 from services.policy import commands as policy_commands  # noqa: E402  (light: heavy imports are inside)
 from services.sim import commands as sim_commands  # noqa: E402
 
+from . import cli_train  # noqa: E402  (aba train: light, heavy imports are inside)
+
 app.command("collect")(sim_commands.collect)
 app.command("render")(sim_commands.render)
 app.command("demo-video")(sim_commands.demo_video)
 app.command("contact-sheet")(sim_commands.contact_sheet)
-app.command("train")(policy_commands.train)
+app.command("train")(cli_train.train)
 
 
 @app.command()

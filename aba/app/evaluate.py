@@ -336,7 +336,9 @@ def run_eval(jobs: list[Job], out: Path, settings: EvalSettings | None = None, c
         jq: mp.Queue = ctx.Queue()
         rq: mp.Queue = ctx.Queue()
         opts = {"checkpoints": str(checkpoints), "catalog": [str(p) for p in catalog],
-                "expert_file": [str(p) for p in expert_file], "tasks": sorted({j.task for j in pending}),
+                "expert_file": [str(p) for p in expert_file],
+                # the matchers load a task's ID side only when a method will ask them
+                "tasks": sorted({j.task for j in pending if methods.get(j.method).intervenes}),
                 "out": str(out), "lambda_q": lambda_q, "aba": dict(loop or {})}
         n = max(1, min(workers, len(pending)))
         procs = [ctx.Process(target=_worker, args=(i, jq, rq, opts), daemon=True) for i in range(n)]

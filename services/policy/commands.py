@@ -1,4 +1,5 @@
-"""CLI commands (plain typer-annotated functions, registered by the top-level CLI).
+"""CLI commands (plain typer-annotated functions, registered by the top-level CLI); ``aba train``,
+which can judge checkpoints by validation rollouts, is the app's (:mod:`aba.app.cli_train`).
 
 Bad input (missing dataset or key, bad checkpoint, invalid values) exits with code 2 and a
 one-line message; a keyboard interrupt during training leaves a resumable checkpoint.
@@ -20,59 +21,9 @@ def _default_ckpt(task: str) -> Path:
     return DEFAULT_RUNS / task
 
 
-def _check_task(task: str) -> None:
+def check_task_name(task: str) -> None:
     if not task or "/" in task or task.startswith("."):
         raise typer.BadParameter(f"invalid task name {task!r}", param_hint="--task")
-
-
-def train(
-    task: Annotated[str, typer.Option(help="Task name; the dataset is <data>/<task>.zarr.")],
-    data: Annotated[Path, typer.Option(help="Directory holding <task>.zarr replay buffers.")] = DEFAULT_DATA,
-    out: Annotated[
-        Path | None, typer.Option(help="Checkpoint directory [default: runs/policy/<task>].")
-    ] = None,
-    steps: Annotated[int, typer.Option(help="Total optimizer steps.")] = 10_000,
-    device: Annotated[str, typer.Option(help="torch device, e.g. cpu or cuda.")] = "cpu",
-    seed: Annotated[int, typer.Option(help="Seed for init, batches and noise.")] = 0,
-    resume: Annotated[bool, typer.Option(help="Continue from <out>/train_state.pt if present.")] = True,
-    batch_size: Annotated[int | None, typer.Option(help="Override the config's batch size (64).")] = None,
-    ckpt_every: Annotated[int, typer.Option(help="Steps between checkpoints.")] = 500,
-    time_budget_min: Annotated[
-        float | None, typer.Option(help="Stop (resumable) after this many minutes.")
-    ] = None,
-    threads: Annotated[int | None, typer.Option(help="torch threads [default: all cores].")] = None,
-) -> None:
-    """Train the diffusion policy for TASK; writes model.safetensors, config.json, train_state.pt."""
-    from aba.domain.replay_buffer import DatasetError
-
-    from .checkpoint import CheckpointError
-    from .train import train as run_train
-
-    _check_task(task)
-    for name, value in (
-        ("--steps", steps),
-        ("--ckpt-every", ckpt_every),
-        ("--batch-size", batch_size or 1),
-        ("--threads", threads or 1),
-    ):
-        if value <= 0:
-            raise typer.BadParameter(f"must be positive, got {value}", param_hint=name)
-    if time_budget_min is not None and time_budget_min <= 0:
-        raise typer.BadParameter("must be positive", param_hint="--time-budget-min")
-    out = out or _default_ckpt(task)
-    try:
-        path = run_train(
-            task, data, out, steps, device=device, seed=seed, batch_size=batch_size, resume=resume,
-            ckpt_every=ckpt_every, time_budget_s=None if time_budget_min is None else 60.0 * time_budget_min,
-            num_threads=threads,
-        )  # fmt: skip
-    except DatasetError as exc:
-        raise typer.BadParameter(str(exc), param_hint="--data/--task") from exc
-    except CheckpointError as exc:
-        raise typer.BadParameter(f"{exc} (use --no-resume to start afresh)", param_hint="--out") from exc
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc)) from exc
-    typer.echo(f"checkpoint: {path}")
 
 
 def bank(
@@ -88,7 +39,7 @@ def bank(
     from .bank_builder import build_bank
     from .checkpoint import CheckpointError
 
-    _check_task(task)
+    check_task_name(task)
     try:
         path = build_bank(ckpt or _default_ckpt(task), data, task=task)
     except CheckpointError as exc:

@@ -13,6 +13,7 @@ import logging
 import math
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +36,8 @@ from .model import DiffusionPolicy
 
 log = logging.getLogger(__name__)
 LOSS_PLOT_FILE = "loss_curve.png"
+#: called as ``on_checkpoint(out_dir, step)`` after every checkpoint written (periodic and final)
+CheckpointHook = Callable[[Path, int], None]
 
 
 def cpu_count() -> int:
@@ -230,6 +233,7 @@ def train(
     stop_after: int | None = None,
     time_budget_s: float | None = None,
     num_threads: int | None = None,
+    on_checkpoint: CheckpointHook | None = None,
 ) -> Path:
     """Train a diffusion policy on ``<data_dir>/<task>.zarr`` into ``out_dir``; returns ``out_dir``.
 
@@ -244,6 +248,9 @@ def train(
         stop_after: stop after this many steps *in this call* (checkpointed; resume later).
         time_budget_s: stop (checkpointed) once this much wall time has been spent in this call.
         num_threads: torch intra-op threads (default: all cores this process may use).
+        on_checkpoint: called with ``(out_dir, step)`` after each checkpoint is written, training
+            paused (e.g. validation rollouts for checkpoint selection, :mod:`aba.app.selection`).
+            Not called for the interrupt checkpoint.
 
     Raises:
         DatasetError, CheckpointError, ValueError: bad inputs, named in the message.
@@ -277,8 +284,10 @@ def train(
         log.info("already at step %d >= %d; nothing to do", trainer.step, steps)
         if not (out / "model.safetensors").exists():
             trainer.save(out)
+        if on_checkpoint is not None:
+            on_checkpoint(out, trainer.step)  # a hook that resumes finds its finished work itself
         return out
-    _run_loop(trainer, out, steps, ckpt_every, progress, stop_after, time_budget_s)
+    _run_loop(trainer, out, steps, ckpt_every, progress, stop_after, time_budget_s, on_checkpoint)
     return out
 
 
@@ -290,10 +299,11 @@ def _run_loop(
     progress: bool,
     stop_after: int | None,
     time_budget_s: float | None,
+    on_checkpoint: CheckpointHook | None = None,
 ) -> None:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    start_step, t_call = trainer.step, time.perf_counter()
+    start_step, t_call, hook_s = trainer.step, time.perf_counter(), 0.0
     end = steps if stop_after is None else min(steps, start_step + stop_after)
     columns = [TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn()]
     columns += [TextColumn("loss {task.fields[loss]:.4f}"), TextColumn("{task.fields[rate]:.2f} it/s")]
@@ -310,12 +320,18 @@ def _run_loop(
                 loss = trainer.train_step(steps)
                 trainer.elapsed_s += time.perf_counter() - t0
                 smooth = loss if math.isnan(smooth) else 0.98 * smooth + 0.02 * loss
-                rate = (trainer.step - start_step) / max(1e-9, time.perf_counter() - t_call)
+                rate = (trainer.step - start_step) / max(1e-9, time.perf_counter() - t_call - hook_s)
                 bar.update(job, completed=trainer.step, loss=smooth, rate=rate)
                 if not math.isfinite(loss):
                     raise FloatingPointError(f"loss became {loss} at step {trainer.step}")
                 if trainer.step % ckpt_every == 0 and trainer.step < end:
                     trainer.save(out)
+                    if on_checkpoint is not None:
+                        t_hook = time.perf_counter()
+                        bar.stop()
+                        on_checkpoint(out, trainer.step)
+                        bar.start()
+                        hook_s += time.perf_counter() - t_hook
                 if not progress and trainer.step % 100 == 0:
                     log.info("step %d loss %.4f (%.2f it/s)", trainer.step, smooth, rate)
                 if time_budget_s is not None and time.perf_counter() - t_call >= time_budget_s:
@@ -329,3 +345,5 @@ def _run_loop(
     log.info(
         "saved %s at step %d (%.2f steps/s)", out, trainer.step, trainer.step / max(1e-9, trainer.elapsed_s)
     )
+    if on_checkpoint is not None:
+        on_checkpoint(out, trainer.step)

@@ -10,6 +10,7 @@ import torch
 import typer
 from typer.testing import CliRunner
 
+from aba.app import cli_train
 from aba.domain.embedding_bank import BANK_FILE, BankError, load_bank
 from services.policy import commands
 from services.policy.bank_builder import build_bank
@@ -30,7 +31,7 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
 
 def _app() -> typer.Typer:
     app = typer.Typer()
-    app.command("train")(commands.train)
+    app.command("train")(cli_train.train)
     app.command("bank")(commands.bank)
     app.command("bench")(commands.bench)
     return app
@@ -76,6 +77,10 @@ def test_cli_bad_inputs_exit_2(trained: tuple[Path, Path], tmp_path: Path) -> No
     assert r.exit_code == 2 and "not found" in r.output
     r = runner.invoke(app, ["train", "--task", "toy", "--data", str(data), "--steps", "0"])
     assert r.exit_code == 2
+    r = runner.invoke(app, ["train", "--task", "toy", "--data", str(data), "--ckpt-every", "300", "--select-every", "500"])
+    assert r.exit_code == 2 and "multiple" in r.output
+    r = runner.invoke(app, ["train", "--task", "toy", "--data", str(data), "--select-every", "500", "--val-seed", "10000"])
+    assert r.exit_code == 2 and "validation" in r.output
     r = runner.invoke(app, ["bank", "--task", "sweep-trash", "--ckpt", str(ckpt), "--data", str(data)])
     assert r.exit_code == 2 and "toy" in r.output
     r = runner.invoke(

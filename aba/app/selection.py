@@ -1,0 +1,146 @@
+"""Checkpoint selection by validation rollout success (``aba train --select-every N --val-episodes K``).
+
+Training loss says little about closed-loop success, so a candidate is judged the way the policy
+is used: every ``select_every`` steps (and at the last step) training pauses, the checkpoint is
+snapshotted to ``<out>/candidates/step-NNNNNN/<task>/`` (weights and ``config.json``), and
+``val_episodes`` Vanilla rollouts per ID condition run on **validation** seeds through the real
+services (:func:`aba.app.evaluate.run_eval`). Each candidate's line goes to
+``<out>/selection.jsonl``:
+
+    {"step": 2000, "sha256": "970fe9621790", "split": "validation", "seeds": [3000, 3019],
+     "successes": {"pen": 18, "marker": 19}, "episodes": 20, "total": 37, "of": 40, ...}
+
+and the best candidate so far (most successes over all ID conditions; a tie goes to the later
+step) is copied to ``<out>/best/``, the folder to ship (then ``aba bank`` it). The rollout
+records stay in ``<out>/selection/step-NNNNNN/records.jsonl``. A resumed run skips the steps
+already judged. Test seeds are refused: selection is tuning.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from aba.domain.seeds import VALIDATION, get_split
+
+SELECTION_FILE = "selection.jsonl"
+BEST_DIR = "best"
+#: first validation seed of selection rollouts; kept apart from the protocol's validation runs
+#: (1000-), the tuning runs (2000-) and the confirmation of a chosen candidate (4000-)
+DEFAULT_SELECTION_SEED = 3000
+CHECKPOINT_FILES = ("model.safetensors", "config.json")
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One judged checkpoint: its step, weights' hash prefix and Vanilla successes per ID condition."""
+
+    step: int
+    sha256: str
+    successes: dict[str, int]
+    episodes: int
+
+    @property
+    def total(self) -> int:
+        return sum(self.successes.values())
+
+    @property
+    def of(self) -> int:
+        return self.episodes * len(self.successes)
+
+    def better_than(self, other: Candidate | None) -> bool:
+        return other is None or (self.total, self.step) > (other.total, other.step)
+
+
+def read_selection(out: Path) -> list[dict[str, Any]]:
+    """The lines of ``<out>/selection.jsonl`` (a torn last line is dropped)."""
+    path = Path(out) / SELECTION_FILE
+    if not path.is_file():
+        return []
+    lines = []
+    for line in path.read_text().splitlines():
+        try:
+            lines.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return lines
+
+
+def _candidate(entry: dict[str, Any]) -> Candidate:
+    return Candidate(int(entry["step"]), str(entry["sha256"]), {k: int(v) for k, v in entry["successes"].items()},
+                     int(entry["episodes"]))
+
+
+class ValidationSelector:
+    """The ``on_checkpoint`` hook of :func:`services.policy.train.train` that judges and keeps checkpoints."""
+
+    def __init__(self, task: str, out: Path, total_steps: int, select_every: int, episodes: int,
+                 seed: int = DEFAULT_SELECTION_SEED, workers: int = 2, conditions: Sequence[str] | None = None,
+                 catalog: Sequence[Path] = ()) -> None:
+        from aba.domain.catalog import load_catalog
+
+        if select_every <= 0 or episodes <= 0:
+            raise ValueError(f"select_every ({select_every}) and episodes ({episodes}) must be positive")
+        get_split(VALIDATION.name).check(seed, episodes)  # selection is tuning: validation seeds only
+        cat = load_catalog(list(catalog))
+        id_conditions = [c.name for c in cat.id_conditions(task)]
+        chosen = list(conditions or id_conditions)
+        unknown = [c for c in chosen if c not in {x.name for x in cat.conditions_for(task)}]
+        if unknown:
+            raise ValueError(f"unknown condition(s) of {task}: {', '.join(unknown)}")
+        self.task, self.out, self.total_steps, self.every = task, Path(out), total_steps, select_every
+        self.episodes, self.seed, self.workers, self.conditions = episodes, seed, workers, chosen
+        self.catalog = list(catalog)
+
+    def wants(self, step: int) -> bool:
+        return step > 0 and (step % self.every == 0 or step >= self.total_steps)
+
+    def best(self) -> Candidate | None:
+        best: Candidate | None = None
+        for entry in read_selection(self.out):
+            c = _candidate(entry)
+            if c.better_than(best):
+                best = c
+        return best
+
+    def __call__(self, ckpt_dir: Path, step: int) -> None:
+        if not self.wants(step) or any(int(e["step"]) == step for e in read_selection(self.out)):
+            return
+        snapshot = self.out / "candidates" / f"step-{step:06d}"
+        (snapshot / self.task).mkdir(parents=True, exist_ok=True)
+        for name in CHECKPOINT_FILES:
+            shutil.copy2(Path(ckpt_dir) / name, snapshot / self.task / name)
+        entry = self.judge(snapshot, step)
+        path = self.out / SELECTION_FILE
+        with path.open("a") as f:
+            f.write(json.dumps(entry) + "\n")
+        best = self.best()
+        if best is not None and best.step == step:
+            dest = self.out / BEST_DIR
+            shutil.rmtree(dest, ignore_errors=True)
+            shutil.copytree(snapshot / self.task, dest)
+        print(f"validation step {step}: " + ", ".join(f"{c} {k}/{self.episodes}" for c, k in entry["successes"].items())
+              + f"; best step {best.step if best else '-'} ({best.total if best else 0}/{best.of if best else 0})",
+              flush=True)
+
+    def judge(self, checkpoints: Path, step: int) -> dict[str, Any]:
+        """Vanilla rollouts of the snapshot in ``checkpoints/<task>`` → the selection line."""
+        from rich.console import Console
+
+        from .evaluate import EvalSettings, plan_jobs, policy_identity, run_eval
+        from .experiment import command_line
+
+        settings = EvalSettings(episodes=self.episodes, split=VALIDATION.name, seed=self.seed, workers=self.workers)
+        jobs = plan_jobs([self.task], self.conditions, ["vanilla"], self.episodes, self.seed, self.catalog)
+        records = run_eval(jobs, self.out / "selection" / f"step-{step:06d}", settings, checkpoints, self.catalog,
+                           console=Console(stderr=True))
+        successes = {c: sum(1 for r in records if r["condition"] == c and r["success"]) for c in self.conditions}
+        return {"step": step, "sha256": policy_identity(checkpoints / self.task).get("sha256", ""),
+                "split": VALIDATION.name, "seeds": [self.seed, self.seed + self.episodes - 1],
+                "method": "vanilla", "episodes": self.episodes, "successes": successes,
+                "total": sum(successes.values()), "of": self.episodes * len(self.conditions),
+                "command": command_line()}
