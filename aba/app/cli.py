@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 import zlib
 from pathlib import Path
 
@@ -10,9 +9,11 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from aba.runtime.launcher import Launcher, LaunchError, default_specs
+from aba.runtime.launcher import Launcher, LaunchError, RestartPolicy, default_specs
 from aba.runtime.service import StopSignals
 from aba.runtime.transport import DEFAULT_PORT, TransportError
+
+from .options import with_settings
 
 app = typer.Typer(
     name="aba",
@@ -38,14 +39,22 @@ def _log_sink(name: str, line: str) -> None:
 
 def _status_table(launcher: Launcher) -> Table:
     table = Table(title=f"live services on {launcher.endpoint} (namespace {launcher.namespace})")
-    for col in ("service", "instance", "pid", "state", "uptime s", "keys"):
+    for col in ("service", "instance", "pid", "state", "uptime s", "keys", "restarts"):
         table.add_column(col)
+    restarts = launcher.restart_counts()
     for st in launcher.statuses():
-        table.add_row(st.service, st.instance_id, str(st.pid), st.state, f"{st.uptime_s:.1f}", str(len(st.keys)))
+        table.add_row(st.service, st.instance_id, str(st.pid), st.state, f"{st.uptime_s:.1f}", str(len(st.keys)),
+                      str(restarts.get(st.instance_id, 0)))
     return table
 
 
+def _supervision_event(message: str) -> None:
+    console.print(f"[bold yellow]{'launcher':>10}[/] | ", end="")
+    console.print(message, markup=False)
+
+
 @app.command()
+@with_settings(RestartPolicy, param="restart")
 def up(
     check: bool = typer.Option(False, "--check", help="bring everything up, print the live services, shut down, exit 0"),
     port: int = typer.Option(DEFAULT_PORT, min=1, max=65535, help="loopback TCP port of the embedded hub"),
@@ -55,14 +64,16 @@ def up(
     timeout: float = typer.Option(60.0, min=1.0, help="seconds to wait for every service to announce liveliness"),
     quiet: bool = typer.Option(False, "--quiet", help="do not stream the services' logs"),
     expert: str = typer.Option("oracle", help="oracle: the simulated expert; none: answer yourself with `aba expert`"),
+    restart: RestartPolicy = RestartPolicy(),
 ) -> None:
-    """Launch every service as its own process on loopback and stream their logs (Ctrl-C stops all)."""
+    """Launch every service as its own process on loopback, stream their logs and restart one that
+    exits (--restart); Ctrl-C stops all."""
     if expert not in ("oracle", "none"):
         raise typer.BadParameter("choose oracle or none", param_hint="--expert")
     signals = StopSignals()  # Ctrl-C / SIGTERM: a flag only (see aba.runtime.service.StopSignals)
     specs = [s for s in default_specs(matchers) if not (expert == "none" and s.service == "expert")]
     launcher = Launcher(namespace=namespace, port=port, specs=specs, router=router,
-                        sink=None if quiet else _log_sink)
+                        sink=None if quiet else _log_sink, restart=restart, on_event=_supervision_event)
     try:
         with launcher:
             console.print(f"[bold]hub[/] {launcher.endpoint} — starting {len(launcher.specs)} processes")
@@ -70,17 +81,20 @@ def up(
             console.print(_status_table(launcher))
             if check:
                 return
-            console.print("[bold]all services up[/]; Ctrl-C to stop")
+            console.print(f"[bold]all services up[/] (--restart {restart.mode}); Ctrl-C to stop")
             while not signals.received:
-                time.sleep(0.5)
-                dead = [n for n, p in launcher.procs.items() if p.poll() is not None]
-                if dead:
-                    console.print(f"[red]process exited: {', '.join(dead)}; stopping[/]")
+                failure = launcher.wait_failure(0.5)  # a service that exited and will not be restarted
+                if failure is not None:
+                    console.print("[red]error:[/] ", end="")
+                    console.print(f"{failure}\nstopping", markup=False)
                     raise typer.Exit(1)
     except (LaunchError, TransportError) as exc:
         console.print(f"[red]error:[/] {exc}")
         raise typer.Exit(1) from None
     finally:
+        counts = {k: v for k, v in launcher.restart_counts().items() if v}
+        if counts:
+            console.print("restarts: " + ", ".join(f"{k} ×{v}" for k, v in sorted(counts.items())))
         console.print("[bold]stopped[/] all services")
 
 
