@@ -50,7 +50,7 @@ def _status_table(launcher: Launcher) -> Table:
 
 def _supervision_event(message: str) -> None:
     console.print(f"[bold yellow]{'launcher':>10}[/] | ", end="")
-    console.print(message, markup=False)
+    console.print(message, markup=False, soft_wrap=True)  # one line per event, whatever the width
 
 
 @app.command()
@@ -86,7 +86,7 @@ def up(
                 failure = launcher.wait_failure(0.5)  # a service that exited and will not be restarted
                 if failure is not None:
                     console.print("[red]error:[/] ", end="")
-                    console.print(f"{failure}\nstopping", markup=False)
+                    console.print(f"{failure}\nstopping", markup=False, soft_wrap=True)
                     raise typer.Exit(1)
     except (LaunchError, TransportError) as exc:
         console.print(f"[red]error:[/] {exc}")
