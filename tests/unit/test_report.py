@@ -22,13 +22,13 @@ N = 4  # rollouts per cell, test seeds 10100..10103
 SUCCESSES = {
     ("sweep-trash", "paper"): (3, 4, 4, 4, 4),
     ("sweep-trash", "paper-bg"): (2, 3, 2, 4, 4),
-    ("sweep-trash", "doritos"): (4, 1, 2, 3, 4),  # planted: ABA 75 % < Vanilla 100 %, and < 80 % on OOD
+    ("sweep-trash", "doritos"): (4, 1, 2, 3, 4),  # planted: ABA 75 % < Vanilla 100 %, and < 90 % on OOD
     ("object-in-cup", "pen"): (2, 3, 3, 4, 3),
     ("object-in-cup", "pen-bg"): (0, 1, 2, 4, 4),
     ("object-in-cup", "pencil"): (0, 0, 1, 4, 2),
 }
 FEEDBACK = (1, 2, 3, 4)  # ABA's requests per rollout, by seed index, in 80 or 100 steps
-PLANTED_FEEDBACK = ("object-in-cup", "pen-bg")  # 20 requests in 100 steps: 20 % > 10 %
+PLANTED_FEEDBACK = ("object-in-cup", "pen-bg")  # 20 requests in 100 steps: 20 % > 5 %
 
 
 def make_record(task: str, condition: str, group: str, variant: str, seed: int, success: bool, *,
@@ -213,11 +213,18 @@ def test_checks_flag_planted_violations(report: tuple[Path, Path, str]) -> None:
     assert any("sweep-trash / OOD object: ABA 75 % (" in line and "< Vanilla 100 % (" in line and "intervals" in line
                for line in b[1:])
     assert not any("object-in-cup" in line for line in b[1:])
-    b = block("ABA ≥ 80 %")
-    assert "**FAIL**" in b[0] and any("sweep-trash / doritos: 75 %" in line for line in b[1:]) and len(b) == 2
+    b = block("ABA ≥ 90 %")
+    assert "**FAIL**" in b[0] and any("sweep-trash / doritos: 75 %" in line and "15 points under" in line
+                                      for line in b[1:]) and len(b) == 2
+    b = block("ABA ≥ Vanilla on every condition")
+    assert "**FAIL**" in b[0] and len(b) == 2 and "sweep-trash / doritos: ABA 75 %" in b[1] and "Vanilla 100 %" in b[1]
+    b = block("Vanilla ≥ 90 % on every ID condition")  # paper 3/4 and pen 2/4, and only 4 rollouts each
+    assert "**FAIL**" in b[0] and len(b) == 3
+    assert "sweep-trash / paper: 75 %" in b[1] and "only 4 rollouts" in b[1] and "15 points under" in b[1]
+    assert "object-in-cup / pen: 50 %" in b[2] and "lower bound" in b[2]
     b = block("ABA: feedback")
     assert "**FAIL**" in b[0] and any("object-in-cup / pen-bg: 20.0 %" in line for line in b[1:]) and len(b) == 2
-    b = block("ABA-cv ≥ 80 %")  # ABA-cv: pencil 2/4
+    b = block("ABA-cv ≥ 90 %")  # ABA-cv: pencil 2/4
     assert "**FAIL**" in b[0] and any("object-in-cup / pencil: 50 %" in line for line in b[1:])
     b = block("ABA-cv ≥ every baseline")  # ABA-cv 3/4 on pen vs PolicyEmbed/DINOEmbed 3/4: ties pass
     assert all("ID" not in line for line in b[1:])

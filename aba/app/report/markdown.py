@@ -259,7 +259,7 @@ def _counters(d: Data) -> list[str]:
 def _checks(d: Data) -> list[str]:
     lines = ["## Checks\n", "Computed from the records above.\n"]
     checks = compute_checks(d)
-    if not checks:
+    if not any(v in d.variants for v in ABA_METHODS):
         lines.append("- not evaluated: no ABA rollouts in these records")
     for ch in checks:
         mark = "not evaluated (no data)" if ch.ok is None else ("**pass**" if ch.ok else "**FAIL**")
