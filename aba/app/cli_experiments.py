@@ -6,9 +6,11 @@ the method names from :mod:`aba.domain.methods`.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
 import sys
+import traceback
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -53,14 +55,31 @@ def _ensure_features(method: str, task: str) -> None:
             raise typer.BadParameter(str(exc), param_hint="--method") from None
 
 
-def _rollout_document(task: str, condition: str, method: str, config: AbaConfig, records: list[EpisodeRecord]) -> dict:
+def _rollout_document(task: str, condition: str, method: str, config: AbaConfig, records: list[EpisodeRecord],
+                      planned: int, error: str | None) -> dict:
+    """The ``--json`` document: every finished episode, their summary, and what stopped the run early."""
     s = summarise(records)
     return {"task": task, "condition": condition, "method": method, "backend": methods.get(method).backend,
             "command": command_line(), "config": asdict(config), "episodes": [r.to_json() for r in records],
+            "planned_episodes": planned, "error": error,
             "summary": {"success_rate": s.success_rate, **{f"subgoal_{k}": v for k, v in s.subgoal_rates.items()},
                         "episodes": s.episodes, "mean_steps": s.mean_steps,
                         "mean_feedback_requests": s.mean_feedback_requests, "feedback_per_step": s.feedback_per_step,
                         "ood_chunk_rate": s.ood_chunk_rate}}
+
+
+def _stopped_by(exc: BaseException, records: list[EpisodeRecord], episodes: int, seed: int, started: bool) -> str:
+    """What stopped ``aba rollout`` early, in words (for the message and the JSON's ``error``)."""
+    if isinstance(exc, KeyboardInterrupt):
+        what = "interrupted"
+    elif isinstance(exc, LaunchError | TransportError | ServiceError):
+        what = str(exc)
+    else:  # an unexpected failure: still keep what finished, and name it
+        what = f"{type(exc).__name__}: {exc}"
+    if not started:
+        return f"the system did not come up: {what}"
+    i = len(records)
+    return f"episode {i + 1} of {episodes} (seed {seed + i}) did not finish: {what}"
 
 
 @with_settings(AbaConfig)
@@ -70,7 +89,10 @@ def rollout(
     method: str = typer.Option("vanilla", help=METHOD_HELP),
     episodes: int = typer.Option(1, min=1, max=10_000, help="number of rollouts"),
     seed: int = typer.Option(0, min=0, help="seed of the first rollout; rollout i uses seed + i"),
-    as_json: bool = typer.Option(False, "--json", help="print one JSON document (episodes, summary) on stdout"),
+    as_json: bool = typer.Option(False, "--json", help="print one JSON document (episodes, summary) on stdout, "
+                                 "also when the run stops early (then with its error)"),
+    out_file: Path | None = typer.Option(None, "--out", help="append each episode's record to this JSON-lines file "
+                                         "as it finishes (flushed and fsynced)"),
     video: Path | None = typer.Option(None, help="write a GIF of the first rollout here"),
     connect: str | None = typer.Option(None, help="use a running system (e.g. tcp/127.0.0.1:7447) instead of starting one"),
     namespace: str = typer.Option("sim0", help="key namespace of the system"),
@@ -82,11 +104,16 @@ def rollout(
     expert_timeout: float = typer.Option(30.0, min=0.1, help="seconds the expert gateway waits before its fallback"),
     config: AbaConfig = AbaConfig(),
 ) -> None:
-    """Run closed-loop episodes through the real services and report sub-goals (and, for aba, feedback)."""
+    """Run closed-loop episodes through the real services and report sub-goals (and, for aba, feedback).
+
+    Every finished episode is kept whatever fails later: streamed to ``--out`` as it finishes, and
+    in the ``--json`` document with the reason the run stopped; the exit code is 1 when the run
+    stopped early or an episode ended on a service error (130 when interrupted)."""
     from rich.progress import Progress
 
     from aba.runtime.images import write_gif
 
+    from .evaluate import _write_line, repair_records  # the records' fsynced-line writer
     from .video import AnnotatedVideo
 
     try:
@@ -106,31 +133,63 @@ def rollout(
     def first() -> bool:  # the video shows the first rollout
         return overlay is not None and not records
 
-    try:
-        with System(options) as system, Progress(console=out, transient=as_json) as bar:
+    def _interrupt(*_: object) -> None:
+        raise KeyboardInterrupt  # SIGTERM stops the rollout like Ctrl-C: services ended, records kept
+
+    signal.signal(signal.SIGTERM, _interrupt)
+    if out_file is not None:
+        out_file.parent.mkdir(parents=True, exist_ok=True)
+        repair_records(out_file)  # a line torn by an earlier crash: new lines start on a fresh one
+    error: str | None = None
+    interrupted, started = False, False
+    with contextlib.ExitStack() as stack:
+        sink = stack.enter_context(out_file.open("a")) if out_file is not None else None
+        try:
+            system = stack.enter_context(System(options))
+            started = True
+            bar = stack.enter_context(Progress(console=out, transient=as_json))
             job = bar.add_task(f"{task}/{condition} {method}", total=episodes)
             for i in range(episodes):
                 rec = system.episode(task, condition, seed + i, method, config,
                                      on_obs=lambda o: frames.append(overlay.frame(o)) if first() else None,
                                      on_chunk=lambda c: overlay.update(c) if first() else None)
                 records.append(rec)
+                if sink is not None:
+                    _write_line(sink, {**rec.to_json(), "variant": method})
                 if not as_json:
                     flags = " ".join(f"{k}={'✓' if v else '✗'}" for k, v in rec.subgoals.items())
                     fb = f" feedback={rec.feedback_requests} ood={rec.ood_chunks}/{rec.chunks}" if inter else ""
                     out.print(f"seed {rec.seed}: {flags} success={rec.success} steps={rec.steps}{fb}")
                 bar.advance(job)
-    except (LaunchError, TransportError, ServiceError) as exc:
-        out.print(f"[red]error:[/] {exc}")
-        raise typer.Exit(1) from None
+        except Exception as exc:  # whatever fails, the finished episodes are kept and reported below
+            error = _stopped_by(exc, records, episodes, seed, started)
+            if not isinstance(exc, LaunchError | TransportError | ServiceError):
+                out.print(traceback.format_exc(), markup=False)
+        except KeyboardInterrupt as exc:
+            error, interrupted = _stopped_by(exc, records, episodes, seed, started), True
     if video is not None and frames:
         write_gif(frames, video)
         out.print(f"video: {video}")
     if as_json:
-        sys.stdout.write(json.dumps(_rollout_document(task, condition, method, config, records)) + "\n")
+        doc = _rollout_document(task, condition, method, config, records, episodes, error)
+        sys.stdout.write(json.dumps(doc) + "\n")
+        sys.stdout.flush()
     else:
         s = summarise(records)
         rates = "  ".join(f"{k}: {v:.0%}" for k, v in s.subgoal_rates.items())
         out.print(f"[bold]{task}/{condition} {method}[/]: success {s.success_rate:.0%} over {s.episodes}  ({rates})")
+    errored = [r for r in records if r.reason.startswith("error")]
+    kept = f"{len(records)} finished episode(s) kept" + (f" in {out_file}" if out_file is not None else "")
+    if errored:
+        out.print("[red]error:[/] ", end="")
+        out.print(f"{len(errored)} of {len(records)} finished episodes ended on a service error, first seed "
+                  f"{errored[0].seed}: {errored[0].reason}", markup=False, soft_wrap=True)
+    if error is not None:
+        out.print("[red]error:[/] ", end="")
+        out.print(f"{error}; {kept}", markup=False, soft_wrap=True)
+        raise typer.Exit(130 if interrupted else 1)
+    if errored:
+        raise typer.Exit(1)
 
 
 def demo(
