@@ -187,6 +187,20 @@ app.command()(cli_experiments.demo)
 app.command("eval")(cli_experiments.evaluate)
 
 
+@app.command()
+def summary(
+    folders: list[Path] = typer.Argument(..., help="record folders (records.jsonl) and/or aba train runs (selection.jsonl)"),
+    as_json: bool = typer.Option(False, "--json", help="rows as JSON instead of Markdown"),
+) -> None:
+    """Success per cell of record folders on any split (validation, tuning), as a Markdown table."""
+    from .report.summary import main_json, summarize
+
+    try:
+        typer.echo(main_json(folders) if as_json else summarize(folders))
+    except FileNotFoundError as exc:
+        raise typer.BadParameter(str(exc), param_hint="FOLDERS") from None
+
+
 @app.command("release-check")
 def release_check(
     records: Path = typer.Option(Path("docs") / "results" / "eval" / "records.jsonl", help="RESULTS.md's records"),
