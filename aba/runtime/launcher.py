@@ -182,8 +182,8 @@ class Launcher:
 
     ``restart``: the supervision policy; the default here keeps a dead process dead (tests and
     experiment harnesses see deaths as they happen), ``aba up`` passes ``on-failure``.
-    ``on_event``: called with each supervision message (a death, a restart, a come-back);
-    without it they go to the log."""
+    ``on_event``: called with each supervision message (a death, a restart, a come-back; not
+    the final :attr:`failure`, which the owner reports); without it they go to the log."""
 
     namespace: str = "sim0"
     port: int = 7447
@@ -340,11 +340,15 @@ class Launcher:
         self._event(f"{iid} exited ({describe_exit(rc)}) after {uptime:.1f} s up; restarting in {delay:.1f} s")
 
     def _fail(self, message: str) -> None:
+        """A service stays down: :attr:`failure` says why (the owner reports it; without an
+        ``on_event`` it is logged here too)."""
         with self._alive_changed:
             if self.failure is None:
                 self.failure = message
             self._alive_changed.notify_all()
-        self._event(message)
+        self.events.append(message)
+        if self.on_event is None:
+            log.warning("%s", message)
 
     def restart_counts(self) -> dict[str, int]:
         """How often each instance has been restarted."""
