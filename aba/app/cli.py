@@ -186,6 +186,12 @@ app.command()(cli_experiments.rollout)
 app.command()(cli_experiments.demo)
 app.command("eval")(cli_experiments.evaluate)
 
+from aba.tools import cli as tools_cli  # noqa: E402  (the operator tools: light, heavy imports are inside)
+
+app.command()(tools_cli.monitor)
+app.command()(tools_cli.record)
+app.command()(tools_cli.replay)
+
 
 @app.command()
 def summary(

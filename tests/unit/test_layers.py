@@ -1,6 +1,6 @@
 """The layers import only downward: wire (``aba_proto``) → runtime (``aba.runtime``) → shared
-domain and data (``aba.domain``) → services (``services.<name>``, never another service) →
-application (``aba.app``). Every import counts, also one placed inside a function."""
+domain and data (``aba.domain``) → services (``services.<name>``, never another service) and,
+beside them, the operator tools (``aba.tools``, which import no service) → application (``aba.app``). Every import counts, also one placed inside a function."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 #: layer rank of each package prefix; a module may import its own layer and the ones below
-LAYERS = {"aba_proto": 0, "aba.runtime": 1, "aba.domain": 2, "services": 3, "aba.app": 4}
+LAYERS = {"aba_proto": 0, "aba.runtime": 1, "aba.domain": 2, "services": 3, "aba.tools": 3, "aba.app": 4}
 SOURCE_DIRS = {"proto": "aba_proto", "aba": "aba", "services": "services"}
 
 

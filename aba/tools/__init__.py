@@ -1,0 +1,16 @@
+"""Operator tools: read-only processes that watch, record and replay a running system.
+
+* :mod:`aba.tools.monitor` — ``aba monitor``: a live dashboard of the service graph (liveliness
+  tokens + status queryables), per-key message rates and the episode in progress.
+* :mod:`aba.tools.recorder` — ``aba record``: every message under a namespace into an MCAP file
+  (a raw channel per key with the exact msgpack bytes, plus decoded channels in Foxglove's
+  well-known schemas).
+* :mod:`aba.tools.replay` — ``aba replay``: republish a recording's raw channels with their
+  original timing; ``--inspect`` lists its channels.
+* :mod:`aba.tools.recording` — the recording format: channel naming, Foxglove schemas, the
+  reader that validates a file and names what is wrong with it.
+
+They sit beside the services in the layering (they import ``aba_proto``, ``aba.runtime`` and
+``aba.domain``, never a service) and only subscribe and query status — except ``replay``, whose
+job is to publish.
+"""

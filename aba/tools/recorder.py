@@ -1,0 +1,312 @@
+"""``aba record``: every message under a namespace into an MCAP file (format: :mod:`aba.tools.recording`).
+
+Two parts:
+
+* :class:`RecordingWriter` — the file side, no Zenoh: ``add(key, payload, log_time_ns)`` writes
+  the raw message and its decoded Foxglove messages; ``close()`` writes the summary (indexed
+  file). Chunks are zstd-compressed, at most ``chunk_bytes`` (1 MiB) of messages or
+  ``flush_s`` seconds old, and go to the file as they are completed (``os.write`` on an
+  unbuffered descriptor): a crash loses at most the chunk in progress. A write error (full disk,
+  file size limit) truncates the file back to the end of its last complete chunk, appends the
+  data-end record, a footer without summary and the magic — a valid, unindexed MCAP file up to
+  that point — and raises :class:`RecordWriteError`.
+* :class:`Recorder` — the Zenoh side: one client session, one subscriber (no publisher, no
+  query). The callback only timestamps the payload and queues it (≤ ``queue_mb`` pending; beyond
+  that samples are dropped and counted, so a slow disk never blocks the system's routing); the
+  calling thread writes. It stops on SIGINT/SIGTERM (:class:`aba.runtime.service.StopSignals`),
+  after ``max_seconds``, or at ``max_mb``, and always closes the file.
+
+A payload that does not decode as a message is still recorded raw, and counted
+(``undecodable``); decoded channels are made for the message classes listed in
+:func:`aba.tools.recording.decode_for_foxglove`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import queue
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from aba import __version__
+from aba_proto import ProtocolError, decode
+
+from .recording import (
+    DECODED,
+    KIND,
+    MAGIC,
+    META_END,
+    META_START,
+    RAW,
+    SCHEMAS,
+    ZENOH_KEY,
+    decode_for_foxglove,
+)
+
+
+class RecordWriteError(RuntimeError):
+    """Writing the recording failed; the file was closed valid up to its last complete chunk."""
+
+
+class _Sink:
+    """The MCAP writer's output: an unbuffered file descriptor that counts the bytes written."""
+
+    def __init__(self, path: Path, fail_after: int | None = None) -> None:
+        self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self.pos = 0
+        self.fail_after = fail_after  # tests: raise ENOSPC past this many bytes
+
+    def write(self, data: bytes | bytearray | memoryview) -> int:
+        view = memoryview(data)
+        total = len(view)
+        while view:
+            if self.fail_after is not None and self.pos + len(view) > self.fail_after:
+                raise OSError(28, "No space left on device (simulated)")
+            n = os.write(self.fd, view)
+            self.pos += n
+            view = view[n:]
+        return total
+
+    def tell(self) -> int:
+        return self.pos
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        os.close(self.fd)
+
+
+@dataclass
+class RecordStats:
+    """Counts of one recording."""
+
+    messages: int = 0
+    payload_bytes: int = 0
+    decoded: int = 0
+    undecodable: Counter[str] = field(default_factory=Counter)  # key → payloads that are not messages
+    decode_errors: Counter[str] = field(default_factory=Counter)  # key → messages whose decoded form failed
+    dropped: int = 0  # samples dropped because the write queue was full
+    keys: Counter[str] = field(default_factory=Counter)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"messages": self.messages, "payload_bytes": self.payload_bytes, "decoded_messages": self.decoded,
+                "undecodable": dict(self.undecodable), "decode_errors": dict(self.decode_errors),
+                "dropped": self.dropped, "keys": dict(self.keys)}
+
+
+class RecordingWriter:
+    """Writes a recording file; see the module docstring."""
+
+    def __init__(self, path: Path | str, metadata: dict[str, str] | None = None, decoded: bool = True,
+                 chunk_bytes: int = 1 << 20, fail_after: int | None = None) -> None:
+        from mcap.writer import CompressionType, Writer
+
+        self.path = Path(path)
+        self.decoded = decoded
+        self.stats = RecordStats()
+        self._sink = _Sink(self.path, fail_after)
+        self._writer = Writer(self._sink, chunk_size=chunk_bytes, compression=CompressionType.ZSTD,  # type: ignore[arg-type]
+                              enable_data_crcs=True)
+        self._raw: dict[str, int] = {}
+        self._seq: Counter[int] = Counter()
+        self._decoded: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
+        self._closed = False
+        self.error: str = ""
+        self._safe = 0  # file offset after the last complete write (chunk boundary)
+        self._guard(lambda: (self._writer.start(profile="", library=f"aba {__version__} (mcap-python)"),
+                             self._writer.add_metadata(META_START, dict(metadata or {}))))
+
+    @property
+    def bytes_written(self) -> int:
+        return self._sink.pos
+
+    # -------------------------------------------------------------- error handling
+    def _guard(self, action: Callable[[], object]) -> None:
+        if self._closed:
+            raise RecordWriteError(f"{self.path}: the recording is closed{': ' + self.error if self.error else ''}")
+        try:
+            action()
+        except OSError as exc:
+            self._salvage(exc)
+        self._safe = self._sink.pos
+
+    def _salvage(self, exc: OSError) -> None:
+        """Cut the file back to its last complete chunk and close it as a valid, unindexed MCAP file."""
+        from mcap.data_stream import RecordBuilder
+        from mcap.records import DataEnd, Footer
+
+        self._closed = True
+        kept = self.stats.messages
+        try:
+            os.ftruncate(self._sink.fd, self._safe)
+            os.lseek(self._sink.fd, self._safe, os.SEEK_SET)
+            self._sink.pos, self._sink.fail_after = self._safe, None
+            builder = RecordBuilder()
+            DataEnd(0).write(builder)
+            Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(builder)
+            self._sink.write(builder.end())
+            self._sink.write(MAGIC)
+            closing = (f"the file is a valid MCAP file up to its last complete chunk ({self._safe} bytes, "
+                       f"without an index)")
+        except OSError as exc2:
+            closing = f"closing it failed too ({exc2}); `mcap recover` can salvage its complete chunks"
+        finally:
+            self._sink.close()
+        self.error = f"writing {self.path} failed after {kept} messages: {exc.strerror or exc}; {closing}"
+        raise RecordWriteError(self.error) from None
+
+    # -------------------------------------------------------------- writing
+    def _schema(self, name: str) -> int:
+        if name not in self._schemas:
+            self._schemas[name] = self._writer.register_schema(name, "jsonschema",
+                                                               json.dumps(SCHEMAS[name]).encode())
+        return self._schemas[name]
+
+    def _channel_raw(self, key: str) -> int:
+        if key not in self._raw:
+            self._raw[key] = self._writer.register_channel(key, "msgpack", 0, {KIND: RAW, ZENOH_KEY: key})
+        return self._raw[key]
+
+    def _channel_decoded(self, topic: str, schema: str, key: str) -> int:
+        if topic not in self._decoded:
+            self._decoded[topic] = self._writer.register_channel(topic, "json", self._schema(schema),
+                                                                 {KIND: DECODED, "aba.source": key})
+        return self._decoded[topic]
+
+    def _add(self, channel: int, t_ns: int, data: bytes) -> None:
+        self._writer.add_message(channel, log_time=t_ns, data=data, publish_time=t_ns, sequence=self._seq[channel])
+        self._seq[channel] += 1
+
+    def add(self, key: str, payload: bytes, t_ns: int) -> None:
+        """Record one received payload (raw, and decoded where it has a decoded form)."""
+
+        def write() -> None:
+            self._add(self._channel_raw(key), t_ns, payload)
+            self.stats.messages += 1
+            self.stats.payload_bytes += len(payload)
+            self.stats.keys[key] += 1
+            if not self.decoded:
+                return
+            try:
+                msg = decode(payload)
+            except ProtocolError:
+                self.stats.undecodable[key] += 1
+                return
+            try:
+                out = decode_for_foxglove(key, msg, t_ns)
+            except Exception:  # a decoded form that fails (odd shapes) must not stop the recording
+                self.stats.decode_errors[key] += 1
+                return
+            for topic, schema, data in out:
+                self._add(self._channel_decoded(topic, schema, key), t_ns, data)
+                self.stats.decoded += 1
+
+        self._guard(write)
+
+    def flush(self) -> None:
+        """Write the chunk in progress now (bounds what a crash can lose)."""
+        self._guard(self._writer.flush)
+
+    def close(self, extra: dict[str, Any] | None = None) -> None:
+        """Write the end metadata and the summary (index, statistics) and close the file."""
+        if self._closed:
+            return
+        end = {k: json.dumps(v) if not isinstance(v, str) else v
+               for k, v in {**self.stats.to_json(), **(extra or {})}.items()}
+        self._guard(lambda: (self._writer.add_metadata(META_END, end), self._writer.finish()))
+        self._closed = True
+        self._sink.close()
+
+
+@dataclass
+class RecordResult:
+    """How a recording ended: ``reason`` ∈ signal, max-seconds, max-mb, write-error."""
+
+    path: Path
+    reason: str
+    stats: RecordStats
+    bytes: int
+    seconds: float
+    error: str = ""
+
+
+class Recorder:
+    """Subscribes to ``pattern`` on a session and writes what arrives; see the module docstring."""
+
+    def __init__(self, session: Any, pattern: str, out: Path | str, metadata: dict[str, str] | None = None,
+                 decoded: bool = True, max_mb: float | None = None, flush_s: float = 1.0, queue_mb: float = 256.0,
+                 chunk_bytes: int = 1 << 20, fail_after: int | None = None) -> None:
+        self.session, self.pattern = session, pattern
+        self.writer = RecordingWriter(out, metadata={**(metadata or {}), "pattern": pattern}, decoded=decoded,
+                                      chunk_bytes=chunk_bytes, fail_after=fail_after)
+        self.max_bytes = None if max_mb is None else int(max_mb * 1e6)
+        self.flush_s = flush_s
+        self._queue: queue.SimpleQueue[tuple[int, str, bytes]] = queue.SimpleQueue()
+        self._pending = 0
+        self._queue_limit = int(queue_mb * 1e6)
+        self._lock = threading.Lock()
+        self.dropped = 0
+        # receive times: the wall clock at start, advanced by the monotonic clock (never goes back)
+        self._wall0, self._mono0 = time.time_ns(), time.monotonic_ns()
+        self._sub = session.declare_subscriber(pattern, self._on_sample)
+
+    def _on_sample(self, sample: Any) -> None:
+        t_ns = self._wall0 + (time.monotonic_ns() - self._mono0)
+        payload = sample.payload.to_bytes()
+        with self._lock:
+            if self._pending + len(payload) > self._queue_limit:
+                self.dropped += 1
+                return
+            self._pending += len(payload)
+        self._queue.put((t_ns, str(sample.key_expr), payload))
+
+    def _write_one(self, timeout: float) -> bool:
+        try:
+            t_ns, key, payload = self._queue.get(timeout=timeout)
+        except queue.Empty:
+            return False
+        with self._lock:
+            self._pending -= len(payload)
+        self.writer.add(key, payload, t_ns)
+        return True
+
+    def run(self, stop: Callable[[], bool], max_seconds: float | None = None) -> RecordResult:
+        """Record until ``stop()`` is true, ``max_seconds`` pass or ``max_mb`` is reached; close the file."""
+        t0 = time.monotonic()
+        last_flush = t0
+        reason, error = "signal", ""
+        try:
+            while True:
+                if stop():
+                    break
+                if max_seconds is not None and time.monotonic() - t0 >= max_seconds:
+                    reason = "max-seconds"
+                    break
+                self._write_one(0.1)
+                if self.max_bytes is not None and self.writer.bytes_written >= self.max_bytes:
+                    reason = "max-mb"
+                    break
+                if time.monotonic() - last_flush >= self.flush_s:
+                    self.writer.flush()
+                    last_flush = time.monotonic()
+            self._sub.undeclare()
+            while reason != "max-mb" and self._write_one(0.0):  # what had arrived before the subscriber went
+                pass
+            self.writer.stats.dropped = self.dropped
+            self.writer.close({"reason": reason, "seconds": round(time.monotonic() - t0, 3)})
+        except RecordWriteError as exc:
+            reason, error = "write-error", str(exc)
+            with contextlib.suppress(Exception):  # already undeclared
+                self._sub.undeclare()
+        self.writer.stats.dropped = self.dropped
+        return RecordResult(self.writer.path, reason, self.writer.stats, self.writer.bytes_written,
+                            time.monotonic() - t0, error)

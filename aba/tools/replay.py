@@ -1,0 +1,101 @@
+"""``aba replay``: republish a recording's raw channels, with their original timing.
+
+Every raw message (exact msgpack bytes) is put on its recorded key — or, with ``namespace``, on
+the same key under ``aba/<namespace>/`` — in the order the recorder received them (per key: the
+order of arrival), message *i* at ``t_start + (log_time_i − log_time_0) / rate`` (``rate`` 0: as
+fast as the session takes them). Publishers use blocking congestion control, so a full queue
+delays a message instead of dropping it. Replay into a namespace where no controller drives the
+same sim: the recorded ``sim/action`` chunks would drive it.
+
+The file is validated first (:func:`aba.tools.recording.load_recording`), so a corrupt, truncated
+or foreign file is refused before anything is published.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from aba_proto.keys import PREFIX, check_chunk
+
+from .recording import Recording, iter_raw, load_recording
+
+
+def remap(key: str, namespace: str | None) -> str:
+    """``aba/<old>/rest`` → ``aba/<namespace>/rest``; other keys (and ``namespace`` None) unchanged."""
+    if namespace is None:
+        return key
+    parts = key.split("/")
+    if len(parts) >= 3 and parts[0] == PREFIX:
+        parts[1] = check_chunk(namespace, "namespace")
+    return "/".join(parts)
+
+
+@dataclass
+class ReplayResult:
+    """What a replay published: counts per key, wall time, and whether it was stopped early."""
+
+    messages: int = 0
+    bytes: int = 0
+    keys: Counter[str] = field(default_factory=Counter)
+    seconds: float = 0.0
+    recorded_s: float = 0.0
+    stopped: bool = False
+
+    def to_json(self) -> dict[str, Any]:
+        return {"messages": self.messages, "bytes": self.bytes, "keys": dict(self.keys),
+                "seconds": round(self.seconds, 3), "recorded_s": round(self.recorded_s, 3), "stopped": self.stopped}
+
+
+def wait_for_subscribers(publishers: dict[str, Any], timeout: float) -> bool:
+    """Wait (≤ ``timeout`` s) until some publisher has a matching subscriber; True if one has."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if any(p.matching_status for p in publishers.values()):
+            return True
+        time.sleep(0.05)
+    return any(p.matching_status for p in publishers.values())
+
+
+def replay(session: Any, path: Path | str, namespace: str | None = None, rate: float = 1.0,
+           stop: Callable[[], bool] = lambda: False, wait_s: float = 2.0,
+           recording: Recording | None = None) -> ReplayResult:
+    """Publish ``path``'s raw messages on ``session``; see the module docstring. ``wait_s``: how
+    long to wait for a subscriber before the first message (0: not at all)."""
+    import zenoh
+
+    if rate < 0:
+        raise ValueError(f"rate must be ≥ 0, not {rate}")
+    rec = recording or load_recording(path)
+    publishers = {c.key or c.topic: session.declare_publisher(remap(c.key or c.topic, namespace),
+                                                              congestion_control=zenoh.CongestionControl.BLOCK)
+                  for c in rec.raw_channels}
+    result = ReplayResult(recorded_s=rec.duration_s)
+    try:
+        if wait_s > 0:
+            wait_for_subscribers(publishers, wait_s)
+        t_wall0 = time.monotonic()
+        t_log0: int | None = None
+        for t_ns, key, payload in iter_raw(rec.path):
+            if t_log0 is None:
+                t_log0 = t_ns
+            if rate > 0:
+                due = t_wall0 + (t_ns - t_log0) / 1e9 / rate
+                while (left := due - time.monotonic()) > 0 and not stop():
+                    time.sleep(min(left, 0.1))
+            if stop():
+                result.stopped = True
+                break
+            publishers[key].put(payload)
+            result.messages += 1
+            result.bytes += len(payload)
+            result.keys[remap(key, namespace)] += 1
+        result.seconds = time.monotonic() - t_wall0
+    finally:
+        for p in publishers.values():
+            p.undeclare()
+    return result
