@@ -21,7 +21,8 @@ from rich.console import Console
 from aba.domain import methods
 from aba.domain.catalog import TASKS, load_catalog
 from aba.runtime.clients import ServiceError
-from aba.runtime.launcher import LaunchError
+from aba.runtime.launcher import LaunchError, RestartPolicy
+from aba.runtime.retry import RetryPolicy
 from aba.runtime.transport import TransportError
 
 from .episode import AbaConfig, EpisodeRecord, summarise
@@ -82,6 +83,8 @@ def _stopped_by(exc: BaseException, records: list[EpisodeRecord], episodes: int,
     return f"episode {i + 1} of {episodes} (seed {seed + i}) did not finish: {what}"
 
 
+@with_settings(RetryPolicy, param="retry")
+@with_settings(RestartPolicy, param="restart")
 @with_settings(AbaConfig)
 def rollout(
     task: str = typer.Option(..., help="sweep-trash or object-in-cup"),
@@ -103,9 +106,14 @@ def rollout(
     matchers: int = typer.Option(1, min=1, max=64, help="matcher worker processes, when starting the system"),
     expert_timeout: float = typer.Option(30.0, min=0.1, help="seconds the expert gateway waits before its fallback"),
     config: AbaConfig = AbaConfig(),
+    restart: RestartPolicy = RestartPolicy(),
+    retry: RetryPolicy = RetryPolicy(),
 ) -> None:
     """Run closed-loop episodes through the real services and report sub-goals (and, for aba, feedback).
 
+    A service that dies is restarted (--restart, when this command starts the system) and the
+    episode in progress goes on: its repeatable queries are retried within --retry-deadline; a
+    lost sim ends that episode ("sim lost") and the next one starts once it is back.
     Every finished episode is kept whatever fails later: streamed to ``--out`` as it finishes, and
     in the ``--json`` document with the reason the run stopped; the exit code is 1 when the run
     stopped early or an episode ended on a service error (130 when interrupted)."""
@@ -128,7 +136,8 @@ def rollout(
     records: list[EpisodeRecord] = []
     options = SystemOptions(checkpoints=checkpoints, catalog=catalog or [], expert_file=expert_file or [],
                             matchers=matchers, expert_timeout=expert_timeout, preload=(task,) if inter else (),
-                            namespace=namespace, connect=connect, log_path=Path("runs") / "rollout-services.log")
+                            namespace=namespace, connect=connect, log_path=Path("runs") / "rollout-services.log",
+                            restart=restart, retry=retry)
 
     def first() -> bool:  # the video shows the first rollout
         return overlay is not None and not records

@@ -56,6 +56,9 @@ class EpisodeRecord:
     expert_timeouts: int = 0
     parse_errors: int = 0  # expert answers that did not parse (each was sent back with the error)
     matcher_retries: int = 0  # requests re-sent to another matcher worker
+    retries: dict[str, int] = field(default_factory=dict)  # retried queries per key (policy/act, matcher/match, …)
+    recovery_s: float = 0.0  # seconds from the first failure of a retried query to its answer, summed
+    sim_lost: bool = False  # the sim went away mid-episode (reason: "error: sim lost: …")
     relaxed_matches: int = 0  # matches where nothing was within λ_q
     detector_errors: int = 0  # vanilla: chunks without an OOD verdict (no bank for the checkpoint)
     match_ms_p50: float = 0.0

@@ -6,7 +6,10 @@ joined), one client session, one matcher pool — shared by ``aba rollout``, ``a
         rec = system.episode("sweep-trash", "doritos", seed=1000, method="aba")
 
 The services' logs go to ``SystemOptions.log_path`` (the console stays readable); the processes
-are ended by pid when the block exits.
+are ended by pid when the block exits. A started system is supervised under
+``SystemOptions.restart`` (default ``on-failure``: a service that dies is restarted, and the
+episode in progress recovers through the retries of ``SystemOptions.retry``); a service the
+launcher gives up on (a crash loop) stops the run with :class:`LaunchError` before the next episode.
 """
 
 from __future__ import annotations
@@ -20,7 +23,8 @@ import numpy as np
 
 from aba.domain import methods
 from aba.runtime.clients import MatcherPool
-from aba.runtime.launcher import Launcher, default_specs
+from aba.runtime.launcher import Launcher, LaunchError, RestartPolicy, default_specs
+from aba.runtime.retry import RetryPolicy
 from aba.runtime.transport import client_config, free_port, open_session
 from aba_proto import Keys, Observation
 
@@ -53,6 +57,8 @@ class SystemOptions:
     log_path: Path = field(default_factory=lambda: Path("runs") / "services.log")
     ready_timeout: float = 90.0
     lambda_q: float | None = None  # the matcher's proprioceptive filter radius (m); None: the matcher's default
+    restart: RestartPolicy = field(default_factory=RestartPolicy)  # supervision of a started system (on-failure)
+    retry: RetryPolicy = field(default_factory=RetryPolicy)  # the control loop's retries of repeatable queries
 
 
 def check_inputs(task: str, conditions: Sequence[str], method_names: Sequence[str] = (),
@@ -110,7 +116,9 @@ class System:
                 self._log = o.log_path.open("w")
                 log = self._log
                 self.launcher = Launcher(namespace=o.namespace, port=free_port(), specs=self._specs(),
-                                         sink=lambda name, line: print(f"{name} | {line}", file=log, flush=True))
+                                         sink=lambda name, line: print(f"{name} | {line}", file=log, flush=True),
+                                         restart=o.restart,
+                                         on_event=lambda msg: print(f"launcher | {msg}", file=log, flush=True))
                 self.launcher.start()
                 self.launcher.wait_ready(o.ready_timeout)
                 # the controller queries through the hub's own session: a client session to a hub
@@ -118,7 +126,7 @@ class System:
                 self.session = self.launcher.session
             else:
                 self.session = open_session(client_config(o.connect))
-            self.pool = MatcherPool(self.session, self.keys)
+            self.pool = MatcherPool(self.session, self.keys, retry=o.retry)
         except BaseException:
             self.close()
             raise
@@ -128,11 +136,13 @@ class System:
                 on_obs: Callable[[Observation], None] | None = None,
                 on_chunk: Callable[[ChunkInfo], None] | None = None) -> EpisodeRecord:
         assert self.session is not None and self.pool is not None, "use System as a context manager"
+        if self.launcher is not None and self.launcher.failure is not None:
+            raise LaunchError(f"a service stays down: {self.launcher.failure}")
         if methods.get(method).intervenes:
             self.pool.wait_for(1, timeout=self.options.ready_timeout)
         return run_episode(self.session, self.keys, task, condition, seed, method, config=config, pool=self.pool,
                            on_obs=on_obs, on_chunk=on_chunk, id_frames=self._id_frames(task),
-                           scene_labels=self.scene_labels)
+                           scene_labels=self.scene_labels, retry=self.options.retry)
 
     def scene_labels(self, obs: Observation) -> list[str]:
         """The object labels in view, from the simulator's segmentation and the catalogue's label

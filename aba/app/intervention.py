@@ -41,7 +41,8 @@ class Intervention:
         self.description = ""
         self._n = 0
         self.match_ms: list[float] = []
-        self.retries0 = pool.retries
+        self.retries0, self.recovery0 = pool.retries, getattr(pool, "recovery_s", 0.0)
+        self.recovery_s = 0.0  # the pool's seconds recovering during this episode (set by finish)
 
     def _match(self, obs: Observation, z: np.ndarray, text: str, retrieval: str | None = None) -> MatchReply:
         self._n += 1
@@ -155,4 +156,5 @@ class Intervention:
 
     def finish(self) -> None:
         self.rec.matcher_retries = self.pool.retries - self.retries0
+        self.recovery_s = getattr(self.pool, "recovery_s", 0.0) - self.recovery0
         self.rec.match_ms_p50 = float(np.median(self.match_ms)) if self.match_ms else 0.0

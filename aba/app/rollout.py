@@ -27,6 +27,15 @@ features…, normalised proprioception (10)], and the retrieved rows' propriocep
 with their images. ``AbaConfig.current_proprio=True`` splices in the robot's current
 proprioception instead; on hard object-in-cup placements that made grasps miss (the averaged
 images and the current pose disagree), so it is off by default (README, "The ABA loop").
+
+Recovery: the queries that are safe to repeat (encode, act, act_from_embeddings, score, match,
+the expert's question, the sim's reset) are retried on a restarted or another instance within
+the :class:`~aba.runtime.retry.RetryPolicy`'s deadline, so the episode in progress goes on; the
+record counts the retries per query (``retries``) and the seconds spent recovering
+(``recovery_s``). The action chunks are never re-sent (the sim executes a chunk only at its
+``start_step``), so no control step is lost or executed twice. A sim that dies ends the episode
+with the reason ``error: sim lost: …``; the next episode's reset waits for it to be back.
+Vanilla, which only records the detector's verdicts, does not retry the detector.
 """
 
 from __future__ import annotations
@@ -50,7 +59,9 @@ from aba.runtime.clients import (
     PolicyClient,
     ServiceError,
     SimClient,
+    SimLost,
 )
+from aba.runtime.retry import Retrier, RetryPolicy
 from aba_proto import ActionChunk, ActReply, EpisodeSummary, Keys, Observation
 from aba_proto.spaces import PROPRIO_DIM
 
@@ -78,10 +89,13 @@ class _Chunks:
     """One episode's clients and per-chunk steps: the verdict on z, the plan, its execution."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, task: str, method: Method, episode_id: str,
-                 config: AbaConfig, rec: EpisodeRecord, timeout: float, inter: Intervention | None) -> None:
-        self.sim = SimClient(session, keys, timeout=timeout)
-        self.policy = PolicyClient(session, keys, task, timeout=timeout)
-        self.detector = DetectorClient(session, keys, task, timeout=timeout)
+                 config: AbaConfig, rec: EpisodeRecord, timeout: float, inter: Intervention | None,
+                 retrier: Retrier) -> None:
+        self.sim = SimClient(session, keys, timeout=timeout, retrier=retrier)
+        self.policy = PolicyClient(session, keys, task, timeout=timeout, retrier=retrier)
+        # vanilla goes on without verdicts: it does not wait for a detector to come back
+        self.detector = DetectorClient(session, keys, task, timeout=timeout,
+                                       retrier=retrier if inter is not None else None)
         self.method, self.episode_id, self.config, self.rec, self.inter = method, episode_id, config, rec, inter
 
     def verdict(self, step: int, z_now: np.ndarray) -> ChunkInfo:
@@ -133,7 +147,8 @@ def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, s
                 obs_horizon: int = 2, on_obs: Callable[[Observation], None] | None = None,
                 timeout: float = 60.0, config: AbaConfig | None = None, pool: MatcherPool | None = None,
                 on_chunk: Callable[[ChunkInfo], None] | None = None, use_expert: bool = True,
-                id_frames: IdFrameFn | None = None, scene_labels: SceneLabelFn | None = None) -> EpisodeRecord:
+                id_frames: IdFrameFn | None = None, scene_labels: SceneLabelFn | None = None,
+                retry: RetryPolicy | None = None) -> EpisodeRecord:
     """Run one episode of ``method`` (a name of :mod:`aba.domain.methods`) to its end.
 
     ``on_obs`` sees every observation (e.g. to record a video), ``on_chunk`` every chunk's
@@ -141,12 +156,14 @@ def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, s
     intervenes). ``id_frames(traj, step)`` → (H, W, 3) uint8 draws a retrieved ID frame
     (``aba.app.video.IdFrames.frame``): with it, every question to the expert carries the top-M
     retrieved frames. ``scene_labels(obs)``: the labels the expert is told are in view (see
-    :meth:`Intervention.labels_for_expert`); without it, the matcher's."""
+    :meth:`Intervention.labels_for_expert`); without it, the matcher's. ``retry``: how long the
+    queries safe to repeat are retried (default :class:`RetryPolicy`; ``timeout`` is per attempt, s)."""
     m = methods.get(method)
     config = config or AbaConfig()
+    retrier = Retrier(retry)
     own_pool = pool is None and m.intervenes
     if own_pool:
-        pool = MatcherPool(session, keys)
+        pool = MatcherPool(session, keys, retry=retrier.policy)
         pool.wait_for(1, timeout=timeout)
     episode_id = f"{task}-{condition}-{seed}-{uuid.uuid4().hex[:6]}"
     rec = EpisodeRecord(task=task, condition=condition, method=m.family, seed=seed, subgoals={}, subgoal_names={},
@@ -155,9 +172,9 @@ def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, s
     if m.intervenes:
         assert pool is not None
         wants_expert = use_expert and (m.asks_expert or m.records_aba_set)
-        inter = Intervention(task, m, episode_id, config, pool, ExpertClient(session, keys) if wants_expert else None,
-                             rec, id_frames, scene_labels)
-    loop = _Chunks(session, keys, task, m, episode_id, config, rec, timeout, inter)
+        expert = ExpertClient(session, keys, retrier=retrier) if wants_expert else None
+        inter = Intervention(task, m, episode_id, config, pool, expert, rec, id_frames, scene_labels)
+    loop = _Chunks(session, keys, task, m, episode_id, config, rec, timeout, inter, retrier)
     t0 = time.monotonic()
     latencies: list[float] = []
     obs: Observation | None = None
@@ -183,10 +200,14 @@ def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, s
         log.error("episode %s (seed %d) failed: %s", episode_id, seed, exc)
         rec.steps = obs.step if obs is not None else 0
         rec.wall_s, rec.reason = time.monotonic() - t0, f"error: {exc}"
+        if isinstance(exc, SimLost):
+            rec.sim_lost = True
         return rec
     finally:
         if inter is not None:
             inter.finish()
+        rec.retries = {**retrier.snapshot(), **({"matcher/match": rec.matcher_retries} if rec.matcher_retries else {})}
+        rec.recovery_s = round(retrier.recovery_s + (inter.recovery_s if inter is not None else 0.0), 3)
         if own_pool and pool is not None:
             pool.close()
         loop.sim.close()

@@ -1,15 +1,20 @@
 """Caller-side clients of the services, for controllers, tools and tests.
 
 They hide key names and the msgpack envelope: a method takes and returns message objects, and a
-refused query raises :class:`ServiceError` with the service's ``ErrorReply`` reason.
+refused query raises :class:`ServiceError` with the service's ``ErrorReply`` reason. Given a
+:class:`~aba.runtime.retry.Retrier`, the queries that are safe to repeat are retried on a
+restarted or another instance within its deadline (``aba.runtime.retry``); the sim's actions are
+never repeated: a sim that dies mid-episode ends it (``SimLost``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
+from typing import TypeVar
 
 import numpy as np
 import zenoh
@@ -37,13 +42,24 @@ from aba_proto import (
     decode,
 )
 
+from .retry import Deadline, Retrier, RetryPolicy, ServiceError
 
-class ServiceError(RuntimeError):
-    """A query was refused (ErrorReply), timed out, or had no answerer."""
+__all__ = ["DetectorClient", "ExpertClient", "LeastLoaded", "MatcherPool", "PolicyClient", "Retrier", "RetryPolicy",
+           "ServiceError", "SimClient", "SimLost", "query"]
 
-    def __init__(self, reason: str, code: str = "error") -> None:
-        super().__init__(reason)
-        self.code = code
+
+class SimLost(ServiceError):
+    """The sim went away (its liveliness token ended) during an episode: the episode cannot go on."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason, "sim-lost")
+
+
+T = TypeVar("T")
+
+
+def _retried(retrier: Retrier | None, what: str, attempt: Callable[[], T]) -> T:
+    return attempt() if retrier is None else retrier.call(what, attempt)
 
 
 def query(session: zenoh.Session, key: str, request: Message | None, expect: type[Message], timeout: float = 10.0) -> Message:
@@ -61,17 +77,29 @@ def query(session: zenoh.Session, key: str, request: Message | None, expect: typ
     raise ServiceError(f"{key}: no service answered", "unavailable")
 
 
-class SimClient:
-    """Drives the sim service: reset an episode, execute action chunks, collect observations."""
+_LOST = object()  # put on the observation queue when the sim's liveliness token ends
 
-    def __init__(self, session: zenoh.Session, keys: Keys, timeout: float = 30.0) -> None:
-        self.session, self.keys, self.timeout = session, keys, timeout
-        self._obs: queue.Queue[Observation] = queue.Queue()
+
+class SimClient:
+    """Drives the sim service: reset an episode, execute action chunks, collect observations.
+
+    The reset is retried with ``retrier`` (a reset of the same episode id and seed is the same
+    reset): the next episode starts once a restarted sim is back. An action chunk is sent once,
+    never again: the sim executes a chunk only when its ``start_step`` is the current step, and a
+    sim that goes away mid-episode (its liveliness token ends) ends the episode at once with
+    :class:`SimLost`, so no control step is executed twice or lost unnoticed."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, timeout: float = 30.0, retrier: Retrier | None = None) -> None:
+        self.session, self.keys, self.timeout, self.retrier = session, keys, timeout, retrier
+        self._obs: queue.Queue[Observation | object] = queue.Queue()
         self._summaries: queue.Queue[EpisodeSummary] = queue.Queue()
         self._episode = ""
+        self._lost: str | None = None  # why the sim of the episode in progress went away
+        self._live: set[str] = set()
         self._subs = [
             session.declare_subscriber(keys.sim_obs, lambda s: self._on(s, Observation, self._obs)),
             session.declare_subscriber(keys.sim_episode, lambda s: self._on(s, EpisodeSummary, self._summaries)),
+            session.liveliness().declare_subscriber(keys.alive_of("sim"), self._on_alive, history=True),
         ]
 
     def _on(self, sample: zenoh.Sample, cls: type[Message], q: queue.Queue) -> None:
@@ -82,28 +110,52 @@ class SimClient:
         if msg.episode_id == self._episode:
             q.put(msg)
 
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        parsed = self.keys.parse_alive(str(sample.key_expr))
+        if parsed is None:
+            return
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._live.add(parsed[1])
+        else:
+            self._live.discard(parsed[1])
+            if self._episode and self._lost is None:
+                self._lost = f"sim lost: {parsed[1]} went away (its liveliness token ended) during episode {self._episode}"
+                self._obs.put(_LOST)
+
     def reset(self, episode_id: str, task: str, condition: str, seed: int) -> Observation:
-        self._episode = episode_id
+        self._episode, self._lost = episode_id, None
         for q in (self._obs, self._summaries):
             while not q.empty():
                 q.get_nowait()
-        first = query(self.session, self.keys.sim_reset, ResetRequest(episode_id, task, condition, seed), Observation,
-                      timeout=self.timeout)
+
+        def attempt() -> Observation:
+            self._lost = None  # a reset answered by a restarted sim starts the episode over
+            return query(self.session, self.keys.sim_reset, ResetRequest(episode_id, task, condition, seed),  # type: ignore[return-value]
+                         Observation, timeout=self.timeout)
+
+        first = _retried(self.retrier, "sim/reset", attempt)
         self._drain_until(first.step)
-        return first  # type: ignore[return-value]
+        return first
 
     def _drain_until(self, step: int) -> None:
         """Drop the published copies of observations up to ``step`` (the reset reply already has it)."""
         deadline = time.monotonic() + 2.0
         while time.monotonic() < deadline:
             try:
-                if self._obs.get(timeout=0.05).step >= step:
-                    return
+                got = self._obs.get(timeout=0.05)
             except queue.Empty:
                 continue
+            if got is _LOST:
+                self._obs.put(got)
+                return
+            if got.step >= step:  # type: ignore[union-attr]
+                return
 
     def execute(self, chunk: ActionChunk) -> list[Observation]:
-        """Send a chunk and wait for its observations (fewer when the episode ends inside it)."""
+        """Send a chunk and wait for its observations (fewer when the episode ends inside it);
+        :class:`SimLost` when the sim goes away meanwhile."""
+        if self._lost is not None:
+            raise SimLost(self._lost)
         self.session.put(self.keys.sim_action, chunk.encode())
         out: list[Observation] = []
         deadline = time.monotonic() + self.timeout
@@ -116,6 +168,9 @@ class SimClient:
                 obs = self._obs.get(timeout=left)
             except queue.Empty:
                 continue
+            if obs is _LOST:
+                raise SimLost(f"{self._lost}, after step {chunk.start_step + len(out)}")
+            assert isinstance(obs, Observation)
             if obs.step <= chunk.start_step:
                 continue
             out.append(obs)
@@ -127,6 +182,8 @@ class SimClient:
         try:
             return self._summaries.get(timeout=timeout)
         except queue.Empty:
+            if self._lost is not None:
+                raise SimLost(self._lost) from None
             raise ServiceError("sim: no episode summary", "timeout") from None
 
     def close(self) -> None:
@@ -135,52 +192,62 @@ class SimClient:
 
 
 class PolicyClient:
-    """The policy service's embedding and action APIs (see services/policy/service.py)."""
+    """The policy service's embedding and action APIs (see services/policy/service.py); each
+    query is retried with ``retrier`` (they are pure functions of the request)."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, task: str, timeout: float = 30.0) -> None:
-        self.session, self.keys, self.task, self.timeout = session, keys, task, timeout
+    def __init__(self, session: zenoh.Session, keys: Keys, task: str, timeout: float = 30.0,
+                 retrier: Retrier | None = None) -> None:
+        self.session, self.keys, self.task, self.timeout, self.retrier = session, keys, task, timeout, retrier
         self._n = 0
 
     def _rid(self) -> str:
         self._n += 1
         return f"{id(self):x}-{self._n}"
 
+    def _query(self, what: str, key: str, req: Message, expect: type[Message]) -> Message:
+        return _retried(self.retrier, what, lambda: query(self.session, key, req, expect, self.timeout))
+
     def encode(self, images: dict[str, np.ndarray], proprio: np.ndarray) -> np.ndarray:
         """(B, H, W, 3) per camera, (B, 10) → z (B, D)."""
         req = EncodeRequest(self._rid(), self.task, images=images, proprio=np.asarray(proprio, np.float32))
-        return query(self.session, self.keys.policy_encode, req, EncodeReply, self.timeout).z  # type: ignore[attr-defined]
+        return self._query("policy/encode", self.keys.policy_encode, req, EncodeReply).z  # type: ignore[attr-defined]
 
     def act(self, images: dict[str, np.ndarray], proprio: np.ndarray, seed: int = 0) -> ActReply:
         """One history (To, H, W, 3) per camera, (To, 10) → plan (1, Tp, 10) and its z (1, To, D)."""
         req = ActRequest(self._rid(), self.task, images=images, proprio=np.asarray(proprio, np.float32), seed=seed)
-        return query(self.session, self.keys.policy_act, req, ActReply, self.timeout)  # type: ignore[return-value]
+        return self._query("policy/act", self.keys.policy_act, req, ActReply)  # type: ignore[return-value]
 
     def act_from_embeddings(self, z: np.ndarray, seed: int = 0, shared_noise: bool = False) -> ActReply:
         """(B, To, D) → plans (B, Tp, 10), one batched forward pass."""
         req = ActFromEmbeddingsRequest(self._rid(), self.task, z=np.asarray(z, np.float32), seed=seed,
                                        shared_noise=shared_noise)
-        return query(self.session, self.keys.policy_act_from_embeddings, req, ActReply, self.timeout)  # type: ignore[return-value]
+        return self._query("policy/act_from_embeddings", self.keys.policy_act_from_embeddings, req,  # type: ignore[return-value]
+                           ActReply)
 
 
 class DetectorClient:
-    """The OOD detector: one verdict per control step."""
+    """The OOD detector: one verdict per control step (retried with ``retrier``)."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, task: str, timeout: float = 10.0) -> None:
-        self.session, self.keys, self.task, self.timeout = session, keys, task, timeout
+    def __init__(self, session: zenoh.Session, keys: Keys, task: str, timeout: float = 10.0,
+                 retrier: Retrier | None = None) -> None:
+        self.session, self.keys, self.task, self.timeout, self.retrier = session, keys, task, timeout, retrier
 
     def score(self, episode_id: str, step: int, z: np.ndarray) -> OODVerdict:
         msg = Embedding(episode_id, step, z=np.asarray(z, np.float32).reshape(-1), task=self.task)
-        return query(self.session, self.keys.detector_score, msg, OODVerdict, self.timeout)  # type: ignore[return-value]
+        return _retried(self.retrier, "detector/score",  # type: ignore[return-value]
+                        lambda: query(self.session, self.keys.detector_score, msg, OODVerdict, self.timeout))
 
 
 class ExpertClient:
-    """The expert gateway: ask for (refined) correspondence text."""
+    """The expert gateway: ask for (refined) correspondence text (retried with ``retrier``: the
+    same question again, e.g. to a restarted gateway)."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, timeout: float = 120.0) -> None:
-        self.session, self.keys, self.timeout = session, keys, timeout
+    def __init__(self, session: zenoh.Session, keys: Keys, timeout: float = 120.0, retrier: Retrier | None = None) -> None:
+        self.session, self.keys, self.timeout, self.retrier = session, keys, timeout, retrier
 
     def ask(self, request: FeedbackRequest) -> FeedbackReply:
-        return query(self.session, self.keys.expert_feedback, request, FeedbackReply, self.timeout)  # type: ignore[return-value]
+        return _retried(self.retrier, "expert/feedback",  # type: ignore[return-value]
+                        lambda: query(self.session, self.keys.expert_feedback, request, FeedbackReply, self.timeout))
 
 
 class LeastLoaded:
@@ -212,26 +279,31 @@ class MatcherPool:
     Workers are found through their liveliness tokens ``alive/matcher/<id>`` (a liveliness
     subscriber with history sees the ones already up, later joins, and leaves when a worker's
     session ends). Each request goes to the live worker with the fewest requests in flight (ties
-    round-robin), so a slow or busy worker is not handed more than its share; when that worker
-    does not answer (it died, its session closed, or the query timed out) the request is sent to
-    another live worker, up to ``attempts`` times, so a worker dying mid-request loses nothing. A
-    worker's *refusal* (bad request, unparseable description) is not retried: it raises.
-    Thread-safe: several threads may call :meth:`match` at once (the pool benchmark does).
+    round-robin), so a slow or busy worker is not handed more than its share. When that worker
+    does not answer (it died, its session closed, the query timed out) or says it is ``busy``, the
+    request goes to another live worker (with a back-off once every worker was tried), until the
+    ``retry`` policy's deadline after the first failure (and at most ``attempts`` sends, when
+    given); with no worker live it waits for one, within the same deadline. So a worker dying
+    mid-request loses nothing. A worker's *refusal* (bad request, unparseable description) is
+    not retried: it raises. Thread-safe: several threads may call :meth:`match` at once (the
+    pool benchmark does).
     """
 
-    RETRY_CODES = ("unavailable", "timeout")
-
-    def __init__(self, session: zenoh.Session, keys: Keys, timeout: float = 15.0, attempts: int = 4,
-                 only: Iterable[str] | None = None) -> None:
-        """``only``: use just these worker ids (others are ignored even when live), e.g. to
-        measure one worker of a running pool."""
+    def __init__(self, session: zenoh.Session, keys: Keys, timeout: float = 15.0, attempts: int | None = None,
+                 only: Iterable[str] | None = None, retry: RetryPolicy | None = None,
+                 sleep: Callable[[float], None] = time.sleep) -> None:
+        """``timeout``: seconds per attempt; ``only``: use just these worker ids (others are
+        ignored even when live), e.g. to measure one worker of a running pool."""
         self.session, self.keys, self.timeout, self.attempts = session, keys, timeout, attempts
+        self.retry = retry or RetryPolicy()
         self.only = None if only is None else frozenset(only)
+        self._sleep = sleep
         self._live: dict[str, None] = {}
         self._cond = threading.Condition()
         self._dispatch = LeastLoaded()
         self.inflight = self._dispatch.inflight  # requests sent to a worker and not yet answered
         self.retries = 0
+        self.recovery_s = 0.0  # seconds from a request's first failure to its answer (or give-up), summed
         self.served: dict[str, int] = {}
         self._sub = session.liveliness().declare_subscriber(keys.alive_of("matcher"), self._on_alive, history=True)
 
@@ -266,33 +338,54 @@ class MatcherPool:
         with self._cond:
             return self._dispatch.pick(self._live, avoid)
 
+    def _send(self, worker: str, request: MatchRequest) -> MatchReply:
+        try:
+            reply = query(self.session, self.keys.matcher_match(worker), request, MatchReply, self.timeout)
+        finally:
+            with self._cond:
+                self.inflight[worker] -= 1
+        with self._cond:
+            self.served[worker] = self.served.get(worker, 0) + 1
+        return reply  # type: ignore[return-value]
+
     def match(self, request: MatchRequest) -> MatchReply:
         tried: set[str] = set()
-        last: ServiceError | None = None
-        for _attempt in range(self.attempts):
-            worker = self._pick(tried)
-            if worker is None:
+        deadline = Deadline(self.retry)
+        sent = 0
+        try:
+            while True:
+                worker = self._pick(tried)
+                if worker is None:
+                    err = ServiceError("no matcher worker is live", "unavailable")
+                else:
+                    sent += 1
+                    try:
+                        return self._send(worker, request)
+                    except ServiceError as exc:
+                        if not exc.retryable:
+                            raise
+                        err = exc
+                if self.attempts is not None and sent >= self.attempts:
+                    raise ServiceError(f"no matcher worker answered after {sent} attempts ({err})", err.code)
                 try:
-                    self.wait_for(1, timeout=self.timeout)
+                    wait = deadline.next_wait(err)
                 except ServiceError as exc:
-                    raise ServiceError(f"no matcher worker is live: {exc}", "unavailable") from None
-                continue
-            try:
-                reply = query(self.session, self.keys.matcher_match(worker), request, MatchReply, self.timeout)
-            except ServiceError as exc:
-                if exc.code not in self.RETRY_CODES:
-                    raise
-                last, _ = exc, tried.add(worker)
+                    raise ServiceError(f"no matcher worker answered: {exc}", exc.code) from None
                 with self._cond:
                     self.retries += 1
-                continue
-            finally:
+                if worker is None:  # none live: wait for one to (re)join
+                    with contextlib.suppress(ServiceError):
+                        self.wait_for(1, timeout=max(wait, self.retry.retry_deadline_s - deadline.elapsed))
+                    continue
+                fresh = worker not in tried
+                tried.add(worker)
+                if not fresh or set(self.workers()) <= tried:
+                    self._sleep(wait)  # every live worker failed once: back off before going round again
+                    tried.clear()
+        finally:
+            if deadline.retries:
                 with self._cond:
-                    self.inflight[worker] -= 1
-            with self._cond:
-                self.served[worker] = self.served.get(worker, 0) + 1
-            return reply  # type: ignore[return-value]
-        raise ServiceError(f"no matcher worker answered after {self.attempts} attempts ({last})", "unavailable")
+                    self.recovery_s += deadline.elapsed
 
     def close(self) -> None:
         self._sub.undeclare()

@@ -7,6 +7,14 @@ classes and the delivery policy) with :meth:`Service.queryable` / :meth:`Service
 :meth:`Service.publisher`, and keeps its domain logic in plain objects the handlers call
 (testable without Zenoh). Bad payloads are refused with a logged
 reason — logged once per (key, reason), counted always — and queries get an ``ErrorReply``.
+
+Back-pressure: a query handled on the service's thread pool takes one of ``workers +
+max_queued`` slots (served or waiting for a pool thread) until its reply is out; a query that
+finds every slot taken is answered at once with an ``ErrorReply`` of code ``busy`` (which
+``aba.runtime.retry`` retries, on another instance when there is one), so a burst gets answers
+or ``busy``, never an unbounded queue or a silent drop. Queries answered on Zenoh's callback
+thread (``concurrent=False``: the status, the detector's score) queue in the transport, whose
+flow control bounds them.
 """
 
 from __future__ import annotations
@@ -82,13 +90,20 @@ class StopSignals:
         return self.signum != 0
 
 
+DEFAULT_MAX_QUEUED = 8
+MAX_QUEUED_LIMIT = 10_000
+
+
 class Service:
-    """Base class of a service process. Subclasses set ``name`` and override :meth:`setup`."""
+    """Base class of a service process. Subclasses set ``name`` and override :meth:`setup`.
+
+    ``workers``: queries served at once on the pool; ``max_queued``: queries accepted beyond
+    those, waiting for a pool thread; one more is answered ``busy`` (see the module docstring)."""
 
     name: str = ""
 
     def __init__(self, transport: TransportConfig, namespace: str = DEFAULT_NAMESPACE, instance_id: str | None = None,
-                 workers: int = 4) -> None:
+                 workers: int = 4, max_queued: int = DEFAULT_MAX_QUEUED) -> None:
         check_chunk(self.name, "service name")
         self.keys = Keys(namespace)
         self.instance_id = check_chunk(instance_id or default_instance_id(self.name), "instance id")
@@ -102,8 +117,31 @@ class Service:
         self.publishers: dict[str, zenoh.Publisher] = {}  # key → publisher, as declared
         self._stop = threading.Event()
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix=f"{self.name}-q")
+        self.workers = workers
+        self._pending_lock = threading.Lock()
+        self.set_max_queued(max_queued)
         self._t0 = time.monotonic()
         self.session: zenoh.Session | None = None
+
+    def set_max_queued(self, max_queued: int) -> None:
+        """Queries accepted beyond the ``workers`` being served (0: none wait); call before :meth:`start`."""
+        if not 0 <= max_queued <= MAX_QUEUED_LIMIT:
+            raise ValueError(f"max queued queries must be in [0, {MAX_QUEUED_LIMIT}], got {max_queued}")
+        self.max_queued = max_queued
+        self._slots = threading.BoundedSemaphore(self.workers + max_queued)
+        self._pending = 0  # queries holding a slot (in the pool's queue or being served)
+
+    def _admit(self) -> bool:
+        if not self._slots.acquire(blocking=False):
+            return False
+        with self._pending_lock:
+            self._pending += 1
+        return True
+
+    def _release(self) -> None:
+        with self._pending_lock:
+            self._pending -= 1
+        self._slots.release()
 
     # ------------------------------------------------------------------ subclass hooks
     def setup(self) -> None:
@@ -173,14 +211,38 @@ class Service:
                 except Exception:
                     self.log.exception("after-reply hook for %s failed", key)
 
-        def on_query(query: zenoh.Query) -> None:
-            if concurrent:
-                self._pool.submit(answer, query)
-            else:
+        def answer_and_release(query: zenoh.Query) -> None:
+            try:
                 answer(query)
+            finally:
+                self._release()
+
+        def on_query(query: zenoh.Query) -> None:
+            if not concurrent:
+                answer(query)
+                return
+            if not self._admit():
+                self._busy(query, key, short)
+                return
+            try:
+                self._pool.submit(answer_and_release, query)
+            except RuntimeError:  # the pool is shut down: the service is stopping
+                self._release()
+                self._busy(query, key, short, "stopping")
 
         self._declared.append(self.session.declare_queryable(key, on_query))
         self._key_names.append(key)
+
+    def _busy(self, query: zenoh.Query, key: str, short: str, why: str = "") -> None:
+        """Answer ``busy`` at once, on Zenoh's callback thread (no work is queued for it)."""
+        limit = self.workers + self.max_queued
+        reason = why or f"{limit} queries in flight or queued (--workers {self.workers}, --max-queued {self.max_queued})"
+        self.stats["busy"] += 1
+        self.stats[f"busy:{short}"] += 1
+        if self.stats["busy"] == 1:
+            self.log.warning("%s: busy, refusing queries (%s); callers may retry", key, reason)
+        with query:
+            query.reply_err(ErrorReply(code="busy", reason=f"{self.instance_id} is busy: {reason}").encode())
 
     def subscriber(self, spec: KeySpec, handler: Callable[[M], None], **params: str) -> None:
         """Receive samples on ``spec``'s key; only payloads of the entry's message classes reach
@@ -234,6 +296,8 @@ class Service:
             if k.startswith("served_s:"):
                 name = k.partition(":")[2]
                 stats[f"served_mean_ms:{name}"] = 1e3 * total / max(1.0, stats.get(f"served:{name}", 0.0))
+        stats["queries_pending"] = float(self._pending)
+        stats["queries_limit"] = float(self.workers + self.max_queued)
         stats.update(self.extra_stats())
         return ServiceStatus(
             service=self.name, instance_id=self.instance_id, state=self.state, pid=os.getpid(),
@@ -327,6 +391,9 @@ def service_arg_parser(name: str, description: str) -> argparse.ArgumentParser:
     p.add_argument("--id", dest="instance_id", default=None, help="instance id (default <service>-<host>-<pid>)")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     p.add_argument("--max-seconds", type=float, default=None, help="exit after this long (for bounded runs)")
+    p.add_argument("--max-queued", type=int, default=None, metavar="N",
+                   help="queries accepted beyond those being served; one more is answered 'busy' "
+                        f"(0 ≤ N ≤ {MAX_QUEUED_LIMIT}; default: the service's, {DEFAULT_MAX_QUEUED} unless it says)")
     return p
 
 
@@ -347,8 +414,12 @@ def run_service(factory: Callable[[argparse.Namespace, TransportConfig], Service
                                     listen=tuple(args.listen))
     except ValueError as exc:
         parser.error(str(exc))  # exits 2
+    if args.max_queued is not None and not 0 <= args.max_queued <= MAX_QUEUED_LIMIT:
+        parser.error(f"--max-queued must be in [0, {MAX_QUEUED_LIMIT}]")  # exits 2
     try:
         svc = factory(args, transport)
+        if args.max_queued is not None:
+            svc.set_max_queued(args.max_queued)
         svc.start()
     except (TransportError, ValueError, FileNotFoundError) as exc:
         logging.getLogger("aba").error("%s", exc)

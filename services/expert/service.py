@@ -10,6 +10,10 @@ is sent anyway with ``timed_out=True`` and, as text, the description already in 
 (``request.description``) or ``pass`` when there is none — so the robot keeps its current
 correspondence (or, with ``pass``, ranks its candidates by proprioception alone) and goes on.
 A backend that fails instead of answering (a terminal whose input closed) gets the same fallback.
+
+Bounded: besides the service's own query slots (``--workers`` + ``--max-queued``, then ``busy``),
+the questions still waiting for the backend — those whose asker got the fallback included, as a
+person may still be typing — are at most as many; one more is answered ``busy``.
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
 from pathlib import Path
 
-from aba.runtime.service import Service
+from aba.runtime.service import RequestError, Service
 from aba.runtime.transport import TransportConfig
 from aba_proto import FeedbackReply, FeedbackRequest
 from aba_proto.keys import SPEC
@@ -41,8 +45,10 @@ class ExpertService(Service):
         self.timeout_s = timeout_s
         self.per_episode: Counter[str] = Counter()
         self._one_at_a_time = threading.Lock()  # one question at a time (a person answers one at a time)
+        self._backlog: threading.BoundedSemaphore | None = None  # questions the backend has not answered yet
 
     def setup(self) -> None:
+        self._backlog = threading.BoundedSemaphore(self.workers + self.max_queued)
         self._log = self.publisher(SPEC.expert_log)
         self.queryable(SPEC.expert_feedback, self._feedback)
 
@@ -52,24 +58,33 @@ class ExpertService(Service):
     def _submit(self, req: FeedbackRequest) -> Future[str]:
         """Ask the backend in a daemon thread (a person who never answers must not keep the process alive)."""
         future: Future[str] = Future()
+        backlog = self._backlog
+        assert backlog is not None
+        if not backlog.acquire(blocking=False):
+            self.stats["busy"] += 1
+            raise RequestError(f"{self.instance_id} is busy: {self.workers + self.max_queued} questions still wait "
+                               "for the expert", code="busy")
 
         def work() -> None:
-            with self._one_at_a_time:
-                try:
-                    future.set_result(self.backend.answer(req))
-                except BaseException as exc:  # EOFError from a closed terminal included
-                    future.set_exception(exc)
+            try:
+                with self._one_at_a_time:
+                    try:
+                        future.set_result(self.backend.answer(req))
+                    except BaseException as exc:  # EOFError from a closed terminal included
+                        future.set_exception(exc)
+            finally:
+                backlog.release()
 
         threading.Thread(target=work, name="expert-answer", daemon=True).start()
         return future
 
     def _feedback(self, req: FeedbackRequest | None) -> FeedbackReply:
         assert req is not None
+        t0 = time.monotonic()
+        future = self._submit(req)  # RequestError "busy" when too many questions wait
         self.per_episode[req.episode_id] += 1
         self.stats["requests"] += 1
         self._log(req)
-        t0 = time.monotonic()
-        future = self._submit(req)
         try:
             text, timed_out = future.result(timeout=self.timeout_s), False
         except FutureTimeout:
