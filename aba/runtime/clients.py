@@ -65,6 +65,7 @@ def _retried(retrier: Retrier | None, what: str, attempt: Callable[[], T]) -> T:
 def query(session: zenoh.Session, key: str, request: Message | None, expect: type[Message], timeout: float = 10.0) -> Message:
     """One request → one reply of type ``expect`` from the first answering queryable on ``key``."""
     payload = request.encode() if request is not None else None
+    t0 = time.monotonic()
     for reply in session.get(key, payload=payload, timeout=timeout):
         if reply.ok is not None:
             return decode(reply.ok.payload.to_bytes(), expect)
@@ -74,6 +75,8 @@ def query(session: zenoh.Session, key: str, request: Message | None, expect: typ
         except ProtocolError:
             raise ServiceError(f"{key}: {raw[:200]!r}", "timeout" if b"Timeout" in raw else "error") from None
         raise ServiceError(f"{key}: {err.reason}", err.code)
+    if time.monotonic() - t0 >= 0.95 * timeout:  # Zenoh ends a query that timed out without a reply
+        raise ServiceError(f"{key}: no reply within {timeout:g} s", "timeout")
     raise ServiceError(f"{key}: no service answered", "unavailable")
 
 

@@ -3,7 +3,10 @@
 Keys (see proto/KEYS.md):
 
 * ``sim/reset`` (queryable, ResetRequest → Observation): build the condition's scene (cached per
-  task and condition), reset from the seed, publish and return the first observation.
+  task and condition), reset from the seed, publish and return the first observation. A reset is
+  idempotent per episode id: the same request again (a controller's retry, or a copy still
+  queued after its caller gave up) gets the episode's first observation back and leaves the
+  episode in progress alone, so no step is ever executed twice.
 * ``sim/action`` (subscriber, ActionChunk): execute the chunk's first ``n_execute`` targets, one
   per control step, publishing an Observation on ``sim/obs`` after each. A chunk for another
   episode, or whose ``start_step`` is not the current step (stale or from the future), is refused
@@ -58,6 +61,7 @@ class SimService(Service):
         self._envs: dict[tuple[str, str], AbaSimEnv] = {}
         self._env: AbaSimEnv | None = None
         self._episode: ResetRequest | None = None
+        self._first: Observation | None = None  # the current episode's first observation (repeated resets)
         self._step = 0
         self._done = False
         self._physics = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-physics")
@@ -93,13 +97,26 @@ class SimService(Service):
 
     def _on_reset(self, req: ResetRequest | None) -> Observation:
         assert req is not None
-        return self._physics.submit(self._reset, req).result(timeout=RESET_TIMEOUT_S)
+        future = self._physics.submit(self._reset, req)
+        try:
+            return future.result(timeout=RESET_TIMEOUT_S)
+        except TimeoutError:  # still queued or running: a retry of the same reset gets its result
+            raise RequestError(f"reset of {req.episode_id} not done within {RESET_TIMEOUT_S:.0f} s",
+                               code="timeout") from None
 
     def _reset(self, req: ResetRequest) -> Observation:
+        ep = self._episode
+        if ep is not None and self._first is not None and ep.episode_id == req.episode_id:
+            if (ep.task, ep.condition, ep.seed) != (req.task, req.condition, req.seed):
+                raise RequestError(f"episode {req.episode_id!r} was already reset with another task, condition "
+                                   "or seed", code="bad-request")
+            self.stats["repeated_resets"] += 1
+            return self._first  # the same reset again: the episode in progress goes on untouched
         env = self._env_for(req.task, req.condition)
         obs, _info = env.reset(seed=req.seed)
         self._env, self._episode, self._step, self._done = env, req, int(obs["step"]), False
         msg = observation_message(obs, req.episode_id, req.task, req.condition)
+        self._first = msg
         self.stats["episodes"] += 1
         self._publish_obs(msg)
         return msg
