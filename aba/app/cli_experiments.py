@@ -232,7 +232,8 @@ def _check_eval_inputs(tasks: list[str], conditions: list[str] | None, names: li
         raise typer.BadParameter(str(exc)) from None
 
 
-def _report(jobs: list, out: Path, report_only: bool, results_md: Path, figures: Path) -> None:
+def _report(jobs: list, out: Path, report_only: bool, results_md: Path, figures: Path,
+            previous: Path | None = None) -> None:
     """RESULTS.md and the figures from the records. ``report_only``: every record of the chosen
     tasks, conditions and methods, whatever its seed (e.g. 20 rollouts for some methods and 10 for
     others, from two invocations into one ``--out``)."""
@@ -245,7 +246,13 @@ def _report(jobs: list, out: Path, report_only: bool, results_md: Path, figures:
     if not records:
         raise typer.BadParameter(f"no records in {out / 'records.jsonl'}", param_hint="--out")
     try:
-        path = write_report(records, results_md, figures, command=command_line(), invocations=read_invocations(out))
+        before = None
+        if previous is not None:
+            before = read_records(previous)
+            if not before:
+                raise typer.BadParameter(f"no records in {previous}", param_hint="--previous")
+        path = write_report(records, results_md, figures, command=command_line(), invocations=read_invocations(out),
+                            previous=before)
     except ReleaseError as exc:
         console.print(f"[red]error:[/] {exc}")
         raise typer.Exit(1) from None
@@ -267,6 +274,8 @@ def evaluate(
     results_md: Path = typer.Option(Path("RESULTS.md"), help="where --report writes the results report"),
     figures: Path = typer.Option(Path("docs") / "results" / "eval", help="where --report writes PNGs and CSVs"),
     ledger: Path = typer.Option(TEST_LEDGER, help="the test-split ledger: each test seed once per checkpoint"),
+    previous: Path | None = typer.Option(None, "--previous", help="the test records.jsonl of the checkpoints these "
+                                         "replaced: the report compares them"),
     settings: EvalSettings = EvalSettings(),
     config: AbaConfig = AbaConfig(),
 ) -> None:
@@ -290,4 +299,4 @@ def evaluate(
             raise typer.Exit(1) from None
         console.print(f"{len(records)} rollouts in {out / 'records.jsonl'}")
     if report or report_only:
-        _report(jobs, out, report_only, results_md, figures)
+        _report(jobs, out, report_only, results_md, figures, previous)

@@ -10,6 +10,7 @@ from typing import Any
 
 import pytest
 
+from aba.app.release import ReleaseError
 from aba.app.report import mean_se, retrieval_precision, wilson, write_report
 
 SUBGOALS = {"sweep-trash": {"A": "aligned", "B": "swept"},
@@ -261,3 +262,26 @@ def test_partial_records_still_report(tmp_path: Path) -> None:
     only = [r for r in synthetic_records() if r["variant"] == "vanilla" and r["task"] == "object-in-cup"]
     md = write_report(only, tmp_path / "b" / "R.md", tmp_path / "b", command="x").read_text()
     assert "No ABA rollouts in these records" in md and "not evaluated" in md
+
+
+def test_previous_checkpoints_section(tmp_path: Path) -> None:
+    """--previous: the cells of a task whose policy changed, old vs new, significance by interval overlap."""
+    new = synthetic_records()
+    for r in new:
+        r["policy"] = {"sha256": "new000000000" if r["task"] == "object-in-cup" else "same00000000", "step": 4000}
+    old = []
+    for r in synthetic_records():
+        r["policy"] = ({"sha256": "old000000000", "step": 2000} if r["task"] == "object-in-cup"
+                       else {"sha256": "same00000000", "step": 4000})
+        if r["task"] == "object-in-cup" and r["condition"] == "pencil" and r["variant"] == "aba":
+            r["success"] = False  # previously 0/4 → now 4/4: the intervals [0–49] and [51–100] do not overlap
+        old.append(r)
+    md = write_report(new, tmp_path / "R.md", tmp_path / "fig", command="x", previous=old).read_text()
+    sec = md.split("## Compared with the previous checkpoints", 1)[1].split("## Discussion", 1)[0]
+    assert "**object-in-cup**: previous `old000000000` step 2000 → now `new000000000` step 4000" in sec
+    assert "sweep-trash" not in sec  # its policy did not change
+    assert "| `pencil` | OOD object | ABA | 0 % [0–49] (0/4) | 100 % [51–100] (4/4) | +100* |" in sec
+    assert "| `pen` | ID | Vanilla | 50 % [15–85] (2/4) | 50 % [15–85] (2/4) | +0 |" in sec
+    with pytest.raises(ReleaseError):
+        bad = [dict(r, seed=1000, split="validation") for r in old]
+        write_report(new, tmp_path / "R2.md", tmp_path / "fig2", command="x", previous=bad)

@@ -17,6 +17,7 @@ from .checks import compute_checks
 from .discussion import discussion
 from .paper import CAVEATS, PAPER, PAPER_BASELINE_COLUMNS
 from .plots import write_plots
+from .previous import previous_section
 from .provenance import invocation_lines, provenance
 from .records import GROUPS, Data, Rollout
 from .tables import PRECISION_BINS, bin_index, bin_label, retrieval_scopes, write_tables
@@ -275,11 +276,12 @@ def _discussion(d: Data, fb_rows: list[dict[str, Any]]) -> list[str]:
 
 
 def write_report(records: list[dict], results_md: Path, figures: Path, command: str,
-                 invocations: list[dict] | None = None) -> Path:
+                 invocations: list[dict] | None = None, previous: list[dict] | None = None) -> Path:
     """Write RESULTS.md at ``results_md`` and the CSVs and PNGs into ``figures``; returns ``results_md``.
 
     ``records``: the rollout records; ``command``: the command line the report names;
-    ``invocations``: the ``aba eval`` runs that wrote the records (``<out>/invocations.jsonl``).
+    ``invocations``: the ``aba eval`` runs that wrote the records (``<out>/invocations.jsonl``);
+    ``previous``: the test records of the checkpoints these replaced (a comparison section).
     RESULTS.md links the figures relative to its own folder and is replaced atomically.
     """
     results_md, figures = Path(results_md), Path(figures)
@@ -291,7 +293,8 @@ def write_report(records: list[dict], results_md: Path, figures: Path, command: 
     figs = write_plots(d, fb_rows, figures, _rel(figures, results_md.parent))
     sections = [_title(d), _how_produced(d, command, provenance(), invocations), _task_success(d),
                 _subgoal_success(d, figs), _group_success(d, figs), _feedback(d, fb_rows, figs["feedback"]),
-                _retrieval(d, figs["retrieval"]), _counters(d), _checks(d), _discussion(d, fb_rows)]
+                _retrieval(d, figs["retrieval"]), _counters(d), _checks(d),
+                *([previous_section(d, previous)] if previous else []), _discussion(d, fb_rows)]
     text = "\n".join(line for section in sections for line in section).rstrip() + "\n"
     tmp = results_md.with_name(results_md.name + ".tmp")
     tmp.write_text(text)
