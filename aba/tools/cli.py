@@ -4,6 +4,7 @@ error), 2 usage errors and unreadable recordings."""
 
 from __future__ import annotations
 
+import io
 import json
 import time
 from pathlib import Path
@@ -43,6 +44,7 @@ def monitor(
     window: float = typer.Option(3.0, min=0.2, max=600.0, help="seconds over which rates are measured"),
     interval: float = typer.Option(1.0, min=0.2, max=60.0, help="seconds between status queries and redraws"),
     max_seconds: float | None = typer.Option(None, min=0.1, help="exit after this long (for bounded runs)"),
+    svg: Path | None = typer.Option(None, "--svg", help="with --once: also save the dashboard as an SVG picture"),
 ) -> None:
     """A live dashboard of a running system: services, per-key traffic, the episode in progress. Read-only."""
     from aba.runtime.service import StopSignals
@@ -57,6 +59,7 @@ def monitor(
     mon = Monitor(session, keys, window=window)
     try:
         if once:
+            typer.echo(f"listening to {keys.root} on {endpoint} for {window:g} s", err=True)
             deadline = time.monotonic() + window
             mon.poll_status()
             while time.monotonic() < deadline:
@@ -69,6 +72,12 @@ def monitor(
                 from rich.console import Console
 
                 Console().print(render(snap, endpoint))
+            if svg is not None:
+                from rich.console import Console
+
+                shot = Console(record=True, width=140, file=io.StringIO())
+                shot.print(render(snap, endpoint))
+                shot.save_svg(str(svg), title=f"aba monitor — {keys.root}")
             return
         from rich.live import Live
 
@@ -125,8 +134,7 @@ def record(
         except (OSError, RecordWriteError) as exc:
             typer.echo(f"error: cannot write {out}: {exc}", err=True)
             raise typer.Exit(1) from None
-        if not as_json:
-            typer.echo(f"recording {pattern} from {meta['endpoint']} into {out}; Ctrl-C to stop", err=True)
+        typer.echo(f"recording {pattern} from {meta['endpoint']} into {out}; Ctrl-C to stop", err=True)
         result = rec.run(lambda: signals.received, max_seconds)
     finally:
         session.close()
@@ -192,7 +200,8 @@ def replay(
     session = _session(connect)
     try:
         if not as_json:
-            typer.echo(f"replaying {file} ({rec.messages} messages, {rec.duration_s:.1f} s) at rate {rate:g}"
+            raw = sum(c.count for c in rec.raw_channels)
+            typer.echo(f"replaying {file} ({raw} messages, {rec.duration_s:.1f} s) at rate {rate:g}"
                        f"{f' into namespace {namespace}' if namespace else ''}; Ctrl-C to stop", err=True)
         result = run_replay(session, file, namespace=namespace, rate=rate, stop=lambda: signals.received,
                             wait_s=wait, recording=rec)

@@ -1,0 +1,345 @@
+"""The operator tools against real Zenoh sessions on loopback: `aba monitor --once --json` on a
+system running an ABA episode, `aba record` of that episode (SIGINT → a valid indexed MCAP file),
+`aba replay` into a fresh hub (byte-identical payloads, in order, per key), the monitor's
+read-only session, and the recorder's SIGTERM, --max-mb and write-error endings."""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from collections import defaultdict
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+from mcap.reader import NonSeekingReader, SeekingReader
+
+from aba.app.rollout import run_episode
+from aba.runtime.clients import MatcherPool, SimClient
+from aba.runtime.launcher import Launcher, default_specs
+from aba.runtime.transport import client_config, free_port, hub_config, open_session, tcp_endpoint
+from aba.tools.monitor import Monitor
+from aba.tools.recording import iter_raw, load_recording
+from aba_proto import SERVICES, Keys, Observation
+
+from ..conftest import CPUS
+
+ABA = [sys.executable, "-m", "aba.app.cli"]
+ROOT = Path(__file__).resolve().parents[2]
+CKPT = ROOT / "checkpoints"
+TASK, CONDITION, SEED = "sweep-trash", "doritos", 1000  # OOD: the loop asks the expert and intervenes
+
+
+def _line(proc: subprocess.Popen, contains: str, timeout: float = 60.0) -> str:
+    """Wait (bounded) for a line of ``proc``'s stderr that contains ``contains``."""
+    assert proc.stderr is not None
+    deadline = time.monotonic() + timeout
+    seen = []
+    while time.monotonic() < deadline:
+        ready, _, _ = select.select([proc.stderr], [], [], 0.2)
+        if ready:
+            line = proc.stderr.readline()
+            if contains in line:
+                return line
+            seen.append(line)
+            if not line and proc.poll() is not None:
+                break
+    raise AssertionError(f"no line with {contains!r} within {timeout} s (rc {proc.poll()}): {''.join(seen)[-2000:]}")
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    """End a process this test started, by its pid."""
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait(10)
+
+
+@pytest.fixture(scope="module")
+def system() -> Iterator[Launcher]:
+    extra = {"policy": ["--checkpoints", str(CKPT)], "detector": ["--checkpoints", str(CKPT)],
+             "matcher": ["--checkpoints", str(CKPT), "--preload", TASK]}
+    with Launcher(namespace=f"t{uuid.uuid4().hex[:10]}", port=free_port(), specs=default_specs(1, extra),
+                  cpus=CPUS) as launcher:
+        launcher.wait_ready(120)
+        yield launcher
+
+
+@pytest.fixture(scope="module")
+def episode(system: Launcher, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """One ABA episode with a recorder and a monitor attached, and a test subscriber as the
+    reference of what went over the wire."""
+    out = tmp_path_factory.mktemp("rec") / "episode.mcap"
+    ep, ns, keys = system.endpoint, system.namespace, system.keys
+    wire: dict[str, list[bytes]] = defaultdict(list)
+    session = open_session(client_config(ep))
+    warm = SimClient(session, keys, timeout=180)  # the sim builds (and caches) the scene before anything watches
+    warm.reset("warm-up", TASK, CONDITION, SEED)
+    warm.close()
+    spy = session.declare_subscriber(f"{keys.root}/**", lambda s: wire[str(s.key_expr)].append(s.payload.to_bytes()))
+    recorder = subprocess.Popen([*ABA, "record", "--out", str(out), "--connect", ep, "--namespace", ns, "--json"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    monitor = None
+    try:
+        _line(recorder, "recording")
+        monitor = subprocess.Popen([*ABA, "monitor", "--once", "--json", "--window", "8", "--connect", ep,
+                                    "--namespace", ns], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                   cwd=ROOT)
+        _line(monitor, "listening")
+        pool = MatcherPool(session, keys)
+        try:
+            pool.wait_for(1, timeout=30)
+            rec = run_episode(session, keys, TASK, CONDITION, SEED, "aba", pool=pool, timeout=30)
+        finally:
+            pool.close()
+        mon_out, mon_err = monitor.communicate(timeout=60)
+        time.sleep(0.5)  # the last samples reach the recorder
+        os.kill(recorder.pid, signal.SIGINT)
+        rec_out, rec_err = recorder.communicate(timeout=60)
+    finally:
+        for p in (recorder, monitor):
+            if p is not None:
+                _stop(p)
+        spy.undeclare()
+        session.close()
+    return {"out": out, "wire": dict(wire), "record": rec, "monitor": (monitor.returncode, mon_out, mon_err),
+            "recorder": (recorder.returncode, rec_out, rec_err), "keys": keys}
+
+
+def test_monitor_once_json_shows_every_service_and_the_episode(episode: dict[str, Any]) -> None:
+    rc, out, err = episode["monitor"]
+    assert rc == 0, err[-2000:]
+    snap = json.loads(out)
+    services = {s["instance"]: s for s in snap["services"]}
+    assert set(services) == {f"{n}-0" for n in SERVICES}
+    assert all(s["alive"] and s["state"] == "ready" and s["pid"] for s in services.values()), services
+    assert services["policy-0"]["served"], "the policy's served counts come from its status"
+    ep = snap["episode"] or snap["previous_episode"]
+    assert ep is not None, snap
+    assert ep["task"] == TASK and ep["condition"] == CONDITION and ep["method"] == "aba"
+    assert ep["step"] > 0 and ep["limit"] == 80
+    assert ep["ood_score"] is not None and ep["threshold"] is not None and ep["ood_scores"]
+    keys = {k["key"]: k for k in snap["keys"]}
+    obs = keys[episode["keys"].sim_obs]
+    assert obs["messages"] > 0 and obs["bytes"] > 0
+
+
+def test_an_interrupted_recording_is_a_valid_indexed_mcap_file(episode: dict[str, Any]) -> None:
+    rc, out, err = episode["recorder"]
+    assert rc == 0, err[-2000:]
+    result = json.loads(out)
+    assert result["reason"] == "signal" and result["messages"] > 0 and result["dropped"] == 0
+    path = episode["out"]
+    with path.open("rb") as f:  # the mcap library: the index (summary) and every chunk's CRC
+        reader = SeekingReader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        assert summary is not None and summary.chunk_indexes
+        n = sum(1 for _ in reader.iter_messages())
+        assert n == summary.statistics.message_count > 0
+    with path.open("rb") as f:  # linearly: the data section's CRC as well
+        assert sum(1 for _ in NonSeekingReader(f, validate_crcs=True).iter_messages()) == n
+    rec = load_recording(path)
+    assert rec.indexed and rec.namespace == episode["keys"].namespace
+    decoded = {c.topic for c in rec.channels.values() if c.kind == "decoded"}
+    root = "/" + episode["keys"].namespace
+    assert {f"{root}/sim/obs/front/image", f"{root}/detector/verdict", f"{root}/sim/episode"} <= decoded
+
+
+def _per_key(path: Path) -> dict[str, list[bytes]]:
+    out: dict[str, list[bytes]] = defaultdict(list)
+    for _t, key, payload in iter_raw(path):
+        out[key].append(payload)
+    return dict(out)
+
+
+def test_the_recording_holds_what_went_over_the_wire(episode: dict[str, Any]) -> None:
+    recorded, wire, keys = _per_key(episode["out"]), episode["wire"], episode["keys"]
+    assert {keys.sim_obs, keys.sim_action, keys.detector_verdict, keys.sim_episode, keys.expert_log} <= set(recorded)
+    assert episode["record"].feedback_requests >= 1
+    for key, payloads in wire.items():
+        assert recorded.get(key) == payloads, key
+
+
+def test_replay_into_a_fresh_hub_delivers_byte_identical_payloads_in_order(episode: dict[str, Any]) -> None:
+    recorded = _per_key(episode["out"])
+    expected = {k.replace(f"aba/{episode['keys'].namespace}/", "aba/fresh/"): v for k, v in recorded.items()}
+    total = sum(len(v) for v in expected.values())
+    port = free_port()
+    hub = open_session(hub_config(port))
+    got: dict[str, list[bytes]] = defaultdict(list)
+    session = open_session(client_config(tcp_endpoint("127.0.0.1", port)))
+    sub = session.declare_subscriber("aba/fresh/**", lambda s: got[str(s.key_expr)].append(s.payload.to_bytes()))
+    try:
+        res = subprocess.run([*ABA, "replay", str(episode["out"]), "--connect", tcp_endpoint("127.0.0.1", port),
+                              "--namespace", "fresh", "--rate", "5", "--json"], capture_output=True, text=True,
+                             timeout=300, cwd=ROOT)
+        assert res.returncode == 0, res.stderr[-2000:]
+        assert json.loads(res.stdout)["messages"] == total
+        deadline = time.monotonic() + 10
+        while sum(len(v) for v in got.values()) < total and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        sub.undeclare()
+        session.close()
+        hub.close()
+    assert dict(got) == expected
+
+
+class _Recording:
+    """Wraps a session and notes every declaration and operation made through it."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self._session, self.calls = session, []
+
+    def __getattr__(self, name: str) -> Any:
+        attr = getattr(self._session, name)
+
+        def call(*args: Any, **kw: Any) -> Any:
+            self.calls.append((name, str(args[0]) if args else ""))
+            return attr(*args, **kw)
+
+        return call if callable(attr) else attr
+
+    def liveliness(self) -> Any:
+        outer, live = self, self._session.liveliness()
+
+        class _Live:
+            def __getattr__(self, name: str) -> Any:
+                attr = getattr(live, name)
+
+                def call(*args: Any, **kw: Any) -> Any:
+                    outer.calls.append((f"liveliness.{name}", str(args[0]) if args else ""))
+                    return attr(*args, **kw)
+
+                return call
+
+        return _Live()
+
+
+def test_the_monitor_declares_no_publisher_and_sends_nothing(system: Launcher) -> None:
+    keys = system.keys
+    watcher = open_session(client_config(system.endpoint))
+    samples: list[str] = []
+    queries: list[str] = []
+    w_sub = watcher.declare_subscriber(f"{keys.root}/**", lambda s: samples.append(str(s.key_expr)))
+    w_q = watcher.declare_queryable(f"{keys.root}/**", lambda q: queries.append(str(q.key_expr)))  # answers nothing
+    session = open_session(client_config(system.endpoint))
+    spy = _Recording(session)
+    try:
+        mon = Monitor(spy, keys, window=1.0, status_timeout=2.0)
+        for _ in range(3):
+            assert mon.poll_status() == len(SERVICES)
+        snap = mon.state.snapshot()
+        mon.close()
+    finally:
+        session.close()
+        w_sub.undeclare()
+        w_q.undeclare()
+        watcher.close()
+    assert {i["instance"] for i in snap["services"]} == {f"{n}-0" for n in SERVICES}
+    names = {name for name, _ in spy.calls}
+    assert names == {"liveliness.declare_subscriber", "declare_subscriber", "get"}, spy.calls
+    assert {key for name, key in spy.calls if name == "get"} == {keys.status_all}
+    assert samples == []  # nothing published (the system is idle)
+    assert queries and set(queries) == {keys.status_all}
+
+
+# ---------------------------------------------------------------------- recorder endings, on a bare hub
+
+
+@pytest.fixture
+def hub() -> Iterator[tuple[str, zenoh.Session]]:
+    port = free_port()
+    router = open_session(hub_config(port))
+    ep = tcp_endpoint("127.0.0.1", port)
+    session = open_session(client_config(ep))
+    yield ep, session
+    session.close()
+    router.close()
+
+
+def _burst(session: zenoh.Session, keys: Keys, n: int, size: int = 96, until: subprocess.Popen | None = None) -> int:
+    """Publish up to ``n`` observations (stop early once ``until`` has exited); how many were sent."""
+    rng = np.random.default_rng(0)
+    pub = session.declare_publisher(keys.sim_obs, congestion_control=zenoh.CongestionControl.BLOCK)
+    img = {"front": rng.integers(0, 255, (size, size, 3), dtype=np.uint8)}
+    for i in range(n):
+        if until is not None and until.poll() is not None:
+            return i
+        pub.put(Observation("e", i, 0.1 * i, proprio=np.zeros(10, np.float32), images=img).encode())
+        time.sleep(0.005)
+    pub.undeclare()
+    return n
+
+
+def _record(ep: str, ns: str, out: Path, *flags: str, cmd: list[str] = ABA) -> subprocess.Popen:
+    p = subprocess.Popen([*cmd, "record", "--out", str(out), "--connect", ep, "--namespace", ns, "--json", *flags],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    _line(p, "recording")
+    return p
+
+
+def test_sigterm_closes_an_indexed_file(hub: tuple[str, zenoh.Session], tmp_path: Path) -> None:
+    ep, session = hub
+    ns = "sigterm"
+    p = _record(ep, ns, tmp_path / "t.mcap")
+    try:
+        _burst(session, Keys(ns), 50)
+        time.sleep(0.5)
+        os.kill(p.pid, signal.SIGTERM)
+        out, err = p.communicate(timeout=60)
+    finally:
+        _stop(p)
+    assert p.returncode == 0, err[-2000:]
+    assert json.loads(out)["messages"] == 50
+    rec = load_recording(tmp_path / "t.mcap")
+    assert rec.indexed and sum(c.count for c in rec.raw_channels) == 50
+
+
+def test_max_mb_ends_the_recording_with_a_valid_file(hub: tuple[str, zenoh.Session], tmp_path: Path) -> None:
+    ep, session = hub
+    ns = "maxmb"
+    p = _record(ep, ns, tmp_path / "m.mcap", "--max-mb", "0.5", "--no-decoded", "--flush-s", "0.1")
+    try:
+        _burst(session, Keys(ns), 2000, until=p)  # ~28 kB each: well past 0.5 MB
+        out, err = p.communicate(timeout=60)
+    finally:
+        _stop(p)
+    assert p.returncode == 0, err[-2000:]
+    assert json.loads(out)["reason"] == "max-mb"
+    rec = load_recording(tmp_path / "m.mcap")
+    assert rec.indexed and rec.size < 0.5e6 + (1 << 20) + 100_000  # within one chunk of the bound
+
+
+#: `aba` with a 400 kB limit on the size of the files it writes (Python ignores SIGXFSZ: a write past
+#: it fails with EFBIG, as a full disk fails with ENOSPC)
+ABA_SMALL_FILES = [sys.executable, "-c", "import resource, sys; resource.setrlimit(resource.RLIMIT_FSIZE, "
+                   "(400_000, 400_000)); from aba.app.cli import main; sys.argv[0] = 'aba'; main()"]
+
+
+def test_a_write_error_stops_the_recorder_with_a_clear_error_and_a_valid_file(hub: tuple[str, zenoh.Session],
+                                                                              tmp_path: Path) -> None:
+    ep, session = hub
+    ns = "full"
+    out = tmp_path / "full.mcap"
+    p = _record(ep, ns, out, "--flush-s", "0.1", cmd=ABA_SMALL_FILES)
+    try:
+        _burst(session, Keys(ns), 2000, until=p)
+        stdout, err = p.communicate(timeout=60)
+    finally:
+        _stop(p)
+    assert p.returncode == 1, err[-2000:]
+    assert f"writing {out} failed" in err and "File too large" in err and "valid MCAP file" in err
+    assert json.loads(stdout)["reason"] == "write-error"
+    rec = load_recording(out)
+    assert not rec.indexed and sum(c.count for c in rec.raw_channels) > 0
+    with out.open("rb") as f:
+        assert sum(1 for _ in NonSeekingReader(f, validate_crcs=True).iter_messages()) == rec.messages
