@@ -83,10 +83,10 @@ def monitor(
 
         signals = StopSignals()
         t0 = time.monotonic()
-        with Live(render(mon.state.snapshot(), endpoint), refresh_per_second=2, screen=False) as live:
+        with Live(render(mon.state.snapshot(), endpoint), auto_refresh=False, screen=False) as live:
             while not signals.received and (max_seconds is None or time.monotonic() - t0 < max_seconds):
                 mon.poll_status()
-                live.update(render(mon.state.snapshot(), endpoint))
+                live.update(render(mon.state.snapshot(), endpoint), refresh=True)
                 end = time.monotonic() + interval
                 while time.monotonic() < end and not signals.received:
                     time.sleep(0.05)
@@ -106,6 +106,8 @@ def record(
     max_seconds: float | None = typer.Option(None, min=0.1, help="stop after this long"),
     decoded: bool = typer.Option(True, help="also write the decoded Foxglove channels (images, plots, expert log)"),
     flush_s: float = typer.Option(1.0, min=0.05, help="seconds between chunk flushes (what a crash can lose)"),
+    image_hz: float = typer.Option(10.0, min=0.0, help="decoded camera images at most this often per camera "
+                                   "(0: every one); the raw channel keeps every observation"),
     as_json: bool = typer.Option(False, "--json", help="print the result as one JSON document"),
 ) -> None:
     """Record every message under the namespace into an MCAP file (raw + Foxglove channels); Ctrl-C ends it cleanly."""
@@ -130,7 +132,8 @@ def record(
             "started_unix": f"{time.time():.3f}"}
     try:
         try:
-            rec = Recorder(session, pattern, out, metadata=meta, decoded=decoded, max_mb=max_mb, flush_s=flush_s)
+            rec = Recorder(session, pattern, out, metadata=meta, decoded=decoded, max_mb=max_mb, flush_s=flush_s,
+                           image_hz=image_hz)
         except (OSError, RecordWriteError) as exc:
             typer.echo(f"error: cannot write {out}: {exc}", err=True)
             raise typer.Exit(1) from None

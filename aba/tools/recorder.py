@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from aba import __version__
-from aba_proto import ProtocolError, decode
+from aba_proto import Observation, ProtocolError, decode
 
 from .recording import (
     DECODED,
@@ -106,11 +106,14 @@ class RecordingWriter:
     """Writes a recording file; see the module docstring."""
 
     def __init__(self, path: Path | str, metadata: dict[str, str] | None = None, decoded: bool = True,
-                 chunk_bytes: int = 1 << 20, fail_after: int | None = None) -> None:
+                 chunk_bytes: int = 1 << 20, fail_after: int | None = None, image_hz: float = 0.0) -> None:
+        """``image_hz`` > 0: decoded camera images at most that often per key (the raw channel keeps every one)."""
         from mcap.writer import CompressionType, Writer
 
         self.path = Path(path)
         self.decoded = decoded
+        self._image_gap_ns = int(1e9 / image_hz) if image_hz > 0 else 0
+        self._next_image: dict[str, int] = {}
         self.stats = RecordStats()
         self._sink = _Sink(self.path, fail_after)
         self._writer = Writer(self._sink, chunk_size=chunk_bytes, compression=CompressionType.ZSTD,  # type: ignore[arg-type]
@@ -201,8 +204,11 @@ class RecordingWriter:
             except ProtocolError:
                 self.stats.undecodable[key] += 1
                 return
+            images = t_ns >= self._next_image.get(key, 0)
+            if images and self._image_gap_ns and isinstance(msg, Observation):
+                self._next_image[key] = t_ns + self._image_gap_ns
             try:
-                out = decode_for_foxglove(key, msg, t_ns)
+                out = decode_for_foxglove(key, msg, t_ns, images=images)
             except Exception:  # a decoded form that fails (odd shapes) must not stop the recording
                 self.stats.decode_errors[key] += 1
                 return
@@ -244,10 +250,10 @@ class Recorder:
 
     def __init__(self, session: Any, pattern: str, out: Path | str, metadata: dict[str, str] | None = None,
                  decoded: bool = True, max_mb: float | None = None, flush_s: float = 1.0, queue_mb: float = 256.0,
-                 chunk_bytes: int = 1 << 20, fail_after: int | None = None) -> None:
+                 chunk_bytes: int = 1 << 20, fail_after: int | None = None, image_hz: float = 0.0) -> None:
         self.session, self.pattern = session, pattern
         self.writer = RecordingWriter(out, metadata={**(metadata or {}), "pattern": pattern}, decoded=decoded,
-                                      chunk_bytes=chunk_bytes, fail_after=fail_after)
+                                      chunk_bytes=chunk_bytes, fail_after=fail_after, image_hz=image_hz)
         self.max_bytes = None if max_mb is None else int(max_mb * 1e6)
         self.flush_s = flush_s
         self._queue: queue.SimpleQueue[tuple[int, str, bytes]] = queue.SimpleQueue()

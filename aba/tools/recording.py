@@ -8,7 +8,8 @@ Channels:
   since the Unix epoch, monotonic within one recording), ``sequence`` = its index on that key.
   Replay uses only these.
 * **decoded** — for Foxglove Studio, ``aba.kind = decoded``, JSON-encoded, under ``/<ns>/...``:
-  each camera as ``foxglove.CompressedImage`` (PNG; ``/<ns>/sim/obs/<camera>/image``), the
+  each camera as ``foxglove.CompressedImage`` (PNG; ``/<ns>/sim/obs/<camera>/image``; at most
+  ``aba record --image-hz`` per camera, default 10 Hz, the control rate), the
   segmentation as a colour-coded PNG (``…/<camera>/segmentation``), the proprioception
   (``/<ns>/sim/proprio``: pos m, rot6d, gripper_width m), the action chunks
   (``/<ns>/sim/action``: the first target and all T × 10 rows), the OOD verdicts
@@ -109,14 +110,16 @@ def _stamp(t_ns: int) -> dict[str, int]:
 
 _PALETTE = np.random.default_rng(7).integers(40, 256, (256, 3), dtype=np.uint8)
 _PALETTE[0] = 0  # label 0 (background / table) black
+_PALETTE_BGR = np.ascontiguousarray(_PALETTE[:, ::-1]).reshape(256, 1, 3)  # a cv2.LUT table
 
 
-def png(image: np.ndarray) -> bytes:
-    """(H, W, 3) uint8 RGB or (H, W) uint8 → PNG bytes."""
+def png(image: np.ndarray, bgr: bool = False) -> bytes:
+    """(H, W, 3) uint8 RGB (or BGR with ``bgr``) or (H, W) uint8 → PNG bytes."""
     import cv2
 
-    arr = image[..., ::-1] if image.ndim == 3 else image  # OpenCV writes BGR
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(arr), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if image.ndim == 3 and not bgr:
+        image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)  # OpenCV writes BGR
+    ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
     if not ok:
         raise ValueError("PNG encoding failed")
     return buf.tobytes()
@@ -125,6 +128,13 @@ def png(image: np.ndarray) -> bytes:
 def colour_labels(seg: np.ndarray) -> np.ndarray:
     """(H, W) uint8 label ids → (H, W, 3) uint8 RGB, one fixed colour per id (0 black)."""
     return _PALETTE[seg]
+
+
+def segmentation_png(seg: np.ndarray) -> bytes:
+    """(H, W) uint8 label ids → PNG of :func:`colour_labels` (through a lookup table, no copy per pixel in Python)."""
+    import cv2
+
+    return png(cv2.LUT(cv2.merge([seg, seg, seg]), _PALETTE_BGR), bgr=True)
 
 
 def decoded_topic(key: str, suffix: str = "") -> str:
@@ -137,19 +147,20 @@ def _vec(a: np.ndarray) -> list[float]:
     return [round(float(x), 6) for x in np.asarray(a, np.float64).reshape(-1)]
 
 
-def decode_for_foxglove(key: str, msg: Message, t_ns: int) -> list[tuple[str, str, bytes]]:
+def decode_for_foxglove(key: str, msg: Message, t_ns: int, images: bool = True) -> list[tuple[str, str, bytes]]:
     """The decoded messages of one received message: (topic, schema name, JSON bytes) each.
-    Message classes without a decoded form give none."""
+    Message classes without a decoded form give none; ``images`` False leaves an observation's
+    images out (its proprioception stays)."""
     out: list[tuple[str, str, dict[str, Any]]] = []
     if isinstance(msg, Observation):
-        for cam, img in msg.images.items():
+        for cam, img in (msg.images if images else {}).items():
             out.append((decoded_topic(key, f"{cam}/image"), "foxglove.CompressedImage",
                         {"timestamp": _stamp(t_ns), "frame_id": cam, "format": "png",
                          "data": base64.b64encode(png(img)).decode()}))
-        for cam, seg in (msg.segmentation or {}).items():
+        for cam, seg in ((msg.segmentation or {}) if images else {}).items():
             out.append((decoded_topic(key, f"{cam}/segmentation"), "foxglove.CompressedImage",
                         {"timestamp": _stamp(t_ns), "frame_id": cam, "format": "png",
-                         "data": base64.b64encode(png(colour_labels(seg))).decode()}))
+                         "data": base64.b64encode(segmentation_png(seg)).decode()}))
         p = msg.proprio
         out.append((decoded_topic(key.rsplit("/", 1)[0], "proprio"), "aba.Proprio",
                     {"episode_id": msg.episode_id, "step": msg.step, "sim_time": float(msg.sim_time),

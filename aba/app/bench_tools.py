@@ -1,0 +1,157 @@
+"""``aba bench record``: what the operator tools cost a running episode.
+
+One system on loopback (the shipped checkpoints); ``pairs`` pairs of the same episode (same task,
+condition, method and seed), one run without and one with ``aba record`` (all channels, decoded
+ones included) attached, in the order A B B A A B … so slow drift of the machine's load falls on
+both sides alike. Each episode's wall time (reset to the episode summary, s) is measured in the
+controller; the recorder is started before and stopped after its episode and is not timed
+itself. Alongside the recorded episodes ``aba monitor`` runs its live dashboard (rendering to a
+pipe as to a terminal), and the CPU time both tools used over the episode (psutil, user + system)
+is reported as a share of one core.
+
+Output (JSON): per-episode times, the median ratio with/without − 1 (``overhead``), the tools'
+CPU shares, the machine's load averages, and ``checks`` against the issue's targets (recorder
+≤ 5 % wall time, monitor ≤ 5 % of a core). On a shared 2-core machine the pair-to-pair spread is
+reported too (``spread``): an overhead below it is not resolved.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+import typer
+
+ABA = [sys.executable, "-m", "aba.app.cli"]
+
+
+def _cpu_s(pid: int) -> float:
+    import psutil
+
+    t = psutil.Process(pid).cpu_times()
+    return float(t.user + t.system)
+
+
+def _wait_line(proc: subprocess.Popen, contains: str, timeout: float = 60.0) -> None:
+    import select
+
+    assert proc.stderr is not None
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if select.select([proc.stderr], [], [], 0.2)[0]:
+            line = proc.stderr.readline()
+            if contains in line:
+                return
+            if not line and proc.poll() is not None:
+                break
+    raise RuntimeError(f"{' '.join(proc.args[3:5])}: no {contains!r} line within {timeout:g} s")
+
+
+def run(checkpoints: Path, task: str, condition: str, method: str, pairs: int, seed: int, out_dir: Path) -> dict[str, Any]:
+    """Run the benchmark (see the module docstring); the JSON document."""
+    from aba.runtime.clients import MatcherPool
+    from aba.runtime.launcher import Launcher, default_specs
+    from aba.runtime.transport import client_config, free_port, open_session
+
+    from .rollout import run_episode
+
+    extra = {"policy": ["--checkpoints", str(checkpoints)], "detector": ["--checkpoints", str(checkpoints)],
+             "matcher": ["--checkpoints", str(checkpoints), "--preload", task]}
+    launcher = Launcher(namespace=f"bench{uuid.uuid4().hex[:8]}", port=free_port(), specs=default_specs(1, extra))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    episodes: list[dict[str, Any]] = []
+    env = {**os.environ, "TTY_COMPATIBLE": "1", "TTY_INTERACTIVE": "1", "COLUMNS": "140"}
+    with launcher:
+        launcher.wait_ready(180)
+        session = open_session(client_config(launcher.endpoint))
+        pool = MatcherPool(session, launcher.keys)
+        try:
+            pool.wait_for(1, timeout=60)
+            run_episode(session, launcher.keys, task, condition, seed, method, pool=pool, timeout=60)  # warm-up
+            order = [(i, rec) for i in range(pairs) for rec in ((False, True) if i % 2 == 0 else (True, False))]
+            for i, recorded in order:
+                tools: list[subprocess.Popen] = []
+                if recorded:
+                    path = out_dir / f"bench-{i}.mcap"
+                    tools.append(subprocess.Popen([*ABA, "record", "--out", str(path), "--connect", launcher.endpoint,
+                                                   "--namespace", launcher.namespace, "--json"], stdout=subprocess.PIPE,
+                                                  stderr=subprocess.PIPE, text=True))
+                    _wait_line(tools[0], "recording")
+                    tools.append(subprocess.Popen([*ABA, "monitor", "--connect", launcher.endpoint, "--namespace",
+                                                   launcher.namespace], stdout=subprocess.DEVNULL,
+                                                  stderr=subprocess.PIPE, text=True, env=env))
+                    time.sleep(2.0)  # the monitor's start-up (imports, first status query) is not its steady state
+                cpu0 = [_cpu_s(p.pid) for p in tools]
+                t0 = time.perf_counter()
+                rec = run_episode(session, launcher.keys, task, condition, seed + i, method, pool=pool, timeout=60)
+                wall = time.perf_counter() - t0
+                cpu = [_cpu_s(p.pid) - c for p, c in zip(tools, cpu0, strict=True)]
+                row: dict[str, Any] = {"pair": i, "recorded": recorded, "seed": seed + i, "wall_s": round(wall, 3),
+                                       "steps": rec.steps, "success": rec.success}
+                for p in tools:
+                    p.send_signal(signal.SIGINT)
+                if recorded:
+                    out, _err = tools[0].communicate(timeout=60)
+                    tools[1].wait(30)
+                    doc = json.loads(out)
+                    row.update(recorder_cpu_core=round(cpu[0] / wall, 4), monitor_cpu_core=round(cpu[1] / wall, 4),
+                               recorded_messages=doc["messages"], recorded_mb=round(doc["bytes"] / 1e6, 3),
+                               recorder_dropped=doc["dropped"])
+                    Path(path).unlink(missing_ok=True)
+                for p in tools:
+                    if p.poll() is None:
+                        p.kill()
+                        p.wait(10)
+                episodes.append(row)
+        finally:
+            pool.close()
+            session.close()
+    ratios = []
+    for i in range(pairs):
+        a = next(e for e in episodes if e["pair"] == i and not e["recorded"])
+        b = next(e for e in episodes if e["pair"] == i and e["recorded"])
+        ratios.append(b["wall_s"] / a["wall_s"] - 1 if a["steps"] == b["steps"] else None)
+    same = [r for r in ratios if r is not None]
+    overhead = statistics.median(same) if same else None
+    mon = [e["monitor_cpu_core"] for e in episodes if e["recorded"]]
+    recd = [e["recorder_cpu_core"] for e in episodes if e["recorded"]]
+    return {
+        "what": "episode wall time without and with `aba record` (+ `aba monitor`) attached; the tools' CPU",
+        "task": task, "condition": condition, "method": method, "pairs": pairs,
+        "episodes": episodes,
+        "overhead": None if overhead is None else round(overhead, 4),
+        "pair_overheads": [None if r is None else round(r, 4) for r in ratios],
+        "spread": round(statistics.pstdev(same), 4) if len(same) > 1 else None,
+        "monitor_cpu_core_mean": round(statistics.mean(mon), 4),
+        "recorder_cpu_core_mean": round(statistics.mean(recd), 4),
+        "machine": {"cpus": os.cpu_count(), "loadavg": [round(x, 2) for x in os.getloadavg()]},
+        "checks": {"recorder_overhead_le_5pct": overhead is not None and overhead <= 0.05,
+                   "monitor_le_5pct_core": statistics.mean(mon) <= 0.05},
+    }
+
+
+def command(
+    checkpoints: Path = typer.Option(Path("checkpoints"), help="shipped checkpoints, one folder per task"),
+    task: str = typer.Option("sweep-trash", help="task of the timed episodes"),
+    condition: str = typer.Option("doritos", help="condition (an OOD one makes the loop ask and intervene)"),
+    method: str = typer.Option("aba", help="method of the timed episodes"),
+    pairs: int = typer.Option(3, min=1, max=50, help="pairs of episodes (without / with the tools)"),
+    seed: int = typer.Option(1000, help="seed of the first pair (pair i uses seed + i)"),
+    out: Path | None = typer.Option(None, help="also write the JSON document here"),
+    work: Path = typer.Option(Path("runs") / "bench-record", help="folder for the (deleted) recordings"),
+) -> None:
+    """Wall time an episode loses to `aba record`, and the CPU of `aba record` and `aba monitor` (prints JSON)."""
+    doc = run(checkpoints, task, condition, method, pairs, seed, work)
+    text = json.dumps(doc, indent=2)
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text + "\n")
+    typer.echo(text)
