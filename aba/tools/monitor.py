@@ -330,9 +330,11 @@ def render(snap: dict[str, Any], endpoint: str = "") -> Any:
     for col in ("service", "instance", "state", "since", "served", "mean ms", "load /s", "rejected"):
         services.add_column(col, overflow="fold")
     for s in snap["services"]:
-        served = ", ".join(f"{k} {v}" for k, v in s["served"].items())
-        mean = ", ".join(f"{k} {v:.1f}" for k, v in s["mean_ms"].items())
-        load = ", ".join(f"{k} {v:.1f} ({100 * s['busy'].get(k, 0):.0f} %)" for k, v in s["load_per_s"].items() if v)
+        work = [k for k in s["served"] if k != "status"]  # the status queries are the monitor's own
+        served = ", ".join(f"{k} {s['served'][k]}" for k in work)
+        mean = ", ".join(f"{k} {s['mean_ms'][k]:.1f}" for k in work if k in s["mean_ms"])
+        load = ", ".join(f"{k} {s['load_per_s'][k]:.1f} ({100 * s['busy'].get(k, 0):.0f} %)" for k in work
+                         if s["load_per_s"].get(k))
         rejected = ", ".join(f"{r[:40]} ×{n}" for r, n in s["rejected"].items())
         style = "" if s["alive"] else "dim strike"
         state = s["state"] if s["alive"] else f"gone {_ago(s['gone_at'], now)} ago"
