@@ -138,6 +138,11 @@ class ValidationSelector:
         jobs = plan_jobs([self.task], self.conditions, ["vanilla"], self.episodes, self.seed, self.catalog)
         records = run_eval(jobs, self.out / "selection" / f"step-{step:06d}", settings, checkpoints, self.catalog,
                            console=Console(stderr=True))
+        broken = [r for r in records if str(r.get("reason", "")).startswith("error")]
+        if broken:  # a service failure is not the policy's: judging on it would pick by luck
+            raise RuntimeError(f"{len(broken)} judging rollouts of step {step} ended on a service error, e.g. "
+                               f"{broken[0]['key']}: {broken[0]['reason']} (remove {self.out / 'selection'} / "
+                               f"step-{step:06d} and resume)")
         successes = {c: sum(1 for r in records if r["condition"] == c and r["success"]) for c in self.conditions}
         return {"step": step, "sha256": policy_identity(checkpoints / self.task).get("sha256", ""),
                 "split": VALIDATION.name, "seeds": [self.seed, self.seed + self.episodes - 1],

@@ -250,7 +250,8 @@ def train(
         num_threads: torch intra-op threads (default: all cores this process may use).
         on_checkpoint: called with ``(out_dir, step)`` after each checkpoint is written, training
             paused (e.g. validation rollouts for checkpoint selection, :mod:`aba.app.selection`).
-            Not called for the interrupt checkpoint.
+            Not called for the interrupt checkpoint; called again for the resumed checkpoint (so
+            the hook must skip work it has finished).
 
     Raises:
         DatasetError, CheckpointError, ValueError: bad inputs, named in the message.
@@ -287,6 +288,8 @@ def train(
         if on_checkpoint is not None:
             on_checkpoint(out, trainer.step)  # a hook that resumes finds its finished work itself
         return out
+    if state is not None and on_checkpoint is not None:
+        on_checkpoint(out, trainer.step)  # a hook interrupted at this checkpoint finishes its work first
     _run_loop(trainer, out, steps, ckpt_every, progress, stop_after, time_budget_s, on_checkpoint)
     return out
 

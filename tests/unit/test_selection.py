@@ -29,6 +29,10 @@ def test_train_calls_the_hook_after_each_checkpoint(tmp_path: Path) -> None:
     out = train("toy", data, tmp_path / "ckpt", steps=5, ckpt_every=2, config=tiny_config(), progress=False,
                 on_checkpoint=hook)
     assert calls == [(out, 2), (out, 4), (out, 5)]
+    calls.clear()  # resumed (at its last step): the hook is offered that checkpoint again
+    train("toy", data, tmp_path / "ckpt", steps=7, ckpt_every=2, config=tiny_config(), progress=False,
+          on_checkpoint=hook)
+    assert calls == [(out, 5), (out, 6), (out, 7)]
 
 
 class _TableSelector(ValidationSelector):
