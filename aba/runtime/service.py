@@ -118,7 +118,7 @@ class Service:
         self._stop = threading.Event()
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix=f"{self.name}-q")
         self.workers = workers
-        self._pending_lock = threading.Lock()
+        self._queries_lock = threading.Lock()
         self.set_max_queued(max_queued)
         self._t0 = time.monotonic()
         self.session: zenoh.Session | None = None
@@ -129,18 +129,18 @@ class Service:
             raise ValueError(f"max queued queries must be in [0, {MAX_QUEUED_LIMIT}], got {max_queued}")
         self.max_queued = max_queued
         self._slots = threading.BoundedSemaphore(self.workers + max_queued)
-        self._pending = 0  # queries holding a slot (in the pool's queue or being served)
+        self._queries_pending = 0  # queries holding a slot (in the pool's queue or being served)
 
     def _admit(self) -> bool:
         if not self._slots.acquire(blocking=False):
             return False
-        with self._pending_lock:
-            self._pending += 1
+        with self._queries_lock:
+            self._queries_pending += 1
         return True
 
     def _release(self) -> None:
-        with self._pending_lock:
-            self._pending -= 1
+        with self._queries_lock:
+            self._queries_pending -= 1
         self._slots.release()
 
     # ------------------------------------------------------------------ subclass hooks
@@ -296,7 +296,7 @@ class Service:
             if k.startswith("served_s:"):
                 name = k.partition(":")[2]
                 stats[f"served_mean_ms:{name}"] = 1e3 * total / max(1.0, stats.get(f"served:{name}", 0.0))
-        stats["queries_pending"] = float(self._pending)
+        stats["queries_pending"] = float(self._queries_pending)
         stats["queries_limit"] = float(self.workers + self.max_queued)
         stats.update(self.extra_stats())
         return ServiceStatus(

@@ -120,12 +120,12 @@ def test_service_admits_workers_plus_max_queued_then_says_busy() -> None:
     svc = _Svc(TransportConfig(), workers=2, max_queued=3)
     try:
         assert [svc._admit() for _ in range(6)] == [True] * 5 + [False]
-        assert svc._pending == 5
+        assert svc._queries_pending == 5
         svc._release()
         assert svc._admit() and not svc._admit()
         for _ in range(5):
             svc._release()
-        assert svc._pending == 0
+        assert svc._queries_pending == 0
         svc.set_max_queued(0)
         assert [svc._admit() for _ in range(3)] == [True, True, False]
         with pytest.raises(ValueError, match="max queued"):
