@@ -39,8 +39,10 @@ class ExpertService(Service):
     name = "expert"
 
     def __init__(self, transport: TransportConfig, namespace: str = "sim0", instance_id: str | None = None,
-                 backend: OracleExpert | TerminalExpert | None = None, timeout_s: float = 30.0) -> None:
+                 backend: OracleExpert | TerminalExpert | None = None, timeout_s: float = 30.0,
+                 slow_ms: float = 0.0) -> None:
         super().__init__(transport, namespace, instance_id)
+        self.slow_ms = float(slow_ms)  # fault injection: each answer takes this much longer (ms)
         self.backend = backend or OracleExpert(load_correspondences())
         self.timeout_s = timeout_s
         self.per_episode: Counter[str] = Counter()
@@ -69,6 +71,8 @@ class ExpertService(Service):
             try:
                 with self._one_at_a_time:
                     try:
+                        if self.slow_ms > 0:
+                            time.sleep(self.slow_ms / 1e3)
                         future.set_result(self.backend.answer(req))
                     except BaseException as exc:  # EOFError from a closed terminal included
                         future.set_exception(exc)
@@ -107,10 +111,13 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--expert-file", action="append", type=Path, default=[],
                         help="extra correspondence file (TOML/YAML) for the oracle, repeatable")
     parser.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for an answer before the fallback")
+    parser.add_argument("--slow-ms", type=float, default=0.0,
+                        help="fault injection: each answer takes this many milliseconds longer")
 
 
 def build(args: argparse.Namespace, transport: TransportConfig) -> ExpertService:
-    if args.timeout <= 0:
-        raise ValueError("--timeout must be > 0")
+    if args.timeout <= 0 or args.slow_ms < 0:
+        raise ValueError("--timeout must be > 0 and --slow-ms >= 0")
     backend = TerminalExpert() if args.expert == "terminal" else OracleExpert(load_correspondences(args.expert_file))
-    return ExpertService(transport, args.namespace, args.instance_id, backend=backend, timeout_s=args.timeout)
+    return ExpertService(transport, args.namespace, args.instance_id, backend=backend, timeout_s=args.timeout,
+                         slow_ms=args.slow_ms)

@@ -143,8 +143,8 @@ def test_rollout_keeps_finished_episodes_when_the_sim_dies_mid_episode(system: L
     first, killed, third = doc["episodes"]  # every episode has its record, the failed one too
     assert doc["error"] is None and doc["planned_episodes"] == 3
     assert not first["reason"].startswith("error") and first["steps"] > 0 and set(first["subgoals"]) == {"A", "B"}
-    assert killed["reason"].startswith("error: sim:"), killed["reason"]
-    assert "1 of 3 finished episodes ended on a service error, first seed 1: error: sim:" in stderr
+    assert killed["reason"].startswith("error: sim lost:") and killed["sim_lost"], killed["reason"]
+    assert "1 of 3 finished episodes ended on a service error, first seed 1: error: sim lost:" in stderr
     # the supervisor brought the sim back, so the episode after the failed one ran to its end
     assert system.restart_counts()["sim-0"] == restarts + 1
     assert not third["reason"].startswith("error") and third["steps"] > 0, third["reason"]

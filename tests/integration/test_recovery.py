@@ -1,0 +1,178 @@
+"""Recovery in the control loop under the launcher with ``--restart on-failure``: SIGKILL of the
+policy, the detector, one of two matcher workers or the expert in the middle of an ABA episode on
+an OOD condition (object-in-cup/pencil: the matcher and the expert are used) → the service is
+restarted, the episode's queries are retried, and that episode completes with every control step
+executed exactly once (audited from the sim's own observation stream); SIGKILL of the sim → that
+episode's record says "sim lost" and the next episode succeeds. Real processes, real Zenoh on
+127.0.0.1; every process is ended by its pid, every wait is bounded."""
+
+from __future__ import annotations
+
+import threading
+import time
+import uuid
+from collections import defaultdict
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from aba.app.episode import EpisodeRecord
+from aba.app.rollout import run_episode
+from aba.runtime.clients import MatcherPool
+from aba.runtime.launcher import Launcher, RestartPolicy, default_specs
+from aba.runtime.retry import RetryPolicy
+from aba.runtime.transport import client_config, free_port, open_session
+from aba_proto import FeedbackReply, FeedbackRequest, Keys, Observation, decode
+
+from ..conftest import CPUS
+
+ROOT = Path(__file__).resolve().parents[2]
+CKPT = ROOT / "checkpoints"
+TASK, CONDITION = "object-in-cup", "pencil"
+RETRY = RetryPolicy(retry_deadline_s=240.0)  # a restarted policy loads torch and its checkpoint on 2 busy cores
+ATTEMPT_S = 150.0  # per query: the first reset of a scene and a cold policy are slow on 2 busy cores
+
+
+def _until(what: str, cond: Callable[[], object], timeout: float) -> object:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = cond()
+        if value:
+            return value
+        time.sleep(0.1)
+    pytest.fail(f"not within {timeout:.0f} s: {what}")
+
+
+class _Rig:
+    """The supervised system, a client session, the pool, and an audit of the sim's observations:
+    every (episode, step) the sim published, in order, and a kill hook at a chosen step."""
+
+    def __init__(self, launcher: Launcher) -> None:
+        self.launcher = launcher
+        self.keys = Keys(launcher.namespace)
+        self.session = open_session(client_config(launcher.endpoint))
+        self.pool = MatcherPool(self.session, self.keys, timeout=ATTEMPT_S, retry=RETRY)
+        self.steps: dict[str, list[int]] = defaultdict(list)
+        self._lock = threading.Lock()
+        self._kill: tuple[str, int, str] | None = None  # (episode-id prefix, at step, instance id); step -1: question
+        self.killed_at: int | None = None
+        self._subs = [self.session.declare_subscriber(self.keys.sim_obs, self._on_obs),
+                      self.session.declare_subscriber(self.keys.expert_log, self._on_expert_log)]
+
+    def _on_expert_log(self, sample: zenoh.Sample) -> None:
+        msg = decode(sample.payload.to_bytes(), (FeedbackRequest, FeedbackReply))
+        if not isinstance(msg, FeedbackRequest):
+            return
+        with self._lock:
+            kill = self._kill
+            if kill is not None and kill[1] < 0 and msg.episode_id.startswith(kill[0]):
+                self._kill, self.killed_at = None, msg.step
+                self.launcher.kill(kill[2])  # SIGKILL while it answers (--slow-ms), a process of this launcher
+
+    def _on_obs(self, sample: zenoh.Sample) -> None:
+        obs = decode(sample.payload.to_bytes(), Observation)
+        with self._lock:
+            self.steps[obs.episode_id].append(obs.step)
+            kill = self._kill
+            if kill is not None and kill[1] >= 0 and obs.episode_id.startswith(kill[0]) and obs.step >= kill[1]:
+                self._kill, self.killed_at = None, obs.step
+                self.launcher.kill(kill[2])  # SIGKILL, a process this test's launcher started
+
+    def episode(self, seed: int, kill: str | None = None, at_step: int = 0) -> EpisodeRecord:
+        """One ABA episode of ``seed``; ``kill``: SIGKILL that instance once the sim published
+        ``at_step`` (-1: once the expert got the episode's first question)."""
+        self.killed_at = None
+        if kill is not None:
+            with self._lock:
+                self._kill = (f"{TASK}-{CONDITION}-{seed}-", at_step, kill)
+        self.pool.wait_for(1, timeout=60)
+        rec = run_episode(self.session, self.keys, TASK, CONDITION, seed, "aba", pool=self.pool, timeout=ATTEMPT_S,
+                          retry=RETRY)
+        if kill is not None:
+            assert self.killed_at is not None, f"{kill} was never killed (episode: {rec.reason})"
+        return rec
+
+    def audit(self, seed: int) -> list[int]:
+        """The steps the sim published for the (single) episode of ``seed``, in order."""
+        with self._lock:
+            ids = [e for e in self.steps if e.startswith(f"{TASK}-{CONDITION}-{seed}-")]
+            assert len(ids) == 1, ids
+            return list(self.steps[ids[0]])
+
+    def wait_back(self, instance: str, restarts_before: int) -> None:
+        service = instance.rsplit("-", 1)[0]
+        _until(f"{instance} restarted and back", lambda: self.launcher.restart_counts()[instance] > restarts_before
+               and (service, instance) in self.launcher.alive, 120)
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+        self.pool.close()
+        self.session.close()
+
+
+@pytest.fixture(scope="module")
+def rig() -> Iterator[_Rig]:
+    extra = {"policy": ["--checkpoints", str(CKPT)], "detector": ["--checkpoints", str(CKPT)],
+             "matcher": ["--checkpoints", str(CKPT), "--preload", TASK],
+             "expert": ["--slow-ms", "1000"]}  # each answer takes 1 s: the expert can be killed mid-question
+    launcher = Launcher(namespace=f"t{uuid.uuid4().hex[:10]}", port=free_port(), specs=default_specs(2, extra),
+                        cpus=CPUS, restart=RestartPolicy(mode="on-failure"))
+    with launcher:
+        launcher.wait_ready(180)
+        r = _Rig(launcher)
+        try:
+            r.pool.wait_for(2, timeout=60)
+            yield r
+        finally:
+            r.close()
+        assert launcher.failure is None, launcher.failure
+
+
+def _completed_once_each(rig: _Rig, seed: int, rec: EpisodeRecord) -> None:
+    """The episode ran to its end, and the sim executed every control step exactly once."""
+    assert not rec.reason.startswith("error"), rec.reason
+    assert rec.steps > 0 and rec.success, rec
+    assert rig.audit(seed) == list(range(rec.steps + 1)), "a control step was lost or executed twice"
+
+
+# mid-chunk steps: chunks execute 4 (on ẑ) or 8 actions from step 0, so a chunk ends on a multiple
+# of 4 and step 6 falls inside one (the controller is waiting for the sim when the kill lands);
+# the expert: killed while it answers the episode's first question
+@pytest.mark.parametrize(("victim", "at_step", "query"), [
+    ("policy-0", 6, "policy/"),
+    ("detector-0", 6, "detector/score"),
+    ("matcher-0", 6, None),
+    ("expert-0", -1, "expert/feedback"),
+])
+def test_a_killed_service_is_restarted_and_the_episode_completes(rig: _Rig, victim: str, at_step: int,
+                                                                 query: str | None) -> None:
+    seed = 1000 + sorted(["policy-0", "detector-0", "matcher-0", "expert-0"]).index(victim)
+    before = rig.launcher.restart_counts()[victim]
+    rec = rig.episode(seed, kill=victim, at_step=at_step)
+    _completed_once_each(rig, seed, rec)
+    if query is not None:  # the episode had to wait for the restarted instance
+        retried = {k: v for k, v in rec.retries.items() if k.startswith(query)}
+        assert sum(retried.values()) >= 1, rec.retries
+        assert rec.recovery_s > 0
+    else:  # the pool sent the requests to the other worker meanwhile
+        assert rec.interventions > 0
+    assert rec.feedback_requests >= 1
+    rig.wait_back(victim, before)
+    assert rig.launcher.restart_counts()[victim] == before + 1
+
+
+def test_a_killed_sim_ends_its_episode_as_sim_lost_and_the_next_one_succeeds(rig: _Rig) -> None:
+    seed = 1010
+    before = rig.launcher.restart_counts()["sim-0"]
+    lost = rig.episode(seed, kill="sim-0", at_step=6)
+    assert lost.reason.startswith("error: sim lost:"), lost.reason
+    assert lost.sim_lost and not lost.success
+    steps = rig.audit(seed)
+    assert steps == list(range(len(steps))) and steps[-1] >= 6  # no step twice, none skipped, up to the death
+    # the next episode's reset waits for the restarted sim, then runs to its end
+    nxt = rig.episode(seed + 1)
+    _completed_once_each(rig, seed + 1, nxt)
+    assert rig.launcher.restart_counts()["sim-0"] == before + 1
