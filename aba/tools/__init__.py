@@ -1,7 +1,8 @@
 """Operator tools: read-only processes that watch, record and replay a running system.
 
 * :mod:`aba.tools.monitor` — ``aba monitor``: a live dashboard of the service graph (liveliness
-  tokens + status queryables), per-key message rates and the episode in progress.
+  tokens + status queryables), per-key message rates and the episode in progress; ``--foxglove``
+  serves the decoded channels live (:mod:`aba.tools.foxglove_live`, a Foxglove WebSocket server).
 * :mod:`aba.tools.recorder` — ``aba record``: every message under a namespace into an MCAP file
   (a raw channel per key with the exact msgpack bytes, plus decoded channels in Foxglove's
   well-known schemas).

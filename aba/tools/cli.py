@@ -45,6 +45,12 @@ def monitor(
     interval: float = typer.Option(1.0, min=0.2, max=60.0, help="seconds between status queries and redraws"),
     max_seconds: float | None = typer.Option(None, min=0.1, help="exit after this long (for bounded runs)"),
     svg: Path | None = typer.Option(None, "--svg", help="with --once: also save the dashboard as an SVG picture"),
+    foxglove: bool = typer.Option(False, "--foxglove", help="also serve the decoded channels (cameras, plots, expert "
+                                  "log) live over the Foxglove WebSocket protocol"),
+    foxglove_port: int = typer.Option(8765, "--foxglove-port", min=0, max=65535, help="its port (0: any free one)"),
+    foxglove_host: str = typer.Option("127.0.0.1", "--foxglove-host", help="its address (0.0.0.0: every interface)"),
+    image_hz: float = typer.Option(10.0, min=0.0, help="with --foxglove: camera images at most this often per camera "
+                                   "(0: every one)"),
 ) -> None:
     """A live dashboard of a running system: services, per-key traffic, the episode in progress. Read-only."""
     from aba.runtime.service import StopSignals
@@ -56,7 +62,19 @@ def monitor(
         raise typer.BadParameter("--json needs --once", param_hint="--json")
     endpoint = ", ".join(connect)
     session = _session(connect)
-    mon = Monitor(session, keys, window=window)
+    bridge = None
+    if foxglove:
+        from .foxglove_live import FoxgloveBridge
+
+        try:
+            bridge = FoxgloveBridge(foxglove_host, foxglove_port, image_hz=image_hz)
+        except Exception as exc:  # the port is taken, the address is not this machine's
+            session.close()
+            typer.echo(f"error: cannot serve Foxglove on {foxglove_host}:{foxglove_port}: {exc}", err=True)
+            raise typer.Exit(1) from None
+        typer.echo(f"foxglove: serving {keys.root} on {bridge.url} (Foxglove: Open connection → Foxglove WebSocket)",
+                   err=True)
+    mon = Monitor(session, keys, window=window, on_sample=None if bridge is None else bridge.offer)
     try:
         if once:
             typer.echo(f"listening to {keys.root} on {endpoint} for {window:g} s", err=True)
@@ -66,6 +84,8 @@ def monitor(
                 time.sleep(min(0.1, max(0.0, deadline - time.monotonic())))
             mon.poll_status()
             snap = mon.state.snapshot()
+            if bridge is not None:
+                snap["foxglove"] = bridge.stats()
             if as_json:
                 typer.echo(json.dumps(snap, indent=2))
             else:
@@ -93,6 +113,8 @@ def monitor(
     finally:
         mon.close()
         session.close()
+        if bridge is not None:
+            bridge.close()
 
 
 def record(

@@ -19,6 +19,8 @@
 The monitor is read-only: it declares no publisher, puts nothing, and its only query is the status
 query above (``tests/integration/test_tools.py`` checks its session's declarations).
 ``--once --json`` prints one snapshot (after ``window`` s of listening) for scripts and tests.
+``--foxglove`` also serves the decoded channels live to Foxglove (:mod:`aba.tools.foxglove_live`),
+fed from the same subscriber.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ import contextlib
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -261,10 +264,14 @@ class MonitorState:
 class Monitor:
     """The monitor's Zenoh side: a liveliness subscriber, a subscriber, and the status query."""
 
-    def __init__(self, session: Any, keys: Keys, window: float = 5.0, status_timeout: float = 2.0) -> None:
+    def __init__(self, session: Any, keys: Keys, window: float = 5.0, status_timeout: float = 2.0,
+                 on_sample: Callable[[str, bytes], None] | None = None) -> None:
+        """``on_sample``: also hand every sample's (key, payload) to it (``--foxglove``: the live
+        server), from the same subscriber; it must not block."""
         import zenoh
 
         self.session, self.keys, self.status_timeout = session, keys, status_timeout
+        self._also = on_sample
         self.state = MonitorState(keys, window)
         self._zenoh = zenoh
         self._alive = session.liveliness().declare_subscriber(keys.alive_all, self._on_alive, history=True)
@@ -276,7 +283,10 @@ class Monitor:
             self.state.on_alive(*parsed, alive=sample.kind == self._zenoh.SampleKind.PUT)
 
     def _on_sample(self, sample: Any) -> None:
-        self.state.on_sample(str(sample.key_expr), sample.payload.to_bytes())
+        key, payload = str(sample.key_expr), sample.payload.to_bytes()
+        self.state.on_sample(key, payload)
+        if self._also is not None:
+            self._also(key, payload)
 
     def poll_status(self) -> int:
         """Ask every instance for its status (one query); the number of replies."""

@@ -17,7 +17,8 @@ Two parts:
   after ``max_seconds``, or at ``max_mb``, and always closes the file.
 
 A payload that does not decode as a message is still recorded raw, and counted
-(``undecodable``); decoded channels are made for the message classes listed in
+(``undecodable``); decoded channels are made by :class:`aba.tools.recording.FoxgloveDecoder` (the
+decoding ``aba monitor --foxglove`` serves live) for the message classes listed in
 :func:`aba.tools.recording.decode_for_foxglove`.
 """
 
@@ -36,7 +37,6 @@ from pathlib import Path
 from typing import Any
 
 from aba import __version__
-from aba_proto import Observation, ProtocolError, decode
 
 from .recording import (
     DECODED,
@@ -47,7 +47,7 @@ from .recording import (
     RAW,
     SCHEMAS,
     ZENOH_KEY,
-    decode_for_foxglove,
+    FoxgloveDecoder,
 )
 
 
@@ -112,9 +112,8 @@ class RecordingWriter:
 
         self.path = Path(path)
         self.decoded = decoded
-        self._image_gap_ns = int(1e9 / image_hz) if image_hz > 0 else 0
-        self._next_image: dict[str, int] = {}
-        self.stats = RecordStats()
+        self._decoder = FoxgloveDecoder(image_hz)
+        self.stats = RecordStats(undecodable=self._decoder.undecodable, decode_errors=self._decoder.errors)
         self._sink = _Sink(self.path, fail_after)
         self._writer = Writer(self._sink, chunk_size=chunk_bytes, compression=CompressionType.ZSTD,  # type: ignore[arg-type]
                               enable_data_crcs=True)
@@ -199,19 +198,7 @@ class RecordingWriter:
             self.stats.keys[key] += 1
             if not self.decoded:
                 return
-            try:
-                msg = decode(payload)
-            except ProtocolError:
-                self.stats.undecodable[key] += 1
-                return
-            images = t_ns >= self._next_image.get(key, 0)
-            if images and self._image_gap_ns and isinstance(msg, Observation):
-                self._next_image[key] = t_ns + self._image_gap_ns
-            try:
-                out = decode_for_foxglove(key, msg, t_ns, images=images)
-            except Exception:  # a decoded form that fails (odd shapes) must not stop the recording
-                self.stats.decode_errors[key] += 1
-                return
+            out = self._decoder(key, payload, t_ns)
             for topic, schema, data in out:
                 self._add(self._channel_decoded(topic, schema, key), t_ns, data)
                 self.stats.decoded += 1

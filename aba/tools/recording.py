@@ -32,6 +32,7 @@ import base64
 import json
 import struct
 import zlib
+from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,6 +48,8 @@ from aba_proto import (
     Message,
     Observation,
     OODVerdict,
+    ProtocolError,
+    decode,
 )
 from aba_proto.spaces import ACTION_FIELDS, PROPRIO_FIELDS
 
@@ -194,6 +197,38 @@ def decode_for_foxglove(key: str, msg: Message, t_ns: int, images: bool = True) 
         out.append((decoded_topic(key), "foxglove.Log",
                     {"timestamp": _stamp(t_ns), "level": 2, "message": text, "name": "expert", "file": "", "line": 0}))
     return [(topic, schema, json.dumps(body, separators=(",", ":")).encode()) for topic, schema, body in out]
+
+
+class FoxgloveDecoder:
+    """Received payloads → their decoded Foxglove messages (:func:`decode_for_foxglove`), with the
+    camera-image rate limit: the one decoding path of ``aba record`` (the decoded channels of the
+    file) and ``aba monitor --foxglove`` (the live WebSocket channels).
+
+    ``image_hz`` > 0: an observation key's images at most that often (its proprioception every
+    time). A payload that is not a message counts in ``undecodable``, a message whose decoded form
+    fails (odd shapes) in ``errors``; neither raises."""
+
+    def __init__(self, image_hz: float = 0.0) -> None:
+        self._image_gap_ns = int(1e9 / image_hz) if image_hz > 0 else 0
+        self._next_image: dict[str, int] = {}
+        self.undecodable: Counter[str] = Counter()
+        self.errors: Counter[str] = Counter()
+
+    def __call__(self, key: str, payload: bytes, t_ns: int, images: bool = True) -> list[tuple[str, str, bytes]]:
+        """(topic, schema name, JSON bytes) of each decoded message; ``images`` False: no images this time."""
+        try:
+            msg = decode(payload)
+        except ProtocolError:
+            self.undecodable[key] += 1
+            return []
+        images = images and t_ns >= self._next_image.get(key, 0)
+        if images and self._image_gap_ns and isinstance(msg, Observation):
+            self._next_image[key] = t_ns + self._image_gap_ns
+        try:
+            return decode_for_foxglove(key, msg, t_ns, images=images)
+        except Exception:  # a decoded form that fails must not stop the recording or the live view
+            self.errors[key] += 1
+            return []
 
 
 # ---------------------------------------------------------------- reading and validating

@@ -1,16 +1,20 @@
 """The operator tools against real Zenoh sessions on loopback: `aba monitor --once --json` on a
 system running an ABA episode, `aba record` of that episode (SIGINT → a valid indexed MCAP file),
 `aba replay` into a fresh hub (byte-identical payloads, in order, per key), the monitor's
-read-only session, and the recorder's SIGTERM, --max-mb and write-error endings."""
+read-only session, the recorder's SIGTERM, --max-mb and write-error endings, and `aba monitor
+--foxglove` serving a camera image to a WebSocket client."""
 
 from __future__ import annotations
 
+import base64
 import json
 import os
 import select
 import signal
+import struct
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from collections import defaultdict
@@ -18,6 +22,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import pytest
 import zenoh
@@ -343,3 +348,89 @@ def test_a_write_error_stops_the_recorder_with_a_clear_error_and_a_valid_file(hu
     assert not rec.indexed and sum(c.count for c in rec.raw_channels) > 0
     with out.open("rb") as f:
         assert sum(1 for _ in NonSeekingReader(f, validate_crcs=True).iter_messages()) == rec.messages
+
+
+# ---------------------------------------------------------------------- aba monitor --foxglove
+
+
+def _advertised(ws: Any, topic: str, timeout: float) -> dict[str, Any]:
+    """Read the server's messages (bounded) until a channel on ``topic`` is advertised."""
+    deadline = time.monotonic() + timeout
+    seen: list[str] = []
+    while time.monotonic() < deadline:
+        msg = ws.recv(timeout=max(0.1, deadline - time.monotonic()))
+        if isinstance(msg, str):
+            doc = json.loads(msg)
+            seen.append(doc.get("op", "?"))
+            for ch in doc.get("channels", []) if doc.get("op") == "advertise" else []:
+                if ch["topic"] == topic:
+                    return ch
+    raise AssertionError(f"{topic} not advertised within {timeout} s (ops seen: {seen})")
+
+
+def _message(ws: Any, subscription: int, timeout: float) -> tuple[int, bytes]:
+    """The first binary message-data frame (opcode 1) of ``subscription``: (log time ns, payload)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        msg = ws.recv(timeout=max(0.1, deadline - time.monotonic()))
+        if isinstance(msg, bytes) and msg[0] == 1:
+            sub, t_ns = struct.unpack_from("<IQ", msg, 1)
+            if sub == subscription:
+                return t_ns, msg[13:]
+    raise AssertionError(f"no message on subscription {subscription} within {timeout} s")
+
+
+def test_monitor_foxglove_serves_a_camera_image_to_a_websocket_client(hub: tuple[str, zenoh.Session]) -> None:
+    from websockets.sync.client import connect
+
+    ep, session = hub
+    ns = "fox"
+    keys = Keys(ns)
+    port = free_port()
+    rng = np.random.default_rng(3)
+    front = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    wrist = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    stop = threading.Event()
+
+    def publish() -> None:  # real observations on the sim's key, 20 Hz, while the client watches
+        pub = session.declare_publisher(keys.sim_obs)
+        for i in range(1200):  # ≤ 60 s
+            if stop.is_set():
+                break
+            pub.put(Observation("e1", i, 0.1 * i, proprio=np.zeros(10, np.float32),
+                                images={"front": front, "wrist": wrist}, task="sweep-trash",
+                                condition="doritos").encode())
+            time.sleep(0.05)
+        pub.undeclare()
+
+    mon = subprocess.Popen([*ABA, "monitor", "--foxglove", "--foxglove-port", str(port), "--connect", ep,
+                            "--namespace", ns, "--max-seconds", "90"], stdout=subprocess.DEVNULL,
+                           stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    feeder = threading.Thread(target=publish, daemon=True)
+    try:
+        line = _line(mon, "foxglove: serving")
+        assert f"ws://127.0.0.1:{port}" in line
+        feeder.start()
+        with connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], open_timeout=20,
+                     close_timeout=2, max_size=None) as ws:
+            assert ws.subprotocol == "foxglove.sdk.v1"
+            channel = _advertised(ws, f"/{ns}/sim/obs/front/image", timeout=30)
+            assert channel["schemaName"] == "foxglove.CompressedImage" and channel["encoding"] == "json"
+            assert json.loads(channel["schema"])["title"] == "foxglove.CompressedImage"
+            ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": channel["id"]}]}))
+            t_ns, payload = _message(ws, 7, timeout=30)
+        image = json.loads(payload)
+        assert image["format"] == "png" and image["frame_id"] == "front"
+        assert image["timestamp"]["sec"] * 10**9 + image["timestamp"]["nsec"] == t_ns
+        png = base64.b64decode(image["data"])
+        assert png[:8] == b"\x89PNG\r\n\x1a\n"
+        decoded = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+        assert np.array_equal(decoded[:, :, ::-1], front)  # PNG is lossless: the very pixels published
+        os.kill(mon.pid, signal.SIGINT)
+        _out, err = mon.communicate(timeout=30)
+        assert mon.returncode == 0, err[-2000:]
+    finally:
+        stop.set()
+        if feeder.is_alive():
+            feeder.join(10)
+        _stop(mon)

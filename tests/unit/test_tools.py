@@ -102,6 +102,24 @@ def test_foxglove_images_are_pngs_of_the_cameras(tmp_path: Path) -> None:
     assert prop["step"] == 3 and len(prop["pos"]) == 3 and len(prop["rot6d"]) == 6
 
 
+def test_the_live_foxglove_server_decodes_like_the_recorder_and_only_what_is_watched() -> None:
+    from aba.tools.foxglove_live import FoxgloveBridge
+
+    rng = np.random.default_rng(2)
+    obs = [_obs(i, rng).encode() for i in range(3)]
+    bridge = FoxgloveBridge(port=0, image_hz=0.0, rescan_s=60.0)  # an ephemeral port on 127.0.0.1
+    try:
+        assert bridge.url == f"ws://127.0.0.1:{bridge.port}" and bridge.port > 0
+        assert bridge.publish(KEYS.sim_obs, obs[0], 10**9) == 4  # 2 images, 1 segmentation, the proprioception
+        expected = {topic for topic, _s, _d in decode_for_foxglove(KEYS.sim_obs, _obs(0, rng), 10**9)}
+        assert set(bridge.stats()["channels"]) == expected
+        assert bridge.publish(KEYS.sim_obs, obs[1], 2 * 10**9) == 0  # advertised, nobody subscribed: not decoded
+        assert bridge.publish(KEYS.expert_log, b"\x00 not msgpack", 10**9) == 0
+        assert bridge.stats()["undecodable"] == {KEYS.expert_log: 1}
+    finally:
+        bridge.close()
+
+
 def test_a_write_error_leaves_a_valid_file_up_to_the_last_chunk(tmp_path: Path) -> None:
     traffic = _traffic(80, size=64)
     out = tmp_path / "full.mcap"
