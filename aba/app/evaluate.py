@@ -15,6 +15,10 @@ Records: ``<out>/records.jsonl``, one JSON object per finished rollout — the
 appended once it has finished, as one line, flushed and fsynced; on start the file is read and
 every key already there is skipped (a torn last line from a crash is dropped), so an interrupted
 evaluation resumes where it stopped and never counts a rollout twice.
+
+Recordings (``--record failures|all``): each worker records its rollout's namespace while the
+rollout runs (:class:`aba.tools.recorder.EpisodeRecording`) into
+``<out>/recordings/<task>-<condition>-<method>-<seed>.mcap``, named in the record's ``recording``.
 """
 
 from __future__ import annotations
@@ -51,6 +55,8 @@ class EvalSettings:
     max_minutes: float | None = setting(None, "stop (resumably) after this long", min=0.1)
     lambda_q: float | None = setting(None, "ablation: the matcher's proprioceptive filter radius λ_q (m) "
                                            "(unset: the matcher's)", min=0.001)
+    record: str | None = setting(None, "keep an MCAP recording per rollout, <out>/recordings/<task>-<condition>-"
+                                 "<method>-<seed>.mcap: failures (the failed ones) or all", choices=("failures", "all"))
 
     def __post_init__(self) -> None:
         validate(self)
@@ -146,6 +152,8 @@ def _worker(index: int, jobs: mp.Queue, results: mp.Queue, opts: dict[str, Any])
     """One worker process: its own system; runs jobs until it gets ``None``."""
     import logging
 
+    from aba.tools.recorder import EpisodeRecording
+
     from .episode import AbaConfig
     from .experiment import System, SystemOptions
 
@@ -162,7 +170,11 @@ def _worker(index: int, jobs: mp.Queue, results: mp.Queue, opts: dict[str, Any])
                 if job is None:
                     break
                 config = AbaConfig(**opts["aba"])
-                rec = system.episode(job.task, job.condition, job.seed, job.method, config).to_json()
+                with EpisodeRecording(system.session, system.keys, opts.get("record"), Path(opts["out"]),
+                                      job.key) as recording:  # --record: this worker's namespace, this rollout
+                    rec = system.episode(job.task, job.condition, job.seed, job.method, config).to_json()
+                    if (kept := recording.finish(bool(rec["success"]))) is not None:
+                        rec["recording"] = kept
                 rec.update(key=job.key, group=job.group, variant=job.method, worker=index,
                            lambda_q=opts.get("lambda_q"), policy=policy_identity(options.checkpoints / job.task),
                            **{k: getattr(config, k) for k in RECORDED_LOOP_SETTINGS})
@@ -339,7 +351,7 @@ def run_eval(jobs: list[Job], out: Path, settings: EvalSettings | None = None, c
                 "expert_file": [str(p) for p in expert_file],
                 # the matchers load a task's ID side only when a method will ask them
                 "tasks": sorted({j.task for j in pending if methods.get(j.method).intervenes}),
-                "out": str(out), "lambda_q": lambda_q, "aba": dict(loop or {})}
+                "out": str(out), "lambda_q": lambda_q, "aba": dict(loop or {}), "record": settings.record}
         n = max(1, min(workers, len(pending)))
         procs = [ctx.Process(target=_worker, args=(i, jq, rq, opts), daemon=True) for i in range(n)]
         for p in procs:
