@@ -74,3 +74,40 @@ def test_eval_end_to_end_with_resume_after_interruption(tmp_path: Path) -> None:
     again = _eval(tmp_path / "again")  # the same test seeds, the same checkpoints, a fresh --out
     log, _ = again.communicate(timeout=120)
     assert again.returncode == 1 and "already run with these checkpoints" in log, log[-2000:]
+
+
+def test_eval_record_all_keeps_one_valid_recording_per_rollout(tmp_path: Path) -> None:
+    from mcap.reader import NonSeekingReader, SeekingReader
+
+    from aba.tools.recording import iter_raw, load_recording
+    from aba_proto import EpisodeSummary, decode
+
+    out = tmp_path / "eval"
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), OMP_WAIT_POLICY="PASSIVE")
+    res = subprocess.run([sys.executable, "-m", "aba.app.cli", "eval", "--tasks", "sweep-trash", "--conditions",
+                          "paper", "--methods", "vanilla", "--episodes", "2", "--workers", "1", "--seed", "1000",
+                          "--record", "all", "--out", str(out), "--ledger", str(tmp_path / "ledger.jsonl")],
+                         cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, (res.stdout + res.stderr)[-3000:]
+    recs = {r["key"]: r for r in read_records(out / "records.jsonl")}
+    assert set(recs) == {"sweep-trash/paper/vanilla/1000", "sweep-trash/paper/vanilla/1001"}
+    files = sorted((out / "recordings").glob("*.mcap"))
+    assert [f.name for f in files] == ["sweep-trash-paper-vanilla-1000.mcap", "sweep-trash-paper-vanilla-1001.mcap"]
+    for f in files:
+        seed = int(f.stem.rsplit("-", 1)[1])
+        assert recs[f"sweep-trash/paper/vanilla/{seed}"]["recording"] == f"recordings/{f.name}"
+        with f.open("rb") as fh:  # the mcap library: index, every chunk's CRC
+            reader = SeekingReader(fh, validate_crcs=True)
+            summary = reader.get_summary()
+            assert summary is not None and summary.chunk_indexes
+            n = sum(1 for _ in reader.iter_messages())
+            assert n == summary.statistics.message_count > 0
+        with f.open("rb") as fh:  # linearly, with the data section's CRC
+            assert sum(1 for _ in NonSeekingReader(fh, validate_crcs=True).iter_messages()) == n
+        rec = load_recording(f)
+        assert rec.indexed and rec.metadata["aba.recording"]["rollout"] == f"sweep-trash/paper/vanilla/{seed}"
+        ns = rec.namespace
+        assert ns.startswith("eval0-")
+        summaries = [decode(p, EpisodeSummary) for _t, k, p in iter_raw(f) if k == f"aba/{ns}/sim/episode"]
+        assert [(s.seed, s.steps) for s in summaries] == [(seed, recs[f"sweep-trash/paper/vanilla/{seed}"]["steps"])]
+        assert {f"/{ns}/sim/obs/front/image", f"/{ns}/sim/proprio"} <= {c.topic for c in rec.channels.values()}

@@ -434,3 +434,23 @@ def test_monitor_foxglove_serves_a_camera_image_to_a_websocket_client(hub: tuple
         if feeder.is_alive():
             feeder.join(10)
         _stop(mon)
+
+
+def test_episode_recording_keeps_failures_and_deletes_successes(hub: tuple[str, zenoh.Session],
+                                                                tmp_path: Path) -> None:
+    from aba.tools.recorder import EpisodeRecording
+
+    _ep, session = hub
+    keys = Keys("evalrec")
+    kept = []
+    for seed, success in ((1, True), (2, False)):
+        key = f"sweep-trash/paper/vanilla/{seed}"
+        with EpisodeRecording(session, keys, "failures", tmp_path, key) as recording:
+            assert _burst(session, keys, 20) == 20
+            kept.append(recording.finish(success))
+    assert kept == [None, "recordings/sweep-trash-paper-vanilla-2.mcap"]
+    assert sorted(p.name for p in (tmp_path / "recordings").iterdir()) == ["sweep-trash-paper-vanilla-2.mcap"]
+    rec = load_recording(tmp_path / kept[1])
+    assert rec.indexed and sum(c.count for c in rec.raw_channels) == 20  # every sample, the last ones included
+    with EpisodeRecording(session, keys, None, tmp_path, "x/y/z/3") as off:
+        assert off.finish(False) is None and off.path is None
