@@ -171,7 +171,7 @@ def record(
         s = result.stats
         typer.echo(f"{out}: {s.messages} messages on {len(s.keys)} keys, {result.bytes / 1e6:.2f} MB, "
                    f"{result.seconds:.1f} s (stopped: {result.reason}); undecodable {sum(s.undecodable.values())}, "
-                   f"dropped {s.dropped}")
+                   f"dropped {s.dropped}, recorded raw only (decoding behind) {s.decoded_dropped}")
     if result.error:
         typer.echo(f"error: {result.error}", err=True)
         raise typer.Exit(1)

@@ -9,12 +9,18 @@ Two parts:
   unbuffered descriptor): a crash loses at most the chunk in progress. A write error (full disk,
   file size limit) truncates the file back to the end of its last complete chunk, appends the
   data-end record, a footer without summary and the magic — a valid, unindexed MCAP file up to
-  that point — and raises :class:`RecordWriteError`.
+  that point — and raises :class:`RecordWriteError`. With ``background`` (as :class:`Recorder`
+  uses it) the decoded forms — msgpack decoding, PNG encoding, JSON: most of the recorder's CPU —
+  are made on a thread of their own, at a lower priority (``decode_nice``, Linux per-thread nice),
+  fed by a bounded queue (``decode_queue`` payloads); when it falls behind, the decoded forms of
+  the newest payloads are dropped and counted (``decoded_dropped``) — never a raw message. Their
+  results are written by the writing thread (:meth:`RecordingWriter.pump`, and at close).
 * :class:`Recorder` — the Zenoh side: one client session, one subscriber (no publisher, no
   query). The callback only timestamps the payload and queues it (≤ ``queue_mb`` pending; beyond
   that samples are dropped and counted, so a slow disk never blocks the system's routing); the
-  calling thread writes. It stops on SIGINT/SIGTERM (:class:`aba.runtime.service.StopSignals`),
-  after ``max_seconds``, or at ``max_mb``, and always closes the file.
+  calling thread writes, the decoded forms are made in the background (above). It stops on
+  SIGINT/SIGTERM (:class:`aba.runtime.service.StopSignals`), after ``max_seconds``, or at
+  ``max_mb``, and always closes the file.
 * :class:`EpisodeRecording` — one rollout's recording inside a process that runs the episode
   (``aba eval --record failures|all``): a :class:`Recorder` on the process's own session, run on a
   background thread from before the episode to after it, the file deleted after a success when
@@ -100,20 +106,23 @@ class RecordStats:
     undecodable: Counter[str] = field(default_factory=Counter)  # key → payloads that are not messages
     decode_errors: Counter[str] = field(default_factory=Counter)  # key → messages whose decoded form failed
     dropped: int = 0  # samples dropped because the write queue was full
+    decoded_dropped: int = 0  # payloads recorded raw only: the background decoding was behind
     keys: Counter[str] = field(default_factory=Counter)
 
     def to_json(self) -> dict[str, Any]:
         return {"messages": self.messages, "payload_bytes": self.payload_bytes, "decoded_messages": self.decoded,
                 "undecodable": dict(self.undecodable), "decode_errors": dict(self.decode_errors),
-                "dropped": self.dropped, "keys": dict(self.keys)}
+                "dropped": self.dropped, "decoded_dropped": self.decoded_dropped, "keys": dict(self.keys)}
 
 
 class RecordingWriter:
     """Writes a recording file; see the module docstring."""
 
     def __init__(self, path: Path | str, metadata: dict[str, str] | None = None, decoded: bool = True,
-                 chunk_bytes: int = 1 << 20, fail_after: int | None = None, image_hz: float = 0.0) -> None:
-        """``image_hz`` > 0: decoded camera images at most that often per key (the raw channel keeps every one)."""
+                 chunk_bytes: int = 1 << 20, fail_after: int | None = None, image_hz: float = 0.0,
+                 background: bool = False, decode_queue: int = 32, decode_nice: int = 10) -> None:
+        """``image_hz`` > 0: decoded camera images at most that often per key (the raw channel keeps
+        every one); ``background``: decode on a thread of its own (see the module docstring)."""
         from mcap.writer import CompressionType, Writer
 
         self.path = Path(path)
@@ -130,6 +139,13 @@ class RecordingWriter:
         self._closed = False
         self.error: str = ""
         self._safe = 0  # file offset after the last complete write (chunk boundary)
+        self._todo: queue.Queue[tuple[str, bytes, int] | None] = queue.Queue(maxsize=max(1, decode_queue))
+        self._done: queue.SimpleQueue[tuple[str, int, list[tuple[str, str, bytes]]]] = queue.SimpleQueue()
+        self._bg: threading.Thread | None = None
+        if decoded and background:
+            self._bg = threading.Thread(target=self._decode_loop, args=(decode_nice,), name="recorder-decode",
+                                        daemon=True)
+            self._bg.start()
         self._guard(lambda: (self._writer.start(profile="", library=f"aba {__version__} (mcap-python)"),
                              self._writer.add_metadata(META_START, dict(metadata or {}))))
 
@@ -153,6 +169,7 @@ class RecordingWriter:
         from mcap.records import DataEnd, Footer
 
         self._closed = True
+        self._stop_decoding(wait=False)
         kept = self.stats.messages
         try:
             os.ftruncate(self._sink.fd, self._safe)
@@ -194,6 +211,42 @@ class RecordingWriter:
         self._writer.add_message(channel, log_time=t_ns, data=data, publish_time=t_ns, sequence=self._seq[channel])
         self._seq[channel] += 1
 
+    def _write_decoded(self, key: str, t_ns: int, out: list[tuple[str, str, bytes]]) -> None:
+        for topic, schema, data in out:
+            self._add(self._channel_decoded(topic, schema, key), t_ns, data)
+            self.stats.decoded += 1
+
+    def _decode_loop(self, nice: int) -> None:
+        """The background decoding thread: payloads in ``_todo`` → decoded forms in ``_done``."""
+        if nice:
+            with contextlib.suppress(AttributeError, OSError):  # Linux: a thread's own nice value
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+        while True:
+            item = self._todo.get()
+            if item is None or self._closed:
+                return
+            key, payload, t_ns = item
+            self._done.put((key, t_ns, self._decoder(key, payload, t_ns)))
+
+    def _stop_decoding(self, wait: bool) -> None:
+        if self._bg is None:
+            return
+        if wait:
+            self._todo.put(None)  # after what is queued: every accepted payload gets decoded
+            self._bg.join(60)
+        else:
+            with contextlib.suppress(queue.Full):
+                self._todo.put_nowait(None)
+        self._bg = None
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                key, t_ns, out = self._done.get_nowait()
+            except queue.Empty:
+                return
+            self._write_decoded(key, t_ns, out)
+
     def add(self, key: str, payload: bytes, t_ns: int) -> None:
         """Record one received payload (raw, and decoded where it has a decoded form)."""
 
@@ -204,12 +257,21 @@ class RecordingWriter:
             self.stats.keys[key] += 1
             if not self.decoded:
                 return
-            out = self._decoder(key, payload, t_ns)
-            for topic, schema, data in out:
-                self._add(self._channel_decoded(topic, schema, key), t_ns, data)
-                self.stats.decoded += 1
+            if self._bg is None:
+                self._write_decoded(key, t_ns, self._decoder(key, payload, t_ns))
+                return
+            try:
+                self._todo.put_nowait((key, payload, t_ns))
+            except queue.Full:
+                self.stats.decoded_dropped += 1
+            self._drain()
 
         self._guard(write)
+
+    def pump(self) -> None:
+        """Write the decoded forms the background thread has finished (``background`` only)."""
+        if self._bg is not None:
+            self._guard(self._drain)
 
     def flush(self) -> None:
         """Write the chunk in progress now (bounds what a crash can lose)."""
@@ -219,6 +281,9 @@ class RecordingWriter:
         """Write the end metadata and the summary (index, statistics) and close the file."""
         if self._closed:
             return
+        if self._bg is not None:
+            self._stop_decoding(wait=True)
+            self._guard(self._drain)
         end = {k: json.dumps(v) if not isinstance(v, str) else v
                for k, v in {**self.stats.to_json(), **(extra or {})}.items()}
         self._guard(lambda: (self._writer.add_metadata(META_END, end), self._writer.finish()))
@@ -243,10 +308,12 @@ class Recorder:
 
     def __init__(self, session: Any, pattern: str, out: Path | str, metadata: dict[str, str] | None = None,
                  decoded: bool = True, max_mb: float | None = None, flush_s: float = 1.0, queue_mb: float = 256.0,
-                 chunk_bytes: int = 1 << 20, fail_after: int | None = None, image_hz: float = 0.0) -> None:
+                 chunk_bytes: int = 1 << 20, fail_after: int | None = None, image_hz: float = 0.0,
+                 background: bool = True) -> None:
         self.session, self.pattern = session, pattern
         self.writer = RecordingWriter(out, metadata={**(metadata or {}), "pattern": pattern}, decoded=decoded,
-                                      chunk_bytes=chunk_bytes, fail_after=fail_after, image_hz=image_hz)
+                                      chunk_bytes=chunk_bytes, fail_after=fail_after, image_hz=image_hz,
+                                      background=background)
         self.max_bytes = None if max_mb is None else int(max_mb * 1e6)
         self.flush_s = flush_s
         self._queue: queue.SimpleQueue[tuple[int, str, bytes]] = queue.SimpleQueue()
@@ -294,6 +361,7 @@ class Recorder:
                     reason = "max-seconds"
                     break
                 self._write_one(0.1)
+                self.writer.pump()
                 if self.max_bytes is not None and self.writer.bytes_written >= self.max_bytes:
                     reason = "max-mb"
                     break

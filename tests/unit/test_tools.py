@@ -250,3 +250,48 @@ def test_step_limits_are_the_simulators() -> None:
 def test_sparkline_scales_to_the_values_and_the_threshold() -> None:
     assert sparkline([0.0, 1.0], threshold=0.5) == "▁█"
     assert len(sparkline([0.1] * 100, width=40)) == 40 and sparkline([]) == ""
+
+
+def test_background_decoding_writes_the_same_decoded_channels(tmp_path: Path) -> None:
+    traffic = _traffic()
+    sync, bg = tmp_path / "sync.mcap", tmp_path / "bg.mcap"
+    _write(sync, traffic).close()
+    w = _write(bg, traffic, background=True, decode_queue=len(traffic))
+    w.close()
+    assert w.stats.decoded_dropped == 0 and w.stats.undecodable == {KEYS.expert_log: 4}
+
+    def decoded(path: Path) -> dict[str, list[bytes]]:
+        with path.open("rb") as f:
+            out: dict[str, list[bytes]] = {}
+            for _s, ch, m in SeekingReader(f, validate_crcs=True).iter_messages(log_time_order=False):
+                if ch.metadata.get("aba.kind") == "decoded":
+                    out.setdefault(ch.topic, []).append(m.data)
+            return out
+
+    assert decoded(bg) == decoded(sync)  # the same messages, in the same order per channel
+    assert [(k, p) for _t, k, p in iter_raw(bg)] == traffic
+
+
+def test_background_decoding_that_falls_behind_drops_decoded_forms_never_raw(tmp_path: Path) -> None:
+    import threading
+
+    traffic = _traffic(20)
+    gate = threading.Event()
+    out = tmp_path / "behind.mcap"
+    w = RecordingWriter(out, metadata={"namespace": "unit"}, background=True, decode_queue=2)
+    real = w._decoder
+
+    def slow(key: str, payload: bytes, t_ns: int, images: bool = True) -> list:
+        gate.wait(10)  # the decoding thread is stuck until every payload has arrived
+        return real(key, payload, t_ns, images)
+
+    w._decoder = slow  # type: ignore[assignment]
+    for i, (key, payload) in enumerate(traffic):
+        w.add(key, payload, 1_000_000_000 + i * 1_000_000)
+    gate.set()
+    w.close()
+    assert w.stats.messages == len(traffic)
+    assert 0 < w.stats.decoded_dropped <= len(traffic) - 2
+    assert [(k, p) for _t, k, p in iter_raw(out)] == traffic
+    rec = load_recording(out)
+    assert json.loads(rec.metadata["aba.recording.end"]["decoded_dropped"]) == w.stats.decoded_dropped
