@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
+
 import numpy as np
+import pytest
 import typer
 
 from aba.app import bench_aba
@@ -50,3 +54,23 @@ def bench_cli() -> typer.Typer:
 
 def assert_positive_stats(s: dict) -> None:
     assert s["n"] > 0 and 0 < s["p50"] <= s["p99"] <= s["max"]
+
+
+def until(what: str, cond: Callable[[], object], timeout: float) -> object:
+    """Poll ``cond`` every 0.1 s until it is truthy (returns its value); fail the test after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = cond()
+        if value:
+            return value
+        time.sleep(0.1)
+    pytest.fail(f"not within {timeout:.0f} s: {what}")
+
+
+def process_gone(pid: int) -> bool:
+    """Whether process ``pid`` has exited (no such process, or a zombie waiting to be reaped)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return any(line.startswith("State:") and "Z" in line.split()[1] for line in f)
+    except FileNotFoundError:
+        return True

@@ -20,17 +20,10 @@ from aba_proto import SERVICES, ActionChunk, Keys, ServiceStatus, decode
 from aba_proto.messages import Embedding
 
 from ..conftest import make_launcher
+from ..support import process_gone
 
 ABA = [sys.executable, "-m", "aba.app.cli"]
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def _gone(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            return any(line.startswith("State:") and "Z" in line.split()[1] for line in f)
-    except FileNotFoundError:
-        return True
 
 
 def _statuses(session: zenoh.Session, keys: Keys) -> list[ServiceStatus]:
@@ -73,9 +66,9 @@ def test_sigint_stops_everything_and_leaves_no_process() -> None:
         proc.wait(timeout=20)
         assert proc.returncode == 0
         deadline = time.monotonic() + 10
-        while not all(_gone(p) for p in pids) and time.monotonic() < deadline:
+        while not all(process_gone(p) for p in pids) and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert [p for p in pids if not _gone(p)] == []
+        assert [p for p in pids if not process_gone(p)] == []
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -11,9 +11,8 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -24,32 +23,15 @@ from aba.runtime.transport import client_config, free_port, open_session
 from aba_proto import Keys, Observation, decode
 
 from ..conftest import CPUS
+from ..support import process_gone, until
 
 ROOT = Path(__file__).resolve().parents[2]
 CKPT = ROOT / "checkpoints"
 TASK, CONDITION = "sweep-trash", "paper"
 
 
-def _until(what: str, cond: Callable[[], object], timeout: float) -> object:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = cond()
-        if value:
-            return value
-        time.sleep(0.1)
-    pytest.fail(f"not within {timeout:.0f} s: {what}")
-
-
 def _lines(path: Path) -> list[dict]:
     return [json.loads(x) for x in path.read_text().splitlines()] if path.is_file() else []
-
-
-def _gone(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            return any(line.startswith("State:") and "Z" in line.split()[1] for line in f)
-    except FileNotFoundError:
-        return True
 
 
 @pytest.fixture(scope="module")
@@ -87,10 +69,10 @@ def _same_episodes(doc: dict, lines: list[dict]) -> None:
 
 def test_rollout_interrupted_keeps_the_finished_episodes(system: Launcher, tmp_path: Path) -> None:
     out = tmp_path / "episodes.jsonl"
-    _until("the sim up", lambda: ("sim", "sim-0") in system.alive, 60)
+    until("the sim up", lambda: ("sim", "sim-0") in system.alive, 60)
     proc = _rollout(system, out, seed=20, episodes=4)
     try:
-        _until("a first finished episode", lambda: _lines(out) or proc.poll() is not None, 240)
+        until("a first finished episode", lambda: _lines(out) or proc.poll() is not None, 240)
         assert proc.poll() is None, proc.communicate()[1][-3000:]
         os.kill(proc.pid, signal.SIGTERM)  # the rollout this test started, by its pid
         stdout, stderr = _finish(proc, 90)
@@ -122,11 +104,11 @@ def test_rollout_keeps_finished_episodes_when_the_sim_dies_mid_episode(system: L
             in_second.set()
 
     sub = session.declare_subscriber(keys.sim_obs, on_obs)
-    _until("the sim up", lambda: ("sim", "sim-0") in system.alive, 60)
+    until("the sim up", lambda: ("sim", "sim-0") in system.alive, 60)
     restarts = system.restart_counts()["sim-0"]
     proc = _rollout(system, out, seed=0, episodes=3)
     try:
-        _until("the second episode under way", lambda: in_second.is_set() or proc.poll() is not None, 300)
+        until("the second episode under way", lambda: in_second.is_set() or proc.poll() is not None, 300)
         assert proc.poll() is None, proc.communicate()[1][-3000:]
         system.kill("sim-0")  # SIGKILL, mid-episode; the supervisor restarts it
         stdout, stderr = _finish(proc, 300)
@@ -178,7 +160,7 @@ def test_eval_keeps_finished_records_when_a_worker_dies(tmp_path: Path) -> None:
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
     records = out / "records.jsonl"
     try:
-        _until("a first record", lambda: read_records(records) or proc.poll() is not None, 300)
+        until("a first record", lambda: read_records(records) or proc.poll() is not None, 300)
         assert proc.poll() is None, proc.communicate()[0][-3000:]
         workers = [c for c in _children(proc.pid) if "spawn_main" in _cmdline(c)
                    and any("services." in _cmdline(g) for g in _children(c))]
@@ -196,4 +178,4 @@ def test_eval_keeps_finished_records_when_a_worker_dies(tmp_path: Path) -> None:
     assert 1 <= len(kept) < 4
     assert all(r["key"].startswith(f"{TASK}/{CONDITION}/vanilla/") and not r["reason"].startswith("error") for r in kept)
     assert len(records.read_text().splitlines()) == len(kept)  # whole lines only
-    _until("the dead worker's services gone", lambda: all(_gone(p) for p in services), 20)
+    until("the dead worker's services gone", lambda: all(process_gone(p) for p in services), 20)

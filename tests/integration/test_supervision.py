@@ -12,7 +12,6 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -25,30 +24,12 @@ from aba.runtime.transport import client_config, free_port, open_session
 from aba_proto import SERVICES, Keys, MatchReply, MatchRequest, ServiceStatus, decode
 
 from ..conftest import CPUS
+from ..support import process_gone, until
 
 ROOT = Path(__file__).resolve().parents[2]
 CKPT = ROOT / "checkpoints"
 TASK = "sweep-trash"
 ABA = [sys.executable, "-m", "aba.app.cli"]
-
-
-def _until(what: str, cond: Callable[[], object], timeout: float) -> object:
-    """Poll ``cond`` until it is truthy (its value) or fail after ``timeout`` seconds."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = cond()
-        if value:
-            return value
-        time.sleep(0.1)
-    pytest.fail(f"not within {timeout:.0f} s: {what}")
-
-
-def _gone(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            return any(line.startswith("State:") and "Z" in line.split()[1] for line in f)
-    except FileNotFoundError:
-        return True
 
 
 def _statuses(session: zenoh.Session, keys: Keys) -> dict[str, ServiceStatus]:
@@ -86,12 +67,12 @@ def test_killed_matcher_and_policy_are_restarted_while_the_rest_keep_serving() -
             launcher.kill("matcher-0")  # SIGKILL
             assert old.wait(10) == -signal.SIGKILL
             # the other worker serves while matcher-0 is down; the pool sends the request there
-            _until("matcher-0's token gone", lambda: "matcher-0" not in pool.workers(), 15)
+            until("matcher-0's token gone", lambda: "matcher-0" not in pool.workers(), 15)
             reply = pool.match(_match_request())
             assert len(reply.traj_ids) > 0 and pool.served.get("matcher-1", 0) >= 1
             assert launcher.failure is None
             # it comes back under the same instance id, as a new process, and answers again
-            _until("matcher-0 back", lambda: "matcher-0" in pool.workers(), 60)
+            until("matcher-0 back", lambda: "matcher-0" in pool.workers(), 60)
             new = launcher.procs["matcher-0"]
             assert new.pid != old.pid and new.poll() is None
             reply = query(session, keys.matcher_match("matcher-0"), _match_request(), MatchReply, timeout=30)
@@ -104,7 +85,7 @@ def test_killed_matcher_and_policy_are_restarted_while_the_rest_keep_serving() -
             old_policy = launcher.procs["policy-0"]
             launcher.kill("policy-0")
             assert old_policy.wait(10) == -signal.SIGKILL
-            _until("policy-0 back", lambda: ("policy", "policy-0") in launcher.alive
+            until("policy-0 back", lambda: ("policy", "policy-0") in launcher.alive
                    and launcher.procs["policy-0"].pid != old_policy.pid, 120)
             policy = PolicyClient(session, keys, TASK, timeout=60)
             z = policy.encode({"front": np.zeros((2, 96, 96, 3), np.uint8), "wrist": np.zeros((2, 96, 96, 3), np.uint8)},
@@ -173,7 +154,7 @@ class _Up:
         return "".join(self.lines)
 
     def wait_for(self, needle: str, timeout: float) -> None:
-        _until(f"{needle!r} in the output of aba up:\n{self.output[-3000:]}",
+        until(f"{needle!r} in the output of aba up:\n{self.output[-3000:]}",
                lambda: needle in self.output or self.proc.poll() is not None, timeout)
         assert needle in self.output, self.output[-3000:]
 
@@ -211,7 +192,7 @@ def test_aba_up_restarts_a_killed_matcher_and_its_own_death_leaves_no_process() 
         os.kill(up.proc.pid, signal.SIGKILL)
         up.proc.wait(10)
         everything = set(pids.values()) | set(now.values())
-        _until("every service gone", lambda: all(_gone(p) for p in everything), 20)
+        until("every service gone", lambda: all(process_gone(p) for p in everything), 20)
     finally:
         up.end()
 
@@ -228,6 +209,6 @@ def test_aba_up_restart_never_stops_the_system_when_a_service_dies() -> None:
         out = up.output
         assert "matcher-1 exited (killed by SIGKILL)" in out and "not restarted (--restart never)" in out
         assert "stopped all services" in out
-        _until("every service gone", lambda: all(_gone(p) for p in pids.values()), 20)
+        until("every service gone", lambda: all(process_gone(p) for p in pids.values()), 20)
     finally:
         up.end()
