@@ -67,7 +67,9 @@ def _at_least_vanilla(d: Data, a: str) -> Check:
                 continue
             compared += 1
             if ka / na < kv / nv:
-                bad.append(f"{t} / {c}: {label(a)} {fmt_rate(ka, na, True)} < Vanilla {fmt_rate(kv, nv, True)}")
+                overlap = wilson(ka, na)[1] >= wilson(kv, nv)[0]
+                bad.append(f"{t} / {c}: {label(a)} {fmt_rate(ka, na, True)} < Vanilla {fmt_rate(kv, nv, True)}; "
+                           + ("the intervals overlap" if overlap else "the intervals do not overlap"))
     return Check(f"{label(a)} ≥ Vanilla on every condition (task success)", None if compared == 0 else not bad, bad)
 
 
