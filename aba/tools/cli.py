@@ -24,11 +24,13 @@ def _keys(namespace: str) -> Keys:
         raise typer.BadParameter(str(exc), param_hint="--namespace") from None
 
 
-def _session(connect: list[str]) -> Any:  # a zenoh.Session
+def _session(connect: list[str], shared_memory: bool = True) -> Any:  # a zenoh.Session
+    from dataclasses import replace
+
     from aba.runtime.transport import TransportError, client_config, open_session
 
     try:
-        return open_session(client_config(*connect))
+        return open_session(replace(client_config(*connect), shared_memory=shared_memory))
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--connect") from None
     except TransportError as exc:
@@ -222,7 +224,9 @@ def replay(
                        f"dropped {end.get('dropped', '0')}")
         return
     signals = StopSignals()
-    session = _session(connect)
+    # no shared memory: a replayed payload travels in the link's bytes, so what is still on its way
+    # to a subscriber when the replay exits does not refer to the exited process's shared memory
+    session = _session(connect, shared_memory=False)
     try:
         if not as_json:
             raw = sum(c.count for c in rec.raw_channels)

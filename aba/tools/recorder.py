@@ -20,7 +20,10 @@ Two parts:
   that samples are dropped and counted, so a slow disk never blocks the system's routing); the
   calling thread writes, the decoded forms are made in the background (above). It stops on
   SIGINT/SIGTERM (:class:`aba.runtime.service.StopSignals`), after ``max_seconds``, or at
-  ``max_mb``, and always closes the file.
+  ``max_mb``, and always closes the file. Every sample Zenoh received before the stop is written:
+  a Python callback runs on a thread of its own, fed by a queue, so samples are still handed to it
+  after ``undeclare()`` returns; the recorder writes on until the subscriber's handler is dropped
+  (its last sample delivered; bounded by ``drain_s``), then closes.
 * :class:`EpisodeRecording` — one rollout's recording inside a process that runs the episode
   (``aba eval --record failures|all``): a :class:`Recorder` on the process's own session, run on a
   background thread from before the episode to after it, the file deleted after a success when
@@ -309,7 +312,9 @@ class Recorder:
     def __init__(self, session: Any, pattern: str, out: Path | str, metadata: dict[str, str] | None = None,
                  decoded: bool = True, max_mb: float | None = None, flush_s: float = 1.0, queue_mb: float = 256.0,
                  chunk_bytes: int = 1 << 20, fail_after: int | None = None, image_hz: float = 0.0,
-                 background: bool = True) -> None:
+                 background: bool = True, drain_s: float = 10.0) -> None:
+        import zenoh
+
         self.session, self.pattern = session, pattern
         self.writer = RecordingWriter(out, metadata={**(metadata or {}), "pattern": pattern}, decoded=decoded,
                                       chunk_bytes=chunk_bytes, fail_after=fail_after, image_hz=image_hz,
@@ -324,7 +329,10 @@ class Recorder:
         # receive times: the wall clock at start, advanced by the monotonic clock (never goes back)
         self._wall0, self._mono0 = time.time_ns(), time.monotonic_ns()
         self.last_sample = time.monotonic()  # when the latest sample arrived
-        self._sub = session.declare_subscriber(pattern, self._on_sample)
+        self.drain_s = drain_s
+        self._handler_dropped = threading.Event()  # the subscriber's callback has had its last sample
+        self._sub = session.declare_subscriber(pattern, zenoh.handlers.Callback(self._on_sample,
+                                                                                self._handler_dropped.set))
 
     def _on_sample(self, sample: Any) -> None:
         mono = time.monotonic_ns()
@@ -369,8 +377,12 @@ class Recorder:
                     self.writer.flush()
                     last_flush = time.monotonic()
             self._sub.undeclare()
-            while reason != "max-mb" and self._write_one(0.0):  # what had arrived before the subscriber went
-                pass
+            if reason != "max-mb":  # what had arrived before the subscriber went, to its last sample
+                deadline = time.monotonic() + self.drain_s
+                while not self._handler_dropped.is_set() and time.monotonic() < deadline:
+                    self._write_one(0.05)
+                while self._write_one(0.0):
+                    pass
             self.writer.stats.dropped = self.dropped
             self.writer.close({"reason": reason, "seconds": round(time.monotonic() - t0, 3)})
         except RecordWriteError as exc:

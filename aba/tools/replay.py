@@ -4,7 +4,10 @@ Every raw message (exact msgpack bytes) is put on its recorded key — or, with 
 the same key under ``aba/<namespace>/`` — in the order the recorder received them (per key: the
 order of arrival), message *i* at ``t_start + (log_time_i − log_time_0) / rate`` (``rate`` 0: as
 fast as the session takes them). Publishers use blocking congestion control, so a full queue
-delays a message instead of dropping it. Replay into a namespace where no controller drives the
+delays a message instead of dropping it, and ``aba replay`` opens its session without shared
+memory: each payload travels in the link's bytes, so the last messages, still on their way when
+the replay exits, do not refer to the exited process's shared memory (which a subscriber could no
+longer map). Replay into a namespace where no controller drives the
 same sim: the recorded ``sim/action`` chunks would drive it.
 
 The file is validated first (:func:`aba.tools.recording.load_recording`), so a corrupt, truncated

@@ -94,12 +94,20 @@ class _Rig:
             assert self.killed_at is not None, f"{kill} was never killed (episode: {rec.reason})"
         return rec
 
-    def audit(self, seed: int) -> list[int]:
-        """The steps the sim published for the (single) episode of ``seed``, in order."""
-        with self._lock:
-            ids = [e for e in self.steps if e.startswith(f"{TASK}-{CONDITION}-{seed}-")]
-            assert len(ids) == 1, ids
-            return list(self.steps[ids[0]])
+    def audit(self, seed: int, expect: int = 0, timeout: float = 30.0) -> list[int]:
+        """The steps the sim published for the (single) episode of ``seed``, in order. ``expect``:
+        first wait (≤ ``timeout`` s) until that many have arrived: this subscriber's callback runs on
+        a thread of its own, so the controller (another subscriber) may have the episode's last
+        observation before this one has (``sim/obs`` is a ``block`` key: late, never dropped)."""
+        prefix = f"{TASK}-{CONDITION}-{seed}-"
+        deadline = time.monotonic() + timeout
+        while True:
+            with self._lock:
+                ids = [e for e in self.steps if e.startswith(prefix)]
+                if len(ids) > 1 or (ids and len(self.steps[ids[0]]) >= expect) or time.monotonic() >= deadline:
+                    assert len(ids) == 1, ids
+                    return list(self.steps[ids[0]])
+            time.sleep(0.05)
 
     def wait_back(self, instance: str, restarts_before: int) -> None:
         service = instance.rsplit("-", 1)[0]
@@ -135,7 +143,8 @@ def _completed_once_each(rig: _Rig, seed: int, rec: EpisodeRecord) -> None:
     """The episode ran to its end, and the sim executed every control step exactly once."""
     assert not rec.reason.startswith("error"), rec.reason
     assert rec.steps > 0 and rec.success, rec
-    assert rig.audit(seed) == list(range(rec.steps + 1)), "a control step was lost or executed twice"
+    assert rig.audit(seed, expect=rec.steps + 1) == list(range(rec.steps + 1)), \
+        "a control step was lost or executed twice"
 
 
 # mid-chunk steps: chunks execute 4 (on ẑ) or 8 actions from step 0, so a chunk ends on a multiple

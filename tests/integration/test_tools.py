@@ -7,6 +7,7 @@ read-only session, the recorder's SIGTERM, --max-mb and write-error endings, and
 from __future__ import annotations
 
 import base64
+import contextlib
 import json
 import os
 import select
@@ -61,6 +62,33 @@ def _line(proc: subprocess.Popen, contains: str, timeout: float = 60.0) -> str:
     raise AssertionError(f"no line with {contains!r} within {timeout} s (rc {proc.poll()}): {''.join(seen)[-2000:]}")
 
 
+def _raw_written(path: Path) -> int:
+    """How many raw messages the complete chunks of a recording in progress hold (the recorder
+    writes a chunk at least every --flush-s): what it has received and written so far."""
+    from mcap.records import Channel
+    from mcap.records import Message as McapMessage
+    from mcap.stream_reader import StreamReader
+
+    raw: set[int] = set()
+    n = 0
+    with contextlib.suppress(Exception), path.open("rb") as f:  # the file ends inside a record
+        for r in StreamReader(f, validate_crcs=True).records:
+            if isinstance(r, Channel) and dict(r.metadata).get("aba.kind") == "raw":
+                raw.add(r.id)
+            elif isinstance(r, McapMessage) and r.channel_id in raw:
+                n += 1
+    return n
+
+
+def _until_written(path: Path, n: int, timeout: float = 60.0) -> None:
+    """Wait (bounded) until the recorder has written ``n`` raw messages to ``path``: every one
+    published has reached it, none is still on its way when it is stopped."""
+    deadline = time.monotonic() + timeout
+    while (got := _raw_written(path)) < n:
+        assert time.monotonic() < deadline, f"{path}: {got} of {n} messages written within {timeout:.0f} s"
+        time.sleep(0.1)
+
+
 def _stop(proc: subprocess.Popen) -> None:
     """End a process this test started, by its pid."""
     if proc.poll() is None:
@@ -106,7 +134,7 @@ def episode(system: Launcher, tmp_path_factory: pytest.TempPathFactory) -> dict[
         finally:
             pool.close()
         mon_out, mon_err = monitor.communicate(timeout=60)
-        time.sleep(0.5)  # the last samples reach the recorder
+        _until_written(out, sum(len(v) for v in wire.values()))  # the last samples reached the recorder
         os.kill(recorder.pid, signal.SIGINT)
         rec_out, rec_err = recorder.communicate(timeout=60)
     finally:
@@ -188,7 +216,7 @@ def test_replay_into_a_fresh_hub_delivers_byte_identical_payloads_in_order(episo
                              timeout=300, cwd=ROOT)
         assert res.returncode == 0, res.stderr[-2000:]
         assert json.loads(res.stdout)["messages"] == total
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 60  # the subscriber's callback thread may lag on a busy machine
         while sum(len(v) for v in got.values()) < total and time.monotonic() < deadline:
             time.sleep(0.05)
     finally:
@@ -298,7 +326,7 @@ def test_sigterm_closes_an_indexed_file(hub: tuple[str, zenoh.Session], tmp_path
     p = _record(ep, ns, tmp_path / "t.mcap")
     try:
         _burst(session, Keys(ns), 50)
-        time.sleep(0.5)
+        _until_written(tmp_path / "t.mcap", 50)  # all 50 received (none in flight when the signal lands)
         os.kill(p.pid, signal.SIGTERM)
         out, err = p.communicate(timeout=60)
     finally:

@@ -295,3 +295,39 @@ def test_background_decoding_that_falls_behind_drops_decoded_forms_never_raw(tmp
     assert [(k, p) for _t, k, p in iter_raw(out)] == traffic
     rec = load_recording(out)
     assert json.loads(rec.metadata["aba.recording.end"]["decoded_dropped"]) == w.stats.decoded_dropped
+
+
+def test_the_recorder_writes_the_samples_delivered_after_undeclare(tmp_path: Path) -> None:
+    """Zenoh runs a Python callback on a thread of its own, fed by a queue: samples received before
+    the stop still reach the callback after ``undeclare()`` returns, and then the handler is dropped.
+    The recorder writes every one of them before it closes the file."""
+    import threading
+    from types import SimpleNamespace
+
+    from aba.tools.recorder import Recorder
+
+    traffic = _traffic(20)
+    release = threading.Event()
+
+    class _Subscriber:
+        def __init__(self, handler) -> None:
+            self.handler = handler
+
+        def undeclare(self) -> None:  # like zenoh: the queued samples are delivered afterwards
+            def deliver() -> None:
+                release.wait(10)
+                for key, payload in traffic:
+                    self.handler(SimpleNamespace(key_expr=key, payload=SimpleNamespace(to_bytes=lambda p=payload: p)))
+                self.handler.drop()
+
+            threading.Thread(target=deliver, daemon=True).start()
+            release.set()
+
+    class _Session:
+        def declare_subscriber(self, pattern: str, handler) -> _Subscriber:
+            return _Subscriber(handler)
+
+    out = tmp_path / "late.mcap"
+    result = Recorder(_Session(), f"{KEYS.root}/**", out, decoded=False).run(lambda: True)
+    assert result.reason == "signal" and result.stats.messages == len(traffic)
+    assert [(k, p) for _t, k, p in iter_raw(out)] == traffic
