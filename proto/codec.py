@@ -14,6 +14,11 @@ type, schema version, that every field is present and no unknown field is, each 
 dtype, shape and byte count agree and respect the field's declared constraints and size limits.
 Anything wrong raises exactly one exception type, :class:`ProtocolError`, whose ``field`` names
 the offending field path (e.g. ``Observation.images['front']``).
+
+Each message class's body is decoded by a decoder compiled on its first use from its schema
+(field list, one checker closure per field, defaults), with no typing introspection per message;
+the generic hint-walking decoder (:func:`_decode_body`) is kept as their specification, and
+``python -m aba_proto.bench`` times the two (docs/results/bench-codec.json).
 """
 
 from __future__ import annotations
@@ -295,18 +300,281 @@ def _decode_body(cls: type[M], body: Any, path: str) -> M:
         raise ProtocolError(str(exc), path) from None
 
 
-def decode(data: bytes | bytearray | memoryview, expect: type[M] | tuple[type[Message], ...] | None = None) -> M:
-    """msgpack bytes → validated Message. Raises only :class:`ProtocolError`.
+# --------------------------------------------------------------------------- compiled decoders
+#
+# The reference path above (_decode_body / _from_wire) walks the type hints of every field of
+# every message. Below, each message class gets a decoder built once, on its first use, from the
+# same schema: a tuple of (field, checker closure, default) with the hint's branches resolved at
+# build time. They accept exactly what the reference accepts and raise the same ProtocolError
+# (reason and field path); tests/unit/test_codec_compiled.py holds them to that.
 
-    ``expect`` restricts the accepted message class(es); a valid message of another type is refused.
-    """
-    if not isinstance(data, bytes | bytearray | memoryview):
+Checker = typing.Callable[[Any, str], Any]
+_DECODERS: dict[type, typing.Callable[[Any, str], Any]] = {}
+_NO_DEFAULT, _DEFAULT, _FACTORY = 0, 1, 2
+
+
+_ND_KEYS = frozenset({"__nd__", "dtype", "shape", "data"})
+
+
+def _compile_array(spec: ArraySpec | None) -> Checker:
+    # the spec's dtype check done on the wire name: ``dt`` (hence the array's dtype) is
+    # np.dtype(name), so "name in allowed_names" is "arr.dtype in spec._allowed"
+    allowed_names = (
+        frozenset(n for n, dt in _DTYPE_OF.items() if dt in spec._allowed)  # type: ignore[attr-defined]
+        if spec is not None
+        else None
+    )
+    want = spec.shape if spec is not None else None
+    want_ndim = len(want) if want is not None else -1
+    fixed = tuple((i, w) for i, w in enumerate(want) if w is not None) if want is not None else ()
+    frombuffer = np.frombuffer
+    dtype_of = _DTYPE_OF
+
+    def dec(raw: Any, path: str) -> np.ndarray:
+        if not isinstance(raw, dict) or raw.get("__nd__") != 1:
+            raise ProtocolError("expected an encoded ndarray", path)
+        if raw.keys() != _ND_KEYS:
+            raise ProtocolError(f"ndarray keys {sorted(map(str, raw))} != [__nd__, data, dtype, shape]", path)
+        dtype, shape, data = raw["dtype"], raw["shape"], raw["data"]
+        dt = dtype_of.get(dtype) if isinstance(dtype, str) else None
+        if dt is None:
+            raise ProtocolError(f"dtype {dtype!r} not allowed", path)
+        if not isinstance(shape, list) or len(shape) > MAX_ARRAY_NDIM:
+            raise ProtocolError(f"bad shape {shape!r}", path)
+        count = 1
+        for s in shape:
+            if (type(s) is not int and (not isinstance(s, int) or isinstance(s, bool))) or s < 0:
+                raise ProtocolError(f"bad shape {shape!r}", path)
+            count *= s
+        if count > MAX_ARRAY_ELEMENTS:
+            raise ProtocolError(f"{count} elements exceed the limit of {MAX_ARRAY_ELEMENTS}", path)
+        if type(data) is not bytes and not isinstance(data, bytes):
+            raise ProtocolError("array data is not bytes", path)
+        if len(data) != count * dt.itemsize:
+            raise ProtocolError(f"{len(data)} bytes do not match shape {shape} of {dtype}", path)
+        arr = frombuffer(data, dtype=dt)
+        if len(shape) != 1:
+            arr = arr.reshape(shape)
+        if allowed_names is not None:
+            if dtype not in allowed_names:
+                raise ProtocolError(f"dtype {arr.dtype} not allowed, expected one of {list(spec.dtypes)}", path)  # type: ignore[union-attr]
+            if want_ndim >= 0:
+                if len(shape) != want_ndim:
+                    raise ProtocolError(f"expected {want_ndim} dimensions, got shape {arr.shape}", path)
+                for i, w in fixed:
+                    if shape[i] != w:
+                        raise ProtocolError(f"dimension {i} is {arr.shape[i]}, expected {w} (shape {arr.shape})", path)
+        return arr
+
+    return dec
+
+
+def _dec_bool(raw: Any, path: str) -> bool:
+    if not isinstance(raw, bool):
+        raise ProtocolError(f"expected bool, got {type(raw).__name__}", path)
+    return raw
+
+
+def _dec_int(raw: Any, path: str) -> int:
+    if not isinstance(raw, int) or isinstance(raw, bool):
+        raise ProtocolError(f"expected int, got {type(raw).__name__}", path)
+    return raw
+
+
+def _dec_float(raw: Any, path: str) -> float:
+    if type(raw) is float:
+        return raw
+    if isinstance(raw, bool) or not isinstance(raw, int | float):
+        raise ProtocolError(f"expected float, got {type(raw).__name__}", path)
+    return float(raw)
+
+
+def _dec_str(raw: Any, path: str) -> str:
+    if not isinstance(raw, str):
+        raise ProtocolError(f"expected str, got {type(raw).__name__}", path)
+    if len(raw) > MAX_STRING_CHARS:
+        raise ProtocolError(f"string of {len(raw)} chars exceeds {MAX_STRING_CHARS}", path)
+    return raw
+
+
+def _dec_bytes(raw: Any, path: str) -> bytes:
+    if not isinstance(raw, bytes):
+        raise ProtocolError(f"expected bytes, got {type(raw).__name__}", path)
+    return raw
+
+
+def _dec_any(raw: Any, path: str) -> Any:
+    return raw
+
+
+_SCALARS: tuple[tuple[Any, Checker], ...] = (
+    (bool, _dec_bool), (int, _dec_int), (float, _dec_float), (str, _dec_str), (bytes, _dec_bytes), (Any, _dec_any),
+)
+
+
+def _compile_hint(hint: Any, spec: ArraySpec | None) -> Checker:
+    """The checker of one hint: the branch of :func:`_from_wire` it takes, chosen once."""
+    optional, inner = _is_optional(hint)
+    if optional:
+        dec_inner = _compile_hint(inner, spec)
+
+        def dec_optional(raw: Any, path: str) -> Any:
+            return None if raw is None else dec_inner(raw, path)
+
+        return dec_optional
+    hint = inner
+    if hint is np.ndarray:
+        return _compile_array(spec)
+    if isinstance(hint, type) and issubclass(hint, Message):
+        cls = hint
+
+        def dec_message(raw: Any, path: str) -> Any:  # resolved when called: recursive schemas
+            return _decoder(cls)(raw, path)
+
+        return dec_message
+    for scalar, chk in _SCALARS:
+        if hint is scalar:
+            return chk
+    origin = get_origin(hint)
+    if origin is list:
+        (item,) = get_args(hint)
+        dec_item = _compile_hint(item, spec)
+
+        def dec_list(raw: Any, path: str) -> list:
+            if not isinstance(raw, list):
+                raise ProtocolError(f"expected list, got {type(raw).__name__}", path)
+            if len(raw) > MAX_CONTAINER_ITEMS:
+                raise ProtocolError(f"list of {len(raw)} items exceeds {MAX_CONTAINER_ITEMS}", path)
+            return [dec_item(v, f"{path}[{i}]") for i, v in enumerate(raw)]
+
+        return dec_list
+    if origin is dict:
+        kt, vt = get_args(hint)
+        dec_key, dec_value = _compile_hint(kt, None), _compile_hint(vt, spec)
+
+        def dec_dict(raw: Any, path: str) -> dict:
+            if not isinstance(raw, dict):
+                raise ProtocolError(f"expected map, got {type(raw).__name__}", path)
+            if len(raw) > MAX_CONTAINER_ITEMS:
+                raise ProtocolError(f"map of {len(raw)} items exceeds {MAX_CONTAINER_ITEMS}", path)
+            out = {}
+            key_path = f"{path}.<key>"
+            for k, v in raw.items():
+                key = dec_key(k, key_path)  # the key first, as the reference does
+                out[key] = dec_value(v, f"{path}[{k!r}]")
+            return out
+
+        return dec_dict
+
+    def dec_unsupported(raw: Any, path: str) -> Any:
+        raise ProtocolError(f"unsupported field type {hint!r}", path)  # a schema bug, reported loudly
+
+    return dec_unsupported
+
+
+def _compile_message(cls: type[M]) -> typing.Callable[[Any, str], M]:
+    schema = _schema(cls)
+    names = _FIELD_NAMES[cls]
+    fields: list[tuple[str, Checker, int, Any, str]] = []
+    for name, hint, spec, f in schema:
+        if f.default is not dataclasses.MISSING:
+            kind, default = _DEFAULT, f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            kind, default = _FACTORY, f.default_factory
+        else:
+            kind, default = _NO_DEFAULT, None
+        try:
+            chk = _compile_hint(hint, spec)
+        except Exception:  # a malformed hint (e.g. a bare ``list``): fail as the reference does, when used
+
+            def chk(raw: Any, path: str, hint: Any = hint, spec: ArraySpec | None = spec) -> Any:
+                return _from_wire(raw, hint, path, spec)
+
+        fields.append((name, chk, kind, default, "." + name))
+    plan = tuple(fields)
+    top = cls.TYPE  # the path of a top-level message: its field paths are built once
+    top_paths = tuple(top + suffix for *_, suffix in plan)
+    issuperset = names.issuperset
+
+    def decode_body(body: Any, path: str) -> M:
+        if not isinstance(body, dict):
+            raise ProtocolError(f"body is {type(body).__name__}, expected a map", path)
+        if not issuperset(body):
+            unknown = [str(k) for k in body if k not in names]
+            raise ProtocolError(f"unknown field(s) {unknown}", path)
+        paths = top_paths if path == top else [path + suffix for *_, suffix in plan]
+        values = {}
+        for (name, chk, kind, default, _suffix), fpath in zip(plan, paths, strict=True):
+            if name in body:
+                values[name] = chk(body[name], fpath)
+            elif kind == _DEFAULT:
+                values[name] = default
+            elif kind == _FACTORY:
+                values[name] = default()
+            else:
+                raise ProtocolError("missing field", fpath)
+        if build is None:
+            try:
+                return cls(**values)
+            except (ValueError, TypeError) as exc:  # __post_init__ validation of the message class
+                raise ProtocolError(str(exc), path) from None
+        obj = new(cls)
+        obj.__dict__.update(values)
+        if post_init is not None:
+            try:
+                post_init(obj)
+            except (ValueError, TypeError) as exc:
+                raise ProtocolError(str(exc), path) from None
+        return obj
+
+    new = object.__new__
+    build = _plain_init(cls, tuple(name for name, *_ in plan))
+    post_init = getattr(cls, "__post_init__", None)
+    return decode_body
+
+
+def _plain_init(cls: type, names: tuple[str, ...]) -> bool | None:
+    """True when ``cls(**values)`` (every field given) does nothing but set each field and call
+    ``__post_init__()``: the ``__init__`` dataclasses generated, taking exactly the fields (no
+    InitVar, no init=False field), no ``__new__`` or ``__slots__`` of its own, no descriptor named
+    like a field. The decoder then sets the instance's ``__dict__`` itself (a third of the cost of
+    a small message); otherwise (None) it calls the class."""
+    init = cls.__dict__.get("__init__")
+    code = getattr(init, "__code__", None)
+    if (
+        code is None
+        or code.co_filename != "<string>"  # written by dataclasses
+        or not getattr(cls, "__dataclass_params__", None)
+        or cls.__new__ is not object.__new__
+        or code.co_varnames[1 : code.co_argcount + code.co_kwonlyargcount] != names
+        or any("__slots__" in vars(k) for k in cls.__mro__)
+        or any(hasattr(type(getattr(cls, n, None)), "__set__") for n in names)
+    ):
+        return None
+    return True
+
+
+def _decoder(cls: type[M]) -> typing.Callable[[Any, str], M]:
+    """The compiled body decoder of a message class, built on first use."""
+    try:
+        return _DECODERS[cls]
+    except KeyError:
+        dec = _DECODERS[cls] = _compile_message(cls)
+        return dec
+
+
+_ENVELOPE_KEYS = frozenset({"type", "v", "body"})
+
+
+def _open(data: Any, expect: Any) -> tuple[type[Message], Any, str]:
+    """Checks of the payload and envelope (everything before the body): (class, body, type name)."""
+    if type(data) is not bytes and not isinstance(data, bytes | bytearray | memoryview):
         raise ProtocolError(f"payload is {type(data).__name__}, expected bytes")
     if len(data) > MAX_MESSAGE_BYTES:
         raise ProtocolError(f"payload of {len(data)} bytes exceeds {MAX_MESSAGE_BYTES}")
     try:
         env = msgpack.unpackb(
-            bytes(data),
+            data if type(data) is bytes else bytes(data),
             raw=False,
             strict_map_key=False,
             max_bin_len=MAX_MESSAGE_BYTES,
@@ -314,7 +582,7 @@ def decode(data: bytes | bytearray | memoryview, expect: type[M] | tuple[type[Me
         )
     except Exception as exc:  # msgpack raises many types (ExtraData, FormatError, ValueError, ...)
         raise ProtocolError(f"not valid msgpack ({type(exc).__name__}: {exc})") from None
-    if not isinstance(env, dict) or set(env) != {"type", "v", "body"}:
+    if not isinstance(env, dict) or len(env) != 3 or not _ENVELOPE_KEYS.issuperset(env):
         raise ProtocolError("envelope must be a map with exactly the keys type, v, body")
     mtype, version = env["type"], env["v"]
     if not isinstance(mtype, str) or mtype not in _REGISTRY:
@@ -326,4 +594,20 @@ def decode(data: bytes | bytearray | memoryview, expect: type[M] | tuple[type[Me
             raise ProtocolError(f"got {mtype}, expected {' or '.join(c.TYPE for c in allowed)}", "type")
     if not isinstance(version, int) or isinstance(version, bool) or version != cls.VERSION:
         raise ProtocolError(f"schema version {version!r} of {mtype} is not supported (this build speaks v{cls.VERSION})", "v")
-    return _decode_body(cls, env["body"], mtype)  # type: ignore[return-value]
+    return cls, env["body"], mtype
+
+
+def decode(data: bytes | bytearray | memoryview, expect: type[M] | tuple[type[Message], ...] | None = None) -> M:
+    """msgpack bytes → validated Message. Raises only :class:`ProtocolError`.
+
+    ``expect`` restricts the accepted message class(es); a valid message of another type is refused.
+    """
+    cls, body, mtype = _open(data, expect)
+    return _decoder(cls)(body, mtype)  # type: ignore[return-value]
+
+
+def _decode_reference(data: bytes | bytearray | memoryview, expect: Any = None) -> Message:
+    """:func:`decode` through the generic hint-walking path: the specification of the compiled
+    decoders (tests and ``python -m aba_proto.bench`` compare the two)."""
+    cls, body, mtype = _open(data, expect)
+    return _decode_body(cls, body, mtype)

@@ -1,0 +1,97 @@
+"""Micro-benchmark of the wire codec: encode and decode µs per message class (prints JSON).
+
+``python -m aba_proto.bench [--out docs/results/bench-codec.json] [--repeat 31] [--number 200]``
+
+Per class: the median (and the min) over ``repeat`` timeit runs of ``number`` calls each, in µs per call, of
+:func:`aba_proto.encode`, :func:`aba_proto.decode` (the per-class compiled decoders) and, as the
+baseline, the reference decoder (the generic, hint-walking one, kept in the codec as the
+specification the compiled decoders are tested against).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import timeit
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import codec
+from .messages import ActionChunk, Embedding, MatchReply, Observation, OODVerdict
+
+
+def sample_messages() -> list[codec.Message]:
+    """One realistic message of each benchmarked class (small ones first)."""
+    rng = np.random.default_rng(0)
+    k = 16
+    return [
+        OODVerdict("ep-0001", 42, score=0.71, threshold=0.9, is_ood=True, nearest_traj=4, nearest_step=10),
+        MatchReply(
+            "req-0001", "matcher-0", traj_ids=np.arange(k, dtype=np.int32), steps=np.arange(k, dtype=np.int32),
+            scores=rng.random(k, dtype=np.float32), mode_labels=np.zeros(k, np.int32),
+            proprio_dist=rng.random(k, dtype=np.float32), top_m=5, entropy=0.4,
+            z_hat=rng.random((2, 64), dtype=np.float32), labels=["doritos", "mms"],
+            timings_ms={"seg": 1.5, "match": 0.7},
+        ),
+        Embedding("ep-0001", 42, z=rng.random(256, dtype=np.float32), task="sweep-trash"),
+        ActionChunk("ep-0001", 42, actions=rng.random((16, 10), dtype=np.float32), n_execute=8, source="policy"),
+        Observation(
+            "ep-0001", 42, 4.2, proprio=rng.random(10, dtype=np.float32),
+            images={c: rng.integers(0, 255, (96, 128, 3), dtype=np.uint8) for c in ("front", "wrist")},
+            segmentation={"front": rng.integers(0, 5, (96, 128), dtype=np.uint8)},
+            task="sweep-trash", condition="doritos",
+        ),
+    ]
+
+
+def _us(fn: Any, number: int, repeat: int) -> tuple[float, float]:
+    """(median, min) over ``repeat`` runs, µs per call."""
+    runs = timeit.repeat(fn, number=number, repeat=repeat)
+    return round(statistics.median(runs) / number * 1e6, 3), round(min(runs) / number * 1e6, 3)
+
+
+def run(repeat: int = 31, number: int = 200) -> dict[str, Any]:
+    per_class: dict[str, Any] = {}
+    for msg in sample_messages():
+        data = msg.encode()
+        reference = getattr(codec, "_decode_reference", codec.decode)
+        row: dict[str, Any] = {"bytes": len(data)}
+        for key, fn in (("encode", msg.encode), ("decode", lambda d=data: codec.decode(d)),
+                        ("decode_reference", lambda d=data, f=reference: f(d))):
+            row[f"{key}_us"], row[f"{key}_min_us"] = _us(fn, number, repeat)
+        row["decode_speedup"] = round(row["decode_reference_us"] / row["decode_us"], 2)
+        per_class[type(msg).TYPE] = row
+    return {
+        "what": "aba_proto codec: µs per call, median (and min) of `repeat` timeit runs of `number` calls; "
+                "decode = per-class compiled decoders, decode_reference = the generic reference decoder",
+        "repeat": repeat,
+        "number": number,
+        "python": sys.version.split()[0],
+        "machine": platform.machine(),
+        "cpus": os.cpu_count(),
+        "load_avg_1m": round(os.getloadavg()[0], 2),
+        "classes": per_class,
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=None, help="also write the JSON document here")
+    ap.add_argument("--repeat", type=int, default=31)
+    ap.add_argument("--number", type=int, default=200)
+    args = ap.parse_args(argv)
+    text = json.dumps(run(args.repeat, args.number), indent=2)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text + "\n")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
