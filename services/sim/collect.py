@@ -43,6 +43,13 @@ PAPER_EPISODES: dict[str, dict[str, int]] = {
     "sweep-trash": {"paper": 50, "mms": 50},
     "object-in-cup": {"pen": 100, "marker": 100},
 }
+#: The default: the datasets the shipped checkpoints were trained on, twice the paper's (chosen on
+#: validation rollouts: the paper's sizes gave Vanilla 90 % on mms and 68 % on pen over 50
+#: validation rollouts, these 100 % and 88 %; docs/results/validation/README.md)
+SHIPPED_EPISODES: dict[str, dict[str, int]] = {
+    "sweep-trash": {"paper": 100, "mms": 100},
+    "object-in-cup": {"pen": 200, "marker": 200},
+}
 SEED_STRIDE = 100003
 
 
@@ -58,11 +65,11 @@ class CollectResult:
 
 
 def resolve_episodes(task: str, episodes: int | dict[str, int] | None, catalog: Catalog) -> dict[str, int]:
-    """Condition → number of demonstrations. ``None``: the paper's numbers; an int: that many in
+    """Condition → number of demonstrations. ``None``: the shipped checkpoints' (:data:`SHIPPED_EPISODES`); an int: that many in
     total, split evenly over the task's ID conditions; a dict: as given (names validated)."""
     check_task(task)
     if episodes is None:
-        return dict(PAPER_EPISODES[task])
+        return dict(SHIPPED_EPISODES[task])
     if isinstance(episodes, int):
         if episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {episodes}")

@@ -168,7 +168,7 @@ def contact_sheet(out: Annotated[Path, typer.Option(help="PNG file to write")] =
 
 def collect(task: TaskArg,
             episodes: Annotated[int | None, typer.Option(help="total demonstrations, split over the ID conditions "
-                                                             "(default: the paper's 50+50 / 100+100)")] = None,
+                                                             "(default: the shipped checkpoints' 100+100 / 200+200, twice the paper's)")] = None,
             out: Annotated[Path, typer.Option(help="output folder; writes <out>/<task>.zarr")] = Path("data"),
             workers: Annotated[int, typer.Option(help="worker processes")] = 2,
             seed: Annotated[int, typer.Option(help="base seed")] = 0,

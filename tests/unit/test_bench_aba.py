@@ -16,6 +16,7 @@ from typer.testing import CliRunner
 
 from aba.app.bench_aba import run_benchmark, wait_until_quiet
 from aba.app.bench_aba.machine import BUSY_PATTERN, CpuWindow, busy_processes, process_cpu_s
+from aba.domain.embedding_bank import BANK_FILE, load_bank
 
 from ..support import assert_positive_stats, bench_cli
 
@@ -38,7 +39,8 @@ def test_in_process_report_on_shipped_checkpoints() -> None:
     assert det["bank_rows"] > 0 and det["dim"] > 0 and 0 <= det["ood_fraction"] <= 1
     assert_positive_stats(det["latency_us"])
     m = rep["matcher"]["sweep-trash"]["inprocess"]["sim"]
-    assert m["candidates"] == 100  # λ_q off: one candidate per shipped ID trajectory
+    shipped = load_bank(CKPT / "sweep-trash" / BANK_FILE).num_episodes
+    assert m["candidates"] == shipped  # λ_q off: one candidate per shipped ID trajectory
     assert_positive_stats(m["latency_ms"])
     assert {"proprio_filter", "segment", "align", "modes", "total"} <= set(m["steps_ms"])
     t = rep["targets"]

@@ -16,8 +16,8 @@ from services.sim.collect import collect, resolve_episodes
 
 def test_episode_counts() -> None:
     cat = load_catalog()
-    assert resolve_episodes("sweep-trash", None, cat) == {"paper": 50, "mms": 50}
-    assert resolve_episodes("object-in-cup", None, cat) == {"pen": 100, "marker": 100}
+    assert resolve_episodes("sweep-trash", None, cat) == {"paper": 100, "mms": 100}  # the shipped checkpoints'
+    assert resolve_episodes("object-in-cup", None, cat) == {"pen": 200, "marker": 200}
     assert resolve_episodes("object-in-cup", 5, cat) == {"pen": 3, "marker": 2}
     with pytest.raises(ValueError, match="valid: pen, marker"):
         resolve_episodes("object-in-cup", {"paper": 2}, cat)
