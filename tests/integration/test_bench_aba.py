@@ -9,6 +9,8 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
+from aba.domain.embedding_bank import BANK_FILE, load_bank
+
 from ..support import assert_positive_stats, bench_cli
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -32,7 +34,7 @@ def test_cli_through_the_services_and_the_pool(tmp_path: Path) -> None:
     assert rep == json.loads(r.stdout)
     assert_positive_stats(rep["detector"]["sweep-trash"]["service"]["round_trip_us"])
     svc = rep["matcher"]["sweep-trash"]["service"]["sim"]
-    assert svc["candidates"] == 100
+    assert svc["candidates"] == load_bank(CKPT / "sweep-trash" / BANK_FILE).num_episodes  # one per ID trajectory
     assert_positive_stats(svc["round_trip_ms"])
     pool = rep["pool"]["backends"]["sim"]
     for n in ("1", "2"):
