@@ -12,7 +12,7 @@ import threading
 import time
 import uuid
 from collections import defaultdict
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -27,6 +27,7 @@ from aba.runtime.transport import client_config, free_port, open_session
 from aba_proto import FeedbackReply, FeedbackRequest, Keys, Observation, decode
 
 from ..conftest import CPUS
+from ..support import until
 
 ROOT = Path(__file__).resolve().parents[2]
 CKPT = ROOT / "checkpoints"
@@ -34,15 +35,6 @@ TASK, CONDITION = "object-in-cup", "pencil"
 RETRY = RetryPolicy(retry_deadline_s=240.0)  # a restarted policy loads torch and its checkpoint on 2 busy cores
 ATTEMPT_S = 150.0  # per query: the first reset of a scene and a cold policy are slow on 2 busy cores
 
-
-def _until(what: str, cond: Callable[[], object], timeout: float) -> object:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = cond()
-        if value:
-            return value
-        time.sleep(0.1)
-    pytest.fail(f"not within {timeout:.0f} s: {what}")
 
 
 class _Rig:
@@ -111,7 +103,7 @@ class _Rig:
 
     def wait_back(self, instance: str, restarts_before: int) -> None:
         service = instance.rsplit("-", 1)[0]
-        _until(f"{instance} restarted and back", lambda: self.launcher.restart_counts()[instance] > restarts_before
+        until(f"{instance} restarted and back", lambda: self.launcher.restart_counts()[instance] > restarts_before
                and (service, instance) in self.launcher.alive, 120)
 
     def close(self) -> None:
