@@ -189,6 +189,10 @@ app.command()(cli_experiments.rollout)
 app.command()(cli_experiments.demo)
 app.command("eval")(cli_experiments.evaluate)
 
+from .chaos import command as chaos_command  # noqa: E402  (reliability: faults, fuzz, load)
+
+app.command("chaos")(chaos_command.chaos)
+
 from aba.tools import cli as tools_cli  # noqa: E402  (the operator tools: light, heavy imports are inside)
 
 app.command()(tools_cli.monitor)

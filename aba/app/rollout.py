@@ -143,6 +143,25 @@ class _Chunks:
                                             source=self.method.name))
 
 
+def open_chunks(session: zenoh.Session, keys: Keys, task: str, condition: str, seed: int, method: Method,
+                config: AbaConfig, pool: MatcherPool | None, timeout: float, retrier: Retrier, use_expert: bool = True,
+                id_frames: IdFrameFn | None = None, scene_labels: SceneLabelFn | None = None) -> _Chunks:
+    """One episode's clients, record (``.rec``) and intervention (``.inter``, None for vanilla),
+    under a fresh episode id ``<task>-<condition>-<seed>-<hex>``: what :func:`run_episode` drives,
+    and what a load generator plans chunks with (``aba chaos``)."""
+    episode_id = f"{task}-{condition}-{seed}-{uuid.uuid4().hex[:6]}"
+    rec = EpisodeRecord(task=task, condition=condition, method=method.family, seed=seed, subgoals={},
+                        subgoal_names={}, success=False, steps=0, backend=method.backend if method.is_aba else "",
+                        split=split_of(seed))
+    inter = None
+    if method.intervenes:
+        assert pool is not None
+        wants_expert = use_expert and (method.asks_expert or method.records_aba_set)
+        expert = ExpertClient(session, keys, retrier=retrier) if wants_expert else None
+        inter = Intervention(task, method, episode_id, config, pool, expert, rec, id_frames, scene_labels)
+    return _Chunks(session, keys, task, method, episode_id, config, rec, timeout, inter, retrier)
+
+
 def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, seed: int, method: str = "vanilla",
                 obs_horizon: int = 2, on_obs: Callable[[Observation], None] | None = None,
                 timeout: float = 60.0, config: AbaConfig | None = None, pool: MatcherPool | None = None,
@@ -165,16 +184,10 @@ def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, s
     if own_pool:
         pool = MatcherPool(session, keys, retry=retrier.policy)
         pool.wait_for(1, timeout=timeout)
-    episode_id = f"{task}-{condition}-{seed}-{uuid.uuid4().hex[:6]}"
-    rec = EpisodeRecord(task=task, condition=condition, method=m.family, seed=seed, subgoals={}, subgoal_names={},
-                        success=False, steps=0, backend=m.backend if m.is_aba else "", split=split_of(seed))
-    inter = None
-    if m.intervenes:
-        assert pool is not None
-        wants_expert = use_expert and (m.asks_expert or m.records_aba_set)
-        expert = ExpertClient(session, keys, retrier=retrier) if wants_expert else None
-        inter = Intervention(task, m, episode_id, config, pool, expert, rec, id_frames, scene_labels)
-    loop = _Chunks(session, keys, task, m, episode_id, config, rec, timeout, inter, retrier)
+    loop = open_chunks(session, keys, task, condition, seed, m, config, pool, timeout, retrier, use_expert,
+                       id_frames, scene_labels)
+    rec, inter = loop.rec, loop.inter
+    episode_id = loop.episode_id
     t0 = time.monotonic()
     latencies: list[float] = []
     obs: Observation | None = None

@@ -9,15 +9,14 @@ episode's record says "sim lost" and the next episode succeeds. Real processes, 
 from __future__ import annotations
 
 import threading
-import time
 import uuid
-from collections import defaultdict
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 import zenoh
 
+from aba.app.chaos.audit import StepAudit
 from aba.app.episode import EpisodeRecord
 from aba.app.rollout import run_episode
 from aba.runtime.clients import MatcherPool
@@ -38,20 +37,19 @@ ATTEMPT_S = 150.0  # per query: the first reset of a scene and a cold policy are
 
 
 class _Rig:
-    """The supervised system, a client session, the pool, and an audit of the sim's observations:
-    every (episode, step) the sim published, in order, and a kill hook at a chosen step."""
+    """The supervised system, a client session, the pool, and the sim's step audit
+    (:class:`aba.app.chaos.audit.StepAudit`) with a kill hook at a chosen step."""
 
     def __init__(self, launcher: Launcher) -> None:
         self.launcher = launcher
         self.keys = Keys(launcher.namespace)
         self.session = open_session(client_config(launcher.endpoint))
         self.pool = MatcherPool(self.session, self.keys, timeout=ATTEMPT_S, retry=RETRY)
-        self.steps: dict[str, list[int]] = defaultdict(list)
         self._lock = threading.Lock()
         self._kill: tuple[str, int, str] | None = None  # (episode-id prefix, at step, instance id); step -1: question
         self.killed_at: int | None = None
-        self._subs = [self.session.declare_subscriber(self.keys.sim_obs, self._on_obs),
-                      self.session.declare_subscriber(self.keys.expert_log, self._on_expert_log)]
+        self.steps = StepAudit(self.session, self.keys, on_obs=self._on_obs)
+        self._subs = [self.session.declare_subscriber(self.keys.expert_log, self._on_expert_log)]
 
     def _on_expert_log(self, sample: zenoh.Sample) -> None:
         msg = decode(sample.payload.to_bytes(), (FeedbackRequest, FeedbackReply))
@@ -63,10 +61,8 @@ class _Rig:
                 self._kill, self.killed_at = None, msg.step
                 self.launcher.kill(kill[2])  # SIGKILL while it answers (--slow-ms), a process of this launcher
 
-    def _on_obs(self, sample: zenoh.Sample) -> None:
-        obs = decode(sample.payload.to_bytes(), Observation)
+    def _on_obs(self, obs: Observation) -> None:
         with self._lock:
-            self.steps[obs.episode_id].append(obs.step)
             kill = self._kill
             if kill is not None and kill[1] >= 0 and obs.episode_id.startswith(kill[0]) and obs.step >= kill[1]:
                 self._kill, self.killed_at = None, obs.step
@@ -87,19 +83,11 @@ class _Rig:
         return rec
 
     def audit(self, seed: int, expect: int = 0, timeout: float = 30.0) -> list[int]:
-        """The steps the sim published for the (single) episode of ``seed``, in order. ``expect``:
-        first wait (≤ ``timeout`` s) until that many have arrived: this subscriber's callback runs on
-        a thread of its own, so the controller (another subscriber) may have the episode's last
-        observation before this one has (``sim/obs`` is a ``block`` key: late, never dropped)."""
-        prefix = f"{TASK}-{CONDITION}-{seed}-"
-        deadline = time.monotonic() + timeout
-        while True:
-            with self._lock:
-                ids = [e for e in self.steps if e.startswith(prefix)]
-                if len(ids) > 1 or (ids and len(self.steps[ids[0]]) >= expect) or time.monotonic() >= deadline:
-                    assert len(ids) == 1, ids
-                    return list(self.steps[ids[0]])
-            time.sleep(0.05)
+        """The steps the sim published for the (single) episode of ``seed``, in order (first
+        waiting, bounded, until ``expect`` have arrived: see :meth:`StepAudit.steps`)."""
+        ids = self.steps.episodes(f"{TASK}-{CONDITION}-{seed}-")
+        assert len(ids) == 1, ids
+        return self.steps.steps(ids[0], expect=expect, timeout=timeout)
 
     def wait_back(self, instance: str, restarts_before: int) -> None:
         service = instance.rsplit("-", 1)[0]
@@ -107,6 +95,7 @@ class _Rig:
                and (service, instance) in self.launcher.alive, 120)
 
     def close(self) -> None:
+        self.steps.close()
         for sub in self._subs:
             sub.undeclare()
         self.pool.close()
