@@ -98,6 +98,33 @@ def up(
         console.print("[bold]stopped[/] all services")
 
 
+@app.command()
+def hub(
+    port: int = typer.Option(DEFAULT_PORT, min=1, max=65535, help="TCP port to listen on"),
+    host: str = typer.Option("127.0.0.1", help="address to listen on (loopback unless you mean to serve a network)"),
+) -> None:
+    """Run the embedded Zenoh hub alone, as a router that outlives the systems attached to it
+    (`aba up --router tcp/HOST:PORT`, services started by hand, tools); Ctrl-C stops it. Clients
+    reconnect by themselves when it is restarted on the same port."""
+    import time
+
+    from aba.runtime.transport import hub_config, open_session, tcp_endpoint
+
+    signals = StopSignals()
+    try:
+        session = open_session(hub_config(port, host))
+    except (TransportError, ValueError) as exc:
+        console.print(f"[red]error:[/] {exc}")
+        raise typer.Exit(1) from None
+    console.print(f"[bold]hub[/] listening on {tcp_endpoint(host, port)}; Ctrl-C to stop")
+    try:
+        while not signals.received:
+            time.sleep(0.2)
+    finally:
+        session.close()
+    console.print("[bold]stopped[/] the hub")
+
+
 # ---------------------------------------------------------------- commands of the services
 from services.policy import commands as policy_commands  # noqa: E402  (light: heavy imports are inside)
 from services.sim import commands as sim_commands  # noqa: E402

@@ -109,8 +109,11 @@ def client_config(*endpoints: str) -> TransportConfig:
 
 
 def port_is_free(port: int, host: str = LOOPBACK) -> bool:
-    """True when ``host:port`` can be bound for TCP right now."""
+    """True when ``host:port`` can be bound for TCP right now. With ``SO_REUSEADDR``, as Zenoh's
+    listener binds: the connections a restarted hub's predecessor left in TIME_WAIT do not hold
+    the port, a listening socket does."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind((host, port))
         except OSError:
