@@ -94,8 +94,10 @@ def test_a_router_restart_is_survived_by_reconnecting(router: _Router) -> None:
             t.join(150)
             assert not t.is_alive(), "the episode the outage hit did not end"
             hit = done["rec"]
-            assert hit.reason and (not hit.reason.startswith("error") or "lost" in hit.reason
-                                   or "no service" in hit.reason), hit.reason
+            print(f"the episode the outage hit: {hit.reason!r}, {hit.steps} steps, {time.monotonic() - t0:.1f} s")
+            # the sim's token went with the router: "error: sim lost: …" (or it ran to its end)
+            assert hit.reason and (not hit.reason.startswith("error") or hit.reason.startswith("error: sim lost")), \
+                hit.reason
             assert time.monotonic() - t0 < 150
 
             # every service is back by its own reconnection: same processes, none restarted
