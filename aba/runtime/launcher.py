@@ -14,7 +14,9 @@ id after a back-off (doubling per quick failure, reset once it stays up), and sa
 liveliness token is back; the others keep running. A process that exits before it ever came up
 is not restarted (a bad flag or file does not get better by retrying), nor one whose restarts
 exceed the policy's budget (a crash loop): then :attr:`Launcher.failure` says why, and the owner
-(``aba up``) stops the system.
+(``aba up``) stops the system — unless it is one worker of a pool (:data:`POOLED`, the matcher)
+whose other workers are still supervised: then the launcher says it gave up on that worker and
+the pool goes on without it.
 """
 
 from __future__ import annotations
@@ -43,6 +45,8 @@ from .transport import LOOPBACK, client_config, hub_config, open_session, tcp_en
 log = logging.getLogger(__name__)
 _PR_SET_PDEATHSIG = 1
 RESTART_MODES = ("never", "on-failure", "always")
+#: services run as a pool of interchangeable workers: losing one for good leaves the others serving
+POOLED = frozenset({"matcher"})
 
 
 class LaunchError(RuntimeError):
@@ -334,10 +338,23 @@ class Launcher:
                 delay = child.history.on_exit(rc, uptime, now)
             except NoRestart as exc:
                 child.done = True
-                self._fail(f"{iid} exited ({describe_exit(rc)}) after {uptime:.1f} s; {exc}:\n  {tail}")
+                why = f"{iid} exited ({describe_exit(rc)}) after {uptime:.1f} s; {exc}:\n  {tail}"
+                others = self._pool_left(child)
+                if others:  # a worker of a pool: the others serve on, the system goes on
+                    self._event(f"{why}\n  the {child.spec.service} pool goes on with {', '.join(others)}")
+                    return
+                self._fail(why)
                 return
             child.restart_at = now + delay
         self._event(f"{iid} exited ({describe_exit(rc)}) after {uptime:.1f} s up; restarting in {delay:.1f} s")
+
+    def _pool_left(self, child: _Child) -> list[str]:
+        """The other instances of ``child``'s service still supervised, when that service is a
+        pool (the matcher workers): one given up on does not stop the system while they serve."""
+        if child.spec.service not in POOLED:
+            return []
+        return sorted(c.spec.instance_id for c in self._children.values()
+                      if c is not child and c.spec.service == child.spec.service and not c.done)
 
     def _fail(self, message: str) -> None:
         """A service stays down: :attr:`failure` says why (the owner reports it; without an

@@ -126,6 +126,31 @@ def test_a_crash_loop_ends_with_a_clear_error_after_the_bounded_restarts(tmp_pat
         assert launcher.restart_counts() == {"expert-0": 2}
 
 
+def test_a_crash_looping_matcher_worker_is_given_up_and_the_pool_goes_on(tmp_path: Path) -> None:
+    """Two workers come up with a catalogue file; the file goes; matcher-1, killed, fails on every
+    restart: the launcher gives up on it, and the system goes on with matcher-0."""
+    catalog = tmp_path / "extra.toml"
+    catalog.write_text("")  # a valid, empty user catalogue
+    extra = {"matcher": ["--checkpoints", str(CKPT), "--preload", TASK, "--catalog", str(catalog)]}
+    specs = [s for s in default_specs(2, extra) if s.service == "matcher"]
+    policy = RestartPolicy(backoff_s=0.2, max_backoff_s=0.4, max_restarts=2, window_s=120)
+    with _launcher(specs, policy) as launcher:
+        launcher.wait_ready(120)
+        catalog.unlink()
+        launcher.kill("matcher-1")
+        until("the launcher gave up on matcher-1",
+              lambda: any("the matcher pool goes on with matcher-0" in e for e in launcher.events), 120)
+        assert any("matcher-1 exited" in e and "crash loop" in e for e in launcher.events), list(launcher.events)
+        assert launcher.failure is None
+        session = open_session(client_config(launcher.endpoint))
+        try:
+            reply = query(session, launcher.keys.matcher_match("matcher-0"), _match_request(), MatchReply, timeout=60)
+            assert len(reply.traj_ids) > 0
+        finally:
+            session.close()
+        assert launcher.procs["matcher-0"].poll() is None and launcher.restart_counts()["matcher-0"] == 0
+
+
 def test_a_service_that_fails_at_start_is_not_restarted() -> None:
     with _launcher([ProcessSpec("expert", "expert-0", ("--bogus-flag",))], RestartPolicy(mode="always")) as launcher:
         with pytest.raises(LaunchError, match="expert-0 exited with code 2 before it came up"):
