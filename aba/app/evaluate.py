@@ -149,8 +149,13 @@ RECORDED_LOOP_SETTINGS = ("top_m", "entropy_threshold", "execute", "execute_inte
 
 
 def _worker(index: int, jobs: mp.Queue, results: mp.Queue, opts: dict[str, Any]) -> None:
-    """One worker process: its own system; runs jobs until it gets ``None``."""
+    """One worker process: its own system; runs jobs until it gets ``None``. It ends with the
+    evaluation's process, however that ends (parent-death signal), and takes its system along."""
     import logging
+
+    from aba.runtime.lifetime import die_with_parent
+
+    die_with_parent(opts["parent_pid"])
 
     from aba.tools.recorder import EpisodeRecording
 
@@ -347,7 +352,7 @@ def run_eval(jobs: list[Job], out: Path, settings: EvalSettings | None = None, c
         ctx = mp.get_context("spawn")
         jq: mp.Queue = ctx.Queue()
         rq: mp.Queue = ctx.Queue()
-        opts = {"checkpoints": str(checkpoints), "catalog": [str(p) for p in catalog],
+        opts = {"parent_pid": os.getpid(), "checkpoints": str(checkpoints), "catalog": [str(p) for p in catalog],
                 "expert_file": [str(p) for p in expert_file],
                 # the matchers load a task's ID side only when a method will ask them
                 "tasks": sorted({j.task for j in pending if methods.get(j.method).intervenes}),

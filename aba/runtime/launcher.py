@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import collections
 import contextlib
-import ctypes
 import logging
 import os
 import signal
@@ -39,11 +38,11 @@ import zenoh
 from aba_proto import SERVICES, Keys, ServiceStatus, decode
 from aba_proto.codec import ProtocolError
 
+from .lifetime import load_prctl, set_pdeathsig
 from .settings import setting, validate
 from .transport import LOOPBACK, client_config, hub_config, open_session, tcp_endpoint
 
 log = logging.getLogger(__name__)
-_PR_SET_PDEATHSIG = 1
 RESTART_MODES = ("never", "on-failure", "always")
 #: services run as a pool of interchangeable workers: losing one for good leaves the others serving
 POOLED = frozenset({"matcher"})
@@ -150,21 +149,6 @@ def default_specs(matchers: int = 1, extra: dict[str, Sequence[str]] | None = No
     return specs
 
 
-_prctl: Callable[..., int] | None = None
-
-
-def _set_pdeathsig() -> None:  # runs in the child between fork and exec: no dlopen here
-    if _prctl is not None:
-        _prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-
-
-def _load_prctl() -> None:
-    global _prctl
-    if _prctl is None:
-        with contextlib.suppress(OSError, AttributeError):
-            _prctl = ctypes.CDLL("libc.so.6", use_errno=True).prctl
-
-
 @dataclass
 class _Child:
     """A supervised instance: its current process and its restart bookkeeping."""
@@ -226,7 +210,7 @@ class Launcher:
         self.session = open_session(tc)  # TransportError names a port in use
         self._liveliness_sub = self.session.liveliness().declare_subscriber(
             self.keys.alive_all, self._on_liveliness, history=True)
-        _load_prctl()
+        load_prctl()
         with self._lock:
             for spec in self.specs:
                 self._spawn(spec)
@@ -263,7 +247,7 @@ class Launcher:
         # OpenMP threads wait passively: busy-waiting torch threads starve the other services on 2 cores
         env = {"OMP_WAIT_POLICY": "PASSIVE", **os.environ, "PYTHONUNBUFFERED": "1", **self.env}
         proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                text=True, env=env, start_new_session=True, preexec_fn=_set_pdeathsig)
+                                text=True, env=env, start_new_session=True, preexec_fn=set_pdeathsig)
         self.procs[spec.instance_id] = proc
         tail = self._tails.setdefault(spec.instance_id, collections.deque(maxlen=20))
         pump = threading.Thread(target=self._pump, args=(spec.instance_id, proc, tail), daemon=True)

@@ -32,6 +32,7 @@ import zarr
 from aba.domain.catalog import Catalog, check_task, resolve_catalog
 from aba.domain.replay_buffer import ARRAYS, ReplayBuffer
 from aba.domain.seeds import check_demonstration_seed
+from aba.runtime.lifetime import die_with_parent
 from aba_proto import spaces
 
 from .sensors import CAMERAS
@@ -199,7 +200,9 @@ def collect(task: str, episodes: int | dict[str, int] | None = None, out: Path =
     bar = _Progress(progress, task, total)
     bar.update(sum(min(len(s["ok"]), wanted[n]) for n, s in state.items()), _failed(state))
     ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx) as pool:
+    # the workers die with this process (a SIGTERM or SIGKILL of `aba collect` leaves no orphans)
+    with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx, initializer=die_with_parent,
+                             initargs=(os.getpid(),)) as pool:
         inflight: dict[Future, str] = {}
         while True:
             for name in wanted:
