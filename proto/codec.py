@@ -51,6 +51,28 @@ _WIRE_NAME: dict[np.dtype, str] = {np.dtype(n): n for n in ALLOWED_DTYPES}
 _DTYPE_OF: dict[str, np.dtype] = {n: np.dtype(n) for n in ALLOWED_DTYPES}
 
 
+
+def brief(value: Any, limit: int = 60) -> str:
+    """A short description of a wire value for an error message, safe for anything a sender can
+    build: the repr of a scalar or a string cut to ``limit`` characters, the type and length of a
+    container (never the recursive repr of sender-chosen nesting, which can be thousands deep)."""
+    if value is None or isinstance(value, bool | int | float):
+        return repr(value)[:limit]
+    if isinstance(value, str | bytes):
+        return repr(value[:limit]) + ("…" if len(value) > limit else "")
+    try:
+        return f"<{type(value).__name__} of {len(value)}>"
+    except TypeError:
+        return f"<{type(value).__name__}>"
+
+
+def _names(keys: Any, limit: int = 5) -> list[str]:
+    """At most ``limit`` of a sender's field names, each cut to 40 characters (error messages and
+    the rejection counts stay small whatever the sender wrote)."""
+    out = [str(k)[:40] for k in list(keys)[:limit]]
+    return [*out, "…"] if len(keys) > limit else out
+
+
 class ProtocolError(ValueError):
     """A message could not be encoded or decoded; ``field`` names where (may be empty)."""
 
@@ -166,13 +188,13 @@ def _from_wire_array(raw: Any, path: str, spec: ArraySpec | None) -> np.ndarray:
     dtype, shape, data = raw["dtype"], raw["shape"], raw["data"]
     dt = _DTYPE_OF.get(dtype) if isinstance(dtype, str) else None
     if dt is None:
-        raise ProtocolError(f"dtype {dtype!r} not allowed", path)
+        raise ProtocolError(f"dtype {brief(dtype)} not allowed", path)
     if (
         not isinstance(shape, list)
         or len(shape) > MAX_ARRAY_NDIM
         or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape)
     ):
-        raise ProtocolError(f"bad shape {shape!r}", path)
+        raise ProtocolError(f"bad shape {brief(shape)}", path)
     count = math.prod(shape)
     if count > MAX_ARRAY_ELEMENTS:
         raise ProtocolError(f"{count} elements exceed the limit of {MAX_ARRAY_ELEMENTS}", path)
@@ -253,7 +275,7 @@ def _from_wire(raw: Any, hint: Any, path: str, spec: ArraySpec | None = None) ->
         out = {}
         for k, v in raw.items():
             key = _from_wire(k, kt, f"{path}.<key>")
-            out[key] = _from_wire(v, vt, f"{path}[{k!r}]", spec)
+            out[key] = _from_wire(v, vt, f"{path}[{brief(k)}]", spec)
         return out
     if hint is Any:
         return raw
@@ -280,7 +302,7 @@ def _decode_body(cls: type[M], body: Any, path: str) -> M:
     if not isinstance(body, dict):
         raise ProtocolError(f"body is {type(body).__name__}, expected a map", path)
     schema = _schema(cls)
-    unknown = [str(k) for k in body if k not in _FIELD_NAMES[cls]]
+    unknown = _names([k for k in body if k not in _FIELD_NAMES[cls]])
     if unknown:
         raise ProtocolError(f"unknown field(s) {unknown}", path)
     values = {}
@@ -338,13 +360,13 @@ def _compile_array(spec: ArraySpec | None) -> Checker:
         dtype, shape, data = raw["dtype"], raw["shape"], raw["data"]
         dt = dtype_of.get(dtype) if isinstance(dtype, str) else None
         if dt is None:
-            raise ProtocolError(f"dtype {dtype!r} not allowed", path)
+            raise ProtocolError(f"dtype {brief(dtype)} not allowed", path)
         if not isinstance(shape, list) or len(shape) > MAX_ARRAY_NDIM:
-            raise ProtocolError(f"bad shape {shape!r}", path)
+            raise ProtocolError(f"bad shape {brief(shape)}", path)
         count = 1
         for s in shape:
             if (type(s) is not int and (not isinstance(s, int) or isinstance(s, bool))) or s < 0:
-                raise ProtocolError(f"bad shape {shape!r}", path)
+                raise ProtocolError(f"bad shape {brief(shape)}", path)
             count *= s
         if count > MAX_ARRAY_ELEMENTS:
             raise ProtocolError(f"{count} elements exceed the limit of {MAX_ARRAY_ELEMENTS}", path)
@@ -461,7 +483,7 @@ def _compile_hint(hint: Any, spec: ArraySpec | None) -> Checker:
             key_path = f"{path}.<key>"
             for k, v in raw.items():
                 key = dec_key(k, key_path)  # the key first, as the reference does
-                out[key] = dec_value(v, f"{path}[{k!r}]")
+                out[key] = dec_value(v, f"{path}[{brief(k)}]")
             return out
 
         return dec_dict
@@ -500,7 +522,7 @@ def _compile_message(cls: type[M]) -> typing.Callable[[Any, str], M]:
         if not isinstance(body, dict):
             raise ProtocolError(f"body is {type(body).__name__}, expected a map", path)
         if not issuperset(body):
-            unknown = [str(k) for k in body if k not in names]
+            unknown = _names([k for k in body if k not in names])
             raise ProtocolError(f"unknown field(s) {unknown}", path)
         paths = top_paths if path == top else [path + suffix for *_, suffix in plan]
         values = {}
@@ -586,14 +608,14 @@ def _open(data: Any, expect: Any) -> tuple[type[Message], Any, str]:
         raise ProtocolError("envelope must be a map with exactly the keys type, v, body")
     mtype, version = env["type"], env["v"]
     if not isinstance(mtype, str) or mtype not in _REGISTRY:
-        raise ProtocolError(f"unknown message type {mtype!r}; known: {sorted(_REGISTRY)}", "type")
+        raise ProtocolError(f"unknown message type {brief(mtype)}; known: {sorted(_REGISTRY)}", "type")
     cls = _REGISTRY[mtype]
     if expect is not None:
         allowed = expect if isinstance(expect, tuple) else (expect,)
         if cls not in allowed:
             raise ProtocolError(f"got {mtype}, expected {' or '.join(c.TYPE for c in allowed)}", "type")
     if not isinstance(version, int) or isinstance(version, bool) or version != cls.VERSION:
-        raise ProtocolError(f"schema version {version!r} of {mtype} is not supported (this build speaks v{cls.VERSION})", "v")
+        raise ProtocolError(f"schema version {brief(version)} of {mtype} is not supported (this build speaks v{cls.VERSION})", "v")
     return cls, env["body"], mtype
 
 

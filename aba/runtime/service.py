@@ -51,21 +51,39 @@ def default_instance_id(service: str) -> str:
 
 
 class RejectLog:
-    """Counts refused messages per reason; logs each distinct (key, reason) once."""
+    """Counts refused messages per reason; logs each distinct (key, reason) once.
 
-    def __init__(self, logger: logging.Logger) -> None:
+    Bounded whatever senders do: a reason is cut to ``reason_chars`` characters, at most
+    ``max_reasons`` distinct reasons are counted by name (the rest under :data:`OTHER_REASONS`,
+    so the status reply stays small), and at most ``max_logged`` distinct ones are logged (then
+    one line says the rest are only counted)."""
+
+    OTHER_REASONS = "other (distinct reasons beyond those counted by name)"
+
+    def __init__(self, logger: logging.Logger, max_reasons: int = 100, max_logged: int = 200,
+                 reason_chars: int = 200) -> None:
         self._log = logger
         self._seen: set[tuple[str, str]] = set()
         self.counts: Counter[str] = Counter()
         self._lock = threading.Lock()
+        self.max_reasons, self.max_logged, self.reason_chars = max_reasons, max_logged, reason_chars
+        self._quiet = False
 
     def reject(self, key: str, reason: str) -> None:
+        reason = reason[: self.reason_chars]
         with self._lock:
-            self.counts[reason] += 1
-            first = (key, reason) not in self._seen
-            self._seen.add((key, reason))
+            named = reason in self.counts or len(self.counts) < self.max_reasons
+            self.counts[reason if named else self.OTHER_REASONS] += 1
+            first = (key, reason) not in self._seen and len(self._seen) < self.max_logged
+            if first:
+                self._seen.add((key, reason))
+            silence = not first and not self._quiet and len(self._seen) >= self.max_logged
+            self._quiet = self._quiet or silence
         if first:
             self._log.warning("rejected message on %s: %s (further identical rejections are only counted)", key, reason)
+        elif silence:
+            self._log.warning("%d distinct rejection reasons logged; from now on rejections are only counted "
+                              "(the status reply's `rejected`)", self.max_logged)
 
 
 class StopSignals:
@@ -183,7 +201,10 @@ class Service:
             with query:  # the reply is final only once the query object is dropped
                 try:
                     msg = None
-                    if request is not None:
+                    if request is None:
+                        if query.payload is not None and len(query.payload.to_bytes()) > 0:
+                            raise ProtocolError("this key takes no request payload")
+                    else:
                         if query.payload is None:
                             raise ProtocolError(f"empty payload, expected {request.TYPE}")
                         msg = decode(query.payload.to_bytes(), request)

@@ -16,7 +16,7 @@ import zenoh
 
 from aba.runtime.launcher import Launcher, LaunchError, default_specs
 from aba.runtime.transport import client_config, free_port, open_session
-from aba_proto import SERVICES, ActionChunk, Keys, ServiceStatus, decode
+from aba_proto import SERVICES, ActionChunk, ErrorReply, Keys, ServiceStatus, decode
 from aba_proto.messages import Embedding
 
 from ..conftest import make_launcher
@@ -124,8 +124,12 @@ def test_every_service_survives_garbage_on_every_key(system: Launcher, client: z
                 client.put(key, payload)
                 replies = list(client.get(key, payload=payload, timeout=5.0))
                 sent += 1
-                for r in replies:  # a queryable answers garbage with an ErrorReply or (status) ignores the payload
-                    assert r.ok is not None or r.err is not None
+                for r in replies:  # a queryable answers garbage with an ErrorReply; status takes only no payload
+                    if payload == b"" and key.endswith("/status"):
+                        assert r.ok is not None, key
+                    elif payload:
+                        assert r.err is not None, (key, payload[:20])
+                        decode(r.err.payload.to_bytes(), ErrorReply)
     # a valid ActionChunk for a different, unknown episode on a random service key must not crash anything either
     chunk = ActionChunk("unknown-episode", 0, actions=__import__("numpy").zeros((4, 10), "float32"), n_execute=2).encode()
     for status in before.values():

@@ -151,6 +151,46 @@ def test_missing_and_unknown_fields_are_named() -> None:
     assert "teleport" in str(_errors(env))
 
 
+def _nested(depth: int) -> bytes:
+    """msgpack of ``depth`` nested one-element lists around nil, written byte by byte."""
+    return b"\x91" * depth + b"\xc0"
+
+
+@pytest.mark.parametrize("where", ["type", "v", "dtype", "shape", "dict key"])
+def test_deep_nesting_anywhere_is_a_protocol_error_not_a_recursion_error(where: str) -> None:
+    """~1000 levels (under msgpack's own limit) where the codec quotes the value in its error:
+    the message describes it briefly instead of a recursive repr (RecursionError before)."""
+    pk = msgpack.packb
+    deep = _nested(1000)
+    if where in ("type", "v"):
+        fields = {"type": pk("Observation"), "v": pk(1), "body": b"\x80"}
+        fields[where] = deep
+        data = b"\x83" + b"".join(pk(k) + v for k, v in fields.items())
+    else:
+        env = _envelope(samples()[0])
+        raw = msgpack.packb(env["body"]["proprio"])
+        arr = msgpack.unpackb(raw)
+        assert isinstance(arr, dict) and {"dtype", "shape"} <= set(arr), arr
+        if where == "dict key":
+            env["body"]["images"] = {"front": None}
+            data = msgpack.packb(env)
+            data = data.replace(pk("front"), b"\x81" + pk("x" * 100) + deep, 1)  # a key of {str: deep}
+        else:
+            env["body"]["proprio"] = {**arr, where: "PLACEHOLDER"}
+            data = msgpack.packb(env).replace(pk("PLACEHOLDER"), deep, 1)
+    with pytest.raises(ProtocolError) as info:
+        decode(data)
+    assert len(str(info.value)) < 400
+
+
+def test_sender_chosen_field_names_are_cut_in_errors() -> None:
+    env = _envelope(samples()[0])
+    for i in range(50):
+        env["body"][f"{'x' * 10_000}{i}"] = 1
+    err = str(_errors(env))
+    assert "unknown field" in err and len(err) < 600
+
+
 def test_field_type_errors_name_the_field() -> None:
     env = _envelope(samples()[0])
     env["body"]["step"] = "three"
