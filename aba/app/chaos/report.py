@@ -133,9 +133,19 @@ def _fuzz(fz: dict[str, Any]) -> list[str]:
     for key, t in sorted(fz["targets"].items()):
         codes = ", ".join(f"{c}: {n}" for c, n in sorted(t.get("error_codes", {}).items())) or "—"
         lines.append(f"| `{key}` | {t['sent']:,} | {codes} | {t.get('accepted', 0)} | {t.get('no_reply', 0)} |")
-    lines += ["", "| instance | RSS before (MB) | after (MB) | growth (MB) | alive after |", "|---|---:|---:|---:|---|"]
+    lines += ["", "RSS from `/proc/<pid>/status` (MiB); anon: the process's own heap, shmem: Zenoh's shared-memory "
+              "pools mapped into it; token drops: times its liveliness token went during the fuzz (its link to "
+              "the hub dropped and came back).", "",
+              "| instance | RSS before | after | growth | anon growth | shmem growth | token drops | alive after |",
+              "|---|---:|---:|---:|---:|---:|---:|---|"]
+
+    def mb(v: float | None, sign: str = "") -> str:
+        return "—" if v is None else f"{v:{sign}.0f}"
+
     for iid, i in sorted(fz["instances"].items()):
-        lines.append(f"| {iid} | {i['rss_before_mb']:.0f} | {i['rss_after_mb']:.0f} | {i['growth_mb']:+.0f} | "
+        lines.append(f"| {iid} | {mb(i.get('rss_before_mb'))} | {mb(i.get('rss_after_mb'))} | "
+                     f"{mb(i.get('growth_mb'), '+')} | {mb(i.get('anon_growth_mb'), '+')} | "
+                     f"{mb(i.get('shmem_growth_mb'), '+')} | {i.get('liveliness_drops', 0)} | "
                      f"{'yes' if i['alive'] else '**no**'} |")
     return [*lines, ""]
 
