@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -34,7 +35,12 @@ def _cells_uniform(d: Data) -> tuple[bool, str]:
     if not ns:
         return True, "0"
     lo, hi = min(ns), max(ns)
-    return lo == hi, (f"{lo}" if lo == hi else f"{lo}–{hi} (not uniform: a partial evaluation)")
+    if lo == hi:
+        return True, f"{lo}"
+    sizes = Counter(ns)
+    spread = ", ".join(f"{n} in {k} cell(s)" for n, k in sorted(sizes.items(), key=lambda x: -x[1]))
+    partial = "; a partial evaluation" if _expected_missing(d) else ""
+    return False, f"{lo}–{hi} (not uniform: {spread}{partial})"
 
 
 def _expected_missing(d: Data) -> list[str]:
