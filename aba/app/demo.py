@@ -3,8 +3,9 @@ task, with the oracle expert, through the real services on loopback.
 
 The conditions are ones where Vanilla fails and ABA succeeds, chosen on **validation** seeds
 (``docs/results/validation/``: sweep-trash/mms-bg, a new background, and object-in-cup/pencil, a
-new object, Vanilla 0/20 and ABA 20/20 each on seeds 1000–1019); the demo's own episodes use
-validation seeds too. Next to its own rates it prints the test-seed interval of the same cell
+new object, Vanilla 0/20 and ABA 20/20 each on seeds 1000–1019 with the checkpoints shipped
+before, and again with the shipped ones on seeds 5000–5019, ``demo-conditions/``); the demo's own
+episodes use validation seeds too. Next to its own rates it prints the test-seed interval of the same cell
 from the committed report (``docs/results/eval/success.csv``, behind RESULTS.md).
 
 Everything it needs ships with the checkpoints (policy, embedding bank, plan bank, OOD
