@@ -5,9 +5,9 @@ condition, method and seed), one run without and one with ``aba record`` (all ch
 ones included) attached, in the order A B B A A B … so slow drift of the machine's load falls on
 both sides alike. Each episode's wall time (reset to the episode summary, s) is measured in the
 controller; the recorder is started before and stopped after its episode and is not timed
-itself. Alongside the recorded episodes ``aba monitor`` runs its live dashboard (rendering to a
-pipe as to a terminal), and the CPU time both tools used over the episode (psutil, user + system)
-is reported as a share of one core.
+itself. ``aba monitor`` runs its live dashboard (rendering to a pipe as to a terminal) through
+both sides, so the difference is the recorder's alone; the CPU time each tool used over each
+episode (psutil, user + system) is reported as a share of one core.
 
 Output (JSON): per-episode times, the median ratio with/without − 1 (``overhead``), the tools'
 CPU shares, the machine's load averages, and ``checks`` against the issue's targets (recorder
@@ -55,6 +55,38 @@ def _wait_line(proc: subprocess.Popen, contains: str, timeout: float = 60.0) -> 
     raise RuntimeError(f"{' '.join(proc.args[3:5])}: no {contains!r} line within {timeout:g} s")
 
 
+def _episode(session: Any, launcher: Any, pool: Any, task: str, condition: str, seed: int, method: str, pair: int,
+             recorded: bool, monitor: subprocess.Popen, out_dir: Path) -> dict[str, Any]:
+    """One timed episode, with ``aba record`` attached when ``recorded`` (started before, stopped
+    after, not timed); its row: wall time, steps, and the tools' CPU over the episode."""
+    from .rollout import run_episode
+
+    recorder = None
+    path = out_dir / f"bench-{pair}.mcap"
+    if recorded:
+        recorder = subprocess.Popen([*ABA, "record", "--out", str(path), "--connect", launcher.endpoint,
+                                     "--namespace", launcher.namespace, "--json"], stdout=subprocess.PIPE,
+                                    stderr=subprocess.PIPE, text=True)
+        _wait_line(recorder, "recording")
+        time.sleep(0.5)  # its subscription declared through the hub before the episode starts
+    tools = [monitor, *([recorder] if recorder is not None else [])]
+    cpu0 = [_cpu_s(p.pid) for p in tools]
+    t0 = time.perf_counter()
+    rec = run_episode(session, launcher.keys, task, condition, seed, method, pool=pool, timeout=60)
+    wall = time.perf_counter() - t0
+    cpu = [_cpu_s(p.pid) - c for p, c in zip(tools, cpu0, strict=True)]
+    row: dict[str, Any] = {"pair": pair, "recorded": recorded, "seed": seed, "wall_s": round(wall, 3),
+                           "steps": rec.steps, "success": rec.success, "monitor_cpu_core": round(cpu[0] / wall, 4)}
+    if recorder is not None:
+        recorder.send_signal(signal.SIGINT)
+        out, _err = recorder.communicate(timeout=60)
+        doc = json.loads(out)
+        row.update(recorder_cpu_core=round(cpu[1] / wall, 4), recorded_messages=doc["messages"],
+                   recorded_mb=round(doc["bytes"] / 1e6, 3), recorder_dropped=doc["dropped"])
+        path.unlink(missing_ok=True)
+    return row
+
+
 def run(checkpoints: Path, task: str, condition: str, method: str, pairs: int, seed: int, out_dir: Path) -> dict[str, Any]:
     """Run the benchmark (see the module docstring); the JSON document."""
     from aba.runtime.clients import MatcherPool
@@ -76,41 +108,23 @@ def run(checkpoints: Path, task: str, condition: str, method: str, pairs: int, s
         try:
             pool.wait_for(1, timeout=60)
             run_episode(session, launcher.keys, task, condition, seed, method, pool=pool, timeout=60)  # warm-up
+            # the monitor runs through both sides (its CPU is reported); only the recorder differs
+            monitor = subprocess.Popen([*ABA, "monitor", "--connect", launcher.endpoint, "--namespace",
+                                        launcher.namespace], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                       text=True, env=env)
+            time.sleep(3.0)  # the monitor's start-up (imports, first status query) is not its steady state
             order = [(i, rec) for i in range(pairs) for rec in ((False, True) if i % 2 == 0 else (True, False))]
-            for i, recorded in order:
-                tools: list[subprocess.Popen] = []
-                if recorded:
-                    path = out_dir / f"bench-{i}.mcap"
-                    tools.append(subprocess.Popen([*ABA, "record", "--out", str(path), "--connect", launcher.endpoint,
-                                                   "--namespace", launcher.namespace, "--json"], stdout=subprocess.PIPE,
-                                                  stderr=subprocess.PIPE, text=True))
-                    _wait_line(tools[0], "recording")
-                    tools.append(subprocess.Popen([*ABA, "monitor", "--connect", launcher.endpoint, "--namespace",
-                                                   launcher.namespace], stdout=subprocess.DEVNULL,
-                                                  stderr=subprocess.PIPE, text=True, env=env))
-                    time.sleep(2.0)  # the monitor's start-up (imports, first status query) is not its steady state
-                cpu0 = [_cpu_s(p.pid) for p in tools]
-                t0 = time.perf_counter()
-                rec = run_episode(session, launcher.keys, task, condition, seed + i, method, pool=pool, timeout=60)
-                wall = time.perf_counter() - t0
-                cpu = [_cpu_s(p.pid) - c for p, c in zip(tools, cpu0, strict=True)]
-                row: dict[str, Any] = {"pair": i, "recorded": recorded, "seed": seed + i, "wall_s": round(wall, 3),
-                                       "steps": rec.steps, "success": rec.success}
-                for p in tools:
-                    p.send_signal(signal.SIGINT)
-                if recorded:
-                    out, _err = tools[0].communicate(timeout=60)
-                    tools[1].wait(30)
-                    doc = json.loads(out)
-                    row.update(recorder_cpu_core=round(cpu[0] / wall, 4), monitor_cpu_core=round(cpu[1] / wall, 4),
-                               recorded_messages=doc["messages"], recorded_mb=round(doc["bytes"] / 1e6, 3),
-                               recorder_dropped=doc["dropped"])
-                    Path(path).unlink(missing_ok=True)
-                for p in tools:
-                    if p.poll() is None:
-                        p.kill()
-                        p.wait(10)
-                episodes.append(row)
+            try:
+                for i, recorded in order:
+                    episodes.append(_episode(session, launcher, pool, task, condition, seed + i, method, i,
+                                             recorded, monitor, out_dir))
+            finally:
+                monitor.send_signal(signal.SIGINT)
+                try:
+                    monitor.wait(30)
+                except subprocess.TimeoutExpired:
+                    monitor.kill()
+                    monitor.wait(10)
         finally:
             pool.close()
             session.close()
@@ -121,10 +135,11 @@ def run(checkpoints: Path, task: str, condition: str, method: str, pairs: int, s
         ratios.append(b["wall_s"] / a["wall_s"] - 1 if a["steps"] == b["steps"] else None)
     same = [r for r in ratios if r is not None]
     overhead = statistics.median(same) if same else None
-    mon = [e["monitor_cpu_core"] for e in episodes if e["recorded"]]
+    mon = [e["monitor_cpu_core"] for e in episodes]
     recd = [e["recorder_cpu_core"] for e in episodes if e["recorded"]]
     return {
-        "what": "episode wall time without and with `aba record` (+ `aba monitor`) attached; the tools' CPU",
+        "what": "episode wall time without and with `aba record` attached (`aba monitor` attached to both); the "
+                "tools' CPU",
         "task": task, "condition": condition, "method": method, "pairs": pairs,
         "episodes": episodes,
         "overhead": None if overhead is None else round(overhead, 4),

@@ -63,6 +63,7 @@ from .recording import (
     SCHEMAS,
     ZENOH_KEY,
     FoxgloveDecoder,
+    warm_up,
 )
 
 
@@ -316,6 +317,8 @@ class Recorder:
         import zenoh
 
         self.session, self.pattern = session, pattern
+        if decoded:
+            warm_up()  # the encoder's import and first run, before the first sample rather than on it
         self.writer = RecordingWriter(out, metadata={**(metadata or {}), "pattern": pattern}, decoded=decoded,
                                       chunk_bytes=chunk_bytes, fail_after=fail_after, image_hz=image_hz,
                                       background=background)

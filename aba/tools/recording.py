@@ -128,6 +128,13 @@ def png(image: np.ndarray, bgr: bool = False) -> bytes:
     return buf.tobytes()
 
 
+def warm_up() -> None:
+    """Import and run the image encoder once (OpenCV's import and first PNG cost ~0.1–0.3 s of CPU):
+    a recorder calls this before it starts, not on the system's first camera frame."""
+    segmentation_png(np.zeros((2, 2), np.uint8))
+    png(np.zeros((2, 2, 3), np.uint8))
+
+
 def colour_labels(seg: np.ndarray) -> np.ndarray:
     """(H, W) uint8 label ids → (H, W, 3) uint8 RGB, one fixed colour per id (0 black)."""
     return _PALETTE[seg]
