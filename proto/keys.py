@@ -137,8 +137,8 @@ KEY_TABLE: tuple[KeySpec, ...] = (
             "the robot asks for (refined) correspondence text; after `--timeout` s the reply falls back to the "
             "description in force (or `pass`) with `timed_out`", request=FeedbackRequest, reply=FeedbackReply),
     KeySpec("expert_log", "aba/<ns>/expert/log", "publisher", "expert",
-            "every question and answer, for monitors and records", messages=(FeedbackRequest, FeedbackReply),
-            delivery="drop"),
+            "every question and answer, for monitors and records (a few per episode: none may be dropped)",
+            messages=(FeedbackRequest, FeedbackReply), delivery="block"),
 )
 SPECS: dict[str, KeySpec] = {k.name: k for k in KEY_TABLE}
 #: the entries by attribute: ``SPEC.sim_obs``
