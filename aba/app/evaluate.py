@@ -16,6 +16,11 @@ appended once it has finished, as one line, flushed and fsynced; on start the fi
 every key already there is skipped (a torn last line from a crash is dropped), so an interrupted
 evaluation resumes where it stopped and never counts a rollout twice.
 
+A rollout that ended on a service error (reason ``error: …``, e.g. a sim that died: the
+infrastructure failed, the policy was not judged) is not a record: it goes to
+``<out>/errors.jsonl`` (kept, never lost), is not written to the test ledger, and runs again
+when the evaluation is rerun; the run says how many there were and exits non-zero.
+
 Recordings (``--record failures|all``): each worker records its rollout's namespace while the
 rollout runs (:class:`aba.tools.recorder.EpisodeRecording`) into
 ``<out>/recordings/<task>-<condition>-<method>-<seed>.mcap``, named in the record's ``recording``.
@@ -38,6 +43,7 @@ from aba.domain.seeds import ROLLOUT_SPLITS, TEST, get_split, split_of
 from aba.runtime.settings import setting, validate
 
 RECORDS_FILE = "records.jsonl"
+ERRORS_FILE = "errors.jsonl"
 #: every test-split rollout ever run, per checkpoint: a test seed is used once per checkpoint
 TEST_LEDGER = Path("docs") / "results" / "test-ledger.jsonl"
 
@@ -285,6 +291,11 @@ def _write_line(f: Any, entry: dict[str, Any]) -> None:
     os.fsync(f.fileno())
 
 
+def is_service_error(record: dict[str, Any]) -> bool:
+    """Did the rollout end because a service failed (reason ``error: …``), not by the sim's verdict?"""
+    return str(record.get("reason", "")).startswith("error")
+
+
 def _collect(procs: list, rq: mp.Queue, path: Path, done: set[str], total: int, console: Any,
              max_wall_s: float | None, t0: float, ledger: Path) -> tuple[int, str | None]:
     """Append each finished record to ``path`` (one line, flushed and fsynced) as the workers
@@ -301,10 +312,11 @@ def _collect(procs: list, rq: mp.Queue, path: Path, done: set[str], total: int, 
 
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                TextColumn("ETA"), TimeRemainingColumn())
-    finished = 0
-    with Progress(*columns, console=console) as bar, path.open("a") as f:
+    finished = errored = 0
+    with Progress(*columns, console=console) as bar, path.open("a") as f, \
+            (path.parent / ERRORS_FILE).open("a") as ef:
         task = bar.add_task(f"eval ({len(procs)} workers, {len(done)} already done)", total=total)
-        while finished < total:
+        while finished + errored < total:
             if max_wall_s is not None and time.monotonic() - t0 > max_wall_s:
                 return finished, f"stopped after {max_wall_s:.0f} s (--max-minutes); run again to resume"
             try:
@@ -315,6 +327,11 @@ def _collect(procs: list, rq: mp.Queue, path: Path, done: set[str], total: int, 
                 continue
             if kind == "failed":
                 return finished, f"worker {idx}: {payload}"
+            if kind == "done" and is_service_error(payload):  # not judged: kept aside, run again next time
+                _write_line(ef, payload)
+                errored += 1
+                bar.advance(task)
+                continue
             if kind == "done" and payload["key"] not in done:
                 _write_line(f, payload)
                 if payload.get("split") == TEST.name:
@@ -324,6 +341,9 @@ def _collect(procs: list, rq: mp.Queue, path: Path, done: set[str], total: int, 
                 done.add(payload["key"])
                 finished += 1
                 bar.advance(task)
+    if errored:
+        return finished, (f"{errored} rollout(s) ended on a service error (kept in {path.parent / ERRORS_FILE}, "
+                          "not counted); rerun to run them again")
     return finished, None
 
 

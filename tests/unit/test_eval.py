@@ -27,3 +27,36 @@ def test_a_torn_last_line_is_dropped_and_repaired(tmp_path: Path) -> None:
     assert p.read_text().endswith("\n") and "succ" not in p.read_text()
 
 
+
+
+class _Alive:
+    def is_alive(self) -> bool:
+        return True
+
+
+def test_a_rollout_that_ended_on_a_service_error_is_kept_aside_not_counted(tmp_path: Path) -> None:
+    """The parent's collector: a judged rollout is a record (and a test one goes to the ledger);
+    one a service failure ended goes to errors.jsonl, stays out of the ledger, and makes the run
+    say so, so that a rerun runs it again."""
+    import io
+    import queue
+    import time
+
+    from rich.console import Console
+
+    from aba.app.evaluate import ERRORS_FILE, _collect
+
+    rq: queue.Queue = queue.Queue()
+    ok = {"key": "t/c/vanilla/10000", "split": "test", "success": True, "reason": "success", "policy": {}}
+    bad = {"key": "t/c/vanilla/10001", "split": "test", "success": False, "reason": "error: sim lost: gone",
+           "policy": {}}
+    rq.put(("done", 0, ok))
+    rq.put(("done", 0, bad))
+    path, ledger = tmp_path / "records.jsonl", tmp_path / "ledger.jsonl"
+    done: set[str] = set()
+    finished, why = _collect([_Alive()], rq, path, done, 2, Console(file=io.StringIO()), None, time.monotonic(),
+                             ledger)
+    assert finished == 1 and why is not None and "1 rollout(s) ended on a service error" in why
+    assert [r["key"] for r in read_records(path)] == [ok["key"]] and done == {ok["key"]}
+    assert [json.loads(x)["key"] for x in (tmp_path / ERRORS_FILE).read_text().splitlines()] == [bad["key"]]
+    assert [json.loads(x)["key"] for x in ledger.read_text().splitlines()] == [ok["key"]]
