@@ -99,7 +99,7 @@ def chaos(
     out.mkdir(parents=True, exist_ok=True)
     doc = json.loads(doc_path.read_text()) if doc_path.is_file() else {}
     prov = provenance()
-    doc["meta"] = {"command": "aba chaos " + shlex.join(sys.argv[2:]) if len(sys.argv) > 1 else "aba chaos",
+    doc["meta"] = {"command": " ".join(["aba chaos", shlex.join(sys.argv[2:])]).strip(),
                    "json": str(doc_path), "out": str(out), **prov, "cpus": cpus or f"all {os.cpu_count()}",
                    "every_s": every, "seed": seed, "split": split_of(seed),
                    "episodes": ", ".join("/".join(r) for r in runs),
