@@ -12,12 +12,14 @@ episode (psutil, user + system) is reported as a share of one core.
 Output (JSON): per-episode times, the median ratio with/without − 1 (``overhead``), the tools'
 CPU shares, the machine's load averages, and ``checks`` against the issue's targets (recorder
 ≤ 5 % wall time, monitor ≤ 5 % of a core). On a shared 2-core machine the pair-to-pair spread is
-reported too (``spread``): an overhead below it is not resolved.
+reported too (``spread``), and a distribution-free 95 % interval of the median overhead
+(``overhead_ci95``): an overhead inside an interval that spans 0 is not resolved.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import statistics
@@ -53,6 +55,22 @@ def _wait_line(proc: subprocess.Popen, contains: str, timeout: float = 60.0) -> 
             if not line and proc.poll() is not None:
                 break
     raise RuntimeError(f"{' '.join(proc.args[3:5])}: no {contains!r} line within {timeout:g} s")
+
+
+def median_interval(values: list[float], level: float = 0.95) -> tuple[float, float] | None:
+    """A distribution-free interval for the median (order statistics, binomial(n, ½)): the widest
+    symmetric pair (x_(k), x_(n+1-k)) whose coverage is at least ``level``; None below 6 values."""
+    n = len(values)
+    if n < 6:
+        return None
+    xs = sorted(values)
+    k = 0
+    # coverage of (x_(j), x_(n+1-j)) is 1 - 2·P(Bin(n, ½) < j); take the largest j that keeps ≥ level
+    for j in range(1, n // 2 + 1):
+        tail = sum(math.comb(n, i) for i in range(j)) / 2 ** n
+        if 1 - 2 * tail >= level:
+            k = j
+    return None if k == 0 else (xs[k - 1], xs[n - k])
 
 
 def _episode(session: Any, launcher: Any, pool: Any, task: str, condition: str, seed: int, method: str, pair: int,
@@ -135,6 +153,7 @@ def run(checkpoints: Path, task: str, condition: str, method: str, pairs: int, s
         ratios.append(b["wall_s"] / a["wall_s"] - 1 if a["steps"] == b["steps"] else None)
     same = [r for r in ratios if r is not None]
     overhead = statistics.median(same) if same else None
+    ci = median_interval(same)
     mon = [e["monitor_cpu_core"] for e in episodes]
     recd = [e["recorder_cpu_core"] for e in episodes if e["recorded"]]
     return {
@@ -145,6 +164,7 @@ def run(checkpoints: Path, task: str, condition: str, method: str, pairs: int, s
         "overhead": None if overhead is None else round(overhead, 4),
         "pair_overheads": [None if r is None else round(r, 4) for r in ratios],
         "spread": round(statistics.pstdev(same), 4) if len(same) > 1 else None,
+        "overhead_ci95": None if ci is None else [round(ci[0], 4), round(ci[1], 4)],
         "monitor_cpu_core_mean": round(statistics.mean(mon), 4),
         "recorder_cpu_core_mean": round(statistics.mean(recd), 4),
         "machine": {"cpus": os.cpu_count(), "loadavg": [round(x, 2) for x in os.getloadavg()]},
