@@ -32,6 +32,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import zenoh
 
@@ -40,7 +41,16 @@ from aba_proto.codec import ProtocolError
 
 from .lifetime import load_prctl, set_pdeathsig
 from .settings import setting, validate
-from .transport import LOOPBACK, client_config, hub_config, open_session, tcp_endpoint
+from .transport import (
+    CREDENTIALS_ENV,
+    LOOPBACK,
+    ROLES,
+    client_config,
+    hub_config,
+    load_credentials,
+    open_session,
+    tcp_endpoint,
+)
 
 log = logging.getLogger(__name__)
 RESTART_MODES = ("never", "on-failure", "always")
@@ -183,6 +193,7 @@ class Launcher:
     restart: RestartPolicy = field(default_factory=lambda: RestartPolicy(mode="never"))
     on_event: Callable[[str], None] | None = None
     poll_s: float = 0.1
+    credentials: Path | None = None  # a folder of user:password files named by role (robot, brain, expert)
 
     def __post_init__(self) -> None:
         self.keys = Keys(self.namespace)
@@ -205,8 +216,26 @@ class Launcher:
         return self.router or tcp_endpoint(LOOPBACK, self.port)
 
     # ------------------------------------------------------------------ start
+    def role_credentials(self, role: str) -> Path:
+        """The credentials file of ``role`` in :attr:`credentials` (checked: LaunchError names a bad one)."""
+        assert self.credentials is not None
+        path = self.credentials / role
+        try:
+            load_credentials(path)
+        except ValueError as exc:
+            raise LaunchError(f"{exc} (--credentials {self.credentials} needs one file per role: "
+                              f"{', '.join(sorted(set(ROLES.values())))})") from None
+        return path
+
     def start(self) -> None:
-        tc = client_config(self.router) if self.router else hub_config(self.port)
+        if self.credentials is not None and not self.router:
+            raise LaunchError("--credentials is for an external router (--router); the embedded hub has no "
+                              "access control")
+        creds = load_credentials(self.role_credentials("brain")) if self.credentials is not None else None
+        if self.credentials is not None:
+            for role in set(ROLES.values()):
+                self.role_credentials(role)
+        tc = client_config(self.router, credentials=creds) if self.router else hub_config(self.port)
         self.session = open_session(tc)  # TransportError names a port in use
         self._liveliness_sub = self.session.liveliness().declare_subscriber(
             self.keys.alive_all, self._on_liveliness, history=True)
@@ -246,6 +275,8 @@ class Launcher:
             argv = ["taskset", "-c", self.cpus, *argv]
         # OpenMP threads wait passively: busy-waiting torch threads starve the other services on 2 cores
         env = {"OMP_WAIT_POLICY": "PASSIVE", **os.environ, "PYTHONUNBUFFERED": "1", **self.env}
+        if self.credentials is not None:  # each service authenticates as its role
+            env[CREDENTIALS_ENV] = str(self.credentials / ROLES[spec.service])
         proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 text=True, env=env, start_new_session=True, preexec_fn=set_pdeathsig)
         self.procs[spec.instance_id] = proc
@@ -323,8 +354,10 @@ class Launcher:
             except NoRestart as exc:
                 child.done = True
                 why = f"{iid} exited ({describe_exit(rc)}) after {uptime:.1f} s; {exc}:\n  {tail}"
-                others = self._pool_left(child)
-                if others:  # a worker of a pool: the others serve on, the system goes on
+                # a crash-looping worker of a pool: the others serve on, the system goes on (a death the
+                # policy does not restart at all, --restart never, stops the system as asked)
+                others = self._pool_left(child) if child.history.policy.restarts(rc) else []
+                if others:
                     self._event(f"{why}\n  the {child.spec.service} pool goes on with {', '.join(others)}")
                     return
                 self._fail(why)

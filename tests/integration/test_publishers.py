@@ -1,5 +1,5 @@
 """Congestion control of the services' publications follows the key table: the streams a
-consumer waits for block, the monitor streams drop."""
+consumer waits for (and the expert's questions and answers) block, the monitor streams drop."""
 
 from __future__ import annotations
 
@@ -23,7 +23,8 @@ def test_each_publisher_has_the_delivery_of_its_key_table_entry() -> None:
         assert sim.publishers[sim.keys.sim_obs].congestion_control == block
         assert sim.publishers[sim.keys.sim_episode].congestion_control == block
         assert det.publishers[det.keys.detector_verdict].congestion_control == drop
-        assert SPEC.sim_obs.delivery == "block" and SPEC.expert_log.delivery == "drop"
+        assert SPEC.sim_obs.delivery == "block" and SPEC.detector_verdict.delivery == "drop"
+        assert SPEC.expert_log.delivery == "block"  # a few per episode: a monitor must not miss an answer
     finally:
         sim.close()
         det.close()
