@@ -3,6 +3,9 @@
 # several replicas that share the load (each declares its own worker key and liveliness token).
 # `docker compose up` builds the shared image from ./Dockerfile. The router's port is published on
 # the host's loopback only, so tools on the host can attach with `--router tcp/127.0.0.1:7447`.
+# Access control (deploy/zenohd.json5): every process authenticates as its role with a
+# `user:password` file given as a compose secret; make them once with `aba credentials --out secrets`
+# (the folder is git-ignored). Tools on the host use ABA_ZENOH_CREDENTIALS=secrets/monitor.
 
 x-aba-service: &aba-service
   image: aba:latest
@@ -12,9 +15,11 @@ x-aba-service: &aba-service
   depends_on:
     - zenohd
   restart: unless-stopped
-  environment:
+  environment: &aba-env
     MUJOCO_GL: egl
     PYTHONUNBUFFERED: "1"
+    ABA_ZENOH_CREDENTIALS: /run/secrets/brain
+  secrets: [brain]
 
 services:
   zenohd:
@@ -22,6 +27,7 @@ services:
     command: ["-c", "/etc/zenoh/zenohd.json5"]
     volumes:
       - ./deploy/zenohd.json5:/etc/zenoh/zenohd.json5:ro
+    secrets: [zenoh_users]
     ports:
       - "127.0.0.1:7447:7447"
     restart: unless-stopped
@@ -29,6 +35,10 @@ services:
   sim:
     <<: *aba-service
     command: ["python", "-m", "services.sim", "--connect", "tcp/zenohd:7447", "--namespace", "sim0", "--id", "sim-0"]
+    environment:
+      <<: *aba-env
+      ABA_ZENOH_CREDENTIALS: /run/secrets/robot
+    secrets: [robot]
 
   policy:
     <<: *aba-service
@@ -48,3 +58,17 @@ services:
   expert:
     <<: *aba-service
     command: ["python", "-m", "services.expert", "--connect", "tcp/zenohd:7447", "--namespace", "sim0", "--id", "expert-0"]
+    environment:
+      <<: *aba-env
+      ABA_ZENOH_CREDENTIALS: /run/secrets/expert
+    secrets: [expert]
+
+secrets:
+  zenoh_users:
+    file: ./secrets/users
+  robot:
+    file: ./secrets/robot
+  brain:
+    file: ./secrets/brain
+  expert:
+    file: ./secrets/expert

@@ -64,6 +64,8 @@ def up(
     timeout: float = typer.Option(60.0, min=1.0, help="seconds to wait for every service to announce liveliness"),
     quiet: bool = typer.Option(False, "--quiet", help="do not stream the services' logs"),
     expert: str = typer.Option("oracle", help="oracle: the simulated expert; none: answer yourself with `aba expert`"),
+    credentials: Path | None = typer.Option(None, help="with --router under access control: a folder of user:password "
+                                            "files, one per role (robot, brain, expert); each service gets its role's"),
     restart: RestartPolicy = RestartPolicy(),
 ) -> None:
     """Launch every service as its own process on loopback, stream their logs and restart one that
@@ -72,7 +74,9 @@ def up(
         raise typer.BadParameter("choose oracle or none", param_hint="--expert")
     signals = StopSignals()  # Ctrl-C / SIGTERM: a flag only (see aba.runtime.service.StopSignals)
     specs = [s for s in default_specs(matchers) if not (expert == "none" and s.service == "expert")]
-    launcher = Launcher(namespace=namespace, port=port, specs=specs, router=router,
+    if credentials is not None and router is None:
+        raise typer.BadParameter("--credentials is for an external router: add --router", param_hint="--credentials")
+    launcher = Launcher(namespace=namespace, port=port, specs=specs, router=router, credentials=credentials,
                         sink=None if quiet else _log_sink, restart=restart, on_event=_supervision_event)
     try:
         with launcher:
@@ -123,6 +127,38 @@ def hub(
     finally:
         session.close()
     console.print("[bold]stopped[/] the hub")
+
+
+@app.command()
+def credentials(
+    out: Path = typer.Option(Path("secrets"), help="folder to write the files into (kept out of git)"),
+    force: bool = typer.Option(False, "--force", help="replace files that exist"),
+) -> None:
+    """Make random credentials for a router with access control: one `user:password` file per role
+    (robot, brain, expert, monitor) for the processes, and `users`, the router's dictionary of them
+    (deploy/zenohd.json5 reads it as /run/secrets/zenoh_users); files are readable by you only."""
+    import os
+    import secrets as random_secrets
+
+    from aba.runtime.transport import ROLES
+
+    roles = [*sorted(set(ROLES.values())), "monitor"]
+    files = [out / r for r in roles] + [out / "users"]
+    existing = [str(f) for f in files if f.exists()]
+    if existing and not force:
+        raise typer.BadParameter(f"{', '.join(existing)} exist(s); pass --force to replace", param_hint="--out")
+    out.mkdir(parents=True, exist_ok=True)
+    lines = [f"{r}:{random_secrets.token_urlsafe(24)}" for r in roles]
+
+    def write(path: Path, text: str) -> None:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+
+    for role, line in zip(roles, lines, strict=True):
+        write(out / role, line + "\n")
+    write(out / "users", "\n".join(lines) + "\n")
+    console.print(f"wrote {', '.join(str(f) for f in files)}")
 
 
 # ---------------------------------------------------------------- commands of the services

@@ -38,7 +38,17 @@ from aba import __version__
 from aba_proto import ErrorReply, Keys, Message, ProtocolError, ServiceStatus, decode
 from aba_proto.keys import DEFAULT_NAMESPACE, SPEC, KeySpec, check_chunk
 
-from .transport import DEFAULT_PORT, LOOPBACK, TransportConfig, TransportError, open_session, tcp_endpoint
+from .transport import (
+    CREDENTIALS_ENV,
+    DEFAULT_PORT,
+    LOOPBACK,
+    TransportConfig,
+    TransportError,
+    env_credentials,
+    load_credentials,
+    open_session,
+    tcp_endpoint,
+)
 
 log = logging.getLogger(__name__)
 M = TypeVar("M", bound=Message)
@@ -410,6 +420,9 @@ def service_arg_parser(name: str, description: str) -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=("client", "peer"), default="client", help="Zenoh session mode (default client)")
     p.add_argument("--namespace", default=DEFAULT_NAMESPACE, help=f"key namespace: keys are aba/<namespace>/... (default {DEFAULT_NAMESPACE})")
     p.add_argument("--id", dest="instance_id", default=None, help="instance id (default <service>-<host>-<pid>)")
+    p.add_argument("--credentials", metavar="FILE", default=None,
+                   help="Zenoh user:password file for a router with access control "
+                        f"(default: ${CREDENTIALS_ENV}, if set)")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     p.add_argument("--max-seconds", type=float, default=None, help="exit after this long (for bounded runs)")
     p.add_argument("--max-queued", type=int, default=None, metavar="N",
@@ -431,8 +444,9 @@ def run_service(factory: Callable[[argparse.Namespace, TransportConfig], Service
         check_chunk(args.namespace, "namespace")
         if args.instance_id is not None:
             check_chunk(args.instance_id, "instance id")
+        credentials = load_credentials(args.credentials) if args.credentials else env_credentials()
         transport = TransportConfig(mode=args.mode, connect=tuple(args.connect or [tcp_endpoint(LOOPBACK, DEFAULT_PORT)]),
-                                    listen=tuple(args.listen))
+                                    listen=tuple(args.listen), credentials=credentials)
     except ValueError as exc:
         parser.error(str(exc))  # exits 2
     if args.max_queued is not None and not 0 <= args.max_queued <= MAX_QUEUED_LIMIT:

@@ -19,6 +19,7 @@ import json
 import os
 import socket
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import zenoh
 
@@ -49,6 +50,43 @@ class TransportError(RuntimeError):
     """A session could not be opened (bad endpoint, port in use, router unreachable)."""
 
 
+#: the environment variable naming a process's credentials file (see :func:`load_credentials`)
+CREDENTIALS_ENV = "ABA_ZENOH_CREDENTIALS"
+#: the role each service's credentials belong to under access control (``deploy/zenohd.json5``);
+#: controllers (``aba rollout``, ``aba eval``, the launcher) are ``brain`` too, tools ``monitor``
+ROLES = {"sim": "robot", "policy": "brain", "detector": "brain", "matcher": "brain", "expert": "expert"}
+
+
+@dataclass(frozen=True)
+class Credentials:
+    """A Zenoh user name and password (``transport/auth/usrpwd``), read from a file; never printed."""
+
+    user: str
+    password: str = field(repr=False)
+
+
+def load_credentials(path: str | os.PathLike[str]) -> Credentials:
+    """One line ``user:password`` (the format of the router's ``dictionary_file``). A missing,
+    unreadable or malformed file raises ``ValueError`` naming the file and what is wrong."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ValueError(f"credentials file {path}: cannot read it ({exc.strerror or exc})") from None
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    if len(lines) != 1 or ":" not in lines[0]:
+        raise ValueError(f"credentials file {path}: expected one line 'user:password'")
+    user, _, password = lines[0].partition(":")
+    if not user or not password:
+        raise ValueError(f"credentials file {path}: the user name and the password must both be non-empty")
+    return Credentials(user, password)
+
+
+def env_credentials() -> Credentials | None:
+    """The credentials named by ``$ABA_ZENOH_CREDENTIALS``, or None when it is unset or empty."""
+    path = os.environ.get(CREDENTIALS_ENV, "").strip()
+    return load_credentials(path) if path else None
+
+
 def tcp_endpoint(host: str, port: int) -> str:
     return f"tcp/{host}:{port}"
 
@@ -74,6 +112,7 @@ class TransportConfig:
     multicast_scouting: bool = False
     shared_memory: bool = True
     extra: dict[str, str] = field(default_factory=dict)
+    credentials: Credentials | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in ("client", "peer", "router"):
@@ -93,6 +132,9 @@ class TransportConfig:
         conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
         conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         conf.insert_json5("transport/shared_memory/enabled", json.dumps(self.shared_memory))
+        if self.credentials is not None:
+            conf.insert_json5("transport/auth/usrpwd/user", json.dumps(self.credentials.user))
+            conf.insert_json5("transport/auth/usrpwd/password", json.dumps(self.credentials.password))
         for path, value in self.extra.items():
             conf.insert_json5(path, value)
         return conf
@@ -103,9 +145,11 @@ def hub_config(port: int = DEFAULT_PORT, host: str = LOOPBACK) -> TransportConfi
     return TransportConfig(mode="router", connect=(), listen=(tcp_endpoint(host, port),))
 
 
-def client_config(*endpoints: str) -> TransportConfig:
-    """A client attached to the hub or an external router."""
-    return TransportConfig(mode="client", connect=tuple(endpoints) or (tcp_endpoint(LOOPBACK, DEFAULT_PORT),))
+def client_config(*endpoints: str, credentials: Credentials | None = None) -> TransportConfig:
+    """A client attached to the hub or an external router; ``credentials`` (default: those named by
+    ``$ABA_ZENOH_CREDENTIALS``, if any) authenticate it to a router with access control."""
+    return TransportConfig(mode="client", connect=tuple(endpoints) or (tcp_endpoint(LOOPBACK, DEFAULT_PORT),),
+                           credentials=credentials if credentials is not None else env_credentials())
 
 
 def port_is_free(port: int, host: str = LOOPBACK) -> bool:
@@ -140,7 +184,8 @@ def open_session(tc: TransportConfig) -> zenoh.Session:
         return zenoh.open(tc.to_zenoh())
     except Exception as exc:  # zenoh raises ZError with the reason as text
         where = ", ".join(tc.listen or tc.connect)
-        raise TransportError(f"cannot open a Zenoh {tc.mode} session on {where}: {exc}") from None
+        who = f" as user {tc.credentials.user!r} (check the credentials)" if tc.credentials is not None else ""
+        raise TransportError(f"cannot open a Zenoh {tc.mode} session on {where}{who}: {exc}") from None
     except BaseException as exc:  # a Rust panic (pyo3's PanicException), e.g. from a bad ZENOH_RUNTIME
         if isinstance(exc, KeyboardInterrupt | SystemExit):
             raise

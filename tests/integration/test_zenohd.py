@@ -1,0 +1,199 @@
+"""The real router: `zenohd` 1.10.2 (what compose.yaml runs) with `deploy/zenohd.json5`, its access
+control and user/password authentication. `.ci/run` builds it (`cargo install zenohd --version
+1.10.2 --locked`, cached); elsewhere these tests skip, saying so.
+
+- the whole system under `aba up --router … --credentials DIR` (each service authenticates as its
+  role) runs an episode through the router;
+- a session without credentials, or with a wrong password, cannot connect;
+- a session with monitor or expert credentials publishes an ActionChunk and queries sim/reset:
+  the router drops both, the sim's episode and step counts do not change;
+- a router restart mid-run is survived by the next episode.
+
+Real processes, real Zenoh on 127.0.0.1 only; credentials are generated at test time; every process
+is ended by its pid, every wait is bounded."""
+
+from __future__ import annotations
+
+import os
+import secrets
+import shutil
+import subprocess
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from aba.app.rollout import run_episode
+from aba.runtime.launcher import Launcher, RestartPolicy, default_specs
+from aba.runtime.retry import RetryPolicy
+from aba.runtime.transport import (
+    Credentials,
+    TransportError,
+    client_config,
+    free_port,
+    open_session,
+    tcp_endpoint,
+)
+from aba_proto import ActionChunk, Keys, ResetRequest, ServiceStatus, decode
+
+from ..conftest import CPUS
+from ..support import until
+
+ROOT = Path(__file__).resolve().parents[2]
+CKPT = ROOT / "checkpoints"
+CONFIG = ROOT / "deploy" / "zenohd.json5"
+ROLES = ("robot", "brain", "expert", "monitor")
+ZENOHD_VERSION = "1.10.2"
+TASK, CONDITION = "sweep-trash", "paper"
+
+
+def zenohd_binary() -> str | None:
+    """``$ABA_ZENOHD``, the cache `.ci/run` builds into, or ``zenohd`` on the PATH."""
+    cache = Path(os.environ.get("ABA_CACHE", Path.home() / ".cache" / "aba")) / f"zenohd-{ZENOHD_VERSION}" / "bin" / "zenohd"
+    for candidate in (os.environ.get("ABA_ZENOHD"), str(cache), shutil.which("zenohd")):
+        if candidate and Path(candidate).is_file() and os.access(candidate, os.X_OK):
+            return candidate
+    return None
+
+
+pytestmark = pytest.mark.skipif(zenohd_binary() is None, reason=f"zenohd {ZENOHD_VERSION} is not built here "
+                                "(`.ci/run` builds it with `cargo install zenohd --version 1.10.2 --locked`)")
+
+
+class Router:
+    """zenohd on a free loopback port with the deploy config, the users of ``users``."""
+
+    def __init__(self, users: Path, log: Path) -> None:
+        self.port, self.users, self.log = free_port(), users, log
+        self.proc: subprocess.Popen | None = None
+
+    @property
+    def endpoint(self) -> str:
+        return tcp_endpoint("127.0.0.1", self.port)
+
+    def start(self) -> None:
+        argv = [zenohd_binary(), "-c", str(CONFIG), "--cfg", f'listen/endpoints:["{self.endpoint}"]',
+                "--cfg", f'transport/auth/usrpwd/dictionary_file:"{self.users}"']
+        self.proc = subprocess.Popen(argv, stdout=self.log.open("a"), stderr=subprocess.STDOUT)
+        until("zenohd listening", self._listening, 30)
+
+    def _listening(self) -> bool:
+        assert self.proc is not None
+        if self.proc.poll() is not None:
+            pytest.fail(f"zenohd exited with {self.proc.returncode}:\n{self.log.read_text()[-3000:]}")
+        import socket
+
+        with socket.socket() as s:
+            return s.connect_ex(("127.0.0.1", self.port)) == 0
+
+    def kill(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(10)
+
+
+@pytest.fixture(scope="module")
+def creds(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One user:password file per role, and the router's dictionary of them (made here, random)."""
+    d = tmp_path_factory.mktemp("creds")
+    lines = []
+    for role in ROLES:
+        line = f"{role}:{secrets.token_hex(16)}"
+        (d / role).write_text(line + "\n")
+        lines.append(line)
+    (d / "users").write_text("\n".join(lines) + "\n")
+    return d
+
+
+@pytest.fixture(scope="module")
+def router(creds: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Router]:
+    r = Router(creds / "users", tmp_path_factory.mktemp("zenohd") / "zenohd.log")
+    r.start()
+    yield r
+    r.kill()
+
+
+@pytest.fixture(scope="module")
+def system(router: Router, creds: Path) -> Iterator[Launcher]:
+    extra = {"policy": ["--checkpoints", str(CKPT)], "detector": ["--checkpoints", str(CKPT)],
+             "matcher": ["--checkpoints", str(CKPT)]}
+    launcher = Launcher(namespace=f"t{uuid.uuid4().hex[:10]}", router=router.endpoint, credentials=creds,
+                        specs=default_specs(1, extra), cpus=CPUS, restart=RestartPolicy(mode="on-failure"))
+    with launcher:
+        launcher.wait_ready(180)
+        yield launcher
+
+
+def _role(creds: Path, role: str) -> Credentials:
+    user, _, password = (creds / role).read_text().strip().partition(":")
+    return Credentials(user, password)
+
+
+def _session(router: Router, creds: Path, role: str) -> zenoh.Session:
+    return open_session(client_config(router.endpoint, credentials=_role(creds, role)))
+
+
+def _sim_counts(session: zenoh.Session, keys: Keys) -> tuple[float, float, int]:
+    """The sim's episodes and steps so far, and how many messages it has refused."""
+    replies = list(session.get(keys.status("sim", "sim-0"), timeout=10.0))
+    st = decode(replies[0].ok.payload.to_bytes(), ServiceStatus)
+    return st.stats.get("episodes", 0.0), st.stats.get("steps", 0.0), sum(st.rejected.values())
+
+
+def test_an_episode_runs_through_zenohd_with_access_control(system: Launcher, router: Router, creds: Path) -> None:
+    session = _session(router, creds, "brain")
+    try:
+        rec = run_episode(session, system.keys, TASK, CONDITION, 1000, timeout=60)
+        assert rec.steps > 0 and not rec.reason.startswith("error"), rec.reason
+        assert {s.service for s in system.statuses()} == {"sim", "policy", "detector", "matcher", "expert"}
+    finally:
+        session.close()
+
+
+def test_a_session_without_or_with_wrong_credentials_cannot_connect(router: Router, creds: Path) -> None:
+    with pytest.raises(TransportError):
+        open_session(client_config(router.endpoint, credentials=None)).close()
+    with pytest.raises(TransportError, match="check the credentials"):
+        open_session(client_config(router.endpoint, credentials=Credentials("brain", "not-the-password"))).close()
+
+
+@pytest.mark.parametrize("role", ["monitor", "expert"])
+def test_only_brain_commands_the_sim(system: Launcher, router: Router, creds: Path, role: str) -> None:
+    brain = _session(router, creds, "brain")
+    other = _session(router, creds, role)
+    keys = system.keys
+    try:
+        before = _sim_counts(brain, keys)
+        # a reset query and an action chunk from the wrong role: the router drops both
+        replies = list(other.get(keys.sim_reset, payload=ResetRequest(f"intruder-{role}", TASK, CONDITION, 1).encode(),
+                                 timeout=3.0))
+        assert all(r.ok is None for r in replies), "the sim answered a reset from a non-brain role"
+        chunk = ActionChunk(f"intruder-{role}", 0, actions=np.zeros((4, 10), np.float32), n_execute=4)
+        for _ in range(5):
+            other.put(keys.sim_action, chunk.encode())
+        assert _sim_counts(other, keys) == before  # it may still read the sim's status; nothing reached the sim
+        # the control: the same chunk from brain reaches the sim (refused there: no such episode, and counted)
+        brain.put(keys.sim_action, chunk.encode())
+        until("brain's chunk refused by the sim", lambda: _sim_counts(brain, keys)[2] > before[2], 10)
+        assert _sim_counts(brain, keys)[:2] == before[:2]
+    finally:
+        other.close()
+        brain.close()
+
+
+def test_a_zenohd_restart_is_survived_by_the_next_episode(system: Launcher, router: Router, creds: Path) -> None:
+    pids = {iid: p.pid for iid, p in system.procs.items()}
+    router.kill()
+    router.start()
+    until("every token back", lambda: {(s.service, s.instance_id) for s in system.specs} <= system.alive, 60)
+    session = _session(router, creds, "brain")
+    try:
+        rec = run_episode(session, system.keys, TASK, CONDITION, 1001, timeout=60,
+                          retry=RetryPolicy(retry_deadline_s=60.0))
+        assert rec.steps > 0 and not rec.reason.startswith("error"), rec.reason
+    finally:
+        session.close()
+    assert {iid: p.pid for iid, p in system.procs.items()} == pids  # reconnected, not restarted
