@@ -1,11 +1,12 @@
 # The whole system as containers: one zenohd router and one container per service process.
-# Services attach to the router in client mode (`--connect tcp/zenohd:7447`); the matcher runs as
+# Services attach to the router in client mode (`--connect tls/zenohd:7447`); the matcher runs as
 # several replicas that share the load (each declares its own worker key and liveliness token).
 # `docker compose up` builds the shared image from ./Dockerfile. The router's port is published on
-# the host's loopback only, so tools on the host can attach with `--router tcp/127.0.0.1:7447`.
-# Access control (deploy/zenohd.json5): every process authenticates as its role with a
-# `user:password` file given as a compose secret; make them once with `aba credentials --out secrets`
-# (the folder is git-ignored). Tools on the host use ABA_ZENOH_CREDENTIALS=secrets/monitor.
+# the host's loopback only, so tools on the host can attach with `--router tls/127.0.0.1:7447`.
+# TLS and access control (deploy/zenohd.json5): links are TLS only, and every process authenticates
+# as its role with a `user:password` file. Both come as compose secrets; make them once with
+# `aba credentials --tls --out secrets` (the folder is git-ignored). Tools on the host use
+# ABA_ZENOH_TLS_CA=secrets/ca.pem ABA_ZENOH_CREDENTIALS=secrets/monitor.
 
 x-aba-service: &aba-service
   image: aba:latest
@@ -19,7 +20,8 @@ x-aba-service: &aba-service
     MUJOCO_GL: egl
     PYTHONUNBUFFERED: "1"
     ABA_ZENOH_CREDENTIALS: /run/secrets/brain
-  secrets: [brain]
+    ABA_ZENOH_TLS_CA: /run/secrets/ca
+  secrets: [brain, ca]
 
 services:
   zenohd:
@@ -27,41 +29,41 @@ services:
     command: ["-c", "/etc/zenoh/zenohd.json5"]
     volumes:
       - ./deploy/zenohd.json5:/etc/zenoh/zenohd.json5:ro
-    secrets: [zenoh_users]
+    secrets: [zenoh_users, router_cert, router_key]
     ports:
       - "127.0.0.1:7447:7447"
     restart: unless-stopped
 
   sim:
     <<: *aba-service
-    command: ["python", "-m", "services.sim", "--connect", "tcp/zenohd:7447", "--namespace", "sim0", "--id", "sim-0"]
+    command: ["python", "-m", "services.sim", "--connect", "tls/zenohd:7447", "--namespace", "sim0", "--id", "sim-0"]
     environment:
       <<: *aba-env
       ABA_ZENOH_CREDENTIALS: /run/secrets/robot
-    secrets: [robot]
+    secrets: [robot, ca]
 
   policy:
     <<: *aba-service
-    command: ["python", "-m", "services.policy", "--connect", "tcp/zenohd:7447", "--namespace", "sim0", "--id", "policy-0"]
+    command: ["python", "-m", "services.policy", "--connect", "tls/zenohd:7447", "--namespace", "sim0", "--id", "policy-0"]
 
   detector:
     <<: *aba-service
-    command: ["python", "-m", "services.detector", "--connect", "tcp/zenohd:7447", "--namespace", "sim0", "--id", "detector-0"]
+    command: ["python", "-m", "services.detector", "--connect", "tls/zenohd:7447", "--namespace", "sim0", "--id", "detector-0"]
 
   matcher:
     <<: *aba-service
     # no --id: each replica derives a unique worker id from its container hostname and pid
-    command: ["python", "-m", "services.matcher", "--connect", "tcp/zenohd:7447", "--namespace", "sim0"]
+    command: ["python", "-m", "services.matcher", "--connect", "tls/zenohd:7447", "--namespace", "sim0"]
     deploy:
       replicas: 3
 
   expert:
     <<: *aba-service
-    command: ["python", "-m", "services.expert", "--connect", "tcp/zenohd:7447", "--namespace", "sim0", "--id", "expert-0"]
+    command: ["python", "-m", "services.expert", "--connect", "tls/zenohd:7447", "--namespace", "sim0", "--id", "expert-0"]
     environment:
       <<: *aba-env
       ABA_ZENOH_CREDENTIALS: /run/secrets/expert
-    secrets: [expert]
+    secrets: [expert, ca]
 
 secrets:
   zenoh_users:
@@ -72,3 +74,9 @@ secrets:
     file: ./secrets/brain
   expert:
     file: ./secrets/expert
+  ca:
+    file: ./secrets/ca.pem
+  router_cert:
+    file: ./secrets/router.pem
+  router_key:
+    file: ./secrets/router.key

@@ -66,6 +66,8 @@ def up(
     expert: str = typer.Option("oracle", help="oracle: the simulated expert; none: answer yourself with `aba expert`"),
     credentials: Path | None = typer.Option(None, help="with --router under access control: a folder of user:password "
                                             "files, one per role (robot, brain, expert); each service gets its role's"),
+    tls_ca: Path | None = typer.Option(None, "--tls-ca", help="with a tls/ --router: the CA certificate (PEM) every "
+                                       "process verifies the router with"),
     restart: RestartPolicy = RestartPolicy(),
 ) -> None:
     """Launch every service as its own process on loopback, stream their logs and restart one that
@@ -77,6 +79,7 @@ def up(
     if credentials is not None and router is None:
         raise typer.BadParameter("--credentials is for an external router: add --router", param_hint="--credentials")
     launcher = Launcher(namespace=namespace, port=port, specs=specs, router=router, credentials=credentials,
+                        tls_ca=str(tls_ca) if tls_ca is not None else None,
                         sink=None if quiet else _log_sink, restart=restart, on_event=_supervision_event)
     try:
         with launcher:
@@ -129,49 +132,19 @@ def hub(
     console.print("[bold]stopped[/] the hub")
 
 
-@app.command()
-def credentials(
-    out: Path = typer.Option(Path("secrets"), help="folder to write the files into (kept out of git)"),
-    force: bool = typer.Option(False, "--force", help="replace files that exist"),
-) -> None:
-    """Make random credentials for a router with access control: one `user:password` file per role
-    (robot, brain, expert, monitor) for the processes, and `users`, the router's dictionary of them
-    (deploy/zenohd.json5 reads it as /run/secrets/zenoh_users); files are readable by you only."""
-    import os
-    import secrets as random_secrets
-
-    from aba.runtime.transport import ROLES
-
-    roles = [*sorted(set(ROLES.values())), "monitor"]
-    files = [out / r for r in roles] + [out / "users"]
-    existing = [str(f) for f in files if f.exists()]
-    if existing and not force:
-        raise typer.BadParameter(f"{', '.join(existing)} exist(s); pass --force to replace", param_hint="--out")
-    out.mkdir(parents=True, exist_ok=True)
-    lines = [f"{r}:{random_secrets.token_urlsafe(24)}" for r in roles]
-
-    def write(path: Path, text: str) -> None:
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-
-    for role, line in zip(roles, lines, strict=True):
-        write(out / role, line + "\n")
-    write(out / "users", "\n".join(lines) + "\n")
-    console.print(f"wrote {', '.join(str(f) for f in files)}")
-
-
 # ---------------------------------------------------------------- commands of the services
 from services.policy import commands as policy_commands  # noqa: E402  (light: heavy imports are inside)
 from services.sim import commands as sim_commands  # noqa: E402
 
 from . import cli_train  # noqa: E402  (aba train: light, heavy imports are inside)
+from . import credentials as credentials_command  # noqa: E402  (aba credentials)
 
 app.command("collect")(sim_commands.collect)
 app.command("render")(sim_commands.render)
 app.command("demo-video")(sim_commands.demo_video)
 app.command("contact-sheet")(sim_commands.contact_sheet)
 app.command("train")(cli_train.train)
+app.command("credentials")(credentials_command.command)
 
 
 @app.command()

@@ -45,6 +45,8 @@ from .transport import (
     CREDENTIALS_ENV,
     LOOPBACK,
     ROLES,
+    TLS_CA_ENV,
+    check_tls_ca,
     client_config,
     hub_config,
     load_credentials,
@@ -194,6 +196,7 @@ class Launcher:
     on_event: Callable[[str], None] | None = None
     poll_s: float = 0.1
     credentials: Path | None = None  # a folder of user:password files named by role (robot, brain, expert)
+    tls_ca: str | None = None  # the CA certificate every process verifies a tls/ router with
 
     def __post_init__(self) -> None:
         self.keys = Keys(self.namespace)
@@ -235,7 +238,12 @@ class Launcher:
         if self.credentials is not None:
             for role in set(ROLES.values()):
                 self.role_credentials(role)
-        tc = client_config(self.router, credentials=creds) if self.router else hub_config(self.port)
+        if self.tls_ca is not None:
+            try:
+                check_tls_ca(self.tls_ca)
+            except ValueError as exc:
+                raise LaunchError(str(exc)) from None
+        tc = client_config(self.router, credentials=creds, tls_ca=self.tls_ca) if self.router else hub_config(self.port)
         self.session = open_session(tc)  # TransportError names a port in use
         self._liveliness_sub = self.session.liveliness().declare_subscriber(
             self.keys.alive_all, self._on_liveliness, history=True)
@@ -277,6 +285,8 @@ class Launcher:
         env = {"OMP_WAIT_POLICY": "PASSIVE", **os.environ, "PYTHONUNBUFFERED": "1", **self.env}
         if self.credentials is not None:  # each service authenticates as its role
             env[CREDENTIALS_ENV] = str(self.credentials / ROLES[spec.service])
+        if self.tls_ca is not None:
+            env[TLS_CA_ENV] = str(self.tls_ca)
         proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 text=True, env=env, start_new_session=True, preexec_fn=set_pdeathsig)
         self.procs[spec.instance_id] = proc

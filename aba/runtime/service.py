@@ -42,9 +42,12 @@ from .transport import (
     CREDENTIALS_ENV,
     DEFAULT_PORT,
     LOOPBACK,
+    TLS_CA_ENV,
     TransportConfig,
     TransportError,
+    check_tls_ca,
     env_credentials,
+    env_tls_ca,
     load_credentials,
     open_session,
     tcp_endpoint,
@@ -423,6 +426,8 @@ def service_arg_parser(name: str, description: str) -> argparse.ArgumentParser:
     p.add_argument("--credentials", metavar="FILE", default=None,
                    help="Zenoh user:password file for a router with access control "
                         f"(default: ${CREDENTIALS_ENV}, if set)")
+    p.add_argument("--tls-ca", metavar="FILE", default=None,
+                   help=f"CA certificate (PEM) to verify a tls/ router with (default: ${TLS_CA_ENV}, if set)")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     p.add_argument("--max-seconds", type=float, default=None, help="exit after this long (for bounded runs)")
     p.add_argument("--max-queued", type=int, default=None, metavar="N",
@@ -446,7 +451,8 @@ def run_service(factory: Callable[[argparse.Namespace, TransportConfig], Service
             check_chunk(args.instance_id, "instance id")
         credentials = load_credentials(args.credentials) if args.credentials else env_credentials()
         transport = TransportConfig(mode=args.mode, connect=tuple(args.connect or [tcp_endpoint(LOOPBACK, DEFAULT_PORT)]),
-                                    listen=tuple(args.listen), credentials=credentials)
+                                    listen=tuple(args.listen), credentials=credentials,
+                                    tls_ca=check_tls_ca(args.tls_ca) if args.tls_ca else env_tls_ca())
     except ValueError as exc:
         parser.error(str(exc))  # exits 2
     if args.max_queued is not None and not 0 <= args.max_queued <= MAX_QUEUED_LIMIT:

@@ -52,6 +52,8 @@ class TransportError(RuntimeError):
 
 #: the environment variable naming a process's credentials file (see :func:`load_credentials`)
 CREDENTIALS_ENV = "ABA_ZENOH_CREDENTIALS"
+#: the environment variable naming the CA certificate (PEM) a client verifies a TLS router with
+TLS_CA_ENV = "ABA_ZENOH_TLS_CA"
 #: the role each service's credentials belong to under access control (``deploy/zenohd.json5``);
 #: controllers (``aba rollout``, ``aba eval``, the launcher) are ``brain`` too, tools ``monitor``
 ROLES = {"sim": "robot", "policy": "brain", "detector": "brain", "matcher": "brain", "expert": "expert"}
@@ -79,6 +81,23 @@ def load_credentials(path: str | os.PathLike[str]) -> Credentials:
     if not user or not password:
         raise ValueError(f"credentials file {path}: the user name and the password must both be non-empty")
     return Credentials(user, password)
+
+
+def check_tls_ca(path: str | os.PathLike[str]) -> str:
+    """``path`` when it is a readable PEM certificate; else ``ValueError`` naming the file."""
+    try:
+        head = Path(path).read_bytes()[:4096]
+    except OSError as exc:
+        raise ValueError(f"TLS CA certificate {path}: cannot read it ({exc.strerror or exc})") from None
+    if b"-----BEGIN CERTIFICATE-----" not in head:
+        raise ValueError(f"TLS CA certificate {path}: not a PEM certificate")
+    return str(path)
+
+
+def env_tls_ca() -> str | None:
+    """The CA certificate named by ``$ABA_ZENOH_TLS_CA`` (checked), or None when unset."""
+    path = os.environ.get(TLS_CA_ENV, "").strip()
+    return check_tls_ca(path) if path else None
 
 
 def env_credentials() -> Credentials | None:
@@ -113,6 +132,7 @@ class TransportConfig:
     shared_memory: bool = True
     extra: dict[str, str] = field(default_factory=dict)
     credentials: Credentials | None = None
+    tls_ca: str | None = None  # CA certificate (PEM) a client verifies a tls/ router with
 
     def __post_init__(self) -> None:
         if self.mode not in ("client", "peer", "router"):
@@ -135,6 +155,8 @@ class TransportConfig:
         if self.credentials is not None:
             conf.insert_json5("transport/auth/usrpwd/user", json.dumps(self.credentials.user))
             conf.insert_json5("transport/auth/usrpwd/password", json.dumps(self.credentials.password))
+        if self.tls_ca is not None:
+            conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(self.tls_ca))
         for path, value in self.extra.items():
             conf.insert_json5(path, value)
         return conf
@@ -145,11 +167,13 @@ def hub_config(port: int = DEFAULT_PORT, host: str = LOOPBACK) -> TransportConfi
     return TransportConfig(mode="router", connect=(), listen=(tcp_endpoint(host, port),))
 
 
-def client_config(*endpoints: str, credentials: Credentials | None = None) -> TransportConfig:
+def client_config(*endpoints: str, credentials: Credentials | None = None, tls_ca: str | None = None) -> TransportConfig:
     """A client attached to the hub or an external router; ``credentials`` (default: those named by
-    ``$ABA_ZENOH_CREDENTIALS``, if any) authenticate it to a router with access control."""
+    ``$ABA_ZENOH_CREDENTIALS``, if any) authenticate it to a router with access control, ``tls_ca``
+    (default ``$ABA_ZENOH_TLS_CA``) is the CA it verifies a ``tls/`` router's certificate with."""
     return TransportConfig(mode="client", connect=tuple(endpoints) or (tcp_endpoint(LOOPBACK, DEFAULT_PORT),),
-                           credentials=credentials if credentials is not None else env_credentials())
+                           credentials=credentials if credentials is not None else env_credentials(),
+                           tls_ca=tls_ca if tls_ca is not None else env_tls_ca())
 
 
 def port_is_free(port: int, host: str = LOOPBACK) -> bool:

@@ -1,10 +1,12 @@
-"""The real router: `zenohd` 1.10.2 (what compose.yaml runs) with `deploy/zenohd.json5`, its access
-control and user/password authentication. `.ci/run` builds it (`cargo install zenohd --version
+"""The real router: `zenohd` 1.10.2 (what compose.yaml runs) with `deploy/zenohd.json5`: TLS-only
+links, access control and user/password authentication, with secrets made at test time by
+`aba credentials --tls`. `.ci/run` builds it (`cargo install zenohd --version
 1.10.2 --locked`, cached); elsewhere these tests skip, saying so.
 
 - the whole system under `aba up --router … --credentials DIR` (each service authenticates as its
   role) runs an episode through the router;
-- a session without credentials, or with a wrong password, cannot connect;
+- a session without credentials, or with a wrong password, cannot connect; neither can a plain-TCP
+  client, nor a TLS client that does not know the CA;
 - a session with monitor or expert credentials publishes an ActionChunk and queries sim/reset:
   the router drops both, the sim's episode and step counts do not change;
 - a router restart mid-run is survived by the next episode.
@@ -15,7 +17,6 @@ is ended by its pid, every wait is bounded."""
 from __future__ import annotations
 
 import os
-import secrets
 import shutil
 import subprocess
 import uuid
@@ -26,16 +27,17 @@ import numpy as np
 import pytest
 import zenoh
 
+from aba.app.credentials import write_credentials, write_tls
 from aba.app.rollout import run_episode
 from aba.runtime.launcher import Launcher, RestartPolicy, default_specs
 from aba.runtime.retry import RetryPolicy
 from aba.runtime.transport import (
     Credentials,
+    TransportConfig,
     TransportError,
     client_config,
     free_port,
     open_session,
-    tcp_endpoint,
 )
 from aba_proto import ActionChunk, Keys, ResetRequest, ServiceStatus, decode
 
@@ -45,7 +47,6 @@ from ..support import until
 ROOT = Path(__file__).resolve().parents[2]
 CKPT = ROOT / "checkpoints"
 CONFIG = ROOT / "deploy" / "zenohd.json5"
-ROLES = ("robot", "brain", "expert", "monitor")
 ZENOHD_VERSION = "1.10.2"
 TASK, CONDITION = "sweep-trash", "paper"
 
@@ -64,19 +65,22 @@ pytestmark = pytest.mark.skipif(zenohd_binary() is None, reason=f"zenohd {ZENOHD
 
 
 class Router:
-    """zenohd on a free loopback port with the deploy config, the users of ``users``."""
+    """zenohd on a free loopback port with the deploy config, TLS keys and users from ``secrets``."""
 
-    def __init__(self, users: Path, log: Path) -> None:
-        self.port, self.users, self.log = free_port(), users, log
+    def __init__(self, secrets_dir: Path, log: Path) -> None:
+        self.port, self.secrets, self.log = free_port(), secrets_dir, log
         self.proc: subprocess.Popen | None = None
 
     @property
     def endpoint(self) -> str:
-        return tcp_endpoint("127.0.0.1", self.port)
+        return f"tls/127.0.0.1:{self.port}"
 
     def start(self) -> None:
-        argv = [zenohd_binary(), "-c", str(CONFIG), "--cfg", f'listen/endpoints:["{self.endpoint}"]',
-                "--cfg", f'transport/auth/usrpwd/dictionary_file:"{self.users}"']
+        cfg = {"listen/endpoints": f'["{self.endpoint}"]',
+               "transport/auth/usrpwd/dictionary_file": f'"{self.secrets / "users"}"',
+               "transport/link/tls/listen_private_key": f'"{self.secrets / "router.key"}"',
+               "transport/link/tls/listen_certificate": f'"{self.secrets / "router.pem"}"'}
+        argv = [zenohd_binary(), "-c", str(CONFIG)] + [a for k, v in cfg.items() for a in ("--cfg", f"{k}:{v}")]
         self.proc = subprocess.Popen(argv, stdout=self.log.open("a"), stderr=subprocess.STDOUT)
         until("zenohd listening", self._listening, 30)
 
@@ -97,20 +101,17 @@ class Router:
 
 @pytest.fixture(scope="module")
 def creds(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """One user:password file per role, and the router's dictionary of them (made here, random)."""
+    """`aba credentials --tls`: a user:password file per role, the router's dictionary, a CA and
+    the router's certificate (made here, random)."""
     d = tmp_path_factory.mktemp("creds")
-    lines = []
-    for role in ROLES:
-        line = f"{role}:{secrets.token_hex(16)}"
-        (d / role).write_text(line + "\n")
-        lines.append(line)
-    (d / "users").write_text("\n".join(lines) + "\n")
+    write_credentials(d)
+    write_tls(d, ["127.0.0.1", "localhost"], days=1)
     return d
 
 
 @pytest.fixture(scope="module")
 def router(creds: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Router]:
-    r = Router(creds / "users", tmp_path_factory.mktemp("zenohd") / "zenohd.log")
+    r = Router(creds, tmp_path_factory.mktemp("zenohd") / "zenohd.log")
     r.start()
     yield r
     r.kill()
@@ -121,7 +122,8 @@ def system(router: Router, creds: Path) -> Iterator[Launcher]:
     extra = {"policy": ["--checkpoints", str(CKPT)], "detector": ["--checkpoints", str(CKPT)],
              "matcher": ["--checkpoints", str(CKPT)]}
     launcher = Launcher(namespace=f"t{uuid.uuid4().hex[:10]}", router=router.endpoint, credentials=creds,
-                        specs=default_specs(1, extra), cpus=CPUS, restart=RestartPolicy(mode="on-failure"))
+                        tls_ca=str(creds / "ca.pem"), specs=default_specs(1, extra), cpus=CPUS,
+                        restart=RestartPolicy(mode="on-failure"))
     with launcher:
         launcher.wait_ready(180)
         yield launcher
@@ -133,7 +135,7 @@ def _role(creds: Path, role: str) -> Credentials:
 
 
 def _session(router: Router, creds: Path, role: str) -> zenoh.Session:
-    return open_session(client_config(router.endpoint, credentials=_role(creds, role)))
+    return open_session(client_config(router.endpoint, credentials=_role(creds, role), tls_ca=str(creds / "ca.pem")))
 
 
 def _sim_counts(session: zenoh.Session, keys: Keys) -> tuple[float, float, int]:
@@ -154,10 +156,23 @@ def test_an_episode_runs_through_zenohd_with_access_control(system: Launcher, ro
 
 
 def test_a_session_without_or_with_wrong_credentials_cannot_connect(router: Router, creds: Path) -> None:
+    ca = str(creds / "ca.pem")
+    open_session(client_config(router.endpoint, credentials=_role(creds, "monitor"), tls_ca=ca)).close()  # control
     with pytest.raises(TransportError):
-        open_session(client_config(router.endpoint, credentials=None)).close()
+        open_session(TransportConfig(mode="client", connect=(router.endpoint,), tls_ca=ca)).close()  # no credentials
     with pytest.raises(TransportError, match="check the credentials"):
-        open_session(client_config(router.endpoint, credentials=Credentials("brain", "not-the-password"))).close()
+        open_session(client_config(router.endpoint, credentials=Credentials("brain", "not-the-password"),
+                                   tls_ca=ca)).close()
+
+
+def test_a_tls_only_router_refuses_plain_tcp_and_an_unknown_ca(router: Router, creds: Path) -> None:
+    brain = _role(creds, "brain")
+    with pytest.raises(TransportError):  # the right credentials over plain TCP
+        open_session(client_config(f"tcp/127.0.0.1:{router.port}", credentials=brain, tls_ca=None)).close()
+    other = creds.parent / "other-ca"
+    write_tls(other, ["127.0.0.1"], days=1)  # a CA that did not sign the router's certificate
+    with pytest.raises(TransportError):
+        open_session(client_config(router.endpoint, credentials=brain, tls_ca=str(other / "ca.pem"))).close()
 
 
 @pytest.mark.parametrize("role", ["monitor", "expert"])

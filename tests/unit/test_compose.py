@@ -32,14 +32,17 @@ def test_router_config_listens_where_services_connect(compose: dict) -> None:
     assert (ROOT / host_path).is_file()
     assert router["command"] == ["-c", container_path]
     conf = (ROOT / host_path).read_text()
-    port = re.search(r'"tcp/\[::\]:(\d+)"', conf).group(1)
+    port = re.search(r'"tls/\[::\]:(\d+)"', conf).group(1)  # TLS only
     assert re.search(r"multicast:\s*\{\s*enabled:\s*false", conf)
     assert router["ports"] == [f"127.0.0.1:{port}:{port}"], "publish the router on the host's loopback only"
     for name in SERVICES:
         cmd = compose["services"][name]["command"]
         assert cmd[:3] == ["python", "-m", f"services.{name}"]
-        assert cmd[cmd.index("--connect") + 1] == f"tcp/zenohd:{port}"
+        assert cmd[cmd.index("--connect") + 1] == f"tls/zenohd:{port}"
         assert "zenohd" in compose["services"][name]["depends_on"]
+        env, given = compose["services"][name]["environment"], set(compose["services"][name]["secrets"])
+        for var in ("ABA_ZENOH_CREDENTIALS", "ABA_ZENOH_TLS_CA"):  # each a secret the container is given
+            assert env[var].startswith("/run/secrets/") and env[var].removeprefix("/run/secrets/") in given, (name, var)
 
 
 def test_services_share_one_buildable_image(compose: dict) -> None:
