@@ -72,3 +72,24 @@ def test_aba_up_credentials_need_a_router() -> None:
     proc = subprocess.run([sys.executable, "-m", "aba.app.cli", "up", "--credentials", "secrets"], cwd=ROOT,
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "--router" in proc.stderr
+
+
+def test_aba_credentials_tls_makes_a_ca_and_a_router_certificate_it_signed(tmp_path: Path) -> None:
+    from cryptography import x509
+    from cryptography.hazmat.primitives.asymmetric import ec
+
+    from aba.app.credentials import write_tls
+    from aba.runtime.transport import check_tls_ca
+
+    files = write_tls(tmp_path, ["127.0.0.1", "zenohd"], days=2)
+    assert {f.name for f in files} == {"ca.pem", "ca.key", "router.pem", "router.key"}
+    assert all(stat.S_IMODE(f.stat().st_mode) == 0o600 for f in files)
+    ca = x509.load_pem_x509_certificate((tmp_path / "ca.pem").read_bytes())
+    cert = x509.load_pem_x509_certificate((tmp_path / "router.pem").read_bytes())
+    ca.public_key().verify(cert.signature, cert.tbs_certificate_bytes, ec.ECDSA(cert.signature_hash_algorithm))
+    san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert [str(a) for a in san.get_values_for_type(x509.IPAddress)] == ["127.0.0.1"]
+    assert san.get_values_for_type(x509.DNSName) == ["zenohd"]
+    assert check_tls_ca(tmp_path / "ca.pem") == str(tmp_path / "ca.pem")
+    with pytest.raises(ValueError, match="not a PEM certificate"):
+        check_tls_ca(tmp_path / "router.key")
