@@ -122,8 +122,20 @@ class SimClient:
         else:
             self._live.discard(parsed[1])
             if self._episode and self._lost is None:
-                self._lost = f"sim lost: {parsed[1]} went away (its liveliness token ended) during episode {self._episode}"
+                where = f"during episode {self._episode}"
+                if not self._router_connected():  # this process's own link went, the sim's token with it
+                    self._lost = (f"sim lost: this controller lost its link to the router (no router connected); "
+                                  f"{parsed[1]}'s liveliness token went with it {where}")
+                else:
+                    self._lost = f"sim lost: {parsed[1]} went away (its liveliness token ended) {where}"
                 self._obs.put(_LOST)
+
+    def _router_connected(self) -> bool:
+        """Is this (client) session connected to a router now? True when that cannot be told."""
+        try:
+            return bool(list(self.session.info.routers_zid()))
+        except Exception:
+            return True
 
     def reset(self, episode_id: str, task: str, condition: str, seed: int) -> Observation:
         self._episode, self._lost = episode_id, None

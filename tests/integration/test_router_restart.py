@@ -95,8 +95,8 @@ def test_a_router_restart_is_survived_by_reconnecting(router: _Router) -> None:
             assert not t.is_alive(), "the episode the outage hit did not end"
             hit = done["rec"]
             print(f"the episode the outage hit: {hit.reason!r}, {hit.steps} steps, {time.monotonic() - t0:.1f} s")
-            # the sim's token went with the router: "error: sim lost: …" (or it ran to its end)
-            assert hit.reason and (not hit.reason.startswith("error") or hit.reason.startswith("error: sim lost")), \
+            # the controller's own link went, and it says so (or the episode ran to its end first)
+            assert hit.reason and (not hit.reason.startswith("error") or "lost its link to the router" in hit.reason), \
                 hit.reason
             assert time.monotonic() - t0 < 150
 
