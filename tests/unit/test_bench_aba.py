@@ -83,9 +83,11 @@ def test_cpu_window_counts_this_process_each_process_and_its_threads() -> None:
             p.kill()
             p.wait()
     cores = rep["processes_cores"]
-    assert rep["wall_s"] >= 1.0 and rep["hub_and_clients_cores"] > 0.2  # this process spun
-    assert 0 <= cores["idle"] < 0.1 and cores["spin"] > 0.2 and math.isnan(cores["gone"])
-    assert rep["steal_cores"] >= 0 and rep["machine_busy_cores"] > 0.4 and len(rep["loadavg_1m"]) == 2
+    # shares, not speeds: on a loaded 2-core machine a spinning process may get little more than a
+    # tenth of a core, but it is still told apart from one that sleeps
+    assert rep["wall_s"] >= 1.0 and rep["hub_and_clients_cores"] > 0.05  # this process spun
+    assert 0 <= cores["idle"] < 0.05 < cores["spin"] and cores["spin"] > 5 * cores["idle"] and math.isnan(cores["gone"])
+    assert rep["steal_cores"] >= 0 and rep["machine_busy_cores"] > 0.1 and len(rep["loadavg_1m"]) == 2
     threads = rep["worker_threads_cores"]
     assert threads["idle"] == {}  # none above 0.005 cores
     (name, used), = threads["spin"].items()  # its one thread, keyed '<tid> <name>'
