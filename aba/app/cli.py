@@ -179,9 +179,10 @@ bench_app.command("policy")(policy_commands.bench)
 from . import bench_aba  # noqa: E402  (light: heavy imports are inside)
 
 bench_app.command("aba")(bench_aba.command)
-from . import bench_tools  # noqa: E402  (light: heavy imports are inside)
+from . import bench_deploy, bench_tools  # noqa: E402  (light: heavy imports are inside)
 
 bench_app.command("record")(bench_tools.command)
+bench_app.command("deploy")(bench_deploy.command)
 
 
 @bench_app.command("sim")

@@ -30,9 +30,10 @@ import pytest
 
 from aba.app.credentials import write_credentials, write_tls
 from aba.runtime.transport import CREDENTIALS_ENV, TLS_CA_ENV
+from aba.runtime.zenohd import deploy_overrides, zenohd_argv
 
 from ..hosts import Hosts, unavailable
-from .test_zenohd import CONFIG, zenohd_binary
+from .test_zenohd import zenohd_binary
 
 ROOT = Path(__file__).resolve().parents[2]
 CKPT = ROOT / "checkpoints"
@@ -92,12 +93,7 @@ def deployment(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Deployment]
         secrets = tmp_path_factory.mktemp("secrets")
         write_credentials(secrets)
         write_tls(secrets, [hosts.router_ip(h) for h in hosts.ns], days=1)
-        cfg = {"listen/endpoints": f'["tls/0.0.0.0:{PORT}"]',
-               "transport/auth/usrpwd/dictionary_file": f'"{secrets / "users"}"',
-               "transport/link/tls/listen_private_key": f'"{secrets / "router.key"}"',
-               "transport/link/tls/listen_certificate": f'"{secrets / "router.pem"}"'}
-        hosts.run("router", [zenohd_binary(), "-c", str(CONFIG), *[a for k, v in cfg.items() for a in ("--cfg", f"{k}:{v}")]],
-                  "zenohd")
+        hosts.run("router", zenohd_argv(zenohd_binary(), deploy_overrides(f"tls/0.0.0.0:{PORT}", secrets)), "zenohd")
         d = Deployment(hosts, secrets, f"t{uuid.uuid4().hex[:8]}")
         ck = ("--checkpoints", str(CKPT))
         d.service("robot", "sim", "sim-0")

@@ -16,8 +16,6 @@ is ended by its pid, every wait is bounded."""
 
 from __future__ import annotations
 
-import os
-import shutil
 import subprocess
 import uuid
 from collections.abc import Iterator
@@ -39,6 +37,7 @@ from aba.runtime.transport import (
     free_port,
     open_session,
 )
+from aba.runtime.zenohd import ZENOHD_VERSION, deploy_overrides, find_zenohd, zenohd_argv
 from aba_proto import ActionChunk, Keys, ResetRequest, ServiceStatus, decode
 
 from ..conftest import CPUS
@@ -46,20 +45,10 @@ from ..support import until
 
 ROOT = Path(__file__).resolve().parents[2]
 CKPT = ROOT / "checkpoints"
-CONFIG = ROOT / "deploy" / "zenohd.json5"
-ZENOHD_VERSION = "1.10.2"
 TASK, CONDITION = "sweep-trash", "paper"
 
 
-def zenohd_binary() -> str | None:
-    """``$ABA_ZENOHD``, the cache `.ci/run` builds into, or ``zenohd`` on the PATH."""
-    cache = Path(os.environ.get("ABA_CACHE", Path.home() / ".cache" / "aba")) / f"zenohd-{ZENOHD_VERSION}" / "bin" / "zenohd"
-    for candidate in (os.environ.get("ABA_ZENOHD"), str(cache), shutil.which("zenohd")):
-        if candidate and Path(candidate).is_file() and os.access(candidate, os.X_OK):
-            return candidate
-    return None
-
-
+zenohd_binary = find_zenohd
 pytestmark = pytest.mark.skipif(zenohd_binary() is None, reason=f"zenohd {ZENOHD_VERSION} is not built here "
                                 "(`.ci/run` builds it with `cargo install zenohd --version 1.10.2 --locked`)")
 
@@ -76,12 +65,10 @@ class Router:
         return f"tls/127.0.0.1:{self.port}"
 
     def start(self) -> None:
-        cfg = {"listen/endpoints": f'["{self.endpoint}"]',
-               "transport/auth/usrpwd/dictionary_file": f'"{self.secrets / "users"}"',
-               "transport/link/tls/listen_private_key": f'"{self.secrets / "router.key"}"',
-               "transport/link/tls/listen_certificate": f'"{self.secrets / "router.pem"}"'}
-        argv = [zenohd_binary(), "-c", str(CONFIG)] + [a for k, v in cfg.items() for a in ("--cfg", f"{k}:{v}")]
-        self.proc = subprocess.Popen(argv, stdout=self.log.open("a"), stderr=subprocess.STDOUT)
+        binary = zenohd_binary()
+        assert binary is not None
+        self.proc = subprocess.Popen(zenohd_argv(binary, deploy_overrides(self.endpoint, self.secrets)),
+                                     stdout=self.log.open("a"), stderr=subprocess.STDOUT)
         until("zenohd listening", self._listening, 30)
 
     def _listening(self) -> bool:
@@ -212,3 +199,14 @@ def test_a_zenohd_restart_is_survived_by_the_next_episode(system: Launcher, rout
     finally:
         session.close()
     assert {iid: p.pid for iid, p in system.procs.items()} == pids  # reconnected, not restarted
+
+
+def test_the_deployment_benchmark_measures_both_routers_side_by_side() -> None:
+    from aba.app.bench_deploy import SIZES, run
+
+    doc = run(rounds=10, warmup=2)
+    for router in ("hub", "zenohd"):
+        for size in SIZES:
+            r = doc["round_trip_ms"][router][size]
+            assert 0 < r["p50"] <= r["p99"]
+    assert set(doc["overhead_ms"]) == set(SIZES)  # a difference, whatever its sign on a noisy machine
