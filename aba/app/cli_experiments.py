@@ -57,12 +57,13 @@ def _ensure_features(method: str, task: str) -> None:
 
 
 def _rollout_document(task: str, condition: str, method: str, config: AbaConfig, records: list[EpisodeRecord],
-                      planned: int, error: str | None) -> dict:
-    """The ``--json`` document: every finished episode, their summary, and what stopped the run early."""
+                      planned: int, error: str | None, pool: dict | None = None) -> dict:
+    """The ``--json`` document: every finished episode, their summary, what stopped the run early,
+    and the matcher pool's accounting of its requests (``MatcherPool.accounting``)."""
     s = summarise(records)
     return {"task": task, "condition": condition, "method": method, "backend": methods.get(method).backend,
             "command": command_line(), "config": asdict(config), "episodes": [r.to_json() for r in records],
-            "planned_episodes": planned, "error": error,
+            "planned_episodes": planned, "error": error, "matcher_pool": pool,
             "summary": {"success_rate": s.success_rate, **{f"subgoal_{k}": v for k, v in s.subgoal_rates.items()},
                         "episodes": s.episodes, "mean_steps": s.mean_steps,
                         "mean_feedback_requests": s.mean_feedback_requests, "feedback_per_step": s.feedback_per_step,
@@ -151,6 +152,7 @@ def rollout(
         repair_records(out_file)  # a line torn by an earlier crash: new lines start on a fresh one
     error: str | None = None
     interrupted, started = False, False
+    pool_accounting: dict | None = None
     with contextlib.ExitStack() as stack:
         sink = stack.enter_context(out_file.open("a")) if out_file is not None else None
         try:
@@ -176,11 +178,13 @@ def rollout(
                 out.print(traceback.format_exc(), markup=False)
         except KeyboardInterrupt as exc:
             error, interrupted = _stopped_by(exc, records, episodes, seed, started), True
+        if started and system.pool is not None:
+            pool_accounting = system.pool.accounting()
     if video is not None and frames:
         write_gif(frames, video)
         out.print(f"video: {video}")
     if as_json:
-        doc = _rollout_document(task, condition, method, config, records, episodes, error)
+        doc = _rollout_document(task, condition, method, config, records, episodes, error, pool_accounting)
         sys.stdout.write(json.dumps(doc) + "\n")
         sys.stdout.flush()
     else:

@@ -62,6 +62,7 @@ from aba.runtime.clients import (
     SimLost,
 )
 from aba.runtime.retry import Retrier, RetryPolicy
+from aba.runtime.transport import LINK_LOST, has_router
 from aba_proto import ActionChunk, ActReply, EpisodeSummary, Keys, Observation
 from aba_proto.spaces import PROPRIO_DIM
 
@@ -212,7 +213,10 @@ def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, s
     except ServiceError as exc:  # the episode is recorded as failed, with the reason, and the run goes on
         log.error("episode %s (seed %d) failed: %s", episode_id, seed, exc)
         rec.steps = obs.step if obs is not None else 0
-        rec.wall_s, rec.reason = time.monotonic() - t0, f"error: {exc}"
+        why = str(exc)
+        if LINK_LOST not in why and not has_router(session):  # not the service's fault: this process's link
+            why = f"{LINK_LOST}: {why}"
+        rec.wall_s, rec.reason = time.monotonic() - t0, f"error: {why}"
         if isinstance(exc, SimLost):
             rec.sim_lost = True
         return rec

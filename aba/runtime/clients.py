@@ -10,6 +10,7 @@ never repeated: a sim that dies mid-episode ends it (``SimLost``).
 from __future__ import annotations
 
 import contextlib
+import logging
 import queue
 import threading
 import time
@@ -43,6 +44,7 @@ from aba_proto import (
 )
 
 from .retry import Deadline, Retrier, RetryPolicy, ServiceError
+from .transport import LINK_LOST, has_router
 
 __all__ = ["DetectorClient", "ExpertClient", "LeastLoaded", "MatcherPool", "PolicyClient", "Retrier", "RetryPolicy",
            "ServiceError", "SimClient", "SimLost", "query"]
@@ -56,6 +58,7 @@ class SimLost(ServiceError):
 
 
 T = TypeVar("T")
+log = logging.getLogger(__name__)
 
 
 def _retried(retrier: Retrier | None, what: str, attempt: Callable[[], T]) -> T:
@@ -123,19 +126,12 @@ class SimClient:
             self._live.discard(parsed[1])
             if self._episode and self._lost is None:
                 where = f"during episode {self._episode}"
-                if not self._router_connected():  # this process's own link went, the sim's token with it
-                    self._lost = (f"sim lost: this controller lost its link to the router (no router connected); "
+                if not has_router(self.session):  # this process's own link went, the sim's token with it
+                    self._lost = (f"sim lost: {LINK_LOST}; "
                                   f"{parsed[1]}'s liveliness token went with it {where}")
                 else:
                     self._lost = f"sim lost: {parsed[1]} went away (its liveliness token ended) {where}"
                 self._obs.put(_LOST)
-
-    def _router_connected(self) -> bool:
-        """Is this (client) session connected to a router now? True when that cannot be told."""
-        try:
-            return bool(list(self.session.info.routers_zid()))
-        except Exception:
-            return True
 
     def reset(self, episode_id: str, task: str, condition: str, seed: int) -> Observation:
         self._episode, self._lost = episode_id, None
@@ -302,18 +298,34 @@ class MatcherPool:
     mid-request loses nothing. A worker's *refusal* (bad request, unparseable description) is
     not retried: it raises. Thread-safe: several threads may call :meth:`match` at once (the
     pool benchmark does).
+
+    A worker that did not answer in time (partitioned from the router, hung) is *ejected*: not
+    picked for ``eject_s`` seconds (doubling while it keeps failing, at most 8×), unless no other
+    worker is live; its token's return (a rejoin) or an answer ends the ejection. A partitioned
+    worker's token can outlive the cut by a lease or more (the router notices silence only then),
+    and without ejection every request would wait out a timeout there first.
+    :meth:`accounting` counts every request and every send, per worker, to show that none was lost
+    or answered twice.
     """
 
     def __init__(self, session: zenoh.Session, keys: Keys, timeout: float = 15.0, attempts: int | None = None,
                  only: Iterable[str] | None = None, retry: RetryPolicy | None = None,
-                 sleep: Callable[[float], None] = time.sleep) -> None:
+                 sleep: Callable[[float], None] = time.sleep, eject_s: float = 30.0,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         """``timeout``: seconds per attempt; ``only``: use just these worker ids (others are
-        ignored even when live), e.g. to measure one worker of a running pool."""
+        ignored even when live), e.g. to measure one worker of a running pool; ``eject_s``: how
+        long a worker that timed out is passed over (see the class docstring)."""
         self.session, self.keys, self.timeout, self.attempts = session, keys, timeout, attempts
         self.retry = retry or RetryPolicy()
         self.only = None if only is None else frozenset(only)
-        self._sleep = sleep
+        self._sleep, self._clock, self.eject_s = sleep, clock, eject_s
         self._live: dict[str, None] = {}
+        self._ejected: dict[str, tuple[float, int]] = {}  # worker → (until, consecutive failures)
+        self.requests = self.answered = self.failed = 0
+        self.sent: dict[str, int] = {}
+        self.unanswered: dict[str, int] = {}  # sends that timed out or found no answerer
+        self.ejections: dict[str, int] = {}
+        self.token_changes: list[tuple[float, str, str]] = []  # (monotonic s, worker, "put" | "delete")
         self._cond = threading.Condition()
         self._dispatch = LeastLoaded()
         self.inflight = self._dispatch.inflight  # requests sent to a worker and not yet answered
@@ -329,8 +341,11 @@ class MatcherPool:
         with self._cond:
             if sample.kind == zenoh.SampleKind.PUT:
                 self._live[parsed[1]] = None
+                self._ejected.pop(parsed[1], None)  # it (re)joined: give it requests again
             else:
                 self._live.pop(parsed[1], None)
+            self.token_changes.append((self._clock(), parsed[1], "put" if sample.kind == zenoh.SampleKind.PUT
+                                       else "delete"))
             self._cond.notify_all()
 
     def workers(self) -> list[str]:
@@ -349,21 +364,69 @@ class MatcherPool:
                 self._cond.wait(min(left, 0.5))
             return sorted(self._live)
 
+    def ejected(self) -> list[str]:
+        """The live workers passed over now (they timed out lately)."""
+        with self._cond:
+            now = self._clock()
+            return sorted(w for w, (until, _) in self._ejected.items() if until > now and w in self._live)
+
     def _pick(self, avoid: set[str]) -> str | None:
         with self._cond:
-            return self._dispatch.pick(self._live, avoid)
+            now = self._clock()
+            usable = [w for w in self._live if self._ejected.get(w, (0.0, 0))[0] <= now]
+            worker = self._dispatch.pick(usable or self._live, avoid)
+            if worker is not None:
+                self.sent[worker] = self.sent.get(worker, 0) + 1
+            return worker
+
+    def _eject(self, worker: str, exc: ServiceError) -> None:
+        with self._cond:
+            self.unanswered[worker] = self.unanswered.get(worker, 0) + 1
+            failures = self._ejected.get(worker, (0.0, 0))[1] + 1
+            seconds = self.eject_s * 2.0 ** min(failures - 1, 3)
+            self._ejected[worker] = (self._clock() + seconds, failures)
+            self.ejections[worker] = self.ejections.get(worker, 0) + 1
+        log.warning("matcher worker %s did not answer (%s): passed over for %.0f s", worker, exc, seconds)
 
     def _send(self, worker: str, request: MatchRequest) -> MatchReply:
         try:
             reply = query(self.session, self.keys.matcher_match(worker), request, MatchReply, self.timeout)
+        except ServiceError as exc:
+            if exc.code in ("timeout", "unavailable") and self.eject_s > 0:
+                self._eject(worker, exc)
+            raise
         finally:
             with self._cond:
                 self.inflight[worker] -= 1
         with self._cond:
             self.served[worker] = self.served.get(worker, 0) + 1
+            self._ejected.pop(worker, None)
         return reply  # type: ignore[return-value]
 
+    def accounting(self) -> dict:
+        """Every request and send so far: ``requests`` (calls of :meth:`match`), ``answered`` and
+        ``failed`` (each request ends one way, once), per worker ``sent``, ``answered_by`` (the
+        sends it answered), ``unanswered`` (timed out or no answerer) and ``ejections``."""
+        with self._cond:
+            return {"requests": self.requests, "answered": self.answered, "failed": self.failed,
+                    "in_progress": self.requests - self.answered - self.failed, "sent": dict(self.sent),
+                    "answered_by": dict(self.served), "unanswered": dict(self.unanswered),
+                    "ejections": dict(self.ejections), "retries": self.retries}
+
     def match(self, request: MatchRequest) -> MatchReply:
+        with self._cond:
+            self.requests += 1
+        try:
+            reply = self._match(request)
+        except BaseException:
+            with self._cond:
+                self.failed += 1
+            raise
+        with self._cond:
+            self.answered += 1
+        return reply
+
+    def _match(self, request: MatchRequest) -> MatchReply:
         tried: set[str] = set()
         deadline = Deadline(self.retry)
         sent = 0

@@ -31,7 +31,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import zenoh
@@ -43,6 +43,7 @@ from .lifetime import load_prctl, set_pdeathsig
 from .settings import setting, validate
 from .transport import (
     CREDENTIALS_ENV,
+    DEFAULT_CONNECT_WAIT_S,
     LOOPBACK,
     ROLES,
     TLS_CA_ENV,
@@ -243,7 +244,8 @@ class Launcher:
                 check_tls_ca(self.tls_ca)
             except ValueError as exc:
                 raise LaunchError(str(exc)) from None
-        tc = client_config(self.router, credentials=creds, tls_ca=self.tls_ca) if self.router else hub_config(self.port)
+        tc = (replace(client_config(self.router, credentials=creds, tls_ca=self.tls_ca), connect_wait_s=DEFAULT_CONNECT_WAIT_S)
+              if self.router else hub_config(self.port))
         self.session = open_session(tc)  # TransportError names a port in use
         self._liveliness_sub = self.session.liveliness().declare_subscriber(
             self.keys.alive_all, self._on_liveliness, history=True)

@@ -40,6 +40,7 @@ from aba_proto.keys import DEFAULT_NAMESPACE, SPEC, KeySpec, check_chunk
 
 from .transport import (
     CREDENTIALS_ENV,
+    DEFAULT_CONNECT_WAIT_S,
     DEFAULT_PORT,
     LOOPBACK,
     TLS_CA_ENV,
@@ -428,6 +429,9 @@ def service_arg_parser(name: str, description: str) -> argparse.ArgumentParser:
                         f"(default: ${CREDENTIALS_ENV}, if set)")
     p.add_argument("--tls-ca", metavar="FILE", default=None,
                    help=f"CA certificate (PEM) to verify a tls/ router with (default: ${TLS_CA_ENV}, if set)")
+    p.add_argument("--connect-wait", type=float, default=DEFAULT_CONNECT_WAIT_S, metavar="SECONDS",
+                   help="while no router is reachable at start, keep trying with back-off for this long, saying so "
+                        f"(0: exit at once; default {DEFAULT_CONNECT_WAIT_S:g})")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     p.add_argument("--max-seconds", type=float, default=None, help="exit after this long (for bounded runs)")
     p.add_argument("--max-queued", type=int, default=None, metavar="N",
@@ -452,6 +456,7 @@ def run_service(factory: Callable[[argparse.Namespace, TransportConfig], Service
         credentials = load_credentials(args.credentials) if args.credentials else env_credentials()
         transport = TransportConfig(mode=args.mode, connect=tuple(args.connect or [tcp_endpoint(LOOPBACK, DEFAULT_PORT)]),
                                     listen=tuple(args.listen), credentials=credentials,
+                                    connect_wait_s=args.connect_wait,
                                     tls_ca=check_tls_ca(args.tls_ca) if args.tls_ca else env_tls_ca())
     except ValueError as exc:
         parser.error(str(exc))  # exits 2

@@ -16,8 +16,11 @@ Every process also gets the same layout of Zenoh's internal runtimes (:data:`ZEN
 from __future__ import annotations
 
 import json
+import logging
 import os
 import socket
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,6 +28,10 @@ import zenoh
 
 DEFAULT_PORT = 7447
 LOOPBACK = "127.0.0.1"
+log = logging.getLogger(__name__)
+#: seconds a service (``--connect-wait``) or ``aba up --router`` waits for its router at start: a
+#: router that comes up after its services (compose starts them together) is found without a restart
+DEFAULT_CONNECT_WAIT_S = 60.0
 
 #: Zenoh's runtime layout (RON, the ``ZENOH_RUNTIME`` environment variable, read once per process
 #: when Zenoh starts its first runtime): the ``net`` runtime (among its tasks: one timeout task per
@@ -133,10 +140,14 @@ class TransportConfig:
     extra: dict[str, str] = field(default_factory=dict)
     credentials: Credentials | None = None
     tls_ca: str | None = None  # CA certificate (PEM) a client verifies a tls/ router with
+    #: seconds a client keeps trying (with back-off) while no router is reachable at start; 0: fail at once
+    connect_wait_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.mode not in ("client", "peer", "router"):
             raise ValueError(f"mode must be client, peer or router, not {self.mode!r}")
+        if not 0.0 <= self.connect_wait_s <= 86_400:
+            raise ValueError(f"connect wait must be in [0, 86400] s, not {self.connect_wait_s!r}")
         for ep in (*self.connect, *self.listen):
             proto, _, addr = ep.partition("/")
             if proto not in ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream") or not addr:
@@ -196,22 +207,93 @@ def free_port(host: str = LOOPBACK) -> int:
         return int(s.getsockname()[1])
 
 
-def open_session(tc: TransportConfig) -> zenoh.Session:
-    """Open a session; a port already in use or an unreachable router gives a clear TransportError."""
+#: the ids of the router-mode sessions this process opened (the embedded hub): a router has no
+#: router of its own, so :func:`has_router` says True for them
+_ROUTER_ZIDS: set[str] = set()
+
+
+def has_router(session: zenoh.Session) -> bool:
+    """Is this session connected to a router now (or a router itself)? True when that cannot be told."""
+    try:
+        info = session.info
+        return str(info.zid()) in _ROUTER_ZIDS or bool(list(info.routers_zid()))
+    except Exception:
+        return True
+
+
+#: what a controller's error says when its own session had no router at the time (a partition, a
+#: router down): the failure is its link's, not the service's it was waiting for
+LINK_LOST = "this controller lost its link to the router (no router connected)"
+
+
+def _host_port(endpoint: str) -> tuple[str, int] | None:
+    """(host, port) of a ``tcp/``, ``tls/``, ``ws/`` endpoint (IPv6 in brackets), else None."""
+    proto, _, addr = endpoint.partition("/")
+    addr = addr.split("#", 1)[0].split("?", 1)[0]
+    host, _, port = addr.rpartition(":")
+    if proto not in ("tcp", "tls", "ws") or not port.isdigit():
+        return None
+    return host.strip("[]") or LOOPBACK, int(port)
+
+
+def router_reachable(endpoints: tuple[str, ...], timeout: float = 2.0) -> bool | None:
+    """Does anything accept a TCP connection at one of ``endpoints``? None when none of them is a
+    TCP-based endpoint (it cannot be told). Tells "no router there (yet)" from "a router there
+    refused this session" (credentials, certificate), which must not be retried."""
+    probed = False
+    for ep in endpoints:
+        hp = _host_port(ep)
+        if hp is None:
+            continue
+        probed = True
+        try:
+            with socket.create_connection(hp, timeout=timeout):
+                return True
+        except OSError:
+            continue
+    return None if not probed else False
+
+
+def open_session(tc: TransportConfig, sleep: Callable[[float], None] = time.sleep,
+                 clock: Callable[[], float] = time.monotonic) -> zenoh.Session:
+    """Open a session; a port already in use or an unreachable router gives a clear TransportError.
+
+    A client whose router is not reachable (nothing accepts a connection at its endpoints) tries
+    again with back-off (0.5 s doubling to 5 s, each retry logged) for ``tc.connect_wait_s``; a
+    router that is there but refuses the session (wrong credentials, an unknown certificate) is an
+    error at once, named."""
     for ep in tc.listen:
         proto, _, addr = ep.partition("/")
         host, _, port = addr.rpartition(":")
         if proto == "tcp" and port.isdigit() and int(port) != 0 and not port_is_free(int(port), host or LOOPBACK):
             raise TransportError(f"port {port} on {host} is already in use (another `aba up`?); choose another with --port")
     layout = use_runtime_layout()
-    try:
-        return zenoh.open(tc.to_zenoh())
-    except Exception as exc:  # zenoh raises ZError with the reason as text
-        where = ", ".join(tc.listen or tc.connect)
+    where = ", ".join(tc.listen or tc.connect)
+    t0, attempt = clock(), 0
+    while True:
+        attempt += 1
+        try:
+            session = zenoh.open(tc.to_zenoh())
+        except Exception as exc:  # zenoh raises ZError with the reason as text
+            error = exc
+        except BaseException as exc:  # a Rust panic (pyo3's PanicException), e.g. from a bad ZENOH_RUNTIME
+            if isinstance(exc, KeyboardInterrupt | SystemExit):
+                raise
+            raise TransportError(f"Zenoh could not start its runtimes: {exc}. ZENOH_RUNTIME is {layout!r}; it must "
+                                 f"be a RON map such as {ZENOH_RUNTIME!r} (or unset, for that default)") from None
+        else:
+            if tc.mode == "router":
+                _ROUTER_ZIDS.add(str(session.info.zid()))
+            return session
         who = f" as user {tc.credentials.user!r} (check the credentials)" if tc.credentials is not None else ""
-        raise TransportError(f"cannot open a Zenoh {tc.mode} session on {where}{who}: {exc}") from None
-    except BaseException as exc:  # a Rust panic (pyo3's PanicException), e.g. from a bad ZENOH_RUNTIME
-        if isinstance(exc, KeyboardInterrupt | SystemExit):
-            raise
-        raise TransportError(f"Zenoh could not start its runtimes: {exc}. ZENOH_RUNTIME is {layout!r}; it must be "
-                             f"a RON map such as {ZENOH_RUNTIME!r} (or unset, for that default)") from None
+        reachable = router_reachable(tc.connect) if tc.mode == "client" else True
+        waited = clock() - t0
+        if reachable or tc.connect_wait_s <= 0:
+            raise TransportError(f"cannot open a Zenoh {tc.mode} session on {where}{who}: {error}") from None
+        if waited >= tc.connect_wait_s:
+            raise TransportError(f"no router reachable at {where} after {waited:.0f} s ({attempt} attempts, "
+                                 f"--connect-wait {tc.connect_wait_s:g}): {error}") from None
+        wait = min(5.0, 0.5 * 2.0 ** min(attempt - 1, 8), tc.connect_wait_s - waited)
+        log.warning("no router reachable at %s yet (attempt %d); retrying in %.1f s, for up to %.0f s more",
+                    where, attempt, wait, tc.connect_wait_s - waited)
+        sleep(wait)

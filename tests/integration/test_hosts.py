@@ -4,13 +4,13 @@ starts, removed after), with `zenohd` 1.10.2 and `deploy/zenohd.json5`'s TLS and
 
 - one ABA episode runs across them: the robot host's controller, sim, policy, detector and expert;
   retrieval on the matcher hosts;
-- (opt-in, ``ABA_PARTITION_TESTS=1``: not yet reliable) a partition: mid-run, the link of one
-  matcher host goes down — the pool stops using that worker once its token goes and the episodes
-  finish on the other host; the link comes back: the worker rejoins. The robot host cut from the
-  router mid-episode: the controller reports the lost link within a bounded time and the episode's
-  record says so. Both passed in some runs here; in others the router still listed the cut
-  worker's liveliness token 60 s after the cut (its lease is 10 s), and the robot-host cut landed
-  between episodes. Until that is understood they do not run in CI.
+- a partition: mid-run, the link of one matcher host goes down — the pool passes that worker
+  over once a request there times out (its liveliness token can outlive the cut by a lease or
+  more: the router notices the silence only then), the episodes finish on the other host, and the
+  pool's accounting and the workers' served counts balance (no request lost or answered twice);
+  the link comes back: the same worker process rejoins and serves again;
+- the robot host cut from the router inside an episode: the controller reports the lost link
+  within a bounded time and the episode's record says so.
 
 Skips, saying why, where namespaces cannot be made or zenohd is not built. Only the processes
 started here are ended, by their pid; every wait is bounded."""
@@ -107,10 +107,10 @@ def deployment(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Deployment]
         yield d
 
 
-def _rollout(d: Deployment, episodes: int, seed: int) -> subprocess.Popen:
+def _rollout(d: Deployment, episodes: int, seed: int, retry_deadline: float = 90) -> subprocess.Popen:
     argv = ["ip", "netns", "exec", d.hosts.ns["robot"], sys.executable, "-m", "aba.app.cli", "rollout", "--task", TASK,
             "--condition", CONDITION, "--method", "aba", "--episodes", str(episodes), "--seed", str(seed),
-            "--connect", d.endpoint("robot"), "--namespace", d.namespace, "--json", "--retry-deadline", "90"]
+            "--connect", d.endpoint("robot"), "--namespace", d.namespace, "--json", "--retry-deadline", str(retry_deadline)]
     return subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, **d.env("brain")})
 
@@ -126,48 +126,86 @@ def test_an_aba_episode_runs_across_the_hosts(deployment: Deployment) -> None:
     assert sum(served.values()) >= ep["interventions"], (served, ep["interventions"])  # retrieval on the matcher hosts
 
 
-partition = pytest.mark.skipif(os.environ.get("ABA_PARTITION_TESTS") != "1",
-                               reason="partition tests are opt-in (ABA_PARTITION_TESTS=1): not yet reliable, see the "
-                                      "module docstring")
+def _served(live: dict[str, dict], instance: str, key: str) -> int:
+    return int(live.get(instance, {}).get("served", {}).get(key, 0))
 
 
-@partition
-def test_a_partitioned_matcher_host_is_left_and_rejoins_when_healed(deployment: Deployment) -> None:
-    d = deployment
-    proc = _rollout(d, 3, 1010)
+def _wait_started(d: Deployment, resets_before: int, proc: subprocess.Popen, timeout: float = 120) -> None:
+    """Until the rollout's first episode is under way (the sim served one more reset)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None:
+        if _served(d.live(), "sim-0", "reset") > resets_before:
+            return
+        time.sleep(0.5)
+    pytest.fail(f"the rollout's first episode did not start within {timeout:.0f} s (exit {proc.poll()})")
+
+
+def _finish(proc: subprocess.Popen, timeout: float) -> tuple[str, str]:
     try:
-        time.sleep(8.0)  # the first episode under way, both workers in the pool
-        d.hosts.cut("m1")
-        d.wait_live({"matcher-m1"}, 60, present=False)  # its token goes once its lease ends
-        out, err = proc.communicate(timeout=420)
+        return proc.communicate(timeout=timeout)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait(10)
+
+
+def test_a_partitioned_matcher_host_is_passed_over_and_serves_again_when_healed(deployment: Deployment) -> None:
+    """Mid-run, m1's link goes down. The pool passes m1 over once a request there times out (its
+    token may outlive the cut by a lease or more), the episodes finish on m2, and the accounting
+    balances: every request answered once, m2 served exactly what the pool says it answered, m1
+    no more than it was sent. Healed, the same m1 process rejoins and serves the next run."""
+    d = deployment
+    before = d.live()
+    proc = _rollout(d, 3, 1010)
+    try:
+        _wait_started(d, _served(before, "sim-0", "reset"), proc)
+        time.sleep(2.0)  # inside the first episode, both workers in the pool
+        d.hosts.cut("m1")
+        out, err = _finish(proc, 420)
+    finally:
         d.hosts.heal("m1")
     assert proc.returncode == 0, err[-3000:]
-    episodes = json.loads(out)["episodes"]
+    doc = json.loads(out)
+    episodes, acc = doc["episodes"], doc["matcher_pool"]
     assert len(episodes) == 3 and all(not e["reason"].startswith("error") for e in episodes), episodes
-    live = d.wait_live({"matcher-m1", "matcher-m2"}, 90)  # healed: the same worker process rejoins
-    assert live["matcher-m1"]["state"] == "ready"
+    print("pool accounting across the partition:", acc)
+    assert acc["requests"] == acc["answered"] > 0 and acc["failed"] == acc["in_progress"] == 0, acc  # none lost
+    assert sum(acc["answered_by"].values()) == acc["answered"], acc  # none answered twice
+    after = d.wait_live({"matcher-m1", "matcher-m2"}, 120)  # healed: the same worker process, back
+    assert after["matcher-m1"]["pid"] == before["matcher-m1"]["pid"] and after["matcher-m1"]["state"] == "ready"
+    m1 = _served(after, "matcher-m1", "match") - _served(before, "matcher-m1", "match")
+    m2 = _served(after, "matcher-m2", "match") - _served(before, "matcher-m2", "match")
+    assert m2 == acc["answered_by"].get("matcher-m2", 0), (m2, acc)
+    assert acc["answered_by"].get("matcher-m1", 0) <= m1 <= acc["sent"].get("matcher-m1", 0), (m1, acc)
+    assert acc["unanswered"].get("matcher-m2", 0) == 0 and acc["unanswered"].get("matcher-m1", 0) <= 3, acc
+
+    proc = _rollout(d, 2, 1013)  # the healed worker serves again
+    out, err = _finish(proc, 300)
+    assert proc.returncode == 0, err[-3000:]
+    again = d.live()
+    assert _served(again, "matcher-m1", "match") > _served(after, "matcher-m1", "match"), json.loads(out)["matcher_pool"]
     d.hosts.check()
 
 
-@partition
 def test_the_robot_host_cut_off_ends_its_episode_saying_the_link_is_lost(deployment: Deployment) -> None:
+    """The robot host (controller, sim, policy, detector, expert) cut from the router inside an
+    episode: the episode ends within a bounded time with a record that says the link was lost,
+    the command exits 1, nothing hangs; healed, every service is back."""
     d = deployment
-    proc = _rollout(d, 3, 1020)
+    before = d.live()
+    proc = _rollout(d, 1, 1020, retry_deadline=30)
+    _wait_started(d, _served(before, "sim-0", "reset"), proc)
+    time.sleep(1.0)
     t0 = time.monotonic()
     try:
-        time.sleep(3.0)  # inside the first episode (an episode takes ~5-10 s here)
         d.hosts.cut("robot")
-        out, _err = proc.communicate(timeout=240)  # bounded: the lease notices the lost link, the retries end
+        out, _err = _finish(proc, 240)  # bounded: the lease notices the lost link, the retries end
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(10)
         d.hosts.heal("robot")
-    episodes = json.loads(out)["episodes"]
-    assert any("lost its link to the router" in e["reason"] for e in episodes), [e["reason"] for e in episodes]
-    assert proc.returncode == 1 and time.monotonic() - t0 < 240
+    took = time.monotonic() - t0
+    (ep,) = json.loads(out)["episodes"]
+    assert "lost its link to the router" in ep["reason"], ep["reason"]
+    assert proc.returncode == 1 and took < 240, took
+    print(f"the cut episode ended {took:.1f} s after the cut: {ep['reason']}")
     d.wait_live({"sim-0", "policy-0", "detector-0", "expert-0", "matcher-m1", "matcher-m2"}, 120)
+    d.hosts.check()

@@ -23,7 +23,7 @@ from aba.app.rollout import run_episode
 from aba.runtime.launcher import Launcher, RestartPolicy, default_specs
 from aba.runtime.retry import RetryPolicy
 from aba.runtime.transport import client_config, free_port, open_session, tcp_endpoint
-from aba_proto import SERVICES, Observation
+from aba_proto import SERVICES, Keys, Observation
 
 from ..conftest import CPUS
 from ..support import until
@@ -116,3 +116,34 @@ def test_a_router_restart_is_survived_by_reconnecting(router: _Router) -> None:
         finally:
             audit.close()
             session.close()
+
+
+def test_a_service_started_before_its_router_waits_for_it_and_joins() -> None:
+    """Router down at start: the service does not exit; it says it is waiting, tries again with
+    back-off, and is live once the router comes up."""
+    port = free_port()
+    ep, keys = tcp_endpoint("127.0.0.1", port), Keys(f"t{uuid.uuid4().hex[:10]}")
+    proc = subprocess.Popen([sys.executable, "-u", "-m", "services.expert", "--connect", ep, "--namespace",
+                             keys.namespace, "--id", "expert-early", "--connect-wait", "90"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
+    reader.start()
+    router, session = _Router(port), None
+    try:
+        until("the service says it waits for the router", lambda: any("no router reachable" in ln for ln in lines), 60)
+        time.sleep(1.5)  # a retry or two more
+        assert proc.poll() is None, "".join(lines)
+        router.start()
+        session = open_session(client_config(ep))
+        until("the service live", lambda: any(True for r in session.liveliness().get(keys.alive_of("expert"), timeout=2)
+                                              if r.ok is not None), 60)
+        assert sum("no router reachable" in ln for ln in lines) >= 2, "".join(lines)
+        assert proc.poll() is None
+    finally:
+        if session is not None:
+            session.close()
+        if proc.poll() is None:
+            proc.terminate()
+            proc.wait(20)
+        router.kill()

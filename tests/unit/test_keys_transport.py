@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -82,3 +83,27 @@ def test_the_pool_sends_to_the_least_loaded_worker() -> None:
         rule.inflight[w] -= 1
         lone.append(w)
     assert sorted(lone) == ["m0", "m0", "m1", "m1", "m2", "m2"]
+
+
+def test_a_client_waits_for_an_unreachable_router_with_back_off() -> None:
+    """Nothing listens on the port: the client tries again (0.5 s doubling to 5 s) for its
+    connect wait, then names the endpoint and how long it tried; without a wait it fails at once."""
+    from aba.runtime.transport import TransportError, client_config, free_port, open_session
+
+    now = [0.0]
+    waits: list[float] = []
+
+    def sleep(s: float) -> None:
+        waits.append(s)
+        now[0] += s
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    tc = replace(client_config(ep), connect_wait_s=20.0)
+    with pytest.raises(TransportError, match=r"no router reachable at tcp/127\.0\.0\.1:\d+ after 20 s"):
+        open_session(tc, sleep=sleep, clock=lambda: now[0])
+    assert waits == [0.5, 1.0, 2.0, 4.0, 5.0, 5.0, 2.5], waits
+    with pytest.raises(TransportError, match="cannot open a Zenoh client session"):
+        open_session(client_config(ep), sleep=sleep, clock=lambda: now[0])
+    assert len(waits) == 7  # no wait: no retry
+    with pytest.raises(ValueError, match="connect wait"):
+        replace(client_config(ep), connect_wait_s=-1.0)
