@@ -1,0 +1,160 @@
+"""Correspondence memory: the descriptions a person gave, per task and OOD object, kept across
+episodes so that the same object is not asked about again.
+
+One SQLite file (stdlib ``sqlite3``), one row per ``(task, object)``: the description in force,
+when it was last written (``updated_at``, unix seconds) and how many questions it answered since
+(``uses``). Every write is one transaction, so a crash leaves either the old row or the new one.
+A file that is not a readable memory (not SQLite, another program's database, a newer schema) is
+refused with :class:`MemoryFileError` naming the file; it is never modified, moved or deleted.
+Several processes may share a file (SQLite's locking; a writer waits up to ``timeout_s``), and
+one instance may be used from several threads.
+
+Object labels are compared after normalisation (lower case, single spaces), as the language's
+parser does; descriptions are stored as given. ``path=None`` keeps the memory in this process only.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from aba_proto.language import LanguageError, parse
+
+SCHEMA_VERSION = 1
+_TABLE = "correspondences"
+
+
+class MemoryFileError(RuntimeError):
+    """The memory file cannot be opened or read; the message names it and what to do."""
+
+
+@dataclass(frozen=True)
+class MemoryEntry:
+    """One remembered correspondence. ``updated_at``: unix time (s) of the last write; ``uses``:
+    questions answered from it since it was written."""
+
+    task: str
+    obj: str
+    description: str
+    updated_at: float
+    uses: int
+
+
+def normalise_label(label: str) -> str:
+    """``" Jenga  Block"`` → ``"jenga block"`` (the key objects are stored under)."""
+    return " ".join(str(label).lower().split())
+
+
+def check_description(description: str) -> str:
+    """``description`` stripped, if the project's parser accepts it and it names a correspondence;
+    else ``ValueError`` with the parser's message (``pass`` and empty text name none)."""
+    text = str(description).strip()
+    try:
+        corr = parse(text)
+    except LanguageError as exc:
+        raise ValueError(str(exc)) from None
+    if corr.is_pass:
+        raise ValueError("'pass' names no correspondence; there is nothing to remember")
+    return text
+
+
+class CorrespondenceMemory:
+    """Remembered descriptions per ``(task, object)``; see the module docstring."""
+
+    def __init__(self, path: Path | None, timeout_s: float = 5.0) -> None:
+        self.path = None if path is None else Path(path)
+        self._lock = threading.Lock()
+        where = ":memory:" if self.path is None else str(self.path)
+        if self.path is not None:
+            if self.path.is_dir():
+                raise MemoryFileError(f"{self.path}: is a folder, not a correspondence memory file")
+            try:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise MemoryFileError(f"{self.path}: cannot create its folder ({exc})") from None
+        try:
+            self._db = sqlite3.connect(where, timeout=timeout_s, check_same_thread=False, isolation_level=None)
+        except sqlite3.Error as exc:
+            raise MemoryFileError(f"{where}: cannot open the correspondence memory ({exc})") from None
+        try:
+            self._open()
+        except sqlite3.Error as exc:
+            self._db.close()
+            raise MemoryFileError(f"{where}: not a readable correspondence memory ({exc}); move it aside or "
+                                  "run without it (--no-memory); it was left as it is") from None
+        except MemoryFileError:
+            self._db.close()
+            raise
+
+    def _open(self) -> None:
+        """Check the schema of an existing file, or create it in an empty one (one transaction)."""
+        db = self._db
+        db.execute("BEGIN IMMEDIATE")
+        try:
+            tables = {r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+            version = db.execute("PRAGMA user_version").fetchone()[0]
+            if not tables:
+                db.execute(f"CREATE TABLE {_TABLE} (task TEXT NOT NULL, obj TEXT NOT NULL, description TEXT NOT NULL,"
+                           " updated_at REAL NOT NULL, uses INTEGER NOT NULL DEFAULT 0, PRIMARY KEY (task, obj))")
+                db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+            elif _TABLE not in tables or version != SCHEMA_VERSION:
+                where = self.path or ":memory:"
+                raise MemoryFileError(f"{where}: a SQLite database, but not a correspondence memory of schema "
+                                      f"v{SCHEMA_VERSION} (tables {sorted(tables)}, user_version {version}); it "
+                                      "was left as it is")
+            db.execute("COMMIT")
+        except BaseException:
+            db.execute("ROLLBACK")
+            raise
+
+    def _run(self, sql: str, args: tuple = ()) -> sqlite3.Cursor:
+        """One statement in its own transaction, under the lock; read errors name the file."""
+        with self._lock:
+            try:
+                return self._db.execute(sql, args)
+            except sqlite3.Error as exc:
+                raise MemoryFileError(f"{self.path or ':memory:'}: correspondence memory failed ({exc})") from None
+
+    def recall(self, task: str, obj: str) -> str | None:
+        """The description remembered for ``obj`` in ``task``, or None."""
+        row = self._run(f"SELECT description FROM {_TABLE} WHERE task = ? AND obj = ?",
+                        (task, normalise_label(obj))).fetchone()
+        return None if row is None else str(row[0])
+
+    def remember(self, task: str, obj: str, description: str) -> None:
+        """Keep ``description`` for ``obj`` in ``task`` (replacing what was there; ``uses`` restarts
+        at 0). ``ValueError`` with the parser's message when it does not parse, or is ``pass``."""
+        if not str(task).strip() or not normalise_label(obj):
+            raise ValueError("task and object must be non-empty")
+        text = check_description(description)
+        self._run(f"INSERT INTO {_TABLE} (task, obj, description, updated_at, uses) VALUES (?, ?, ?, ?, 0) "
+                  "ON CONFLICT (task, obj) DO UPDATE SET description = excluded.description, "
+                  "updated_at = excluded.updated_at, uses = 0",
+                  (task, normalise_label(obj), text, time.time()))
+
+    def mark_used(self, task: str, obj: str) -> None:
+        """Count one question answered from the entry (no-op when there is none)."""
+        self._run(f"UPDATE {_TABLE} SET uses = uses + 1 WHERE task = ? AND obj = ?", (task, normalise_label(obj)))
+
+    def forget(self, task: str, obj: str) -> bool:
+        """Drop the entry; True when there was one."""
+        cur = self._run(f"DELETE FROM {_TABLE} WHERE task = ? AND obj = ?", (task, normalise_label(obj)))
+        return cur.rowcount > 0
+
+    def entries(self) -> list[MemoryEntry]:
+        """Every entry, by task then object."""
+        rows = self._run(f"SELECT task, obj, description, updated_at, uses FROM {_TABLE} ORDER BY task, obj").fetchall()
+        return [MemoryEntry(str(t), str(o), str(d), float(u), int(n)) for t, o, d, u, n in rows]
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+    def __enter__(self) -> CorrespondenceMemory:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

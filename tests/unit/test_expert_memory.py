@@ -1,0 +1,90 @@
+"""The correspondence memory: persisted across instances, validated with the project's parser,
+atomic, and a corrupt or foreign file refused with its name and left untouched."""
+
+from __future__ import annotations
+
+import sqlite3
+import threading
+from pathlib import Path
+
+import pytest
+
+from services.expert.memory import CorrespondenceMemory, MemoryEntry, MemoryFileError
+
+
+def test_remember_recall_forget_persist_across_instances(tmp_path: Path) -> None:
+    f = tmp_path / "sub" / "memory.sqlite"
+    with CorrespondenceMemory(f) as mem:
+        assert mem.recall("object-in-cup", "pencil") is None and mem.entries() == []
+        mem.remember("object-in-cup", "pencil", "match pencil with pen")
+        mem.remember("object-in-cup", "Jenga  Block", "match jenga block with marker")
+        mem.remember("object-in-cup", "pencil", "match pencil with pen\nalign left and right edges of pencil with pen")
+        mem.mark_used("object-in-cup", "pencil")
+    with CorrespondenceMemory(f) as mem:  # a new process would see the same
+        assert mem.recall("object-in-cup", "pencil").endswith("edges of pencil with pen")
+        assert mem.recall("object-in-cup", "jenga block") == "match jenga block with marker"
+        assert mem.recall("sweep-trash", "pencil") is None  # per task
+        entries = mem.entries()
+        assert [(e.task, e.obj, e.uses) for e in entries] == [("object-in-cup", "jenga block", 0),
+                                                              ("object-in-cup", "pencil", 1)]
+        assert isinstance(entries[0], MemoryEntry) and entries[0].updated_at > 1.7e9
+        assert mem.forget("object-in-cup", "pencil") and not mem.forget("object-in-cup", "pencil")
+    with CorrespondenceMemory(f) as mem:
+        assert [e.obj for e in mem.entries()] == ["jenga block"]
+
+
+@pytest.mark.parametrize(("text", "fragment"), [("teleport the pencil", "unknown clause"), ("", "empty description"),
+                                                 ("pass", "nothing to remember")])
+def test_unparseable_description_is_refused_with_the_parsers_message(text: str, fragment: str) -> None:
+    mem = CorrespondenceMemory(None)
+    mem.remember("object-in-cup", "pencil", "match pencil with pen")
+    with pytest.raises(ValueError, match=fragment):
+        mem.remember("object-in-cup", "pencil", text)
+    assert mem.recall("object-in-cup", "pencil") == "match pencil with pen"  # nothing lost
+
+
+def test_corrupt_file_is_named_and_left_as_it_is(tmp_path: Path) -> None:
+    f = tmp_path / "memory.sqlite"
+    garbage = b"this is not a database at all" * 200
+    f.write_bytes(garbage)
+    with pytest.raises(MemoryFileError, match=str(f)):
+        CorrespondenceMemory(f)
+    assert f.read_bytes() == garbage
+
+
+def test_another_programs_database_is_refused_untouched(tmp_path: Path) -> None:
+    f = tmp_path / "other.sqlite"
+    db = sqlite3.connect(f)
+    db.execute("CREATE TABLE notes (x TEXT)")
+    db.commit()
+    db.close()
+    before = f.read_bytes()
+    with pytest.raises(MemoryFileError, match="not a correspondence memory"):
+        CorrespondenceMemory(f)
+    assert f.read_bytes() == before
+    with pytest.raises(MemoryFileError, match="folder"):
+        CorrespondenceMemory(tmp_path)
+
+
+def test_a_write_is_atomic_and_threads_share_an_instance(tmp_path: Path) -> None:
+    f = tmp_path / "memory.sqlite"
+    mem = CorrespondenceMemory(f)
+    errors: list[BaseException] = []
+
+    def write(i: int) -> None:
+        try:
+            for k in range(20):
+                mem.remember("sweep-trash", f"object {i}", f"match object {i} with m&ms" + "\nalign left edge" * (k % 2))
+                mem.recall("sweep-trash", f"object {i}")
+        except BaseException as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=write, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    other = CorrespondenceMemory(f)  # a second connection sees every committed row
+    assert len(other.entries()) == 4
+    assert all(e.description.endswith("align left edge") for e in other.entries())
