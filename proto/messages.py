@@ -183,7 +183,9 @@ class FeedbackRequest(Message):
     retrieved ID frames, best first; ``candidate_modes`` their behaviour-mode labels; ``labels``
     the object labels in view (in simulation the simulator's segmentation, what a person watching
     sees; otherwise those the matcher segmented); ``error`` why the previous answer
-    was not accepted (empty when it was)."""
+    was not accepted (empty when it was). ``segmentation[cam]``: (H, W) uint8 label ids of the
+    current images (in simulation), named by ``label_names`` (id i → ``label_names[i]``): the
+    evidence of the gateway's proposals and what a console draws."""
 
     TYPE: ClassVar[str] = "FeedbackRequest"
     VERSION: ClassVar[int] = 1
@@ -199,12 +201,21 @@ class FeedbackRequest(Message):
     candidate_modes: np.ndarray | None = array("int32", (None,), default=None)
     error: str = ""
     labels: list[str] = field(default_factory=list)
+    segmentation: dict[str, np.ndarray] | None = array(_IMAGE, (None, None), default=None)
+    label_names: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if self.segmentation is not None:
+            _check_images(self.images, self.segmentation)
 
 
 @register
 @dataclass(frozen=True, eq=False)
 class FeedbackReply(Message):
-    """The expert's answer: templated correspondence text (see ``aba expert --templates``)."""
+    """The expert's answer: templated correspondence text (see ``aba expert --templates``).
+    ``expert`` says who answered: the backend's name (``oracle``, ``terminal``, ...) or
+    ``memory`` when the gateway answered from its correspondence memory without asking anyone;
+    ``proposal`` is the description the gateway proposed to the expert ("" when none)."""
 
     TYPE: ClassVar[str] = "FeedbackReply"
     VERSION: ClassVar[int] = 1
@@ -213,6 +224,7 @@ class FeedbackReply(Message):
     expert: str = ""
     timed_out: bool = False
     latency_s: float = 0.0
+    proposal: str = ""
 
 
 @register
