@@ -46,7 +46,8 @@ class EpisodeRecord:
     subgoal_names: dict[str, str]
     success: bool
     steps: int
-    feedback_requests: int = 0
+    feedback_requests: int = 0  # questions to the expert (a person or the oracle), not those memory answered
+    memory_answers: int = 0  # questions the gateway answered from its correspondence memory
     wall_s: float = 0.0
     policy_ms_p50: float = 0.0
     reason: str = ""
@@ -62,7 +63,8 @@ class EpisodeRecord:
     relaxed_matches: int = 0  # matches where nothing was within λ_q
     detector_errors: int = 0  # vanilla: chunks without an OOD verdict (no bank for the checkpoint)
     match_ms_p50: float = 0.0
-    descriptions: list[dict[str, Any]] = field(default_factory=list)  # {step, reason, text, timed_out, error}
+    descriptions: list[dict[str, Any]] = field(default_factory=list)  # {step, reason, text, timed_out, error,
+    #                                                                    expert, proposal}
     retrievals: list[dict[str, Any]] = field(default_factory=list)  # per OOD chunk: {step, traj (top-M), aba (shadow)}
     ood_scores: list[float] = field(default_factory=list)  # the detector's score per chunk (threshold: ood_threshold)
     ood_threshold: float = float("nan")

@@ -142,7 +142,16 @@ class System:
             self.pool.wait_for(1, timeout=self.options.ready_timeout)
         return run_episode(self.session, self.keys, task, condition, seed, method, config=config, pool=self.pool,
                            on_obs=on_obs, on_chunk=on_chunk, id_frames=self._id_frames(task),
-                           scene_labels=self.scene_labels, retry=self.options.retry)
+                           scene_labels=self.scene_labels, retry=self.options.retry,
+                           label_names=self.label_names())
+
+    def label_names(self) -> list[str]:
+        """The catalogue's semantic label table as a list (segmentation id i → name)."""
+        from aba.domain.catalog import load_catalog
+
+        if self._label_table is None:
+            self._label_table = load_catalog(list(self.options.catalog)).labels()
+        return [self._label_table[i] for i in range(len(self._label_table))]
 
     def scene_labels(self, obs: Observation) -> list[str]:
         """The object labels in view, from the simulator's segmentation and the catalogue's label

@@ -2,13 +2,20 @@
 description l — asked when there is none yet, refined while the retrieved set's behaviour modes
 disagree (mode entropy above ``AbaConfig.entropy_threshold``), re-asked with the parser's error
 when an answer does not parse. The baselines retrieve without an expert and may record ABA's set
-for the same observation (``Method.records_aba_set``)."""
+for the same observation (``Method.records_aba_set``).
+
+The expert gateway may answer a ``no-description`` question from its correspondence memory
+(``FeedbackReply.expert == "memory"``): nobody was asked, so the answer counts in
+``memory_answers``, not in ``feedback_requests``. The robot's half of the memory is the rule
+below it: while the mode entropy stays above the threshold the robot asks again (``high-entropy``),
+and that question goes to the person."""
 
 from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -30,7 +37,7 @@ class Intervention:
 
     def __init__(self, task: str, method: Method, episode_id: str, config: AbaConfig, pool: MatcherPool,
                  expert: ExpertClient | None, rec: EpisodeRecord, id_frames: IdFrameFn | None = None,
-                 scene_labels: SceneLabelFn | None = None) -> None:
+                 scene_labels: SceneLabelFn | None = None, label_names: Sequence[str] = ()) -> None:
         if not method.intervenes:
             raise ValueError(f"{method.name} does not intervene")
         self.task, self.method, self.episode_id = task, method, episode_id
@@ -38,6 +45,7 @@ class Intervention:
         self.config, self.pool, self.expert, self.rec = config, pool, expert, rec
         self.id_frames = id_frames
         self.scene_labels = scene_labels
+        self.label_names = list(label_names)  # segmentation id i → label (the catalogue's table)
         self.description = ""
         self._n = 0
         self.match_ms: list[float] = []
@@ -83,6 +91,12 @@ class Intervention:
             return self.scene_labels(obs)
         return list(reply.labels)
 
+    def _segments(self, obs: Observation) -> dict[str, Any]:
+        """The simulator's segmentation and its label names for the expert (none without both)."""
+        if not obs.segmentation or not self.label_names:
+            return {}
+        return {"segmentation": obs.segmentation, "label_names": self.label_names}
+
     def _ask(self, obs: Observation, reason: str, reply: MatchReply, z: np.ndarray) -> MatchReply:
         """One question to the expert (re-asked with the error while the answer does not parse);
         adopts the answer as l when it parses. Returns the match under the l in force."""
@@ -95,11 +109,15 @@ class Intervention:
                                   description=self.description, entropy=float(reply.entropy), images=obs.images,
                                   candidate_images=candidates,
                                   candidate_modes=reply.mode_labels[: reply.top_m].astype(np.int32), error=error,
-                                  labels=self.labels_for_expert(obs, reply))
+                                  labels=self.labels_for_expert(obs, reply), **self._segments(obs))
             answer = self.expert.ask(req)
-            self.rec.feedback_requests += 1
+            if answer.expert == "memory":
+                self.rec.memory_answers += 1
+            else:
+                self.rec.feedback_requests += 1
             self.rec.expert_timeouts += int(answer.timed_out)
-            entry = {"step": obs.step, "reason": reason, "text": answer.text, "timed_out": answer.timed_out, "error": ""}
+            entry = {"step": obs.step, "reason": reason, "text": answer.text, "timed_out": answer.timed_out, "error": "",
+                     "expert": answer.expert, "proposal": answer.proposal}
             self.rec.descriptions.append(entry)
             try:
                 new = self._match(obs, z, answer.text)

@@ -44,7 +44,7 @@ import logging
 import time
 import uuid
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import zenoh
@@ -146,7 +146,8 @@ class _Chunks:
 
 def open_chunks(session: zenoh.Session, keys: Keys, task: str, condition: str, seed: int, method: Method,
                 config: AbaConfig, pool: MatcherPool | None, timeout: float, retrier: Retrier, use_expert: bool = True,
-                id_frames: IdFrameFn | None = None, scene_labels: SceneLabelFn | None = None) -> _Chunks:
+                id_frames: IdFrameFn | None = None, scene_labels: SceneLabelFn | None = None,
+                label_names: Sequence[str] = ()) -> _Chunks:
     """One episode's clients, record (``.rec``) and intervention (``.inter``, None for vanilla),
     under a fresh episode id ``<task>-<condition>-<seed>-<hex>``: what :func:`run_episode` drives,
     and what a load generator plans chunks with (``aba chaos``)."""
@@ -159,7 +160,8 @@ def open_chunks(session: zenoh.Session, keys: Keys, task: str, condition: str, s
         assert pool is not None
         wants_expert = use_expert and (method.asks_expert or method.records_aba_set)
         expert = ExpertClient(session, keys, retrier=retrier) if wants_expert else None
-        inter = Intervention(task, method, episode_id, config, pool, expert, rec, id_frames, scene_labels)
+        inter = Intervention(task, method, episode_id, config, pool, expert, rec, id_frames, scene_labels,
+                             label_names)
     return _Chunks(session, keys, task, method, episode_id, config, rec, timeout, inter, retrier)
 
 
@@ -168,7 +170,7 @@ def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, s
                 timeout: float = 60.0, config: AbaConfig | None = None, pool: MatcherPool | None = None,
                 on_chunk: Callable[[ChunkInfo], None] | None = None, use_expert: bool = True,
                 id_frames: IdFrameFn | None = None, scene_labels: SceneLabelFn | None = None,
-                retry: RetryPolicy | None = None) -> EpisodeRecord:
+                retry: RetryPolicy | None = None, label_names: Sequence[str] = ()) -> EpisodeRecord:
     """Run one episode of ``method`` (a name of :mod:`aba.domain.methods`) to its end.
 
     ``on_obs`` sees every observation (e.g. to record a video), ``on_chunk`` every chunk's
@@ -176,7 +178,8 @@ def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, s
     intervenes). ``id_frames(traj, step)`` → (H, W, 3) uint8 draws a retrieved ID frame
     (``aba.app.video.IdFrames.frame``): with it, every question to the expert carries the top-M
     retrieved frames. ``scene_labels(obs)``: the labels the expert is told are in view (see
-    :meth:`Intervention.labels_for_expert`); without it, the matcher's. ``retry``: how long the
+    :meth:`Intervention.labels_for_expert`); without it, the matcher's. ``label_names``: the
+    segmentation's label table (id i → name); with it, questions carry the segmentation. ``retry``: how long the
     queries safe to repeat are retried (default :class:`RetryPolicy`; ``timeout`` is per attempt, s)."""
     m = methods.get(method)
     config = config or AbaConfig()
@@ -186,7 +189,7 @@ def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, s
         pool = MatcherPool(session, keys, retry=retrier.policy)
         pool.wait_for(1, timeout=timeout)
     loop = open_chunks(session, keys, task, condition, seed, m, config, pool, timeout, retrier, use_expert,
-                       id_frames, scene_labels)
+                       id_frames, scene_labels, label_names)
     rec, inter = loop.rec, loop.inter
     episode_id = loop.episode_id
     t0 = time.monotonic()
