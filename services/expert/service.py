@@ -107,7 +107,11 @@ class ExpertService(Service):
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--expert", choices=("oracle", "terminal"), default="oracle", help="who answers (default oracle)")
+    parser.add_argument("--expert", choices=("oracle", "terminal", "web"), default="oracle",
+                        help="who answers (default oracle; web: a person in the browser console at --http)")
+    parser.add_argument("--http", default="127.0.0.1:8765", metavar="HOST:PORT",
+                        help="with --expert web: where the console listens (default 127.0.0.1:8765, loopback only; "
+                             "port 0 picks a free one); its URL with the access token is printed at start")
     parser.add_argument("--expert-file", action="append", type=Path, default=[],
                         help="extra correspondence file (TOML/YAML) for the oracle, repeatable")
     parser.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for an answer before the fallback")
@@ -118,6 +122,11 @@ def add_args(parser: argparse.ArgumentParser) -> None:
 def build(args: argparse.Namespace, transport: TransportConfig) -> ExpertService:
     if args.timeout <= 0 or args.slow_ms < 0:
         raise ValueError("--timeout must be > 0 and --slow-ms >= 0")
+    if args.expert == "web":
+        from .web.service import WebExpertService  # the web stack only where it is used
+
+        return WebExpertService(transport, args.namespace, args.instance_id, timeout_s=args.timeout, http=args.http,
+                                slow_ms=args.slow_ms)
     backend = TerminalExpert() if args.expert == "terminal" else OracleExpert(load_correspondences(args.expert_file))
     return ExpertService(transport, args.namespace, args.instance_id, backend=backend, timeout_s=args.timeout,
                          slow_ms=args.slow_ms)

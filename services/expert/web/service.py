@@ -1,0 +1,118 @@
+"""The expert gateway with the web console as its backend.
+
+Besides ``expert/feedback`` it subscribes to the simulator's episode summaries (each episode's
+outcome in the console), and serves the console over
+HTTP on ``--http`` (127.0.0.1 by default) with a random token, printed in the URL as Jupyter does
+(or ``$ABA_EXPERT_TOKEN``, so that ``aba up`` knows it and a restarted gateway keeps it). Several
+questions may wait at once (one per controller): the person picks which to answer.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import zenoh
+
+from aba.runtime.transport import TransportConfig
+from aba_proto import EpisodeSummary
+from aba_proto.codec import Message, ProtocolError, decode
+from aba_proto.keys import SPEC, KeySpec
+
+from ..service import ExpertService
+from .app import WebServer
+from .console import Console
+
+TOKEN_ENV = "ABA_EXPERT_TOKEN"
+DEFAULT_HTTP = "127.0.0.1:8765"
+log = logging.getLogger(__name__)
+M = TypeVar("M", bound=Message)
+
+
+def parse_http(value: str) -> tuple[str, int]:
+    """``HOST:PORT`` (or ``:PORT``, ``PORT``; IPv6 as ``[::1]:PORT``) → (host, port); ValueError names the problem."""
+    host, sep, port = value.rpartition(":")
+    if not sep:
+        host, port = "", value
+    host = host.strip("[]") or "127.0.0.1"
+    try:
+        n = int(port)
+    except ValueError:
+        raise ValueError(f"--http {value!r}: expected HOST:PORT, e.g. {DEFAULT_HTTP}") from None
+    if not 0 <= n <= 65535:
+        raise ValueError(f"--http {value!r}: port must be in 0..65535")
+    return host, n
+
+
+def _proposer() -> Any:
+    """The gateway's proposal function, when services/expert/proposals.py exists."""
+    try:
+        from ..proposals import propose
+    except ImportError:
+        return None
+
+    def propose_json(req: Any) -> dict[str, Any] | None:
+        p = propose(req.task, req)
+        if p is None:
+            return None
+        return {"text": p.text, "ood_object": p.ood_object, "id_object": p.id_object,
+                "confidence": float(p.confidence), "why": p.why}
+
+    return propose_json
+
+
+class _Unlocked(contextlib.AbstractContextManager):
+    """Stands for the gateway's one-question-at-a-time lock: the console shows every waiting question."""
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+
+class WebExpertService(ExpertService):
+    """The gateway answering through the web console (module docstring)."""
+
+    def __init__(self, transport: TransportConfig, namespace: str = "sim0", instance_id: str | None = None,
+                 timeout_s: float = 30.0, http: str = DEFAULT_HTTP, token: str | None = None,
+                 slow_ms: float = 0.0) -> None:
+        self.console = Console(timeout_s=timeout_s, proposer=_proposer())
+        super().__init__(transport, namespace, instance_id, backend=self.console, timeout_s=timeout_s,  # type: ignore[arg-type]
+                         slow_ms=slow_ms)
+        self._one_at_a_time = _Unlocked()  # type: ignore[assignment]
+        host, port = parse_http(http)
+        self.web = WebServer(self.console, host, port, token or os.environ.get(TOKEN_ENV) or None)
+
+    def setup(self) -> None:
+        super().setup()
+        self.console.memory = getattr(self, "memory", None)
+        self._watch(SPEC.sim_episode, EpisodeSummary, self.console.on_episode)
+        self.web.start()
+        log.info("expert console: %s", self.web.url)
+        print(f"expert console: {self.web.url}", flush=True)
+
+    def _watch(self, spec: KeySpec, message: type[M], handler: Callable[[M], None]) -> None:
+        """Subscribe to another service's stream (the base class subscribes to this service's own keys)."""
+        assert self.session is not None
+        key = self.keys.expr(spec)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                msg = decode(sample.payload.to_bytes(), message)
+            except ProtocolError as exc:
+                self.rejects.reject(key, str(exc))
+                return
+            try:
+                handler(msg)
+            except Exception:
+                self.log.exception("console handler for %s failed", key)
+
+        self._declared.append(self.session.declare_subscriber(key, on_sample))
+
+    def teardown(self) -> None:
+        self.web.stop()
+        super().teardown()
+
+    def extra_stats(self) -> dict[str, float]:
+        return {**super().extra_stats(), "console_port": float(self.web.port)}

@@ -1,0 +1,311 @@
+// The ABA expert console: renders the gateway's pushed state, previews answers as you type and
+// sends them. Plain DOM, no build step. Every text from the server is set with textContent, never
+// parsed as HTML.
+"use strict";
+
+const PAIR_COLOURS = ["#e6553a", "#2f9e44", "#3b7ddd", "#d9a400", "#b047c9", "#0c9aa6"];
+const TEMPLATES = ["match ", "overlap ", "align left edge of ", "align right edge of ", "align top of ",
+                   "align base of ", "align left and right edges", "pass"];
+const token = new URLSearchParams(location.search).get("token") || "";
+let ws = null, state = null, selected = null, shownId = null, clockOffset = 0;
+let previewTimer = null, lastPreview = null;
+
+const $ = (id) => document.getElementById(id);
+function el(tag, attrs = {}, ...children) {
+  const e = document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs)) {
+    if (k === "class") e.className = v;
+    else if (k === "dataset") Object.assign(e.dataset, v);
+    else e.setAttribute(k, v);
+  }
+  for (const c of children) e.append(c instanceof Node ? c : document.createTextNode(String(c)));
+  return e;
+}
+
+function connect() {
+  const proto = location.protocol === "https:" ? "wss" : "ws";
+  ws = new WebSocket(`${proto}://${location.host}/ws?token=${encodeURIComponent(token)}`);
+  ws.onopen = () => { $("conn").textContent = "connected"; $("conn").className = "conn on"; };
+  ws.onclose = () => {
+    $("conn").textContent = "disconnected: retrying"; $("conn").className = "conn off";
+    setTimeout(connect, 1000);
+  };
+  ws.onmessage = (ev) => {
+    let msg;
+    try { msg = JSON.parse(ev.data); } catch { return; }
+    if (msg.type === "state") onState(msg);
+    else if (msg.type === "preview") onPreview(msg);
+    else if (msg.type === "answered") { $("send-result").textContent = "sent: " + msg.text; }
+    else if (msg.type === "error") { $("send-result").textContent = msg.error; }
+  };
+}
+
+function send(obj) {
+  if (ws && ws.readyState === WebSocket.OPEN) ws.send(JSON.stringify(obj));
+}
+
+function onState(s) {
+  state = s;
+  clockOffset = s.now - Date.now() / 1000;
+  const pending = s.questions.filter((q) => q.state === "pending");
+  if (!selected || !s.questions.some((q) => q.id === selected)) selected = pending.length ? pending[0].id : null;
+  $("pending-count").textContent = pending.length ? `${pending.length} waiting` : "";
+  renderQueue(s.questions);
+  renderQuestion(s.questions.find((q) => q.id === selected) || null);
+  renderEpisodes(s.episodes);
+  renderMemory(s.memory);
+}
+
+function renderQueue(questions) {
+  const ol = $("queue");
+  ol.replaceChildren();
+  const pending = questions.filter((q) => q.state === "pending");
+  $("queue-empty").hidden = pending.length > 0;
+  for (const q of pending) {
+    const li = el("li", {class: "question" + (q.id === selected ? " selected" : ""), dataset: {id: q.id}},
+      el("span", {class: "q-task"}, `${q.task} · step ${q.step}`),
+      el("span", {class: "q-reason"}, q.reason),
+      el("span", {class: "left", dataset: {deadline: q.deadline}}));
+    li.addEventListener("click", () => { selected = q.id; onState(state); });
+    ol.append(li);
+  }
+}
+
+function renderQuestion(q) {
+  const box = $("question");
+  if (!q) { box.hidden = true; shownId = null; return; }
+  box.hidden = false;
+  const fresh = q.id !== shownId;
+  if (fresh) {
+    shownId = q.id;
+    lastPreview = null;
+    $("answer").value = "";
+    $("send-result").textContent = "";
+    $("q-title").textContent = `${q.task} — episode ${q.episode}, step ${q.step}`;
+    $("q-why").textContent = q.why || q.reason;
+    const meta = [`mode entropy ${Number(q.entropy).toFixed(2)}`];
+    if (q.description) meta.push(`description in force: “${q.description}”`);
+    $("q-meta").textContent = meta.join(" · ");
+    $("q-error").hidden = !q.error;
+    $("q-error").textContent = q.error ? `your last answer was not accepted: ${q.error}` : "";
+    renderImages(q);
+    renderProposal(q.proposal);
+    renderPreview(null);
+    if (q.proposal && q.state === "pending") { $("answer").value = q.proposal.text; setTimeout(onInput, 0); }
+  }
+  $("q-countdown").dataset.deadline = q.deadline;
+  $("q-countdown").dataset.asked = q.asked_at;
+  const st = $("q-status");
+  if (q.state === "pending") { st.hidden = true; }
+  else {
+    st.hidden = false;
+    st.className = "status " + q.state;
+    st.textContent = q.state === "answered" ? `answered by ${q.answered_by}: ${q.answer}`
+      : `timed out: the robot went on with “${q.answer}”`;
+  }
+  const open = q.state === "pending";
+  $("answer").disabled = !open;
+  updateSend();
+}
+
+function renderImages(q) {
+  const cams = $("cameras");
+  cams.replaceChildren();
+  for (const cam of q.cameras || []) {
+    const stage = el("div", {class: "stage"});
+    const img = el("img", {src: cam.src, alt: `${cam.camera} camera`, width: cam.w * 3, height: cam.h * 3});
+    stage.append(img);
+    for (const layer of cam.layers) {
+      const m = el("div", {class: "layer", dataset: {label: layer.label}});
+      m.style.webkitMaskImage = m.style.maskImage = `url("${layer.src}")`;
+      stage.append(m);
+      const tag = el("span", {class: "tag", dataset: {label: layer.label}}, layer.label);
+      tag.style.left = `${(layer.cx * 100).toFixed(1)}%`;
+      tag.style.top = `${(layer.cy * 100).toFixed(1)}%`;
+      stage.append(tag);
+    }
+    cams.append(el("figure", {}, stage, el("figcaption", {}, cam.camera +
+      (cam.layers.length ? "" : " (no segmentation for this step)"))));
+  }
+  const cands = $("candidates");
+  cands.replaceChildren();
+  for (const c of q.candidates || []) {
+    cands.append(el("figure", {class: "candidate"},
+      el("img", {src: c.src, alt: `retrieved ID frame ${c.rank}`, width: 144, height: 144}),
+      el("figcaption", {}, `#${c.rank}` + (c.mode === null ? "" : ` · mode ${c.mode}`))));
+  }
+  if (!(q.candidates || []).length) cands.append(el("p", {class: "muted"}, "no ID frames with this question"));
+  chips($("in-view"), "in view:", q.vocab.in_view, "ood");
+  chips($("id-labels"), "ID labels:", q.vocab.id, "id");
+}
+
+function chips(where, title, labels, side) {
+  where.replaceChildren(el("span", {class: "muted"}, title));
+  for (const lb of labels) where.append(el("span", {class: `chip ${side}`, dataset: {label: lb}}, lb));
+}
+
+function renderProposal(p) {
+  $("proposal").hidden = !p;
+  if (!p) return;
+  $("proposal-text").textContent = p.text;
+  $("proposal-why").textContent = `(${Math.round(100 * p.confidence)} %: ${p.why})`;
+}
+
+function renderPreview(msg) {
+  const box = $("preview");
+  box.replaceChildren();
+  document.querySelectorAll(".paired").forEach((n) => { n.classList.remove("paired"); n.style.removeProperty("--c"); });
+  if (!msg) return;
+  const r = msg.result;
+  if (!r.ok) {
+    box.className = "preview bad";
+    box.append(el("div", {class: "perror"}, r.error), el("pre", {class: "help"}, r.help));
+    return;
+  }
+  box.className = "preview good";
+  if (r.mapped) box.append(el("div", {class: "mapped"}, "Understood as the template:"), el("pre", {class: "template"}, r.text));
+  if (r.pass) box.append(el("div", {}, "pass: no refinement, the robot keeps what it has"));
+  r.pairs.forEach((p, i) => {
+    const c = PAIR_COLOURS[i % PAIR_COLOURS.length];
+    const row = el("div", {class: "pair", dataset: {ood: p.ood, id: p.id}},
+      el("span", {class: "chip ood"}, p.ood), " ⇄ ", el("span", {class: "chip id"}, p.id),
+      el("span", {class: "muted"}, ` ${p.kinds.join(", ")}` + (p.in_view ? "" : " (not in view)")));
+    row.style.setProperty("--c", c);
+    box.append(row);
+    for (const n of document.querySelectorAll("#cameras .layer, #cameras .tag, #in-view .chip")) {
+      if (n.dataset.label === p.ood) { n.classList.add("paired"); n.style.setProperty("--c", c); }
+    }
+    for (const n of document.querySelectorAll("#id-labels .chip")) {
+      if (n.dataset.label === p.id) { n.classList.add("paired"); n.style.setProperty("--c", c); }
+    }
+  });
+}
+
+function onPreview(msg) {
+  if (msg.id !== shownId || msg.text !== $("answer").value) return; // stale
+  lastPreview = msg;
+  renderPreview(msg);
+  updateSend();
+}
+
+function updateSend() {
+  const q = state && state.questions.find((x) => x.id === shownId);
+  const btn = $("send");
+  const r = lastPreview && lastPreview.text === $("answer").value ? lastPreview.result : null;
+  btn.disabled = !(q && q.state === "pending" && r && r.ok);
+  btn.textContent = r && r.ok && r.mapped ? `Send as: ${r.text.replace(/\n/g, "; ")}` : "Send";
+}
+
+function suggest() {
+  const q = state && state.questions.find((x) => x.id === shownId);
+  const box = $("suggestions");
+  box.replaceChildren();
+  if (!q) return;
+  const text = $("answer").value;
+  const line = text.split(/[\n;]/).pop().replace(/^\s+/, "");
+  const low = line.toLowerCase();
+  let options;
+  const m = low.match(/^(match|overlap|align .+? of) (.*)$/);
+  if (m && / (with|to|onto) /.test(m[2] + " ")) {
+    const after = m[2].split(/ (?:with|to|onto) /).pop();
+    options = q.vocab.id.filter((l) => l.startsWith(after)).map((l) => line.slice(0, line.length - after.length) + l);
+  } else if (m) {
+    const after = m[2];
+    const ood = [...q.vocab.in_view, ...q.vocab.ood.filter((l) => !q.vocab.in_view.includes(l))];
+    options = ood.filter((l) => l.startsWith(after)).slice(0, 6).map((l) => `${m[1]} ${l} with `);
+  } else {
+    options = TEMPLATES.filter((t) => t.startsWith(low) && t !== low);
+  }
+  for (const o of options.slice(0, 8)) {
+    const b = el("button", {type: "button", class: "chip suggestion"}, o.trim() || o);
+    b.addEventListener("click", () => {
+      $("answer").value = text.slice(0, text.length - line.length) + o;
+      $("answer").focus();
+      onInput();
+    });
+    box.append(b);
+  }
+}
+
+function onInput() {
+  suggest();
+  updateSend();
+  clearTimeout(previewTimer);
+  const text = $("answer").value;
+  if (!text.trim()) { renderPreview(null); return; }
+  previewTimer = setTimeout(() => send({op: "preview", id: shownId, text}), 120);
+}
+
+function renderEpisodes(episodes) {
+  const box = $("episodes");
+  box.replaceChildren();
+  for (const ep of episodes) {
+    const head = el("div", {class: "ep-head"}, `${ep.task}${ep.condition ? "/" + ep.condition : ""} · ${ep.id}`);
+    const d = el("div", {class: "episode", dataset: {id: ep.id}}, head);
+    const ol = el("ol", {});
+    for (const row of ep.questions) {
+      ol.append(el("li", {class: row.state}, `step ${row.step} (${row.reason}): `,
+        el("span", {class: "a"}, row.state === "pending" ? "waiting…" : row.answer),
+        row.answered_by ? el("span", {class: "muted"}, ` — ${row.answered_by}`) : ""));
+    }
+    d.append(ol);
+    if (ep.outcome) {
+      const o = ep.outcome;
+      d.append(el("div", {class: "outcome " + (o.success ? "success" : "failure")},
+        `${o.success ? "success" : "failure"} after ${o.steps} steps` + (o.reason ? ` (${o.reason})` : "")));
+    } else d.append(el("div", {class: "outcome running"}, "running…"));
+    box.append(d);
+  }
+  if (!episodes.length) box.append(el("p", {class: "muted"}, "No episode yet."));
+}
+
+function renderMemory(entries) {
+  $("memory-off").hidden = entries !== null;
+  const table = $("memory");
+  table.hidden = entries === null;
+  if (entries === null) return;
+  const body = table.tBodies[0];
+  if (document.activeElement && body.contains(document.activeElement)) return; // do not wipe an edit
+  body.replaceChildren();
+  for (const e of entries) {
+    const input = el("input", {value: e.description, "aria-label": `description of ${e.obj}`});
+    const save = el("button", {type: "button"}, "save");
+    save.addEventListener("click", () => send({op: "remember", task: e.task, obj: e.obj, description: input.value}));
+    const forget = el("button", {type: "button"}, "forget");
+    forget.addEventListener("click", () => send({op: "forget", task: e.task, obj: e.obj}));
+    body.append(el("tr", {dataset: {obj: e.obj}}, el("td", {}, e.task), el("td", {}, e.obj),
+      el("td", {}, input), el("td", {}, String(e.uses)), el("td", {}, save, forget)));
+  }
+}
+
+function tick() {
+  const now = Date.now() / 1000 + clockOffset;
+  for (const n of document.querySelectorAll("[data-deadline]")) {
+    const left = Math.max(0, Number(n.dataset.deadline) - now);
+    const target = n.classList.contains("countdown") ? n.querySelector(".left") : n;
+    target.textContent = `${Math.ceil(left)} s left`;
+    if (n.classList.contains("countdown")) {
+      const total = Math.max(1, Number(n.dataset.deadline) - Number(n.dataset.asked));
+      n.querySelector(".bar").style.width = `${(100 * left / total).toFixed(1)}%`;
+    }
+  }
+}
+
+document.addEventListener("DOMContentLoaded", () => {
+  $("answer").addEventListener("input", onInput);
+  $("answer").addEventListener("keydown", (ev) => {
+    if (ev.key === "Enter" && (ev.ctrlKey || ev.metaKey)) { ev.preventDefault(); $("answer-form").requestSubmit(); }
+  });
+  $("answer-form").addEventListener("submit", (ev) => {
+    ev.preventDefault();
+    const r = lastPreview && lastPreview.text === $("answer").value ? lastPreview.result : null;
+    if (!r || !r.ok) return; // an unparseable answer is not sent
+    send({op: "answer", id: shownId, text: r.text});
+  });
+  $("proposal-use").addEventListener("click", () => {
+    $("answer").value = $("proposal-text").textContent;
+    onInput();
+  });
+  setInterval(tick, 250);
+  connect();
+});

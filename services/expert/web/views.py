@@ -1,0 +1,142 @@
+"""What the console shows of a question, as JSON-ready data: images as PNG data URLs, the
+segmentation as one alpha mask per label (the browser tints and highlights them), the label
+vocabularies the answer is parsed against, and the live preview of an answer.
+
+Vocabularies are the matcher's: OOD labels are every catalogue label but the background and the
+table, ID labels the robot, the task's fixture and the objects of the task's ID conditions (what the
+matcher's mask index holds). A preview parses with :func:`aba_proto.language.parse` against them,
+so what it accepts is what the matcher accepts.
+"""
+
+from __future__ import annotations
+
+import base64
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+from aba.domain.catalog import FIXTURES, NON_MASK_LABELS, Catalog, default_catalog
+from aba_proto import FeedbackRequest
+from aba_proto.language import TEMPLATES_HELP, LanguageError, parse, render
+
+from .plain import to_template
+
+#: why the robot asks, in words (FeedbackRequest.reason → text)
+REASONS = {
+    "no-description": "no description yet: the scene is OOD and the robot has no correspondence for it",
+    "high-entropy": "the retrieved ID frames disagree (their behaviour modes' entropy is above the threshold): "
+                    "refine the description",
+    "unparseable": "the last answer was not understood",
+    "shadow": "a baseline records what ABA would have retrieved (not counted as feedback)",
+}
+
+
+def png_data_url(img: np.ndarray) -> str:
+    """(H, W, 3) RGB or (H, W, 4) RGBA uint8 → ``data:image/png;base64,…``."""
+    arr = np.ascontiguousarray(img, dtype=np.uint8)
+    if arr.ndim == 3 and arr.shape[2] == 3:
+        arr = cv2.cvtColor(arr, cv2.COLOR_RGB2BGR)
+    elif arr.ndim == 3 and arr.shape[2] == 4:
+        arr = cv2.cvtColor(arr, cv2.COLOR_RGBA2BGRA)
+    ok, buf = cv2.imencode(".png", arr)
+    if not ok:
+        raise ValueError(f"cannot encode an image of shape {img.shape} as PNG")
+    return "data:image/png;base64," + base64.b64encode(buf.tobytes()).decode("ascii")
+
+
+def mask_layers(segmentation: np.ndarray, table: Mapping[int, str]) -> list[dict[str, Any]]:
+    """One layer per labelled segment of a (H, W) uint8 id image (not background or table): the
+    label, an alpha-only PNG of its pixels, its centroid and area as fractions of the image."""
+    seg = np.asarray(segmentation)
+    h, w = seg.shape
+    out = []
+    for i in np.unique(seg):
+        label = table.get(int(i), f"#{int(i)}")
+        if label in NON_MASK_LABELS:
+            continue
+        mask = seg == i
+        ys, xs = np.nonzero(mask)
+        rgba = np.zeros((h, w, 4), np.uint8)
+        rgba[mask] = (255, 255, 255, 255)
+        out.append({"label": label, "src": png_data_url(rgba), "cx": float(xs.mean() + 0.5) / w,
+                    "cy": float(ys.mean() + 0.5) / h, "area": float(mask.mean())})
+    return out
+
+
+@dataclass(frozen=True)
+class Vocabulary:
+    """The labels an answer is parsed against, and those in view."""
+
+    ood: tuple[str, ...]
+    id: tuple[str, ...]
+    in_view: tuple[str, ...]
+
+    def as_json(self) -> dict[str, list[str]]:
+        return {"ood": list(self.ood), "id": list(self.id), "in_view": list(self.in_view)}
+
+
+def _vocabularies(catalog: Catalog, task: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    ood = tuple(v for v in catalog.labels().values() if v not in NON_MASK_LABELS)
+    ids = ["robot", FIXTURES.get(task, "")]
+    for cond in catalog.id_conditions(task):
+        ids.append(catalog.object(cond.object).label)
+    return ood, tuple(dict.fromkeys(x for x in ids if x))
+
+
+def vocabulary(req: FeedbackRequest, catalog: Catalog | None = None) -> Vocabulary:
+    """The matcher's vocabularies for ``req.task`` (module docstring) and the labels in view."""
+    try:
+        ood, ids = _vocabularies(catalog or default_catalog(), req.task)
+    except Exception:  # an unknown task: no vocabulary, labels kept as written
+        ood, ids = (), ()
+    named = [n for n in req.label_names if n and n not in NON_MASK_LABELS]  # the sim's own table (user objects too)
+    ood = tuple(dict.fromkeys([*ood, *named, *req.labels]))
+    return Vocabulary(ood, ids, tuple(req.labels))
+
+
+def preview(text: str, vocab: Vocabulary) -> dict[str, Any]:
+    """Parse ``text`` as the matcher would. ``ok``: it parses (``text`` the canonical template
+    text, ``pairs`` what it pairs); else, when a plain sentence maps onto the templates, ``ok``
+    with ``mapped`` and the template text to confirm; else ``error`` (the parser's first line) and
+    ``help`` (the accepted forms and known labels)."""
+    ood, ids = (list(vocab.ood) or None), (list(vocab.id) or None)
+    try:
+        corr = parse(text, ood, ids)
+        mapped = ""
+    except LanguageError as exc:
+        template = to_template(text, vocab.ood, vocab.id, vocab.in_view)
+        corr = None
+        if template is not None:
+            try:
+                corr, mapped = parse(template, ood, ids), template
+            except LanguageError:
+                corr = None
+        if corr is None:
+            first, _, rest = str(exc).partition("\n")
+            return {"ok": False, "error": first, "help": rest.strip() or TEMPLATES_HELP}
+    pairs = []
+    for ood_label, id_label in corr.pairs:
+        kinds = [f.kind for f in corr.features if (f.ood_label, f.id_label) == (ood_label, id_label)]
+        pairs.append({"ood": ood_label, "id": id_label, "kinds": kinds, "in_view": ood_label in vocab.in_view})
+    return {"ok": True, "pass": corr.is_pass, "text": mapped or text.strip(), "canonical": render(corr),
+            "mapped": bool(mapped), "pairs": pairs}
+
+
+def question_view(req: FeedbackRequest, segmentation: Mapping[str, np.ndarray] | None,
+                  table: Mapping[int, str], vocab: Vocabulary) -> dict[str, Any]:
+    """The images of a question: each camera with its label layers (when the segmentation of that
+    step is known), and the retrieved ID frames with their behaviour modes."""
+    cams = []
+    for cam, img in req.images.items():
+        seg = (segmentation or {}).get(cam)
+        layers = mask_layers(seg, table) if seg is not None and seg.shape == img.shape[:2] else []
+        cams.append({"camera": cam, "src": png_data_url(img), "w": int(img.shape[1]), "h": int(img.shape[0]),
+                     "layers": layers})
+    modes: Sequence[Any] = req.candidate_modes.tolist() if req.candidate_modes is not None else []
+    cands = [{"src": png_data_url(img), "rank": i + 1, "mode": int(modes[i]) if i < len(modes) else None}
+             for i, img in enumerate(req.candidate_images)]
+    return {"cameras": cams, "candidates": cands, "vocab": vocab.as_json(),
+            "why": REASONS.get(req.reason, req.reason)}

@@ -1,0 +1,181 @@
+"""The web console in-process: plain sentences onto the templates, the live preview, first answer
+wins, the gateway's timeout, the token on every request and socket, malformed socket messages."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from starlette.testclient import TestClient
+from starlette.websockets import WebSocketDisconnect
+
+from aba_proto import EpisodeSummary, FeedbackRequest
+from services.expert.__main__ import expert_argv
+from services.expert.web.app import make_app
+from services.expert.web.console import AnswerRefused, Console
+from services.expert.web.plain import to_template
+from services.expert.web.service import parse_http
+from services.expert.web.views import mask_layers, preview, vocabulary
+
+TOKEN = "t0ken-for-tests"
+
+
+def _req(rid: str = "q1", labels: tuple[str, ...] = ("pencil",), task: str = "object-in-cup") -> FeedbackRequest:
+    img = np.zeros((8, 8, 3), np.uint8)
+    seg = np.zeros((8, 8), np.uint8)
+    seg[2:5, 1:7] = 12  # pencil in the catalogue's label table
+    seg[6:, :] = 2  # robot
+    names = ["background", "table", "robot", "wiper", "mug", "crumpled paper", "m&ms", "doritos", "crumpled napkin",
+             "thumb tacks", "pen", "marker", "pencil"]
+    return FeedbackRequest(rid, "ep1", 3, task, "no-description", images={"front": img, "wrist": img},
+                           candidate_images=[img, img], candidate_modes=np.array([0, 1], np.int32),
+                           labels=list(labels), segmentation={"front": seg}, label_names=names)
+
+
+def _asked(console: Console, req: FeedbackRequest) -> tuple[threading.Thread, list]:
+    out: list = []
+
+    def ask() -> None:
+        try:
+            out.append(console.answer(req))
+        except Exception as exc:
+            out.append(exc)
+
+    t = threading.Thread(target=ask, daemon=True)
+    t.start()
+    deadline = time.monotonic() + 5
+    while not any(q["id"] == req.request_id for q in console.snapshot()["questions"]):
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    return t, out
+
+
+@pytest.mark.parametrize(("sentence", "template"), [
+    ("the pencil works like the pen", "match pencil with pen"),
+    ("The pen works like the pencils", "match pencil with pen"),  # the OOD object is the one in view
+    ("use the pencil as a marker and align the left edges", "match pencil with marker\nalign left edge"),
+    ("overlap the pencil with the pen", "overlap pencil with pen"),
+    ("looks fine, keep going", "pass"),
+    ("the crayon works like the pen", None),  # no known OOD label: not mapped
+    ("I have no opinion on the pen", None),
+])
+def test_plain_sentences_map_onto_the_templates(sentence: str, template: str | None) -> None:
+    v = vocabulary(_req())
+    assert to_template(sentence, v.ood, v.id, v.in_view) == template
+
+
+def test_preview_pairs_maps_or_gives_the_parsers_error() -> None:
+    v = vocabulary(_req())
+    p = preview("match pencil with pen; align left edge", v)
+    assert p["ok"] and not p["mapped"] and p["pairs"] == [{"ood": "pencil", "id": "pen", "kinds": ["overlap", "left"],
+                                                           "in_view": True}]
+    p = preview("pencils work like pens", v)
+    assert p["ok"] and p["mapped"] and p["text"] == "match pencil with pen"
+    p = preview("match pencil with crayon", v)
+    assert not p["ok"] and "unknown ID label 'crayon'" in p["error"] and "match <ood label> with <id label>" in p["help"]
+    assert "pen" in v.id and "marker" in v.id and "pencil" not in v.id
+
+
+def test_mask_layers_name_the_segments_and_leave_out_background() -> None:
+    req = _req()
+    layers = mask_layers(req.segmentation["front"], dict(enumerate(req.label_names)))
+    assert [x["label"] for x in layers] == ["robot", "pencil"]
+    pencil = layers[1]
+    assert pencil["src"].startswith("data:image/png;base64,") and abs(pencil["cy"] - 3.5 / 8) < 1e-6
+
+
+def test_first_answer_wins_and_bad_answers_are_refused() -> None:
+    console = Console(timeout_s=10)
+    t, out = _asked(console, _req())
+    with pytest.raises(AnswerRefused, match="does not parse"):
+        console.submit("q1", "match pencil with crayon")
+    with pytest.raises(AnswerRefused, match="confirm its template text"):
+        console.submit("q1", "the pencil works like the pen")  # a plain sentence is confirmed first
+    with pytest.raises(AnswerRefused, match="no question"):
+        console.submit("nope", "pass")
+    assert console.submit("q1", "match pencil with pen", "alice") == "match pencil with pen"
+    with pytest.raises(AnswerRefused, match="already answered by alice"):
+        console.submit("q1", "pass", "bob")
+    t.join(5)
+    assert out == ["match pencil with pen"]
+    q = console.snapshot()["questions"][0]
+    assert q["state"] == "answered" and q["answered_by"] == "alice" and "cameras" not in q
+
+
+def test_a_question_nobody_answers_times_out_and_a_late_answer_is_refused() -> None:
+    console = Console(timeout_s=0.3)
+    t, out = _asked(console, _req())
+    t.join(5)
+    assert isinstance(out[0], TimeoutError)
+    assert console.snapshot()["questions"][0]["state"] == "timed-out"
+    with pytest.raises(AnswerRefused, match="timed-out"):
+        console.submit("q1", "match pencil with pen")
+
+
+def test_episode_outcome_is_kept_with_its_questions() -> None:
+    console = Console(timeout_s=5)
+    t, _ = _asked(console, _req())
+    console.submit("q1", "match pencil with pen")
+    t.join(5)
+    console.on_episode(EpisodeSummary("ep1", "object-in-cup", "pencil", 7, 120, {"A": True}, True))
+    ep = console.snapshot()["episodes"][0]
+    assert ep["outcome"]["success"] and ep["questions"][0]["answer"] == "match pencil with pen"
+
+
+def test_every_request_and_socket_needs_the_token() -> None:
+    client = TestClient(make_app(Console(timeout_s=5), TOKEN))
+    for path in ("/", "/api/state", "/static/console.js", "/static/../service.py"):
+        assert client.get(path).status_code == 401, path
+    assert client.get("/?token=wrong").status_code == 401
+    assert client.get("/api/state", headers={"Authorization": f"Bearer {TOKEN}"}).status_code == 200
+    with pytest.raises(WebSocketDisconnect), client.websocket_connect("/ws"):
+        pass
+    page = client.get(f"/?token={TOKEN}")
+    assert page.status_code == 200 and "ABA expert console" in page.text
+    assert client.get("/static/console.js").status_code == 200  # the cookie the page set
+    assert client.get("/static/nothing.js").status_code == 404
+
+
+def test_socket_previews_answers_and_survives_malformed_messages() -> None:
+    console = Console(timeout_s=10)
+    client = TestClient(make_app(console, TOKEN))
+    t, out = _asked(console, _req())
+    with client.websocket_connect(f"/ws?token={TOKEN}") as a, client.websocket_connect(f"/ws?token={TOKEN}") as b:
+        assert a.receive_json()["type"] == "state" and b.receive_json()["type"] == "state"
+        for bad in ("{not json", "[1, 2]", '{"op": "launch"}', '{"op": "answer", "id": 3}', "x" * 70000):
+            a.send_text(bad)
+            reply = a.receive_json()
+            assert reply["type"] == "error" and reply["error"], bad
+        a.send_json({"op": "preview", "id": "q1", "text": "the pencil works like the pen"})
+        reply = a.receive_json()
+        assert reply["result"]["mapped"] and reply["result"]["text"] == "match pencil with pen"
+        a.send_json({"op": "answer", "id": "q1", "text": "<script>alert(1)</script>"})
+        assert "does not parse" in a.receive_json()["error"]
+        a.send_json({"op": "answer", "id": "q1", "text": "match pencil with pen"})
+        replies = [a.receive_json() for _ in range(2)]
+        assert {"type": "answered", "id": "q1", "text": "match pencil with pen"} in replies
+        while True:  # b is pushed the answered state
+            snap = b.receive_json()
+            if snap["type"] == "state" and snap["questions"][0]["state"] == "answered":
+                break
+        b.send_json({"op": "answer", "id": "q1", "text": "pass"})
+        reply = b.receive_json()
+        while reply["type"] == "state":  # more pushes may come first
+            reply = b.receive_json()
+        assert "already answered" in reply["error"]
+    t.join(5)
+    assert out == ["match pencil with pen"]
+
+
+def test_flags() -> None:
+    assert expert_argv(["--mode", "web", "--http", ":0"]) == ["--expert", "web", "--http", ":0"]
+    assert expert_argv(["--mode=web"]) == ["--expert", "web"]
+    assert expert_argv(["--mode", "peer"]) == ["--mode", "peer"]
+    assert parse_http("127.0.0.1:8765") == ("127.0.0.1", 8765)
+    assert parse_http(":0") == ("127.0.0.1", 0)
+    assert parse_http("[::1]:80") == ("::1", 80)
+    for bad in ("nope", "1.2.3.4:99999", "host:"):
+        with pytest.raises(ValueError, match="--http"):
+            parse_http(bad)
