@@ -27,7 +27,7 @@ SCHEMA_VERSION = 1
 _TABLE = "correspondences"
 
 
-class MemoryFileError(RuntimeError):
+class MemoryFileError(ValueError):
     """The memory file cannot be opened or read; the message names it and what to do."""
 
 

@@ -7,7 +7,15 @@ Within an episode the k-th request in the current phase gets the first k+1 lines
 ``say`` list (each new question adds a refinement); after a refused answer (``request.error``)
 it rephrases: the next line of the list on its own; a phase (``from_step``) replaces the list
 from that control step on. An ID object gets the identity ``match X with X``; with no known
-object in view the oracle says ``pass``. File format: ``services/expert/correspondences.toml``.
+object in view the oracle says ``pass``. A request that already carries some of the entry's
+lines as its description in force (``request.description``, e.g. one the gateway's memory gave)
+is answered with the next line added, as a person reading it would. File format:
+``services/expert/correspondences.toml``.
+
+With ``confirm_proposals`` the oracle plays a person shown the gateway's proposal: it confirms
+it (answers the proposal's text) only when the proposal pairs the object with the ID object its
+file names (``corresponds_to``; the identity for an ID object), and otherwise answers as usual
+(the person edits the text); ``confirmed`` and ``rejected`` count the two.
 """
 
 from __future__ import annotations
@@ -17,12 +25,15 @@ from collections import Counter
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
 
 from aba_proto import FeedbackRequest
 from aba_proto.language import LanguageError, parse
+
+if TYPE_CHECKING:
+    from .proposals import Proposal
 
 
 class ExpertFileError(ValueError):
@@ -123,11 +134,44 @@ class OracleExpert:
 
     name = "oracle"
 
-    def __init__(self, correspondences: Correspondences) -> None:
+    def __init__(self, correspondences: Correspondences, confirm_proposals: bool = False) -> None:
         self.table = correspondences
+        self.confirm_proposals = confirm_proposals
         self.asked: Counter[tuple[str, str, int]] = Counter()  # (episode, label, phase) → answers given
+        self.confirmed = 0  # proposals accepted (confirm_proposals)
+        self.rejected = 0  # proposals answered with the oracle's own text instead
 
-    def answer(self, req: FeedbackRequest) -> str:
+    def expected_id_object(self, task: str, label: str) -> str | None:
+        """The ID object the file pairs ``label`` with in ``task`` (itself for an ID object), or None."""
+        entry = self.table.objects.get(label)
+        if entry is not None and entry.task == task:
+            return entry.corresponds_to
+        return label if label in self.table.id_labels.get(task, ()) else None
+
+    def accepts(self, task: str, proposal: Proposal) -> bool:
+        """Does ``proposal`` pair its object with the ID object the file names?"""
+        try:
+            pairs = parse(proposal.text).pairs
+        except LanguageError:
+            return False
+        want = self.expected_id_object(task, proposal.ood_object)
+        return want is not None and pairs == ((proposal.ood_object, want),)
+
+    def answer(self, req: FeedbackRequest, proposal: Proposal | None = None) -> str:
+        if self.confirm_proposals and proposal is not None and not req.error:
+            if self.accepts(req.task, proposal):
+                self.confirmed += 1
+                self._count(req, proposal.ood_object)
+                return proposal.text
+            self.rejected += 1
+        return self._own_answer(req)
+
+    def _count(self, req: FeedbackRequest, label: str) -> None:
+        entry = self.table.objects.get(label)
+        if entry is not None and entry.task == req.task:
+            self.asked[(req.episode_id, label, entry.lines_at(req.step)[0])] += 1
+
+    def _own_answer(self, req: FeedbackRequest) -> str:
         seen = [lbl for lbl in req.labels if lbl]
         for label in seen:
             entry = self.table.objects.get(label)
@@ -138,8 +182,18 @@ class OracleExpert:
                 self.asked[key] += 1
                 if req.error:  # the last answer was refused: rephrase, i.e. say the next line on its own
                     return lines[min(n, len(lines) - 1)]
+                n = max(n, _lines_given(lines, req.description))
                 return "\n".join(lines[: min(n + 1, len(lines))])
         for label in seen:
             if label in self.table.id_labels.get(req.task, ()):
                 return f"match {label} with {label}"
         return "pass"
+
+
+def _lines_given(lines: tuple[str, ...], description: str) -> int:
+    """How many of ``lines``, from the first, the description in force already says."""
+    said = [ln.strip() for ln in description.splitlines() if ln.strip()]
+    n = 0
+    while n < min(len(lines), len(said)) and said[n] == lines[n]:
+        n += 1
+    return n

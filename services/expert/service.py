@@ -14,11 +14,25 @@ A backend that fails instead of answering (a terminal whose input closed) gets t
 Bounded: besides the service's own query slots (``--workers`` + ``--max-queued``, then ``busy``),
 the questions still waiting for the backend — those whose asker got the fallback included, as a
 person may still be typing — are at most as many; one more is answered ``busy``.
+
+Correspondence memory (``memory``, :mod:`.memory`): each answer that parses is remembered per
+task and for each object in view that it describes; a later ``no-description`` question about a
+remembered object is answered from memory at once (``FeedbackReply.expert == "memory"``) without
+asking anyone. The robot asks again when the retrieved set's mode entropy stays above its
+threshold (``high-entropy``), and that question goes to the backend. A remembered description the
+matcher then refuses (the next question carries ``error``) is forgotten. A memory that fails is
+logged and the question goes to the backend.
+
+Proposals (``proposer``, :mod:`.proposals`): a ``no-description`` question that memory does not
+answer gets a proposed description, given to a backend whose ``answer`` takes a ``proposal``
+(``answer(req, proposal)``) and returned in ``FeedbackReply.proposal``.
 """
 
 from __future__ import annotations
 
 import argparse
+import inspect
+import os
 import threading
 import time
 from collections import Counter
@@ -30,8 +44,11 @@ from aba.runtime.service import RequestError, Service
 from aba.runtime.transport import TransportConfig
 from aba_proto import FeedbackReply, FeedbackRequest
 from aba_proto.keys import SPEC
+from aba_proto.language import LanguageError, parse, resolve_label
 
+from .memory import CorrespondenceMemory, MemoryFileError
 from .oracle import OracleExpert, load_correspondences
+from .proposals import Proposal, Proposer, default_proposer
 from .terminal import TerminalExpert
 
 
@@ -40,8 +57,12 @@ class ExpertService(Service):
 
     def __init__(self, transport: TransportConfig, namespace: str = "sim0", instance_id: str | None = None,
                  backend: OracleExpert | TerminalExpert | None = None, timeout_s: float = 30.0,
-                 slow_ms: float = 0.0) -> None:
+                 slow_ms: float = 0.0, memory: CorrespondenceMemory | None = None,
+                 proposer: Proposer | None = None) -> None:
         super().__init__(transport, namespace, instance_id)
+        self.memory = memory  # None: nothing remembered
+        self.proposer = proposer  # None: no proposals
+        self._remembered: dict[str, tuple[str, tuple[str, ...], str]] = {}  # episode → (task, objects, text)
         self.slow_ms = float(slow_ms)  # fault injection: each answer takes this much longer (ms)
         self.backend = backend or OracleExpert(load_correspondences())
         self.timeout_s = timeout_s
@@ -53,11 +74,13 @@ class ExpertService(Service):
         self._backlog = threading.BoundedSemaphore(self.workers + self.max_queued)
         self._log = self.publisher(SPEC.expert_log)
         self.queryable(SPEC.expert_feedback, self._feedback)
+        if self.proposer is not None:  # the ID side of the proposals, built before the first question
+            threading.Thread(target=self.proposer.warm_up, name="expert-proposals", daemon=True).start()
 
     def extra_stats(self) -> dict[str, float]:
         return {"episodes": float(len(self.per_episode))}
 
-    def _submit(self, req: FeedbackRequest) -> Future[str]:
+    def _submit(self, req: FeedbackRequest, proposal: Proposal | None = None) -> Future[str]:
         """Ask the backend in a daemon thread (a person who never answers must not keep the process alive)."""
         future: Future[str] = Future()
         backlog = self._backlog
@@ -73,7 +96,10 @@ class ExpertService(Service):
                     try:
                         if self.slow_ms > 0:
                             time.sleep(self.slow_ms / 1e3)
-                        future.set_result(self.backend.answer(req))
+                        if proposal is not None and _takes_proposal(self.backend):
+                            future.set_result(self.backend.answer(req, proposal))  # type: ignore[call-arg]
+                        else:
+                            future.set_result(self.backend.answer(req))
                     except BaseException as exc:  # EOFError from a closed terminal included
                         future.set_exception(exc)
             finally:
@@ -85,7 +111,18 @@ class ExpertService(Service):
     def _feedback(self, req: FeedbackRequest | None) -> FeedbackReply:
         assert req is not None
         t0 = time.monotonic()
-        future = self._submit(req)  # RequestError "busy" when too many questions wait
+        if req.error:
+            self._forget_refused(req)
+        remembered = self._recall(req)
+        if remembered is not None:
+            _obj, text = remembered
+            self.stats["memory_answers"] += 1
+            self._log(req)
+            reply = FeedbackReply(req.request_id, text=text, expert="memory", latency_s=time.monotonic() - t0)
+            self._log(reply)
+            return reply
+        proposal = self._propose(req)
+        future = self._submit(req, proposal)  # RequestError "busy" when too many questions wait
         self.per_episode[req.episode_id] += 1
         self.stats["requests"] += 1
         self._log(req)
@@ -100,10 +137,95 @@ class ExpertService(Service):
             text, timed_out = (req.description or "pass"), True
             self.stats["backend_errors"] += 1
             self.rejects.reject(self.keys.expert_feedback, f"expert backend failed: {type(exc).__name__}: {exc}")
+        if not timed_out:
+            self._remember(req, text)
         reply = FeedbackReply(req.request_id, text=text, expert=self.backend.name, timed_out=timed_out,
-                              latency_s=time.monotonic() - t0)
+                              latency_s=time.monotonic() - t0, proposal=proposal.text if proposal else "")
         self._log(reply)
         return reply
+
+    def _described(self, req: FeedbackRequest, text: str) -> tuple[str, ...]:
+        """The objects in view that ``text`` describes (its OOD labels resolved against ``req.labels``)."""
+        try:
+            corr = parse(text)
+        except LanguageError:
+            return ()
+        out = []
+        for label in corr.ood_labels:
+            try:
+                out.append(resolve_label(label, req.labels))
+            except LanguageError:
+                continue
+        return tuple(dict.fromkeys(out))
+
+    def _recall(self, req: FeedbackRequest) -> tuple[str, str] | None:
+        """(object, description) the memory answers a ``no-description`` question with, or None."""
+        if self.memory is None or req.reason != "no-description" or req.error:
+            return None
+        try:
+            for obj in req.labels:
+                text = self.memory.recall(req.task, obj)
+                if text is not None:
+                    self.memory.mark_used(req.task, obj)
+                    self._remembered[req.episode_id] = (req.task, (obj,), text)
+                    return obj, text
+        except MemoryFileError as exc:
+            self.stats["memory_errors"] += 1
+            self.log.warning("correspondence memory failed, asking instead: %s", exc)
+        return None
+
+    def _remember(self, req: FeedbackRequest, text: str) -> None:
+        """Keep an answer that parses for each object in view it describes (``pass`` is not kept)."""
+        if self.memory is None or req.reason == "shadow":
+            return
+        objs = self._described(req, text)
+        try:
+            for obj in objs:
+                self.memory.remember(req.task, obj, text)
+        except MemoryFileError as exc:
+            self.stats["memory_errors"] += 1
+            self.log.warning("correspondence memory failed, not remembered: %s", exc)
+            return
+        except ValueError:  # does not parse, or pass: nothing to keep
+            return
+        if objs:
+            self._remembered[req.episode_id] = (req.task, objs, text)
+            while len(self._remembered) > 1000:  # episodes long over
+                self._remembered.pop(next(iter(self._remembered)))
+
+    def _forget_refused(self, req: FeedbackRequest) -> None:
+        """The matcher refused this episode's last answer: forget it where it is still remembered."""
+        last = self._remembered.pop(req.episode_id, None)
+        if self.memory is None or last is None:
+            return
+        task, objs, text = last
+        try:
+            for obj in objs:
+                if self.memory.recall(task, obj) == text:
+                    self.memory.forget(task, obj)
+                    self.stats["memory_forgotten"] += 1
+        except MemoryFileError as exc:
+            self.log.warning("correspondence memory failed: %s", exc)
+
+    def _propose(self, req: FeedbackRequest) -> Proposal | None:
+        """A proposal for a ``no-description`` question (None without a proposer, or on weak evidence)."""
+        if self.proposer is None or req.reason != "no-description" or req.error:
+            return None
+        try:
+            proposal = self.proposer.propose(req)
+        except Exception as exc:  # a proposal is a help: never a reason to fail the question
+            self.log.warning("no proposal for %s (%s: %s)", req.request_id, type(exc).__name__, exc)
+            return None
+        self.stats["proposals"] += int(proposal is not None)
+        return proposal
+
+
+def _takes_proposal(backend: object) -> bool:
+    """Does the backend's ``answer`` accept a ``proposal`` (``answer(req, proposal)``)?"""
+    try:
+        return "proposal" in inspect.signature(backend.answer).parameters  # type: ignore[attr-defined]
+    except (TypeError, ValueError, AttributeError):
+        return False
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
@@ -117,16 +239,51 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for an answer before the fallback")
     parser.add_argument("--slow-ms", type=float, default=0.0,
                         help="fault injection: each answer takes this many milliseconds longer")
+    parser.add_argument("--memory", type=Path, default=None, metavar="FILE",
+                        help="remember the descriptions given, per task and object, in this SQLite file (default: "
+                             f"for a person (terminal, web) {default_memory_path()}; for the oracle none)")
+    parser.add_argument("--no-memory", action="store_true", help="remember nothing (overrides --memory)")
+    parser.add_argument("--checkpoints", type=Path, default=Path("checkpoints"),
+                        help="checkpoints (one folder per task): their mask indexes are the ID side of proposals")
+    parser.add_argument("--no-proposals", action="store_true", help="propose no descriptions")
+    parser.add_argument("--confirm-proposals", action="store_true",
+                        help="the oracle confirms a proposal only when it matches its correspondence file, and "
+                             "otherwise answers its own text (to measure the proposals)")
+
+
+def default_memory_path() -> Path:
+    """Where a person's memory lives by default: ``$XDG_STATE_HOME/aba/expert-memory.sqlite``
+    (``~/.local/state/aba/...`` when unset), as a shell keeps its history."""
+    state = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
+    return Path(state) / "aba" / "expert-memory.sqlite"
+
+
+def memory_from_args(args: argparse.Namespace) -> CorrespondenceMemory | None:
+    """The memory the flags ask for (see ``--memory``); ``MemoryFileError`` names a bad file."""
+    if args.no_memory:
+        return None
+    path = args.memory if args.memory is not None else (default_memory_path() if args.expert != "oracle" else None)
+    return None if path is None else CorrespondenceMemory(path)
 
 
 def build(args: argparse.Namespace, transport: TransportConfig) -> ExpertService:
     if args.timeout <= 0 or args.slow_ms < 0:
         raise ValueError("--timeout must be > 0 and --slow-ms >= 0")
+    if args.confirm_proposals and (args.expert != "oracle" or args.no_proposals):
+        raise ValueError("--confirm-proposals is an oracle mode and needs proposals (no --no-proposals)")
+    memory = memory_from_args(args)
+    proposer = None if args.no_proposals else default_proposer(args.checkpoints)
     if args.expert == "web":
         from .web.service import WebExpertService  # the web stack only where it is used
 
-        return WebExpertService(transport, args.namespace, args.instance_id, timeout_s=args.timeout, http=args.http,
-                                slow_ms=args.slow_ms)
-    backend = TerminalExpert() if args.expert == "terminal" else OracleExpert(load_correspondences(args.expert_file))
-    return ExpertService(transport, args.namespace, args.instance_id, backend=backend, timeout_s=args.timeout,
-                         slow_ms=args.slow_ms)
+        svc: ExpertService = WebExpertService(transport, args.namespace, args.instance_id, timeout_s=args.timeout,
+                                              http=args.http, slow_ms=args.slow_ms)
+    else:
+        backend = (TerminalExpert() if args.expert == "terminal"
+                   else OracleExpert(load_correspondences(args.expert_file), confirm_proposals=args.confirm_proposals))
+        svc = ExpertService(transport, args.namespace, args.instance_id, backend=backend, timeout_s=args.timeout,
+                            slow_ms=args.slow_ms)
+    svc.memory, svc.proposer = memory, proposer
+    if memory is not None:
+        svc.log.info("correspondence memory: %s (%d entries)", memory.path or "in memory", len(memory.entries()))
+    return svc
