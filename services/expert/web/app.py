@@ -204,7 +204,8 @@ class WebServer:
         self.token = token or new_token()
         self.host = host
         config = uvicorn.Config(make_app(console, self.token), host=host, port=port, log_level="warning",
-                                ws="websockets-sansio", lifespan="off", access_log=False)
+                                ws="websockets-sansio", lifespan="off", access_log=False,
+                                timeout_graceful_shutdown=1)
         self.server = uvicorn.Server(config)
         self._thread = threading.Thread(target=self.server.run, name="expert-web", daemon=True)
 
@@ -235,4 +236,5 @@ class WebServer:
 
     def stop(self) -> None:
         self.server.should_exit = True
-        self._thread.join(timeout=5)
+        self._thread.join(timeout=3)
+        self.server.force_exit = True

@@ -48,7 +48,9 @@ function onState(s) {
   state = s;
   clockOffset = s.now - Date.now() / 1000;
   const pending = s.questions.filter((q) => q.state === "pending");
-  if (!selected || !s.questions.some((q) => q.id === selected)) selected = pending.length ? pending[0].id : null;
+  const current = s.questions.find((q) => q.id === selected);
+  // stay on a question answered elsewhere (it shows who answered) until another one waits
+  if (!current || (current.state !== "pending" && pending.length)) selected = pending.length ? pending[0].id : (current ? current.id : null);
   $("pending-count").textContent = pending.length ? `${pending.length} waiting` : "";
   renderQueue(s.questions);
   renderQuestion(s.questions.find((q) => q.id === selected) || null);
@@ -113,7 +115,7 @@ function renderImages(q) {
   cams.replaceChildren();
   for (const cam of q.cameras || []) {
     const stage = el("div", {class: "stage"});
-    const img = el("img", {src: cam.src, alt: `${cam.camera} camera`, width: cam.w * 3, height: cam.h * 3});
+    const img = el("img", {src: cam.src, alt: `${cam.camera} camera`, width: Math.round(cam.w * 2.5), height: Math.round(cam.h * 2.5)});
     stage.append(img);
     for (const layer of cam.layers) {
       const m = el("div", {class: "layer", dataset: {label: layer.label}});
@@ -131,7 +133,7 @@ function renderImages(q) {
   cands.replaceChildren();
   for (const c of q.candidates || []) {
     cands.append(el("figure", {class: "candidate"},
-      el("img", {src: c.src, alt: `retrieved ID frame ${c.rank}`, width: 144, height: 144}),
+      el("img", {src: c.src, alt: `retrieved ID frame ${c.rank}`, width: 104, height: 104}),
       el("figcaption", {}, `#${c.rank}` + (c.mode === null ? "" : ` · mode ${c.mode}`))));
   }
   if (!(q.candidates || []).length) cands.append(el("p", {class: "muted"}, "no ID frames with this question"));
