@@ -59,6 +59,7 @@ class SystemOptions:
     lambda_q: float | None = None  # the matcher's proprioceptive filter radius (m); None: the matcher's default
     restart: RestartPolicy = field(default_factory=RestartPolicy)  # supervision of a started system (on-failure)
     retry: RetryPolicy = field(default_factory=RetryPolicy)  # the control loop's retries of repeatable queries
+    expert_args: Sequence[str] = ()  # more flags for the expert gateway (e.g. --memory FILE --confirm-proposals)
 
 
 def check_inputs(task: str, conditions: Sequence[str], method_names: Sequence[str] = (),
@@ -105,7 +106,8 @@ class System:
         preload = [a for t in o.preload for a in ("--preload", t)] or ["--no-preload"]
         lq = [] if o.lambda_q is None else ["--lambda-q", str(o.lambda_q)]
         extra = {"policy": ck, "detector": ck, "sim": cat, "matcher": [*ck, *preload, *cat, *lq],
-                 "expert": ["--timeout", str(o.expert_timeout), *[a for f in o.expert_file for a in ("--expert-file", str(f))]]}
+                 "expert": ["--timeout", str(o.expert_timeout), *ck,
+                            *[a for f in o.expert_file for a in ("--expert-file", str(f))], *o.expert_args]}
         return default_specs(o.matchers, extra)
 
     def __enter__(self) -> System:
