@@ -63,7 +63,10 @@ def up(
     router: str | None = typer.Option(None, help="attach to an external zenohd (e.g. tcp/127.0.0.1:7447) instead of the embedded hub"),
     timeout: float = typer.Option(60.0, min=1.0, help="seconds to wait for every service to announce liveliness"),
     quiet: bool = typer.Option(False, "--quiet", help="do not stream the services' logs"),
-    expert: str = typer.Option("oracle", help="oracle: the simulated expert; none: answer yourself with `aba expert`"),
+    expert: str = typer.Option("oracle", help="oracle: the simulated expert; web: answer in the browser console "
+                               "(its URL is printed); none: answer yourself with `aba expert`"),
+    expert_http: str = typer.Option("127.0.0.1:8765", "--expert-http", metavar="HOST:PORT",
+                                    help="with --expert web: where the console listens (loopback by default)"),
     credentials: Path | None = typer.Option(None, help="with --router under access control: a folder of user:password "
                                             "files, one per role (robot, brain, expert); each service gets its role's"),
     tls_ca: Path | None = typer.Option(None, "--tls-ca", help="with a tls/ --router: the CA certificate (PEM) every "
@@ -72,20 +75,40 @@ def up(
 ) -> None:
     """Launch every service as its own process on loopback, stream their logs and restart one that
     exits (--restart); Ctrl-C stops all."""
-    if expert not in ("oracle", "none"):
-        raise typer.BadParameter("choose oracle or none", param_hint="--expert")
+    if expert not in ("oracle", "web", "none"):
+        raise typer.BadParameter("choose oracle, web or none", param_hint="--expert")
     signals = StopSignals()  # Ctrl-C / SIGTERM: a flag only (see aba.runtime.service.StopSignals)
-    specs = [s for s in default_specs(matchers) if not (expert == "none" and s.service == "expert")]
+    env, console_url = {}, ""
+    extra: dict[str, list[str]] = {}
+    if expert == "web":
+        import secrets
+
+        from services.expert.web.service import TOKEN_ENV, parse_http
+
+        try:
+            host, http_port = parse_http(expert_http)
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc), param_hint="--expert-http") from None
+        token = secrets.token_urlsafe(24)  # in the gateway's environment, not its command line; kept over restarts
+        env[TOKEN_ENV] = token
+        extra["expert"] = ["--expert", "web", "--http", expert_http]
+        shown = f"[{host}]" if ":" in host else host
+        console_url = (f"http://{shown}:{http_port}/?token={token}" if http_port else
+                       "see the expert's log line 'expert console: …' (--expert-http port 0)")
+    specs = [s for s in default_specs(matchers, extra) if not (expert == "none" and s.service == "expert")]
     if credentials is not None and router is None:
         raise typer.BadParameter("--credentials is for an external router: add --router", param_hint="--credentials")
     launcher = Launcher(namespace=namespace, port=port, specs=specs, router=router, credentials=credentials,
                         tls_ca=str(tls_ca) if tls_ca is not None else None,
-                        sink=None if quiet else _log_sink, restart=restart, on_event=_supervision_event)
+                        sink=None if quiet else _log_sink, restart=restart, on_event=_supervision_event, env=env)
     try:
         with launcher:
             console.print(f"[bold]hub[/] {launcher.endpoint} — starting {len(launcher.specs)} processes")
             launcher.wait_ready(timeout)
             console.print(_status_table(launcher))
+            if console_url:
+                console.print("[bold]expert console[/] ", end="")
+                console.print(console_url, markup=False, soft_wrap=True)
             if check:
                 return
             console.print(f"[bold]all services up[/] (--restart {restart.mode}); Ctrl-C to stop")

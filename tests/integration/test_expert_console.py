@@ -6,7 +6,8 @@ The first browser sees the question with its images, types an unparseable answer
 shows the parser's error, the send button stays off), an injected ``<script>`` (shown as text,
 never run), then a plain sentence (the preview shows its template text and the pairing on the
 images) and sends it; the second browser sees it answered. The robot's later questions
-(refinements) are answered as the oracle would, and the episode succeeds. A request or socket
+(refinements) are answered as the oracle would, and the episode succeeds; the gateway's
+correspondence memory lists what it remembered. A request or socket
 without the token gets 401. With ``ABA_CONSOLE_SCREENSHOT=FILE`` the screenshot is written there
 too (docs/expert-console.png comes from this test).
 """
@@ -113,7 +114,8 @@ def test_a_person_answers_in_the_browser_and_the_episode_succeeds(tmp_path: Path
     token, port = uuid.uuid4().hex, free_port()
     extra = {"policy": ["--checkpoints", str(CKPT)], "detector": ["--checkpoints", str(CKPT)],
              "matcher": ["--checkpoints", str(CKPT), "--preload", TASK],
-             "expert": ["--expert", "web", "--http", f"127.0.0.1:{port}", "--timeout", "60"]}
+             "expert": ["--expert", "web", "--http", f"127.0.0.1:{port}", "--timeout", "60",
+                        "--memory", str(tmp_path / "memory.sqlite")]}
     say = load_correspondences().objects["pencil"].say
     url = f"http://127.0.0.1:{port}/?token={token}"
     launcher = Launcher(namespace=f"t{uuid.uuid4().hex[:10]}", port=free_port(), specs=default_specs(1, extra),
@@ -175,6 +177,8 @@ def test_a_person_answers_in_the_browser_and_the_episode_succeeds(tmp_path: Path
             "qid => [...document.querySelectorAll('#episodes li.answered')].some(n => n.textContent.includes("
             "'match pencil with pen') && n.textContent.includes('browser'))", arg=first)
         assert first not in _pending(b)
+        # the gateway remembered it, and the console lists it
+        b.wait_for_selector('#memory tr[data-obj="pencil"]')
 
         # the robot's refinements, answered as the oracle would (one more line each time)
         k = 1

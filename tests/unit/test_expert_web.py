@@ -179,3 +179,48 @@ def test_flags() -> None:
     for bad in ("nope", "1.2.3.4:99999", "host:"):
         with pytest.raises(ValueError, match="--http"):
             parse_http(bad)
+
+
+def test_a_proposal_goes_with_the_question() -> None:
+    from services.expert.proposals import Proposal
+
+    console = Console(timeout_s=5)
+    proposal = Proposal("match pencil with pen", "pencil", "pen", 0.9, "shapes alike")
+    out: list = []
+    t = threading.Thread(target=lambda: out.append(console.answer(_req(), proposal)), daemon=True)
+    t.start()
+    deadline = time.monotonic() + 5
+    while not console.snapshot()["questions"]:
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    q = console.snapshot()["questions"][0]
+    assert q["proposal"]["text"] == "match pencil with pen" and q["proposal"]["confidence"] == 0.9
+    console.submit(q["id"], q["proposal"]["text"])  # confirmed as is
+    t.join(5)
+    assert out == ["match pencil with pen"]
+
+
+def test_the_memory_is_listed_edited_and_forgotten_over_the_socket(tmp_path) -> None:
+    from services.expert.memory import CorrespondenceMemory
+
+    console = Console(timeout_s=5)
+    console.memory = CorrespondenceMemory(tmp_path / "memory.sqlite")
+    console.memory.remember("object-in-cup", "pencil", "match pencil with pen")
+    client = TestClient(make_app(console, TOKEN))
+    with client.websocket_connect(f"/ws?token={TOKEN}") as ws:
+        snap = ws.receive_json()
+        assert [(e["obj"], e["description"]) for e in snap["memory"]] == [("pencil", "match pencil with pen")]
+        ws.send_json({"op": "remember", "task": "object-in-cup", "obj": "pencil", "description": "match pencil with crayon"})
+        assert "does not parse" in ws.receive_json()["error"]  # nothing lost: the entry is as it was
+        ws.send_json({"op": "remember", "task": "object-in-cup", "obj": "pencil",
+                      "description": "match pencil with pen; align left edge"})
+        replies = [ws.receive_json() for _ in range(2)]
+        state = next(r for r in replies if r["type"] == "state")
+        assert state["memory"][0]["description"] == "match pencil with pen; align left edge"
+        ws.send_json({"op": "forget", "task": "object-in-cup", "obj": "pencil"})
+        replies = [ws.receive_json() for _ in range(2)]
+        assert next(r for r in replies if r["type"] == "state")["memory"] == []
+        ws.send_json({"op": "forget", "task": "object-in-cup", "obj": "pencil"})
+        assert "nothing remembered" in ws.receive_json()["error"]
+    console.memory.close()
+    assert Console().memory_entries() is None  # no memory: the panel says so

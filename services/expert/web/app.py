@@ -40,6 +40,7 @@ from .console import AnswerRefused, Console
 log = logging.getLogger(__name__)
 COOKIE = "aba_console_token"
 MAX_MESSAGE = 64 * 1024  # bytes of one browser message
+MEMORY_POLL_S = 2.0
 _STATIC = {"console.js": "text/javascript", "console.css": "text/css"}
 
 
@@ -166,10 +167,16 @@ async def _serve_socket(ws: WebSocket, console: Console) -> None:
     who = f"browser {client.host}:{client.port}" if client else "a browser"
 
     async def push() -> None:
+        memory = None
         while True:
-            await dirty.wait()
+            try:  # the gateway also writes to its memory by itself (after each answer): looked at every 2 s
+                await asyncio.wait_for(dirty.wait(), timeout=MEMORY_POLL_S)
+            except TimeoutError:
+                if await asyncio.to_thread(console.memory_entries) == memory:
+                    continue
             dirty.clear()
             snap = await asyncio.to_thread(console.snapshot)
+            memory = snap["memory"]
             await ws.send_text(json.dumps({"type": "state", **snap}))
 
     pusher = asyncio.create_task(push())

@@ -76,12 +76,10 @@ class Console:
 
     name = "web"
 
-    def __init__(self, timeout_s: float = 30.0, catalog: Catalog | None = None,
-                 proposer: Callable[[FeedbackRequest], dict[str, Any] | None] | None = None) -> None:
+    def __init__(self, timeout_s: float = 30.0, catalog: Catalog | None = None) -> None:
         self.timeout_s = float(timeout_s)
         self.catalog = catalog or default_catalog()
         self.table = self.catalog.labels()
-        self.proposer = proposer
         self.memory: Any = None  # a CorrespondenceMemory, when the gateway has one
         self.version = 0
         self._lock = threading.RLock()
@@ -130,19 +128,20 @@ class Console:
         return ep
 
     # ------------------------------------------------------------------ the backend
-    def answer(self, req: FeedbackRequest) -> str:
+    def answer(self, req: FeedbackRequest, proposal: Any = None) -> str:
         """Queue ``req`` and block until a person answers (or the gateway's timeout passes:
-        ``TimeoutError``, the gateway has fallen back by then)."""
+        ``TimeoutError``, the gateway has fallen back by then). ``proposal``: the gateway's
+        proposed description (a :class:`services.expert.proposals.Proposal`), pre-filled in the
+        answer box for the person to confirm or edit."""
         vocab = vocabulary(req, self.catalog)
         table = dict(enumerate(req.label_names)) if req.label_names else self.table
         view = question_view(req, req.segmentation, table, vocab)
         now = time.time()
         q = Question(req, vocab, view, now, now + self.timeout_s)
-        if self.proposer is not None:
-            try:
-                q.proposal = self.proposer(req)
-            except Exception as exc:  # a proposal is a help, never a reason to lose the question
-                log.warning("no proposal for %s (%s: %s)", req.request_id, type(exc).__name__, exc)
+        if proposal is not None:
+            q.proposal = {"text": str(proposal.text), "ood_object": str(proposal.ood_object),
+                          "id_object": str(proposal.id_object), "confidence": float(proposal.confidence),
+                          "why": str(proposal.why)}
         with self._lock:
             self._questions[req.request_id] = q
             ep = self._episode(req.episode_id)

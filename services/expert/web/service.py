@@ -13,7 +13,7 @@ import contextlib
 import logging
 import os
 from collections.abc import Callable
-from typing import Any, TypeVar
+from typing import TypeVar
 
 import zenoh
 
@@ -47,23 +47,6 @@ def parse_http(value: str) -> tuple[str, int]:
     return host, n
 
 
-def _proposer() -> Any:
-    """The gateway's proposal function, when services/expert/proposals.py exists."""
-    try:
-        from ..proposals import propose
-    except ImportError:
-        return None
-
-    def propose_json(req: Any) -> dict[str, Any] | None:
-        p = propose(req.task, req)
-        if p is None:
-            return None
-        return {"text": p.text, "ood_object": p.ood_object, "id_object": p.id_object,
-                "confidence": float(p.confidence), "why": p.why}
-
-    return propose_json
-
-
 class _Unlocked(contextlib.AbstractContextManager):
     """Stands for the gateway's one-question-at-a-time lock: the console shows every waiting question."""
 
@@ -77,7 +60,7 @@ class WebExpertService(ExpertService):
     def __init__(self, transport: TransportConfig, namespace: str = "sim0", instance_id: str | None = None,
                  timeout_s: float = 30.0, http: str = DEFAULT_HTTP, token: str | None = None,
                  slow_ms: float = 0.0) -> None:
-        self.console = Console(timeout_s=timeout_s, proposer=_proposer())
+        self.console = Console(timeout_s=timeout_s)
         super().__init__(transport, namespace, instance_id, backend=self.console, timeout_s=timeout_s,  # type: ignore[arg-type]
                          slow_ms=slow_ms)
         self._one_at_a_time = _Unlocked()  # type: ignore[assignment]
@@ -86,7 +69,7 @@ class WebExpertService(ExpertService):
 
     def setup(self) -> None:
         super().setup()
-        self.console.memory = getattr(self, "memory", None)
+        self.console.memory = getattr(self, "memory", None)  # the gateway's (--memory / --no-memory)
         self._watch(SPEC.sim_episode, EpisodeSummary, self.console.on_episode)
         self.web.start()
         log.info("expert console: %s", self.web.url)
@@ -109,6 +92,7 @@ class WebExpertService(ExpertService):
                 self.log.exception("console handler for %s failed", key)
 
         self._declared.append(self.session.declare_subscriber(key, on_sample))
+        self._key_names.append(key)
 
     def teardown(self) -> None:
         self.web.stop()

@@ -269,6 +269,7 @@ function renderMemory(entries) {
   const body = table.tBodies[0];
   if (document.activeElement && body.contains(document.activeElement)) return; // do not wipe an edit
   body.replaceChildren();
+  if (!entries.length) body.append(el("tr", {}, el("td", {colspan: "5", class: "muted"}, "nothing remembered yet")));
   for (const e of entries) {
     const input = el("input", {value: e.description, "aria-label": `description of ${e.obj}`});
     const save = el("button", {type: "button"}, "save");
