@@ -263,6 +263,38 @@ def _report(jobs: list, out: Path, report_only: bool, results_md: Path, figures:
     console.print(f"report: {path}; figures and tables in {figures}")
 
 
+def _memory_eval(tasks: list[str], conditions: list[str] | None, out: Path, settings: EvalSettings,
+                 checkpoints: Path, catalog: list[Path], expert_file: list[Path], report_only: bool) -> None:
+    """``aba eval --expert-memory`` (:mod:`aba.app.memory_eval`)."""
+    import time
+
+    from . import memory_eval
+    from .evaluate import _log_invocation
+
+    if settings.split != "validation":
+        raise typer.BadParameter("--expert-memory runs on validation seeds only", param_hint="--split")
+    try:
+        sequences = memory_eval.plan(tasks, conditions, settings.episodes, settings.first_seed, catalog)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    if not report_only:
+        t0, failed, records = time.monotonic(), None, []
+        try:
+            records = memory_eval.run(sequences, out, checkpoints, catalog, expert_file, console=console)
+        except (RuntimeError, LaunchError, TransportError, ServiceError) as exc:
+            failed = str(exc)
+            console.print(f"[red]error:[/] {exc}", markup=False)
+            raise typer.Exit(1) from None
+        finally:
+            _log_invocation(out, t0, 0 if failed else len(records), 1, None, failed)
+        console.print(f"{len(records)} episodes in {out / 'records.jsonl'}")
+    try:
+        path = memory_eval.write_summary(out, catalog, expert_file)
+    except RuntimeError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--out") from None
+    console.print(f"summary: {path}")
+
+
 @with_settings(EvalSettings, param="settings")
 @with_settings(AbaConfig, only=RECORDED_LOOP_SETTINGS)
 def evaluate(
@@ -280,6 +312,10 @@ def evaluate(
     ledger: Path = typer.Option(TEST_LEDGER, help="the test-split ledger: each test seed once per checkpoint"),
     previous: Path | None = typer.Option(None, "--previous", help="the test records.jsonl of the checkpoints these "
                                          "replaced: the report compares them"),
+    expert_memory: bool = typer.Option(False, "--expert-memory", help="instead: ABA over sequences of --episodes "
+                                       "consecutive episodes per condition (default: every OOD condition), with and "
+                                       "without the gateway's correspondence memory, the oracle confirming "
+                                       "proposals; writes records and SUMMARY.md to --out (validation seeds only)"),
     settings: EvalSettings = EvalSettings(),
     config: AbaConfig = AbaConfig(),
 ) -> None:
@@ -287,6 +323,9 @@ def evaluate(
     tasks = tasks or list(TASKS)
     names = method_names or list(methods.NAMES)
     _check_eval_inputs(tasks, conditions, names, catalog or [], expert_file or [])
+    if expert_memory:
+        _memory_eval(tasks, conditions, out, settings, checkpoints, catalog or [], expert_file or [], report_only)
+        return
     jobs = plan_jobs(tasks, conditions, names, settings.episodes, settings.first_seed, catalog or [])
 
     def _interrupt(*_: object) -> None:
