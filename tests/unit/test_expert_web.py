@@ -8,8 +8,7 @@ import time
 
 import numpy as np
 import pytest
-from starlette.testclient import TestClient
-from starlette.websockets import WebSocketDisconnect
+from starlette.testclient import TestClient, WebSocketDenialResponse
 
 from aba_proto import EpisodeSummary, FeedbackRequest
 from services.expert.__main__ import expert_argv
@@ -130,8 +129,15 @@ def test_every_request_and_socket_needs_the_token() -> None:
         assert client.get(path).status_code == 401, path
     assert client.get("/?token=wrong").status_code == 401
     assert client.get("/api/state", headers={"Authorization": f"Bearer {TOKEN}"}).status_code == 200
-    with pytest.raises(WebSocketDisconnect), client.websocket_connect("/ws"):
+    with pytest.raises(WebSocketDenialResponse) as denied, client.websocket_connect("/ws"):
         pass
+    assert denied.value.status_code == 401
+    with pytest.raises(WebSocketDenialResponse) as denied, client.websocket_connect(
+            f"/ws?token={TOKEN}", headers={"origin": "http://elsewhere.example"}):
+        pass  # another origin, even with the token
+    assert denied.value.status_code == 403
+    with client.websocket_connect(f"/ws?token={TOKEN}", headers={"origin": "http://testserver"}) as ws:
+        assert ws.receive_json()["type"] == "state"
     page = client.get(f"/?token={TOKEN}")
     assert page.status_code == 200 and "ABA expert console" in page.text
     assert client.get("/static/console.js").status_code == 200  # the cookie the page set
