@@ -231,7 +231,8 @@ class Proposer:
             return self._profiles[task]
 
     def propose(self, request: FeedbackRequest) -> Proposal | None:
-        return propose(request.task, request, self.profile(request.task), self.min_confidence)
+        profile = self.profile(request.task)
+        return None if profile is None else propose(request.task, request, profile, self.min_confidence)
 
     def warm_up(self) -> None:
         """Build the profile of every task that has a checkpoint folder."""

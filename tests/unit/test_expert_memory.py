@@ -7,6 +7,7 @@ import sqlite3
 import threading
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from services.expert.memory import CorrespondenceMemory, MemoryEntry, MemoryFileError
@@ -88,3 +89,60 @@ def test_a_write_is_atomic_and_threads_share_an_instance(tmp_path: Path) -> None
     other = CorrespondenceMemory(f)  # a second connection sees every committed row
     assert len(other.entries()) == 4
     assert all(e.description.endswith("align left edge") for e in other.entries())
+
+
+# ----------------------------------------------------------------------------- the robot's half
+class _Pool:
+    """Stands for the matcher pool: the mode entropy each match reports, in turn."""
+
+    retries = 0
+
+    def __init__(self, entropies: list[float]) -> None:
+        self.entropies = entropies
+        self.texts: list[str] = []
+
+    def match(self, req: object) -> object:
+        from aba_proto import MatchReply
+
+        self.texts.append(req.description)  # type: ignore[attr-defined]
+        z = np.zeros(5, np.int32)
+        return MatchReply("r", "m0", traj_ids=z, steps=z, scores=np.zeros(5, np.float32), mode_labels=z,
+                          proprio_dist=np.zeros(5, np.float32), top_m=5, entropy=self.entropies.pop(0))
+
+
+class _Gateway:
+    """Stands for the expert client: a first question answered from memory, the rest by the oracle."""
+
+    def __init__(self) -> None:
+        self.asked: list[str] = []
+
+    def ask(self, req: object) -> object:
+        from aba_proto import FeedbackReply
+
+        self.asked.append(req.reason)  # type: ignore[attr-defined]
+        who = "memory" if req.reason == "no-description" else "oracle"  # type: ignore[attr-defined]
+        return FeedbackReply(req.request_id, "match pencil with pen", expert=who)  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize(("entropies", "asked", "to_person"), [
+    ([0.0, 0.1], ["no-description"], 0),  # remembered, and the retrieval agrees: nobody asked
+    ([0.0, 0.69, 0.69], ["no-description", "high-entropy"], 1),  # the modes still disagree: the person is asked
+])
+def test_memory_answers_do_not_count_as_questions_to_the_person(entropies: list[float], asked: list[str],
+                                                                to_person: int) -> None:
+    from aba.app.episode import AbaConfig, EpisodeRecord
+    from aba.app.intervention import Intervention
+    from aba.domain import methods
+    from aba_proto import Observation
+
+    rec = EpisodeRecord(task="object-in-cup", condition="pencil", method="aba", seed=0, subgoals={},
+                        subgoal_names={}, success=False, steps=0)
+    gateway = _Gateway()
+    inter = Intervention("object-in-cup", methods.get("aba"), "e", AbaConfig(), _Pool(entropies),  # type: ignore[arg-type]
+                         gateway, rec)  # type: ignore[arg-type]
+    img = np.zeros((8, 8, 3), np.uint8)
+    obs = Observation("e", 0, 0.0, proprio=np.zeros(10, np.float32), images={"front": img})
+    _, was_asked = inter.retrieve(obs, np.zeros(4, np.float32))
+    assert gateway.asked == asked and was_asked
+    assert rec.memory_answers == 1 and rec.feedback_requests == to_person
+    assert [d["expert"] for d in rec.descriptions] == ["memory", "oracle"][: len(asked)]

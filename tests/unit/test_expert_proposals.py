@@ -1,0 +1,209 @@
+"""Proposals: mask shape statistics, the ID profile from the shipped mask index, a proposal for
+an object a user's catalogue adds (rendered by the real simulator), none on weak evidence, and
+the oracle's confirm-proposals mode."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from aba.domain.catalog import labels_in_view
+from aba.domain.mask_index import index_from_label_images
+from aba_proto import FeedbackRequest
+from services.expert.oracle import OracleExpert, load_correspondences
+from services.expert.proposals import (
+    STATS,
+    IdProfile,
+    Proposal,
+    Proposer,
+    label_similarity,
+    mask_stats,
+    propose,
+)
+
+from ..support import feedback_request
+
+CKPT = Path(__file__).resolve().parents[2] / "checkpoints"
+
+USER_TOML = """
+[objects.crayon]
+label = "crayon"
+task = "object-in-cup"
+mode = "upright"
+mass = 0.008
+friction = [1.0, 0.005, 0.0005]
+parts = [
+  { shape = "cylinder", size = [0.0045, 0.062], euler = [0, 90, 0], rgba = [0.15, 0.55, 0.20, 1] },
+  { shape = "cone", size = [0.0045, 0.008], pos = [-0.070, 0.0, 0.0], euler = [0, -90, 0], rgba = [0.1, 0.45, 0.15, 1] },
+]
+
+[objects.glue-stick]
+label = "glue stick"
+task = "object-in-cup"
+mode = "flat"
+mass = 0.015
+friction = [1.0, 0.005, 0.0005]
+parts = [
+  { shape = "cylinder", size = [0.0110, 0.030], euler = [0, 90, 0], rgba = [0.95, 0.85, 0.2, 1] },
+]
+
+[objects.tray]
+label = "paper tray"
+task = "object-in-cup"
+mode = "flat"
+mass = 0.05
+friction = [1.0, 0.005, 0.0005]
+parts = [
+  { shape = "box", size = [0.06, 0.06, 0.004], rgba = [0.3, 0.3, 0.9, 1] },
+]
+
+[conditions.crayon]
+task = "object-in-cup"
+object = "crayon"
+split = "ood"
+
+[conditions.glue-stick]
+task = "object-in-cup"
+object = "glue-stick"
+split = "ood"
+
+[conditions.tray]
+task = "object-in-cup"
+object = "tray"
+split = "ood"
+"""
+
+
+def test_mask_stats_of_a_bar_and_a_scatter() -> None:
+    bar = np.zeros((40, 40), bool)
+    bar[10:12, 5:35] = True  # 30 × 2 pixels
+    length, width, elong, area, pieces = mask_stats(bar)  # type: ignore[misc]
+    assert abs(length - 30) < 1 and abs(width - 2) < 0.5 and elong > 10 and area == 60 and pieces == 1
+    dots = np.zeros((40, 40), bool)
+    dots[5:7, 5:7] = dots[20:22, 30:32] = dots[33:35, 8:10] = True
+    assert mask_stats(dots)[STATS.index("pieces")] == 3  # type: ignore[index]
+    assert mask_stats(np.zeros((8, 8), bool)) is None  # nothing in view says nothing
+
+
+def _synthetic_profile(alike: bool = False) -> IdProfile:
+    """ID frames of a long thin 'pen' and a short fat 'marker' (rows 0-9 and 10-19); ``alike``:
+    the marker is drawn like the pen."""
+    table = {0: "background", 1: "pen", 2: "marker"}
+    ids = np.zeros((20, 32, 32), np.uint8)
+    for i in range(10):
+        ids[i, 10:12, 2 + i % 3: 28 + i % 3] = 1
+        if alike:
+            ids[10 + i, 10:12, 2 + i % 3: 28 + i % 3] = 2
+        else:
+            ids[10 + i, 8:14, 10 + i % 3: 26 + i % 3] = 2
+    index = index_from_label_images({"front": ids}, table)
+    return IdProfile.from_index("object-in-cup", index, np.arange(20))
+
+
+def _request(mask: np.ndarray, label: str, task: str = "object-in-cup") -> FeedbackRequest:
+    seg = mask.astype(np.uint8) * 3
+    names = ["background", "pen", "marker", label]
+    return FeedbackRequest("r", "e", 0, task, "no-description", images={"front": np.zeros((*mask.shape, 3), np.uint8)},
+                           segmentation={"front": seg}, label_names=names, labels=[label])
+
+
+def test_propose_pairs_by_shape_and_says_nothing_on_weak_evidence() -> None:
+    profile = _synthetic_profile()
+    thin = np.zeros((32, 32), bool)
+    thin[20:22, 3:28] = True
+    p = propose("object-in-cup", _request(thin, "twig"), profile)
+    assert isinstance(p, Proposal) and p.text == "match twig with pen" and p.id_object == "pen" and p.confidence > 0.9
+    fat = np.zeros((32, 32), bool)
+    fat[4:10, 8:24] = True
+    assert propose("object-in-cup", _request(fat, "cork"), profile).id_object == "marker"  # type: ignore[union-attr]
+    # two ID objects it resembles equally: no proposal rather than a guess
+    assert propose("object-in-cup", _request(thin, "twig"), _synthetic_profile(alike=True)) is None
+    blob = np.zeros((32, 32), bool)
+    blob[2:30, 2:30] = True  # resembles neither
+    assert propose("object-in-cup", _request(blob, "plate"), profile) is None
+    assert propose("object-in-cup", _request(np.zeros((32, 32), bool), "ghost"), profile) is None  # not in view
+    assert propose("sweep-trash", _request(thin, "twig", "sweep-trash"), profile) is None  # another task's profile
+    # an ID object in an OOD scene: the identity
+    assert propose("object-in-cup", _request(thin, "pen"), profile).text == "match pen with pen"  # type: ignore[union-attr]
+
+
+def test_label_similarity() -> None:
+    assert label_similarity("crumpled napkin", "crumpled paper") > label_similarity("crumpled napkin", "m&ms") == 0
+    assert label_similarity("pencil", "pen") > label_similarity("pencil", "marker")
+    assert label_similarity("pen", "Pen") == 1.0
+
+
+@pytest.fixture(scope="module")
+def cup_profile() -> IdProfile:
+    return IdProfile.from_checkpoint(CKPT / "object-in-cup", "object-in-cup")
+
+
+def _scene_request(condition: str, catalog: Path, steps: int = 8) -> FeedbackRequest:
+    """The question a rollout of ``condition`` asks, from the real simulator's images and segmentation."""
+    from services.sim.env import AbaSimEnv
+
+    env = AbaSimEnv("object-in-cup", condition, catalog=[catalog])
+    try:
+        obs, _ = env.reset(seed=5200)
+        demo = env.demonstrator()
+        for _ in range(steps):
+            obs, *_ = env.step(demo.act())
+        names = [env.labels[i] for i in range(len(env.labels))]
+        return FeedbackRequest("r", "e", steps, "object-in-cup", "no-description", images=obs["images"],
+                               segmentation=obs["segmentation"], label_names=names,
+                               labels=labels_in_view(obs["segmentation"], env.labels))
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize(("condition", "label", "expected"), [
+    ("crayon", "crayon", "pen"), ("glue-stick", "glue stick", "marker"), ("tray", "paper tray", None)])
+def test_an_object_a_user_catalogue_adds_gets_a_proposal(tmp_path: Path, cup_profile: IdProfile, condition: str,
+                                                         label: str, expected: str | None) -> None:
+    f = tmp_path / "user.toml"
+    f.write_text(USER_TOML)
+    req = _scene_request(condition, f)
+    assert label in req.labels
+    p = propose("object-in-cup", req, cup_profile)
+    if expected is None:  # a flat square tray looks like neither the pen nor the marker
+        assert p is None
+    else:
+        assert p is not None and p.text == f"match {label} with {expected}" and 0.75 <= p.confidence <= 1, p
+
+
+def test_proposer_without_files_proposes_nothing(tmp_path: Path) -> None:
+    proposer = Proposer(tmp_path)
+    thin = np.zeros((32, 32), bool)
+    thin[20:22, 3:28] = True
+    assert proposer.propose(_request(thin, "twig")) is None
+    assert proposer.profile("../../etc") is None  # a task name from the wire is never a path
+
+
+def test_oracle_confirms_only_proposals_matching_its_file() -> None:
+    oracle = OracleExpert(load_correspondences(), confirm_proposals=True)
+    req = feedback_request("object-in-cup", ["pencil"])
+    right = Proposal("match pencil with pen", "pencil", "pen", 0.9, "")
+    wrong = Proposal("match pencil with marker", "pencil", "marker", 0.9, "")
+    assert oracle.answer(req, right) == "match pencil with pen" and oracle.confirmed == 1
+    assert oracle.answer(feedback_request("object-in-cup", ["pencil"], episode="e2"), wrong) == "match pencil with pen"
+    assert oracle.rejected == 1
+    assert oracle.accepts("object-in-cup", Proposal("match pen with pen", "pen", "pen", 1.0, ""))
+    assert not oracle.accepts("object-in-cup", Proposal("match cork with marker", "cork", "marker", 1.0, ""))
+    # without the mode the proposal is ignored (the oracle says its own lines)
+    plain = OracleExpert(load_correspondences())
+    assert plain.answer(feedback_request("sweep-trash", ["thumb tacks"]),
+                        Proposal("match thumb tacks with m&ms", "thumb tacks", "m&ms", 0.9, "")) == \
+        "match thumb tacks with crumpled paper"
+
+
+def test_oracle_refines_from_the_description_in_force() -> None:
+    """A description the gateway's memory gave already says the first line: asked to refine, the
+    oracle adds the next one, and with nothing left to add says the same again."""
+    oracle = OracleExpert(load_correspondences())
+    lines = load_correspondences().objects["battery"].say
+    req = feedback_request("object-in-cup", ["battery"], description=lines[0])
+    assert oracle.answer(req) == "\n".join(lines[:2])
+    full = feedback_request("object-in-cup", ["battery"], description="\n".join(lines), episode="e3")
+    assert oracle.answer(full) == "\n".join(lines)
