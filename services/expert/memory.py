@@ -125,14 +125,16 @@ class CorrespondenceMemory:
         return None if row is None else str(row[0])
 
     def remember(self, task: str, obj: str, description: str) -> None:
-        """Keep ``description`` for ``obj`` in ``task`` (replacing what was there; ``uses`` restarts
-        at 0). ``ValueError`` with the parser's message when it does not parse, or is ``pass``."""
+        """Keep ``description`` for ``obj`` in ``task``, replacing what was there (``uses`` restarts at
+        0 unless the text is the same). ``ValueError`` with the parser's message when it does not
+        parse, or is ``pass``."""
         if not str(task).strip() or not normalise_label(obj):
             raise ValueError("task and object must be non-empty")
         text = check_description(description)
         self._run(f"INSERT INTO {_TABLE} (task, obj, description, updated_at, uses) VALUES (?, ?, ?, ?, 0) "
                   "ON CONFLICT (task, obj) DO UPDATE SET description = excluded.description, "
-                  "updated_at = excluded.updated_at, uses = 0",
+                  "updated_at = excluded.updated_at, "
+                  f"uses = CASE WHEN {_TABLE}.description = excluded.description THEN {_TABLE}.uses ELSE 0 END",
                   (task, normalise_label(obj), text, time.time()))
 
     def mark_used(self, task: str, obj: str) -> None:
