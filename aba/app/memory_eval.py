@@ -161,6 +161,7 @@ def summary_rows(records: list[dict[str, Any]], expected: dict[tuple[str, str], 
                      "first_requests": int(rs[0]["feedback_requests"]),
                      "rest_requests": float(np.mean([r["feedback_requests"] for r in rest])) if rest else float("nan"),
                      "rest_memory": float(np.mean([r.get("memory_answers", 0) for r in rest])) if rest else float("nan"),
+                     "rest_unchanged": float(np.mean([_nothing_added(r) for r in rest])) if rest else float("nan"),
                      "all_requests": float(np.mean([r["feedback_requests"] for r in rs]))})
     props: dict[tuple[str, str], Counter] = {}
     named: dict[tuple[str, str], Counter] = {}
@@ -181,6 +182,20 @@ def summary_rows(records: list[dict[str, Any]], expected: dict[tuple[str, str], 
                      "correct": c["correct"], "wrong": c["wrong"], "none": c["none"], "most_often": top,
                      "names_oracle": top == expected.get((task, label), "")})
     return rows, prow
+
+
+def _nothing_added(record: dict[str, Any]) -> int:
+    """Questions of an episode that went to the expert and changed nothing: the answer was the
+    description already in force (or ``pass`` with one in force) — a refinement with nothing to add."""
+    current, n = "", 0
+    for d in record.get("descriptions", []):
+        if d.get("error"):
+            continue
+        if d.get("expert") != "memory" and current and d["text"] in (current, "pass"):
+            n += 1
+        if d["text"] != "pass":
+            current = d["text"]
+    return n
 
 
 def _named(text: str) -> str:
@@ -226,11 +241,13 @@ def write_summary(out: Path, catalog: Sequence[Path] = (), expert_file: Sequence
         lines.append("")
     lines += ["## Requests per episode over a sequence of one condition", "",
               "| task | condition | episodes | arm | success | requests, episode 1 | requests / episode, episodes 2… "
-              "| answered from memory / episode, 2… | requests / episode, all |",
-              "|---|---|---:|---|---:|---:|---:|---:|---:|"]
+              "| of which the expert had nothing to add | answered from memory / episode, 2… "
+              "| requests / episode, all |",
+              "|---|---|---:|---|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         lines.append(f"| {r['task']} | {r['condition']} | {r['episodes']} | {r['arm']} | {r['success']:.0%} | "
-                     f"{r['first_requests']} | {_f(r['rest_requests'])} | {_f(r['rest_memory'])} | "
+                     f"{r['first_requests']} | {_f(r['rest_requests'])} | {_f(r['rest_unchanged'])} | "
+                     f"{_f(r['rest_memory'])} | "
                      f"{_f(r['all_requests'])} |")
     lines += ["", "Checks (memory arm against the target: requests per episode after the first "
               f"≤ {REQUESTS_AFTER_FIRST_MAX}, success no lower than without memory):", ""]
@@ -262,7 +279,25 @@ def write_summary(out: Path, catalog: Sequence[Path] = (), expert_file: Sequence
     lines += ["", f"OOD objects whose most frequent proposal names the oracle's ID object: **{n_ok} of {len(objects)}** "
               f"(target ≥ {PROPOSAL_OBJECTS_MIN} of 6) {'✓' if n_ok >= PROPOSAL_OBJECTS_MIN else '✗'}"
               + "".join(f"; {o}: {'✓' if ok else '✗'}" for (_, o), ok in sorted(objects.items())), ""]
+    lines += _memory_lines(out)
     path = out / SUMMARY_FILE
     path.write_text("\n".join(lines))
     (out / "summary.json").write_text(json.dumps({"sequences": rows, "proposals": prow}, indent=1) + "\n")
     return path
+
+
+def _memory_lines(out: Path) -> list[str]:
+    """What the memory arm's gateway remembered at the end (``<out>/memory.sqlite``)."""
+    from services.expert.memory import CorrespondenceMemory, MemoryFileError
+
+    if not (out / MEMORY_FILE).is_file():
+        return []
+    try:
+        with CorrespondenceMemory(out / MEMORY_FILE) as mem:
+            entries = mem.entries()
+    except MemoryFileError as exc:
+        return [f"The memory file could not be read: {exc}", ""]
+    lines = ["## What the gateway remembered (memory arm, at the end)", "", "| task | object | description |",
+             "|---|---|---|"]
+    lines += [f"| {e.task} | {e.obj} | {e.description.replace(chr(10), '; ')} |" for e in entries]
+    return [*lines, ""]
