@@ -6,16 +6,14 @@ from pathlib import Path
 
 import numpy as np
 
+from aba.domain.mask_index import mask_colour
 from aba.runtime.images import caption, upscale
-
-_MASK_COLOURS = np.array([[0, 0, 0], [230, 90, 60], [90, 200, 90], [80, 140, 240], [240, 210, 70], [200, 90, 220]],
-                         dtype=np.uint8)
 
 
 class IdFrames:
     """The ID frame of a retrieved (trajectory, step): the dataset's front RGB image when the
     dataset ``<data>/<task>.zarr`` is there, else the ID segmentation masks of that row drawn in
-    colour (from the checkpoint's ``masks-sim.npz``, which ships with the checkpoint)."""
+    colour (``mask_colour``, from the checkpoint's ``masks-sim.npz``, which ships with the checkpoint)."""
 
     def __init__(self, ckpt_dir: Path, task: str, data_dir: Path = Path("data")) -> None:
         self.ckpt_dir, self.task, self.dataset = Path(ckpt_dir), task, Path(data_dir) / f"{task}.zarr"
@@ -48,7 +46,7 @@ class IdFrames:
         out = np.zeros((*ix.shape, 3), dtype=np.uint8)
         for li, lb in enumerate(ix.labels):
             m = ix.masks([row], "front", lb)[0]
-            out[m] = _MASK_COLOURS[1 + li % (len(_MASK_COLOURS) - 1)]
+            out[m] = mask_colour(li)
         return out
 
 

@@ -27,6 +27,27 @@ from .npz import load_npz, save_npz
 
 INDEX_VERSION = 1
 
+#: the colours an ID row's masks are drawn in for a person (label ``i`` of an index in
+#: ``mask_colour(i)``; row 0 is the background): the expert's retrieved ID frames
+MASK_COLOURS = np.array([[0, 0, 0], [230, 90, 60], [90, 200, 90], [80, 140, 240], [240, 210, 70], [200, 90, 220]],
+                        dtype=np.uint8)
+
+
+def mask_colour(label_index: int) -> np.ndarray:
+    """(3,) uint8 RGB of the index's label ``label_index`` (colours repeat after five labels)."""
+    return MASK_COLOURS[1 + label_index % (len(MASK_COLOURS) - 1)]
+
+
+def index_labels(path: str | Path) -> list[str]:
+    """The labels of an index file, in index order, from its meta alone (the masks are not read)."""
+    import json
+
+    try:
+        with np.load(Path(path), allow_pickle=False) as f:
+            return list(json.loads(str(f["meta"]))["labels"])
+    except Exception as exc:  # missing, damaged, not an index
+        raise MaskIndexError(f"{path}: no mask index labels ({type(exc).__name__}: {exc})") from None
+
 
 class MaskIndexError(ValueError):
     """A mask index is missing, malformed or belongs to another dataset."""
@@ -99,7 +120,8 @@ class MaskIndex:
 
 def load_index(path: str | Path, expect: dict[str, Any] | None = None) -> MaskIndex:
     """Read an index; ``expect`` (e.g. ``{"rows": N, "episodes_digest": d}``) must match its meta."""
-    path, arrays, meta = load_npz(path, "mask index", MaskIndexError, ("area", "bbox"))
+    path, arrays, meta = load_npz(path, "mask index", MaskIndexError, ("area", "bbox"),
+                                  mapped=[k for k in index_arrays(path) if k.startswith("bits_")])
     try:
         bits = {c: arrays[f"bits_{c}"] for c in meta["cameras"]}
     except KeyError as exc:

@@ -277,7 +277,7 @@ def build(args: argparse.Namespace, transport: TransportConfig) -> ExpertService
         from .web.service import WebExpertService  # the web stack only where it is used
 
         svc: ExpertService = WebExpertService(transport, args.namespace, args.instance_id, timeout_s=args.timeout,
-                                              http=args.http, slow_ms=args.slow_ms)
+                                              http=args.http, slow_ms=args.slow_ms, checkpoints=args.checkpoints)
     else:
         backend = (TerminalExpert() if args.expert == "terminal"
                    else OracleExpert(load_correspondences(args.expert_file), confirm_proposals=args.confirm_proposals))

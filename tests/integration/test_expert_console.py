@@ -115,7 +115,7 @@ def test_a_person_answers_in_the_browser_and_the_episode_succeeds(tmp_path: Path
     extra = {"policy": ["--checkpoints", str(CKPT)], "detector": ["--checkpoints", str(CKPT)],
              "matcher": ["--checkpoints", str(CKPT), "--preload", TASK],
              "expert": ["--expert", "web", "--http", f"127.0.0.1:{port}", "--timeout", "60",
-                        "--memory", str(tmp_path / "memory.sqlite")]}
+                        "--memory", str(tmp_path / "memory.sqlite"), "--checkpoints", str(CKPT)]}
     say = load_correspondences().objects["pencil"].say
     url = f"http://127.0.0.1:{port}/?token={token}"
     launcher = Launcher(namespace=f"t{uuid.uuid4().hex[:10]}", port=free_port(), specs=default_specs(1, extra),
@@ -164,6 +164,7 @@ def test_a_person_answers_in_the_browser_and_the_episode_succeeds(tmp_path: Path
         assert "match pencil with pen" in a.inner_text("#preview .template")
         assert a.locator('#cameras .layer.paired[data-label="pencil"]').count() >= 1
         assert a.locator('#id-labels .chip.paired[data-label="pen"]').count() == 1
+        assert a.locator('#candidates .layer.paired[data-label="pen"]').count() >= 1  # the pen in the ID frames
         assert a.inner_text("#send") == "Send as: match pencil with pen" and not a.is_disabled("#send")
         shot = tmp_path / "expert-console.png"
         a.screenshot(path=str(shot), full_page=True)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -230,3 +231,23 @@ def test_the_memory_is_listed_edited_and_forgotten_over_the_socket(tmp_path) -> 
         assert "nothing remembered" in ws.receive_json()["error"]
     console.memory.close()
     assert Console().memory_entries() is None  # no memory: the panel says so
+
+
+def test_id_frames_drawn_from_the_mask_index_are_split_into_labelled_layers(tmp_path) -> None:
+    from aba.domain.mask_index import mask_colour
+
+    labels = ["robot", "mug", "pen", "marker"]
+    frame = np.zeros((8, 8, 3), np.uint8)
+    frame[1:3, :] = mask_colour(2)  # pen
+    frame[5:, 4:] = mask_colour(1)  # mug
+    from services.expert.web.views import drawn_mask_layers
+
+    layers = drawn_mask_layers(frame, labels)
+    assert sorted(x["label"] for x in layers) == ["mug", "pen"]
+    rgb = frame.copy()
+    rgb[0, 0] = (12, 34, 56)  # a colour no label is drawn in: an RGB frame, no layers
+    assert drawn_mask_layers(rgb, labels) == []
+    # with the shipped checkpoint the ID vocabulary is the index's own
+    console = Console(timeout_s=5, checkpoints=Path(__file__).resolve().parents[2] / "checkpoints")
+    assert console.index_labels("object-in-cup") == labels
+    assert Console(timeout_s=5, checkpoints=tmp_path).index_labels("object-in-cup") is None  # none there: the catalogue's

@@ -20,9 +20,11 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from aba.domain.catalog import Catalog, default_catalog
+from aba.domain.mask_index import MaskIndexError, index_labels
 from aba_proto import EpisodeSummary, FeedbackRequest
 
 from .views import Vocabulary, preview, question_view, vocabulary
@@ -76,8 +78,11 @@ class Console:
 
     name = "web"
 
-    def __init__(self, timeout_s: float = 30.0, catalog: Catalog | None = None) -> None:
+    def __init__(self, timeout_s: float = 30.0, catalog: Catalog | None = None,
+                 checkpoints: Path | None = None) -> None:
         self.timeout_s = float(timeout_s)
+        self.checkpoints = None if checkpoints is None else Path(checkpoints)
+        self._index_labels: dict[str, list[str] | None] = {}
         self.catalog = catalog or default_catalog()
         self.table = self.catalog.labels()
         self.memory: Any = None  # a CorrespondenceMemory, when the gateway has one
@@ -133,9 +138,10 @@ class Console:
         ``TimeoutError``, the gateway has fallen back by then). ``proposal``: the gateway's
         proposed description (a :class:`services.expert.proposals.Proposal`), pre-filled in the
         answer box for the person to confirm or edit."""
-        vocab = vocabulary(req, self.catalog)
+        index_labels = self.index_labels(req.task)
+        vocab = vocabulary(req, self.catalog, index_labels)
         table = dict(enumerate(req.label_names)) if req.label_names else self.table
-        view = question_view(req, req.segmentation, table, vocab)
+        view = question_view(req, req.segmentation, table, vocab, index_labels)
         now = time.time()
         q = Question(req, vocab, view, now, now + self.timeout_s)
         if proposal is not None:
@@ -160,6 +166,19 @@ class Console:
         if q.state == "answered":
             return q.answer
         raise TimeoutError(f"no answer to {req.request_id} within {self.timeout_s:.0f} s")
+
+    def index_labels(self, task: str) -> list[str] | None:
+        """The labels of the task's ID mask index (``<checkpoints>/<task>/masks-sim.npz``, what
+        the matcher's ID vocabulary and the drawn ID frames come from), or None without it."""
+        if self.checkpoints is None:
+            return None
+        if task not in self._index_labels:
+            try:
+                self._index_labels[task] = index_labels(self.checkpoints / task / "masks-sim.npz")
+            except MaskIndexError as exc:
+                log.warning("ID labels of %s from the catalogue instead: %s", task, exc)
+                self._index_labels[task] = None
+        return self._index_labels[task]
 
     def _trim(self) -> None:
         done = [k for k, q in self._questions.items() if q.state != "pending"]

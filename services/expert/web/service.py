@@ -13,6 +13,7 @@ import contextlib
 import logging
 import os
 from collections.abc import Callable
+from pathlib import Path
 from typing import TypeVar
 
 import zenoh
@@ -59,8 +60,8 @@ class WebExpertService(ExpertService):
 
     def __init__(self, transport: TransportConfig, namespace: str = "sim0", instance_id: str | None = None,
                  timeout_s: float = 30.0, http: str = DEFAULT_HTTP, token: str | None = None,
-                 slow_ms: float = 0.0) -> None:
-        self.console = Console(timeout_s=timeout_s)
+                 slow_ms: float = 0.0, checkpoints: Path | None = None) -> None:
+        self.console = Console(timeout_s=timeout_s, checkpoints=checkpoints)
         super().__init__(transport, namespace, instance_id, backend=self.console, timeout_s=timeout_s,  # type: ignore[arg-type]
                          slow_ms=slow_ms)
         self._one_at_a_time = _Unlocked()  # type: ignore[assignment]

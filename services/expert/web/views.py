@@ -4,7 +4,9 @@ vocabularies the answer is parsed against, and the live preview of an answer.
 
 Vocabularies are the matcher's: OOD labels are every catalogue label but the background and the
 table, ID labels the robot, the task's fixture and the objects of the task's ID conditions (what the
-matcher's mask index holds). A preview parses with :func:`aba_proto.language.parse` against them,
+matcher's mask index holds; the index's own label list when the gateway has the checkpoints).
+The retrieved ID frames, when drawn from the mask index, are split back into one layer per ID
+label by their colours (``aba.domain.mask_index.mask_colour``). A preview parses with :func:`aba_proto.language.parse` against them,
 so what it accepts is what the matcher accepts.
 """
 
@@ -19,6 +21,7 @@ import cv2
 import numpy as np
 
 from aba.domain.catalog import FIXTURES, NON_MASK_LABELS, Catalog, default_catalog
+from aba.domain.mask_index import mask_colour
 from aba_proto import FeedbackRequest
 from aba_proto.language import TEMPLATES_HELP, LanguageError, parse, render
 
@@ -47,23 +50,40 @@ def png_data_url(img: np.ndarray) -> str:
     return "data:image/png;base64," + base64.b64encode(buf.tobytes()).decode("ascii")
 
 
+def _layer(label: str, mask: np.ndarray) -> dict[str, Any]:
+    """A label's pixels as an alpha-only PNG, with its centroid and area as fractions of the image."""
+    h, w = mask.shape
+    ys, xs = np.nonzero(mask)
+    rgba = np.zeros((h, w, 4), np.uint8)
+    rgba[mask] = (255, 255, 255, 255)
+    return {"label": label, "src": png_data_url(rgba), "cx": float(xs.mean() + 0.5) / w,
+            "cy": float(ys.mean() + 0.5) / h, "area": float(mask.mean())}
+
+
 def mask_layers(segmentation: np.ndarray, table: Mapping[int, str]) -> list[dict[str, Any]]:
-    """One layer per labelled segment of a (H, W) uint8 id image (not background or table): the
-    label, an alpha-only PNG of its pixels, its centroid and area as fractions of the image."""
+    """One layer per labelled segment of a (H, W) uint8 id image (not background or table)."""
     seg = np.asarray(segmentation)
-    h, w = seg.shape
     out = []
     for i in np.unique(seg):
         label = table.get(int(i), f"#{int(i)}")
-        if label in NON_MASK_LABELS:
-            continue
-        mask = seg == i
-        ys, xs = np.nonzero(mask)
-        rgba = np.zeros((h, w, 4), np.uint8)
-        rgba[mask] = (255, 255, 255, 255)
-        out.append({"label": label, "src": png_data_url(rgba), "cx": float(xs.mean() + 0.5) / w,
-                    "cy": float(ys.mean() + 0.5) / h, "area": float(mask.mean())})
+        if label not in NON_MASK_LABELS:
+            out.append(_layer(label, seg == i))
     return out
+
+
+def drawn_mask_layers(img: np.ndarray, labels: Sequence[str]) -> list[dict[str, Any]]:
+    """The layers of an ID frame drawn from the mask index (each label ``i`` of ``labels`` in
+    ``mask_colour(i)``, the rest black); [] for any other image (the dataset's RGB) and for a
+    colour two labels share."""
+    colours: dict[tuple[int, ...], list[str]] = {}
+    for i, lb in enumerate(labels):
+        colours.setdefault(tuple(int(c) for c in mask_colour(i)), []).append(lb)
+    flat = np.ascontiguousarray(img, dtype=np.uint8).reshape(-1, 3)
+    present = [tuple(int(c) for c in u) for u in np.unique(flat, axis=0)]
+    if any(c != (0, 0, 0) and c not in colours for c in present):
+        return []
+    return [_layer(colours[c][0], np.all(img == np.array(c, np.uint8), axis=-1))
+            for c in present if c != (0, 0, 0) and len(colours[c]) == 1]
 
 
 @dataclass(frozen=True)
@@ -86,12 +106,16 @@ def _vocabularies(catalog: Catalog, task: str) -> tuple[tuple[str, ...], tuple[s
     return ood, tuple(dict.fromkeys(x for x in ids if x))
 
 
-def vocabulary(req: FeedbackRequest, catalog: Catalog | None = None) -> Vocabulary:
-    """The matcher's vocabularies for ``req.task`` (module docstring) and the labels in view."""
+def vocabulary(req: FeedbackRequest, catalog: Catalog | None = None,
+               index_labels: Sequence[str] | None = None) -> Vocabulary:
+    """The matcher's vocabularies for ``req.task`` (module docstring) and the labels in view;
+    ``index_labels``: the task's mask index labels, the matcher's own ID vocabulary, when known."""
     try:
         ood, ids = _vocabularies(catalog or default_catalog(), req.task)
     except Exception:  # an unknown task: no vocabulary, labels kept as written
         ood, ids = (), ()
+    if index_labels:
+        ids = tuple(index_labels)
     named = [n for n in req.label_names if n and n not in NON_MASK_LABELS]  # the sim's own table (user objects too)
     ood = tuple(dict.fromkeys([*ood, *named, *req.labels]))
     return Vocabulary(ood, ids, tuple(req.labels))
@@ -126,9 +150,11 @@ def preview(text: str, vocab: Vocabulary) -> dict[str, Any]:
 
 
 def question_view(req: FeedbackRequest, segmentation: Mapping[str, np.ndarray] | None,
-                  table: Mapping[int, str], vocab: Vocabulary) -> dict[str, Any]:
-    """The images of a question: each camera with its label layers (when the segmentation of that
-    step is known), and the retrieved ID frames with their behaviour modes."""
+                  table: Mapping[int, str], vocab: Vocabulary,
+                  index_labels: Sequence[str] | None = None) -> dict[str, Any]:
+    """The images of a question: each camera with its label layers (when the request carries its
+    segmentation), and the retrieved ID frames with their behaviour modes and, when the mask
+    index's labels are known (``index_labels``) and the frames are drawn from it, their layers."""
     cams = []
     for cam, img in req.images.items():
         seg = (segmentation or {}).get(cam)
@@ -136,7 +162,10 @@ def question_view(req: FeedbackRequest, segmentation: Mapping[str, np.ndarray] |
         cams.append({"camera": cam, "src": png_data_url(img), "w": int(img.shape[1]), "h": int(img.shape[0]),
                      "layers": layers})
     modes: Sequence[Any] = req.candidate_modes.tolist() if req.candidate_modes is not None else []
-    cands = [{"src": png_data_url(img), "rank": i + 1, "mode": int(modes[i]) if i < len(modes) else None}
+    cands = [{"src": png_data_url(img), "rank": i + 1, "mode": int(modes[i]) if i < len(modes) else None,
+              "w": int(img.shape[1]), "h": int(img.shape[0]), "layers": drawn_mask_layers(img, index_labels) if index_labels else []}
              for i, img in enumerate(req.candidate_images)]
-    return {"cameras": cams, "candidates": cands, "vocab": vocab.as_json(),
+    colours = {lb: "#{:02x}{:02x}{:02x}".format(*(int(c) for c in mask_colour(i)))
+               for i, lb in enumerate(index_labels or ())}
+    return {"cameras": cams, "candidates": cands, "vocab": vocab.as_json(), "id_colours": colours,
             "why": REASONS.get(req.reason, req.reason)}

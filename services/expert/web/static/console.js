@@ -3,7 +3,7 @@
 // parsed as HTML.
 "use strict";
 
-const PAIR_COLOURS = ["#e6553a", "#2f9e44", "#3b7ddd", "#d9a400", "#b047c9", "#0c9aa6"];
+const PAIR_COLOURS = ["#ff2d95", "#00b8f0", "#ff9f1a", "#84cc16", "#8b5cf6", "#14b8a6"];  // unlike the ID masks' colours
 const TEMPLATES = ["match ", "overlap ", "align left edge of ", "align right edge of ", "align top of ",
                    "align base of ", "align left and right edges", "pass"];
 const token = new URLSearchParams(location.search).get("token") || "";
@@ -132,13 +132,23 @@ function renderImages(q) {
   const cands = $("candidates");
   cands.replaceChildren();
   for (const c of q.candidates || []) {
-    cands.append(el("figure", {class: "candidate"},
-      el("img", {src: c.src, alt: `retrieved ID frame ${c.rank}`, width: 104, height: 104}),
+    const stage = el("div", {class: "stage"},
+      el("img", {src: c.src, alt: `retrieved ID frame ${c.rank}`, width: 104, height: 104}));
+    for (const layer of c.layers || []) {
+      const m = el("div", {class: "layer", dataset: {label: layer.label}});
+      m.style.webkitMaskImage = m.style.maskImage = `url("${layer.src}")`;
+      stage.append(m);
+    }
+    cands.append(el("figure", {class: "candidate"}, stage,
       el("figcaption", {}, `#${c.rank}` + (c.mode === null ? "" : ` · mode ${c.mode}`))));
   }
   if (!(q.candidates || []).length) cands.append(el("p", {class: "muted"}, "no ID frames with this question"));
   chips($("in-view"), "in view:", q.vocab.in_view, "ood");
   chips($("id-labels"), "ID labels:", q.vocab.id, "id");
+  for (const n of document.querySelectorAll("#id-labels .chip")) {  // the colour each is drawn in above
+    const c = (q.id_colours || {})[n.dataset.label];
+    if (c) { const sw = el("span", {class: "swatch"}); sw.style.background = c; n.prepend(sw); }
+  }
 }
 
 function chips(where, title, labels, side) {
@@ -177,7 +187,7 @@ function renderPreview(msg) {
     for (const n of document.querySelectorAll("#cameras .layer, #cameras .tag, #in-view .chip")) {
       if (n.dataset.label === p.ood) { n.classList.add("paired"); n.style.setProperty("--c", c); }
     }
-    for (const n of document.querySelectorAll("#id-labels .chip")) {
+    for (const n of document.querySelectorAll("#id-labels .chip, #candidates .layer")) {
       if (n.dataset.label === p.id) { n.classList.add("paired"); n.style.setProperty("--c", c); }
     }
   });
