@@ -151,10 +151,13 @@ def test_socket_previews_answers_and_survives_malformed_messages() -> None:
     t, out = _asked(console, _req())
     with client.websocket_connect(f"/ws?token={TOKEN}") as a, client.websocket_connect(f"/ws?token={TOKEN}") as b:
         assert a.receive_json()["type"] == "state" and b.receive_json()["type"] == "state"
-        for bad in ("{not json", "[1, 2]", '{"op": "launch"}', '{"op": "answer", "id": 3}', "x" * 70000):
+        for bad in ("{not json", "[1, 2]", '{"op": "launch"}', '{"op": "answer", "id": 3}', "x" * 70000,
+                    '{"op": "remember", "task": 1, "obj": null}'):
             a.send_text(bad)
             reply = a.receive_json()
             assert reply["type"] == "error" and reply["error"], bad
+        a.send_bytes(b"\x00\x01")
+        assert "text frames only" in a.receive_json()["error"]  # and the socket stays open
         a.send_json({"op": "preview", "id": "q1", "text": "the pencil works like the pen"})
         reply = a.receive_json()
         assert reply["result"]["mapped"] and reply["result"]["text"] == "match pencil with pen"
@@ -251,3 +254,29 @@ def test_id_frames_drawn_from_the_mask_index_are_split_into_labelled_layers(tmp_
     console = Console(timeout_s=5, checkpoints=Path(__file__).resolve().parents[2] / "checkpoints")
     assert console.index_labels("object-in-cup") == labels
     assert Console(timeout_s=5, checkpoints=tmp_path).index_labels("object-in-cup") is None  # none there: the catalogue's
+
+
+def test_the_countdown_is_the_gateways_and_memory_answers_join_the_episode() -> None:
+    console = Console(timeout_s=10)
+    console.arrived("q1")
+    t0 = time.time()
+    time.sleep(0.2)
+    t, _ = _asked(console, _req())
+    q = console.snapshot()["questions"][0]
+    assert q["asked_at"] <= t0 + 0.05 and abs(q["deadline"] - q["asked_at"] - 10) < 1e-6
+    console.submit("q1", "match pencil with pen")
+    t.join(5)
+    console.answered_by_gateway(_req("q2"), "match pencil with pen", "memory")
+    rows = console.snapshot()["episodes"][0]["questions"]
+    assert [(r["id"], r["answered_by"]) for r in rows][-1] == ("q2", "memory")
+
+
+def test_aba_up_refuses_a_bad_console_address() -> None:
+    from typer.testing import CliRunner
+
+    from aba.app.cli import app
+
+    result = CliRunner().invoke(app, ["up", "--expert", "web", "--expert-http", "nope", "--check"])
+    assert result.exit_code == 2 and "--expert-http" in result.output
+    result = CliRunner().invoke(app, ["up", "--expert", "browser", "--check"])
+    assert result.exit_code == 2 and "oracle, web or none" in result.output

@@ -182,8 +182,14 @@ async def _serve_socket(ws: WebSocket, console: Console) -> None:
     pusher = asyncio.create_task(push())
     try:
         while True:
-            raw = await ws.receive_text()
+            frame = await ws.receive()
+            if frame["type"] == "websocket.disconnect":
+                break
+            raw = frame.get("text")
+            msg = None
             try:
+                if raw is None:
+                    raise ValueError("text frames only (JSON messages)")
                 if len(raw) > MAX_MESSAGE:
                     raise ValueError(f"message too long ({len(raw)} > {MAX_MESSAGE} characters)")
                 try:
@@ -192,13 +198,13 @@ async def _serve_socket(ws: WebSocket, console: Console) -> None:
                     raise ValueError(f"not JSON: {exc}") from None
                 reply = await asyncio.to_thread(_handle, console, msg, who)
             except (AnswerRefused, ValueError) as exc:
-                reply = {"type": "error", "error": str(exc),
-                         "id": msg.get("id") if isinstance(locals().get("msg"), dict) else None}
+                reply = {"type": "error", "error": str(exc), "id": msg.get("id") if isinstance(msg, dict) else None}
+            except Exception as exc:  # a bug of ours: that message fails, the console goes on
+                log.exception("console message failed")
+                reply = {"type": "error", "error": f"internal error ({type(exc).__name__}: {exc}); see the gateway's log"}
             await ws.send_text(json.dumps(reply))
     except (WebSocketDisconnect, RuntimeError):
         pass
-    except KeyError:  # a binary frame (receive_text found no text)
-        await ws.close(code=1003, reason="text frames only")
     finally:
         unsubscribe()
         pusher.cancel()

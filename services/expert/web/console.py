@@ -7,8 +7,10 @@ and refuses a late answer). The first answer that parses wins; a browser that an
 already answered is told so. Every change bumps ``version`` and calls the listeners (the web
 server pushes a fresh snapshot to every open browser).
 
-Episodes: the questions and answers of each episode, and its outcome from ``sim/episode``
-(:meth:`on_episode`). A question's images are drawn with the segmentation it carries, its
+Episodes: the questions and answers of each episode (those the gateway answered from its memory
+too, :meth:`answered_by_gateway`), and its outcome from ``sim/episode`` (:meth:`on_episode`).
+The countdown runs from when the gateway got the question (:meth:`arrived`), and the console
+stops taking answers a little before the gateway falls back. A question's images are drawn with the segmentation it carries, its
 segments named by its ``label_names`` (else by the catalogue's label table).
 """
 
@@ -33,6 +35,7 @@ log = logging.getLogger(__name__)
 
 KEEP_ANSWERED = 20  # answered / timed-out questions kept on screen
 KEEP_EPISODES = 10
+DEADLINE_MARGIN_S = 0.25
 
 
 class AnswerRefused(ValueError):
@@ -91,6 +94,8 @@ class Console:
         self._questions: OrderedDict[str, Question] = OrderedDict()
         self._episodes: OrderedDict[str, Episode] = OrderedDict()
         self._listeners: list[Callable[[], None]] = []
+        self._arrived: OrderedDict[str, float] = OrderedDict()  # request id → when the gateway got it (wall)
+        self._gateway_rows: dict[str, dict[str, Any]] = {}  # request id → a question the gateway answered itself
 
     # ------------------------------------------------------------------ listeners
     def subscribe(self, listener: Callable[[], None]) -> Callable[[], None]:
@@ -142,8 +147,9 @@ class Console:
         vocab = vocabulary(req, self.catalog, index_labels)
         table = dict(enumerate(req.label_names)) if req.label_names else self.table
         view = question_view(req, req.segmentation, table, vocab, index_labels)
-        now = time.time()
-        q = Question(req, vocab, view, now, now + self.timeout_s)
+        with self._lock:
+            asked_at = self._arrived.pop(req.request_id, None) or time.time()
+        q = Question(req, vocab, view, asked_at, asked_at + self.timeout_s)
         if proposal is not None:
             q.proposal = {"text": str(proposal.text), "ood_object": str(proposal.ood_object),
                           "id_object": str(proposal.id_object), "confidence": float(proposal.confidence),
@@ -155,7 +161,8 @@ class Console:
             if req.request_id not in ep.questions:
                 ep.questions.append(req.request_id)
         self._changed()
-        answered = q.done.wait(self.timeout_s)
+        # a little before the gateway's own deadline, so that an answer taken is one the robot gets
+        answered = q.done.wait(max(0.0, q.deadline - time.time() - DEADLINE_MARGIN_S))
         with self._lock:
             if not answered and q.state == "pending":
                 q.state = "timed-out"
@@ -166,6 +173,26 @@ class Console:
         if q.state == "answered":
             return q.answer
         raise TimeoutError(f"no answer to {req.request_id} within {self.timeout_s:.0f} s")
+
+    def arrived(self, request_id: str) -> None:
+        """The gateway got ``request_id`` now: its countdown starts here, not when it reaches the console."""
+        with self._lock:
+            self._arrived[request_id] = time.time()
+            while len(self._arrived) > 100:
+                self._arrived.popitem(last=False)
+
+    def answered_by_gateway(self, req: FeedbackRequest, text: str, who: str) -> None:
+        """A question the gateway answered without the console (from its memory): kept in its episode."""
+        with self._lock:
+            self._arrived.pop(req.request_id, None)
+            self._gateway_rows[req.request_id] = {"id": req.request_id, "step": req.step, "reason": req.reason,
+                                                  "state": "answered", "answer": text, "answered_by": who}
+            while len(self._gateway_rows) > 200:
+                self._gateway_rows.pop(next(iter(self._gateway_rows)))
+            ep = self._episode(req.episode_id)
+            ep.task = ep.task or req.task
+            ep.questions.append(req.request_id)
+        self._changed()
 
     def index_labels(self, task: str) -> list[str] | None:
         """The labels of the task's ID mask index (``<checkpoints>/<task>/masks-sim.npz``, what
@@ -230,6 +257,8 @@ class Console:
                     if q is not None:
                         rows.append({"id": rid, "step": q.req.step, "reason": q.req.reason, "state": q.state,
                                      "answer": q.answer, "answered_by": q.answered_by})
+                    elif rid in self._gateway_rows:
+                        rows.append(self._gateway_rows[rid])
                 episodes.append({"id": ep.episode_id, "task": ep.task, "condition": ep.condition,
                                  "questions": rows, "outcome": ep.outcome})
             return {"version": self.version, "now": time.time(), "timeout_s": self.timeout_s,

@@ -19,7 +19,7 @@ from typing import TypeVar
 import zenoh
 
 from aba.runtime.transport import TransportConfig
-from aba_proto import EpisodeSummary
+from aba_proto import EpisodeSummary, FeedbackReply, FeedbackRequest
 from aba_proto.codec import Message, ProtocolError, decode
 from aba_proto.keys import SPEC, KeySpec
 
@@ -75,6 +75,16 @@ class WebExpertService(ExpertService):
         self.web.start()
         log.info("expert console: %s", self.web.url)
         print(f"expert console: {self.web.url}", flush=True)
+
+    def _feedback(self, req: FeedbackRequest | None) -> FeedbackReply:
+        """The gateway's answer, with the console told when the question came (its countdown is the
+        gateway's) and of the answers the gateway gave from its memory without asking."""
+        if req is not None:
+            self.console.arrived(req.request_id)
+        reply = super()._feedback(req)
+        if req is not None and reply.expert == "memory":
+            self.console.answered_by_gateway(req, reply.text, "memory")
+        return reply
 
     def _watch(self, spec: KeySpec, message: type[M], handler: Callable[[M], None]) -> None:
         """Subscribe to another service's stream (the base class subscribes to this service's own keys)."""
