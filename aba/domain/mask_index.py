@@ -121,7 +121,7 @@ class MaskIndex:
 def load_index(path: str | Path, expect: dict[str, Any] | None = None) -> MaskIndex:
     """Read an index; ``expect`` (e.g. ``{"rows": N, "episodes_digest": d}``) must match its meta."""
     path, arrays, meta = load_npz(path, "mask index", MaskIndexError, ("area", "bbox"),
-                                  mapped=[k for k in index_arrays(path) if k.startswith("bits_")])
+                                  mapped=("bits_*",))
     try:
         bits = {c: arrays[f"bits_{c}"] for c in meta["cameras"]}
     except KeyError as exc:

@@ -118,6 +118,9 @@ class TaskSide:
                 if not self.dataset.exists():
                     raise MatcherError(f"dino-embed needs the dataset {self.dataset} to compute ID features "
                                        "(run `aba collect`)")
+                import torch
+
+                torch.set_num_threads(1)  # a worker serves one request at a time (see the service)
                 extractor = make_extractor(*self._feature_args)
                 feats = load_or_build_feature_bank(self.dataset, extractor)
                 if len(feats) != len(self.bank):

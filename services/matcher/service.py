@@ -110,8 +110,8 @@ class MatcherService(Service):
         self._latency: list[float] = []
 
     def setup(self) -> None:
-        import torch  # noqa: F401  (the DINOEmbed features; imported here so its threads are limited too)
-
+        # torch is not imported here: it costs ~0.5 GB per worker and only DINOEmbed needs it
+        # (TaskSide.features loads it on the first dino-embed request, with one thread)
         single_threaded_numerics()
         for task in self.preload:  # a task that cannot load is reported and answered with errors later
             try:
