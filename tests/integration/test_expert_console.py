@@ -2,7 +2,8 @@
 (multicast scouting off), the expert gateway answering through ``--expert web``, and a person's
 part played by Playwright in two browser contexts (each its own cookies, as two browsers).
 
-The first browser sees the question with its images, types an unparseable answer (the preview
+The first browser sees the question with its images, completes a template from the suggestions
+(templates, then the labels in view, then the ID labels), types an unparseable answer (the preview
 shows the parser's error, the send button stays off), an injected ``<script>`` (shown as text,
 never run), then a plain sentence (the preview shows its template text and the pairing on the
 images) and sends it; the second browser sees it answered. The robot's later questions
@@ -146,7 +147,14 @@ def test_a_person_answers_in_the_browser_and_the_episode_succeeds(tmp_path: Path
         assert "no description yet" in a.inner_text("#q-why")
         assert "s left" in a.inner_text("#q-countdown")
 
-        # unparseable: the parser's error, nothing can be sent (a proposal may have pre-filled the box)
+        # the answer box completes the templates, then the labels in view, then the ID labels
+        a.fill("#answer", "")  # (a proposal may have pre-filled it)
+        a.type("#answer", "ma", delay=10)
+        for pick in ("match", "match pencil with", "match pencil with pen"):
+            a.click(f'#suggestions .suggestion:text-is("{pick}")')
+        assert a.input_value("#answer") == "match pencil with pen"
+        a.wait_for_selector('#preview .pair[data-ood="pencil"][data-id="pen"]')
+        # unparseable: the parser's error, nothing can be sent
         a.fill("#answer", "")
         a.type("#answer", "match pencil with crayon", delay=10)
         a.wait_for_selector("#preview.bad")
