@@ -206,6 +206,9 @@ from . import bench_deploy, bench_tools  # noqa: E402  (light: heavy imports are
 
 bench_app.command("record")(bench_tools.command)
 bench_app.command("deploy")(bench_deploy.command)
+from . import bench_footprint  # noqa: E402  (light: heavy imports are inside)
+
+bench_app.command("footprint")(bench_footprint.command)
 
 
 @bench_app.command("sim")
