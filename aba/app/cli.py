@@ -306,6 +306,9 @@ def expert(
     connect: str = typer.Option("tcp/127.0.0.1:7447", help="the system's hub or router"),
     namespace: str = typer.Option("sim0", help="key namespace of the system"),
     timeout: float = typer.Option(120.0, min=1.0, help="seconds the robot waits for you before its fallback"),
+    web: str | None = typer.Option(None, "--web", metavar="HOST:PORT",
+                                   help="answer in the browser console served here (e.g. 127.0.0.1:8765) instead of "
+                                        "at this prompt; its URL is printed"),
 ) -> None:
     """Answer the robot's correspondence questions yourself (start the system with `aba up --expert none`)."""
     from aba_proto.language import TEMPLATES_HELP
@@ -317,13 +320,29 @@ def expert(
     from services.expert.service import ExpertService
     from services.expert.terminal import TerminalExpert
 
-    svc = ExpertService(client_config(connect), namespace, "expert-human", backend=TerminalExpert(), timeout_s=timeout)
+    if web is not None:
+        import argparse
+
+        from services.expert.service import add_args, build
+
+        parser = argparse.ArgumentParser()
+        add_args(parser)  # the gateway's own defaults: memory, proposals from ./checkpoints
+        args = parser.parse_args(["--expert", "web", "--http", web, "--timeout", str(timeout)])
+        args.namespace, args.instance_id = namespace, "expert-human"
+        try:
+            svc = build(args, client_config(connect))
+        except ValueError as exc:  # a bad address, a memory file that cannot be used
+            console.print(f"[red]error:[/] {exc}")
+            raise typer.Exit(2) from None
+    else:
+        svc = ExpertService(client_config(connect), namespace, "expert-human", backend=TerminalExpert(),
+                            timeout_s=timeout)
     try:
         svc.start()
-    except TransportError as exc:
+    except (TransportError, ValueError) as exc:
         console.print(f"[red]error:[/] {exc}")
         raise typer.Exit(1) from None
-    console.print(f"answering as expert-human on {connect}; Ctrl-C to stop")
+    console.print(f"answering as expert-human on {connect}" + (" in the browser" if web else "") + "; Ctrl-C to stop")
     svc.run_forever()
 
 
