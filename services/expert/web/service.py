@@ -73,8 +73,10 @@ class WebExpertService(ExpertService):
         self.console.memory = getattr(self, "memory", None)  # the gateway's (--memory / --no-memory)
         self._watch(SPEC.sim_episode, EpisodeSummary, self.console.on_episode)
         self.web.start()
+        if self.web.host not in ("127.0.0.1", "localhost", "::1"):
+            log.warning("the console listens on %s, beyond this machine: anyone with the URL's token can answer; "
+                        "plain HTTP, so put it behind TLS on an untrusted network", self.web.host)
         log.info("expert console: %s", self.web.url)
-        print(f"expert console: {self.web.url}", flush=True)
 
     def _feedback(self, req: FeedbackRequest | None) -> FeedbackReply:
         """The gateway's answer, with the console told when the question came (its countdown is the
