@@ -87,7 +87,10 @@ def run(checkpoints: Path, task: str, condition: str, matchers: int, episodes: i
     extra_worker = max(w["uss_mb"] for w in workers[1:]) if len(workers) > 1 else None
     system_pss = sum(r["pss_mb"] for r in rows)
     one_worker_system = system_pss - sum(w["uss_mb"] for w in workers[1:])
-    checks = {"one system (one matcher worker) PSS <= 2.5 GiB": one_worker_system <= SYSTEM_TARGET_MB}
+    # the RSS sum counts every shared page once per process that maps it: an upper bound
+    one_worker_rss = sum(r["rss_mb"] for r in rows) - sum(w["rss_mb"] for w in workers[1:])
+    checks = {"one system (one matcher worker) PSS <= 2.5 GiB": one_worker_system <= SYSTEM_TARGET_MB,
+              "one system (one matcher worker) RSS summed over processes <= 2.5 GiB": one_worker_rss <= SYSTEM_TARGET_MB}
     if extra_worker is not None:
         checks["each extra matcher worker (its private memory) <= 400 MiB"] = extra_worker <= EXTRA_WORKER_TARGET_MB
     return {
@@ -99,7 +102,8 @@ def run(checkpoints: Path, task: str, condition: str, matchers: int, episodes: i
                                                "interventions": r.interventions} for r in records],
         "processes": rows,
         "total": {"rss_mb": round(sum(r["rss_mb"] for r in rows), 1), "pss_mb": round(system_pss, 1)},
-        "one_worker_system_pss_mb": round(one_worker_system, 1), "extra_matcher_worker_mb": extra_worker,
+        "one_worker_system_pss_mb": round(one_worker_system, 1), "one_worker_system_rss_mb": round(one_worker_rss, 1),
+        "extra_matcher_worker_mb": extra_worker,
         "checks": checks,
     }
 
