@@ -63,6 +63,7 @@ class ExpertService(Service):
         self.memory = memory  # None: nothing remembered
         self.proposer = proposer  # None: no proposals
         self._remembered: dict[str, tuple[str, tuple[str, ...], str]] = {}  # episode → (task, objects, text)
+        self._remembered_lock = threading.Lock()
         self.slow_ms = float(slow_ms)  # fault injection: each answer takes this much longer (ms)
         self.backend = backend or OracleExpert(load_correspondences())
         self.timeout_s = timeout_s
@@ -167,7 +168,7 @@ class ExpertService(Service):
                 text = self.memory.recall(req.task, obj)
                 if text is not None:
                     self.memory.mark_used(req.task, obj)
-                    self._remembered[req.episode_id] = (req.task, (obj,), text)
+                    self._note(req.episode_id, (req.task, (obj,), text))
                     return obj, text
         except MemoryFileError as exc:
             self.stats["memory_errors"] += 1
@@ -189,13 +190,19 @@ class ExpertService(Service):
         except ValueError:  # does not parse, or pass: nothing to keep
             return
         if objs:
-            self._remembered[req.episode_id] = (req.task, objs, text)
+            self._note(req.episode_id, (req.task, objs, text))
+
+    def _note(self, episode_id: str, what: tuple[str, tuple[str, ...], str]) -> None:
+        """The episode's last description from or into memory (forgotten if the matcher refuses it)."""
+        with self._remembered_lock:
+            self._remembered[episode_id] = what
             while len(self._remembered) > 1000:  # episodes long over
                 self._remembered.pop(next(iter(self._remembered)))
 
     def _forget_refused(self, req: FeedbackRequest) -> None:
         """The matcher refused this episode's last answer: forget it where it is still remembered."""
-        last = self._remembered.pop(req.episode_id, None)
+        with self._remembered_lock:
+            last = self._remembered.pop(req.episode_id, None)
         if self.memory is None or last is None:
             return
         task, objs, text = last
