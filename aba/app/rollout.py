@@ -45,6 +45,7 @@ import time
 import uuid
 from collections import deque
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import zenoh
@@ -86,17 +87,42 @@ def actions_to_execute(ta: int, config: AbaConfig, intervened: bool) -> int:
     return ta if n is None else min(n, ta)
 
 
+@dataclass
+class EpisodeClients:
+    """What one episode talks to: the sim, the policy, the detector and (when the method asks
+    one) the expert. :func:`zenoh_clients` makes the real ones; ``aba bench stack``'s in-process
+    twin passes objects with the same methods that call the services' code directly."""
+
+    sim: SimClient
+    policy: PolicyClient
+    detector: DetectorClient
+    expert: ExpertClient | None
+
+
+#: makes an episode's clients: (task, whether the method intervenes, whether it asks the expert)
+ClientFactory = Callable[[str, bool, bool], EpisodeClients]
+
+
+def zenoh_clients(session: zenoh.Session, keys: Keys, timeout: float, retrier: Retrier) -> ClientFactory:
+    """The factory of the Zenoh clients of one episode (the default of :func:`open_chunks`)."""
+
+    def make(task: str, intervenes: bool, wants_expert: bool) -> EpisodeClients:
+        return EpisodeClients(
+            sim=SimClient(session, keys, timeout=timeout, retrier=retrier),
+            policy=PolicyClient(session, keys, task, timeout=timeout, retrier=retrier),
+            # vanilla goes on without verdicts: it does not wait for a detector to come back
+            detector=DetectorClient(session, keys, task, timeout=timeout, retrier=retrier if intervenes else None),
+            expert=ExpertClient(session, keys, retrier=retrier) if wants_expert else None)
+
+    return make
+
+
 class _Chunks:
     """One episode's clients and per-chunk steps: the verdict on z, the plan, its execution."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, task: str, method: Method, episode_id: str,
-                 config: AbaConfig, rec: EpisodeRecord, timeout: float, inter: Intervention | None,
-                 retrier: Retrier) -> None:
-        self.sim = SimClient(session, keys, timeout=timeout, retrier=retrier)
-        self.policy = PolicyClient(session, keys, task, timeout=timeout, retrier=retrier)
-        # vanilla goes on without verdicts: it does not wait for a detector to come back
-        self.detector = DetectorClient(session, keys, task, timeout=timeout,
-                                       retrier=retrier if inter is not None else None)
+    def __init__(self, clients: EpisodeClients, method: Method, episode_id: str, config: AbaConfig,
+                 rec: EpisodeRecord, inter: Intervention | None) -> None:
+        self.sim, self.policy, self.detector = clients.sim, clients.policy, clients.detector
         self.method, self.episode_id, self.config, self.rec, self.inter = method, episode_id, config, rec, inter
 
     def verdict(self, step: int, z_now: np.ndarray) -> ChunkInfo:
@@ -144,33 +170,38 @@ class _Chunks:
                                             source=self.method.name))
 
 
-def open_chunks(session: zenoh.Session, keys: Keys, task: str, condition: str, seed: int, method: Method,
+def open_chunks(session: zenoh.Session | None, keys: Keys, task: str, condition: str, seed: int, method: Method,
                 config: AbaConfig, pool: MatcherPool | None, timeout: float, retrier: Retrier, use_expert: bool = True,
                 id_frames: IdFrameFn | None = None, scene_labels: SceneLabelFn | None = None,
-                label_names: Sequence[str] = ()) -> _Chunks:
+                label_names: Sequence[str] = (), clients: ClientFactory | None = None) -> _Chunks:
     """One episode's clients, record (``.rec``) and intervention (``.inter``, None for vanilla),
     under a fresh episode id ``<task>-<condition>-<seed>-<hex>``: what :func:`run_episode` drives,
-    and what a load generator plans chunks with (``aba chaos``)."""
+    and what a load generator plans chunks with (``aba chaos``). ``clients``: who makes the
+    episode's clients (default: :func:`zenoh_clients` on ``session``)."""
     episode_id = f"{task}-{condition}-{seed}-{uuid.uuid4().hex[:6]}"
     rec = EpisodeRecord(task=task, condition=condition, method=method.family, seed=seed, subgoals={},
                         subgoal_names={}, success=False, steps=0, backend=method.backend if method.is_aba else "",
                         split=split_of(seed))
+    if clients is None:
+        assert session is not None, "open_chunks needs a session or a client factory"
+        clients = zenoh_clients(session, keys, timeout, retrier)
+    wants_expert = method.intervenes and use_expert and (method.asks_expert or method.records_aba_set)
+    made = clients(task, method.intervenes, wants_expert)
     inter = None
     if method.intervenes:
         assert pool is not None
-        wants_expert = use_expert and (method.asks_expert or method.records_aba_set)
-        expert = ExpertClient(session, keys, retrier=retrier) if wants_expert else None
-        inter = Intervention(task, method, episode_id, config, pool, expert, rec, id_frames, scene_labels,
+        inter = Intervention(task, method, episode_id, config, pool, made.expert, rec, id_frames, scene_labels,
                              label_names)
-    return _Chunks(session, keys, task, method, episode_id, config, rec, timeout, inter, retrier)
+    return _Chunks(made, method, episode_id, config, rec, inter)
 
 
-def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, seed: int, method: str = "vanilla",
-                obs_horizon: int = 2, on_obs: Callable[[Observation], None] | None = None,
+def run_episode(session: zenoh.Session | None, keys: Keys, task: str, condition: str, seed: int,
+                method: str = "vanilla", obs_horizon: int = 2, on_obs: Callable[[Observation], None] | None = None,
                 timeout: float = 60.0, config: AbaConfig | None = None, pool: MatcherPool | None = None,
                 on_chunk: Callable[[ChunkInfo], None] | None = None, use_expert: bool = True,
                 id_frames: IdFrameFn | None = None, scene_labels: SceneLabelFn | None = None,
-                retry: RetryPolicy | None = None, label_names: Sequence[str] = ()) -> EpisodeRecord:
+                retry: RetryPolicy | None = None, label_names: Sequence[str] = (),
+                clients: ClientFactory | None = None) -> EpisodeRecord:
     """Run one episode of ``method`` (a name of :mod:`aba.domain.methods`) to its end.
 
     ``on_obs`` sees every observation (e.g. to record a video), ``on_chunk`` every chunk's
@@ -180,16 +211,18 @@ def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, s
     retrieved frames. ``scene_labels(obs)``: the labels the expert is told are in view (see
     :meth:`Intervention.labels_for_expert`); without it, the matcher's. ``label_names``: the
     segmentation's label table (id i → name); with it, questions carry the segmentation. ``retry``: how long the
-    queries safe to repeat are retried (default :class:`RetryPolicy`; ``timeout`` is per attempt, s)."""
+    queries safe to repeat are retried (default :class:`RetryPolicy`; ``timeout`` is per attempt, s).
+    ``clients``: see :func:`open_chunks` (``session`` may then be None, with ``pool`` given)."""
     m = methods.get(method)
     config = config or AbaConfig()
     retrier = Retrier(retry)
     own_pool = pool is None and m.intervenes
     if own_pool:
+        assert session is not None, "run_episode needs a session to make a matcher pool"
         pool = MatcherPool(session, keys, retry=retrier.policy)
         pool.wait_for(1, timeout=timeout)
     loop = open_chunks(session, keys, task, condition, seed, m, config, pool, timeout, retrier, use_expert,
-                       id_frames, scene_labels, label_names)
+                       id_frames, scene_labels, label_names, clients)
     rec, inter = loop.rec, loop.inter
     episode_id = loop.episode_id
     t0 = time.monotonic()
@@ -217,7 +250,7 @@ def run_episode(session: zenoh.Session, keys: Keys, task: str, condition: str, s
         log.error("episode %s (seed %d) failed: %s", episode_id, seed, exc)
         rec.steps = obs.step if obs is not None else 0
         why = str(exc)
-        if LINK_LOST not in why and not has_router(session):  # not the service's fault: this process's link
+        if session is not None and LINK_LOST not in why and not has_router(session):  # not the service's fault: this process's link
             why = f"{LINK_LOST}: {why}"
         rec.wall_s, rec.reason = time.monotonic() - t0, f"error: {why}"
         if isinstance(exc, SimLost):
