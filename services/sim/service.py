@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import threading
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -46,6 +47,24 @@ def observation_message(obs: dict, episode_id: str, task: str, condition: str, d
         segmentation=dict(obs["segmentation"]) if obs.get("segmentation") else None,
         task=task, condition=condition, done=done,
     )
+
+
+def chunk_steps(env: AbaSimEnv, ep: ResetRequest,
+                actions: np.ndarray) -> Iterator[tuple[Observation, EpisodeSummary | None]]:
+    """Execute ``actions`` (n, 10), one per control step: each step's Observation, with the
+    episode's EpisodeSummary beside the last one when the episode ends there (then it stops)."""
+    for action in actions:
+        obs, _r, terminated, truncated, _info = env.step(action)
+        done = bool(terminated or truncated)
+        msg = observation_message(obs, ep.episode_id, ep.task, ep.condition, done=done)
+        if not done:
+            yield msg, None
+            continue
+        summary = env.episode_summary()
+        yield msg, EpisodeSummary(episode_id=ep.episode_id, task=ep.task, condition=ep.condition, seed=ep.seed,
+                                  steps=msg.step, subgoals={k: bool(v) for k, v in summary["subgoals"].items()},
+                                  success=bool(summary["success"]), reason=str(summary.get("reason", "")))
+        return
 
 
 class SimService(Service):
@@ -147,20 +166,12 @@ class SimService(Service):
         if chunk.start_step != self._step:
             self.rejects.reject(self.keys.sim_action, f"stale ActionChunk: start_step {chunk.start_step} != current step {self._step}")
             return
-        for action in chunk.actions[: chunk.n_execute]:
-            obs, _r, terminated, truncated, _info = env.step(action)
-            self._step = int(obs["step"])
-            self._done = bool(terminated or truncated)
-            self._publish_obs(observation_message(obs, ep.episode_id, ep.task, ep.condition, done=self._done))
+        for msg, summary in chunk_steps(env, ep, chunk.actions[: chunk.n_execute]):
+            self._step, self._done = msg.step, msg.done
+            self._publish_obs(msg)
             self.stats["steps"] += 1
-            if self._done:
-                summary = env.episode_summary()
-                self._publish_episode(EpisodeSummary(
-                    episode_id=ep.episode_id, task=ep.task, condition=ep.condition, seed=ep.seed,
-                    steps=self._step, subgoals={k: bool(v) for k, v in summary["subgoals"].items()},
-                    success=bool(summary["success"]), reason=str(summary.get("reason", "")),
-                ))
-                break
+            if summary is not None:
+                self._publish_episode(summary)
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
