@@ -289,7 +289,7 @@ def _memory_eval(tasks: list[str], conditions: list[str] | None, out: Path, sett
             _log_invocation(out, t0, 0 if failed else len(records), 1, None, failed)
         console.print(f"{len(records)} episodes in {out / 'records.jsonl'}")
     try:
-        path = memory_eval.write_summary(out, catalog, expert_file)
+        path = memory_eval.write_summary(out, catalog, expert_file, command=command_line() if report_only else "")
     except RuntimeError as exc:
         raise typer.BadParameter(str(exc), param_hint="--out") from None
     console.print(f"summary: {path}")

@@ -272,13 +272,20 @@ def write_summary(out: Path, catalog: Sequence[Path] = (), expert_file: Sequence
                      f"{p['oracle']} | {p['questions']} | {p['correct']} | {p['wrong']} | {p['none']} | "
                      f"{p['most_often'] or 'no proposal'} |")
     objects: dict[tuple[str, str], bool] = {}
+    made: dict[tuple[str, str], bool] = {}
     for p in prow:
         if p["ood_object"]:
-            objects[(p["task"], p["object"])] = objects.get((p["task"], p["object"]), True) and p["names_oracle"]
-    n_ok = sum(objects.values())
-    lines += ["", f"OOD objects whose most frequent proposal names the oracle's ID object: **{n_ok} of {len(objects)}** "
-              f"(target ≥ {PROPOSAL_OBJECTS_MIN} of 6) {'✓' if n_ok >= PROPOSAL_OBJECTS_MIN else '✗'}"
-              + "".join(f"; {o}: {'✓' if ok else '✗'}" for (_, o), ok in sorted(objects.items())), ""]
+            key = (p["task"], p["object"])
+            objects[key] = objects.get(key, True) and p["names_oracle"]
+            made[key] = made.get(key, True) and p["correct"] > p["wrong"]
+    n_ok, n_made = sum(objects.values()), sum(made.values())
+    lines += ["", f"OOD objects whose most frequent outcome (no proposal counted as one) names the oracle's ID object: "
+              f"**{n_ok} of {len(objects)}** (target ≥ {PROPOSAL_OBJECTS_MIN} of 6) "
+              f"{'✓' if n_ok >= PROPOSAL_OBJECTS_MIN else '✗'}"
+              + "".join(f"; {o}: {'✓' if ok else '✗'}" for (_, o), ok in sorted(objects.items())), "",
+              f"Counting only the proposals made (more correct than wrong ones; \"no proposal\" is the answer to weak "
+              f"evidence, not a wrong guess): {n_made} of {len(made)}"
+              + "".join(f"; {o}: {'✓' if ok else '✗'}" for (_, o), ok in sorted(made.items())), ""]
     lines += _memory_lines(out)
     path = out / SUMMARY_FILE
     path.write_text("\n".join(lines))
