@@ -16,8 +16,8 @@ the questions still waiting for the backend — those whose asker got the fallba
 person may still be typing — are at most as many; one more is answered ``busy``.
 
 Correspondence memory (``memory``, :mod:`.memory`): each answer that parses is remembered per
-task and for each object in view that it describes; a later ``no-description`` question about a
-remembered object is answered from memory at once (``FeedbackReply.expert == "memory"``) without
+task and for each object in view that it describes; a later ``no-description`` question whose
+objects in view are all remembered is answered from memory at once (``FeedbackReply.expert == "memory"``) without
 asking anyone. The robot asks again when the retrieved set's mode entropy stays above its
 threshold (``high-entropy``), and that question goes to the backend. A remembered description the
 matcher then refuses (the next question carries ``error``) is forgotten. A memory that fails is
@@ -62,7 +62,8 @@ class ExpertService(Service):
         super().__init__(transport, namespace, instance_id)
         self.memory = memory  # None: nothing remembered
         self.proposer = proposer  # None: no proposals
-        self._remembered: dict[str, tuple[str, tuple[str, ...], str]] = {}  # episode → (task, objects, text)
+        # episode → (task, ((object, description), ...)): its last description from or into memory
+        self._remembered: dict[str, tuple[str, tuple[tuple[str, str], ...]]] = {}
         self._remembered_lock = threading.Lock()
         self.slow_ms = float(slow_ms)  # fault injection: each answer takes this much longer (ms)
         self.backend = backend or OracleExpert(load_correspondences())
@@ -114,9 +115,8 @@ class ExpertService(Service):
         t0 = time.monotonic()
         if req.error:
             self._forget_refused(req)
-        remembered = self._recall(req)
-        if remembered is not None:
-            _obj, text = remembered
+        text = self._recall(req)
+        if text is not None:
             self.stats["memory_answers"] += 1
             self._log(req)
             reply = FeedbackReply(req.request_id, text=text, expert="memory", latency_s=time.monotonic() - t0)
@@ -159,21 +159,25 @@ class ExpertService(Service):
                 continue
         return tuple(dict.fromkeys(out))
 
-    def _recall(self, req: FeedbackRequest) -> tuple[str, str] | None:
-        """(object, description) the memory answers a ``no-description`` question with, or None."""
-        if self.memory is None or req.reason != "no-description" or req.error:
+    def _recall(self, req: FeedbackRequest) -> str | None:
+        """The description the memory answers a ``no-description`` question with, or None. Only when
+        every object in view is remembered (an object nobody described yet is asked about); the
+        objects' descriptions are joined, each line once."""
+        if self.memory is None or req.reason != "no-description" or req.error or not req.labels:
             return None
         try:
-            for obj in req.labels:
-                text = self.memory.recall(req.task, obj)
-                if text is not None:
-                    self.memory.mark_used(req.task, obj)
-                    self._note(req.episode_id, (req.task, (obj,), text))
-                    return obj, text
+            texts = [(obj, self.memory.recall(req.task, obj)) for obj in dict.fromkeys(req.labels)]
+            if any(text is None for _, text in texts):
+                return None
+            for obj, _ in texts:
+                self.memory.mark_used(req.task, obj)
         except MemoryFileError as exc:
             self.stats["memory_errors"] += 1
             self.log.warning("correspondence memory failed, asking instead: %s", exc)
-        return None
+            return None
+        known = tuple((obj, str(text)) for obj, text in texts)
+        self._note(req.episode_id, (req.task, known))
+        return "\n".join(dict.fromkeys(line for _, text in known for line in text.splitlines()))
 
     def _remember(self, req: FeedbackRequest, text: str) -> None:
         """Keep an answer that parses for each object in view it describes (``pass`` is not kept)."""
@@ -190,9 +194,9 @@ class ExpertService(Service):
         except ValueError:  # does not parse, or pass: nothing to keep
             return
         if objs:
-            self._note(req.episode_id, (req.task, objs, text))
+            self._note(req.episode_id, (req.task, tuple((obj, text) for obj in objs)))
 
-    def _note(self, episode_id: str, what: tuple[str, tuple[str, ...], str]) -> None:
+    def _note(self, episode_id: str, what: tuple[str, tuple[tuple[str, str], ...]]) -> None:
         """The episode's last description from or into memory (forgotten if the matcher refuses it)."""
         with self._remembered_lock:
             self._remembered[episode_id] = what
@@ -205,9 +209,9 @@ class ExpertService(Service):
             last = self._remembered.pop(req.episode_id, None)
         if self.memory is None or last is None:
             return
-        task, objs, text = last
+        task, known = last
         try:
-            for obj in objs:
+            for obj, text in known:
                 if self.memory.recall(task, obj) == text:
                     self.memory.forget(task, obj)
                     self.stats["memory_forgotten"] += 1
