@@ -63,3 +63,17 @@ def test_proposal_outcome_of_an_episode_without_a_question() -> None:
     assert proposal_outcome(_record("memory", 1, []), expected) is None
     assert proposal_outcome(_record("memory", 1, [_d("no-description", "x", "memory")]), expected) is None
     assert proposal_outcome(_record("m", 0, [_d("no-description", "t", proposal="teleport")]), expected) == "wrong"
+
+
+@pytest.mark.parametrize(("argv", "fragment"), [
+    (["--split", "test", "--episodes", "2"], "validation seeds only"),
+    (["--seed", "9999", "--episodes", "5"], "validation"),
+])
+def test_cli_refuses_seeds_outside_validation(tmp_path: Path, argv: list[str], fragment: str) -> None:
+    from typer.testing import CliRunner
+
+    from aba.app.cli import app
+
+    r = CliRunner().invoke(app, ["eval", "--expert-memory", "--out", str(tmp_path), *argv])
+    assert r.exit_code == 2 and fragment in " ".join(r.output.split()), r.output
+    assert not (tmp_path / "records.jsonl").exists()
