@@ -175,13 +175,14 @@ def propose(task: str, request: FeedbackRequest, profile: IdProfile | None = Non
         return None
     masks = _object_masks(request)
     id_labels = profile.labels
-    for label in masks:
-        if label in id_labels:  # an ID object in an OOD scene (e.g. a new background)
-            return Proposal(f"match {label} with {label}", label, label, 1.0, f"{label} is an ID object of {task}")
     seen = {lb: {c: s for c, m in cams.items() if (s := mask_stats(m)) is not None} for lb, cams in masks.items()}
     seen = {lb: cams for lb, cams in seen.items() if cams}
     if not seen:
         return None
+    if all(lb in id_labels for lb in seen):  # only ID objects in view (e.g. on a new background): the identity
+        label = max(seen, key=lambda lb: sum(float(s[3]) for s in seen[lb].values()))
+        return Proposal(f"match {label} with {label}", label, label, 1.0, f"{label} is an ID object of {task}")
+    seen = {lb: cams for lb, cams in seen.items() if lb not in id_labels}
     ood = max(seen, key=lambda lb: sum(float(s[3]) for s in seen[lb].values()))  # the largest object in view
     d2 = {j: shape_distance(seen[ood], profile.stats[j], profile.steps[j], request.step, step_window)
           for j in id_labels}

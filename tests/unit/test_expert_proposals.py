@@ -127,6 +127,13 @@ def test_propose_pairs_by_shape_and_says_nothing_on_weak_evidence() -> None:
     assert propose("sweep-trash", _request(thin, "twig", "sweep-trash"), profile) is None  # another task's profile
     # an ID object in an OOD scene: the identity
     assert propose("object-in-cup", _request(thin, "pen"), profile).text == "match pen with pen"  # type: ignore[union-attr]
+    # an ID object beside a novel one: the proposal is about the novel one
+    both = _request(thin, "twig")
+    seg = both.segmentation["front"].copy()  # type: ignore[index]
+    seg[4:10, 8:24] = 1  # a pen-labelled blob as well
+    both = FeedbackRequest("r", "e", 0, both.task, both.reason, images=both.images, segmentation={"front": seg},
+                           label_names=both.label_names, labels=["pen", "twig"])
+    assert propose("object-in-cup", both, profile).ood_object == "twig"  # type: ignore[union-attr]
 
 
 def test_label_similarity() -> None:
