@@ -209,6 +209,9 @@ bench_app.command("deploy")(bench_deploy.command)
 from . import bench_footprint  # noqa: E402  (light: heavy imports are inside)
 
 bench_app.command("footprint")(bench_footprint.command)
+from .bench_stack import command as bench_stack  # noqa: E402  (light: heavy imports are inside)
+
+bench_app.command("stack")(bench_stack.command)
 
 
 @bench_app.command("sim")

@@ -1,0 +1,2 @@
+"""``aba bench stack``: the whole loop measured in one process, on the embedded hub and through
+``zenohd`` (see :mod:`.command`)."""

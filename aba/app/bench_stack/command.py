@@ -1,0 +1,274 @@
+"""``aba bench stack``: the same closed loop three ways, side by side in one run.
+
+(a) **inproc**: every service's code in one process, no Zenoh (:mod:`.inproc`), run in a child
+    process of its own so that its CPU time and peak memory are its own;
+(b) **hub**: the services as processes on the embedded hub (``aba up``'s default);
+(c) **zenohd**: the same services through ``zenohd`` 1.10.2 with ``deploy/zenohd.json5`` (TLS,
+    authentication, access control), where the binary is built (skipped, saying so, where not).
+
+Each runs the same episodes (ABA on one nominal ID and one OOD condition, the same validation
+seeds), timed per stage in the controller (:mod:`.timing`). Reported per mode: per-chunk and
+per-step latency p50/p99 by stage, the control rate of nominal and OOD chunks, CPU seconds per
+control step of every process, peak RSS of every process; and the transport: (b) − (a) and
+(c) − (a) per control step (p50/p99 of each side, and paired chunk by chunk when the episodes
+took the same steps). The sim and the policy are deterministic for a seed, so the modes execute
+the same chunks; ``paired`` says whether they did.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import typer
+
+from ..bench_footprint import memory_of
+from .timing import Chunk, ChunkLog
+
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` so far."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK
+
+
+def _episode(session: Any, keys: Any, ep: dict, log: ChunkLog, pool: Any, clients: Any) -> dict:
+    """One episode of the plan, timed into ``log``; its outcome."""
+    from ..rollout import run_episode
+
+    rec = run_episode(session, keys, ep["task"], ep["condition"], ep["seed"], ep["method"], timeout=60,
+                      pool=log.wrap(pool), clients=log.factory(clients))
+    return {**ep, "success": rec.success, "steps": rec.steps, "reason": rec.reason, "interventions": rec.interventions}
+
+
+class _Mode:
+    """One way of running the loop: ``episode(ep)`` runs one episode of the plan; afterwards
+    ``result()`` has the episodes, their timed chunks, CPU seconds per step and peak RSS."""
+
+    def __init__(self) -> None:
+        self.log, self.episodes = ChunkLog(), []
+        self.cpu: dict[str, float] = {}
+        self.peak: dict[str, float] = {}
+
+    def result(self) -> dict[str, Any]:
+        steps = sum(e["steps"] for e in self.episodes)
+        return {"episodes": self.episodes, "chunks": [c.__dict__ for c in self.log.chunks],
+                "stages": self.log.summary(),
+                "cpu_s_per_step": {k: round(v / max(steps, 1), 5) for k, v in self.cpu.items()},
+                "peak_rss_mb": self.peak}
+
+
+class _InProcess(_Mode):
+    """Mode (a) in a child process of its own (its CPU and memory are then its own), one
+    episode per request line (see :func:`_serve_inproc`)."""
+
+    def __init__(self, checkpoints: Path, tasks: list[str]) -> None:
+        super().__init__()
+        self.proc = subprocess.Popen([sys.executable, "-m", "aba.app.bench_stack.command", str(checkpoints), *tasks],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                                     env={**os.environ, "OMP_WAIT_POLICY": "PASSIVE"})
+        self._ask(None)  # ready
+
+    def _ask(self, ep: dict | None) -> dict:
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        self.proc.stdin.write(json.dumps(ep) + "\n")
+        self.proc.stdin.flush()
+        line = self.proc.stdout.readline()
+        if not line:
+            raise RuntimeError(f"the in-process twin ended (exit {self.proc.wait(30)}); see its stderr above")
+        return json.loads(line)
+
+    def episode(self, ep: dict, counted: bool = True) -> None:
+        got = self._ask(ep)
+        if counted:
+            self.episodes.append(got["episode"])
+            self.log.chunks += [Chunk(**c) for c in got["chunks"]]
+            self.cpu["everything (one process)"] = self.cpu.get("everything (one process)", 0.0) + got["cpu_s"]
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.peak["everything (one process)"] = memory_of(self.proc.pid)["peak_rss_mb"]
+            self.proc.stdin.close()  # type: ignore[union-attr]
+            self.proc.wait(60)
+
+
+def _serve_inproc(checkpoints: Path, tasks: list[str]) -> None:
+    """The child's side: build the in-process system, then one episode per stdin line → one JSON line."""
+    from aba_proto import Keys
+
+    from .inproc import InProcessSystem
+
+    system = InProcessSystem(checkpoints, preload=tuple(tasks))
+    sys.stdout.write(json.dumps({"ready": True}) + "\n")
+    sys.stdout.flush()
+    sys.stdin.readline()
+    try:
+        for line in sys.stdin:
+            ep, log, c0 = json.loads(line), ChunkLog(), cpu_s(os.getpid())
+            done = _episode(None, Keys(), ep, log, system.pool, system.clients)
+            sys.stdout.write(json.dumps({"episode": done, "chunks": [c.__dict__ for c in log.chunks],
+                                         "cpu_s": cpu_s(os.getpid()) - c0}) + "\n")
+            sys.stdout.flush()
+    finally:
+        system.close()
+
+
+class _Distributed(_Mode):
+    """Mode (b) (``router`` None: the embedded hub) or (c) (a zenohd endpoint, with ``secrets``)."""
+
+    def __init__(self, stack: contextlib.ExitStack, checkpoints: Path, tasks: list[str], router: str | None = None,
+                 secrets: Path | None = None, router_pid: int | None = None) -> None:
+        from aba.runtime.clients import MatcherPool
+        from aba.runtime.launcher import Launcher, default_specs
+        from aba.runtime.retry import Retrier
+        from aba.runtime.transport import client_config, free_port, load_credentials, open_session
+
+        from ..rollout import zenoh_clients
+
+        super().__init__()
+        ca = str(secrets / "ca.pem") if secrets else None
+        extra = {"policy": ["--checkpoints", str(checkpoints)], "detector": ["--checkpoints", str(checkpoints)],
+                 "matcher": ["--checkpoints", str(checkpoints), *[a for t in tasks for a in ("--preload", t)]]}
+        launcher = stack.enter_context(Launcher(namespace=f"bench{uuid.uuid4().hex[:8]}", port=free_port(),
+                                                specs=default_specs(1, extra), router=router, credentials=secrets,
+                                                tls_ca=ca))
+        launcher.wait_ready(240)
+        creds = load_credentials(secrets / "brain") if secrets else None
+        self.session = open_session(client_config(launcher.endpoint, credentials=creds, tls_ca=ca))
+        stack.callback(self.session.close)
+        self.pool = MatcherPool(self.session, launcher.keys)
+        stack.callback(self.pool.close)
+        self.pool.wait_for(1, timeout=60)
+        self.keys, self.clients = launcher.keys, zenoh_clients(self.session, launcher.keys, 60.0, Retrier())
+        self.pids = {spec.instance_id: launcher.procs[spec.instance_id].pid for spec in launcher.specs}
+        self.pids["controller (this process)"] = os.getpid()
+        if router_pid is not None:
+            self.pids["zenohd"] = router_pid
+
+    def episode(self, ep: dict, counted: bool = True) -> None:
+        c0 = {name: cpu_s(pid) for name, pid in self.pids.items()}
+        log = self.log if counted else ChunkLog()
+        done = _episode(self.session, self.keys, ep, log, self.pool, self.clients)
+        if counted:  # the controller's CPU here includes the other modes' clients only while they run: none
+            self.episodes.append(done)
+            for name, pid in self.pids.items():
+                self.cpu[name] = self.cpu.get(name, 0.0) + cpu_s(pid) - c0[name]
+
+    def close(self) -> None:
+        self.peak = {name: memory_of(pid)["peak_rss_mb"] for name, pid in self.pids.items() if name != "controller (this process)"}
+
+
+def transport(dist: dict[str, Any], inproc: dict[str, Any]) -> dict[str, Any]:
+    """What the distribution adds per control step (ms): p50/p99 of each side's per-step time,
+    differenced, per chunk kind; and chunk by chunk where both executed the same chunks."""
+    out: dict[str, Any] = {}
+    for kind in ("nominal", "ood"):
+        a, b = inproc["stages"].get(kind), dist["stages"].get(kind)
+        if a and b:
+            out[kind] = {q: round(b["per_step_ms"][q] - a["per_step_ms"][q], 3) for q in ("p50", "p99")}
+    ca, cb = inproc["chunks"], dist["chunks"]
+    paired = len(ca) == len(cb) and all(x["steps"] == y["steps"] and x["ood"] == y["ood"] for x, y in zip(ca, cb,
+                                                                                                           strict=True))
+    out["paired"] = paired
+    if paired:
+        diff = [(sum(y["ms"].values()) - sum(x["ms"].values())) / max(x["steps"], 1) for x, y in zip(ca, cb, strict=True)]
+        out["paired_per_step_ms"] = {"p50": round(float(np.percentile(diff, 50)), 3),
+                                     "p99": round(float(np.percentile(diff, 99)), 3)}
+    return out
+
+
+def run(checkpoints: Path, task: str, nominal: str, ood: str, episodes: int, seed: int,
+        modes: tuple[str, ...], warmup: bool = True) -> dict[str, Any]:
+    """Run the benchmark (see the module docstring); the JSON document. ``warmup``: one episode
+    on each mode first, not counted (off only for a smoke test)."""
+    from aba.domain.seeds import split_of
+    from aba.runtime.transport import free_port
+    from aba.runtime.zenohd import ZENOHD_VERSION, deploy_overrides, find_zenohd, zenohd_argv
+
+    from ..credentials import write_credentials, write_tls
+    from ..experiment import command_line
+
+    plan = [{"task": task, "condition": cond, "method": "aba", "seed": seed + i}
+            for i in range(episodes) for cond in (nominal, ood)]
+    doc: dict[str, Any] = {"what": "the closed loop in one process (inproc), as services on the embedded hub (hub) "
+                                   f"and through zenohd {ZENOHD_VERSION} with TLS and access control (zenohd), the "
+                                   "three up at once and their episodes interleaved; see aba/app/bench_stack/command.py",
+                           "command": command_line(), "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
+                                                                  "loadavg_start": list(os.getloadavg())},
+                           "plan": plan, "split": split_of(seed), "modes": {}}
+    runners: dict[str, _Mode] = {}
+    with contextlib.ExitStack() as stack:
+        if "inproc" in modes:
+            runners["inproc"] = _InProcess(checkpoints, [task])
+            stack.callback(runners["inproc"].close)
+        if "hub" in modes:
+            runners["hub"] = _Distributed(stack, checkpoints, [task])
+            stack.callback(runners["hub"].close)
+        if "zenohd" in modes:
+            binary = find_zenohd()
+            if binary is None:
+                doc["modes"]["zenohd"] = {"skipped": f"zenohd {ZENOHD_VERSION} is not built here (.ci/run builds it)"}
+            else:
+                secrets = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="aba-bench-stack-")))
+                write_credentials(secrets)
+                write_tls(secrets, ["127.0.0.1"], days=1)
+                port = free_port()
+                router = subprocess.Popen(zenohd_argv(binary, deploy_overrides(f"tls/127.0.0.1:{port}", secrets)),
+                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                stack.callback(lambda: (router.kill(), router.wait(10)))
+                runners["zenohd"] = _Distributed(stack, checkpoints, [task], f"tls/127.0.0.1:{port}", secrets,
+                                                 router.pid)
+                stack.callback(runners["zenohd"].close)
+        names = list(runners)
+        for name in names if warmup else ():  # warm-up: one episode each, not counted
+            runners[name].episode(plan[0], counted=False)
+        for i, ep in enumerate(plan):  # interleaved, the order rotating: drift in the load falls on all alike
+            for name in names[i % len(names):] + names[: i % len(names)]:
+                runners[name].episode(ep)
+    for name, runner in runners.items():
+        doc["modes"][name] = runner.result()
+    base = doc["modes"].get("inproc")
+    if base is not None:
+        doc["transport_ms_per_step"] = {m: transport(d, base) for m, d in doc["modes"].items()
+                                        if m != "inproc" and "stages" in d}
+    doc["machine"]["loadavg_end"] = list(os.getloadavg())
+    for d in doc["modes"].values():
+        d.pop("chunks", None)  # the raw chunks were for the pairing; the summary stays
+    return doc
+
+
+def command(
+    checkpoints: Path = typer.Option(Path("checkpoints"), help="policy checkpoints (one folder per task)"),
+    task: str = typer.Option("object-in-cup", help="task of the episodes"),
+    nominal: str = typer.Option("pen", help="the nominal (ID) condition"),
+    ood: str = typer.Option("pencil", help="the OOD condition (ABA intervenes)"),
+    episodes: int = typer.Option(3, min=1, max=100, help="episodes per condition and mode (after one warm-up)"),
+    seed: int = typer.Option(5200, min=0, help="seed of the first episode of each condition (validation split)"),
+    mode: list[str] = typer.Option(["inproc", "hub", "zenohd"], "--mode", help="inproc, hub, zenohd (repeatable)"),
+    out: Path | None = typer.Option(None, help="also write the JSON document here"),
+) -> None:
+    """The whole loop in one process, on the embedded hub and through zenohd, per stage (prints JSON)."""
+    bad = sorted(set(mode) - {"inproc", "hub", "zenohd"})
+    if bad:
+        raise typer.BadParameter(f"unknown mode(s) {bad}: use inproc, hub, zenohd", param_hint="--mode")
+    doc = run(checkpoints, task, nominal, ood, episodes, seed, tuple(mode))
+    text = json.dumps(doc, indent=2)
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text + "\n")
+    typer.echo(text)
+
+
+if __name__ == "__main__":  # the in-process twin's child: CHECKPOINTS TASK... (see _serve_inproc)
+    _serve_inproc(Path(sys.argv[1]), sys.argv[2:])

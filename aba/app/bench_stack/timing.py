@@ -1,0 +1,114 @@
+"""Per-stage timing of the episode loop: the clients wrapped so that every call is timed in the
+controller, and the calls grouped into chunks.
+
+Stages (what the controller waits for, ms): ``encode`` (policy/encode), ``detect``
+(detector/score), ``match`` (matcher), ``expert`` (the expert's answer), ``act``
+(policy/act_from_embeddings, or policy/act for vanilla, which encodes too), ``sim`` (the chunk's
+control steps: physics and rendering, one observation per step). A chunk is the calls from one
+plan to the end of its execution; ``steps`` is how many control steps it executed.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..rollout import ClientFactory, EpisodeClients
+
+STAGES = ("encode", "detect", "match", "expert", "act", "sim")
+_METHODS = {"encode": "encode", "score": "detect", "match": "match", "ask": "expert", "act": "act",
+            "act_from_embeddings": "act", "execute": "sim"}
+
+
+@dataclass
+class Chunk:
+    """One chunk's stage times (ms), its control steps and whether it was OOD (intervened)."""
+
+    ms: dict[str, float] = field(default_factory=dict)
+    steps: int = 0
+    ood: bool = False
+
+    @property
+    def total_ms(self) -> float:
+        return float(sum(self.ms.values()))
+
+
+class ChunkLog:
+    """The chunks of the episodes run so far (see the module docstring)."""
+
+    def __init__(self) -> None:
+        self.chunks: list[Chunk] = []
+        self._open = Chunk()
+
+    def record(self, stage: str, ms: float, result: Any) -> None:
+        self._open.ms[stage] = self._open.ms.get(stage, 0.0) + ms
+        if stage == "match":
+            self._open.ood = True
+        if stage == "sim":  # the execution closes the chunk
+            self._open.steps = len(result)
+            self.chunks.append(self._open)
+            self._open = Chunk()
+
+    def wrap(self, obj: Any) -> Any:
+        """``obj`` with its loop methods timed into this log (other attributes pass through)."""
+        return _Timed(obj, self)
+
+    def factory(self, inner: ClientFactory) -> ClientFactory:
+        """``inner``'s clients, timed."""
+
+        def make(task: str, intervenes: bool, wants_expert: bool) -> EpisodeClients:
+            c = inner(task, intervenes, wants_expert)
+            return EpisodeClients(sim=self.wrap(c.sim), policy=self.wrap(c.policy), detector=self.wrap(c.detector),
+                                  expert=self.wrap(c.expert) if c.expert is not None else None)
+
+        return make
+
+    def summary(self) -> dict[str, Any]:
+        """p50/p99 per stage and in total, per chunk and per control step, for nominal and OOD
+        chunks; the control rate (steps per second of chunk time)."""
+        out: dict[str, Any] = {}
+        for kind, chunks in (("nominal", [c for c in self.chunks if not c.ood]),
+                             ("ood", [c for c in self.chunks if c.ood])):
+            if not chunks:
+                continue
+            steps = sum(c.steps for c in chunks)
+            total = sum(c.total_ms for c in chunks)
+            out[kind] = {"chunks": len(chunks), "steps": steps,
+                         "control_hz": round(1e3 * steps / total, 2) if total > 0 else None,
+                         "per_chunk_ms": {s: _pcts([c.ms.get(s, 0.0) for c in chunks]) for s in (*STAGES, "total")
+                                          if s == "total" or any(s in c.ms for c in chunks)},
+                         "per_step_ms": _pcts([c.total_ms / max(c.steps, 1) for c in chunks])}
+            out[kind]["per_chunk_ms"]["total"] = _pcts([c.total_ms for c in chunks])
+        return out
+
+
+def _pcts(values: list[float]) -> dict[str, float]:
+    a = np.asarray(values, dtype=np.float64)
+    return {"p50": round(float(np.percentile(a, 50)), 3), "p99": round(float(np.percentile(a, 99)), 3),
+            "mean": round(float(a.mean()), 3)}
+
+
+class _Timed:
+    def __init__(self, inner: Any, log: ChunkLog) -> None:
+        self._inner, self._log = inner, log
+
+    def __getattr__(self, name: str) -> Any:
+        attr = getattr(self._inner, name)
+        stage = _METHODS.get(name)
+        if stage is None or not callable(attr):
+            return attr
+        return _timed_call(attr, stage, self._log)
+
+
+def _timed_call(fn: Callable[..., Any], stage: str, log: ChunkLog) -> Callable[..., Any]:
+    def call(*args: Any, **kwargs: Any) -> Any:
+        t0 = time.perf_counter()
+        result = fn(*args, **kwargs)
+        log.record(stage, (time.perf_counter() - t0) * 1e3, result)
+        return result
+
+    return call

@@ -1,0 +1,26 @@
+"""`aba bench stack`'s smoke test: the in-process twin and the services on the embedded hub run
+the same episodes (the same chunks, step for step: the twin is the same loop with the services'
+own code), and the document has every stage, the CPU and memory of every process, and the
+transport. Real services and Zenoh on 127.0.0.1; the numbers are the benchmark's, not asserted."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from aba.app.bench_stack.command import run
+
+CKPT = Path(__file__).resolve().parents[2] / "checkpoints"
+
+
+def test_the_twin_and_the_services_run_the_same_loop() -> None:
+    doc = run(CKPT, "object-in-cup", "pen", "pencil", episodes=1, seed=5200, modes=("inproc", "hub"), warmup=False)
+    inproc, hub = doc["modes"]["inproc"], doc["modes"]["hub"]
+    assert [(e["condition"], e["steps"], e["success"]) for e in inproc["episodes"]] == \
+        [(e["condition"], e["steps"], e["success"]) for e in hub["episodes"]]
+    assert doc["transport_ms_per_step"]["hub"]["paired"], doc["transport_ms_per_step"]
+    assert doc["split"] == "validation"
+    ood = hub["stages"]["ood"]
+    assert {"encode", "detect", "match", "act", "sim", "total"} <= set(ood["per_chunk_ms"]) and ood["control_hz"] > 0
+    assert {"sim-0", "policy-0", "detector-0", "matcher-0", "expert-0"} <= set(hub["cpu_s_per_step"])
+    assert set(hub["peak_rss_mb"]) >= {"sim-0", "policy-0", "matcher-0"}
+    assert inproc["peak_rss_mb"]["everything (one process)"] > 0
