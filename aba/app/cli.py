@@ -212,6 +212,9 @@ bench_app.command("footprint")(bench_footprint.command)
 from .bench_stack import command as bench_stack  # noqa: E402  (light: heavy imports are inside)
 
 bench_app.command("stack")(bench_stack.command)
+from . import bench_report  # noqa: E402  (light)
+
+bench_app.command("report")(bench_report.command)
 
 
 @bench_app.command("sim")

@@ -1,0 +1,191 @@
+"""``aba bench report``: ``BENCHMARKS.md`` generated from the measured benchmark documents in
+``docs/results/bench-*.json``, each with what it measured, where and with which command, and
+issue 18's targets as checks. Nothing is typed by hand: a number in the report is one from a
+file, and a file that is missing is said to be missing.
+
+Targets (issue 18): transport of the distributed loop over the in-process one ≤ 1 ms per control
+step at p99 on the embedded hub; action chunk (encode + 8 DDIM steps) p50 ≤ 25 ms on one thread;
+nominal control ≥ 30 Hz including rendering; one whole system ≤ 2.5 GiB; each extra matcher
+worker ≤ 400 MiB; small-message decode (MatchReply, OODVerdict) ≤ 10 µs.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import typer
+
+RESULTS = Path("docs/results")
+
+
+def _check(ok: bool | None) -> str:
+    return "–" if ok is None else ("✓" if ok else "✗")
+
+
+def _row(*cells: object) -> str:
+    return "| " + " | ".join(str(c) for c in cells) + " |"
+
+
+def _stack(d: dict[str, Any]) -> tuple[list[str], list[tuple[str, str, bool | None]]]:
+    lines = [f"Machine: {d['machine']['cpus']} CPUs, load average {d['machine']['loadavg_start'][0]:.2f} at the start "
+             f"and {d['machine']['loadavg_end'][0]:.2f} at the end; split: {d['split']}; "
+             f"{len(d['plan'])} episodes per mode.", "",
+             _row("mode", "nominal Hz", "OOD Hz", "nominal ms/step p50 / p99", "OOD ms/step p50 / p99",
+                  "OOD chunk p50 ms: encode / detect / match / act / sim"),
+             _row(*["---"] * 6)]
+    for mode, m in d["modes"].items():
+        if "skipped" in m:
+            lines.append(_row(mode, m["skipped"], "", "", "", ""))
+            continue
+        st = m["stages"]
+        nom, ood = st.get("nominal", {}), st.get("ood", {})
+
+        def step(s: dict) -> str:
+            return f"{s['per_step_ms']['p50']:.1f} / {s['per_step_ms']['p99']:.1f}" if s else "–"
+
+        stages = " / ".join(f"{ood['per_chunk_ms'].get(k, {}).get('p50', 0):.1f}"
+                            for k in ("encode", "detect", "match", "act", "sim")) if ood else "–"
+        lines.append(_row(mode, nom.get("control_hz", "–"), ood.get("control_hz", "–"), step(nom), step(ood), stages))
+    lines += ["", "Transport per control step (the distributed loop minus the in-process one, ms; paired chunk by "
+              "chunk where the modes ran the same chunks):", "", _row("mode", "paired p50", "paired p99",
+                                                                      "nominal p50 / p99", "OOD p50 / p99"),
+              _row(*["---"] * 5)]
+    for mode, t in d.get("transport_ms_per_step", {}).items():
+        pp = t.get("paired_per_step_ms", {})
+        lines.append(_row(mode, pp.get("p50", "–"), pp.get("p99", "–"),
+                          *[f"{t[k]['p50']} / {t[k]['p99']}" if k in t else "–" for k in ("nominal", "ood")]))
+    lines += ["", "CPU seconds per control step and peak RSS (MiB) per process:", "",
+              _row("mode", "CPU s / step", "peak RSS MiB"), _row("---", "---", "---")]
+    for mode, m in d["modes"].items():
+        if "skipped" not in m:
+            lines.append(_row(mode, ", ".join(f"{k} {v:.4f}" for k, v in m["cpu_s_per_step"].items()),
+                              ", ".join(f"{k} {v:.0f}" for k, v in m["peak_rss_mb"].items())))
+    hub = d.get("transport_ms_per_step", {}).get("hub", {})
+    hub_p99 = hub.get("paired_per_step_ms", {}).get("p99")
+    nominal_hz = d["modes"].get("hub", {}).get("stages", {}).get("nominal", {}).get("control_hz")
+    checks = [("transport over the in-process loop ≤ 1 ms per control step at p99 (embedded hub, paired)",
+               f"{hub_p99} ms" if hub_p99 is not None else "not measured",
+               None if hub_p99 is None else hub_p99 <= 1.0),
+              ("nominal control ≥ 30 Hz including rendering (embedded hub)",
+               f"{nominal_hz} Hz" if nominal_hz is not None else "not measured",
+               None if nominal_hz is None else nominal_hz >= 30.0)]
+    return lines, checks
+
+
+def _footprint(d: dict[str, Any]) -> tuple[list[str], list[tuple[str, str, bool | None]]]:
+    lines = [f"{d['task']}/{d['condition']}, {len(d['episodes'])} ABA episodes first (split {d['split']}), commit "
+             f"{d.get('commit') or '?'}. RSS counts shared pages in every process that maps them; PSS divides them; "
+             "private is what the process alone holds.", "",
+             _row("process", "RSS MiB", "PSS MiB", "private MiB", "peak RSS MiB"), _row(*["---"] * 5)]
+    lines += [_row(p["instance"] if p["service"] != "controller" else "controller", p["rss_mb"], p["pss_mb"],
+                   p["uss_mb"], p["peak_rss_mb"]) for p in d["processes"]]
+    lines += ["", f"Total: RSS {d['total']['rss_mb']} MiB, PSS {d['total']['pss_mb']} MiB."]
+    checks = [("one whole system (one matcher worker) ≤ 2.5 GiB, PSS", f"{d['one_worker_system_pss_mb']} MiB",
+               d["one_worker_system_pss_mb"] <= 2560),
+              ("one whole system (one matcher worker) ≤ 2.5 GiB, RSS summed", f"{d['one_worker_system_rss_mb']} MiB",
+               d["one_worker_system_rss_mb"] <= 2560)]
+    if d.get("extra_matcher_worker_mb") is not None:
+        checks.append(("each extra matcher worker ≤ 400 MiB (its private memory)", f"{d['extra_matcher_worker_mb']} MiB",
+                       d["extra_matcher_worker_mb"] <= 400))
+    return lines, checks
+
+
+def _policy(d: dict[str, Any]) -> tuple[list[str], list[tuple[str, str, bool | None]]]:
+    lines = [f"{d['checkpoint']}, {d['threads']} thread(s), batch {d['batch_size']}, {d['ddim_steps']} DDIM steps, "
+             f"{d['iters']} iterations: p50 {d['p50_ms']:.1f} ms (encode {d['encode_p50_ms']:.1f}, denoise "
+             f"{d['denoise_p50_ms']:.1f}), p99 {d['p99_ms']:.1f} ms."]
+    return lines, [("action chunk (encode + 8 DDIM steps) p50 ≤ 25 ms on one thread", f"{d['p50_ms']:.1f} ms",
+                    d["p50_ms"] <= 25.0 if d["threads"] == 1 and d["ddim_steps"] == 8 else None)]
+
+
+def _codec(d: dict[str, Any]) -> tuple[list[str], list[tuple[str, str, bool | None]]]:
+    lines = [d["note"], "", _row("message", "bytes", "decode µs (median)", "decode µs (min)", "encode µs (median)"),
+             _row(*["---"] * 5)]
+    for name, c in d["classes"].items():
+        a = c["after"]
+        lines.append(_row(name, c["bytes"], a["decode_us"], a["decode_min_us"], a["encode_us"]))
+    checks = [(f"{name} decode ≤ 10 µs (median)", f"{d['classes'][name]['after']['decode_us']} µs",
+               d["classes"][name]["after"]["decode_us"] <= 10.0) for name in ("MatchReply", "OODVerdict")
+              if name in d["classes"]]
+    return lines, checks
+
+
+def _deploy(d: dict[str, Any]) -> tuple[list[str], list[tuple[str, str, bool | None]]]:
+    lines = [f"{d['rounds']} rounds, shared memory {'on' if d['shared_memory'] else 'off'}.", "",
+             _row("payload", "hub p50 / p99 ms", "zenohd p50 / p99 ms", "overhead p50 / p99 ms"), _row(*["---"] * 4)]
+    for size in d["sizes_bytes"]:
+        h, z, o = d["round_trip_ms"]["hub"][size], d["round_trip_ms"]["zenohd"][size], d["overhead_ms"][size]
+        lines.append(_row(f"{size} ({d['sizes_bytes'][size]} B)", f"{h['p50']} / {h['p99']}", f"{z['p50']} / {z['p99']}",
+                          f"{o['p50']} / {o['p99']}"))
+    return lines, []
+
+
+def _aba(d: dict[str, Any]) -> tuple[list[str], list[tuple[str, str, bool | None]]]:
+    lines = [f"Started {d['started']}, commit {d['machine'].get('git_commit', '?')}."]
+    checks = [(name, f"{t['value']} (target {t['target']})", bool(t["pass"])) for name, t in d["targets"].items()
+              if isinstance(t, dict)]
+    return lines, checks
+
+
+def _tools(d: dict[str, Any]) -> tuple[list[str], list[tuple[str, str, bool | None]]]:
+    lo, hi = d["overhead_ci95"]
+    lines = [f"{d['task']}/{d['condition']} {d['method']}, {d['pairs']} pairs: median episode slowdown with `aba record` "
+             f"{100 * d['overhead']:+.1f} % (95 % interval {100 * lo:+.1f} to {100 * hi:+.1f} %); recorder "
+             f"{100 * d['recorder_cpu_core_mean']:.1f} % of a core, monitor {100 * d['monitor_cpu_core_mean']:.1f} %."]
+    return lines, [(name, "", bool(ok)) for name, ok in d["checks"].items()]
+
+
+#: (title, file name or glob, the command that makes it, its summariser)
+SECTIONS: list[tuple[str, str, str, Callable[[dict[str, Any]], tuple[list[str], list[tuple[str, str, bool | None]]]]]] = [
+    ("The whole loop: in one process, on the hub, through zenohd", "bench-stack.json",
+     "aba bench stack --episodes 3 --out docs/results/bench-stack.json", _stack),
+    ("Memory per process", "bench-footprint.json",
+     "aba bench footprint --matchers 2 --out docs/results/bench-footprint.json", _footprint),
+    ("Policy inference", "bench-policy-*.json", "aba bench policy --out docs/results/bench-policy-<task>.json", _policy),
+    ("Messages: encode and decode", "bench-codec.json", "python -m aba_proto.bench", _codec),
+    ("The deployed router", "bench-deploy.json", "aba bench deploy --rounds 2000 --out docs/results/bench-deploy.json",
+     _deploy),
+    ("Detector, matcher and matcher pool", "bench-aba.json", "aba bench aba --out docs/results/bench-aba.json", _aba),
+    ("Operator tools", "bench-tools.json", "aba bench record --pairs 30 --out docs/results/bench-tools.json", _tools),
+]
+
+
+def render(results: Path = RESULTS) -> str:
+    """BENCHMARKS.md's text from the documents under ``results``."""
+    out = ["# Benchmarks", "",
+           "Generated by `aba bench report` from the measured documents in `docs/results/bench-*.json`; do not edit "
+           "by hand. Each section names the command that made its document. Ratios are taken within one run; the "
+           "machines are shared, so compare numbers within a section, not across.", ""]
+    summary: list[tuple[str, str, bool | None]] = []
+    body: list[str] = []
+    for title, pattern, cmd, summarise in SECTIONS:
+        files = sorted(results.glob(pattern))
+        body += [f"## {title}", "", f"`{cmd}`", ""]
+        if not files:
+            body += [f"Not measured yet: no `{results / pattern}`.", ""]
+            continue
+        for path in files:
+            doc = json.loads(path.read_text())
+            lines, checks = summarise(doc)
+            body += [f"From `{path}`" + (f", made by `{doc['command']}`" if doc.get("command") else "") + ".", "",
+                     *lines, ""]
+            if checks:
+                body += [_row("check", "measured", ""), _row("---", "---", "---"),
+                         *[_row(name, value, _check(ok)) for name, value, ok in checks], ""]
+            summary += checks
+    out += ["## Targets", "", _row("check", "measured", ""), _row("---", "---", "---"),
+            *[_row(name, value, _check(ok)) for name, value, ok in summary], "", *body]
+    return "\n".join(out).rstrip() + "\n"
+
+
+def command(
+    results: Path = typer.Option(RESULTS, help="folder of the bench-*.json documents"),
+    out: Path = typer.Option(Path("BENCHMARKS.md"), help="where to write the report"),
+) -> None:
+    """BENCHMARKS.md from the measured benchmark documents, with issue 18's targets as checks."""
+    text = render(results)
+    out.write_text(text)
+    typer.echo(f"wrote {out} ({text.count(chr(10))} lines) from {results}")
