@@ -34,24 +34,40 @@ def run_benchmark(
     batch_size: int = 1,
     num_threads: int | None = None,
     config: PolicyConfig | None = None,
+    backends: tuple[str, ...] = ("torch",),
 ) -> dict[str, Any]:
-    """Latency of ``policy.act`` on CPU for the checkpoint's DDIM step count.
+    """Latency of one action chunk (``encode_history`` + ``act_from_embeddings``) on CPU for the
+    checkpoint's DDIM step count, per inference backend (``torch``, ``onnx``: ONNX Runtime, see
+    :mod:`.onnx_inference`), the backends' iterations interleaved in one run, same inputs and noise.
 
     Random weights (default :class:`PolicyConfig`, or ``config``) when ``ckpt`` is None.
 
     Returns:
         ``{"p50_ms", "p99_ms", "mean_ms", "encode_p50_ms", "denoise_p50_ms", "ddim_steps",
-        "batch_size", "threads", "params", "checkpoint", "device"}`` (times in milliseconds).
+        "batch_size", "threads", "params", "checkpoint", "device", "iters"}`` of the first
+        backend (times in milliseconds), and with several backends ``"backends"`` (the same
+        numbers per backend), ``"speedup_p50"`` (first / each) and ``"max_action_diff"`` (the
+        largest difference of any backend's actions from the first's).
     """
     from .train import cpu_count
 
     torch.set_num_threads(num_threads or cpu_count())
-    if ckpt is not None:
-        policy, _ = load_policy(ckpt)
-    else:
-        torch.manual_seed(0)
-        policy = DiffusionPolicy(config or PolicyConfig()).eval()
-    c = policy.config
+    policies: dict[str, DiffusionPolicy] = {}
+    for backend in backends:
+        if ckpt is not None:
+            policy, info = load_policy(ckpt)
+            sha = info.model_sha256
+        else:
+            torch.manual_seed(0)
+            policy, sha = DiffusionPolicy(config or PolicyConfig()).eval(), "random-weights-seed0"
+        if backend == "onnx":
+            from .onnx_inference import accelerate
+
+            accelerate(policy, sha, threads=torch.get_num_threads())
+        elif backend != "torch":
+            raise ValueError(f"unknown backend {backend!r}: torch or onnx")
+        policies[backend] = policy
+    c = next(iter(policies.values())).config
     g = torch.Generator().manual_seed(0)
     h, w = c.image_size
     images = {
@@ -59,28 +75,43 @@ def run_benchmark(
         for cam in c.cameras
     }
     proprio = torch.rand(batch_size, c.obs_horizon, c.proprio_dim, generator=g)
-    total, enc, den = [], [], []
+    times: dict[str, tuple[list[float], list[float], list[float]]] = {b: ([], [], []) for b in policies}
+    max_diff = 0.0
     for i in range(warmup + iters):
-        t0 = time.perf_counter()
-        z = policy.encode_history(images, proprio)
-        t1 = time.perf_counter()
-        policy.act_from_embeddings(z, generator=g)
-        t2 = time.perf_counter()
-        if i >= warmup:
-            total.append(t2 - t0)
-            enc.append(t1 - t0)
-            den.append(t2 - t1)
-    result: dict[str, Any] = _percentiles(total)
+        first = None
+        for backend, policy in policies.items():
+            t0 = time.perf_counter()
+            z = policy.encode_history(images, proprio)
+            t1 = time.perf_counter()
+            actions = policy.act_from_embeddings(z, generator=torch.Generator().manual_seed(i))
+            t2 = time.perf_counter()
+            if first is None:
+                first = actions
+            else:
+                max_diff = max(max_diff, float((actions - first).abs().max()))
+            if i >= warmup:
+                total, enc, den = times[backend]
+                total.append(t2 - t0)
+                enc.append(t1 - t0)
+                den.append(t2 - t1)
+    per: dict[str, dict[str, Any]] = {}
+    for backend, (total, enc, den) in times.items():
+        per[backend] = _percentiles(total)
+        per[backend].update(encode_p50_ms=float(np.median(enc) * 1000), denoise_p50_ms=float(np.median(den) * 1000))
+    result: dict[str, Any] = dict(per[backends[0]])
     result.update(
-        encode_p50_ms=float(np.median(enc) * 1000),
-        denoise_p50_ms=float(np.median(den) * 1000),
         ddim_steps=c.num_inference_steps,
         batch_size=batch_size,
         threads=torch.get_num_threads(),
-        params=policy.num_parameters(),
+        params=next(iter(policies.values())).num_parameters() if backends[0] == "torch" else None,
         checkpoint=None if ckpt is None else str(ckpt),
         device="cpu",
         iters=iters,
+        backend=backends[0],
     )
+    if len(backends) > 1:
+        result["backends"] = per
+        result["speedup_p50"] = {b: round(per[backends[0]]["p50_ms"] / per[b]["p50_ms"], 3) for b in backends[1:]}
+        result["max_action_diff"] = max_diff
     log.info("inference p50 %.1f ms, p99 %.1f ms", result["p50_ms"], result["p99_ms"])
     return result

@@ -57,6 +57,10 @@ def bench(
     threads: Annotated[
         int, typer.Option(help="torch threads (default 1, as the policy service uses).")
     ] = 1,
+    backend: Annotated[
+        str, typer.Option(help="torch, onnx (ONNX Runtime), or both (interleaved in one run, actions compared).")
+    ] = "both",
+    out: Annotated[Path | None, typer.Option(help="also write the JSON document here")] = None,
 ) -> None:
     """Time action-chunk inference (encode To observations + DDIM) on CPU; prints JSON."""
     from .bench import run_benchmark
@@ -66,8 +70,15 @@ def bench(
         raise typer.BadParameter("must be positive", param_hint="--iters")
     if threads <= 0:
         raise typer.BadParameter("must be positive", param_hint="--threads")
+    backends = {"torch": ("torch",), "onnx": ("onnx",), "both": ("torch", "onnx")}.get(backend)
+    if backends is None:
+        raise typer.BadParameter("torch, onnx or both", param_hint="--backend")
     try:
-        result = run_benchmark(ckpt, iters=iters, num_threads=threads)
+        result = run_benchmark(ckpt, iters=iters, num_threads=threads, backends=backends)
     except CheckpointError as exc:
         raise typer.BadParameter(str(exc), param_hint="--ckpt") from exc
-    typer.echo(json.dumps(result, indent=2))
+    text = json.dumps(result, indent=2)
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text + "\n")
+    typer.echo(text)

@@ -13,6 +13,7 @@ torch releases the GIL inside its kernels.
 from __future__ import annotations
 
 import argparse
+import logging
 import threading
 import time
 from pathlib import Path
@@ -29,15 +30,47 @@ from .checkpoint import CheckpointError, load_policy
 from .model import DiffusionPolicy
 
 DEFAULT_CHECKPOINTS = Path("checkpoints")
+log = logging.getLogger(__name__)
+
+
+#: how the networks run: ``onnx`` (ONNX Runtime, :mod:`.onnx_inference`; the default where it is
+#: installed and the device is the CPU) or ``torch``
+INFERENCE_BACKENDS = ("onnx", "torch")
 
 
 class PolicyRuntime:
-    """The policies of every task, loaded lazily from ``<root>/<task>/`` (no transport here)."""
+    """The policies of every task, loaded lazily from ``<root>/<task>/`` (no transport here).
 
-    def __init__(self, root: Path, device: str = "cpu") -> None:
-        self.root, self.device = Path(root), device
+    ``inference``: ``onnx`` runs the U-Net and the encoders through ONNX Runtime (same actions
+    within ``onnx_inference.ACTION_TOLERANCE``, about twice as fast on this CPU); where it is not
+    installed, or its check against torch fails, the policy runs on torch and says so once."""
+
+    def __init__(self, root: Path, device: str = "cpu", inference: str = "onnx") -> None:
+        if inference not in INFERENCE_BACKENDS:
+            raise ValueError(f"inference must be one of {', '.join(INFERENCE_BACKENDS)}, not {inference!r}")
+        self.root, self.device, self.inference = Path(root), device, inference
         self._policies: dict[str, DiffusionPolicy] = {}
+        self._backend: dict[str, str] = {}  # task → the backend its policy runs on
         self._lock = threading.Lock()
+
+    def backend(self, task: str) -> str:
+        """The backend the task's policy runs on (``onnx`` or ``torch``), once loaded."""
+        return self._backend.get(task, "")
+
+    def _accelerated(self, policy: DiffusionPolicy, sha: str, task: str) -> str:
+        if self.inference != "onnx" or str(self.device) != "cpu":
+            return "torch"
+        from . import onnx_inference
+
+        if not onnx_inference.available():
+            log.warning("onnxruntime is not installed: %s runs on torch", task)
+            return "torch"
+        try:
+            onnx_inference.accelerate(policy, sha, threads=torch.get_num_threads())
+        except Exception as exc:  # an export or a check that failed: torch is always there
+            log.warning("ONNX Runtime not used for %s (%s: %s): torch instead", task, type(exc).__name__, exc)
+            return "torch"
+        return "onnx"
 
     def available_tasks(self) -> list[str]:
         return sorted(p.name for p in self.root.glob("*") if (p / "config.json").is_file()) if self.root.is_dir() else []
@@ -50,9 +83,11 @@ class PolicyRuntime:
                     raise RequestError(f"no checkpoint for task {task!r} under {self.root} (have: {self.available_tasks()})",
                                        code="unknown-task")
                 try:
-                    self._policies[task], _info = load_policy(ckpt, task=task, device=self.device)
+                    policy, info = load_policy(ckpt, task=task, device=self.device)
                 except CheckpointError as exc:
                     raise RequestError(str(exc), code="bad-checkpoint") from None
+                self._backend[task] = self._accelerated(policy, info.model_sha256, task)
+                self._policies[task] = policy
             return self._policies[task]
 
     @staticmethod
@@ -103,9 +138,10 @@ class PolicyService(Service):
     name = "policy"
 
     def __init__(self, transport: TransportConfig, namespace: str = "sim0", instance_id: str | None = None,
-                 checkpoints: Path = DEFAULT_CHECKPOINTS, device: str = "cpu", workers: int = 4) -> None:
+                 checkpoints: Path = DEFAULT_CHECKPOINTS, device: str = "cpu", workers: int = 4,
+                 inference: str = "onnx") -> None:
         super().__init__(transport, namespace, instance_id, workers=workers)
-        self.runtime = PolicyRuntime(checkpoints, device)
+        self.runtime = PolicyRuntime(checkpoints, device, inference)
 
     def setup(self) -> None:
         self.queryable(SPEC.policy_encode, self._encode)
@@ -140,6 +176,9 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                         help="folder with one checkpoint folder per task (default ./checkpoints)")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     parser.add_argument("--workers", type=int, default=4, help="concurrent queries served")
+    parser.add_argument("--inference", choices=INFERENCE_BACKENDS, default="onnx",
+                        help="run the networks on ONNX Runtime (default: about twice as fast here, the same actions "
+                             "within 1e-4; torch where onnxruntime is missing) or on torch")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch threads per forward pass (default 1: on a shared 2-core machine one thread "
                              "per query beats two that contend)")
@@ -150,4 +189,4 @@ def build(args: argparse.Namespace, transport: TransportConfig) -> PolicyService
         raise ValueError("--threads and --workers must be >= 1")
     torch.set_num_threads(args.threads)
     return PolicyService(transport, args.namespace, args.instance_id, checkpoints=args.checkpoints, device=args.device,
-                         workers=args.workers)
+                         workers=args.workers, inference=args.inference)

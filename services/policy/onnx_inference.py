@@ -1,0 +1,123 @@
+"""Policy inference through ONNX Runtime: the U-Net and the per-camera encoders of a loaded
+:class:`~services.policy.model.DiffusionPolicy` exported to ONNX and run by ``onnxruntime``
+sessions, in place of torch, for the same outputs.
+
+:func:`accelerate` exports once per checkpoint (cached under ``$ABA_CACHE/onnx/<model
+sha256>/``, ~2 s) and swaps ``policy.unet`` and ``policy.encoders[cam]`` for modules that call the
+sessions. Everything else (cropping, normalisation, the DDIM scheduler, the noise) stays the
+policy's own, so the same seed gives the same actions up to float rounding: measured within
+:data:`ACTION_TOLERANCE` of torch's (``tests/unit/test_policy_onnx.py``). Batch sizes are dynamic:
+the K-means plan batch of ``act_from_embeddings`` stays one batched call. Inference only: an
+accelerated policy is not for training.
+
+On this 2-core CPU with one thread (``aba bench policy --backend both``), a U-Net forward takes
+about 2.4× less time than torch's; see ``docs/results/bench-policy-*.json`` for the chunk.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from aba.domain.npz import cache_root
+
+log = logging.getLogger(__name__)
+
+#: the largest difference (normalised-action units, and metres after unnormalising) allowed
+#: between torch's and ONNX Runtime's actions for the same embeddings and noise
+ACTION_TOLERANCE = 1e-4
+
+
+def available() -> bool:
+    """Is ONNX Runtime importable here?"""
+    try:
+        import onnxruntime  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+class _Session(nn.Module):
+    """A module whose forward runs an ONNX Runtime session (inputs and output as torch tensors)."""
+
+    def __init__(self, path: Path, inputs: list[str], threads: int) -> None:
+        super().__init__()
+        import onnxruntime as ort
+
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        self.inputs = inputs
+        self.path = path
+        # an empty CPU parameter: the policy finds its device from its parameters, and with every
+        # module swapped it would have none (the sessions run on the CPU)
+        self.anchor = nn.Parameter(torch.zeros(0), requires_grad=False)
+
+    def forward(self, *args: Any) -> torch.Tensor:
+        feeds = {name: np.ascontiguousarray(torch.as_tensor(a).detach().cpu().numpy(), dtype=np.float32)
+                 for name, a in zip(self.inputs, args, strict=True)}
+        return torch.from_numpy(self.session.run(None, feeds)[0])
+
+
+def _export(module: nn.Module, args: tuple[torch.Tensor, ...], names: list[str], dynamic: dict[str, dict[int, str]],
+            path: Path) -> None:
+    """``module`` to ONNX at ``path`` (atomically: a reader never sees half a file)."""
+    import warnings
+
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the tracer's notes on python scalars; the outputs are compared below
+        torch.onnx.export(module, args, str(tmp), input_names=names, output_names=["out"], dynamic_axes=dynamic,
+                          opset_version=17, dynamo=False)
+    os.replace(tmp, path)
+
+
+def accelerate(policy: Any, model_sha256: str, threads: int = 1, cache: Path | None = None) -> Path:
+    """Route ``policy``'s U-Net and encoders through ONNX Runtime (see the module docstring);
+    the folder of the exported models. Checks each exported model against torch on a random input
+    first (a mismatch raises ``RuntimeError`` and leaves the policy as it was)."""
+    c = policy.config
+    folder = (cache or cache_root()) / "onnx" / model_sha256[:24]
+    folder.mkdir(parents=True, exist_ok=True)
+    g = torch.Generator().manual_seed(0)
+    swaps: list[tuple[Any, str, nn.Module]] = []
+    with torch.inference_mode(False), torch.no_grad():
+        x = torch.randn(2, c.pred_horizon, c.action_dim, generator=g)
+        t = torch.tensor(10, dtype=torch.float32)
+        cond = torch.randn(2, c.obs_horizon * c.embed_dim, generator=g)
+        unet_path = folder / "unet.onnx"
+        if not unet_path.is_file():
+            _export(policy.unet, (x, t, cond), ["x", "t", "cond"], {"x": {0: "b"}, "cond": {0: "b"}, "out": {0: "b"}},
+                    unet_path)
+        fast = _Session(unet_path, ["x", "t", "cond"], threads)
+        _same(policy.unet(x, t, cond), fast(x, t, cond), "the U-Net")
+        swaps.append((policy, "unet", fast))
+        for cam in c.cameras:
+            h, w = policy._crop(torch.zeros(1, 3, *c.image_size), None).shape[-2:]
+            img = torch.rand(2, 3, h, w, generator=g)
+            enc_path = folder / f"encoder-{cam}.onnx"
+            if not enc_path.is_file():
+                _export(policy.encoders[cam], (img,), ["image"], {"image": {0: "b"}, "out": {0: "b"}}, enc_path)
+            fast_enc = _Session(enc_path, ["image"], threads)
+            _same(policy.encoders[cam](img), fast_enc(img), f"the {cam} encoder")
+            swaps.append((policy.encoders, cam, fast_enc))
+    for owner, name, module in swaps:
+        if isinstance(owner, nn.ModuleDict):
+            owner[name] = module
+        else:
+            setattr(owner, name, module)
+    log.info("policy inference through ONNX Runtime (%d thread(s)), models in %s", threads, folder)
+    return folder
+
+
+def _same(ref: torch.Tensor, got: torch.Tensor, what: str, tol: float = 1e-4) -> None:
+    diff = float((ref.float() - got.float()).abs().max())
+    if diff > tol:
+        raise RuntimeError(f"ONNX Runtime's {what} differs from torch's by {diff:.2e} (> {tol:g}): not used")

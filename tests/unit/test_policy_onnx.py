@@ -1,0 +1,63 @@
+"""The policy through ONNX Runtime gives torch's embeddings and actions within the stated
+tolerance, for one history and for a batch (the K-means plan batch stays one call); a check that
+fails leaves the policy on torch; the runtime's backend choice."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from services.policy import onnx_inference
+from services.policy.checkpoint import load_policy
+from services.policy.onnx_inference import ACTION_TOLERANCE, accelerate
+from services.policy.service import PolicyRuntime
+
+CKPT = Path(__file__).resolve().parents[2] / "checkpoints"
+pytestmark = pytest.mark.skipif(not onnx_inference.available(), reason="onnxruntime is not installed")
+
+
+def test_onnx_gives_torchs_embeddings_and_actions(tmp_path: Path) -> None:
+    torch.set_num_threads(1)
+    ref, info = load_policy(CKPT / "object-in-cup")
+    fast, _ = load_policy(CKPT / "object-in-cup")
+    accelerate(fast, info.model_sha256, cache=tmp_path)
+    assert (tmp_path / "onnx").is_dir() and type(fast.unet).__name__ == "_Session"
+    c = ref.config
+    g = torch.Generator().manual_seed(7)
+    images = {cam: torch.randint(0, 256, (3, c.obs_horizon, *c.image_size, 3), generator=g, dtype=torch.uint8)
+              for cam in c.cameras}
+    proprio = torch.rand(3, c.obs_horizon, c.proprio_dim, generator=g)
+    with torch.inference_mode():
+        z_ref, z_fast = ref.encode_history(images, proprio), fast.encode_history(images, proprio)
+        assert float((z_ref - z_fast).abs().max()) <= ACTION_TOLERANCE
+        for batch in (1, 8):  # one history, and a plan batch in one call
+            z = z_ref[:1].expand(batch, -1, -1) + 0.01 * torch.randn(batch, *z_ref.shape[1:], generator=g)
+            a_ref = ref.act_from_embeddings(z, generator=torch.Generator().manual_seed(3))
+            a_fast = fast.act_from_embeddings(z, generator=torch.Generator().manual_seed(3))
+            assert a_fast.shape == (batch, c.pred_horizon, c.action_dim)
+            assert float((a_ref - a_fast).abs().max()) <= ACTION_TOLERANCE
+
+
+def test_a_model_that_disagrees_with_torch_is_not_used(tmp_path: Path) -> None:
+    _, info = load_policy(CKPT / "object-in-cup")
+    other, other_info = load_policy(CKPT / "sweep-trash")
+    accelerate(other, other_info.model_sha256, cache=tmp_path)  # sweep-trash's exported networks …
+    policy, _ = load_policy(CKPT / "object-in-cup")
+    folder = tmp_path / "onnx" / info.model_sha256[:24]
+    folder.mkdir(parents=True)
+    for f in (tmp_path / "onnx" / other_info.model_sha256[:24]).glob("*.onnx"):  # … planted as object-in-cup's
+        (folder / f.name).write_bytes(f.read_bytes())
+    unet = policy.unet
+    with pytest.raises(RuntimeError, match="differs from torch"):
+        accelerate(policy, info.model_sha256, cache=tmp_path)
+    assert policy.unet is unet  # left on torch
+
+
+def test_the_runtime_says_which_backend_a_task_runs_on() -> None:
+    with pytest.raises(ValueError, match="inference must be one of"):
+        PolicyRuntime(CKPT, inference="tensorrt")
+    torch_rt = PolicyRuntime(CKPT, inference="torch")
+    torch_rt.get("object-in-cup")
+    assert torch_rt.backend("object-in-cup") == "torch"
