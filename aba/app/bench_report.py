@@ -94,11 +94,17 @@ def _footprint(d: dict[str, Any]) -> tuple[list[str], list[tuple[str, str, bool 
 
 
 def _policy(d: dict[str, Any]) -> tuple[list[str], list[tuple[str, str, bool | None]]]:
+    per = d.get("backends") or {d.get("backend", "torch"): d}
     lines = [f"{d['checkpoint']}, {d['threads']} thread(s), batch {d['batch_size']}, {d['ddim_steps']} DDIM steps, "
-             f"{d['iters']} iterations: p50 {d['p50_ms']:.1f} ms (encode {d['encode_p50_ms']:.1f}, denoise "
-             f"{d['denoise_p50_ms']:.1f}), p99 {d['p99_ms']:.1f} ms."]
-    return lines, [("action chunk (encode + 8 DDIM steps) p50 ≤ 25 ms on one thread", f"{d['p50_ms']:.1f} ms",
-                    d["p50_ms"] <= 25.0 if d["threads"] == 1 and d["ddim_steps"] == 8 else None)]
+             f"{d['iters']} iterations" + (", the backends interleaved in one run; largest action difference from "
+                                           f"torch's {d['max_action_diff']:.1e}" if "backends" in d else "") + ".", "",
+             _row("backend", "chunk p50 ms", "chunk p99 ms", "encode p50 ms", "denoise p50 ms"), _row(*["---"] * 5)]
+    lines += [_row(b, f"{r['p50_ms']:.1f}", f"{r['p99_ms']:.1f}", f"{r['encode_p50_ms']:.1f}", f"{r['denoise_p50_ms']:.1f}")
+              for b, r in per.items()]
+    served = "onnx" if "onnx" in per else next(iter(per))  # what the policy service runs by default
+    p50 = per[served]["p50_ms"]
+    return lines, [(f"action chunk (encode + 8 DDIM steps) p50 ≤ 25 ms on one thread ({served})", f"{p50:.1f} ms",
+                    p50 <= 25.0 if d["threads"] == 1 and d["ddim_steps"] == 8 else None)]
 
 
 def _codec(d: dict[str, Any]) -> tuple[list[str], list[tuple[str, str, bool | None]]]:
@@ -144,7 +150,8 @@ SECTIONS: list[tuple[str, str, str, Callable[[dict[str, Any]], tuple[list[str], 
      "aba bench stack --episodes 3 --out docs/results/bench-stack.json", _stack),
     ("Memory per process", "bench-footprint.json",
      "aba bench footprint --matchers 2 --out docs/results/bench-footprint.json", _footprint),
-    ("Policy inference", "bench-policy-*.json", "aba bench policy --out docs/results/bench-policy-<task>.json", _policy),
+    ("Policy inference", "bench-policy-*.json",
+     "aba bench policy --ckpt checkpoints/<task> --backend both --out docs/results/bench-policy-<task>.json", _policy),
     ("Messages: encode and decode", "bench-codec.json", "python -m aba_proto.bench", _codec),
     ("The deployed router", "bench-deploy.json", "aba bench deploy --rounds 2000 --out docs/results/bench-deploy.json",
      _deploy),
