@@ -103,19 +103,20 @@ def _policy(d: dict[str, Any]) -> tuple[list[str], list[tuple[str, str, bool | N
               for b, r in per.items()]
     served = "onnx" if "onnx" in per else next(iter(per))  # what the policy service runs by default
     p50 = per[served]["p50_ms"]
-    return lines, [(f"action chunk (encode + 8 DDIM steps) p50 ≤ 25 ms on one thread ({served})", f"{p50:.1f} ms",
+    name = Path(str(d["checkpoint"])).name if d.get("checkpoint") else "random weights"
+    return lines, [(f"action chunk (encode + 8 DDIM steps) p50 ≤ 25 ms on one thread ({name}, {served})", f"{p50:.1f} ms",
                     p50 <= 25.0 if d["threads"] == 1 and d["ddim_steps"] == 8 else None)]
 
 
 def _codec(d: dict[str, Any]) -> tuple[list[str], list[tuple[str, str, bool | None]]]:
-    lines = [d["note"], "", _row("message", "bytes", "decode µs (median)", "decode µs (min)", "encode µs (median)"),
+    lines = [d.get("note") or d["what"], "", f"Load average (1 min) during the run: {d.get('load_avg_1m', '?')}.", "",
+             _row("message", "bytes", "decode µs (median)", "decode µs (min)", "encode µs (median)"),
              _row(*["---"] * 5)]
-    for name, c in d["classes"].items():
-        a = c["after"]
-        lines.append(_row(name, c["bytes"], a["decode_us"], a["decode_min_us"], a["encode_us"]))
-    checks = [(f"{name} decode ≤ 10 µs (median)", f"{d['classes'][name]['after']['decode_us']} µs",
-               d["classes"][name]["after"]["decode_us"] <= 10.0) for name in ("MatchReply", "OODVerdict")
-              if name in d["classes"]]
+    after = {name: c.get("after", c) for name, c in d["classes"].items()}  # older documents: before/after
+    for name, a in after.items():
+        lines.append(_row(name, d["classes"][name]["bytes"], a["decode_us"], a["decode_min_us"], a["encode_us"]))
+    checks = [(f"{name} decode ≤ 10 µs (median)", f"{after[name]['decode_us']} µs", after[name]["decode_us"] <= 10.0)
+              for name in ("MatchReply", "OODVerdict") if name in after]
     return lines, checks
 
 
@@ -152,7 +153,8 @@ SECTIONS: list[tuple[str, str, str, Callable[[dict[str, Any]], tuple[list[str], 
      "aba bench footprint --matchers 2 --out docs/results/bench-footprint.json", _footprint),
     ("Policy inference", "bench-policy-*.json",
      "aba bench policy --ckpt checkpoints/<task> --backend both --out docs/results/bench-policy-<task>.json", _policy),
-    ("Messages: encode and decode", "bench-codec.json", "python -m aba_proto.bench", _codec),
+    ("Messages: encode and decode", "bench-codec.json", "python -m aba_proto.bench --out docs/results/bench-codec.json",
+     _codec),
     ("The deployed router", "bench-deploy.json", "aba bench deploy --rounds 2000 --out docs/results/bench-deploy.json",
      _deploy),
     ("Detector, matcher and matcher pool", "bench-aba.json", "aba bench aba --out docs/results/bench-aba.json", _aba),

@@ -1,0 +1,21 @@
+"""BENCHMARKS.md is what `aba bench report` makes of the committed benchmark documents: a
+document updated without regenerating the report (or a report edited by hand) fails here."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from aba.app.bench_report import render
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_benchmarks_md_is_generated_from_the_measured_documents(monkeypatch) -> None:
+    monkeypatch.chdir(ROOT)  # the report names its documents relative to the project root
+    assert (ROOT / "BENCHMARKS.md").read_text() == render(Path("docs/results")), \
+        "BENCHMARKS.md is out of date: run `aba bench report`"
+
+
+def test_a_missing_document_is_said_to_be_missing(tmp_path: Path) -> None:
+    text = render(tmp_path)
+    assert "Not measured yet" in text and "bench-stack.json" in text and "✓" not in text
