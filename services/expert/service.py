@@ -51,6 +51,9 @@ from .oracle import OracleExpert, load_correspondences
 from .proposals import Proposal, Proposer, default_proposer
 from .terminal import TerminalExpert
 
+#: seconds a stopping gateway waits for the proposals' warm-up (it takes a few seconds)
+WARM_UP_JOIN_S = 30.0
+
 
 class ExpertService(Service):
     name = "expert"
@@ -77,7 +80,17 @@ class ExpertService(Service):
         self._log = self.publisher(SPEC.expert_log)
         self.queryable(SPEC.expert_feedback, self._feedback)
         if self.proposer is not None:  # the ID side of the proposals, built before the first question
-            threading.Thread(target=self.proposer.warm_up, name="expert-proposals", daemon=True).start()
+            self._warm_up = threading.Thread(target=self.proposer.warm_up, name="expert-proposals", daemon=True)
+            self._warm_up.start()
+
+    def teardown(self) -> None:
+        """Let the proposals' warm-up end first (bounded): a process that exits while that thread
+        is inside OpenCV aborts ("terminate called without an active exception", exit -6)."""
+        warm = getattr(self, "_warm_up", None)
+        if warm is not None and warm.is_alive():
+            warm.join(WARM_UP_JOIN_S)
+            if warm.is_alive():
+                self.log.warning("the proposals' warm-up still runs after %.0f s; exiting anyway", WARM_UP_JOIN_S)
 
     def extra_stats(self) -> dict[str, float]:
         return {"episodes": float(len(self.per_episode))}
