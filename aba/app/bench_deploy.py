@@ -65,6 +65,17 @@ class _Pair:
                 query.reply(query.key_expr, query.payload.to_bytes() if query.payload is not None else b"")
 
         self._q = self.server.declare_queryable(KEY, answer)
+        # the queryable reaches the client through the router a moment after it is declared: a
+        # query sent before then has no answerer (seen in CI), so wait for the first echo (bounded)
+        deadline = time.monotonic() + 20.0
+        while not self._echoes(b"ready"):
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"no echo through {endpoint} within 20 s of declaring the queryable")
+            time.sleep(0.1)
+
+    def _echoes(self, payload: bytes, timeout: float = 2.0) -> bool:
+        replies = list(self.client.get(KEY, payload=payload, timeout=timeout))
+        return bool(replies) and replies[0].ok is not None and replies[0].ok.payload.to_bytes() == payload
 
     def round_trip_ms(self, payload: bytes) -> float:
         t0 = time.perf_counter()
