@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from aba.runtime.cache import cache_root
+
 log = logging.getLogger(__name__)
 
 
@@ -74,11 +76,6 @@ def load_npz(path: str | Path, what: str, error: type[Exception], required: tupl
                 arrays[k] = m  # the decompressed copy is dropped: the map's pages are shared
     arrays.update(maps)
     return path, arrays, meta
-
-
-def cache_root() -> Path:
-    """The project's cache folder: ``$ABA_CACHE``, default ``~/.cache/aba``."""
-    return Path(os.environ.get("ABA_CACHE", "").strip() or Path.home() / ".cache" / "aba")
 
 
 def _mapped_dir(path: Path) -> Path | None:

@@ -14,13 +14,15 @@ import shutil
 from collections.abc import Mapping
 from pathlib import Path
 
+from .cache import cache_root
+
 ZENOHD_VERSION = "1.10.2"
 DEPLOY_CONFIG = Path(__file__).resolve().parents[2] / "deploy" / "zenohd.json5"
 
 
 def find_zenohd() -> str | None:
     """The zenohd binary to use, or None when there is none here."""
-    cache = Path(os.environ.get("ABA_CACHE", Path.home() / ".cache" / "aba")) / f"zenohd-{ZENOHD_VERSION}" / "bin" / "zenohd"
+    cache = cache_root() / f"zenohd-{ZENOHD_VERSION}" / "bin" / "zenohd"
     for candidate in (os.environ.get("ABA_ZENOHD"), str(cache), shutil.which("zenohd")):
         if candidate and Path(candidate).is_file() and os.access(candidate, os.X_OK):
             return candidate

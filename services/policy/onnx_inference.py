@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from aba.domain.npz import cache_root
+from aba.runtime.cache import cache_root
 
 log = logging.getLogger(__name__)
 
