@@ -21,7 +21,6 @@ from __future__ import annotations
 import json
 import os
 import platform
-import subprocess
 import time
 import uuid
 from pathlib import Path
@@ -57,6 +56,7 @@ def run(checkpoints: Path, task: str, condition: str, matchers: int, episodes: i
     from aba.runtime.transport import client_config, free_port, open_session
 
     from .experiment import command_line
+    from .report.provenance import git_output
     from .rollout import run_episode
 
     extra = {"policy": ["--checkpoints", str(checkpoints)], "detector": ["--checkpoints", str(checkpoints)],
@@ -97,7 +97,8 @@ def run(checkpoints: Path, task: str, condition: str, matchers: int, episodes: i
         "what": "memory per process of one system after ABA episodes (MiB): RSS, PSS (shared pages divided), "
                 "USS (private pages), peak RSS; see aba/app/bench_footprint.py",
         "command": command_line(), "machine": platform.machine(), "cpus": os.cpu_count(),
-        "commit": _commit(), "task": task, "condition": condition, "seeds": [seed, seed + episodes - 1],
+        "commit": git_output(["rev-parse", "--short", "HEAD"], Path(__file__).resolve().parent) or "",
+        "task": task, "condition": condition, "seeds": [seed, seed + episodes - 1],
         "split": split_of(seed), "episodes": [{"seed": r.seed, "success": r.success, "steps": r.steps,
                                                "interventions": r.interventions} for r in records],
         "processes": rows,
@@ -106,14 +107,6 @@ def run(checkpoints: Path, task: str, condition: str, matchers: int, episodes: i
         "extra_matcher_worker_mb": extra_worker,
         "checks": checks,
     }
-
-
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return ""
 
 
 def command(

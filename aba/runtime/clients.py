@@ -9,6 +9,7 @@ never repeated: a sim that dies mid-episode ends it (``SimLost``).
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import logging
 import queue
@@ -325,7 +326,8 @@ class MatcherPool:
         self.sent: dict[str, int] = {}
         self.unanswered: dict[str, int] = {}  # sends that timed out or found no answerer
         self.ejections: dict[str, int] = {}
-        self.token_changes: list[tuple[float, str, str]] = []  # (monotonic s, worker, "put" | "delete")
+        #: the latest liveliness changes (monotonic s, worker, "put" | "delete"), for diagnosis
+        self.token_changes: collections.deque[tuple[float, str, str]] = collections.deque(maxlen=256)
         self._cond = threading.Condition()
         self._dispatch = LeastLoaded()
         self.inflight = self._dispatch.inflight  # requests sent to a worker and not yet answered

@@ -31,16 +31,9 @@ from typing import Any
 import numpy as np
 import typer
 
+from ..bench_aba.machine import process_cpu_s as cpu_s
 from ..bench_footprint import memory_of
 from .timing import Chunk, ChunkLog
-
-CLK_TCK = os.sysconf("SC_CLK_TCK")
-
-
-def cpu_s(pid: int) -> float:
-    """User + system CPU seconds of process ``pid`` so far."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / CLK_TCK
 
 
 def _episode(session: Any, keys: Any, ep: dict, log: ChunkLog, pool: Any, clients: Any) -> dict:

@@ -79,10 +79,10 @@ class ChunkLog:
             total = sum(c.total_ms for c in chunks)
             out[kind] = {"chunks": len(chunks), "steps": steps,
                          "control_hz": round(1e3 * steps / total, 2) if total > 0 else None,
-                         "per_chunk_ms": {s: _pcts([c.ms.get(s, 0.0) for c in chunks]) for s in (*STAGES, "total")
-                                          if s == "total" or any(s in c.ms for c in chunks)},
+                         "per_chunk_ms": {**{s: _pcts([c.ms.get(s, 0.0) for c in chunks]) for s in STAGES
+                                             if any(s in c.ms for c in chunks)},
+                                          "total": _pcts([c.total_ms for c in chunks])},
                          "per_step_ms": _pcts([c.total_ms / max(c.steps, 1) for c in chunks])}
-            out[kind]["per_chunk_ms"]["total"] = _pcts([c.total_ms for c in chunks])
         return out
 
 

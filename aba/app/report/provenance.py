@@ -12,7 +12,8 @@ from pathlib import Path
 from typing import Any
 
 
-def _git(args: Sequence[str], cwd: Path) -> str | None:
+def git_output(args: Sequence[str], cwd: Path) -> str | None:
+    """``git ARGS`` in ``cwd``: its output, stripped; None where git fails or is missing."""
     try:
         out = subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True, timeout=10)
     except (OSError, subprocess.SubprocessError):
@@ -25,8 +26,8 @@ def provenance() -> dict[str, str]:
     from importlib import metadata
 
     root = Path(__file__).resolve().parents[2]  # the ``aba`` package
-    commit = _git(["rev-parse", "--short", "HEAD"], root)
-    status = _git(["status", "--porcelain", "--untracked-files=no"], root)
+    commit = git_output(["rev-parse", "--short", "HEAD"], root)
+    status = git_output(["status", "--porcelain", "--untracked-files=no"], root)
     if commit is None:
         git = "unknown (not a git checkout)"
     elif status:
