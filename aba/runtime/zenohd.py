@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from .cache import cache_root
@@ -29,10 +29,11 @@ def find_zenohd() -> str | None:
     return None
 
 
-def deploy_overrides(endpoint: str, secrets: Path) -> dict[str, str]:
-    """The overrides that run ``deploy/zenohd.json5`` on ``endpoint`` with the files of
-    ``aba credentials --tls --out SECRETS`` instead of the compose secrets."""
-    return {"listen/endpoints": json.dumps([endpoint]),
+def deploy_overrides(endpoint: str | Sequence[str], secrets: Path) -> dict[str, str]:
+    """The overrides that run ``deploy/zenohd.json5`` on ``endpoint`` (one, or several) with the
+    files of ``aba credentials --tls --out SECRETS`` instead of the compose secrets."""
+    endpoints = [endpoint] if isinstance(endpoint, str) else list(endpoint)
+    return {"listen/endpoints": json.dumps(endpoints),
             "transport/auth/usrpwd/dictionary_file": json.dumps(str(secrets / "users")),
             "transport/link/tls/listen_private_key": json.dumps(str(secrets / "router.key")),
             "transport/link/tls/listen_certificate": json.dumps(str(secrets / "router.pem"))}

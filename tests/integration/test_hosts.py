@@ -93,7 +93,8 @@ def deployment(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Deployment]
         secrets = tmp_path_factory.mktemp("secrets")
         write_credentials(secrets)
         write_tls(secrets, [hosts.router_ip(h) for h in hosts.ns], days=1)
-        hosts.run("router", zenohd_argv(zenohd_binary(), deploy_overrides(f"tls/0.0.0.0:{PORT}", secrets)), "zenohd")
+        listen = [f"tls/{hosts.router_ip(h)}:{PORT}" for h in hosts.ns]  # the router's end of each link
+        hosts.run("router", zenohd_argv(zenohd_binary(), deploy_overrides(listen, secrets)), "zenohd")
         d = Deployment(hosts, secrets, f"t{uuid.uuid4().hex[:8]}")
         ck = ("--checkpoints", str(CKPT))
         d.service("robot", "sim", "sim-0")
