@@ -8,9 +8,10 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 import typer
+import zenoh
 
 from aba.app import bench_aba
-from aba_proto import FeedbackRequest
+from aba_proto import FeedbackRequest, Keys
 
 #: embedding dimension of the detector's synthetic ID data
 EMBED_DIM = 32
@@ -65,6 +66,18 @@ def until(what: str, cond: Callable[[], object], timeout: float) -> object:
             return value
         time.sleep(0.1)
     pytest.fail(f"not within {timeout:.0f} s: {what}")
+
+
+def alive(session: zenoh.Session, keys: Keys, service: str) -> bool:
+    """Whether some instance of ``service`` holds its liveliness token, as ``session`` sees it."""
+    return any(r.ok is not None for r in session.liveliness().get(keys.alive_of(service), timeout=2))
+
+
+def wait_alive(session: zenoh.Session, keys: Keys, service: str, timeout: float = 30.0) -> None:
+    """Wait until ``session`` sees ``service`` live. A service declares its token after its queryables,
+    so from then on a query from ``session`` has an answerer (a query sent the moment ``start()``
+    returns may reach a client before the queryable's declaration has, and get no reply)."""
+    until(f"{service} live under {keys.root}", lambda: alive(session, keys, service), timeout)
 
 
 def process_gone(pid: int) -> bool:

@@ -23,6 +23,7 @@ from aba.runtime.transport import client_config, free_port, open_session
 from aba_proto import Keys, MatchRequest
 
 from ..conftest import CPUS
+from ..support import wait_alive
 
 ROOT = Path(__file__).resolve().parents[2]
 CKPT = ROOT / "checkpoints"
@@ -135,12 +136,7 @@ def test_expert_that_never_answers_times_out_to_the_fallback(tmp_path: Path) -> 
         try:
             session = open_session(client_config(launcher.endpoint))
             try:
-                deadline = time.monotonic() + 30
-                alive = []
-                while time.monotonic() < deadline and not alive:
-                    alive = [k for k in session.liveliness().get(Keys(launcher.namespace).alive_of("expert"))]
-                    time.sleep(0.2)
-                assert alive, "the terminal expert did not come up"
+                wait_alive(session, Keys(launcher.namespace), "expert")  # the terminal expert came up
             finally:
                 session.close()
             frames = IdFrames(CKPT / TASK, TASK)  # the retrieved ID frames go with each question

@@ -10,7 +10,7 @@ from aba.runtime.transport import client_config, free_port, hub_config, open_ses
 from aba_proto import FeedbackReply, FeedbackRequest
 from services.expert.service import ExpertService
 
-from ..support import feedback_request
+from ..support import feedback_request, wait_alive
 
 
 class _SlowExpert:
@@ -35,6 +35,8 @@ def test_service_answers_counts_and_falls_back_on_timeout() -> None:
     try:
         oracle_svc.start()
         slow_svc.start()
+        wait_alive(client, oracle_svc.keys, "expert")
+        wait_alive(client, slow_svc.keys, "expert")
         r = query(client, oracle_svc.keys.expert_feedback, feedback_request("sweep-trash", ["doritos"], episode="e1"), FeedbackReply)
         assert r.text == "match doritos with m&ms" and not r.timed_out and r.expert == "oracle"
         query(client, oracle_svc.keys.expert_feedback, feedback_request("sweep-trash", ["doritos"], step=1, episode="e1"), FeedbackReply)

@@ -21,6 +21,8 @@ from services.expert.oracle import OracleExpert, load_correspondences
 from services.expert.proposals import Proposer
 from services.expert.service import ExpertService
 
+from ..support import wait_alive
+
 CKPT = Path(__file__).resolve().parents[2] / "checkpoints"
 
 
@@ -52,6 +54,7 @@ def test_memory_answers_the_next_episode_and_the_expert_still_refines(tmp_path: 
     q = _pencil_question("e1")
     try:
         svc.start()
+        wait_alive(client, svc.keys, "expert")
 
         def ask(req: FeedbackRequest) -> FeedbackReply:
             return query(client, svc.keys.expert_feedback, req, FeedbackReply, timeout=20.0)
@@ -79,6 +82,7 @@ def test_memory_answers_the_next_episode_and_the_expert_still_refines(tmp_path: 
                          memory=CorrespondenceMemory(memory_file))
     try:
         svc2.start()
+        wait_alive(client, svc2.keys, "expert")
         r = query(client, svc2.keys.expert_feedback, _with(q, "e4"), FeedbackReply, timeout=20.0)
         assert r.expert == "memory" and r.text.startswith("match pencil with pen")
     finally:

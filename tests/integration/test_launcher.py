@@ -20,7 +20,7 @@ from aba_proto import SERVICES, ActionChunk, ErrorReply, Keys, ServiceStatus, de
 from aba_proto.messages import Embedding
 
 from ..conftest import make_launcher
-from ..support import process_gone
+from ..support import process_gone, wait_alive
 
 ABA = [sys.executable, "-m", "aba.app.cli"]
 ROOT = Path(__file__).resolve().parents[2]
@@ -183,9 +183,7 @@ def test_a_burst_of_sigterms_still_ends_a_service() -> None:
             p = subprocess.Popen([sys.executable, "-m", "services.expert", "--connect", f"tcp/127.0.0.1:{port}",
                                   "--namespace", ns], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             try:
-                deadline = time.monotonic() + 30
-                while time.monotonic() < deadline and not list(hub.liveliness().get(Keys(ns).alive_of("expert"))):
-                    time.sleep(0.1)
+                wait_alive(hub, Keys(ns), "expert", 60)
                 for _ in range(200):  # only the process started here, by its pid
                     try:
                         os.kill(p.pid, signal.SIGTERM)

@@ -26,7 +26,7 @@ from aba.runtime.transport import client_config, free_port, open_session, tcp_en
 from aba_proto import SERVICES, Keys, Observation
 
 from ..conftest import CPUS
-from ..support import until
+from ..support import until, wait_alive
 
 ROOT = Path(__file__).resolve().parents[2]
 CKPT = ROOT / "checkpoints"
@@ -136,8 +136,7 @@ def test_a_service_started_before_its_router_waits_for_it_and_joins() -> None:
         assert proc.poll() is None, "".join(lines)
         router.start()
         session = open_session(client_config(ep))
-        until("the service live", lambda: any(True for r in session.liveliness().get(keys.alive_of("expert"), timeout=2)
-                                              if r.ok is not None), 60)
+        wait_alive(session, keys, "expert", 60)
         assert sum("no router reachable" in ln for ln in lines) >= 2, "".join(lines)
         assert proc.poll() is None
     finally:
