@@ -2,10 +2,12 @@
 episodes so that the same object is not asked about again.
 
 One SQLite file (stdlib ``sqlite3``), one row per ``(task, object)``: the description in force,
-when it was last written (``updated_at``, unix seconds) and how many questions it answered since
-(``uses``). Every write is one transaction, so a crash leaves either the old row or the new one.
-A file that is not a readable memory (not SQLite, another program's database, a newer schema) is
-refused with :class:`MemoryFileError` naming the file; it is never modified, moved or deleted.
+when it was last written (``updated_at``, unix seconds), how many questions it answered since
+(``uses``) and whether it is ``settled``: the person, asked again with it in force because the
+retrieved set's modes still disagreed (``high-entropy``), had nothing to add. A settled entry
+answers that same question in later episodes too; writing another description unsettles it. Every write is one transaction, so a crash leaves either the old row or the new one.
+A file of schema v1 (before ``settled``) is upgraded in place, in one transaction. A file that
+is not a readable memory (not SQLite, another program's database, a newer schema) is refused with :class:`MemoryFileError` naming the file; it is never modified, moved or deleted.
 Several processes may share a file (SQLite's locking; a writer waits up to ``timeout_s``), and
 one instance may be used from several threads.
 
@@ -23,7 +25,7 @@ from pathlib import Path
 
 from aba_proto.language import LanguageError, parse
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 _TABLE = "correspondences"
 
 
@@ -34,13 +36,15 @@ class MemoryFileError(ValueError):
 @dataclass(frozen=True)
 class MemoryEntry:
     """One remembered correspondence. ``updated_at``: unix time (s) of the last write; ``uses``:
-    questions answered from it since it was written."""
+    questions answered from it since it was written; ``settled``: the person had nothing to add
+    to it when the modes still disagreed (see the module docstring)."""
 
     task: str
     obj: str
     description: str
     updated_at: float
     uses: int
+    settled: bool = False
 
 
 def normalise_label(label: str) -> str:
@@ -98,7 +102,11 @@ class CorrespondenceMemory:
             version = db.execute("PRAGMA user_version").fetchone()[0]
             if not tables:
                 db.execute(f"CREATE TABLE {_TABLE} (task TEXT NOT NULL, obj TEXT NOT NULL, description TEXT NOT NULL,"
-                           " updated_at REAL NOT NULL, uses INTEGER NOT NULL DEFAULT 0, PRIMARY KEY (task, obj))")
+                           " updated_at REAL NOT NULL, uses INTEGER NOT NULL DEFAULT 0,"
+                           " settled INTEGER NOT NULL DEFAULT 0, PRIMARY KEY (task, obj))")
+                db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+            elif _TABLE in tables and version == 1:  # v1 → v2: nothing was settled yet
+                db.execute(f"ALTER TABLE {_TABLE} ADD COLUMN settled INTEGER NOT NULL DEFAULT 0")
                 db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
             elif _TABLE not in tables or version != SCHEMA_VERSION:
                 where = self.path or ":memory:"
@@ -124,18 +132,32 @@ class CorrespondenceMemory:
                         (task, normalise_label(obj))).fetchone()
         return None if row is None else str(row[0])
 
+    def lookup(self, task: str, obj: str) -> MemoryEntry | None:
+        """The whole entry for ``obj`` in ``task``, or None."""
+        row = self._run(f"SELECT task, obj, description, updated_at, uses, settled FROM {_TABLE} "
+                        "WHERE task = ? AND obj = ?", (task, normalise_label(obj))).fetchone()
+        return None if row is None else _entry(row)
+
     def remember(self, task: str, obj: str, description: str) -> None:
         """Keep ``description`` for ``obj`` in ``task``, replacing what was there (``uses`` restarts at
-        0 unless the text is the same). ``ValueError`` with the parser's message when it does not
-        parse, or is ``pass``."""
+        0 and the entry is unsettled unless the text is the same). ``ValueError`` with the parser's
+        message when it does not parse, or is ``pass``."""
         if not str(task).strip() or not normalise_label(obj):
             raise ValueError("task and object must be non-empty")
         text = check_description(description)
         self._run(f"INSERT INTO {_TABLE} (task, obj, description, updated_at, uses) VALUES (?, ?, ?, ?, 0) "
                   "ON CONFLICT (task, obj) DO UPDATE SET description = excluded.description, "
                   "updated_at = excluded.updated_at, "
-                  f"uses = CASE WHEN {_TABLE}.description = excluded.description THEN {_TABLE}.uses ELSE 0 END",
+                  f"uses = CASE WHEN {_TABLE}.description = excluded.description THEN {_TABLE}.uses ELSE 0 END, "
+                  f"settled = CASE WHEN {_TABLE}.description = excluded.description THEN {_TABLE}.settled ELSE 0 END",
                   (task, normalise_label(obj), text, time.time()))
+
+    def settle(self, task: str, obj: str, description: str, settled: bool = True) -> bool:
+        """Mark the entry settled (or not): only while ``description`` is still the one remembered
+        (an answer about an older text settles nothing). True when an entry changed."""
+        cur = self._run(f"UPDATE {_TABLE} SET settled = ? WHERE task = ? AND obj = ? AND description = ?",
+                        (int(settled), task, normalise_label(obj), str(description).strip()))
+        return cur.rowcount > 0
 
     def mark_used(self, task: str, obj: str) -> None:
         """Count one question answered from the entry (no-op when there is none)."""
@@ -148,8 +170,9 @@ class CorrespondenceMemory:
 
     def entries(self) -> list[MemoryEntry]:
         """Every entry, by task then object."""
-        rows = self._run(f"SELECT task, obj, description, updated_at, uses FROM {_TABLE} ORDER BY task, obj").fetchall()
-        return [MemoryEntry(str(t), str(o), str(d), float(u), int(n)) for t, o, d, u, n in rows]
+        rows = self._run(f"SELECT task, obj, description, updated_at, uses, settled FROM {_TABLE} "
+                         "ORDER BY task, obj").fetchall()
+        return [_entry(r) for r in rows]
 
     def close(self) -> None:
         with self._lock:
@@ -160,3 +183,8 @@ class CorrespondenceMemory:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _entry(row: tuple) -> MemoryEntry:
+    task, obj, description, updated_at, uses, settled = row
+    return MemoryEntry(str(task), str(obj), str(description), float(updated_at), int(uses), bool(settled))

@@ -19,8 +19,14 @@ Correspondence memory (``memory``, :mod:`.memory`): each answer that parses is r
 task and for each object in view that it describes; a later ``no-description`` question whose
 objects in view are all remembered is answered from memory at once (``FeedbackReply.expert == "memory"``) without
 asking anyone. The robot asks again when the retrieved set's mode entropy stays above its
-threshold (``high-entropy``), and that question goes to the backend. A remembered description the
-matcher then refuses (the next question carries ``error``) is forgotten. A memory that fails is
+threshold (``high-entropy``), and that question goes to the backend — unless it was asked before
+and settled: when the backend, asked at high entropy, answers with the description already in
+force (or ``pass``: it has nothing to add), the memory marks that description settled for the
+objects it describes, and a later high-entropy question with exactly that description in force
+is answered from memory with it (the person's own answer to the same question; counted in
+``memory_settled``). Any other description written unsettles the entry, and the console can
+forget it. A remembered description the matcher then refuses (the next question carries
+``error``) is forgotten. A memory that fails is
 logged and the question goes to the backend.
 
 Proposals (``proposer``, :mod:`.proposals`): a ``no-description`` question that memory does not
@@ -153,6 +159,7 @@ class ExpertService(Service):
             self.rejects.reject(self.keys.expert_feedback, f"expert backend failed: {type(exc).__name__}: {exc}")
         if not timed_out:
             self._remember(req, text)
+            self._settle(req, text)
         reply = FeedbackReply(req.request_id, text=text, expert=self.backend.name, timed_out=timed_out,
                               latency_s=time.monotonic() - t0, proposal=proposal.text if proposal else "")
         self._log(reply)
@@ -175,8 +182,13 @@ class ExpertService(Service):
     def _recall(self, req: FeedbackRequest) -> str | None:
         """The description the memory answers a ``no-description`` question with, or None. Only when
         every object in view is remembered (an object nobody described yet is asked about); the
-        objects' descriptions are joined, each line once."""
-        if self.memory is None or req.reason != "no-description" or req.error or not req.labels:
+        objects' descriptions are joined, each line once. A ``high-entropy`` question goes to
+        :meth:`_recall_settled`."""
+        if self.memory is None or req.error or not req.labels:
+            return None
+        if req.reason == "high-entropy":
+            return self._recall_settled(req)
+        if req.reason != "no-description":
             return None
         try:
             texts = [(obj, self.memory.recall(req.task, obj)) for obj in dict.fromkeys(req.labels)]
@@ -191,6 +203,44 @@ class ExpertService(Service):
         known = tuple((obj, str(text)) for obj, text in texts)
         self._note(req.episode_id, (req.task, known))
         return "\n".join(dict.fromkeys(line for _, text in known for line in text.splitlines()))
+
+    def _recall_settled(self, req: FeedbackRequest) -> str | None:
+        """``req.description`` when the person already had nothing to add to it: every object it
+        describes has it remembered and settled (None otherwise: the person is asked)."""
+        assert self.memory is not None
+        objs = self._described(req, req.description)
+        if not objs:
+            return None
+        try:
+            entries = [self.memory.lookup(req.task, obj) for obj in objs]
+            if not all(e is not None and e.settled for e in entries):
+                return None
+            if set().union(*(_lines(e.description) for e in entries)) != _lines(req.description):  # type: ignore[union-attr]
+                return None  # the description in force is not what was settled
+            for obj in objs:
+                self.memory.mark_used(req.task, obj)
+        except MemoryFileError as exc:
+            self.stats["memory_errors"] += 1
+            self.log.warning("correspondence memory failed, asking instead: %s", exc)
+            return None
+        self.stats["memory_settled"] += 1
+        self._note(req.episode_id, (req.task, tuple((obj, e.description) for obj, e in zip(objs, entries, strict=True)
+                                                    if e is not None)))
+        return req.description
+
+    def _settle(self, req: FeedbackRequest, text: str) -> None:
+        """A high-entropy question the backend had nothing to add to: settle the description in force."""
+        if (self.memory is None or req.reason != "high-entropy" or not req.description
+                or (text != "pass" and _lines(text) != _lines(req.description))):
+            return
+        try:
+            for obj in self._described(req, req.description):
+                entry = self.memory.lookup(req.task, obj)
+                if entry is not None and _lines(entry.description) <= _lines(req.description):
+                    self.memory.settle(req.task, obj, entry.description)
+        except MemoryFileError as exc:
+            self.stats["memory_errors"] += 1
+            self.log.warning("correspondence memory failed, not settled: %s", exc)
 
     def _remember(self, req: FeedbackRequest, text: str) -> None:
         """Keep an answer that parses for each object in view it describes (``pass`` is not kept)."""
@@ -242,6 +292,11 @@ class ExpertService(Service):
             return None
         self.stats["proposals"] += int(proposal is not None)
         return proposal
+
+
+def _lines(text: str) -> set[str]:
+    """The clause lines of a description, stripped (the order of lines does not change its meaning)."""
+    return {ln.strip() for ln in str(text).splitlines() if ln.strip()}
 
 
 def _takes_proposal(backend: object) -> bool:

@@ -1,5 +1,6 @@
 """The gateway's correspondence memory and proposals over real Zenoh: a question about a remembered
-object is answered from memory in the next episode, a high-entropy one still goes to the expert,
+object is answered from memory in the next episode, a high-entropy one still goes to the expert
+until it had nothing to add (then that same question is answered from memory),
 a refused description is forgotten, the memory outlives the gateway, the oracle confirms the
 gateway's proposal (made from a real simulator frame), and a corrupt memory file stops the
 gateway with its name, untouched."""
@@ -67,10 +68,15 @@ def test_memory_answers_the_next_episode_and_the_expert_still_refines(tmp_path: 
         again = ask(_with(q, "e2"))  # the next episode: answered from memory, nobody asked
         assert again.expert == "memory" and again.text == refined.text and again.proposal == ""
         still = ask(_with(q, "e2", "high-entropy", description=again.text))  # the modes still disagree
-        assert still.expert == "oracle"
+        assert still.expert == "oracle" and still.text == again.text  # it had nothing to add: settled
         assert svc.stats["memory_answers"] == 1 and svc.per_episode == {"e1": 2, "e2": 1}
         [entry] = svc.memory.entries()  # type: ignore[union-attr]
-        assert (entry.task, entry.obj, entry.uses) == ("object-in-cup", "pencil", 1)
+        assert (entry.task, entry.obj, entry.uses, entry.settled) == ("object-in-cup", "pencil", 1, True)
+        # the same question again (the modes still disagree, that description in force): the person's answer
+        settled = ask(_with(q, "e2", "high-entropy", description=again.text))
+        assert settled.expert == "memory" and settled.text == again.text and svc.stats["memory_settled"] == 1
+        assert ask(_with(q, "e2", "high-entropy", description=first.text)).expert == "oracle"  # not what was settled
+        assert svc.per_episode == {"e1": 2, "e2": 2}
         # the matcher refused the remembered text in e3: forgotten, and the expert is asked
         assert ask(_with(q, "e3")).expert == "memory"
         retry = ask(_with(q, "e3", "unparseable", error="bad-description: unknown ID label"))

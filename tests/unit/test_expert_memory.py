@@ -34,6 +34,39 @@ def test_remember_recall_forget_persist_across_instances(tmp_path: Path) -> None
         assert [e.obj for e in mem.entries()] == ["jenga block"]
 
 
+def test_settled_holds_for_its_text_only_and_a_new_description_unsettles(tmp_path: Path) -> None:
+    f = tmp_path / "memory.sqlite"
+    two = "match pencil with pen\nalign left and right edges of pencil with pen"
+    with CorrespondenceMemory(f) as mem:
+        mem.remember("object-in-cup", "pencil", two)
+        assert not mem.lookup("object-in-cup", "pencil").settled
+        assert not mem.settle("object-in-cup", "pencil", "match pencil with pen")  # an older text settles nothing
+        assert mem.settle("object-in-cup", "Pencil", two)
+        mem.remember("object-in-cup", "pencil", two)  # the same text again: still settled
+    with CorrespondenceMemory(f) as mem:
+        assert mem.lookup("object-in-cup", "pencil").settled and mem.entries()[0].settled
+        mem.remember("object-in-cup", "pencil", "match pencil with marker")
+        assert not mem.lookup("object-in-cup", "pencil").settled
+        assert mem.lookup("object-in-cup", "battery") is None
+
+
+def test_a_schema_v1_file_is_upgraded_in_place_keeping_its_rows(tmp_path: Path) -> None:
+    f = tmp_path / "v1.sqlite"
+    db = sqlite3.connect(f)
+    db.execute("CREATE TABLE correspondences (task TEXT NOT NULL, obj TEXT NOT NULL, description TEXT NOT NULL, "
+               "updated_at REAL NOT NULL, uses INTEGER NOT NULL DEFAULT 0, PRIMARY KEY (task, obj))")
+    db.execute("INSERT INTO correspondences VALUES ('sweep-trash', 'doritos', 'match doritos with m&ms', 1.8e9, 3)")
+    db.execute("PRAGMA user_version = 1")
+    db.commit()
+    db.close()
+    with CorrespondenceMemory(f) as mem:
+        assert mem.entries() == [MemoryEntry("sweep-trash", "doritos", "match doritos with m&ms", 1.8e9, 3, False)]
+        assert mem.settle("sweep-trash", "doritos", "match doritos with m&ms")
+    db = sqlite3.connect(f)
+    assert db.execute("PRAGMA user_version").fetchone()[0] == 2
+    db.close()
+
+
 @pytest.mark.parametrize(("text", "fragment"), [("teleport the pencil", "unknown clause"), ("", "empty description"),
                                                  ("pass", "nothing to remember")])
 def test_unparseable_description_is_refused_with_the_parsers_message(text: str, fragment: str) -> None:

@@ -227,6 +227,12 @@ def test_the_memory_is_listed_edited_and_forgotten_over_the_socket(tmp_path) -> 
         replies = [ws.receive_json() for _ in range(2)]
         state = next(r for r in replies if r["type"] == "state")
         assert state["memory"][0]["description"] == "match pencil with pen; align left edge"
+        assert not state["memory"][0]["settled"]
+        console.memory.settle("object-in-cup", "pencil", "match pencil with pen; align left edge")
+        ws.send_json({"op": "unsettle", "task": "object-in-cup", "obj": "pencil"})  # ask me again
+        replies = [ws.receive_json() for _ in range(2)]
+        assert next(r for r in replies if r["type"] == "memory")["op"] == "unsettle"
+        assert not console.memory.lookup("object-in-cup", "pencil").settled
         ws.send_json({"op": "forget", "task": "object-in-cup", "obj": "pencil"})
         replies = [ws.receive_json() for _ in range(2)]
         assert next(r for r in replies if r["type"] == "state")["memory"] == []

@@ -38,7 +38,7 @@ def test_summary_numbers_come_from_the_records(tmp_path: Path) -> None:
     rows = [
         _record("memory", 0, [_d("no-description", "match pencil with pen", proposal="match pencil with pen"),
                               _d("high-entropy", full)]),
-        _record("memory", 1, [_d("no-description", full, "memory")]),
+        _record("memory", 1, [_d("no-description", full, "memory"), _d("high-entropy", full, "memory")]),  # settled
         _record("memory", 2, [_d("no-description", full, "memory"), _d("high-entropy", full)]),  # nothing added
         _record("no-memory", 0, [_d("no-description", "match pencil with pen", proposal="match pencil with marker")]),
         _record("no-memory", 1, [_d("no-description", "match pencil with pen")]),  # no proposal
@@ -49,8 +49,8 @@ def test_summary_numbers_come_from_the_records(tmp_path: Path) -> None:
     text = write_summary(tmp_path).read_text()
     summary = json.loads((tmp_path / "summary.json").read_text())
     mem = next(r for r in summary["sequences"] if r["arm"] == "memory")
-    assert mem["first_requests"] == 2 and mem["rest_requests"] == 0.5 and mem["rest_memory"] == 1.0
-    assert mem["rest_unchanged"] == 0.5 and mem["success"] == 1.0
+    assert mem["first_requests"] == 2 and mem["rest_requests"] == 0.5 and mem["rest_memory"] == 1.5
+    assert mem["rest_unchanged"] == 0.5 and mem["rest_settled"] == 0.5 and mem["success"] == 1.0
     [prop] = summary["proposals"]
     assert (prop["questions"], prop["correct"], prop["wrong"], prop["none"]) == (4, 2, 1, 1)
     assert prop["oracle"] == "pen" and prop["most_often"] == "pen" and prop["names_oracle"]

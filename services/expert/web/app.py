@@ -6,7 +6,7 @@ every change; the browser sends JSON messages
 
 - ``{"op": "preview", "id": <question>, "text": …}`` → ``{"type": "preview", "id", "text", "result"}``
 - ``{"op": "answer", "id": <question>, "text": …}`` → ``{"type": "answered", …}`` or an ``error``
-- ``{"op": "remember" | "forget", "task", "obj", "description"}`` (the correspondence memory)
+- ``{"op": "remember" | "forget" | "unsettle", "task", "obj", "description"}`` (the correspondence memory)
 
 A malformed message gets ``{"type": "error", "error": …}`` and the socket stays open.
 
@@ -151,10 +151,10 @@ def _handle(console: Console, msg: Any, who: str) -> dict[str, Any]:
             return {"type": "preview", "id": qid, "text": text, "result": console.preview(qid, text)}
         sent = console.submit(qid, text, who)
         return {"type": "answered", "id": qid, "text": sent}
-    if op in ("remember", "forget"):
+    if op in ("remember", "forget", "unsettle"):
         console.memory_edit(op, msg.get("task", ""), msg.get("obj", ""), msg.get("description", ""))
         return {"type": "memory", "op": op, "obj": msg.get("obj", "")}
-    raise ValueError(f"unknown op {op!r} (preview, answer, remember, forget)")
+    raise ValueError(f"unknown op {op!r} (preview, answer, remember, forget, unsettle)")
 
 
 async def _serve_socket(ws: WebSocket, console: Console) -> None:

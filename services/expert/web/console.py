@@ -271,19 +271,25 @@ class Console:
             return None
         try:
             return [{"task": e.task, "obj": e.obj, "description": e.description,
-                     "updated_at": float(e.updated_at), "uses": int(e.uses)} for e in self.memory.entries()]
+                     "updated_at": float(e.updated_at), "uses": int(e.uses), "settled": bool(e.settled)}
+                    for e in self.memory.entries()]
         except Exception as exc:
             log.warning("cannot list the correspondence memory (%s: %s)", type(exc).__name__, exc)
             return []
 
     def memory_edit(self, op: str, task: str, obj: str, description: str = "") -> None:
-        """``remember`` (the description must parse) or ``forget`` one remembered correspondence."""
+        """``remember`` (the description must parse), ``forget`` or ``unsettle`` (ask again when the
+        modes disagree) one remembered correspondence."""
         if self.memory is None:
             raise AnswerRefused("this gateway keeps no correspondence memory (--no-memory)")
         if not all(isinstance(x, str) and x.strip() for x in (task, obj)):
             raise AnswerRefused("task and object are required")
         if op == "forget":
             if not self.memory.forget(task, obj):
+                raise AnswerRefused(f"nothing remembered for {obj!r} in {task}")
+        elif op == "unsettle":
+            entry = self.memory.lookup(task, obj)
+            if entry is None or not self.memory.settle(task, obj, entry.description, settled=False):
                 raise AnswerRefused(f"nothing remembered for {obj!r} in {task}")
         elif op == "remember":
             fake = FeedbackRequest("memory", "memory", 0, task, "memory", labels=[obj])

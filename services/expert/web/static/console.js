@@ -279,15 +279,22 @@ function renderMemory(entries) {
   const body = table.tBodies[0];
   if (document.activeElement && body.contains(document.activeElement)) return; // do not wipe an edit
   body.replaceChildren();
-  if (!entries.length) body.append(el("tr", {}, el("td", {colspan: "5", class: "muted"}, "nothing remembered yet")));
+  if (!entries.length) body.append(el("tr", {}, el("td", {colspan: "6", class: "muted"}, "nothing remembered yet")));
   for (const e of entries) {
     const input = el("input", {value: e.description, "aria-label": `description of ${e.obj}`});
     const save = el("button", {type: "button"}, "save");
     save.addEventListener("click", () => send({op: "remember", task: e.task, obj: e.obj, description: input.value}));
     const forget = el("button", {type: "button"}, "forget");
     forget.addEventListener("click", () => send({op: "forget", task: e.task, obj: e.obj}));
+    const buttons = [save, forget];
+    if (e.settled) {  // the person had nothing to add when the modes disagreed: that question is not asked again
+      const unsettle = el("button", {type: "button", title: "ask me again when the modes disagree"}, "ask again");
+      unsettle.addEventListener("click", () => send({op: "unsettle", task: e.task, obj: e.obj}));
+      buttons.push(unsettle);
+    }
     body.append(el("tr", {dataset: {obj: e.obj}}, el("td", {}, e.task), el("td", {}, e.obj),
-      el("td", {}, input), el("td", {}, String(e.uses)), el("td", {}, save, forget)));
+      el("td", {}, input), el("td", {}, String(e.uses)), el("td", {}, e.settled ? "settled" : ""),
+      el("td", {}, ...buttons)));
   }
 }
 
