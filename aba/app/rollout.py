@@ -63,7 +63,7 @@ from aba.runtime.clients import (
     SimLost,
 )
 from aba.runtime.retry import Retrier, RetryPolicy
-from aba.runtime.transport import LINK_LOST, has_router
+from aba.runtime.transport import LINK_LOST, link_lost
 from aba_proto import ActionChunk, ActReply, EpisodeSummary, Keys, Observation
 from aba_proto.spaces import PROPRIO_DIM
 
@@ -250,7 +250,7 @@ def run_episode(session: zenoh.Session | None, keys: Keys, task: str, condition:
         log.error("episode %s (seed %d) failed: %s", episode_id, seed, exc)
         rec.steps = obs.step if obs is not None else 0
         why = str(exc)
-        if session is not None and LINK_LOST not in why and not has_router(session):  # not the service's fault: this process's link
+        if session is not None and LINK_LOST not in why and link_lost(session):  # not the service's fault: this process's link
             why = f"{LINK_LOST}: {why}"
         rec.wall_s, rec.reason = time.monotonic() - t0, f"error: {why}"
         if isinstance(exc, SimLost):

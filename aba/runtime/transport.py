@@ -210,6 +210,8 @@ def free_port(host: str = LOOPBACK) -> int:
 #: the ids of the router-mode sessions this process opened (the embedded hub): a router has no
 #: router of its own, so :func:`has_router` says True for them
 _ROUTER_ZIDS: set[str] = set()
+#: a client session's id → the endpoints it connects to (what :func:`link_lost` probes)
+_CONNECT: dict[str, tuple[str, ...]] = {}
 
 
 def has_router(session: zenoh.Session) -> bool:
@@ -224,6 +226,21 @@ def has_router(session: zenoh.Session) -> bool:
 #: what a controller's error says when its own session had no router at the time (a partition, a
 #: router down): the failure is its link's, not the service's it was waiting for
 LINK_LOST = "this controller lost its link to the router (no router connected)"
+
+
+def link_lost(session: zenoh.Session, probe_timeout: float = 2.0) -> bool:
+    """Has this session lost its router? Yes when Zenoh says it has none, or when no router
+    accepts a TCP connection at the endpoints the session was opened with: a query in flight
+    when the link went down can keep Zenoh's view of the router for a minute or more (measured:
+    two 30 s query timeouts in a row after a partition, with ``routers_zid`` still listing it).
+    False for a router session, and when it cannot be told."""
+    if not has_router(session):
+        return True
+    try:
+        endpoints = _CONNECT.get(str(session.info.zid()), ())
+    except Exception:
+        return False
+    return router_reachable(endpoints, probe_timeout) is False
 
 
 def _host_port(endpoint: str) -> tuple[str, int] | None:
@@ -284,6 +301,8 @@ def open_session(tc: TransportConfig, sleep: Callable[[float], None] = time.slee
         else:
             if tc.mode == "router":
                 _ROUTER_ZIDS.add(str(session.info.zid()))
+            elif tc.mode == "client":
+                _CONNECT[str(session.info.zid())] = tuple(tc.connect)
             return session
         who = f" as user {tc.credentials.user!r} (check the credentials)" if tc.credentials is not None else ""
         reachable = router_reachable(tc.connect) if tc.mode == "client" else True

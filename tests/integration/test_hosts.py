@@ -141,6 +141,31 @@ def _wait_started(d: Deployment, resets_before: int, proc: subprocess.Popen, tim
     pytest.fail(f"the rollout's first episode did not start within {timeout:.0f} s (exit {proc.poll()})")
 
 
+#: run in the robot host: prints "ready" once subscribed to the sim's observations, then "obs" at the first one
+_WATCH_OBS = """
+import sys, threading
+from aba.runtime.transport import client_config, open_session
+from aba_proto import Keys
+session = open_session(client_config(sys.argv[1]))
+seen = threading.Event()
+sub = session.declare_subscriber(Keys(sys.argv[2]).sim_obs, lambda _sample: seen.set())
+print("ready", flush=True)
+print("obs" if seen.wait(float(sys.argv[3])) else "none", flush=True)
+session.close()
+"""
+
+
+def _obs_watcher(d: Deployment, timeout: float = 240) -> subprocess.Popen:
+    """A subscriber in the robot host that says at once when the sim publishes an observation
+    (an episode is under way); polling the monitor instead takes seconds per look."""
+    argv = ["ip", "netns", "exec", d.hosts.ns["robot"], sys.executable, "-c", _WATCH_OBS, d.endpoint("robot"),
+            d.namespace, str(timeout)]
+    proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                            env={**os.environ, **d.env("monitor")})
+    assert proc.stdout is not None and proc.stdout.readline().strip() == "ready", "the observation watcher did not start"
+    return proc
+
+
 def _finish(proc: subprocess.Popen, timeout: float) -> tuple[str, str]:
     try:
         return proc.communicate(timeout=timeout)
@@ -193,19 +218,21 @@ def test_the_robot_host_cut_off_ends_its_episode_saying_the_link_is_lost(deploym
     episode: the episode ends within a bounded time with a record that says the link was lost,
     the command exits 1, nothing hangs; healed, every service is back."""
     d = deployment
-    before = d.live()
+    watcher = _obs_watcher(d)
     proc = _rollout(d, 1, 1020, retry_deadline=30)
-    _wait_started(d, _served(before, "sim-0", "reset"), proc)
-    time.sleep(1.0)
-    t0 = time.monotonic()
     try:
+        # cut at the episode's first observation: a pencil episode takes 3-11 s, so the cut lands
+        # inside it (the monitor's status, polled through the router, takes seconds per look)
+        assert watcher.stdout is not None and watcher.stdout.readline().strip() == "obs", "no episode started"
+        t0 = time.monotonic()
         d.hosts.cut("robot")
-        out, _err = _finish(proc, 240)  # bounded: the lease notices the lost link, the retries end
+        out, err = _finish(proc, 240)  # bounded: the lease notices the lost link, the retries end
     finally:
         d.hosts.heal("robot")
+        _finish(watcher, 10)
     took = time.monotonic() - t0
     (ep,) = json.loads(out)["episodes"]
-    assert "lost its link to the router" in ep["reason"], ep["reason"]
+    assert "lost its link to the router" in ep["reason"], (ep["reason"], err[-4000:])
     assert proc.returncode == 1 and took < 240, took
     print(f"the cut episode ended {took:.1f} s after the cut: {ep['reason']}")
     d.wait_live({"sim-0", "policy-0", "detector-0", "expert-0", "matcher-m1", "matcher-m2"}, 120)

@@ -69,3 +69,23 @@ def test_port_in_use_is_named() -> None:
         port = s.getsockname()[1]
         with pytest.raises(TransportError, match=f"port {port} .*already in use"):
             open_session(hub_config(port))
+
+
+def test_link_lost_asks_zenoh_and_probes_the_endpoints_the_session_was_opened_with() -> None:
+    """A session whose router Zenoh still lists, but which nothing accepts connections for any
+    more at its endpoints, has lost its link (a partition seen only by a query's timeout)."""
+    from aba.runtime import transport
+    from aba.runtime.transport import client_config, free_port, link_lost
+
+    port = free_port()
+    hub = open_session(hub_config(port))
+    client = open_session(client_config(f"tcp/127.0.0.1:{port}"))
+    try:
+        assert not link_lost(hub) and not link_lost(client)
+        zid = str(client.info.zid())
+        assert transport._CONNECT[zid] == (f"tcp/127.0.0.1:{port}",)
+        transport._CONNECT[zid] = (f"tcp/127.0.0.1:{free_port()}",)  # as if the router had gone from there
+        assert link_lost(client, probe_timeout=0.5)
+    finally:
+        client.close()
+        hub.close()
