@@ -177,7 +177,8 @@ def bank(
     data: Path = typer.Option(Path("data"), help="directory holding <task>.zarr replay buffers"),
     indexes: bool = typer.Option(True, help="also build the matcher's sim and cv mask indexes"),
 ) -> None:
-    """Build the ID side of a checkpoint: embedding bank, plan bank, OOD calibration, mask indexes."""
+    """Build the ID side of a checkpoint: embedding bank, plan bank, OOD calibration, mask indexes
+    and the expert gateway's proposal profile."""
     from aba.domain.embedding_bank import load_bank
     from aba.domain.ood_calibration import CALIBRATION_FILE
     from services.detector.detector import calibrate_bank
@@ -195,6 +196,44 @@ def bank(
         for backend in ("sim", "cv"):
             ix = build_index(data / f"{task}.zarr", backend, out=mask_index_path(ckpt, backend))
             typer.echo(f"{backend} mask index: {mask_index_path(ckpt, backend)} ({len(ix)} rows)")
+        from services.expert.proposals import PROFILE_FILE, IdProfile
+
+        typer.echo(f"proposal profile: {IdProfile.from_dataset(data / f'{task}.zarr').save(ckpt / PROFILE_FILE)}")
+
+
+@app.command("proposal-profile")
+def proposal_profile(
+    task: str = typer.Option(..., help="task name; the dataset is <data>/<task>.zarr"),
+    ckpt: Path | None = typer.Option(None, help="checkpoint directory [default: checkpoints/<task>]"),
+    data: Path = typer.Option(Path("data"), help="directory holding <task>.zarr replay buffers"),
+    max_rows: int = typer.Option(3000, min=100, max=100_000, help="demonstration frames sampled"),
+) -> None:
+    """Build the expert gateway's proposal profile of a checkpoint (shape and colour of each ID
+    object, from the checkpoint's own demonstrations) into <ckpt>/proposal-profile.npz."""
+    import json
+
+    from aba.domain.catalog import TASKS
+    from services.expert.proposals import PROFILE_FILE, IdProfile, ProfileError
+
+    if task not in TASKS:
+        raise typer.BadParameter(f"unknown task {task!r} (one of {', '.join(TASKS)})", param_hint="--task")
+    ckpt = ckpt or Path("checkpoints") / task
+    try:
+        trained_on = json.loads((ckpt / "config.json").read_text())["dataset_fingerprint"]
+    except (OSError, ValueError, KeyError) as exc:
+        raise typer.BadParameter(f"{ckpt}: not a checkpoint ({exc})", param_hint="--ckpt") from None
+    try:
+        profile = IdProfile.from_dataset(data / f"{task}.zarr", max_rows=max_rows)
+    except (ProfileError, OSError, ValueError) as exc:
+        raise typer.BadParameter(str(exc), param_hint="--data") from None
+    if profile.task != task or profile.meta["dataset_fingerprint"] != trained_on:
+        raise typer.BadParameter(f"{data / f'{task}.zarr'} (task {profile.task}, fingerprint "
+                                 f"{profile.meta['dataset_fingerprint']}) is not the data {ckpt} was trained on "
+                                 f"(fingerprint {trained_on}); collect it again with the checkpoint's settings",
+                                 param_hint="--data")
+    path = profile.save(ckpt / PROFILE_FILE)
+    counts = ", ".join(f"{lb} {sum(len(a) for a in cams.values())}" for lb, cams in profile.stats.items())
+    typer.echo(f"proposal profile: {path} ({counts} object views)")
 
 
 bench_app = typer.Typer(help="Benchmarks of each part on this machine (prints JSON).", no_args_is_help=True)

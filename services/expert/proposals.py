@@ -12,13 +12,20 @@ Evidence, per camera (front and wrist):
   question's step do (all of them when fewer than ``MIN_ROWS`` do). Each statistic is compared
   in log units, as a robust z-score against the ID frames (median, 1.4826·MAD, at least
   ``min_scale``), and the squared z-scores are averaged: d² (0 = typical of that ID object).
+* **colour statistics** of the object's pixels — median saturation and value (HSV, OpenCV's
+  0–255) — where the ID side has them: the checkpoint's proposal profile
+  (``proposal-profile.npz``, built from the ID demonstrations' images and segmentation by
+  ``aba proposal-profile``, :meth:`IdProfile.from_dataset`). Without that file the profile comes
+  from the mask index alone and only shape compares (the colour columns are NaN and skipped).
 * **label similarity** where labels exist: character-trigram overlap of the OOD and ID labels
   ("crumpled napkin" / "crumpled paper"; "pencil" / "pen").
 
 The ID objects are scored ``-d²/2 + label_weight · similarity`` and the scores turned into
 probabilities (softmax); the best one's is the proposal's ``confidence``. No proposal when the
-evidence is weak: the best is below ``min_confidence``, or the object resembles no ID object
-(its d² above ``max_d2``), or its mask is not in view. An object whose label is an ID label gets
+evidence is weak: the best is below ``min_confidence``, or the object's shape resembles no ID
+object's (the shape statistics' d² above ``max_d2`` for every one: a novel object is expected to
+have a novel colour, so colour ranks the ID objects but does not rule them all out), or its mask
+is not in view. An object whose label is an ID label gets
 the identity ("match pen with pen"). The ID side needs only the mask index, so an object a
 user's catalogue adds is proposed for like any other: its masks come with the question.
 """
@@ -27,7 +34,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -39,8 +46,13 @@ from aba_proto import FeedbackRequest
 
 log = logging.getLogger(__name__)
 
-#: the statistics compared, in this order (columns of :attr:`IdProfile.stats`)
-STATS = ("length", "width", "elongation", "area", "pieces")
+#: the statistics compared, in this order (columns of :attr:`IdProfile.stats`): shape, then colour
+SHAPE_STATS = ("length", "width", "elongation", "area", "pieces")
+COLOUR_STATS = ("saturation", "value")
+STATS = SHAPE_STATS + COLOUR_STATS
+#: the ID profile a checkpoint may ship (shape and colour, from its demonstrations)
+PROFILE_FILE = "proposal-profile.npz"
+PROFILE_VERSION = 1
 MIN_PIXELS = 3  # a mask smaller than this says nothing about shape
 MIN_ROWS = 20  # ID frames needed for a step-matched wrist reference
 
@@ -57,9 +69,13 @@ class Proposal:
     why: str
 
 
+class ProfileError(ValueError):
+    """A proposal profile that cannot be built or read; the message names the file."""
+
+
 def mask_stats(mask: np.ndarray) -> np.ndarray | None:
-    """(H, W) bool → (5,) float64 ``STATS`` (length px, width px, elongation, area px, pieces), or
-    None when the mask has fewer than ``MIN_PIXELS`` pixels."""
+    """(H, W) bool → (5,) float64 ``SHAPE_STATS`` (length px, width px, elongation, area px,
+    pieces), or None when the mask has fewer than ``MIN_PIXELS`` pixels."""
     m = np.asarray(mask, bool)
     area = int(m.sum())
     if area < MIN_PIXELS:
@@ -72,18 +88,43 @@ def mask_stats(mask: np.ndarray) -> np.ndarray | None:
     return np.array([length, width, length / width, float(area), float(pieces)])
 
 
+def colour_stats(rgb: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 RGB and its (H, W) bool mask → (2,) float64 ``COLOUR_STATS``: the median
+    saturation and value (HSV, 0–255) of the masked pixels."""
+    px = np.ascontiguousarray(np.asarray(rgb, np.uint8)[np.asarray(mask, bool)]).reshape(-1, 1, 3)
+    hsv = cv2.cvtColor(px, cv2.COLOR_RGB2HSV).reshape(-1, 3)
+    return np.median(hsv[:, 1:], axis=0).astype(np.float64)
+
+
+def object_stats(mask: np.ndarray, rgb: np.ndarray | None = None) -> np.ndarray | None:
+    """(7,) ``STATS`` of one object in one camera: shape from ``mask``, colour from ``rgb`` (NaN
+    without an image of the mask's size); None when the mask is too small to say anything."""
+    shape = mask_stats(mask)
+    if shape is None:
+        return None
+    ok = rgb is not None and np.asarray(rgb).shape[:2] == np.asarray(mask).shape
+    colour = colour_stats(rgb, mask) if ok else np.full(len(COLOUR_STATS), np.nan)  # type: ignore[arg-type]
+    return np.concatenate([shape, colour])
+
+
 @dataclass
 class IdProfile:
     """The ID side of one task: per ID object and camera, the ``STATS`` of its masks over a sample
-    of ID frames, ``stats[label][cam]`` (N, 5), and those frames' control steps ``steps[label][cam]`` (N,)."""
+    of ID frames, ``stats[label][cam]`` (N, 7; colour NaN when built without images), and those
+    frames' control steps ``steps[label][cam]`` (N,). ``meta``: where it came from."""
 
     task: str
     stats: dict[str, dict[str, np.ndarray]]
     steps: dict[str, dict[str, np.ndarray]]
+    meta: dict = field(default_factory=dict)
 
     @property
     def labels(self) -> list[str]:
         return list(self.stats)
+
+    @property
+    def has_colour(self) -> bool:
+        return any(np.isfinite(a[:, len(SHAPE_STATS):]).any() for cams in self.stats.values() for a in cams.values())
 
     @classmethod
     def from_index(cls, task: str, index: MaskIndex, steps: np.ndarray, max_rows: int = 3000,
@@ -103,15 +144,90 @@ class IdProfile:
                 if len(rows) > max_rows:
                     rows = np.sort(rng.choice(rows, max_rows, replace=False))
                 got = [(r, s) for r, m in zip(rows, index.masks(rows, cam, label), strict=True)
-                       if (s := mask_stats(m)) is not None]
+                       if (s := object_stats(m)) is not None]
                 stats[label][cam] = np.array([s for _, s in got]).reshape(-1, len(STATS))
                 where[label][cam] = np.asarray(steps)[[r for r, _ in got]].astype(np.int64)
-        return cls(task, stats, where)
+        return cls(task, stats, where, {"source": "mask index", "colour": False})
+
+    @classmethod
+    def from_dataset(cls, dataset: Path, max_rows: int = 3000, seed: int = 0, chunk: int = 512) -> IdProfile:
+        """From a replay buffer's images and simulator segmentation: shape and colour of every ID
+        object (the buffer's conditions' objects) in up to ``max_rows`` rows drawn at random."""
+        from aba.domain.catalog import default_catalog
+        from aba.domain.replay_buffer import ReplayBuffer
+
+        buf = ReplayBuffer.open(dataset)
+        cat = default_catalog()
+        labels = list(dict.fromkeys(cat.objects[e["object"]].label for e in buf.attrs.get("episodes", [])
+                                    if e.get("object") in cat.objects))
+        ids = {lb: [k for k, v in buf.labels.items() if v == lb] for lb in labels}
+        if not labels or not all(ids.values()):
+            raise ProfileError(f"{dataset}: no ID objects in its segmentation labels ({sorted(buf.labels.values())})")
+        n = buf.n_steps
+        rows = np.sort(np.random.default_rng(seed).choice(n, min(max_rows, n), replace=False))
+        starts = np.concatenate([[0], np.asarray(buf.episode_ends)[:-1]])
+        step_of = rows - starts[np.searchsorted(np.asarray(buf.episode_ends), rows, side="right")]
+        got: dict[str, dict[str, list]] = {lb: {c: [] for c in buf.cameras} for lb in labels}
+        for cam in buf.cameras:
+            img, seg = buf.data[f"img_{cam}"], buf.data[f"seg_{cam}"]
+            for lo in range(0, len(rows), chunk):
+                part = rows[lo: lo + chunk]
+                rgbs, segs = img.get_orthogonal_selection((part,)), seg.get_orthogonal_selection((part,))
+                for k in range(len(part)):
+                    for lb in labels:
+                        s = object_stats(np.isin(segs[k], ids[lb]), rgbs[k])
+                        if s is not None:
+                            got[lb][cam].append((int(step_of[lo + k]), s))
+        stats = {lb: {c: np.array([s for _, s in v]).reshape(-1, len(STATS)) for c, v in cams.items()}
+                 for lb, cams in got.items()}
+        steps = {lb: {c: np.array([t for t, _ in v], np.int64) for c, v in cams.items()} for lb, cams in got.items()}
+        meta = {"source": "dataset", "colour": True, "dataset": str(dataset), "task": buf.task,
+                "dataset_fingerprint": buf.fingerprint(), "rows_sampled": len(rows), "seed": seed}
+        return cls(buf.task, stats, steps, meta)
+
+    def save(self, path: Path) -> Path:
+        """Write to one ``.npz`` (atomic): ``stats_<i>_<cam>``, ``steps_<i>_<cam>`` per label index i."""
+        from aba.domain.npz import save_npz
+
+        cams = sorted({c for v in self.stats.values() for c in v})
+        arrays = {}
+        for i, lb in enumerate(self.labels):
+            for c in cams:
+                arrays[f"stats_{i}_{c}"] = self.stats[lb].get(c, np.zeros((0, len(STATS)))).astype(np.float32)
+                arrays[f"steps_{i}_{c}"] = self.steps[lb].get(c, np.zeros(0, np.int64)).astype(np.int32)
+        meta = dict(self.meta, version=PROFILE_VERSION, task=self.task, labels=self.labels, cameras=cams,
+                    stats=list(STATS))
+        return save_npz(path, arrays, meta)
+
+    @classmethod
+    def load(cls, path: Path, task: str | None = None) -> IdProfile:
+        """Read :meth:`save`'s file; ``ProfileError`` names it when it is unreadable, of another
+        version or statistics, or (``task``) of another task."""
+        from aba.domain.npz import load_npz
+
+        path, arrays, meta = load_npz(path, "proposal profile", ProfileError,
+                                      hint=" (build it with `aba proposal-profile`)")
+        if meta.get("version") != PROFILE_VERSION or meta.get("stats") != list(STATS):
+            raise ProfileError(f"{path}: proposal profile version {meta.get('version')} with statistics "
+                               f"{meta.get('stats')}; this code reads version {PROFILE_VERSION} with {list(STATS)}")
+        if task is not None and meta.get("task") != task:
+            raise ProfileError(f"{path}: a proposal profile of {meta.get('task')!r}, not {task!r}")
+        try:
+            stats = {lb: {c: np.asarray(arrays[f"stats_{i}_{c}"], np.float64) for c in meta["cameras"]}
+                     for i, lb in enumerate(meta["labels"])}
+            steps = {lb: {c: np.asarray(arrays[f"steps_{i}_{c}"], np.int64) for c in meta["cameras"]}
+                     for i, lb in enumerate(meta["labels"])}
+        except KeyError as exc:
+            raise ProfileError(f"{path}: missing array {exc}") from None
+        return cls(str(meta["task"]), stats, steps, meta)
 
     @classmethod
     def from_checkpoint(cls, ckpt_dir: Path, task: str, backend: str = "sim") -> IdProfile:
-        """From ``<ckpt_dir>/masks-<backend>.npz`` and the steps of ``embedding_bank.npz`` (rows align)."""
+        """The checkpoint's ``proposal-profile.npz`` when it ships one (shape and colour), else from
+        ``<ckpt_dir>/masks-<backend>.npz`` and the steps of ``embedding_bank.npz`` (rows align; shape only)."""
         ckpt_dir = Path(ckpt_dir)
+        if (ckpt_dir / PROFILE_FILE).is_file():
+            return cls.load(ckpt_dir / PROFILE_FILE, task)
         index = load_index(ckpt_dir / f"masks-{backend}.npz")
         bank = ckpt_dir / "embedding_bank.npz"
         try:
@@ -145,10 +261,13 @@ def _object_masks(request: FeedbackRequest) -> dict[str, dict[str, np.ndarray]]:
     return out
 
 
-def shape_distance(ood: dict[str, np.ndarray], ref: dict[str, np.ndarray], ref_steps: dict[str, np.ndarray],
-                   step: int, step_window: int = 5, min_scale: float = 0.15) -> float | None:
+def appearance_distance(ood: dict[str, np.ndarray], ref: dict[str, np.ndarray], ref_steps: dict[str, np.ndarray],
+                        step: int, step_window: int = 5, min_scale: float = 0.15,
+                        shape_only: bool = False) -> float | None:
     """Mean squared robust z-score (log units) of the OOD object's ``STATS`` per camera (``ood[cam]``,
-    (5,)) against an ID object's (``ref[cam]``, (N, 5)); None when no camera compares."""
+    (7,)) against an ID object's (``ref[cam]``, (N, 7)), over the statistics both sides have (a
+    NaN column, colour without images, is skipped; ``shape_only``: the ``SHAPE_STATS`` alone);
+    None when no camera compares."""
     z2: list[np.ndarray] = []
     for cam, x in ood.items():
         rows, steps = ref.get(cam), ref_steps.get(cam)
@@ -158,7 +277,10 @@ def shape_distance(ood: dict[str, np.ndarray], ref: dict[str, np.ndarray], ref_s
             near = np.abs(steps - step) <= step_window
             if near.sum() >= MIN_ROWS:
                 rows = rows[near]
-        lr, lx = np.log(rows + 1.0), np.log(x + 1.0)
+        cols = np.isfinite(x) & np.isfinite(rows).all(axis=0)
+        if shape_only:
+            cols[len(SHAPE_STATS):] = False
+        lr, lx = np.log(rows[:, cols] + 1.0), np.log(x[cols] + 1.0)
         med = np.median(lr, axis=0)
         scale = np.maximum(1.4826 * np.median(np.abs(lr - med), axis=0), min_scale)
         z2.append(((lx - med) / scale) ** 2)
@@ -175,7 +297,9 @@ def propose(task: str, request: FeedbackRequest, profile: IdProfile | None = Non
         return None
     masks = _object_masks(request)
     id_labels = profile.labels
-    seen = {lb: {c: s for c, m in cams.items() if (s := mask_stats(m)) is not None} for lb, cams in masks.items()}
+    images = request.images or {}
+    seen = {lb: {c: s for c, m in cams.items() if (s := object_stats(m, images.get(c))) is not None}
+            for lb, cams in masks.items()}
     seen = {lb: cams for lb, cams in seen.items() if cams}
     if not seen:
         return None
@@ -184,11 +308,13 @@ def propose(task: str, request: FeedbackRequest, profile: IdProfile | None = Non
         return Proposal(f"match {label} with {label}", label, label, 1.0, f"{label} is an ID object of {task}")
     seen = {lb: cams for lb, cams in seen.items() if lb not in id_labels}
     ood = max(seen, key=lambda lb: sum(float(s[3]) for s in seen[lb].values()))  # the largest object in view
-    d2 = {j: shape_distance(seen[ood], profile.stats[j], profile.steps[j], request.step, step_window)
+    d2 = {j: appearance_distance(seen[ood], profile.stats[j], profile.steps[j], request.step, step_window)
           for j in id_labels}
     scored = {j: d for j, d in d2.items() if d is not None}
     if not scored:
         return None
+    shape = {j: appearance_distance(seen[ood], profile.stats[j], profile.steps[j], request.step, step_window,
+                                    shape_only=True) for j in scored}
     sim = {j: label_similarity(ood, j) for j in scored}
     score = np.array([-scored[j] / 2.0 + label_weight * sim[j] for j in scored])
     p = np.exp(score - score.max())
@@ -197,10 +323,11 @@ def propose(task: str, request: FeedbackRequest, profile: IdProfile | None = Non
     best = int(np.argmax(p))
     j, conf = names[best], float(p[best])
     cams = ", ".join(sorted(seen[ood]))
-    why = (f"{ood}'s masks ({cams}) are closest in shape to {j}'s (d² {scored[j]:.1f}; "
+    what = "shape and colour" if profile.has_colour else "shape"
+    why = (f"{ood}'s masks ({cams}) are closest in {what} to {j}'s (d² {scored[j]:.1f}; "
            + ", ".join(f"{k} {scored[k]:.1f}" for k in names if k != j) + f"); label similarity {sim[j]:.2f}")
-    if scored[j] > max_d2:
-        log.info("no proposal for %s: it resembles no ID object (%s)", ood, why)
+    if min(d for d in shape.values() if d is not None) > max_d2:  # a novel colour is expected, a novel shape is not
+        log.info("no proposal for %s: its shape resembles no ID object's (%s)", ood, why)
         return None
     if conf < min_confidence:
         log.info("no proposal for %s: confidence %.2f < %.2f (%s)", ood, conf, min_confidence, why)

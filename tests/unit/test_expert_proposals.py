@@ -14,12 +14,17 @@ from aba.domain.mask_index import index_from_label_images
 from aba_proto import FeedbackRequest
 from services.expert.oracle import OracleExpert, load_correspondences
 from services.expert.proposals import (
+    COLOUR_STATS,
+    SHAPE_STATS,
     STATS,
     IdProfile,
+    ProfileError,
     Proposal,
     Proposer,
+    colour_stats,
     label_similarity,
     mask_stats,
+    object_stats,
     propose,
 )
 
@@ -87,6 +92,53 @@ def test_mask_stats_of_a_bar_and_a_scatter() -> None:
     assert mask_stats(np.zeros((8, 8), bool)) is None  # nothing in view says nothing
 
 
+def test_colour_stats_are_the_saturation_and_value_of_the_masked_pixels_only() -> None:
+    rgb = np.zeros((10, 10, 3), np.uint8)
+    rgb[:5] = (250, 250, 245)  # white paper
+    rgb[5:] = (220, 30, 30)  # a red sweet
+    top = np.zeros((10, 10), bool)
+    top[:5] = True
+    sat, val = colour_stats(rgb, top)
+    assert sat < 10 and val >= 245
+    sat, val = colour_stats(rgb, ~top)
+    assert sat > 200 and 215 <= val <= 225
+    s = object_stats(top, rgb)
+    assert s is not None and s.shape == (len(STATS),) and np.isfinite(s).all()
+    no_image = object_stats(top)
+    assert no_image is not None and np.isnan(no_image[len(SHAPE_STATS):]).all() and len(COLOUR_STATS) == 2
+
+
+def test_a_profile_from_demonstrations_has_colour_and_survives_a_round_trip(small_datasets: Path,
+                                                                            tmp_path: Path) -> None:
+    profile = IdProfile.from_dataset(small_datasets / "sweep-trash.zarr", max_rows=400)
+    assert sorted(profile.labels) == ["crumpled paper", "m&ms"] and profile.has_colour
+    sat = STATS.index("saturation")
+    assert np.median(profile.stats["m&ms"]["front"][:, sat]) > 3 * np.median(profile.stats["crumpled paper"]["front"][:, sat])
+    assert all(len(profile.steps[lb][c]) == len(profile.stats[lb][c]) for lb in profile.labels for c in ("front", "wrist"))
+    back = IdProfile.load(profile.save(tmp_path / "p.npz"), "sweep-trash")
+    assert back.labels == profile.labels and back.has_colour
+    np.testing.assert_allclose(back.stats["m&ms"]["wrist"], profile.stats["m&ms"]["wrist"], rtol=1e-6)
+    with pytest.raises(ProfileError, match="not 'object-in-cup'"):
+        IdProfile.load(tmp_path / "p.npz", "object-in-cup")
+    with pytest.raises(ProfileError, match="not found"):
+        IdProfile.load(tmp_path / "nothing.npz")
+
+
+def test_the_cli_refuses_a_dataset_the_checkpoint_was_not_trained_on(small_datasets: Path, tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from aba.app.cli import app
+
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    (ckpt / "config.json").write_text((CKPT / "sweep-trash" / "config.json").read_text())
+    r = CliRunner().invoke(app, ["proposal-profile", "--task", "sweep-trash", "--ckpt", str(ckpt),
+                                 "--data", str(small_datasets), "--max-rows", "200"])
+    assert r.exit_code == 2 and "is not the data" in r.output and not (ckpt / "proposal-profile.npz").exists()
+    r = CliRunner().invoke(app, ["proposal-profile", "--task", "nowhere", "--ckpt", str(ckpt)])
+    assert r.exit_code == 2 and "unknown task" in r.output
+
+
 def _synthetic_profile(alike: bool = False) -> IdProfile:
     """ID frames of a long thin 'pen' and a short fat 'marker' (rows 0-9 and 10-19); ``alike``:
     the marker is drawn like the pen."""
@@ -134,6 +186,38 @@ def test_propose_pairs_by_shape_and_says_nothing_on_weak_evidence() -> None:
     both = FeedbackRequest("r", "e", 0, both.task, both.reason, images=both.images, segmentation={"front": seg},
                            label_names=both.label_names, labels=["pen", "twig"])
     assert propose("object-in-cup", both, profile).ood_object == "twig"  # type: ignore[union-attr]
+
+
+def _coloured(mask: np.ndarray, rgb: tuple[int, int, int]) -> np.ndarray:
+    img = np.full((*mask.shape, 3), 90, np.uint8)  # a grey-brown table
+    img[mask] = rgb
+    return img
+
+
+def test_colour_ranks_id_objects_alike_in_shape_and_a_novel_colour_alone_rules_nothing_out() -> None:
+    """Two ID objects of one shape, white paper and red sweets: a grey scatter of that shape is
+    paired with the paper, an orange one with the sweets; a novel colour on a known shape still
+    gets a proposal, a novel shape does not."""
+    blob = np.zeros((32, 32), bool)
+    blob[10:16, 10:18] = True
+    rows = {name: np.array([object_stats(np.roll(blob, k, axis=1), _coloured(np.roll(blob, k, axis=1), rgb))
+                            for k in range(8)]) for name, rgb in (("paper", (245, 245, 240)), ("sweets", (200, 30, 40)))}
+    profile = IdProfile("sweep-trash", {lb: {"front": r} for lb, r in rows.items()},
+                        {lb: {"front": np.arange(8)} for lb in rows})
+    assert profile.has_colour
+
+    def ask(mask: np.ndarray, rgb: tuple[int, int, int], label: str) -> Proposal | None:
+        req = FeedbackRequest("r", "e", 0, "sweep-trash", "no-description", images={"front": _coloured(mask, rgb)},
+                              segmentation={"front": mask.astype(np.uint8) * 3},
+                              label_names=["background", "paper", "sweets", label], labels=[label])
+        return propose("sweep-trash", req, profile)
+
+    assert ask(blob, (185, 185, 190), "tacks").id_object == "paper"  # type: ignore[union-attr]
+    assert ask(blob, (240, 140, 20), "chips").id_object == "sweets"  # type: ignore[union-attr]
+    assert ask(blob, (20, 20, 20), "coal") is not None  # a colour neither has: still the nearer one
+    bar = np.zeros((32, 32), bool)
+    bar[15:16, 1:31] = True
+    assert ask(bar, (245, 245, 240), "string") is None  # a shape neither has: no proposal
 
 
 def test_label_similarity() -> None:
