@@ -314,7 +314,9 @@ def _memory_lines(out: Path) -> list[str]:
             entries = mem.entries()
     except MemoryFileError as exc:
         return [f"The memory file could not be read: {exc}", ""]
-    lines = ["## What the gateway remembered (memory arm, at the end)", "", "| task | object | description |",
-             "|---|---|---|"]
-    lines += [f"| {e.task} | {e.obj} | {e.description.replace(chr(10), '; ')} |" for e in entries]
+    lines = ["## What the gateway remembered (memory arm, at the end)", "",
+             "*settled*: asked again while the modes disagreed, the expert had nothing to add to it.", "",
+             "| task | object | description | questions answered from it | settled |", "|---|---|---|---:|---|"]
+    lines += [f"| {e.task} | {e.obj} | {e.description.replace(chr(10), '; ')} | {e.uses} | "
+              f"{'yes' if e.settled else ''} |" for e in entries]
     return [*lines, ""]
