@@ -37,6 +37,7 @@ answer gets a proposed description, given to a backend whose ``answer`` takes a 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import inspect
 import os
 import threading
@@ -67,7 +68,9 @@ class ExpertService(Service):
     def __init__(self, transport: TransportConfig, namespace: str = "sim0", instance_id: str | None = None,
                  backend: OracleExpert | TerminalExpert | None = None, timeout_s: float = 30.0,
                  slow_ms: float = 0.0, memory: CorrespondenceMemory | None = None,
-                 proposer: Proposer | None = None) -> None:
+                 proposer: Proposer | None = None, concurrent: bool = False) -> None:
+        """``concurrent``: the backend may hold several questions at once (the web console shows
+        every waiting one); by default it gets one at a time, as a person at a terminal answers."""
         super().__init__(transport, namespace, instance_id)
         self.memory = memory  # None: nothing remembered
         self.proposer = proposer  # None: no proposals
@@ -78,7 +81,9 @@ class ExpertService(Service):
         self.backend = backend or OracleExpert(load_correspondences())
         self.timeout_s = timeout_s
         self.per_episode: Counter[str] = Counter()
-        self._one_at_a_time = threading.Lock()  # one question at a time (a person answers one at a time)
+        # one question at a time (a person at a prompt answers one at a time), unless ``concurrent``
+        self._one_at_a_time: contextlib.AbstractContextManager = (contextlib.nullcontext() if concurrent
+                                                                  else threading.Lock())
         self._backlog: threading.BoundedSemaphore | None = None  # questions the backend has not answered yet
 
     def setup(self) -> None:

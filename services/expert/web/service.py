@@ -9,7 +9,6 @@ questions may wait at once (one per controller): the person picks which to answe
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
 from collections.abc import Callable
@@ -48,13 +47,6 @@ def parse_http(value: str) -> tuple[str, int]:
     return host, n
 
 
-class _Unlocked(contextlib.AbstractContextManager):
-    """Stands for the gateway's one-question-at-a-time lock: the console shows every waiting question."""
-
-    def __exit__(self, *exc: object) -> None:
-        return None
-
-
 class WebExpertService(ExpertService):
     """The gateway answering through the web console (module docstring)."""
 
@@ -63,8 +55,7 @@ class WebExpertService(ExpertService):
                  slow_ms: float = 0.0, checkpoints: Path | None = None) -> None:
         self.console = Console(timeout_s=timeout_s, checkpoints=checkpoints)
         super().__init__(transport, namespace, instance_id, backend=self.console, timeout_s=timeout_s,  # type: ignore[arg-type]
-                         slow_ms=slow_ms)
-        self._one_at_a_time = _Unlocked()  # type: ignore[assignment]
+                         slow_ms=slow_ms, concurrent=True)  # the console shows every waiting question
         host, port = parse_http(http)
         self.web = WebServer(self.console, host, port, token or os.environ.get(TOKEN_ENV) or None)
 
