@@ -18,7 +18,9 @@ the offending field path (e.g. ``Observation.images['front']``).
 Each message class's body is decoded by a decoder compiled on its first use from its schema
 (field list, one checker closure per field, defaults), with no typing introspection per message;
 the generic hint-walking decoder (:func:`_decode_body`) is kept as their specification, and
-``python -m aba_proto.bench`` times the two (docs/results/bench-codec.json).
+``python -m aba_proto.bench`` times the two (docs/results/bench-codec.json). With one class
+expected (as every client and service decodes), :mod:`aba_proto.fastpath` tries first: msgspec
+parses and type-checks in C, and what it declines is decided here, unchanged.
 """
 
 from __future__ import annotations
@@ -338,7 +340,9 @@ _NO_DEFAULT, _DEFAULT, _FACTORY = 0, 1, 2
 _ND_KEYS = frozenset({"__nd__", "dtype", "shape", "data"})
 
 
-def _compile_array(spec: ArraySpec | None) -> Checker:
+def _compile_array_parts(spec: ArraySpec | None) -> typing.Callable[[Any, Any, Any, str], np.ndarray]:
+    """The checks of one encoded ndarray's parts (dtype name, shape list, data bytes) → the array;
+    shared by the compiled decoders and the msgspec fast path (:mod:`aba_proto.fastpath`)."""
     # the spec's dtype check done on the wire name: ``dt`` (hence the array's dtype) is
     # np.dtype(name), so "name in allowed_names" is "arr.dtype in spec._allowed"
     allowed_names = (
@@ -352,12 +356,7 @@ def _compile_array(spec: ArraySpec | None) -> Checker:
     frombuffer = np.frombuffer
     dtype_of = _DTYPE_OF
 
-    def dec(raw: Any, path: str) -> np.ndarray:
-        if not isinstance(raw, dict) or raw.get("__nd__") != 1:
-            raise ProtocolError("expected an encoded ndarray", path)
-        if raw.keys() != _ND_KEYS:
-            raise ProtocolError(f"ndarray keys {sorted(map(str, raw))} != [__nd__, data, dtype, shape]", path)
-        dtype, shape, data = raw["dtype"], raw["shape"], raw["data"]
+    def parts(dtype: Any, shape: Any, data: Any, path: str) -> np.ndarray:
         dt = dtype_of.get(dtype) if isinstance(dtype, str) else None
         if dt is None:
             raise ProtocolError(f"dtype {brief(dtype)} not allowed", path)
@@ -374,7 +373,7 @@ def _compile_array(spec: ArraySpec | None) -> Checker:
             raise ProtocolError("array data is not bytes", path)
         if len(data) != count * dt.itemsize:
             raise ProtocolError(f"{len(data)} bytes do not match shape {shape} of {dtype}", path)
-        arr = frombuffer(data, dtype=dt)
+        arr = frombuffer(data, dt)  # dtype positional: a keyword costs more than the call
         if len(shape) != 1:
             arr = arr.reshape(shape)
         if allowed_names is not None:
@@ -387,6 +386,19 @@ def _compile_array(spec: ArraySpec | None) -> Checker:
                     if shape[i] != w:
                         raise ProtocolError(f"dimension {i} is {arr.shape[i]}, expected {w} (shape {arr.shape})", path)
         return arr
+
+    return parts
+
+
+def _compile_array(spec: ArraySpec | None) -> Checker:
+    parts = _compile_array_parts(spec)
+
+    def dec(raw: Any, path: str) -> np.ndarray:
+        if not isinstance(raw, dict) or raw.get("__nd__") != 1:
+            raise ProtocolError("expected an encoded ndarray", path)
+        if raw.keys() != _ND_KEYS:
+            raise ProtocolError(f"ndarray keys {sorted(map(str, raw))} != [__nd__, data, dtype, shape]", path)
+        return parts(raw["dtype"], raw["shape"], raw["data"], path)
 
     return dec
 
@@ -619,11 +631,37 @@ def _open(data: Any, expect: Any) -> tuple[type[Message], Any, str]:
     return cls, env["body"], mtype
 
 
+_FAST: dict[type, typing.Callable[[Any], Any] | None] = {}
+_UNBUILT = object()
+
+
+def _fast_decoder(cls: type[M]) -> typing.Callable[[Any], M | None] | None:
+    """The msgspec fast path of ``cls`` (:mod:`aba_proto.fastpath`), built on first use; None
+    when it does not model the class's fields."""
+    try:
+        return _FAST[cls]
+    except KeyError:
+        from . import fastpath
+
+        fast = _FAST[cls] = fastpath.build(cls)
+        return fast
+
+
 def decode(data: bytes | bytearray | memoryview, expect: type[M] | tuple[type[Message], ...] | None = None) -> M:
     """msgpack bytes → validated Message. Raises only :class:`ProtocolError`.
 
     ``expect`` restricts the accepted message class(es); a valid message of another type is refused.
+    With one class expected, the msgspec fast path tries first; what it does not accept is
+    decided here, as without it (same result, same errors).
     """
+    if type(expect) is not tuple and expect is not None and type(data) is bytes and len(data) <= MAX_MESSAGE_BYTES:
+        fast = _FAST.get(expect, _UNBUILT)
+        if fast is _UNBUILT:
+            fast = _fast_decoder(expect)
+        if fast is not None:
+            msg = fast(data)
+            if msg is not None:
+                return msg
     cls, body, mtype = _open(data, expect)
     return _decoder(cls)(body, mtype)  # type: ignore[return-value]
 

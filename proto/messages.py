@@ -171,9 +171,12 @@ class MatchReply(Message):
 
     def __post_init__(self) -> None:
         k = self.traj_ids.shape[0]
-        for name in ("steps", "scores", "mode_labels", "proprio_dist"):
-            _require(getattr(self, name).shape[0] == k, f"{name}: length != traj_ids length {k}")
-        _require(0 <= self.top_m <= k, f"top_m {self.top_m} not in [0, {k}]")
+        if not (self.steps.shape[0] == self.scores.shape[0] == self.mode_labels.shape[0]
+                == self.proprio_dist.shape[0] == k):  # the messages are formatted only on failure
+            for name in ("steps", "scores", "mode_labels", "proprio_dist"):
+                _require(getattr(self, name).shape[0] == k, f"{name}: length != traj_ids length {k}")
+        if not 0 <= self.top_m <= k:
+            raise ValueError(f"top_m {self.top_m} not in [0, {k}]")
 
 
 @register

@@ -110,11 +110,13 @@ def _policy(d: dict[str, Any]) -> tuple[list[str], list[tuple[str, str, bool | N
 
 def _codec(d: dict[str, Any]) -> tuple[list[str], list[tuple[str, str, bool | None]]]:
     lines = [d.get("note") or d["what"], "", f"Load average (1 min) during the run: {d.get('load_avg_1m', '?')}.", "",
-             _row("message", "bytes", "decode µs (median)", "decode µs (min)", "encode µs (median)"),
-             _row(*["---"] * 5)]
+             _row("message", "bytes", "decode µs (median)", "decode µs (min)", "compiled decoder µs (median)",
+                  "encode µs (median)"),
+             _row(*["---"] * 6)]
     after = {name: c.get("after", c) for name, c in d["classes"].items()}  # older documents: before/after
     for name, a in after.items():
-        lines.append(_row(name, d["classes"][name]["bytes"], a["decode_us"], a["decode_min_us"], a["encode_us"]))
+        lines.append(_row(name, d["classes"][name]["bytes"], a["decode_us"], a["decode_min_us"],
+                          a.get("decode_compiled_us", a["decode_us"]), a["encode_us"]))
     checks = [(f"{name} decode ≤ 10 µs (median)", f"{after[name]['decode_us']} µs", after[name]["decode_us"] <= 10.0)
               for name in ("MatchReply", "OODVerdict") if name in after]
     return lines, checks
