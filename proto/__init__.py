@@ -6,7 +6,7 @@
 - :mod:`aba_proto.spaces`: the action and proprioception vector layouts.
 """
 
-from .codec import Message, ProtocolError, decode, encode, registered_types
+from .codec import Message, ProtocolError, decode, encode, prepare, registered_types
 from .keys import DEFAULT_NAMESPACE, SERVICES, Keys
 from .messages import (
     ActFromEmbeddingsRequest,
@@ -53,5 +53,6 @@ __all__ = [
     "ServiceStatus",
     "decode",
     "encode",
+    "prepare",
     "registered_types",
 ]

@@ -647,6 +647,14 @@ def _fast_decoder(cls: type[M]) -> typing.Callable[[Any], M | None] | None:
         return fast
 
 
+def prepare(*classes: type[Message]) -> None:
+    """Build the decoders of ``classes`` now (otherwise built by their first message): a service
+    calls it for what it will receive, so its first query is not the one that pays for them."""
+    for cls in classes:
+        _decoder(cls)
+        _fast_decoder(cls)
+
+
 def decode(data: bytes | bytearray | memoryview, expect: type[M] | tuple[type[Message], ...] | None = None) -> M:
     """msgpack bytes → validated Message. Raises only :class:`ProtocolError`.
 

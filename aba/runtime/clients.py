@@ -42,6 +42,7 @@ from aba_proto import (
     ProtocolError,
     ResetRequest,
     decode,
+    prepare,
 )
 
 from .retry import Deadline, Retrier, RetryPolicy, ServiceError
@@ -97,6 +98,7 @@ class SimClient:
     :class:`SimLost`, so no control step is executed twice or lost unnoticed."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, timeout: float = 30.0, retrier: Retrier | None = None) -> None:
+        prepare(Observation, EpisodeSummary, ErrorReply)  # the decoders built before the first episode
         self.session, self.keys, self.timeout, self.retrier = session, keys, timeout, retrier
         self._obs: queue.Queue[Observation | object] = queue.Queue()
         self._summaries: queue.Queue[EpisodeSummary] = queue.Queue()
@@ -209,6 +211,7 @@ class PolicyClient:
 
     def __init__(self, session: zenoh.Session, keys: Keys, task: str, timeout: float = 30.0,
                  retrier: Retrier | None = None) -> None:
+        prepare(EncodeReply, ActReply, ErrorReply)
         self.session, self.keys, self.task, self.timeout, self.retrier = session, keys, task, timeout, retrier
         self._n = 0
 
@@ -242,6 +245,7 @@ class DetectorClient:
 
     def __init__(self, session: zenoh.Session, keys: Keys, task: str, timeout: float = 10.0,
                  retrier: Retrier | None = None) -> None:
+        prepare(OODVerdict, ErrorReply)
         self.session, self.keys, self.task, self.timeout, self.retrier = session, keys, task, timeout, retrier
 
     def score(self, episode_id: str, step: int, z: np.ndarray) -> OODVerdict:
@@ -255,6 +259,7 @@ class ExpertClient:
     same question again, e.g. to a restarted gateway)."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, timeout: float = 120.0, retrier: Retrier | None = None) -> None:
+        prepare(FeedbackReply, ErrorReply)
         self.session, self.keys, self.timeout, self.retrier = session, keys, timeout, retrier
 
     def ask(self, request: FeedbackRequest) -> FeedbackReply:
@@ -316,6 +321,7 @@ class MatcherPool:
         """``timeout``: seconds per attempt; ``only``: use just these worker ids (others are
         ignored even when live), e.g. to measure one worker of a running pool; ``eject_s``: how
         long a worker that timed out is passed over (see the class docstring)."""
+        prepare(MatchReply, ErrorReply)
         self.session, self.keys, self.timeout, self.attempts = session, keys, timeout, attempts
         self.retry = retry or RetryPolicy()
         self.only = None if only is None else frozenset(only)

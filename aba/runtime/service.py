@@ -35,7 +35,7 @@ from typing import Any, TypeVar
 import zenoh
 
 from aba import __version__
-from aba_proto import ErrorReply, Keys, Message, ProtocolError, ServiceStatus, decode
+from aba_proto import ErrorReply, Keys, Message, ProtocolError, ServiceStatus, decode, prepare
 from aba_proto.keys import DEFAULT_NAMESPACE, SPEC, KeySpec, check_chunk
 
 from .transport import (
@@ -208,6 +208,8 @@ class Service:
         key = self._key(spec, "queryable", params)
         request = spec.request
         short = key.rsplit("/", 1)[-1]
+        if request is not None:
+            prepare(request)  # its decoders built now, not inside the first query's answer
 
         def answer(query: zenoh.Query) -> None:
             sent: Message | None = None
@@ -285,6 +287,7 @@ class Service:
         assert self.session is not None
         key = self._key(spec, "subscriber", params)
         message = spec.messages[0] if len(spec.messages) == 1 else spec.messages
+        prepare(*spec.messages)
 
         def on_sample(sample: zenoh.Sample) -> None:
             try:

@@ -98,3 +98,10 @@ def test_random_field_replacements_are_declined_or_decoded_the_same(i: int, draw
     data = _pack(env)
     _fast_agrees(data, cls)
     _agree_payload(data, cls)
+
+
+def test_prepare_builds_both_decoders_before_the_first_message() -> None:
+    codec._FAST.pop(_Inner, None)
+    codec._DECODERS.pop(_Inner, None)
+    codec.prepare(_Inner)
+    assert codec._FAST[_Inner] is not None and _Inner in codec._DECODERS
