@@ -19,7 +19,6 @@ decodes in a fraction of the compiled decoder's time.
 from __future__ import annotations
 
 import dataclasses
-import math
 import typing
 from typing import Annotated, Any, Literal, get_args, get_origin
 
@@ -49,42 +48,6 @@ class _Unmodelled(Exception):
 Convert = typing.Callable[[Any, str], Any] | None
 
 
-class _Fallback(Exception):
-    """The fast path declines this message (the compiled decoder gives the verdict and the error)."""
-
-
-def _array(spec: codec.ArraySpec | None) -> typing.Callable[[_Nd, str], np.ndarray]:
-    """An :class:`_Nd` → its array, with the codec's array checks (``_compile_array_parts``), leaner
-    where msgspec already checked the types (dtype a str, shape a list of int, data bytes):
-    anything it is unsure of falls back."""
-    dtype_of = codec._DTYPE_OF
-    allowed = (frozenset(n for n, dt in dtype_of.items() if dt in spec._allowed)  # type: ignore[attr-defined]
-               if spec is not None else None)
-    want = spec.shape if spec is not None else None
-    fixed = tuple((i, w) for i, w in enumerate(want) if w is not None) if want is not None else ()
-    want_ndim = len(want) if want is not None else -1
-    frombuffer, prod = np.frombuffer, math.prod
-    max_ndim, max_count = codec.MAX_ARRAY_NDIM, codec.MAX_ARRAY_ELEMENTS
-
-    def convert(raw: _Nd, path: str) -> np.ndarray:
-        dtype, shape = raw.dtype, raw.shape
-        dt = dtype_of.get(dtype)
-        n = len(shape)
-        if (dt is None or (allowed is not None and dtype not in allowed) or n > max_ndim
-                or (n and min(shape) < 0) or (want_ndim >= 0 and n != want_ndim)):
-            raise _Fallback
-        count = prod(shape)
-        if count > max_count or len(raw.data) != count * dt.itemsize:
-            raise _Fallback
-        for i, w in fixed:
-            if shape[i] != w:
-                raise _Fallback
-        arr = frombuffer(raw.data, dt)  # dtype positional: a keyword costs more than the call
-        return arr if n == 1 else arr.reshape(shape)
-
-    return convert
-
-
 def _model(hint: Any, spec: codec.ArraySpec | None) -> tuple[Any, Convert]:
     """(msgspec type, converter) of one field hint."""
     optional, inner = codec._is_optional(hint)
@@ -93,7 +56,8 @@ def _model(hint: Any, spec: codec.ArraySpec | None) -> tuple[Any, Convert]:
         return t | None, conv
     hint = inner
     if hint is np.ndarray:
-        return _Nd, _array(spec)
+        parts = codec._compile_array_parts(spec)  # the compiled decoder's own array checks
+        return _Nd, (lambda raw, path: parts(raw.dtype, raw.shape, raw.data, path))
     if hint in (bool, int, float, bytes):
         return hint, None
     if hint is str:

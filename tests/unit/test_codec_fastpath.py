@@ -33,9 +33,8 @@ def _fast_agrees(data: Any, cls: type[Message]) -> str:
     return "ok"
 
 
-def test_the_small_messages_and_the_observation_have_a_fast_decoder() -> None:
-    modelled = {name for name, cls in registered_types().items() if codec._fast_decoder(cls) is not None}
-    assert {"MatchReply", "OODVerdict", "Observation", "Embedding", "ActionChunk", "FeedbackRequest"} <= modelled
+def test_every_registered_message_has_a_fast_decoder() -> None:
+    assert [name for name, cls in registered_types().items() if codec._fast_decoder(cls) is None] == []
     assert build(_Outer) is None  # nested messages and Any: not modelled, the compiled decoder does it all
     assert build(_Inner) is not None
 
@@ -43,8 +42,6 @@ def test_the_small_messages_and_the_observation_have_a_fast_decoder() -> None:
 @pytest.mark.parametrize("msg", VALID, ids=lambda m: type(m).TYPE)
 def test_valid_messages_take_the_fast_path_and_decode_the_same(msg: Message) -> None:
     data = msg.encode()
-    if codec._fast_decoder(type(msg)) is None:
-        pytest.skip(f"{type(msg).TYPE} is not modelled")
     assert _fast_agrees(data, type(msg)) == "ok"
     assert_same(msg, codec.decode(data, type(msg)))
 
