@@ -5,9 +5,11 @@ One SQLite file (stdlib ``sqlite3``), one row per ``(task, object)``: the descri
 when it was last written (``updated_at``, unix seconds), how many questions it answered since
 (``uses``) and whether it is ``settled``: the person, asked again with it in force because the
 retrieved set's modes still disagreed (``high-entropy``), had nothing to add. A settled entry
-answers that same question in later episodes too; writing another description unsettles it. Every write is one transaction, so a crash leaves either the old row or the new one.
-A file of schema v1 (before ``settled``) is upgraded in place, in one transaction. A file that
-is not a readable memory (not SQLite, another program's database, a newer schema) is refused with :class:`MemoryFileError` naming the file; it is never modified, moved or deleted.
+answers that same question in later episodes too; writing another description unsettles it.
+Every write is one transaction, so a crash leaves either the old row or the new one. A file of
+schema v1 (before ``settled``) is upgraded in place, in one transaction. A file that is not a
+readable memory (not SQLite, another program's database, a newer schema) is refused with
+:class:`MemoryFileError` naming the file; it is never modified, moved or deleted.
 Several processes may share a file (SQLite's locking; a writer waits up to ``timeout_s``), and
 one instance may be used from several threads.
 
@@ -128,9 +130,8 @@ class CorrespondenceMemory:
 
     def recall(self, task: str, obj: str) -> str | None:
         """The description remembered for ``obj`` in ``task``, or None."""
-        row = self._run(f"SELECT description FROM {_TABLE} WHERE task = ? AND obj = ?",
-                        (task, normalise_label(obj))).fetchone()
-        return None if row is None else str(row[0])
+        entry = self.lookup(task, obj)
+        return None if entry is None else entry.description
 
     def lookup(self, task: str, obj: str) -> MemoryEntry | None:
         """The whole entry for ``obj`` in ``task``, or None."""

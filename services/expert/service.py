@@ -217,10 +217,10 @@ class ExpertService(Service):
         if not objs:
             return None
         try:
-            entries = [self.memory.lookup(req.task, obj) for obj in objs]
-            if not all(e is not None and e.settled for e in entries):
+            settled = [e for obj in objs if (e := self.memory.lookup(req.task, obj)) is not None and e.settled]
+            if len(settled) != len(objs):
                 return None
-            if set().union(*(_lines(e.description) for e in entries)) != _lines(req.description):  # type: ignore[union-attr]
+            if set().union(*(_lines(e.description) for e in settled)) != _lines(req.description):
                 return None  # the description in force is not what was settled
             for obj in objs:
                 self.memory.mark_used(req.task, obj)
@@ -229,8 +229,7 @@ class ExpertService(Service):
             self.log.warning("correspondence memory failed, asking instead: %s", exc)
             return None
         self.stats["memory_settled"] += 1
-        self._note(req.episode_id, (req.task, tuple((obj, e.description) for obj, e in zip(objs, entries, strict=True)
-                                                    if e is not None)))
+        self._note(req.episode_id, (req.task, tuple((e.obj, e.description) for e in settled)))
         return req.description
 
     def _settle(self, req: FeedbackRequest, text: str) -> None:
