@@ -196,6 +196,16 @@ class ReplayBuffer:
         step = np.arange(self.n_steps) - np.repeat(self.episode_starts, lengths)
         return episode, step
 
+    def object_labels(self) -> list[str]:
+        """The semantic labels of the catalogue objects its episodes show (the ``object`` of each
+        ``attrs["episodes"]`` entry), each once, in first-seen order; an object the default
+        catalogue lacks is skipped."""
+        from .catalog import default_catalog
+
+        cat = default_catalog()
+        return list(dict.fromkeys(cat.objects[e["object"]].label for e in self.attrs.get("episodes", [])
+                                  if e.get("object") in cat.objects))
+
     def episode_slice(self, i: int) -> slice:
         start = int(self.episode_ends[i - 1]) if i > 0 else 0
         return slice(start, int(self.episode_ends[i]))

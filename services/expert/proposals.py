@@ -153,20 +153,16 @@ class IdProfile:
     def from_dataset(cls, dataset: Path, max_rows: int = 3000, seed: int = 0, chunk: int = 512) -> IdProfile:
         """From a replay buffer's images and simulator segmentation: shape and colour of every ID
         object (the buffer's conditions' objects) in up to ``max_rows`` rows drawn at random."""
-        from aba.domain.catalog import default_catalog
         from aba.domain.replay_buffer import ReplayBuffer
 
         buf = ReplayBuffer.open(dataset)
-        cat = default_catalog()
-        labels = list(dict.fromkeys(cat.objects[e["object"]].label for e in buf.attrs.get("episodes", [])
-                                    if e.get("object") in cat.objects))
+        labels = buf.object_labels()
         ids = {lb: [k for k, v in buf.labels.items() if v == lb] for lb in labels}
         if not labels or not all(ids.values()):
             raise ProfileError(f"{dataset}: no ID objects in its segmentation labels ({sorted(buf.labels.values())})")
         n = buf.n_steps
         rows = np.sort(np.random.default_rng(seed).choice(n, min(max_rows, n), replace=False))
-        starts = np.concatenate([[0], np.asarray(buf.episode_ends)[:-1]])
-        step_of = rows - starts[np.searchsorted(np.asarray(buf.episode_ends), rows, side="right")]
+        step_of = buf.episode_index()[1][rows]
         got: dict[str, dict[str, list]] = {lb: {c: [] for c in buf.cameras} for lb in labels}
         for cam in buf.cameras:
             img, seg = buf.data[f"img_{cam}"], buf.data[f"seg_{cam}"]

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from aba.domain.catalog import FIXTURES, default_catalog
+from aba.domain.catalog import FIXTURES
 from aba.domain.mask_index import MaskIndex, MaskIndexError, bbox_of, episode_digest, load_index
 from aba.domain.replay_buffer import ReplayBuffer
 
@@ -30,13 +30,7 @@ def build_index(dataset: str | Path, backend: str = "sim", segmenter: Segmenter 
     buf = ReplayBuffer.open(dataset)
     task = str(buf.attrs["task"])
     table = buf.labels
-    cat = default_catalog()
-    objs = []
-    for e in buf.attrs.get("episodes", []):
-        name = e.get("object")
-        if name in cat.objects and cat.objects[name].label not in objs:
-            objs.append(cat.objects[name].label)
-    labels = ["robot", FIXTURES[task], *objs]
+    labels = ["robot", FIXTURES[task], *buf.object_labels()]
     seg = segmenter or make_segmenter(backend, task=task, label_table=table)
     seg_ids = {v: k for k, v in seg.label_table.items()}
     cams = list(buf.attrs.get("cameras", ["front", "wrist"]))
