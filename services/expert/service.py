@@ -85,6 +85,7 @@ class ExpertService(Service):
         self._one_at_a_time: contextlib.AbstractContextManager = (contextlib.nullcontext() if concurrent
                                                                   else threading.Lock())
         self._backlog: threading.BoundedSemaphore | None = None  # questions the backend has not answered yet
+        self._warm_up: threading.Thread | None = None  # the proposals' warm-up, while it runs
 
     def setup(self) -> None:
         self._backlog = threading.BoundedSemaphore(self.workers + self.max_queued)
@@ -97,7 +98,7 @@ class ExpertService(Service):
     def teardown(self) -> None:
         """Let the proposals' warm-up end first (bounded): a process that exits while that thread
         is inside OpenCV aborts ("terminate called without an active exception", exit -6)."""
-        warm = getattr(self, "_warm_up", None)
+        warm = self._warm_up
         if warm is not None and warm.is_alive():
             warm.join(WARM_UP_JOIN_S)
             if warm.is_alive():
