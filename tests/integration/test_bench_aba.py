@@ -17,10 +17,6 @@ ROOT = Path(__file__).resolve().parents[2]
 CKPT = ROOT / "checkpoints"
 
 
-
-
-
-
 @pytest.mark.slow
 def test_cli_through_the_services_and_the_pool(tmp_path: Path) -> None:
     out = tmp_path / "bench.json"
@@ -48,7 +44,7 @@ def test_cli_through_the_services_and_the_pool(tmp_path: Path) -> None:
         assert all(re.fullmatch(r"\d+ .+", t) and c >= 0.005 for d in threads.values() for t, c in d.items())
     assert len(pool["2"]["served_per_worker"]) == 2  # both workers served
     assert pool["ratio"] > 0 and "pool/sim/ratio_2_over_1" in rep["targets"]
-    # the detector's own time per query (from its status) is part of the round trip
+    # the detector's own time per timed query (from its status, read after the warm-up) is part of its round trip
     det = rep["detector"]["sweep-trash"]["service"]
     assert 0 < det["service_time_us_mean"] < det["round_trip_us"]["max"]
     # interleaved rounds on one system, the order alternating: the ratio is their median

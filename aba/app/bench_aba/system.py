@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -50,8 +51,11 @@ def served(launcher: Any, service: str, key: str) -> tuple[float, float]:
 
 
 def bench_detector_service(session: Any, keys: Any, task: str, ckpt_dir: Path, queries: int, noise: float,
-                           warmup: int = 10, advance: Advance = no_progress) -> dict[str, Any]:
-    """``queries`` timed detector round trips (after ``warmup``), round trip in µs."""
+                           warmup: int = 10, advance: Advance = no_progress,
+                           after_warmup: Callable[[], Any] | None = None) -> dict[str, Any]:
+    """``queries`` timed detector round trips (after ``warmup``), round trip in µs; ``after_warmup()``
+    (when given) runs once between the warm-up and the timed queries (to read the service's counters
+    over exactly the timed ones)."""
     from aba.domain.embedding_bank import load_bank
     from aba.runtime.clients import DetectorClient
 
@@ -60,6 +64,8 @@ def bench_detector_service(session: Any, keys: Any, task: str, ckpt_dir: Path, q
     client = DetectorClient(session, keys, task)
     lat, flagged = [], 0
     for i, z in enumerate(zs):
+        if i == warmup and after_warmup is not None:
+            after_warmup()
         t = time.perf_counter_ns()
         v = client.score("bench", i, z)
         dt = (time.perf_counter_ns() - t) / 1e3
@@ -102,12 +108,13 @@ def detector_over_zenoh(rep: dict[str, Any], s: Settings, launcher: Any, ph: Pha
     """``rep["detector"][task]["service"]`` for every task."""
     for task in s.tasks:
         adv = ph.phase(f"detector {task} over Zenoh", s.detector_service_queries)
-        before = served(launcher, "detector", "score")
+        before: list[tuple[float, float]] = []  # the counters once warmed up: the mean is over the timed queries
         res = bench_detector_service(launcher.session, launcher.keys, task, s.checkpoints / task,
-                                     s.detector_service_queries, s.noise, advance=adv)
+                                     s.detector_service_queries, s.noise, advance=adv,
+                                     after_warmup=lambda acc=before: acc.append(served(launcher, "detector", "score")))
         after = served(launcher, "detector", "score")
-        n_served = after[0] - before[0]
-        res["service_time_us_mean"] = (round((after[1] - before[1]) / n_served * 1e6, 1) if n_served > 0
+        n_served = after[0] - before[0][0]
+        res["service_time_us_mean"] = (round((after[1] - before[0][1]) / n_served * 1e6, 1) if n_served > 0
                                        else float("nan"))
         rep["detector"][task]["service"] = res
 
