@@ -96,12 +96,15 @@ def _footprint(d: dict[str, Any]) -> tuple[list[str], list[tuple[str, str, bool 
 def _policy(d: dict[str, Any]) -> tuple[list[str], list[tuple[str, str, bool | None]]]:
     per = d.get("backends") or {d.get("backend", "torch"): d}
     lines = [f"{d['checkpoint']}, {d['threads']} thread(s), batch {d['batch_size']}, {d['ddim_steps']} DDIM steps, "
-             f"{d['iters']} iterations" + (", the backends interleaved in one run; largest action difference from "
-                                           f"torch's {d['max_action_diff']:.1e}" if "backends" in d else "") + ".", "",
+             f"{d['iters']} iterations" + (
+                 (f", the backends in interleaved blocks of {d['block']} chunks" if "block" in d else
+                  ", the backends interleaved") + f" in one run; largest action difference from {next(iter(d['backends']))}'s "
+                 f"{d['max_action_diff']:.1e}" if "backends" in d else "") + ".", "",
              _row("backend", "chunk p50 ms", "chunk p99 ms", "encode p50 ms", "denoise p50 ms"), _row(*["---"] * 5)]
     lines += [_row(b, f"{r['p50_ms']:.1f}", f"{r['p99_ms']:.1f}", f"{r['encode_p50_ms']:.1f}", f"{r['denoise_p50_ms']:.1f}")
               for b, r in per.items()]
-    served = "onnx" if "onnx" in per else next(iter(per))  # what the policy service runs by default
+    # what the policy service runs by default (services/policy/service.py: the first installed)
+    served = next((b for b in ("openvino", "onnx") if b in per), next(iter(per)))
     p50 = per[served]["p50_ms"]
     name = Path(str(d["checkpoint"])).name if d.get("checkpoint") else "random weights"
     return lines, [(f"action chunk (encode + 8 DDIM steps) p50 ≤ 25 ms on one thread ({name}, {served})", f"{p50:.1f} ms",
@@ -154,7 +157,7 @@ SECTIONS: list[tuple[str, str, str, Callable[[dict[str, Any]], tuple[list[str], 
     ("Memory per process", "bench-footprint.json",
      "aba bench footprint --matchers 2 --out docs/results/bench-footprint.json", _footprint),
     ("Policy inference", "bench-policy-*.json",
-     "aba bench policy --ckpt checkpoints/<task> --backend both --out docs/results/bench-policy-<task>.json", _policy),
+     "aba bench policy --ckpt checkpoints/<task> --backend all --out docs/results/bench-policy-<task>.json", _policy),
     ("Messages: encode and decode", "bench-codec.json", "python -m aba_proto.bench --out docs/results/bench-codec.json",
      _codec),
     ("The deployed router", "bench-deploy.json", "aba bench deploy --rounds 2000 --out docs/results/bench-deploy.json",

@@ -35,10 +35,12 @@ def run_benchmark(
     num_threads: int | None = None,
     config: PolicyConfig | None = None,
     backends: tuple[str, ...] = ("torch",),
+    block: int = 10,
 ) -> dict[str, Any]:
     """Latency of one action chunk (``encode_history`` + ``act_from_embeddings``) on CPU for the
-    checkpoint's DDIM step count, per inference backend (``torch``, ``onnx``: ONNX Runtime, see
-    :mod:`.onnx_inference`), the backends' iterations interleaved in one run, same inputs and noise.
+    checkpoint's DDIM step count, per inference backend (``torch``, ``onnx``: ONNX Runtime,
+    ``openvino``: OpenVINO, see :mod:`.onnx_inference`), in one run: blocks of ``block`` chunks
+    per backend, interleaved, the same inputs and noise.
 
     Random weights (default :class:`PolicyConfig`, or ``config``) when ``ckpt`` is None.
 
@@ -60,12 +62,13 @@ def run_benchmark(
         else:
             torch.manual_seed(0)
             policy, sha = DiffusionPolicy(config or PolicyConfig()).eval(), "random-weights-seed0"
-        if backend == "onnx":
+        if backend in ("onnx", "openvino"):
             from .onnx_inference import accelerate
 
-            accelerate(policy, sha, threads=torch.get_num_threads())
+            accelerate(policy, sha, threads=torch.get_num_threads(),
+                       runtime="onnxruntime" if backend == "onnx" else "openvino")
         elif backend != "torch":
-            raise ValueError(f"unknown backend {backend!r}: torch or onnx")
+            raise ValueError(f"unknown backend {backend!r}: torch, onnx or openvino")
         policies[backend] = policy
     c = next(iter(policies.values())).config
     g = torch.Generator().manual_seed(0)
@@ -76,24 +79,30 @@ def run_benchmark(
     }
     proprio = torch.rand(batch_size, c.obs_horizon, c.proprio_dim, generator=g)
     times: dict[str, tuple[list[float], list[float], list[float]]] = {b: ([], [], []) for b in policies}
-    max_diff = 0.0
-    for i in range(warmup + iters):
-        first = None
-        for backend, policy in policies.items():
-            t0 = time.perf_counter()
-            z = policy.encode_history(images, proprio)
-            t1 = time.perf_counter()
-            actions = policy.act_from_embeddings(z, generator=torch.Generator().manual_seed(i))
-            t2 = time.perf_counter()
-            if first is None:
-                first = actions
-            else:
-                max_diff = max(max_diff, float((actions - first).abs().max()))
-            if i >= warmup:
-                total, enc, den = times[backend]
-                total.append(t2 - t0)
-                enc.append(t1 - t0)
-                den.append(t2 - t1)
+    actions_of: dict[str, dict[int, torch.Tensor]] = {b: {} for b in policies}  # per iteration (its seed)
+    names = list(policies)
+    # blocks of ``block`` consecutive chunks per backend, the backends' order rotating block by block:
+    # drift in the machine's load falls on all alike, and each backend runs back to back as in the
+    # service (alternating every chunk would time each from caches the other backend just filled)
+    for b0 in range(0, warmup + iters, block):
+        k = b0 // block
+        for backend in names[k % len(names):] + names[: k % len(names)]:
+            policy = policies[backend]
+            for i in range(b0, min(b0 + block, warmup + iters)):
+                t0 = time.perf_counter()
+                z = policy.encode_history(images, proprio)
+                t1 = time.perf_counter()
+                actions = policy.act_from_embeddings(z, generator=torch.Generator().manual_seed(i))
+                t2 = time.perf_counter()
+                actions_of[backend][i] = actions
+                if i >= warmup:
+                    total, enc, den = times[backend]
+                    total.append(t2 - t0)
+                    enc.append(t1 - t0)
+                    den.append(t2 - t1)
+    # the same inputs and seed through each backend: their actions against the first's
+    max_diff = max((float((a - actions_of[names[0]][i]).abs().max()) for b in names[1:] for i, a in actions_of[b].items()),
+                   default=0.0)
     per: dict[str, dict[str, Any]] = {}
     for backend, (total, enc, den) in times.items():
         per[backend] = _percentiles(total)
@@ -113,5 +122,6 @@ def run_benchmark(
         result["backends"] = per
         result["speedup_p50"] = {b: round(per[backends[0]]["p50_ms"] / per[b]["p50_ms"], 3) for b in backends[1:]}
         result["max_action_diff"] = max_diff
+        result["block"] = block
     log.info("inference p50 %.1f ms, p99 %.1f ms", result["p50_ms"], result["p99_ms"])
     return result

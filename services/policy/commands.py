@@ -58,8 +58,9 @@ def bench(
         int, typer.Option(help="torch threads (default 1, as the policy service uses).")
     ] = 1,
     backend: Annotated[
-        str, typer.Option(help="torch, onnx (ONNX Runtime), or both (interleaved in one run, actions compared).")
-    ] = "both",
+        str, typer.Option(help="torch, onnx (ONNX Runtime), openvino, both (torch and onnx) or all (the three); "
+                               "several are interleaved in one run, their actions compared with the first's.")
+    ] = "all",
     out: Annotated[Path | None, typer.Option(help="also write the JSON document here")] = None,
 ) -> None:
     """Time action-chunk inference (encode To observations + DDIM) on CPU; prints JSON."""
@@ -70,9 +71,10 @@ def bench(
         raise typer.BadParameter("must be positive", param_hint="--iters")
     if threads <= 0:
         raise typer.BadParameter("must be positive", param_hint="--threads")
-    backends = {"torch": ("torch",), "onnx": ("onnx",), "both": ("torch", "onnx")}.get(backend)
+    backends = {"torch": ("torch",), "onnx": ("onnx",), "openvino": ("openvino",), "both": ("torch", "onnx"),
+                "all": ("torch", "onnx", "openvino")}.get(backend)
     if backends is None:
-        raise typer.BadParameter("torch, onnx or both", param_hint="--backend")
+        raise typer.BadParameter("torch, onnx, openvino, both or all", param_hint="--backend")
     try:
         result = run_benchmark(ckpt, iters=iters, num_threads=threads, backends=backends)
     except CheckpointError as exc:

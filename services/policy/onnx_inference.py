@@ -1,23 +1,27 @@
-"""Policy inference through ONNX Runtime: the U-Net and the per-camera encoders of a loaded
-:class:`~services.policy.model.DiffusionPolicy` exported to ONNX and run by ``onnxruntime``
-sessions, in place of torch, for the same outputs.
+"""Policy inference through an ONNX runtime: the U-Net and the per-camera encoders of a loaded
+:class:`~services.policy.model.DiffusionPolicy` exported to ONNX once and run by ``onnxruntime``
+(ONNX Runtime) or ``openvino`` (OpenVINO, which compiles the same ONNX files), in place of torch,
+for the same outputs.
 
 :func:`accelerate` exports once per checkpoint (cached under ``$ABA_CACHE/onnx/<model
 sha256>/``, ~2 s) and swaps ``policy.unet`` and ``policy.encoders[cam]`` for modules that call the
-sessions. Everything else (cropping, normalisation, the DDIM scheduler, the noise) stays the
+runtime. Everything else (cropping, normalisation, the DDIM scheduler, the noise) stays the
 policy's own, so the same seed gives the same actions up to float rounding: measured within
-:data:`ACTION_TOLERANCE` of torch's (``tests/unit/test_policy_onnx.py``). Batch sizes are dynamic:
-the K-means plan batch of ``act_from_embeddings`` stays one batched call. Inference only: an
-accelerated policy is not for training.
+:data:`ACTION_TOLERANCE` of torch's (``tests/unit/test_policy_onnx.py``, both runtimes). Batch
+sizes are dynamic: the K-means plan batch of ``act_from_embeddings`` stays one batched call.
+Inference only: an accelerated policy is not for training.
 
-On this 2-core CPU with one thread (``aba bench policy --backend both``), a U-Net forward takes
-about 2.4× less time than torch's; see ``docs/results/bench-policy-*.json`` for the chunk.
+On this 2-core CPU with one thread (``aba bench policy --backend all``), a U-Net forward takes
+about 2.4× less time on ONNX Runtime than on torch, and OpenVINO's about 20 % less again; see
+``docs/results/bench-policy-*.json`` for the chunk.
 """
 
 from __future__ import annotations
 
+import importlib
 import logging
 import os
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -34,36 +38,64 @@ log = logging.getLogger(__name__)
 ACTION_TOLERANCE = 1e-4
 
 
-def available() -> bool:
-    """Is ONNX Runtime importable here?"""
+#: the runtimes that run the exported models (the policy service's ``--inference`` names them
+#: ``onnx`` and ``openvino``)
+RUNTIMES = ("onnxruntime", "openvino")
+
+
+def available(runtime: str = "onnxruntime") -> bool:
+    """Is ``runtime`` (one of :data:`RUNTIMES`) importable here?"""
+    if runtime not in RUNTIMES:
+        raise ValueError(f"runtime must be one of {', '.join(RUNTIMES)}, not {runtime!r}")
     try:
-        import onnxruntime  # noqa: F401
+        importlib.import_module(runtime)
     except ImportError:
         return False
     return True
 
 
 class _Session(nn.Module):
-    """A module whose forward runs an ONNX Runtime session (inputs and output as torch tensors)."""
+    """A module whose forward runs an exported model on ``runtime`` (inputs and output as torch
+    tensors). Safe to call from several threads at once (the policy service serves queries on a
+    pool): an ONNX Runtime session is; OpenVINO gets one infer request per calling thread."""
 
-    def __init__(self, path: Path, inputs: list[str], threads: int) -> None:
+    def __init__(self, path: Path, inputs: list[str], threads: int, runtime: str = "onnxruntime") -> None:
         super().__init__()
-        import onnxruntime as ort
+        self.inputs, self.path, self.runtime = inputs, path, runtime
+        if runtime == "openvino":
+            import openvino as ov
 
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-        self.inputs = inputs
-        self.path = path
+            self.compiled = ov.Core().compile_model(str(path), "CPU", {
+                "INFERENCE_NUM_THREADS": threads, "NUM_STREAMS": 1, "PERFORMANCE_HINT": "LATENCY",
+                "INFERENCE_PRECISION_HINT": "f32"})  # f32: the same numbers as torch, not bf16's
+            self._requests = threading.local()
+        else:
+            import onnxruntime as ort
+
+            opts = ort.SessionOptions()
+            opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
+            opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+            self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         # an empty CPU parameter: the policy finds its device from its parameters, and with every
-        # module swapped it would have none (the sessions run on the CPU)
+        # module swapped it would have none (the runtimes run on the CPU)
         self.anchor = nn.Parameter(torch.zeros(0), requires_grad=False)
 
     def forward(self, *args: Any) -> torch.Tensor:
-        feeds = {name: np.ascontiguousarray(torch.as_tensor(a).detach().cpu().numpy(), dtype=np.float32)
+        feeds = {name: _c_float32(torch.as_tensor(a).detach().cpu().numpy())
                  for name, a in zip(self.inputs, args, strict=True)}
+        if self.runtime == "openvino":
+            request = getattr(self._requests, "r", None)
+            if request is None:
+                request = self._requests.r = self.compiled.create_infer_request()
+            # the request reuses its output buffer on the next call: copy it out
+            return torch.from_numpy(np.array(request.infer(feeds)[0], dtype=np.float32, copy=True))
         return torch.from_numpy(self.session.run(None, feeds)[0])
+
+
+def _c_float32(a: np.ndarray) -> np.ndarray:
+    """``a`` as C-contiguous float32, its shape kept (``np.ascontiguousarray`` makes a 0-d
+    timestep 1-d, which OpenVINO refuses)."""
+    return np.ascontiguousarray(a, dtype=np.float32).reshape(a.shape)
 
 
 def _export(module: nn.Module, args: tuple[torch.Tensor, ...], names: list[str], dynamic: dict[str, dict[int, str]],
@@ -79,10 +111,13 @@ def _export(module: nn.Module, args: tuple[torch.Tensor, ...], names: list[str],
     os.replace(tmp, path)
 
 
-def accelerate(policy: Any, model_sha256: str, threads: int = 1, cache: Path | None = None) -> Path:
-    """Route ``policy``'s U-Net and encoders through ONNX Runtime (see the module docstring);
-    the folder of the exported models. Checks each exported model against torch on a random input
-    first (a mismatch raises ``RuntimeError`` and leaves the policy as it was)."""
+def accelerate(policy: Any, model_sha256: str, threads: int = 1, cache: Path | None = None,
+               runtime: str = "onnxruntime") -> Path:
+    """Route ``policy``'s U-Net and encoders through ``runtime`` (one of :data:`RUNTIMES`, see the
+    module docstring); the folder of the exported models. Checks each exported model against torch
+    on a random input first (a mismatch raises ``RuntimeError`` and leaves the policy as it was)."""
+    if runtime not in RUNTIMES:
+        raise ValueError(f"runtime must be one of {', '.join(RUNTIMES)}, not {runtime!r}")
     c = policy.config
     folder = (cache or cache_root()) / "onnx" / model_sha256[:24]
     folder.mkdir(parents=True, exist_ok=True)
@@ -96,8 +131,8 @@ def accelerate(policy: Any, model_sha256: str, threads: int = 1, cache: Path | N
         if not unet_path.is_file():
             _export(policy.unet, (x, t, cond), ["x", "t", "cond"], {"x": {0: "b"}, "cond": {0: "b"}, "out": {0: "b"}},
                     unet_path)
-        fast = _Session(unet_path, ["x", "t", "cond"], threads)
-        _same(policy.unet(x, t, cond), fast(x, t, cond), "the U-Net")
+        fast = _Session(unet_path, ["x", "t", "cond"], threads, runtime)
+        _same(policy.unet(x, t, cond), fast(x, t, cond), "the U-Net", runtime)
         swaps.append((policy, "unet", fast))
         for cam in c.cameras:
             h, w = policy._crop(torch.zeros(1, 3, *c.image_size), None).shape[-2:]
@@ -105,19 +140,19 @@ def accelerate(policy: Any, model_sha256: str, threads: int = 1, cache: Path | N
             enc_path = folder / f"encoder-{cam}.onnx"
             if not enc_path.is_file():
                 _export(policy.encoders[cam], (img,), ["image"], {"image": {0: "b"}, "out": {0: "b"}}, enc_path)
-            fast_enc = _Session(enc_path, ["image"], threads)
-            _same(policy.encoders[cam](img), fast_enc(img), f"the {cam} encoder")
+            fast_enc = _Session(enc_path, ["image"], threads, runtime)
+            _same(policy.encoders[cam](img), fast_enc(img), f"the {cam} encoder", runtime)
             swaps.append((policy.encoders, cam, fast_enc))
     for owner, name, module in swaps:
         if isinstance(owner, nn.ModuleDict):
             owner[name] = module
         else:
             setattr(owner, name, module)
-    log.info("policy inference through ONNX Runtime (%d thread(s)), models in %s", threads, folder)
+    log.info("policy inference through %s (%d thread(s)), models in %s", runtime, threads, folder)
     return folder
 
 
-def _same(ref: torch.Tensor, got: torch.Tensor, what: str, tol: float = 1e-4) -> None:
+def _same(ref: torch.Tensor, got: torch.Tensor, what: str, runtime: str, tol: float = 1e-4) -> None:
     diff = float((ref.float() - got.float()).abs().max())
     if diff > tol:
-        raise RuntimeError(f"ONNX Runtime's {what} differs from torch's by {diff:.2e} (> {tol:g}): not used")
+        raise RuntimeError(f"{runtime}'s {what} differs from torch's by {diff:.2e} (> {tol:g}): not used")

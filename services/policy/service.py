@@ -33,19 +33,23 @@ DEFAULT_CHECKPOINTS = Path("checkpoints")
 log = logging.getLogger(__name__)
 
 
-#: how the networks run: ``onnx`` (ONNX Runtime, :mod:`.onnx_inference`; the default where it is
-#: installed and the device is the CPU) or ``torch``
-INFERENCE_BACKENDS = ("onnx", "torch")
+#: how the networks run, fastest first: ``openvino`` (OpenVINO, :mod:`.onnx_inference`; the
+#: default), ``onnx`` (ONNX Runtime) or ``torch``. Each falls back to the next where its runtime
+#: is not installed, its check against torch fails or the device is not the CPU.
+INFERENCE_BACKENDS = ("openvino", "onnx", "torch")
+_RUNTIME = {"openvino": "openvino", "onnx": "onnxruntime"}  # backend → onnx_inference runtime
 
 
 class PolicyRuntime:
     """The policies of every task, loaded lazily from ``<root>/<task>/`` (no transport here).
 
-    ``inference``: ``onnx`` runs the U-Net and the encoders through ONNX Runtime (same actions
-    within ``onnx_inference.ACTION_TOLERANCE``, about twice as fast on this CPU); where it is not
-    installed, or its check against torch fails, the policy runs on torch and says so once."""
+    ``inference``: ``openvino`` or ``onnx`` runs the U-Net and the encoders through OpenVINO or
+    ONNX Runtime (same actions within ``onnx_inference.ACTION_TOLERANCE``; on this CPU ONNX Runtime
+    is about twice as fast as torch, OpenVINO faster again); where the runtime is not installed, or
+    its check against torch fails, the policy takes the next backend of :data:`INFERENCE_BACKENDS`
+    and says so once."""
 
-    def __init__(self, root: Path, device: str = "cpu", inference: str = "onnx") -> None:
+    def __init__(self, root: Path, device: str = "cpu", inference: str = "openvino") -> None:
         if inference not in INFERENCE_BACKENDS:
             raise ValueError(f"inference must be one of {', '.join(INFERENCE_BACKENDS)}, not {inference!r}")
         self.root, self.device, self.inference = Path(root), device, inference
@@ -54,23 +58,26 @@ class PolicyRuntime:
         self._lock = threading.Lock()
 
     def backend(self, task: str) -> str:
-        """The backend the task's policy runs on (``onnx`` or ``torch``), once loaded."""
+        """The backend the task's policy runs on (one of :data:`INFERENCE_BACKENDS`), once loaded."""
         return self._backend.get(task, "")
 
     def _accelerated(self, policy: DiffusionPolicy, sha: str, task: str) -> str:
-        if self.inference != "onnx" or str(self.device) != "cpu":
+        if str(self.device) != "cpu":
             return "torch"
         from . import onnx_inference
 
-        if not onnx_inference.available():
-            log.warning("onnxruntime is not installed: %s runs on torch", task)
-            return "torch"
-        try:
-            onnx_inference.accelerate(policy, sha, threads=torch.get_num_threads())
-        except Exception as exc:  # an export or a check that failed: torch is always there
-            log.warning("ONNX Runtime not used for %s (%s: %s): torch instead", task, type(exc).__name__, exc)
-            return "torch"
-        return "onnx"
+        for backend in INFERENCE_BACKENDS[INFERENCE_BACKENDS.index(self.inference):-1]:
+            runtime = _RUNTIME[backend]
+            if not onnx_inference.available(runtime):
+                log.warning("%s is not installed: %s does not run on it", runtime, task)
+                continue
+            try:
+                onnx_inference.accelerate(policy, sha, threads=torch.get_num_threads(), runtime=runtime)
+            except Exception as exc:  # an export or a check that failed: the next backend (torch is always there)
+                log.warning("%s not used for %s (%s: %s)", runtime, task, type(exc).__name__, exc)
+                continue
+            return backend
+        return "torch"
 
     def available_tasks(self) -> list[str]:
         return sorted(p.name for p in self.root.glob("*") if (p / "config.json").is_file()) if self.root.is_dir() else []
@@ -139,7 +146,7 @@ class PolicyService(Service):
 
     def __init__(self, transport: TransportConfig, namespace: str = "sim0", instance_id: str | None = None,
                  checkpoints: Path = DEFAULT_CHECKPOINTS, device: str = "cpu", workers: int = 4,
-                 inference: str = "onnx") -> None:
+                 inference: str = "openvino") -> None:
         super().__init__(transport, namespace, instance_id, workers=workers)
         self.runtime = PolicyRuntime(checkpoints, device, inference)
 
@@ -176,9 +183,10 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                         help="folder with one checkpoint folder per task (default ./checkpoints)")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     parser.add_argument("--workers", type=int, default=4, help="concurrent queries served")
-    parser.add_argument("--inference", choices=INFERENCE_BACKENDS, default="onnx",
-                        help="run the networks on ONNX Runtime (default: about twice as fast here, the same actions "
-                             "within 1e-4; torch where onnxruntime is missing) or on torch")
+    parser.add_argument("--inference", choices=INFERENCE_BACKENDS, default="openvino",
+                        help="run the networks on OpenVINO (default: the fastest here), ONNX Runtime (about twice "
+                             "torch's speed) or torch; the same actions within 1e-4; a runtime that is missing "
+                             "falls back to the next")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch threads per forward pass (default 1: on a shared 2-core machine one thread "
                              "per query beats two that contend)")

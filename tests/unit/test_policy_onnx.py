@@ -1,9 +1,11 @@
-"""The policy through ONNX Runtime gives torch's embeddings and actions within the stated
-tolerance, for one history and for a batch (the K-means plan batch stays one call); a check that
-fails leaves the policy on torch; the runtime's backend choice."""
+"""The policy through ONNX Runtime and through OpenVINO gives torch's embeddings and actions within
+the stated tolerance, for one history and for a batch (the K-means plan batch stays one call), also
+from several threads at once (the service's pool); a check that fails leaves the policy on torch;
+the runtime's backend choice and its fallback."""
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -16,13 +18,16 @@ from services.policy.service import PolicyRuntime
 
 CKPT = Path(__file__).resolve().parents[2] / "checkpoints"
 pytestmark = pytest.mark.skipif(not onnx_inference.available(), reason="onnxruntime is not installed")
+RUNTIMES = [pytest.param(r, marks=pytest.mark.skipif(not onnx_inference.available(r), reason=f"{r} is not installed"))
+            for r in onnx_inference.RUNTIMES]
 
 
-def test_onnx_gives_torchs_embeddings_and_actions(tmp_path: Path) -> None:
+@pytest.mark.parametrize("runtime", RUNTIMES)
+def test_the_runtime_gives_torchs_embeddings_and_actions(tmp_path: Path, runtime: str) -> None:
     torch.set_num_threads(1)
     ref, info = load_policy(CKPT / "object-in-cup")
     fast, _ = load_policy(CKPT / "object-in-cup")
-    accelerate(fast, info.model_sha256, cache=tmp_path)
+    accelerate(fast, info.model_sha256, cache=tmp_path, runtime=runtime)
     assert (tmp_path / "onnx").is_dir() and type(fast.unet).__name__ == "_Session"
     c = ref.config
     g = torch.Generator().manual_seed(7)
@@ -38,6 +43,13 @@ def test_onnx_gives_torchs_embeddings_and_actions(tmp_path: Path) -> None:
             a_fast = fast.act_from_embeddings(z, generator=torch.Generator().manual_seed(3))
             assert a_fast.shape == (batch, c.pred_horizon, c.action_dim)
             assert float((a_ref - a_fast).abs().max()) <= ACTION_TOLERANCE
+        # from four threads at once, as the service's pool calls it: each gets its own answer
+        zs = [z_ref[:1] + 0.01 * i for i in range(4)]
+        want = [ref.act_from_embeddings(z, generator=torch.Generator().manual_seed(i)) for i, z in enumerate(zs)]
+        with ThreadPoolExecutor(4) as pool:
+            got = list(pool.map(lambda i: fast.act_from_embeddings(zs[i], generator=torch.Generator().manual_seed(i)),
+                                range(4)))
+        assert all(float((w - g).abs().max()) <= ACTION_TOLERANCE for w, g in zip(want, got, strict=True))
 
 
 def test_a_model_that_disagrees_with_torch_is_not_used(tmp_path: Path) -> None:
@@ -55,9 +67,20 @@ def test_a_model_that_disagrees_with_torch_is_not_used(tmp_path: Path) -> None:
     assert policy.unet is unet  # left on torch
 
 
-def test_the_runtime_says_which_backend_a_task_runs_on() -> None:
+def test_the_runtime_says_which_backend_a_task_runs_on(monkeypatch: pytest.MonkeyPatch) -> None:
     with pytest.raises(ValueError, match="inference must be one of"):
         PolicyRuntime(CKPT, inference="tensorrt")
+    with pytest.raises(ValueError, match="runtime must be one of"):
+        onnx_inference.available("tensorrt")
     torch_rt = PolicyRuntime(CKPT, inference="torch")
     torch_rt.get("object-in-cup")
     assert torch_rt.backend("object-in-cup") == "torch"
+    default = PolicyRuntime(CKPT)  # the fastest installed: OpenVINO
+    default.get("object-in-cup")
+    assert default.backend("object-in-cup") == ("openvino" if onnx_inference.available("openvino") else "onnx")
+    # OpenVINO missing: the next backend, ONNX Runtime
+    real = onnx_inference.available
+    monkeypatch.setattr(onnx_inference, "available", lambda runtime="onnxruntime": runtime != "openvino" and real(runtime))
+    fallback = PolicyRuntime(CKPT, inference="openvino")
+    fallback.get("object-in-cup")
+    assert fallback.backend("object-in-cup") == "onnx"
