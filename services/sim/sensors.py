@@ -39,6 +39,17 @@ def ensure_headless_gl() -> None:
         gl_context.GLContext = EglContext
 
 
+def set_render_threads(n: int) -> None:
+    """Rasterise with ``n`` threads in Mesa's software renderer (llvmpipe; ``LP_NUM_THREADS``).
+    Takes effect only before this process's first GL context. By default llvmpipe starts a thread
+    per core and splits each frame between them: where other processes want those cores too (the
+    services of one system on 2 cores), a frame waits for its preempted slices. One thread renders a
+    96×96 frame alone and leaves the other core to the rest (``aba bench stack`` measures it)."""
+    if n < 1:
+        raise ValueError(f"render threads must be >= 1, got {n}")
+    os.environ["LP_NUM_THREADS"] = str(n)
+
+
 _LLVM_ORDERED = False
 
 

@@ -34,8 +34,10 @@ from aba_proto import ActionChunk, EpisodeSummary, Observation, ResetRequest
 from aba_proto.keys import SPEC
 
 from .env import AbaSimEnv
+from .sensors import set_render_threads
 
 MAX_PENDING_CHUNKS = 4
+DEFAULT_RENDER_THREADS = 1  # see sensors.set_render_threads
 RESET_TIMEOUT_S = 60.0
 
 
@@ -178,8 +180,13 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--image-size", type=int, default=96, help="camera resolution in pixels (square)")
     parser.add_argument("--catalog", action="append", type=Path, default=[], help="extra catalogue file (TOML/YAML)")
     parser.add_argument("--no-segmentation", action="store_true", help="do not render segmentation")
+    parser.add_argument("--render-threads", type=int, default=DEFAULT_RENDER_THREADS,
+                        help="threads of the software renderer (llvmpipe) per frame (default 1: on a machine shared "
+                             "with the other services one thread beats a split frame that waits for a preempted "
+                             "slice)")
 
 
 def build(args: argparse.Namespace, transport: TransportConfig) -> SimService:
+    set_render_threads(args.render_threads)  # ValueError: a clear start-up error; before the first GL context
     return SimService(transport, args.namespace, args.instance_id, image_size=args.image_size, catalog=args.catalog,
                       segmentation=not args.no_segmentation)

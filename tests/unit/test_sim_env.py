@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 
 import numpy as np
 import pytest
@@ -131,3 +132,21 @@ def test_rendering_then_building_the_policy_stack_in_one_process_does_not_crash(
             "print('ok')\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0 and r.stdout.strip().endswith("ok"), (r.returncode, r.stderr[-2000:])
+
+
+def test_render_threads_set_the_software_renderers_threads_and_refuse_nonsense(monkeypatch: pytest.MonkeyPatch) -> None:
+    from aba.runtime.transport import TransportConfig
+    from services.sim.sensors import set_render_threads
+    from services.sim.service import add_args, build
+
+    monkeypatch.setenv("LP_NUM_THREADS", "7")  # recorded: restored after the test
+    set_render_threads(1)
+    assert os.environ["LP_NUM_THREADS"] == "1"
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--namespace", default="t")
+    parser.add_argument("--instance-id", default=None)
+    add_args(parser)
+    with pytest.raises(ValueError, match="render threads must be >= 1, got 0"):
+        build(parser.parse_args(["--render-threads", "0"]), TransportConfig())

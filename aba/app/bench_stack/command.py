@@ -137,9 +137,12 @@ class _Distributed(_Mode):
                                                 specs=default_specs(1, extra), router=router, credentials=secrets,
                                                 tls_ca=ca))
         launcher.wait_ready(240)
-        creds = load_credentials(secrets / "brain") if secrets else None
-        self.session = open_session(client_config(launcher.endpoint, credentials=creds, tls_ca=ca))
-        stack.callback(self.session.close)
+        if router is None:  # as ``aba rollout`` does (aba.app.experiment.System): the hub's own session
+            self.session = launcher.session
+        else:
+            creds = load_credentials(secrets / "brain") if secrets else None
+            self.session = open_session(client_config(launcher.endpoint, credentials=creds, tls_ca=ca))
+            stack.callback(self.session.close)
         self.pool = MatcherPool(self.session, launcher.keys)
         stack.callback(self.pool.close)
         self.pool.wait_for(1, timeout=60)
@@ -178,6 +181,12 @@ def transport(dist: dict[str, Any], inproc: dict[str, Any]) -> dict[str, Any]:
         diff = [(sum(y["ms"].values()) - sum(x["ms"].values())) / max(x["steps"], 1) for x, y in zip(ca, cb, strict=True)]
         out["paired_per_step_ms"] = {"p50": round(float(np.percentile(diff, 50)), 3),
                                      "p99": round(float(np.percentile(diff, 99)), 3)}
+        # where the tail comes from: the chunks that differ most per step, stage by stage
+        worst = sorted(range(len(diff)), key=lambda i: diff[i], reverse=True)[:5]
+        out["worst_chunks"] = [{"chunk": i, "steps": ca[i]["steps"], "ood": ca[i]["ood"], "per_step_ms": round(diff[i], 3),
+                                "stage_diff_ms": {k: round(cb[i]["ms"].get(k, 0.0) - ca[i]["ms"].get(k, 0.0), 3)
+                                                  for k in sorted(set(ca[i]["ms"]) | set(cb[i]["ms"]))}}
+                               for i in worst]
     return out
 
 

@@ -9,7 +9,7 @@ serialisation.
 - the expert: the oracle backend the gateway runs by default.
 
 Numerics run on one thread, as in each service process (``single_threaded_numerics``; the policy
-service's ``--threads`` default is 1). What differs from the distributed loop is the transport:
+service's ``--threads`` default is 1), and rendering on the sim service's default render threads. What differs from the distributed loop is the transport:
 encoding, the hops through the router, decoding, and the services' queues.
 """
 
@@ -148,8 +148,11 @@ class InProcessSystem:
         from services.detector.service import DetectorService
         from services.matcher.service import MatcherService
         from services.policy.service import PolicyService
+        from services.sim.sensors import set_render_threads
+        from services.sim.service import DEFAULT_RENDER_THREADS
 
         single_threaded_numerics()
+        set_render_threads(DEFAULT_RENDER_THREADS)  # as the sim service renders (before the first GL context)
         self.policy = PolicyService(_UNUSED, checkpoints=checkpoints)
         self.detector = DetectorService(_UNUSED, checkpoints=checkpoints)
         self.matcher = MatcherService(_UNUSED, checkpoints=checkpoints, preload=preload)
