@@ -50,13 +50,22 @@ def _stack(d: dict[str, Any]) -> tuple[list[str], list[tuple[str, str, bool | No
                             for k in ("encode", "detect", "match", "act", "sim")) if ood else "–"
         lines.append(_row(mode, nom.get("control_hz", "–"), ood.get("control_hz", "–"), step(nom), step(ood), stages))
     lines += ["", "Transport per control step (the distributed loop minus the in-process one, ms; paired chunk by "
-              "chunk where the modes ran the same chunks):", "", _row("mode", "paired p50", "paired p99",
-                                                                      "nominal p50 / p99", "OOD p50 / p99"),
-              _row(*["---"] * 5)]
+              "chunk where the modes ran the same chunks; a chunk's difference is divided by its control steps, "
+              "and OOD chunks are short, so the whole chunk's difference is shown too):", "",
+              _row("mode", "paired p50", "paired p99", "nominal p50 / p99", "OOD p50 / p99", "per whole chunk p50 / p99"),
+              _row(*["---"] * 6)]
     for mode, t in d.get("transport_ms_per_step", {}).items():
-        pp = t.get("paired_per_step_ms", {})
+        pp, pc = t.get("paired_per_step_ms", {}), t.get("paired_per_chunk_ms", {})
         lines.append(_row(mode, pp.get("p50", "–"), pp.get("p99", "–"),
-                          *[f"{t[k]['p50']} / {t[k]['p99']}" if k in t else "–" for k in ("nominal", "ood")]))
+                          *[f"{t[k]['p50']} / {t[k]['p99']}" if k in t else "–" for k in ("nominal", "ood")],
+                          f"{pc['p50']} / {pc['p99']}" if pc else "–"))
+    worst = d.get("transport_ms_per_step", {}).get("hub", {}).get("worst_chunks")
+    if worst:
+        stages = sorted({k for w in worst for k in w["stage_diff_ms"]})
+        lines += ["", "The hub's chunks that differ most per step (the tail), each stage's difference in ms:", "",
+                  _row("chunk", "steps", "OOD", "per step", *stages), _row(*["---"] * (4 + len(stages)))]
+        lines += [_row(w["chunk"], w["steps"], "yes" if w["ood"] else "no", w["per_step_ms"],
+                       *[w["stage_diff_ms"].get(k, "–") for k in stages]) for w in worst]
     lines += ["", "CPU seconds per control step and peak RSS (MiB) per process:", "",
               _row("mode", "CPU s / step", "peak RSS MiB"), _row("---", "---", "---")]
     for mode, m in d["modes"].items():

@@ -181,6 +181,9 @@ def transport(dist: dict[str, Any], inproc: dict[str, Any]) -> dict[str, Any]:
         diff = [(sum(y["ms"].values()) - sum(x["ms"].values())) / max(x["steps"], 1) for x, y in zip(ca, cb, strict=True)]
         out["paired_per_step_ms"] = {"p50": round(float(np.percentile(diff, 50)), 3),
                                      "p99": round(float(np.percentile(diff, 99)), 3)}
+        whole = [sum(y["ms"].values()) - sum(x["ms"].values()) for x, y in zip(ca, cb, strict=True)]
+        out["paired_per_chunk_ms"] = {"p50": round(float(np.percentile(whole, 50)), 3),  # not divided by its steps
+                                      "p99": round(float(np.percentile(whole, 99)), 3)}
         # where the tail comes from: the chunks that differ most per step, stage by stage
         worst = sorted(range(len(diff)), key=lambda i: diff[i], reverse=True)[:5]
         out["worst_chunks"] = [{"chunk": i, "steps": ca[i]["steps"], "ood": ca[i]["ood"], "per_step_ms": round(diff[i], 3),
