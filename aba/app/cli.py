@@ -361,6 +361,7 @@ def expert(
     if templates:
         typer.echo(TEMPLATES_HELP)
         return
+    from aba.runtime.service import StopSignals
     from aba.runtime.transport import client_config
     from services.expert.service import ExpertService
     from services.expert.terminal import TerminalExpert
@@ -382,13 +383,14 @@ def expert(
     else:
         svc = ExpertService(client_config(connect), namespace, "expert-human", backend=TerminalExpert(),
                             timeout_s=timeout)
+    signals = StopSignals()  # before the service is seen alive (see aba.runtime.service.run_service)
     try:
         svc.start()
     except (TransportError, ValueError) as exc:
         console.print(f"[red]error:[/] {exc}")
         raise typer.Exit(1) from None
     console.print(f"answering as expert-human on {connect}" + (" in the browser" if web else "") + "; Ctrl-C to stop")
-    svc.run_forever()
+    svc.run_forever(signals=signals)
 
 
 def main() -> None:

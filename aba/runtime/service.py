@@ -372,9 +372,10 @@ class Service:
             if self.session is not None:
                 self.session.close()
 
-    def run_forever(self, max_seconds: float | None = None) -> None:
-        """Block until SIGTERM/SIGINT, :meth:`stop` (or ``max_seconds``), then close cleanly."""
-        signals = StopSignals()
+    def run_forever(self, max_seconds: float | None = None, signals: StopSignals | None = None) -> None:
+        """Block until SIGTERM/SIGINT, :meth:`stop` (or ``max_seconds``), then close cleanly.
+        ``signals``: handlers installed earlier (a signal that came before this call still counts)."""
+        signals = signals or StopSignals()
         deadline = None if max_seconds is None else time.monotonic() + max_seconds
         try:
             while not (signals.received or self._stop.is_set()):
@@ -465,6 +466,9 @@ def run_service(factory: Callable[[argparse.Namespace, TransportConfig], Service
         parser.error(str(exc))  # exits 2
     if args.max_queued is not None and not 0 <= args.max_queued <= MAX_QUEUED_LIMIT:
         parser.error(f"--max-queued must be in [0, {MAX_QUEUED_LIMIT}]")  # exits 2
+    # the stop handlers before the liveliness token exists: a SIGTERM sent as soon as the service is
+    # seen alive is recorded and ends it cleanly, not by the default action (exit -15)
+    signals = StopSignals()
     try:
         svc = factory(args, transport)
         if args.max_queued is not None:
@@ -473,7 +477,7 @@ def run_service(factory: Callable[[argparse.Namespace, TransportConfig], Service
     except (TransportError, ValueError, FileNotFoundError) as exc:
         logging.getLogger("aba").error("%s", exc)
         return 1
-    svc.run_forever(args.max_seconds)
+    svc.run_forever(args.max_seconds, signals)
     return 0
 
 

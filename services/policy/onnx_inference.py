@@ -11,9 +11,8 @@ policy's own, so the same seed gives the same actions up to float rounding: meas
 sizes are dynamic: the K-means plan batch of ``act_from_embeddings`` stays one batched call.
 Inference only: an accelerated policy is not for training.
 
-On this 2-core CPU with one thread (``aba bench policy --backend all``), a U-Net forward takes
-about 2.4× less time on ONNX Runtime than on torch, and OpenVINO's about 20 % less again; see
-``docs/results/bench-policy-*.json`` for the chunk.
+``aba bench policy --backend all`` measures the three on one thread, the actions compared;
+``docs/results/bench-policy-*.json`` and ``BENCHMARKS.md`` have the numbers.
 """
 
 from __future__ import annotations
@@ -57,7 +56,11 @@ def available(runtime: str = "onnxruntime") -> bool:
 class _Session(nn.Module):
     """A module whose forward runs an exported model on ``runtime`` (inputs and output as torch
     tensors). Safe to call from several threads at once (the policy service serves queries on a
-    pool): an ONNX Runtime session is; OpenVINO gets one infer request per calling thread."""
+    pool): an ONNX Runtime session is, and runs concurrent calls in parallel; OpenVINO gets one infer
+    request per calling thread, on one stream of ``threads`` threads, which runs one request at a
+    time: concurrent calls of one network queue there. Measured: one stream per core ran two
+    threads' calls in parallel, but a single chunk took longer (``aba bench policy``: the idle
+    streams' threads compete for the 2 cores), and the closed loop asks for one chunk at a time."""
 
     def __init__(self, path: Path, inputs: list[str], threads: int, runtime: str = "onnxruntime") -> None:
         super().__init__()
@@ -66,7 +69,7 @@ class _Session(nn.Module):
             import openvino as ov
 
             self.compiled = ov.Core().compile_model(str(path), "CPU", {
-                "INFERENCE_NUM_THREADS": threads, "NUM_STREAMS": 1, "PERFORMANCE_HINT": "LATENCY",
+                "NUM_STREAMS": 1, "INFERENCE_NUM_THREADS": threads, "PERFORMANCE_HINT": "LATENCY",
                 "INFERENCE_PRECISION_HINT": "f32"})  # f32: the same numbers as torch, not bf16's
             self._requests = threading.local()
         else:
@@ -87,8 +90,7 @@ class _Session(nn.Module):
             request = getattr(self._requests, "r", None)
             if request is None:
                 request = self._requests.r = self.compiled.create_infer_request()
-            # the request reuses its output buffer on the next call: copy it out
-            return torch.from_numpy(np.array(request.infer(feeds)[0], dtype=np.float32, copy=True))
+            return torch.from_numpy(request.infer(feeds)[0])  # a copy (share_outputs=False): ours to keep
         return torch.from_numpy(self.session.run(None, feeds)[0])
 
 
@@ -155,4 +157,4 @@ def accelerate(policy: Any, model_sha256: str, threads: int = 1, cache: Path | N
 def _same(ref: torch.Tensor, got: torch.Tensor, what: str, runtime: str, tol: float = 1e-4) -> None:
     diff = float((ref.float() - got.float()).abs().max())
     if diff > tol:
-        raise RuntimeError(f"{runtime}'s {what} differs from torch's by {diff:.2e} (> {tol:g}): not used")
+        raise RuntimeError(f"{what} on {runtime} differs from torch's by {diff:.2e} (> {tol:g}): not used")

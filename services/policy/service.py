@@ -6,8 +6,9 @@ ActReply; B histories in one batched pass, which is also the behaviour-mode batc
 
 One process serves every task whose checkpoint it finds: ``<checkpoints>/<task>/`` (loaded on
 first use, validated by ``load_policy``; a missing or bad checkpoint is refused with its reason).
-Queries run on a small thread pool, so concurrent callers do not queue behind one another;
-torch releases the GIL inside its kernels.
+Queries run on a small thread pool, so a slow query does not hold the others' decoding and
+replies; torch and ONNX Runtime release the GIL and run concurrent forward passes in parallel,
+OpenVINO (the default) runs one forward pass of a network at a time (see ``onnx_inference._Session``).
 """
 
 from __future__ import annotations

@@ -39,14 +39,20 @@ def ensure_headless_gl() -> None:
         gl_context.GLContext = EglContext
 
 
-def set_render_threads(n: int) -> None:
-    """Rasterise with ``n`` threads in Mesa's software renderer (llvmpipe; ``LP_NUM_THREADS``).
-    Takes effect only before this process's first GL context. By default llvmpipe starts a thread
-    per core and splits each frame between them: where other processes want those cores too (the
-    services of one system on 2 cores), a frame waits for its preempted slices. One thread renders a
-    96×96 frame alone and leaves the other core to the rest (``aba bench stack`` measures it)."""
-    if n < 1:
-        raise ValueError(f"render threads must be >= 1, got {n}")
+def set_render_threads(n: int | None) -> None:
+    """Rasterise with ``n`` threads in Mesa's software renderer (llvmpipe; ``LP_NUM_THREADS``; 0:
+    in the rendering thread itself, no rasteriser threads); None keeps the environment's
+    ``LP_NUM_THREADS`` if it has one, else 1. Takes effect only before this process's first GL
+    context (MuJoCo opens the EGL display with its first context, not at import). By default
+    llvmpipe starts a thread per core and splits each frame between them: where other processes want
+    those cores too (the services of one system on 2 cores), a frame waits for its preempted slices.
+    One thread renders a 96×96 frame alone and leaves the other core to the rest (``aba bench
+    stack`` measures it)."""
+    if n is None:
+        os.environ.setdefault("LP_NUM_THREADS", "1")
+        return
+    if n < 0:
+        raise ValueError(f"render threads must be >= 0, got {n}")
     os.environ["LP_NUM_THREADS"] = str(n)
 
 

@@ -37,7 +37,7 @@ from .env import AbaSimEnv
 from .sensors import set_render_threads
 
 MAX_PENDING_CHUNKS = 4
-DEFAULT_RENDER_THREADS = 1  # see sensors.set_render_threads
+DEFAULT_RENDER_THREADS: int | None = None  # $LP_NUM_THREADS if set, else 1: see sensors.set_render_threads
 RESET_TIMEOUT_S = 60.0
 
 
@@ -181,9 +181,9 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--catalog", action="append", type=Path, default=[], help="extra catalogue file (TOML/YAML)")
     parser.add_argument("--no-segmentation", action="store_true", help="do not render segmentation")
     parser.add_argument("--render-threads", type=int, default=DEFAULT_RENDER_THREADS,
-                        help="threads of the software renderer (llvmpipe) per frame (default 1: on a machine shared "
-                             "with the other services one thread beats a split frame that waits for a preempted "
-                             "slice)")
+                        help="threads of the software renderer (llvmpipe) per frame; 0: none besides the sim's own "
+                             "(default: $LP_NUM_THREADS if set, else 1: on a machine shared with the other services "
+                             "one thread beats a split frame that waits for a preempted slice)")
 
 
 def build(args: argparse.Namespace, transport: TransportConfig) -> SimService:

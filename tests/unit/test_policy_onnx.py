@@ -52,7 +52,8 @@ def test_the_runtime_gives_torchs_embeddings_and_actions(tmp_path: Path, runtime
         assert all(float((w - g).abs().max()) <= ACTION_TOLERANCE for w, g in zip(want, got, strict=True))
 
 
-def test_a_model_that_disagrees_with_torch_is_not_used(tmp_path: Path) -> None:
+@pytest.mark.parametrize("runtime", RUNTIMES)
+def test_a_model_that_disagrees_with_torch_is_not_used(tmp_path: Path, runtime: str) -> None:
     _, info = load_policy(CKPT / "object-in-cup")
     other, other_info = load_policy(CKPT / "sweep-trash")
     accelerate(other, other_info.model_sha256, cache=tmp_path)  # sweep-trash's exported networks …
@@ -62,8 +63,8 @@ def test_a_model_that_disagrees_with_torch_is_not_used(tmp_path: Path) -> None:
     for f in (tmp_path / "onnx" / other_info.model_sha256[:24]).glob("*.onnx"):  # … planted as object-in-cup's
         (folder / f.name).write_bytes(f.read_bytes())
     unet = policy.unet
-    with pytest.raises(RuntimeError, match="differs from torch"):
-        accelerate(policy, info.model_sha256, cache=tmp_path)
+    with pytest.raises(RuntimeError, match=f"the U-Net on {runtime} differs from torch"):
+        accelerate(policy, info.model_sha256, cache=tmp_path, runtime=runtime)
     assert policy.unet is unet  # left on torch
 
 
@@ -84,3 +85,16 @@ def test_the_runtime_says_which_backend_a_task_runs_on(monkeypatch: pytest.Monke
     fallback = PolicyRuntime(CKPT, inference="openvino")
     fallback.get("object-in-cup")
     assert fallback.backend("object-in-cup") == "onnx"
+    monkeypatch.setattr(onnx_inference, "available", real)
+    # OpenVINO installed but its check against torch fails: ONNX Runtime, whose check passes
+    accelerate_for_real = onnx_inference.accelerate
+
+    def openvino_disagrees(policy: object, sha: str, runtime: str = "onnxruntime", **kw: object) -> Path:
+        if runtime == "openvino":
+            raise RuntimeError("the U-Net on openvino differs from torch's by 1.0e+00 (> 0.0001): not used")
+        return accelerate_for_real(policy, sha, runtime=runtime, **kw)
+
+    monkeypatch.setattr(onnx_inference, "accelerate", openvino_disagrees)
+    checked = PolicyRuntime(CKPT, inference="openvino")
+    checked.get("object-in-cup")
+    assert checked.backend("object-in-cup") == "onnx"

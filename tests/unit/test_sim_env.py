@@ -135,18 +135,25 @@ def test_rendering_then_building_the_policy_stack_in_one_process_does_not_crash(
 
 
 def test_render_threads_set_the_software_renderers_threads_and_refuse_nonsense(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The flag reaches ``LP_NUM_THREADS`` (an exported value is kept when the flag is not given); a
+    negative count is a clear error. That Mesa reads it at the first context is Mesa's."""
+    import argparse
+
     from aba.runtime.transport import TransportConfig
     from services.sim.sensors import set_render_threads
     from services.sim.service import add_args, build
 
     monkeypatch.setenv("LP_NUM_THREADS", "7")  # recorded: restored after the test
-    set_render_threads(1)
-    assert os.environ["LP_NUM_THREADS"] == "1"
-    import argparse
-
+    set_render_threads(None)
+    assert os.environ["LP_NUM_THREADS"] == "7"  # the user's own setting stays
+    monkeypatch.delenv("LP_NUM_THREADS")
+    set_render_threads(None)
+    assert os.environ["LP_NUM_THREADS"] == "1"  # the default
+    set_render_threads(0)
+    assert os.environ["LP_NUM_THREADS"] == "0"
     parser = argparse.ArgumentParser()
     parser.add_argument("--namespace", default="t")
     parser.add_argument("--instance-id", default=None)
     add_args(parser)
-    with pytest.raises(ValueError, match="render threads must be >= 1, got 0"):
-        build(parser.parse_args(["--render-threads", "0"]), TransportConfig())
+    with pytest.raises(ValueError, match="render threads must be >= 0, got -1"):
+        build(parser.parse_args(["--render-threads", "-1"]), TransportConfig())

@@ -113,7 +113,7 @@ def detector_over_zenoh(rep: dict[str, Any], s: Settings, launcher: Any, ph: Pha
                                      s.detector_service_queries, s.noise, advance=adv,
                                      after_warmup=lambda acc=before: acc.append(served(launcher, "detector", "score")))
         after = served(launcher, "detector", "score")
-        n_served = after[0] - before[0][0]
+        n_served = after[0] - before[0][0] if before else 0.0  # no hook run: no timed query
         res["service_time_us_mean"] = (round((after[1] - before[0][1]) / n_served * 1e6, 1) if n_served > 0
                                        else float("nan"))
         rep["detector"][task]["service"] = res
