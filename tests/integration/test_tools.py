@@ -303,6 +303,12 @@ def _burst(session: zenoh.Session, keys: Keys, n: int, size: int = 96, until: su
     """Publish up to ``n`` observations (stop early once ``until`` has exited); how many were sent."""
     rng = np.random.default_rng(0)
     pub = session.declare_publisher(keys.sim_obs, congestion_control=zenoh.CongestionControl.BLOCK)
+    # the recorder says "recording" once it has declared its subscriber; the hub may not have that
+    # declaration yet, and what it publishes before then reaches nobody: wait until it matches
+    deadline = time.monotonic() + 30
+    while not pub.matching_status.matching:
+        assert time.monotonic() < deadline, "no subscriber matched the burst's key within 30 s"
+        time.sleep(0.01)
     img = {"front": rng.integers(0, 255, (size, size, 3), dtype=np.uint8)}
     for i in range(n):
         if until is not None and until.poll() is not None:
