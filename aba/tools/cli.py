@@ -63,6 +63,9 @@ def monitor(
     if as_json and not once:
         raise typer.BadParameter("--json needs --once", param_hint="--json")
     endpoint = ", ".join(connect)
+    # the stop handlers before anything says it is up ("foxglove: serving", "listening"): a signal
+    # sent on that line ends the monitor cleanly instead of raising KeyboardInterrupt
+    signals = StopSignals()
     session = _session(connect)
     bridge = None
     if foxglove:
@@ -82,7 +85,7 @@ def monitor(
             typer.echo(f"listening to {keys.root} on {endpoint} for {window:g} s", err=True)
             deadline = time.monotonic() + window
             mon.poll_status()
-            while time.monotonic() < deadline:
+            while time.monotonic() < deadline and not signals.received:
                 time.sleep(min(0.1, max(0.0, deadline - time.monotonic())))
             mon.poll_status()
             snap = mon.state.snapshot()
@@ -103,7 +106,6 @@ def monitor(
             return
         from rich.live import Live
 
-        signals = StopSignals()
         t0 = time.monotonic()
         with Live(render(mon.state.snapshot(), endpoint), auto_refresh=False, screen=False) as live:
             while not signals.received and (max_seconds is None or time.monotonic() - t0 < max_seconds):

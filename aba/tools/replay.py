@@ -58,10 +58,10 @@ def wait_for_subscribers(publishers: dict[str, Any], timeout: float) -> bool:
     """Wait (≤ ``timeout`` s) until some publisher has a matching subscriber; True if one has."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        if any(p.matching_status for p in publishers.values()):
+        if any(p.matching_status.matching for p in publishers.values()):  # the status object itself is always truthy
             return True
         time.sleep(0.05)
-    return any(p.matching_status for p in publishers.values())
+    return any(p.matching_status.matching for p in publishers.values())
 
 
 def replay(session: Any, path: Path | str, namespace: str | None = None, rate: float = 1.0,

@@ -47,7 +47,8 @@ def test_a_silent_worker_is_passed_over_until_it_rejoins_and_nothing_is_lost() -
              silent.declare_queryable(keys.matcher_match("m-silent"), held.append),
              good.liveliness().declare_token(keys.alive("matcher", "m-good"))]
     silent_token = silent.liveliness().declare_token(keys.alive("matcher", "m-silent"))
-    pool = MatcherPool(caller, keys, timeout=1.0, eject_s=600.0, retry=RetryPolicy(retry_deadline_s=30.0))
+    # 5 s: the silent worker costs that once; a good reply stalled by a busy machine is not taken for silence
+    pool = MatcherPool(caller, keys, timeout=5.0, eject_s=600.0, retry=RetryPolicy(retry_deadline_s=30.0))
     try:
         assert pool.wait_for(2, timeout=10) == ["m-good", "m-silent"]
         replies = [pool.match(_request(i)) for i in range(8)]

@@ -89,6 +89,7 @@ def test_a_router_restart_is_survived_by_reconnecting(router: _Router) -> None:
             t0 = time.monotonic()
             t.start()
             until("the router killed mid-episode", killed.is_set, 120)
+            t_kill = time.monotonic()
             time.sleep(2.0)
             router.start()
             t.join(150)
@@ -98,7 +99,7 @@ def test_a_router_restart_is_survived_by_reconnecting(router: _Router) -> None:
             # the controller's own link went, and it says so (or the episode ran to its end first)
             assert hit.reason and (not hit.reason.startswith("error") or "lost its link to the router" in hit.reason), \
                 hit.reason
-            assert time.monotonic() - t0 < 150
+            assert time.monotonic() - t_kill < 150  # ended within the bound of the outage, not of the wait for it
 
             # every service is back by its own reconnection: same processes, none restarted
             until("every token back", lambda: {(s.service, s.instance_id) for s in launcher.specs} <= launcher.alive, 60)

@@ -56,7 +56,7 @@ def test_replayed_demo_over_zenoh_matches_in_process(system: Launcher, client: z
 
 
 def test_bad_resets_and_stale_chunks_are_refused(system: Launcher, client: zenoh.Session) -> None:
-    sim = SimClient(client, system.keys, timeout=3.0)
+    sim = SimClient(client, system.keys, timeout=120.0)  # the first real reset builds the scene (cold sim)
     try:
         with pytest.raises(ServiceError, match="paper") as info:  # the error lists valid names
             sim.reset("ep-x", "sweep-trash", "no-such-condition", seed=0)
@@ -65,6 +65,7 @@ def test_bad_resets_and_stale_chunks_are_refused(system: Launcher, client: zenoh
             sim.reset("ep-x", "no-such-task", "paper", seed=0)
         obs = sim.reset("ep-2", "sweep-trash", "paper", seed=0)
         stale = ActionChunk("ep-2", obs.step + 5, actions=np.zeros((2, 10), np.float32), n_execute=2)
+        sim.timeout = 3.0  # a stale chunk gets no observation: waiting for one ends at this timeout
         with pytest.raises(ServiceError, match="no observation"):
             sim.execute(stale)
         nan = np.full((1, 10), np.nan, np.float32)

@@ -25,6 +25,8 @@ from aba.runtime.transport import client_config, free_port, hub_config, open_ses
 from aba_proto import ActionChunk, Keys, Message, Observation, ProtocolError, decode, registered_types
 from aba_proto.keys import KEY_TABLE, SPEC
 
+from ..support import wait_alive
+
 REQUESTS: list[type[Message] | None] = sorted(
     {k.request for k in KEY_TABLE if k.kind == "queryable"} | {ActionChunk}, key=lambda c: c.TYPE if c else "")
 INSTANCES = [("sim", "sim-0"), ("policy", "policy-0"), ("detector", "detector-0"), ("matcher", "m-a"),
@@ -141,6 +143,7 @@ def test_fuzz_counts_every_reply_and_the_service_survives(sim: tuple[_Sim, str])
     svc, endpoint = sim
     session = open_session(client_config(endpoint))
     try:
+        wait_alive(session, svc.keys, "sim", 30)  # its queryables reached the hub before the first query
         targets = [t for t in fuzz_targets(svc.keys, [], [("sim", "sim-0")]) if t.service == "sim"]
         assert {t.entry for t in targets} == {"status", "sim_reset", "sim_action"}
         report = fuzz(session, targets, per_key=30, seed=5, pids={"sim-0": os.getpid()}, timeout_s=10.0,
