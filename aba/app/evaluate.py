@@ -274,6 +274,26 @@ def read_ledger(path: Path) -> set[tuple[str, str]]:
     return out
 
 
+def ledger_entry(record: dict[str, Any]) -> dict[str, Any]:
+    """A test-split record's line in the test ledger."""
+    return {k: record.get(k) for k in ("key", "policy", "success")}
+
+
+def reconcile_ledger(records: list[dict[str, Any]], ledger: Path) -> int:
+    """Append to the ``ledger`` every test-split record it lacks; how many. A run stopped (a signal,
+    a kill) between writing a record and its ledger line leaves that seed recorded but not in the
+    ledger, and a resumed run skips the record: this adds it before anything runs."""
+    have = read_ledger(ledger)
+    missing = [r for r in records if r.get("split") == TEST.name
+               and (str((r.get("policy") or {}).get("sha256", "")), str(r.get("key"))) not in have]
+    if missing:
+        ledger.parent.mkdir(parents=True, exist_ok=True)
+        with ledger.open("a") as lf:
+            for r in missing:
+                _write_line(lf, ledger_entry(r))
+    return len(missing)
+
+
 def refuse_reused_test_seeds(pending: list[Job], ledger: Path, checkpoints: Path) -> None:
     """A test seed runs once per checkpoint: refuse jobs the ledger has for the same policy."""
     used = read_ledger(ledger)
@@ -334,10 +354,10 @@ def _collect(procs: list, rq: mp.Queue, path: Path, done: set[str], total: int, 
                 continue
             if kind == "done" and payload["key"] not in done:
                 _write_line(f, payload)
-                if payload.get("split") == TEST.name:
+                if payload.get("split") == TEST.name:  # a stop between the two lines: see reconcile_ledger
                     ledger.parent.mkdir(parents=True, exist_ok=True)
                     with ledger.open("a") as lf:
-                        _write_line(lf, {k: payload.get(k) for k in ("key", "policy", "success")})
+                        _write_line(lf, ledger_entry(payload))
                 done.add(payload["key"])
                 finished += 1
                 bar.advance(task)
@@ -362,7 +382,9 @@ def run_eval(jobs: list[Job], out: Path, settings: EvalSettings | None = None, c
     out.mkdir(parents=True, exist_ok=True)
     path = out / RECORDS_FILE
     repair_records(path)
-    done = {r["key"] for r in read_records(path)}
+    recorded = read_records(path)
+    reconcile_ledger(recorded, ledger)
+    done = {r["key"] for r in recorded}
     pending = [j for j in jobs if j.key not in done]
     # interleave so every worker sees a mix of tasks and methods (a better ETA)
     pending.sort(key=lambda j: (j.seed, j.task, j.condition, j.method))

@@ -79,7 +79,7 @@ def test_launcher_names_a_service_that_does_not_come_up() -> None:
     launcher = Launcher(namespace=f"t{uuid.uuid4().hex[:8]}", port=free_port(),
                         specs=default_specs(1, {"expert": ["--bogus-flag"]}))
     with launcher, pytest.raises(LaunchError, match="expert-0 exited with code 2"):
-        launcher.wait_ready(30)
+        launcher.wait_ready(120)  # it raises as soon as it sees the exit; the others cold-start meanwhile
 
 
 def test_port_in_use_gives_a_clear_error() -> None:
@@ -189,7 +189,8 @@ def test_a_burst_of_sigterms_still_ends_a_service() -> None:
                         os.kill(p.pid, signal.SIGTERM)
                     except ProcessLookupError:
                         break
-                assert p.wait(15) == 0, f"trial {trial}: exit code {p.returncode}"
+                # 45 s: a stop waits up to 30 s for the expert's proposals warm-up (WARM_UP_JOIN_S)
+                assert p.wait(45) == 0, f"trial {trial}: exit code {p.returncode}"
             finally:
                 if p.poll() is None:
                     p.kill()

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from aba.app.evaluate import plan_jobs, read_records, repair_records
+from aba.app.evaluate import plan_jobs, read_ledger, read_records, reconcile_ledger, repair_records
 
 
 def test_plan_jobs_same_seeds_for_every_method_and_groups() -> None:
@@ -60,3 +60,17 @@ def test_a_rollout_that_ended_on_a_service_error_is_kept_aside_not_counted(tmp_p
     assert [r["key"] for r in read_records(path)] == [ok["key"]] and done == {ok["key"]}
     assert [json.loads(x)["key"] for x in (tmp_path / ERRORS_FILE).read_text().splitlines()] == [bad["key"]]
     assert [json.loads(x)["key"] for x in ledger.read_text().splitlines()] == [ok["key"]]
+
+
+def test_a_test_record_missing_from_the_ledger_is_added_once(tmp_path: Path) -> None:
+    """A run stopped between a record and its ledger line: the next run adds the line, and only once."""
+    pol = {"sha256": "abc123", "step": 1500}
+    test_rec = {"key": "sweep-trash/paper/vanilla/20000", "split": "test", "policy": pol, "success": True}
+    val_rec = {"key": "sweep-trash/paper/vanilla/1000", "split": "validation", "policy": pol, "success": False}
+    logged = {"key": "sweep-trash/paper/aba/20000", "split": "test", "policy": pol, "success": True}
+    ledger = tmp_path / "test-ledger.jsonl"
+    ledger.write_text(json.dumps({k: logged[k] for k in ("key", "policy", "success")}) + "\n")
+    assert reconcile_ledger([test_rec, val_rec, logged], ledger) == 1
+    assert read_ledger(ledger) == {("abc123", test_rec["key"]), ("abc123", logged["key"])}  # no validation seed
+    assert reconcile_ledger([test_rec, val_rec, logged], ledger) == 0  # idempotent
+    assert len(ledger.read_text().splitlines()) == 2
