@@ -13,6 +13,7 @@ import torch
 from .checkpoint import load_policy
 from .config import PolicyConfig
 from .model import DiffusionPolicy
+from .onnx_inference import RUNTIME_OF_BACKEND, accelerate
 
 log = logging.getLogger(__name__)
 
@@ -62,11 +63,8 @@ def run_benchmark(
         else:
             torch.manual_seed(0)
             policy, sha = DiffusionPolicy(config or PolicyConfig()).eval(), "random-weights-seed0"
-        if backend in ("onnx", "openvino"):
-            from .onnx_inference import accelerate
-
-            accelerate(policy, sha, threads=torch.get_num_threads(),
-                       runtime="onnxruntime" if backend == "onnx" else "openvino")
+        if backend in RUNTIME_OF_BACKEND:
+            accelerate(policy, sha, threads=torch.get_num_threads(), runtime=RUNTIME_OF_BACKEND[backend])
         elif backend != "torch":
             raise ValueError(f"unknown backend {backend!r}: torch, onnx or openvino")
         policies[backend] = policy

@@ -40,6 +40,8 @@ ACTION_TOLERANCE = 1e-4
 #: the runtimes that run the exported models (the policy service's ``--inference`` names them
 #: ``onnx`` and ``openvino``)
 RUNTIMES = ("onnxruntime", "openvino")
+#: the policy's inference backend names (``--inference``, ``aba bench policy --backend``) → runtime
+RUNTIME_OF_BACKEND = {"onnx": "onnxruntime", "openvino": "openvino"}
 
 
 def available(runtime: str = "onnxruntime") -> bool:

@@ -38,7 +38,6 @@ log = logging.getLogger(__name__)
 #: default), ``onnx`` (ONNX Runtime) or ``torch``. Each falls back to the next where its runtime
 #: is not installed, its check against torch fails or the device is not the CPU.
 INFERENCE_BACKENDS = ("openvino", "onnx", "torch")
-_RUNTIME = {"openvino": "openvino", "onnx": "onnxruntime"}  # backend → onnx_inference runtime
 
 
 class PolicyRuntime:
@@ -68,7 +67,7 @@ class PolicyRuntime:
         from . import onnx_inference
 
         for backend in INFERENCE_BACKENDS[INFERENCE_BACKENDS.index(self.inference):-1]:
-            runtime = _RUNTIME[backend]
+            runtime = onnx_inference.RUNTIME_OF_BACKEND[backend]
             if not onnx_inference.available(runtime):
                 log.warning("%s is not installed: %s does not run on it", runtime, task)
                 continue

@@ -178,10 +178,10 @@ def transport(dist: dict[str, Any], inproc: dict[str, Any]) -> dict[str, Any]:
                                                                                                            strict=True))
     out["paired"] = paired
     if paired:
-        diff = [(sum(y["ms"].values()) - sum(x["ms"].values())) / max(x["steps"], 1) for x, y in zip(ca, cb, strict=True)]
+        whole = [sum(y["ms"].values()) - sum(x["ms"].values()) for x, y in zip(ca, cb, strict=True)]
+        diff = [w / max(x["steps"], 1) for w, x in zip(whole, ca, strict=True)]
         out["paired_per_step_ms"] = {"p50": round(float(np.percentile(diff, 50)), 3),
                                      "p99": round(float(np.percentile(diff, 99)), 3)}
-        whole = [sum(y["ms"].values()) - sum(x["ms"].values()) for x, y in zip(ca, cb, strict=True)]
         out["paired_per_chunk_ms"] = {"p50": round(float(np.percentile(whole, 50)), 3),  # not divided by its steps
                                       "p99": round(float(np.percentile(whole, 99)), 3)}
         # where the tail comes from: the chunks that differ most per step, stage by stage
