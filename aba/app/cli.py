@@ -72,9 +72,15 @@ def up(
     tls_ca: Path | None = typer.Option(None, "--tls-ca", help="with a tls/ --router: the CA certificate (PEM) every "
                                        "process verifies the router with"),
     restart: RestartPolicy = RestartPolicy(),
+    low_latency: bool = typer.Option(False, "--low-latency",
+                                     help="keep the CPUs out of deep idle while up (/dev/cpu_dma_latency at 0; needs "
+                                          "root): faster hand-offs between the services, idle CPUs spin (see "
+                                          "aba/runtime/latency.py)"),
 ) -> None:
     """Launch every service as its own process on loopback, stream their logs and restart one that
     exits (--restart); Ctrl-C stops all."""
+    from aba.runtime.latency import CpuLatencyHold, LatencyError
+
     if expert not in ("oracle", "web", "none"):
         raise typer.BadParameter("choose oracle, web or none", param_hint="--expert")
     signals = StopSignals()  # Ctrl-C / SIGTERM: a flag only (see aba.runtime.service.StopSignals)
@@ -101,7 +107,15 @@ def up(
     launcher = Launcher(namespace=namespace, port=port, specs=specs, router=router, credentials=credentials,
                         tls_ca=str(tls_ca) if tls_ca is not None else None,
                         sink=None if quiet else _log_sink, restart=restart, on_event=_supervision_event, env=env)
+    hold = CpuLatencyHold()
     try:
+        if low_latency:
+            try:
+                hold.open()
+            except LatencyError as exc:
+                console.print(f"[red]error:[/] --low-latency: {exc}")
+                raise typer.Exit(1) from None
+            console.print(f"[bold]low latency[/] CPUs held out of deep idle ({hold.device} = 0 µs) while up")
         with launcher:
             console.print(f"[bold]hub[/] {launcher.endpoint} — starting {len(launcher.specs)} processes")
             launcher.wait_ready(timeout)
@@ -122,6 +136,7 @@ def up(
         console.print(f"[red]error:[/] {exc}")
         raise typer.Exit(1) from None
     finally:
+        hold.close()
         counts = {k: v for k, v in launcher.restart_counts().items() if v}
         if counts:
             console.print("restarts: " + ", ".join(f"{k} ×{v}" for k, v in sorted(counts.items())))

@@ -44,6 +44,7 @@ from aba_proto import (
     decode,
     prepare,
 )
+from aba_proto.timing import unpack_service_time
 
 from .retry import Deadline, Retrier, RetryPolicy, ServiceError
 from .transport import LINK_LOST, has_router
@@ -67,12 +68,33 @@ def _retried(retrier: Retrier | None, what: str, attempt: Callable[[], T]) -> T:
     return attempt() if retrier is None else retrier.call(what, attempt)
 
 
+_TIMING = threading.local()  # the server timing of this thread's last answered call (see take_service_s)
+
+
+def take_service_s() -> float | None:
+    """The server timing (:mod:`aba_proto.timing`, seconds) of this thread's last call — a
+    :func:`query` answered, or the steps of :meth:`SimClient.execute`'s chunk summed — and forget
+    it; None where that call failed or carried none, or nothing was called since the last take.
+    Round trip minus this = what the transport cost the call."""
+    value = getattr(_TIMING, "service_s", None)
+    _TIMING.service_s = None
+    return value
+
+
+def _attachment_s(sample: zenoh.Sample) -> float | None:
+    att = sample.attachment
+    return unpack_service_time(att.to_bytes() if att is not None else None)
+
+
 def query(session: zenoh.Session, key: str, request: Message | None, expect: type[Message], timeout: float = 10.0) -> Message:
-    """One request → one reply of type ``expect`` from the first answering queryable on ``key``."""
+    """One request → one reply of type ``expect`` from the first answering queryable on ``key``
+    (its server timing kept for :func:`take_service_s`)."""
     payload = request.encode() if request is not None else None
+    _TIMING.service_s = None  # a query that fails leaves none
     t0 = time.monotonic()
     for reply in session.get(key, payload=payload, timeout=timeout):
         if reply.ok is not None:
+            _TIMING.service_s = _attachment_s(reply.ok)
             return decode(reply.ok.payload.to_bytes(), expect)
         raw = reply.err.payload.to_bytes()
         try:
@@ -103,6 +125,7 @@ class SimClient:
         self._obs: queue.Queue[Observation | object] = queue.Queue()
         self._summaries: queue.Queue[EpisodeSummary] = queue.Queue()
         self._episode = ""
+        self._step_s: dict[int, float | None] = {}  # step → its server timing, until its chunk is returned
         self._lost: str | None = None  # why the sim of the episode in progress went away
         self._live: set[str] = set()
         self._subs = [
@@ -117,6 +140,8 @@ class SimClient:
         except ProtocolError:
             return
         if msg.episode_id == self._episode:
+            if cls is Observation:  # its step's server timing, before the observation can be taken
+                self._step_s[msg.step] = _attachment_s(sample)  # type: ignore[attr-defined]
             q.put(msg)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
@@ -138,6 +163,7 @@ class SimClient:
 
     def reset(self, episode_id: str, task: str, condition: str, seed: int) -> Observation:
         self._episode, self._lost = episode_id, None
+        self._step_s.clear()
         for q in (self._obs, self._summaries):
             while not q.empty():
                 q.get_nowait()
@@ -190,6 +216,8 @@ class SimClient:
             out.append(obs)
             if obs.done:
                 break
+        steps = [self._step_s.pop(o.step, None) for o in out]
+        _TIMING.service_s = None if None in steps else float(sum(steps))  # type: ignore[arg-type]
         return out
 
     def summary(self, timeout: float = 5.0) -> EpisodeSummary:

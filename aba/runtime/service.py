@@ -37,6 +37,7 @@ import zenoh
 from aba import __version__
 from aba_proto import ErrorReply, Keys, Message, ProtocolError, ServiceStatus, decode, prepare
 from aba_proto.keys import DEFAULT_NAMESPACE, SPEC, KeySpec, check_chunk
+from aba_proto.timing import pack_service_time
 
 from .transport import (
     CREDENTIALS_ENV,
@@ -225,7 +226,10 @@ class Service:
                             raise ProtocolError(f"empty payload, expected {request.TYPE}")
                         msg = decode(query.payload.to_bytes(), request)
                     reply = handler(msg)
-                    query.reply(query.key_expr, reply.encode())
+                    payload = reply.encode()
+                    # the server timing (aba_proto.timing): decode, handler and encode, so that a
+                    # caller can tell this service's work from the transport's in its round trip
+                    query.reply(query.key_expr, payload, attachment=pack_service_time(time.perf_counter() - t0))
                     sent = reply
                 except ProtocolError as exc:
                     self.rejects.reject(key, str(exc))
@@ -238,8 +242,7 @@ class Service:
                     query.reply_err(ErrorReply(code="internal", reason=f"{type(exc).__name__}: {exc}").encode())
             if sent is None:
                 return
-            # service time: payload in → reply final sent (decode, handler, encode), for telling a
-            # service's own work from the transport's in a round trip
+            # service time: payload in → reply sent (decode, handler, encode, and the reply's hand-over)
             self.stats[f"served:{short}"] += 1
             self.stats[f"served_s:{short}"] += time.perf_counter() - t0
             if after_reply is not None:
@@ -310,7 +313,9 @@ class Service:
         ``block`` for a stream a consumer waits for sample by sample (the sim's observations) — a
         full transmission queue delays it instead of dropping it; ``drop`` (Zenoh's default for
         puts, which drops a sample it cannot queue within 1 ms) for monitors, which only want the
-        newest. A controller waiting for a dropped observation would wait out its timeout."""
+        newest. A controller waiting for a dropped observation would wait out its timeout.
+        ``publish(msg, started)`` attaches the server timing (:mod:`aba_proto.timing`) of work that
+        began at ``started`` (``time.perf_counter()``)."""
         assert self.session is not None
         key = self._key(spec, "publisher", params)
         cc = zenoh.CongestionControl.BLOCK if spec.delivery == "block" else zenoh.CongestionControl.DROP
@@ -320,10 +325,14 @@ class Service:
         self.publishers[key] = pub
         kinds = spec.messages
 
-        def publish(msg: Message) -> None:
+        def publish(msg: Message, started: float | None = None) -> None:
             if not isinstance(msg, kinds):
                 raise TypeError(f"{key} carries {', '.join(m.TYPE for m in kinds)}, not {type(msg).__name__}")
-            pub.put(msg.encode())
+            payload = msg.encode()
+            if started is None:
+                pub.put(payload)
+            else:  # the work on msg began at ``started`` (time.perf_counter()): its server timing goes along
+                pub.put(payload, attachment=pack_service_time(time.perf_counter() - started))
 
         return publish
 

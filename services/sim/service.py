@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import threading
+import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -168,9 +169,11 @@ class SimService(Service):
         if chunk.start_step != self._step:
             self.rejects.reject(self.keys.sim_action, f"stale ActionChunk: start_step {chunk.start_step} != current step {self._step}")
             return
+        started = time.perf_counter()  # each observation carries its step's time: physics, rendering, encoding
         for msg, summary in chunk_steps(env, ep, chunk.actions[: chunk.n_execute]):
             self._step, self._done = msg.step, msg.done
-            self._publish_obs(msg)
+            self._publish_obs(msg, started)
+            started = time.perf_counter()
             self.stats["steps"] += 1
             if summary is not None:
                 self._publish_episode(summary)

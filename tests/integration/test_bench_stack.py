@@ -18,6 +18,12 @@ def test_the_twin_and_the_services_run_the_same_loop() -> None:
     assert [(e["condition"], e["steps"], e["success"]) for e in inproc["episodes"]] == \
         [(e["condition"], e["steps"], e["success"]) for e in hub["episodes"]]
     assert doc["transport_ms_per_step"]["hub"]["paired"], doc["transport_ms_per_step"]
+    # every call of the distributed loop carried its server timing: the transport is measured in
+    # the loop itself, stage by stage (a round trip contains the service's own time)
+    measured = doc["transport_ms_per_step"]["hub"]["measured"]
+    assert measured["untimed_chunks"] == 0 and measured["chunks"] == sum(v["chunks"] for v in hub["stages"].values())
+    assert {"encode", "detect", "match", "act", "sim"} <= set(measured["per_call_ms"])
+    assert all(v["p50"] > 0 for v in measured["per_call_ms"].values()), measured["per_call_ms"]
     assert doc["split"] == "validation"
     ood = hub["stages"]["ood"]
     assert {"encode", "detect", "match", "act", "sim", "total"} <= set(ood["per_chunk_ms"]) and ood["control_hz"] > 0

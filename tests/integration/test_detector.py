@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from aba.domain.embedding_bank import EmbeddingBank
-from aba.runtime.clients import ServiceError, query
+from aba.runtime.clients import ServiceError, query, take_service_s
 from aba.runtime.transport import client_config, open_session
 from aba_proto import Embedding, OODVerdict, decode
 
@@ -42,7 +42,13 @@ def test_detector_service_over_zenoh(id_data: tuple, tmp_path: Path) -> None:
             sub = session.declare_subscriber(k.detector_verdict,
                                              lambda s: published.append(decode(s.payload.to_bytes(), OODVerdict)))
             time.sleep(0.5)  # the subscription reaches the hub
+            take_service_s()
+            t0 = time.perf_counter()
             v = query(session, k.detector_score, Embedding("e", 3, z=z[5], task="sweep-trash"), OODVerdict)
+            round_trip = time.perf_counter() - t0
+            # the reply carried its server timing: the service's own part of this round trip
+            served = take_service_s()
+            assert served is not None and 0 < served < round_trip and take_service_s() is None
             assert not v.is_ood and v.score == pytest.approx(1.0, abs=1e-5) and (v.nearest_traj, v.nearest_step) == (0, 5)
             far = np.random.default_rng(1).normal(0, 1, D).astype(np.float32)
             assert query(session, k.detector_score, Embedding("e", 4, z=far, task="sweep-trash"), OODVerdict).is_ood
@@ -50,7 +56,7 @@ def test_detector_service_over_zenoh(id_data: tuple, tmp_path: Path) -> None:
             assert cal["alpha"] == 0.05 and cal["threshold"] == pytest.approx(v.threshold)
             with pytest.raises(ServiceError) as info:
                 query(session, k.detector_score, Embedding("e", 5, z=far[:5], task="sweep-trash"), OODVerdict)
-            assert info.value.code == "bad-embedding"
+            assert info.value.code == "bad-embedding" and take_service_s() is None  # a refusal: no timing
             with pytest.raises(ServiceError) as info:
                 query(session, k.detector_score, Embedding("e", 5, z=far, task="object-in-cup"), OODVerdict)
             assert info.value.code == "no-bank"

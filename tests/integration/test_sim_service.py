@@ -3,11 +3,13 @@ in-process episode exactly (same seed → same episode, across the process bound
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 import zenoh
 
-from aba.runtime.clients import ServiceError, SimClient
+from aba.runtime.clients import ServiceError, SimClient, take_service_s
 from aba.runtime.launcher import Launcher
 from aba_proto import ActionChunk
 from services.sim.env import AbaSimEnv
@@ -43,7 +45,12 @@ def test_replayed_demo_over_zenoh_matches_in_process(system: Launcher, client: z
         step, n = obs.step, 8
         for start in range(0, len(actions), n):
             chunk = actions[start:start + n]
+            t0 = time.perf_counter()
             got = sim.execute(ActionChunk("ep-1", step, actions=chunk, n_execute=len(chunk), source="scripted"))
+            wall = time.perf_counter() - t0
+            # every observation carried its step's server timing; the chunk's sum is inside its wall time
+            served = take_service_s()
+            assert served is not None and 0 < served < wall
             assert [o.step for o in got] == list(range(step + 1, step + 1 + len(got)))
             step = got[-1].step
             if got[-1].done:

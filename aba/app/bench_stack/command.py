@@ -33,7 +33,7 @@ import typer
 
 from ..bench_aba.machine import process_cpu_s as cpu_s
 from ..bench_footprint import memory_of
-from .timing import Chunk, ChunkLog
+from .timing import STAGES, Chunk, ChunkLog
 
 
 def _episode(session: Any, keys: Any, ep: dict, log: ChunkLog, pool: Any, clients: Any) -> dict:
@@ -146,6 +146,7 @@ class _Distributed(_Mode):
         self.pool = MatcherPool(self.session, launcher.keys)
         stack.callback(self.pool.close)
         self.pool.wait_for(1, timeout=60)
+        self.endpoint = launcher.endpoint
         self.keys, self.clients = launcher.keys, zenoh_clients(self.session, launcher.keys, 60.0, Retrier())
         self.pids = {spec.instance_id: launcher.procs[spec.instance_id].pid for spec in launcher.specs}
         self.pids["controller (this process)"] = os.getpid()
@@ -165,10 +166,50 @@ class _Distributed(_Mode):
         self.peak = {name: memory_of(pid)["peak_rss_mb"] for name, pid in self.pids.items() if name != "controller (this process)"}
 
 
+def _pct(values: Any, q: float) -> float:
+    return round(float(np.percentile(np.asarray(values, dtype=np.float64), q)), 3)
+
+
+def _per_step(per_step: list[float], steps: list[int]) -> dict[str, float]:
+    """p50/p99 over control steps: each step carries its chunk's value (a 1-step chunk weighs one
+    step, an 8-step chunk eight)."""
+    every = np.repeat(np.asarray(per_step, dtype=np.float64), np.maximum(np.asarray(steps), 1))
+    return {"p50": _pct(every, 50), "p99": _pct(every, 99)}
+
+
+def measured_transport(dist: dict[str, Any]) -> dict[str, Any]:
+    """The transport measured in the distributed loop itself (ms): each call's round trip minus the
+    service's own time (its server timing), summed per chunk and divided by the chunk's control
+    steps; p50/p99 over control steps and over chunks, per stage, and how many chunks carried no
+    timings (left out)."""
+    chunks = [Chunk(**c) for c in dist["chunks"]]
+    timed = [c for c in chunks if c.transport_ms is not None]
+    out: dict[str, Any] = {"chunks": len(timed), "untimed_chunks": len(chunks) - len(timed)}
+    if not timed:
+        return out
+    per_step = [c.transport_ms / max(c.steps, 1) for c in timed]  # type: ignore[operator]
+    out["per_step_ms"] = _per_step(per_step, [c.steps for c in timed])
+    out["per_step_ms_over_chunks"] = {"p50": _pct(per_step, 50), "p99": _pct(per_step, 99)}
+    out["per_chunk_ms"] = {"p50": _pct([c.transport_ms for c in timed], 50),
+                           "p99": _pct([c.transport_ms for c in timed], 99)}
+    for kind, sub in (("nominal", [c for c in timed if not c.ood]), ("ood", [c for c in timed if c.ood])):
+        if sub:
+            out[kind] = _per_step([c.transport_ms / max(c.steps, 1) for c in sub], [c.steps for c in sub])  # type: ignore[operator]
+    ood = [c for c in timed if c.ood]
+    if ood:  # how many dependent exchanges an OOD chunk makes, over how many control steps
+        out["ood_chunk_calls_p50"] = float(np.median([c.calls for c in ood]))
+        out["ood_chunk_steps_p50"] = float(np.median([c.steps for c in ood]))
+    out["per_call_ms"] = {st: {"p50": _pct(v, 50), "p99": _pct(v, 99), "calls": len(v)}
+                          for st in STAGES if (v := [c.ms[st] - c.service_ms[st] for c in timed if st in c.ms])}
+    return out
+
+
 def transport(dist: dict[str, Any], inproc: dict[str, Any]) -> dict[str, Any]:
     """What the distribution adds per control step (ms): p50/p99 of each side's per-step time,
-    differenced, per chunk kind; and chunk by chunk where both executed the same chunks."""
-    out: dict[str, Any] = {}
+    differenced, per chunk kind; and chunk by chunk where both executed the same chunks — split
+    into the transport measured in the loop (:func:`measured_transport`) and the services' own
+    time there against the same code's time in one process (``service_vs_inproc``)."""
+    out: dict[str, Any] = {"measured": measured_transport(dist)}
     for kind in ("nominal", "ood"):
         a, b = inproc["stages"].get(kind), dist["stages"].get(kind)
         if a and b:
@@ -182,6 +223,12 @@ def transport(dist: dict[str, Any], inproc: dict[str, Any]) -> dict[str, Any]:
         diff = [w / max(x["steps"], 1) for w, x in zip(whole, ca, strict=True)]
         out["paired_per_step_ms"] = {"p50": round(float(np.percentile(diff, 50)), 3),
                                      "p99": round(float(np.percentile(diff, 99)), 3)}
+        out["paired_per_control_step_ms"] = _per_step(diff, [x["steps"] for x in ca])
+        # the services' own time in the distributed loop minus the same work in one process, per chunk
+        own = [sum(Chunk(**y).service_ms.values()) - sum(x["ms"].values()) for x, y in zip(ca, cb, strict=True)
+               if Chunk(**y).transport_ms is not None]
+        if own:
+            out["service_vs_inproc_per_chunk_ms"] = {"p50": _pct(own, 50), "p99": _pct(own, 99)}
         out["paired_per_chunk_ms"] = {"p50": round(float(np.percentile(whole, 50)), 3),  # not divided by its steps
                                       "p99": round(float(np.percentile(whole, 99)), 3)}
         # where the tail comes from: the chunks that differ most per step, stage by stage
@@ -194,9 +241,20 @@ def transport(dist: dict[str, Any], inproc: dict[str, Any]) -> dict[str, Any]:
 
 
 def run(checkpoints: Path, task: str, nominal: str, ood: str, episodes: int, seed: int,
-        modes: tuple[str, ...], warmup: bool = True) -> dict[str, Any]:
+        modes: tuple[str, ...], warmup: bool = True, low_latency: bool = False,
+        floor_queries: int = 200) -> dict[str, Any]:
     """Run the benchmark (see the module docstring); the JSON document. ``warmup``: one episode
-    on each mode first, not counted (off only for a smoke test)."""
+    on each mode first, not counted (off only for a smoke test). ``low_latency``: hold the CPUs
+    out of deep idle throughout (:mod:`aba.runtime.latency`; every mode alike). With the hub, the
+    transport's floor is measured after the episodes (:mod:`.floor`, ``floor_queries`` per pause)."""
+    from aba.runtime.latency import CpuLatencyHold
+
+    with CpuLatencyHold() if low_latency else contextlib.nullcontext():
+        return _run(checkpoints, task, nominal, ood, episodes, seed, modes, warmup, low_latency, floor_queries)
+
+
+def _run(checkpoints: Path, task: str, nominal: str, ood: str, episodes: int, seed: int, modes: tuple[str, ...],
+         warmup: bool, low_latency: bool, floor_queries: int) -> dict[str, Any]:
     from aba.domain.seeds import split_of
     from aba.runtime.transport import free_port
     from aba.runtime.zenohd import ZENOHD_VERSION, deploy_overrides, find_zenohd, zenohd_argv
@@ -211,7 +269,7 @@ def run(checkpoints: Path, task: str, nominal: str, ood: str, episodes: int, see
                                    "three up at once and their episodes interleaved; see aba/app/bench_stack/command.py",
                            "command": command_line(), "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
                                                                   "loadavg_start": list(os.getloadavg())},
-                           "plan": plan, "split": split_of(seed), "modes": {}}
+                           "plan": plan, "split": split_of(seed), "low_latency": low_latency, "modes": {}}
     runners: dict[str, _Mode] = {}
     with contextlib.ExitStack() as stack:
         if "inproc" in modes:
@@ -241,6 +299,13 @@ def run(checkpoints: Path, task: str, nominal: str, ood: str, episodes: int, see
         for i, ep in enumerate(plan):  # interleaved, the order rotating: drift in the load falls on all alike
             for name in names[i % len(names):] + names[: i % len(names)]:
                 runners[name].episode(ep)
+        hub = runners.get("hub")
+        if isinstance(hub, _Distributed) and floor_queries > 0:
+            from .floor import Echo, round_trips
+
+            key = f"{hub.keys.root}/bench/echo"
+            with Echo(hub.endpoint, key):
+                doc["floor_ms"] = round_trips(hub.session, key, n=floor_queries)
     for name, runner in runners.items():
         doc["modes"][name] = runner.result()
     base = doc["modes"].get("inproc")
@@ -262,12 +327,19 @@ def command(
     seed: int = typer.Option(5200, min=0, help="seed of the first episode of each condition (validation split)"),
     mode: list[str] = typer.Option(["inproc", "hub", "zenohd"], "--mode", help="inproc, hub, zenohd (repeatable)"),
     out: Path | None = typer.Option(None, help="also write the JSON document here"),
+    low_latency: bool = typer.Option(False, "--low-latency", help="hold the CPUs out of deep idle throughout "
+                                     "(/dev/cpu_dma_latency at 0, as `aba up --low-latency`; needs root)"),
 ) -> None:
     """The whole loop in one process, on the embedded hub and through zenohd, per stage (prints JSON)."""
     bad = sorted(set(mode) - {"inproc", "hub", "zenohd"})
     if bad:
         raise typer.BadParameter(f"unknown mode(s) {bad}: use inproc, hub, zenohd", param_hint="--mode")
-    doc = run(checkpoints, task, nominal, ood, episodes, seed, tuple(mode))
+    from aba.runtime.latency import LatencyError
+
+    try:
+        doc = run(checkpoints, task, nominal, ood, episodes, seed, tuple(mode), low_latency=low_latency)
+    except LatencyError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--low-latency") from None
     text = json.dumps(doc, indent=2)
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)

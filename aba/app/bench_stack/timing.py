@@ -6,6 +6,11 @@ Stages (what the controller waits for, ms): ``encode`` (policy/encode), ``detect
 (policy/act_from_embeddings, or policy/act for vanilla, which encodes too), ``sim`` (the chunk's
 control steps: physics and rendering, one observation per step). A chunk is the calls from one
 plan to the end of its execution; ``steps`` is how many control steps it executed.
+
+Beside each stage's time, its server timing (:mod:`aba_proto.timing`: what the service itself
+spent, summed over the stage's calls; for ``sim``, over the chunk's steps) where the calls
+carried one; the in-process twin's calls carry none. A stage's time minus its service time is
+what the transport cost it (:attr:`Chunk.transport_ms`).
 """
 
 from __future__ import annotations
@@ -16,6 +21,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+from aba.runtime.clients import take_service_s
 
 from ..rollout import ClientFactory, EpisodeClients
 
@@ -31,10 +38,24 @@ class Chunk:
     ms: dict[str, float] = field(default_factory=dict)
     steps: int = 0
     ood: bool = False
+    #: per stage, the services' own time (ms) where every call of the stage carried a server timing
+    service_ms: dict[str, float] = field(default_factory=dict)
+    #: stages with a call that carried no server timing
+    untimed: list[str] = field(default_factory=list)
+    #: calls the chunk made, one after another (each waits for the one before)
+    calls: int = 0
 
     @property
     def total_ms(self) -> float:
         return float(sum(self.ms.values()))
+
+    @property
+    def transport_ms(self) -> float | None:
+        """The chunk's round trips minus the services' own time (ms); None unless every stage
+        carried server timings (the in-process twin's never do)."""
+        if self.untimed or set(self.service_ms) != set(self.ms):
+            return None
+        return float(sum(self.ms[s] - self.service_ms[s] for s in self.ms))
 
 
 class ChunkLog:
@@ -44,8 +65,14 @@ class ChunkLog:
         self.chunks: list[Chunk] = []
         self._open = Chunk()
 
-    def record(self, stage: str, ms: float, result: Any) -> None:
+    def record(self, stage: str, ms: float, result: Any, service_ms: float | None = None) -> None:
         self._open.ms[stage] = self._open.ms.get(stage, 0.0) + ms
+        self._open.calls += 1
+        if service_ms is None:
+            if stage not in self._open.untimed:
+                self._open.untimed.append(stage)
+        else:
+            self._open.service_ms[stage] = self._open.service_ms.get(stage, 0.0) + service_ms
         if stage == "match":
             self._open.ood = True
         if stage == "sim":  # the execution closes the chunk
@@ -106,9 +133,12 @@ class _Timed:
 
 def _timed_call(fn: Callable[..., Any], stage: str, log: ChunkLog) -> Callable[..., Any]:
     def call(*args: Any, **kwargs: Any) -> Any:
+        take_service_s()  # forget an earlier call's server timing
         t0 = time.perf_counter()
         result = fn(*args, **kwargs)
-        log.record(stage, (time.perf_counter() - t0) * 1e3, result)
+        ms = (time.perf_counter() - t0) * 1e3
+        service_s = take_service_s()
+        log.record(stage, ms, result, None if service_s is None else service_s * 1e3)
         return result
 
     return call
