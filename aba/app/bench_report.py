@@ -59,6 +59,7 @@ def _stack(d: dict[str, Any]) -> tuple[list[str], list[tuple[str, str, bool | No
         lines.append(_row(mode, pp.get("p50", "–"), pp.get("p99", "–"),
                           *[f"{t[k]['p50']} / {t[k]['p99']}" if k in t else "–" for k in ("nominal", "ood")],
                           f"{pc['p50']} / {pc['p99']}" if pc else "–"))
+    lines += _measured_transport(d)
     worst = d.get("transport_ms_per_step", {}).get("hub", {}).get("worst_chunks")
     if worst:
         stages = sorted({k for w in worst for k in w["stage_diff_ms"]})
@@ -74,14 +75,51 @@ def _stack(d: dict[str, Any]) -> tuple[list[str], list[tuple[str, str, bool | No
                               ", ".join(f"{k} {v:.0f}" for k, v in m["peak_rss_mb"].items())))
     hub = d.get("transport_ms_per_step", {}).get("hub", {})
     hub_p99 = hub.get("paired_per_step_ms", {}).get("p99")
+    measured_p99 = hub.get("measured", {}).get("per_step_ms", {}).get("p99")
     nominal_hz = d["modes"].get("hub", {}).get("stages", {}).get("nominal", {}).get("control_hz")
-    checks = [("transport over the in-process loop ≤ 1 ms per control step at p99 (embedded hub, paired)",
+    how = ", CPUs held out of deep idle (--low-latency)" if d.get("low_latency") else ""
+    checks = [(f"transport over the in-process loop ≤ 1 ms per control step at p99 (embedded hub, paired{how})",
                f"{hub_p99} ms" if hub_p99 is not None else "not measured",
                None if hub_p99 is None else hub_p99 <= 1.0),
-              ("nominal control ≥ 30 Hz including rendering (embedded hub)",
+              (f"transport measured in the loop ≤ 1 ms per control step at p99 (embedded hub{how})",
+               f"{measured_p99} ms" if measured_p99 is not None else "not measured",
+               None if measured_p99 is None else measured_p99 <= 1.0),
+              (f"nominal control ≥ 30 Hz including rendering (embedded hub{how})",
                f"{nominal_hz} Hz" if nominal_hz is not None else "not measured",
                None if nominal_hz is None else nominal_hz >= 30.0)]
     return lines, checks
+
+
+def _measured_transport(d: dict[str, Any]) -> list[str]:
+    """The transport measured in the loop (round trips minus the services' server timings) and
+    the floor under it, where the document has them."""
+    rows = [(mode, t["measured"]) for mode, t in d.get("transport_ms_per_step", {}).items()
+            if t.get("measured", {}).get("per_step_ms")]
+    lines: list[str] = []
+    if rows:
+        stages = ("encode", "detect", "match", "act", "sim")
+        lines += ["", "Transport measured in the loop itself (each call's round trip minus the service's own time, "
+                  "which every reply and observation carries: the hops, queues and hand-offs alone; a chunk's sum "
+                  "divided by its control steps, each step counted once, ms):", "",
+                  _row("mode", "per control step p50 / p99", "nominal p50 / p99", "OOD p50 / p99",
+                       "per chunk p50 / p99", "per call p50: " + " / ".join(stages)), _row(*["---"] * 6)]
+        for mode, m in rows:
+            pair = [f"{m[k]['p50']} / {m[k]['p99']}" if k in m else "–"
+                    for k in ("per_step_ms", "nominal", "ood", "per_chunk_ms")]
+            lines.append(_row(mode, *pair, " / ".join(str(m["per_call_ms"].get(k, {}).get("p50", "–")) for k in stages)))
+    floor, hub = d.get("floor_ms"), d.get("transport_ms_per_step", {}).get("hub", {}).get("measured", {})
+    if floor and hub.get("ood_chunk_calls_p50"):
+        calls, steps = hub["ood_chunk_calls_p50"], hub["ood_chunk_steps_p50"]
+        idle = floor.get("gap_40ms", {})
+        lines += ["", f"The floor: an empty query to an echo process on the hub (no project code) took "
+                  f"{floor['gap_0ms']['p50']} ms p50 / {floor['gap_0ms']['p99']} ms p99 back to back, and "
+                  f"{idle['p50']} / {idle['p99']} ms after a 40 ms pause, as the loop's processes pause while the "
+                  f"sim renders. An OOD chunk made {calls:g} calls, each waiting for the one before, over "
+                  f"{steps:g} control steps (medians): its transport cannot be below {calls:g} × {idle['p50']} / "
+                  f"{steps:g} = {calls * idle['p50'] / steps:.3f} ms per control step at the median, whatever the "
+                  f"services do; with one in a hundred of those empty exchanges taking {idle['p99']} ms, "
+                  f"the tail is bound higher still."]
+    return lines
 
 
 def _footprint(d: dict[str, Any]) -> tuple[list[str], list[tuple[str, str, bool | None]]]:
@@ -161,8 +199,9 @@ def _tools(d: dict[str, Any]) -> tuple[list[str], list[tuple[str, str, bool | No
 
 #: (title, file name or glob, the command that makes it, its summariser)
 SECTIONS: list[tuple[str, str, str, Callable[[dict[str, Any]], tuple[list[str], list[tuple[str, str, bool | None]]]]]] = [
-    ("The whole loop: in one process, on the hub, through zenohd", "bench-stack.json",
-     "aba bench stack --episodes 3 --out docs/results/bench-stack.json", _stack),
+    ("The whole loop: in one process, on the hub, through zenohd", "bench-stack*.json",
+     "aba bench stack --episodes 3 --out docs/results/bench-stack.json; the same with --low-latency "
+     "--out docs/results/bench-stack-low-latency.json", _stack),
     ("Memory per process", "bench-footprint.json",
      "aba bench footprint --matchers 2 --out docs/results/bench-footprint.json", _footprint),
     ("Policy inference", "bench-policy-*.json",

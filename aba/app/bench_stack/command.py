@@ -12,7 +12,12 @@ per-step latency p50/p99 by stage, the control rate of nominal and OOD chunks, C
 control step of every process, peak RSS of every process; and the transport: (b) − (a) and
 (c) − (a) per control step (p50/p99 of each side, and paired chunk by chunk when the episodes
 took the same steps). The sim and the policy are deterministic for a seed, so the modes execute
-the same chunks; ``paired`` says whether they did.
+the same chunks; ``paired`` says whether they did. That difference also holds the services'
+compute running at another speed in processes of their own, and two runs' noise; so the
+transport is also measured in the distributed loop itself (``measured``: each call's round trip
+minus the service's server timing, :mod:`aba_proto.timing`), and its floor (:mod:`.floor`: an
+empty query to an echo process on the hub). ``--low-latency`` holds the CPUs out of deep idle
+for the whole run (:mod:`aba.runtime.latency`).
 """
 
 from __future__ import annotations
