@@ -150,6 +150,7 @@ class Service:
         self.publishers: dict[str, zenoh.Publisher] = {}  # key → publisher, as declared
         self._stop = threading.Event()
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix=f"{self.name}-q")
+        self._outbox: ThreadPoolExecutor | None = None  # the background publishers' one thread, made on first use
         self.workers = workers
         self._queries_lock = threading.Lock()
         self.set_max_queued(max_queued)
@@ -308,14 +309,19 @@ class Service:
         self._declared.append(self.session.declare_subscriber(key, on_sample))
         self._key_names.append(key)
 
-    def publisher(self, spec: KeySpec, **params: str) -> Callable[[Message], None]:
+    def publisher(self, spec: KeySpec, background: bool = False, **params: str) -> Callable[..., None]:
         """A function that publishes messages on ``spec``'s key, with the entry's delivery policy:
         ``block`` for a stream a consumer waits for sample by sample (the sim's observations) — a
         full transmission queue delays it instead of dropping it; ``drop`` (Zenoh's default for
         puts, which drops a sample it cannot queue within 1 ms) for monitors, which only want the
         newest. A controller waiting for a dropped observation would wait out its timeout.
         ``publish(msg, started)`` attaches the server timing (:mod:`aba_proto.timing`) of work that
-        began at ``started`` (``time.perf_counter()``)."""
+        began at ``started`` (``time.perf_counter()``; the encoding counts as work).
+
+        ``background``: the caller encodes, and the put itself runs on the service's one outbox
+        thread, in order with every other background put (whatever the key), so a loop that
+        publishes as it goes (the sim's steps) does not wait for Zenoh between its iterations;
+        :meth:`close` sends what is queued before the session closes."""
         assert self.session is not None
         key = self._key(spec, "publisher", params)
         cc = zenoh.CongestionControl.BLOCK if spec.delivery == "block" else zenoh.CongestionControl.DROP
@@ -329,12 +335,26 @@ class Service:
             if not isinstance(msg, kinds):
                 raise TypeError(f"{key} carries {', '.join(m.TYPE for m in kinds)}, not {type(msg).__name__}")
             payload = msg.encode()
-            if started is None:
-                pub.put(payload)
-            else:  # the work on msg began at ``started`` (time.perf_counter()): its server timing goes along
-                pub.put(payload, attachment=pack_service_time(time.perf_counter() - started))
+            # the work on msg began at ``started`` (time.perf_counter()): its server timing goes along
+            attachment = None if started is None else pack_service_time(time.perf_counter() - started)
+            if background:
+                self._outbox_pool().submit(self._put, pub, key, payload, attachment)
+            else:
+                pub.put(payload, attachment=attachment)
 
         return publish
+
+    def _outbox_pool(self) -> ThreadPoolExecutor:
+        with self._queries_lock:
+            if self._outbox is None:
+                self._outbox = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"{self.name}-outbox")
+            return self._outbox
+
+    def _put(self, pub: zenoh.Publisher, key: str, payload: bytes, attachment: bytes | None) -> None:
+        try:
+            pub.put(payload, attachment=attachment)
+        except Exception:  # the session closing under it, or Zenoh refusing: logged, the service goes on
+            self.log.exception("publishing on %s failed", key)
 
     # ------------------------------------------------------------------ lifecycle
     def status(self) -> ServiceStatus:
@@ -370,6 +390,8 @@ class Service:
         try:
             self.teardown()
         finally:
+            if self._outbox is not None:  # what was published goes out before the publishers go
+                self._outbox.shutdown(wait=True)
             if getattr(self, "_token", None) is not None:
                 self._token.undeclare()
             for d in self._declared:

@@ -90,8 +90,10 @@ class SimService(Service):
         self._pending = threading.Semaphore(MAX_PENDING_CHUNKS)
 
     def setup(self) -> None:
-        self._publish_obs = self.publisher(SPEC.sim_obs)
-        self._publish_episode = self.publisher(SPEC.sim_episode)
+        # the steps publish as they go, the puts on the outbox thread in order (the summary after the
+        # last observation): the next step does not wait for Zenoh
+        self._publish_obs = self.publisher(SPEC.sim_obs, background=True)
+        self._publish_episode = self.publisher(SPEC.sim_episode, background=True)
         self.queryable(SPEC.sim_reset, self._on_reset)
         self.subscriber(SPEC.sim_action, self._on_action)
 
