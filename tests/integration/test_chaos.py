@@ -20,7 +20,8 @@ def test_aba_chaos_measures_faults_fuzz_and_load(tmp_path: Path) -> None:
            "--faults", "3", "--every", "3", "--max-minutes", "8", "--fuzz-per-key", "40", "--load", "1,2",
            "--load-seconds", "4", "--episode", "sweep-trash/doritos/aba", "--checkpoints", str(ROOT / "checkpoints"),
            "--cpus", "0,1"]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    # --max-minutes 8 bounds the run; inside pytest's 600 s per test (pyproject), so this bound is the one that fires
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=560)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     doc = json.loads((out / "chaos.json").read_text())
 

@@ -76,10 +76,14 @@ class Deployment:
         return {s["instance"]: s for s in json.loads(out.stdout)["services"] if s["alive"]}
 
     def wait_live(self, instances: set[str], timeout: float, present: bool = True) -> dict[str, dict]:
+        """Until every one of ``instances`` is live and has answered its status (its row has a pid:
+        a token can be back before the status query gets through), or (``present=False``) none is
+        live; the rows then."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             live = self.live()
-            if (instances <= set(live)) if present else not (instances & set(live)):
+            answered = {i for i, row in live.items() if row.get("pid") is not None}
+            if (instances <= answered) if present else not (instances & set(live)):
                 return live
             time.sleep(1.0)
         pytest.fail(f"not within {timeout:.0f} s: {sorted(instances)} {'live' if present else 'gone'} "
