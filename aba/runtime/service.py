@@ -150,7 +150,8 @@ class Service:
         self.publishers: dict[str, zenoh.Publisher] = {}  # key → publisher, as declared
         self._stop = threading.Event()
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix=f"{self.name}-q")
-        self._outbox: ThreadPoolExecutor | None = None  # the background publishers' one thread, made on first use
+        # the background publishers' one thread (started on the first put)
+        self._outbox = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"{self.name}-outbox")
         self.workers = workers
         self._queries_lock = threading.Lock()
         self.set_max_queued(max_queued)
@@ -338,17 +339,11 @@ class Service:
             # the work on msg began at ``started`` (time.perf_counter()): its server timing goes along
             attachment = None if started is None else pack_service_time(time.perf_counter() - started)
             if background:
-                self._outbox_pool().submit(self._put, pub, key, payload, attachment)
+                self._outbox.submit(self._put, pub, key, payload, attachment)
             else:
                 pub.put(payload, attachment=attachment)
 
         return publish
-
-    def _outbox_pool(self) -> ThreadPoolExecutor:
-        with self._queries_lock:
-            if self._outbox is None:
-                self._outbox = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"{self.name}-outbox")
-            return self._outbox
 
     def _put(self, pub: zenoh.Publisher, key: str, payload: bytes, attachment: bytes | None) -> None:
         try:
@@ -390,8 +385,7 @@ class Service:
         try:
             self.teardown()
         finally:
-            if self._outbox is not None:  # what was published goes out before the publishers go
-                self._outbox.shutdown(wait=True)
+            self._outbox.shutdown(wait=True)  # what was published goes out before the publishers go
             if getattr(self, "_token", None) is not None:
                 self._token.undeclare()
             for d in self._declared:

@@ -39,6 +39,7 @@ import typer
 from ..bench_aba.machine import process_cpu_s as cpu_s
 from ..bench_footprint import memory_of
 from .timing import STAGES, Chunk, ChunkLog
+from .timing import pct as _pct
 
 
 def _episode(session: Any, keys: Any, ep: dict, log: ChunkLog, pool: Any, clients: Any) -> dict:
@@ -171,10 +172,6 @@ class _Distributed(_Mode):
         self.peak = {name: memory_of(pid)["peak_rss_mb"] for name, pid in self.pids.items() if name != "controller (this process)"}
 
 
-def _pct(values: Any, q: float) -> float:
-    return round(float(np.percentile(np.asarray(values, dtype=np.float64), q)), 3)
-
-
 def _per_step(per_step: list[float], steps: list[int]) -> dict[str, float]:
     """p50/p99 over control steps: each step carries its chunk's value (a 1-step chunk weighs one
     step, an 8-step chunk eight)."""
@@ -197,10 +194,10 @@ def measured_transport(dist: dict[str, Any]) -> dict[str, Any]:
     out["per_step_ms_over_chunks"] = {"p50": _pct(per_step, 50), "p99": _pct(per_step, 99)}
     out["per_chunk_ms"] = {"p50": _pct([c.transport_ms for c in timed], 50),
                            "p99": _pct([c.transport_ms for c in timed], 99)}
-    for kind, sub in (("nominal", [c for c in timed if not c.ood]), ("ood", [c for c in timed if c.ood])):
+    ood = [c for c in timed if c.ood]
+    for kind, sub in (("nominal", [c for c in timed if not c.ood]), ("ood", ood)):
         if sub:
             out[kind] = _per_step([c.transport_ms / max(c.steps, 1) for c in sub], [c.steps for c in sub])  # type: ignore[operator]
-    ood = [c for c in timed if c.ood]
     if ood:  # how many dependent exchanges an OOD chunk makes, over how many control steps
         out["ood_chunk_calls_p50"] = float(np.median([c.calls for c in ood]))
         out["ood_chunk_steps_p50"] = float(np.median([c.steps for c in ood]))
@@ -226,16 +223,14 @@ def transport(dist: dict[str, Any], inproc: dict[str, Any]) -> dict[str, Any]:
     if paired:
         whole = [sum(y["ms"].values()) - sum(x["ms"].values()) for x, y in zip(ca, cb, strict=True)]
         diff = [w / max(x["steps"], 1) for w, x in zip(whole, ca, strict=True)]
-        out["paired_per_step_ms"] = {"p50": round(float(np.percentile(diff, 50)), 3),
-                                     "p99": round(float(np.percentile(diff, 99)), 3)}
+        out["paired_per_step_ms"] = {"p50": _pct(diff, 50), "p99": _pct(diff, 99)}
         out["paired_per_control_step_ms"] = _per_step(diff, [x["steps"] for x in ca])
         # the services' own time in the distributed loop minus the same work in one process, per chunk
-        own = [sum(Chunk(**y).service_ms.values()) - sum(x["ms"].values()) for x, y in zip(ca, cb, strict=True)
-               if Chunk(**y).transport_ms is not None]
+        own = [sum(y.service_ms.values()) - sum(x["ms"].values())
+               for x, y in zip(ca, (Chunk(**c) for c in cb), strict=True) if y.transport_ms is not None]
         if own:
             out["service_vs_inproc_per_chunk_ms"] = {"p50": _pct(own, 50), "p99": _pct(own, 99)}
-        out["paired_per_chunk_ms"] = {"p50": round(float(np.percentile(whole, 50)), 3),  # not divided by its steps
-                                      "p99": round(float(np.percentile(whole, 99)), 3)}
+        out["paired_per_chunk_ms"] = {"p50": _pct(whole, 50), "p99": _pct(whole, 99)}  # not divided by its steps
         # where the tail comes from: the chunks that differ most per step, stage by stage
         worst = sorted(range(len(diff)), key=lambda i: diff[i], reverse=True)[:5]
         out["worst_chunks"] = [{"chunk": i, "steps": ca[i]["steps"], "ood": ca[i]["ood"], "per_step_ms": round(diff[i], 3),
@@ -252,15 +247,8 @@ def run(checkpoints: Path, task: str, nominal: str, ood: str, episodes: int, see
     on each mode first, not counted (off only for a smoke test). ``low_latency``: hold the CPUs
     out of deep idle throughout (:mod:`aba.runtime.latency`; every mode alike). With the hub, the
     transport's floor is measured after the episodes (:mod:`.floor`, ``floor_queries`` per pause)."""
-    from aba.runtime.latency import CpuLatencyHold
-
-    with CpuLatencyHold() if low_latency else contextlib.nullcontext():
-        return _run(checkpoints, task, nominal, ood, episodes, seed, modes, warmup, low_latency, floor_queries)
-
-
-def _run(checkpoints: Path, task: str, nominal: str, ood: str, episodes: int, seed: int, modes: tuple[str, ...],
-         warmup: bool, low_latency: bool, floor_queries: int) -> dict[str, Any]:
     from aba.domain.seeds import split_of
+    from aba.runtime.latency import CpuLatencyHold
     from aba.runtime.transport import free_port
     from aba.runtime.zenohd import ZENOHD_VERSION, deploy_overrides, find_zenohd, zenohd_argv
 
@@ -277,6 +265,8 @@ def _run(checkpoints: Path, task: str, nominal: str, ood: str, episodes: int, se
                            "plan": plan, "split": split_of(seed), "low_latency": low_latency, "modes": {}}
     runners: dict[str, _Mode] = {}
     with contextlib.ExitStack() as stack:
+        if low_latency:
+            stack.enter_context(CpuLatencyHold())
         if "inproc" in modes:
             runners["inproc"] = _InProcess(checkpoints, [task])
             stack.callback(runners["inproc"].close)

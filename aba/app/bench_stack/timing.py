@@ -38,7 +38,7 @@ class Chunk:
     ms: dict[str, float] = field(default_factory=dict)
     steps: int = 0
     ood: bool = False
-    #: per stage, the services' own time (ms) where every call of the stage carried a server timing
+    #: per stage, the services' own time (ms) summed over the stage's calls that carried a server timing
     service_ms: dict[str, float] = field(default_factory=dict)
     #: stages with a call that carried no server timing
     untimed: list[str] = field(default_factory=list)
@@ -53,7 +53,7 @@ class Chunk:
     def transport_ms(self) -> float | None:
         """The chunk's round trips minus the services' own time (ms); None unless every stage
         carried server timings (the in-process twin's never do)."""
-        if self.untimed or set(self.service_ms) != set(self.ms):
+        if self.untimed:
             return None
         return float(sum(self.ms[s] - self.service_ms[s] for s in self.ms))
 
@@ -113,10 +113,13 @@ class ChunkLog:
         return out
 
 
+def pct(values: Any, q: float) -> float:
+    """The ``q``-th percentile of ``values``, rounded to 3 decimals."""
+    return round(float(np.percentile(np.asarray(values, dtype=np.float64), q)), 3)
+
+
 def _pcts(values: list[float]) -> dict[str, float]:
-    a = np.asarray(values, dtype=np.float64)
-    return {"p50": round(float(np.percentile(a, 50)), 3), "p99": round(float(np.percentile(a, 99)), 3),
-            "mean": round(float(a.mean()), 3)}
+    return {"p50": pct(values, 50), "p99": pct(values, 99), "mean": round(float(np.mean(values)), 3)}
 
 
 class _Timed:
