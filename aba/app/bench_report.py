@@ -119,6 +119,18 @@ def _measured_transport(d: dict[str, Any]) -> list[str]:
                   f"{steps:g} = {calls * idle['p50'] / steps:.3f} ms per control step at the median, whatever the "
                   f"services do; with one in a hundred of those empty exchanges taking {idle['p99']} ms, "
                   f"the tail is bound higher still."]
+    chain = d.get("floor_chain_ms")
+    if chain and hub.get("ood_chunk_calls_p50"):
+        steps, idle = hub["ood_chunk_steps_p50"], chain["gap_40ms"]
+        lines += ["", f"{chain['legs']} exchanges as hand-offs: an empty put passed on through "
+                  f"{chain['legs'] - 1} relay processes and back to the sender ({chain['legs']} one-way legs, each "
+                  f"through the hub) took {chain['gap_0ms']['p50']} / {chain['gap_0ms']['p99']} ms back to back and "
+                  f"{idle['p50']} / {idle['p99']} ms after the 40 ms pause: a loop in which each service sends its "
+                  f"result on to the next (the sim's observation to the policy, its embedding to the detector, the "
+                  f"verdict to the matcher, ẑ to the policy, the plan to the sim) could carry as little as "
+                  f"{idle['p50']} / {steps:g} = {idle['p50'] / steps:.3f} ms per control step at the median and "
+                  f"{idle['p99'] / steps:.3f} ms at p99 over an OOD chunk; the controller's queries, one round trip "
+                  f"each, cannot."]
     return lines
 
 

@@ -30,3 +30,8 @@ def test_the_twin_and_the_services_run_the_same_loop() -> None:
     assert {"sim-0", "policy-0", "detector-0", "matcher-0", "expert-0"} <= set(hub["cpu_s_per_step"])
     assert set(hub["peak_rss_mb"]) >= {"sim-0", "policy-0", "matcher-0"}
     assert inproc["peak_rss_mb"]["everything (one process)"] > 0
+    # the floors: an empty round trip to an echo process and an empty put handed on through the
+    # relays and back (every one of them came back, in order, or the run would have failed)
+    assert set(doc["floor_ms"]) == {"gap_0ms", "gap_40ms"} and doc["floor_ms"]["gap_40ms"]["n"] == 200
+    chain = doc["floor_chain_ms"]
+    assert chain["legs"] == 5 and chain["gap_40ms"]["n"] == 200 and chain["gap_40ms"]["p50"] > 0

@@ -16,7 +16,8 @@ the same chunks; ``paired`` says whether they did. That difference also holds th
 compute running at another speed in processes of their own, and two runs' noise; so the
 transport is also measured in the distributed loop itself (``measured``: each call's round trip
 minus the service's server timing, :mod:`aba_proto.timing`), and its floor (:mod:`.floor`: an
-empty query to an echo process on the hub). ``--low-latency`` holds the CPUs out of deep idle
+empty query to an echo process on the hub, and an empty put handed on through relay processes,
+the floor of a loop whose services hand their results on). ``--low-latency`` holds the CPUs out of deep idle
 for the whole run (:mod:`aba.runtime.latency`).
 """
 
@@ -296,11 +297,14 @@ def run(checkpoints: Path, task: str, nominal: str, ood: str, episodes: int, see
                 runners[name].episode(ep)
         hub = runners.get("hub")
         if isinstance(hub, _Distributed) and floor_queries > 0:
-            from .floor import Echo, round_trips
+            from .floor import CHAIN_LEGS, Echo, chain_trips, relays, round_trips
 
             key = f"{hub.keys.root}/bench/echo"
             with Echo(hub.endpoint, key):
                 doc["floor_ms"] = round_trips(hub.session, key, n=floor_queries)
+            with relays(hub.endpoint, f"{hub.keys.root}/bench/chain", CHAIN_LEGS) as (first, last):
+                doc["floor_chain_ms"] = {"legs": CHAIN_LEGS,
+                                         **chain_trips(hub.session, first, last, n=floor_queries)}
     for name, runner in runners.items():
         doc["modes"][name] = runner.result()
     base = doc["modes"].get("inproc")

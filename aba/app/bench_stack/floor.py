@@ -1,58 +1,77 @@
-"""The floor under the loop's transport: an empty query to another process on the same hub,
-answered at once on Zenoh's callback thread — no project code, no payload, no work.
+"""The floor under the loop's transport: exchanges with other processes on the same hub that
+run no project code, carry no payload and do no work.
 
-Measured back to back and after an idle pause like the loop's (the controller waits while the
-sim renders a chunk, then its queries wake processes that slept meanwhile). A loop whose chunk
-makes N dependent exchanges over S control steps cannot carry less transport than
-N × (this round trip) / S per control step, whatever its services do.
+Two shapes, each measured back to back and after an idle pause like the loop's (the controller
+waits while the sim renders a chunk, then its queries wake processes that slept meanwhile):
 
-``python -m aba.app.bench_stack.floor ENDPOINT KEY``: the echo process (one line ``ready`` on
-stdout once it answers; it ends when its stdin closes).
+* **round trip** — an empty query to an echo process, answered at once on Zenoh's callback
+  thread. A loop whose chunk makes N dependent exchanges over S control steps cannot carry less
+  transport than N × (this round trip) / S per control step, whatever its services do.
+* **chain** — an empty put handed on by relay processes, each putting it on to the next key as
+  it arrives, until it is back with the sender: the floor of a dataflow in which each service sends
+  its result on to the next one (the sim's observation to the policy, its embedding to the
+  detector, …) instead of back to the controller. L hand-offs cost about L one-way legs where the
+  controller's queries cost L round trips.
+
+``python -m aba.app.bench_stack.floor ENDPOINT echo KEY`` / ``… ENDPOINT relay IN OUT``: the
+helper processes (one line ``ready`` on stdout once declared; they end when their stdin closes).
 """
 
 from __future__ import annotations
 
+import contextlib
+import queue
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 
-#: idle pauses before each query (s): none, and about one nominal chunk of sim steps
+#: idle pauses before each exchange (s): none, and about one nominal chunk of sim steps
 GAPS_S = (0.0, 0.04)
+#: one-way legs of the chain: an OOD chunk's five exchanges (sim → policy → detector → matcher →
+#: policy → sim) as hand-offs
+CHAIN_LEGS = 5
 
 
-def serve(endpoint: str, key: str) -> None:
-    """The echo side: answer every query on ``key`` with an empty reply until stdin closes."""
+def serve(endpoint: str, role: str, keys: Sequence[str]) -> None:
+    """A helper: ``echo KEY`` answers every query on KEY with an empty reply; ``relay IN OUT``
+    puts every sample it gets on IN on to OUT, unchanged. Until stdin closes."""
     from aba.runtime.transport import client_config, open_session
 
     session = open_session(client_config(endpoint))
+    if role == "echo":
+        def answer(query: Any) -> None:
+            with query:
+                query.reply(query.key_expr, b"")
 
-    def answer(query: Any) -> None:
-        with query:
-            query.reply(query.key_expr, b"")
-
-    queryable = session.declare_queryable(key, answer)
+        declared = session.declare_queryable(keys[0], answer)
+    elif role == "relay":
+        out = session.declare_publisher(keys[1])
+        declared = session.declare_subscriber(keys[0], lambda sample: out.put(sample.payload))
+    else:
+        raise SystemExit(f"unknown role {role!r}: echo or relay")
     sys.stdout.write("ready\n")
     sys.stdout.flush()
     sys.stdin.read()
-    queryable.undeclare()
+    declared.undeclare()
     session.close()
 
 
-class Echo:
-    """The echo process, started on ``endpoint`` (a context manager: ended on exit, by its pid)."""
+class Helper:
+    """One helper process on ``endpoint`` (a context manager: ended on exit, by its pid)."""
 
-    def __init__(self, endpoint: str, key: str) -> None:
-        self.key = key
-        self.proc = subprocess.Popen([sys.executable, "-m", "aba.app.bench_stack.floor", endpoint, key],
+    def __init__(self, endpoint: str, role: str, *keys: str) -> None:
+        self.keys = keys
+        self.proc = subprocess.Popen([sys.executable, "-m", "aba.app.bench_stack.floor", endpoint, role, *keys],
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         assert self.proc.stdout is not None
         if self.proc.stdout.readline().strip() != "ready":
-            raise RuntimeError(f"the echo process ended (exit {self.proc.wait(30)}); see its stderr above")
+            raise RuntimeError(f"the {role} process ended (exit {self.proc.wait(30)}); see its stderr above")
 
-    def __enter__(self) -> Echo:
+    def __enter__(self) -> Helper:
         return self
 
     def __exit__(self, *_exc: object) -> None:
@@ -65,15 +84,26 @@ class Echo:
                 self.proc.wait(10)
 
 
-def round_trips(session: Any, key: str, n: int = 200, gaps: tuple[float, ...] = GAPS_S,
-                warmup: int = 10) -> dict[str, dict[str, float]]:
-    """Round trips (ms) of an empty query on ``key``: p50/p99 over ``n`` after ``warmup``, per idle
-    pause before each query (``"gap_<ms>ms"``)."""
-    deadline = time.monotonic() + 10.0  # "ready" can come before the hub has the queryable's declaration
-    while not [r for r in session.get(key, timeout=1.0) if r.ok is not None]:
-        if time.monotonic() > deadline:
-            raise RuntimeError(f"the echo on {key} did not answer within 10 s")
-        time.sleep(0.05)
+class Echo(Helper):
+    """The echo process: answers every query on ``key``."""
+
+    def __init__(self, endpoint: str, key: str) -> None:
+        super().__init__(endpoint, "echo", key)
+
+
+@contextlib.contextmanager
+def relays(endpoint: str, root: str, legs: int = CHAIN_LEGS) -> Any:
+    """``legs - 1`` relay processes handing a put on from ``<root>/0`` to ``<root>/<legs - 1>``;
+    yields the first and the last key (the sender puts on one, listens on the other)."""
+    with contextlib.ExitStack() as stack:
+        for i in range(legs - 1):
+            stack.enter_context(Helper(endpoint, "relay", f"{root}/{i}", f"{root}/{i + 1}"))
+        yield f"{root}/0", f"{root}/{legs - 1}"
+
+
+def _timed(exchange: Callable[[], bool], n: int, gaps: tuple[float, ...], warmup: int,
+           what: str) -> dict[str, dict[str, float]]:
+    """p50/p99 (ms) over ``n`` exchanges after ``warmup``, per idle pause before each."""
     out = {}
     for gap in gaps:
         times = []
@@ -81,10 +111,10 @@ def round_trips(session: Any, key: str, n: int = 200, gaps: tuple[float, ...] = 
             if gap:
                 time.sleep(gap)
             t0 = time.perf_counter()
-            got = [r for r in session.get(key, timeout=5.0) if r.ok is not None]
+            ok = exchange()
             ms = (time.perf_counter() - t0) * 1e3
-            if not got:
-                raise RuntimeError(f"the echo on {key} did not answer")
+            if not ok:
+                raise RuntimeError(f"{what} did not answer")
             if i >= warmup:
                 times.append(ms)
         a = np.asarray(times)
@@ -93,5 +123,54 @@ def round_trips(session: Any, key: str, n: int = 200, gaps: tuple[float, ...] = 
     return out
 
 
+def _until(first: Callable[[], bool], what: str, bound_s: float = 10.0) -> None:
+    """Retry ``first`` until it succeeds: "ready" can come before the hub has a helper's declarations."""
+    deadline = time.monotonic() + bound_s
+    while not first():
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"{what} did not answer within {bound_s:g} s")
+        time.sleep(0.05)
+
+
+def round_trips(session: Any, key: str, n: int = 200, gaps: tuple[float, ...] = GAPS_S,
+                warmup: int = 10) -> dict[str, dict[str, float]]:
+    """Round trips (ms) of an empty query on ``key``: p50/p99 over ``n`` after ``warmup``, per idle
+    pause before each query (``"gap_<ms>ms"``)."""
+    _until(lambda: bool([r for r in session.get(key, timeout=1.0) if r.ok is not None]), f"the echo on {key}")
+    return _timed(lambda: bool([r for r in session.get(key, timeout=5.0) if r.ok is not None]), n, gaps, warmup,
+                  f"the echo on {key}")
+
+
+def chain_trips(session: Any, first: str, last: str, n: int = 200, gaps: tuple[float, ...] = GAPS_S,
+                warmup: int = 10) -> dict[str, dict[str, float]]:
+    """Times (ms) from a put on ``first`` until the relays have handed it back on ``last``: p50/p99
+    over ``n`` after ``warmup``, per idle pause before each put. Each put carries its sequence
+    number; one that is overtaken or lost fails the measurement (a 5 s bound)."""
+    back: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+    sub = session.declare_subscriber(last, lambda sample: back.put(sample.payload.to_bytes()))
+    pub = session.declare_publisher(first)
+    seq = [0]
+
+    def once(timeout: float) -> bool:
+        seq[0] += 1
+        tag = seq[0].to_bytes(8, "little")
+        pub.put(tag)
+        deadline = time.monotonic() + timeout
+        while (left := deadline - time.monotonic()) > 0:
+            try:
+                if back.get(timeout=left) == tag:
+                    return True
+            except queue.Empty:
+                break
+        return False
+
+    try:
+        _until(lambda: once(0.2), f"the relay chain {first} → {last}")
+        return _timed(lambda: once(5.0), n, gaps, warmup, f"the relay chain {first} → {last}")
+    finally:
+        sub.undeclare()
+        pub.undeclare()
+
+
 if __name__ == "__main__":
-    serve(sys.argv[1], sys.argv[2])
+    serve(sys.argv[1], sys.argv[2], sys.argv[3:])
