@@ -23,7 +23,7 @@ def test_cli_through_the_services_and_the_pool(tmp_path: Path) -> None:
     argv = ["bench", "aba", "--task", "sweep-trash", "--backend", "sim", "--checkpoints", str(CKPT),
             "--detector-queries", "10", "--detector-service-queries", "5", "--queries", "2", "--service-queries", "2",
             "--seeds", "1", "--stride", "20", "--pool-task", "sweep-trash", "--pool-backend", "sim",
-            "--pool-requests", "6", "--pool-threads", "2", "--pool-repeats", "3", "--quiet", "--out", str(out)]
+            "--pool-requests", "30", "--pool-threads", "2", "--pool-repeats", "3", "--quiet", "--out", str(out)]
     r = CliRunner().invoke(bench_cli(), argv)
     assert r.exit_code == 0, r.output
     rep = json.loads(out.read_text())
@@ -35,12 +35,15 @@ def test_cli_through_the_services_and_the_pool(tmp_path: Path) -> None:
     pool = rep["pool"]["backends"]["sim"]
     for n in ("1", "2"):
         p = pool[n]
-        assert p["workers"] == int(n) and p["completed"] == 6 and p["errors"] == 0 and p["requests_per_s"] > 0
-        assert sum(p["served_per_worker"].values()) == 6
+        assert p["workers"] == int(n) and p["completed"] == 30 and p["errors"] == 0 and p["requests_per_s"] > 0
+        assert sum(p["served_per_worker"].values()) == 30
         assert p["cpu"]["wall_s"] > 0 and set(p["cpu"]["processes_cores"]) >= {f"matcher-{i}" for i in range(int(n))}
-        # per thread ('<tid> <name>') of every matcher worker, the idle one's too
+        # per thread ('<tid> <name>') of every matcher worker, the idle one's too; a worker that served
+        # a third of the requests shows a busy thread (CPU time is counted in 10 ms clock ticks: 6
+        # requests in a 30 ms window could round a worker's threads to 0)
         threads = p["cpu"]["worker_threads_cores"]
-        assert set(threads) == {"matcher-0", "matcher-1"} and threads["matcher-0"]
+        assert set(threads) == {"matcher-0", "matcher-1"}
+        assert all(threads[w] for w, k in p["served_per_worker"].items() if k >= 10), (p["served_per_worker"], threads)
         assert all(re.fullmatch(r"\d+ .+", t) and c >= 0.005 for d in threads.values() for t, c in d.items())
     assert len(pool["2"]["served_per_worker"]) == 2  # both workers served
     assert pool["ratio"] > 0 and "pool/sim/ratio_2_over_1" in rep["targets"]
