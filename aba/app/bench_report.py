@@ -120,7 +120,7 @@ def _measured_transport(d: dict[str, Any]) -> list[str]:
                   f"services do; with one in a hundred of those empty exchanges taking {idle['p99']} ms, "
                   f"the tail is bound higher still."]
     chain = d.get("floor_chain_ms")
-    if chain and hub.get("ood_chunk_calls_p50"):
+    if chain and hub.get("ood_chunk_steps_p50"):
         steps, idle = hub["ood_chunk_steps_p50"], chain["gap_40ms"]
         lines += ["", f"{chain['legs']} exchanges as hand-offs: an empty put passed on through "
                   f"{chain['legs'] - 1} relay processes and back to the sender ({chain['legs']} one-way legs, each "

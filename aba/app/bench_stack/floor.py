@@ -20,11 +20,12 @@ helper processes (one line ``ready`` on stdout once declared; they end when thei
 from __future__ import annotations
 
 import contextlib
+import itertools
 import queue
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -64,7 +65,6 @@ class Helper:
     """One helper process on ``endpoint`` (a context manager: ended on exit, by its pid)."""
 
     def __init__(self, endpoint: str, role: str, *keys: str) -> None:
-        self.keys = keys
         self.proc = subprocess.Popen([sys.executable, "-m", "aba.app.bench_stack.floor", endpoint, role, *keys],
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         assert self.proc.stdout is not None
@@ -92,7 +92,7 @@ class Echo(Helper):
 
 
 @contextlib.contextmanager
-def relays(endpoint: str, root: str, legs: int = CHAIN_LEGS) -> Any:
+def relays(endpoint: str, root: str, legs: int = CHAIN_LEGS) -> Iterator[tuple[str, str]]:
     """``legs - 1`` relay processes handing a put on from ``<root>/0`` to ``<root>/<legs - 1>``;
     yields the first and the last key (the sender puts on one, listens on the other)."""
     with contextlib.ExitStack() as stack:
@@ -149,11 +149,10 @@ def chain_trips(session: Any, first: str, last: str, n: int = 200, gaps: tuple[f
     back: queue.SimpleQueue[bytes] = queue.SimpleQueue()
     sub = session.declare_subscriber(last, lambda sample: back.put(sample.payload.to_bytes()))
     pub = session.declare_publisher(first)
-    seq = [0]
+    seq = itertools.count(1)
 
     def once(timeout: float) -> bool:
-        seq[0] += 1
-        tag = seq[0].to_bytes(8, "little")
+        tag = next(seq).to_bytes(8, "little")
         pub.put(tag)
         deadline = time.monotonic() + timeout
         while (left := deadline - time.monotonic()) > 0:
