@@ -8,6 +8,7 @@ other versions. Which key carries which message: :mod:`aba_proto.keys` and ``pro
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -18,6 +19,8 @@ from .spaces import ACTION_DIM, PROPRIO_DIM
 
 _IMAGE = ("uint8",)
 MATCH_METHODS = ("aba", "policy-embed", "dino-embed")
+#: one plain key chunk (what aba_proto.keys.check_chunk accepts): ids that become part of a key
+_KEY_CHUNK = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_\-]{0,62}$")
 
 
 def _require(cond: bool, what: str) -> None:
@@ -376,3 +379,72 @@ class ActReply(Message):
     execute_start: int = 0
     execute_len: int = 8
     latency_ms: float = 0.0
+
+
+# ---------------------------------------------------------------------------- the hand-off loop
+#: the hops of a hand-off chain, by what runs them: ``match`` a matcher worker, ``act`` and
+#: ``encode`` the policy, ``execute`` the sim, ``score`` the detector
+HOPS = ("match", "act", "execute", "encode", "score")
+
+
+@register
+@dataclass(frozen=True, eq=False)
+class Handoff(Message):
+    """One chunk of the hand-off loop (``aba.app.handoff``), handed from service to service along
+    ``route`` instead of each service answering the controller; the last hop (or one that fails,
+    or the sim when the episode ends) puts it on ``loop/<reply_to>/result``.
+
+    Each hop reads what the hops before it wrote and writes its own part: ``match`` runs
+    ``match`` (a MatchRequest) on worker ``matcher`` → ``match_reply``, and ``z`` becomes its ẑ
+    (To, D) (with ``current_proprio``, z's own proprioception spliced in), unless the reply's mode
+    entropy is above ``stop_above_entropy``: then the chain goes back to the controller (which asks
+    the expert) with the rest of ``route`` left and ``stopped`` saying why; ``act`` plans from ``z`` (To, D) with noise
+    ``seed`` → ``plan`` and ``chunk`` (its first ``n_execute`` executable rows; 0: all the
+    policy's Ta), from control step ``step``; ``execute`` runs ``chunk`` (observations published on
+    ``sim/obs`` as ever) → ``observations``, the last ``history`` (To) of them, oldest first (the
+    chain ends with ``done`` when the episode does); ``encode`` → ``z`` of those (To, D), and
+    drops them; ``score`` → ``verdict`` on z's last row. ``service_us``: each hop's own time (µs:
+    decode, work, encode), so that the controller can tell the transport from the work."""
+
+    TYPE: ClassVar[str] = "Handoff"
+    VERSION: ClassVar[int] = 1
+    chain_id: str
+    episode_id: str
+    task: str
+    reply_to: str
+    route: list[str]
+    step: int
+    seed: int = 0
+    n_execute: int = 0
+    source: str = ""
+    history: int = 2
+    matcher: str = ""
+    stop_above_entropy: float | None = None
+    current_proprio: bool = False
+    match: MatchRequest | None = None
+    z: np.ndarray | None = array("float32", (None, None), default=None)
+    match_reply: MatchReply | None = None
+    plan: ActReply | None = None
+    chunk: ActionChunk | None = None
+    observations: list[Observation] = field(default_factory=list)
+    verdict: OODVerdict | None = None
+    done: bool = False
+    service_us: dict[str, int] = field(default_factory=dict)
+    stopped: str = ""
+    error: ErrorReply | None = None
+    failed_hop: str = ""
+
+    def __post_init__(self) -> None:
+        bad = [h for h in self.route if h not in HOPS]
+        _require(not bad, f"route: unknown hop(s) {bad}; hops are {', '.join(HOPS)}")
+        _require(self.step >= 0 and self.history >= 1 and self.n_execute >= 0,
+                 "step, n_execute must be >= 0 and history >= 1")
+        _require(_KEY_CHUNK.match(self.reply_to) is not None and (not self.matcher or _KEY_CHUNK.match(self.matcher)),
+                 "reply_to and matcher must be key chunks (1-63 characters of [A-Za-z0-9_-])")
+        _require(not self.route or self.route[0] != "match" or (self.match is not None and bool(self.matcher)),
+                 "a match hop needs the MatchRequest and the matcher worker's id")
+
+    @property
+    def next_hop(self) -> str:
+        """The hop to run next ("" when the chain is back with the controller)."""
+        return self.route[0] if self.route else ""

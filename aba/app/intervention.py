@@ -52,20 +52,32 @@ class Intervention:
         self.retries0, self.recovery0 = pool.retries, getattr(pool, "recovery_s", 0.0)
         self.recovery_s = 0.0  # the pool's seconds recovering during this episode (set by finish)
 
-    def _match(self, obs: Observation, z: np.ndarray, text: str, retrieval: str | None = None) -> MatchReply:
+    def request(self, obs: Observation, z: np.ndarray, text: str, retrieval: str | None = None) -> MatchRequest:
+        """The MatchRequest of one OOD step: ``obs``, its z (D,), the description ``text``."""
         self._n += 1
         retrieval = retrieval or self.method.retrieval
-        req = MatchRequest(f"{self.episode_id}-{self._n}", self.episode_id, obs.step, self.task, text or "pass",
-                           proprio=np.asarray(obs.proprio, np.float32), images=obs.images,
-                           segmentation=obs.segmentation if self.backend == "sim" else None,
-                           top_m=self.config.top_m, backend=self.backend, method=retrieval,
-                           z=np.asarray(z, np.float32) if retrieval == "policy-embed" else None)
-        t0 = time.perf_counter()
-        reply = self.pool.match(req)
-        self.match_ms.append((time.perf_counter() - t0) * 1e3)
+        return MatchRequest(f"{self.episode_id}-{self._n}", self.episode_id, obs.step, self.task, text or "pass",
+                            proprio=np.asarray(obs.proprio, np.float32), images=obs.images,
+                            segmentation=obs.segmentation if self.backend == "sim" else None,
+                            top_m=self.config.top_m, backend=self.backend, method=retrieval,
+                            z=np.asarray(z, np.float32) if retrieval == "policy-embed" else None)
+
+    def first_text(self) -> str:
+        """The description the first match of an OOD step is made with."""
+        return self.description if self.method.asks_expert else "pass"
+
+    def matched(self, reply: MatchReply, ms: float) -> MatchReply:
+        """Count a match's reply (``ms``: how long it took) in the record."""
+        self.match_ms.append(ms)
         if reply.relaxed:
             self.rec.relaxed_matches += 1
         return reply
+
+    def _match(self, obs: Observation, z: np.ndarray, text: str, retrieval: str | None = None) -> MatchReply:
+        req = self.request(obs, z, text, retrieval)
+        t0 = time.perf_counter()
+        reply = self.pool.match(req)
+        return self.matched(reply, (time.perf_counter() - t0) * 1e3)
 
     def _candidate_images(self, reply: MatchReply) -> list[np.ndarray]:
         """The top-M retrieved ID frames for the expert to look at (none without ``id_frames``, or
@@ -153,7 +165,22 @@ class Intervention:
 
     def retrieve(self, obs: Observation, z: np.ndarray) -> tuple[MatchReply, bool]:
         """The retrieval of one OOD step → (final match, whether the expert was asked)."""
-        reply = self._match(obs, z, self.description if self.method.asks_expert else "pass")
+        return self.refine(obs, z, self._match(obs, z, self.first_text()))
+
+    def stop_above_entropy(self) -> float | None:
+        """The hand-off chain's bound on a first match's mode entropy, above which :meth:`refine`
+        would call again (the expert, a shadow retrieval), so the chain must go back to the
+        controller: None (never), -1 (always) or the entropy threshold."""
+        if not self.method.asks_expert or self.expert is None:
+            return -1.0 if self.method.records_aba_set and self.expert is not None else None
+        if not self.description:
+            return -1.0
+        return None if self.config.max_refinements == 0 else self.config.entropy_threshold
+
+    def refine(self, obs: Observation, z: np.ndarray, reply: MatchReply) -> tuple[MatchReply, bool]:
+        """An OOD step's retrieval after its first match ``reply`` (made with :meth:`first_text`):
+        the shadow retrieval, or the expert's (refined) description and the matches it brings
+        → (final match, whether the expert was asked)."""
         if not self.method.asks_expert or self.expert is None:
             top = reply.traj_ids[: reply.top_m].tolist()
             shadow = self._shadow(obs, z, reply) if self.method.records_aba_set else []

@@ -56,6 +56,7 @@ from aba.domain.seeds import split_of
 from aba.runtime.clients import (
     DetectorClient,
     ExpertClient,
+    HandoffClient,
     MatcherPool,
     PolicyClient,
     ServiceError,
@@ -64,7 +65,7 @@ from aba.runtime.clients import (
 )
 from aba.runtime.retry import Retrier, RetryPolicy
 from aba.runtime.transport import LINK_LOST, link_lost
-from aba_proto import ActionChunk, ActReply, EpisodeSummary, Keys, Observation
+from aba_proto import ActionChunk, ActReply, EpisodeSummary, Keys, Observation, OODVerdict
 from aba_proto.spaces import PROPRIO_DIM
 
 from .episode import AbaConfig, ChunkInfo, EpisodeRecord
@@ -80,10 +81,15 @@ def _stack(history: deque[Observation]) -> tuple[dict[str, np.ndarray], np.ndarr
             np.stack([o.proprio for o in history]).astype(np.float32))
 
 
+def configured_execute(config: AbaConfig, intervened: bool) -> int | None:
+    """Actions of a plan to execute as configured: ``execute_intervened`` on a chunk acted on ẑ,
+    else ``execute``; None: the policy's Ta."""
+    return config.execute_intervened if intervened and config.execute_intervened is not None else config.execute
+
+
 def actions_to_execute(ta: int, config: AbaConfig, intervened: bool) -> int:
-    """Actions of a plan to execute: ``execute_intervened`` on a chunk acted on ẑ, else ``execute``;
-    never more than the policy's Ta."""
-    n = config.execute_intervened if intervened and config.execute_intervened is not None else config.execute
+    """Actions of a plan to execute (:func:`configured_execute`), never more than the policy's Ta."""
+    n = configured_execute(config, intervened)
     return ta if n is None else min(n, ta)
 
 
@@ -97,14 +103,18 @@ class EpisodeClients:
     policy: PolicyClient
     detector: DetectorClient
     expert: ExpertClient | None
+    #: the hand-off loop's end (``AbaConfig.handoff``; :func:`zenoh_clients` with ``handoff``)
+    handoff: HandoffClient | None = None
 
 
 #: makes an episode's clients: (task, whether the method intervenes, whether it asks the expert)
 ClientFactory = Callable[[str, bool, bool], EpisodeClients]
 
 
-def zenoh_clients(session: zenoh.Session, keys: Keys, timeout: float, retrier: Retrier) -> ClientFactory:
-    """The factory of the Zenoh clients of one episode (the default of :func:`open_chunks`)."""
+def zenoh_clients(session: zenoh.Session, keys: Keys, timeout: float, retrier: Retrier,
+                  handoff: bool = False) -> ClientFactory:
+    """The factory of the Zenoh clients of one episode (the default of :func:`open_chunks`);
+    ``handoff``: with the hand-off loop's client too."""
 
     def make(task: str, intervenes: bool, wants_expert: bool) -> EpisodeClients:
         return EpisodeClients(
@@ -112,7 +122,8 @@ def zenoh_clients(session: zenoh.Session, keys: Keys, timeout: float, retrier: R
             policy=PolicyClient(session, keys, task, timeout=timeout, retrier=retrier),
             # vanilla goes on without verdicts: it does not wait for a detector to come back
             detector=DetectorClient(session, keys, task, timeout=timeout, retrier=retrier if intervenes else None),
-            expert=ExpertClient(session, keys, retrier=retrier) if wants_expert else None)
+            expert=ExpertClient(session, keys, retrier=retrier) if wants_expert else None,
+            handoff=HandoffClient(session, keys, timeout=timeout) if handoff else None)
 
     return make
 
@@ -123,6 +134,7 @@ class _Chunks:
     def __init__(self, clients: EpisodeClients, method: Method, episode_id: str, config: AbaConfig,
                  rec: EpisodeRecord, inter: Intervention | None) -> None:
         self.sim, self.policy, self.detector = clients.sim, clients.policy, clients.detector
+        self.handoff = clients.handoff
         self.method, self.episode_id, self.config, self.rec, self.inter = method, episode_id, config, rec, inter
 
     def verdict(self, step: int, z_now: np.ndarray) -> ChunkInfo:
@@ -130,14 +142,20 @@ class _Chunks:
         only records verdicts); the interventions need it, so its failure ends their episode."""
         try:
             v = self.detector.score(self.episode_id, step, z_now)
-            info = ChunkInfo(step, v.is_ood, v.score, v.threshold)
         except ServiceError as exc:
             if self.inter is not None:
                 raise
             self.rec.detector_errors += 1
             if self.rec.detector_errors == 1:
                 log.warning("no OOD verdicts for %s (vanilla goes on without them): %s", self.episode_id, exc)
-            info = ChunkInfo(step, False, float("nan"), float("nan"))
+            return self._count(ChunkInfo(step, False, float("nan"), float("nan")))
+        return self.count(v)
+
+    def count(self, v: OODVerdict) -> ChunkInfo:
+        """A verdict's chunk, counted in the record."""
+        return self._count(ChunkInfo(v.step, v.is_ood, v.score, v.threshold))
+
+    def _count(self, info: ChunkInfo) -> ChunkInfo:
         self.rec.chunks += 1
         self.rec.ood_chunks += int(info.ood)
         self.rec.ood_scores.append(round(float(info.score), 5))
@@ -184,7 +202,7 @@ def open_chunks(session: zenoh.Session | None, keys: Keys, task: str, condition:
                         split=split_of(seed))
     if clients is None:
         assert session is not None, "open_chunks needs a session or a client factory"
-        clients = zenoh_clients(session, keys, timeout, retrier)
+        clients = zenoh_clients(session, keys, timeout, retrier, handoff=config.handoff)
     wants_expert = method.intervenes and use_expert and (method.asks_expert or method.records_aba_set)
     made = clients(task, method.intervenes, wants_expert)
     inter = None
@@ -215,6 +233,9 @@ def run_episode(session: zenoh.Session | None, keys: Keys, task: str, condition:
     ``clients``: see :func:`open_chunks` (``session`` may then be None, with ``pool`` given)."""
     m = methods.get(method)
     config = config or AbaConfig()
+    if config.handoff and not m.intervenes:
+        raise ValueError(f"the hand-off loop runs the intervention methods; {method} runs the query loop "
+                         "(it goes on without verdicts, which a chain cannot)")
     retrier = Retrier(retry)
     own_pool = pool is None and m.intervenes
     if own_pool:
@@ -233,6 +254,10 @@ def run_episode(session: zenoh.Session | None, keys: Keys, task: str, condition:
         if on_obs is not None:
             on_obs(obs)
         history: deque[Observation] = deque([obs] * obs_horizon, maxlen=obs_horizon)
+        if config.handoff:
+            from .handoff import run_chunks
+
+            obs = run_chunks(loop, pool, obs, history, lambda step: seed * 100_003 + step, on_obs, on_chunk, latencies)
         while not obs.done:
             t1 = time.perf_counter()
             plan, info = loop.plan(obs, history, noise_seed=seed * 100_003 + obs.step)
@@ -264,6 +289,8 @@ def run_episode(session: zenoh.Session | None, keys: Keys, task: str, condition:
         if own_pool and pool is not None:
             pool.close()
         loop.sim.close()
+        if loop.handoff is not None:
+            loop.handoff.close()
     _finish(rec, summary, time.monotonic() - t0, latencies)
     return rec
 

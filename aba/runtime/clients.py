@@ -15,6 +15,7 @@ import logging
 import queue
 import threading
 import time
+import uuid
 from collections.abc import Callable, Iterable
 from typing import TypeVar
 
@@ -33,6 +34,7 @@ from aba_proto import (
     ErrorReply,
     FeedbackReply,
     FeedbackRequest,
+    Handoff,
     Keys,
     MatchReply,
     MatchRequest,
@@ -44,12 +46,13 @@ from aba_proto import (
     decode,
     prepare,
 )
+from aba_proto.keys import handoff_key
 from aba_proto.timing import unpack_service_time
 
 from .retry import Deadline, Retrier, RetryPolicy, ServiceError
 from .transport import LINK_LOST, has_router
 
-__all__ = ["DetectorClient", "ExpertClient", "LeastLoaded", "MatcherPool", "PolicyClient", "Retrier", "RetryPolicy",
+__all__ = ["DetectorClient", "ExpertClient", "HandoffClient", "LeastLoaded", "MatcherPool", "PolicyClient", "Retrier", "RetryPolicy",
            "ServiceError", "SimClient", "SimLost", "query"]
 
 
@@ -197,21 +200,27 @@ class SimClient:
         if self._lost is not None:
             raise SimLost(self._lost)
         self.session.put(self.keys.sim_action, chunk.encode())
+        return self.collect(chunk.start_step, chunk.n_execute)
+
+    def collect(self, start_step: int, n: int) -> list[Observation]:
+        """The observations of the ``n`` steps after ``start_step`` (fewer when the episode ends
+        among them), as the sim publishes them: those of a chunk sent here (:meth:`execute`) or
+        handed to the sim by the hand-off loop; :class:`SimLost` when the sim goes away meanwhile."""
         out: list[Observation] = []
         deadline = time.monotonic() + self.timeout
-        while len(out) < chunk.n_execute:
+        while len(out) < n:
             left = deadline - time.monotonic()
             if left <= 0:
-                raise ServiceError(f"sim: no observation for step {chunk.start_step + len(out) + 1} within {self.timeout:.0f} s",
+                raise ServiceError(f"sim: no observation for step {start_step + len(out) + 1} within {self.timeout:.0f} s",
                                    "timeout")
             try:
                 obs = self._obs.get(timeout=left)
             except queue.Empty:
                 continue
             if obs is _LOST:
-                raise SimLost(f"{self._lost}, after step {chunk.start_step + len(out)}")
+                raise SimLost(f"{self._lost}, after step {start_step + len(out)}")
             assert isinstance(obs, Observation)
-            if obs.step <= chunk.start_step:
+            if obs.step <= start_step:
                 continue
             out.append(obs)
             if obs.done:
@@ -293,6 +302,63 @@ class ExpertClient:
     def ask(self, request: FeedbackRequest) -> FeedbackReply:
         return _retried(self.retrier, "expert/feedback",  # type: ignore[return-value]
                         lambda: query(self.session, self.keys.expert_feedback, request, FeedbackReply, self.timeout))
+
+
+class HandoffClient:
+    """A controller's end of the hand-off loop (``aba.app.handoff``): :meth:`run` sends a Handoff
+    to its route's first service and waits for it to come back on ``loop/<id>/result``.
+
+    ``id``: the controller's key chunk (default ``ctl-<random>``), unique per client. A chain is
+    sent once, never again (it executes a chunk); one that does not come back within ``timeout``
+    raises ServiceError ``timeout``, one that failed raises the failing hop's error. A result of
+    another chain (a late one) is dropped; a payload that is not a Handoff is dropped with a log line."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, timeout: float = 30.0, id: str | None = None) -> None:
+        prepare(Handoff)
+        self.session, self.keys, self.timeout = session, keys, timeout
+        self.id = id or f"ctl-{uuid.uuid4().hex[:12]}"
+        self._results: queue.SimpleQueue[Handoff] = queue.SimpleQueue()
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._bad = 0
+        self._sub = session.declare_subscriber(keys.loop_result(self.id), self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        try:
+            self._results.put(decode(sample.payload.to_bytes(), Handoff))
+        except ProtocolError as exc:
+            self._bad += 1
+            if self._bad == 1:
+                log.warning("dropped a payload on %s that is not a Handoff: %s", sample.key_expr, exc)
+
+    def run(self, chain: Handoff) -> Handoff:
+        """Send ``chain`` on; the Handoff that comes back (its hops' server timings summed for
+        :func:`take_service_s`)."""
+        _TIMING.service_s = None
+        key = handoff_key(self.keys, chain)
+        if key not in self._publishers:
+            self._publishers[key] = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        self._publishers[key].put(chain.encode())
+        deadline = time.monotonic() + self.timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise ServiceError(f"hand-off chain {chain.chain_id} ({' → '.join(chain.route)}) did not come back "
+                                   f"within {self.timeout:g} s", "timeout")
+            try:
+                got = self._results.get(timeout=left)
+            except queue.Empty:
+                continue
+            if got.chain_id != chain.chain_id:
+                continue
+            if got.error is not None:
+                raise ServiceError(f"hand-off hop {got.failed_hop or '?'}: {got.error.reason}", got.error.code)
+            _TIMING.service_s = sum(got.service_us.values()) / 1e6
+            return got
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        for pub in self._publishers.values():
+            pub.undeclare()
 
 
 class LeastLoaded:
@@ -413,6 +479,17 @@ class MatcherPool:
             worker = self._dispatch.pick(usable or self._live, avoid)
             if worker is not None:
                 self.sent[worker] = self.sent.get(worker, 0) + 1
+            return worker
+
+    def choose(self) -> str | None:
+        """A live worker, by the same rule as :meth:`match`, for a request that does not go
+        through the pool (the hand-off loop's match hop); not counted as in flight. None: none live."""
+        with self._cond:
+            now = self._clock()
+            usable = [w for w in self._live if self._ejected.get(w, (0.0, 0))[0] <= now]
+            worker = self._dispatch.pick(usable or self._live, set())
+            if worker is not None:
+                self.inflight[worker] -= 1
             return worker
 
     def _eject(self, worker: str, exc: ServiceError) -> None:

@@ -20,6 +20,8 @@ flow control bounds them.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
 import logging
 import os
 import re
@@ -35,8 +37,8 @@ from typing import Any, TypeVar
 import zenoh
 
 from aba import __version__
-from aba_proto import ErrorReply, Keys, Message, ProtocolError, ServiceStatus, decode, prepare
-from aba_proto.keys import DEFAULT_NAMESPACE, SPEC, KeySpec, check_chunk
+from aba_proto import ErrorReply, Handoff, Keys, Message, ProtocolError, ServiceStatus, decode, prepare
+from aba_proto.keys import DEFAULT_NAMESPACE, SPEC, KeySpec, check_chunk, handoff_key
 from aba_proto.timing import pack_service_time
 
 from .transport import (
@@ -344,6 +346,90 @@ class Service:
                 pub.put(payload, attachment=attachment)
 
         return publish
+
+    def handoff(self, spec: KeySpec, hops: dict[str, Callable[[Handoff], Handoff]],
+                run: Callable[[Callable[[], None]], object] | None = None, **params: str) -> None:
+        """Take part in the hand-off loop (``aba_proto.Handoff``, ``aba.app.handoff``) on ``spec``'s
+        key: a Handoff whose next hop is one of ``hops`` goes to that hop's handler, which returns it
+        with its part written (and its hop taken off the route, or ``stopped``/``done`` set); it is then
+        put on to the next hop's service, or back to the controller. A handler's ``RequestError`` (or
+        bug) goes back to the controller as the Handoff's ``error`` and ``failed_hop``, so that it does
+        not wait out its timeout; a payload that is not a Handoff is rejected and logged once.
+
+        ``run(job)``: where the hops run (default: the service's thread pool, one of its query slots
+        held, ``busy`` when none is free; the detector passes one that runs ``job`` at once, the sim
+        its physics thread). The hop's own time (decode, work; µs) goes into ``service_us``."""
+        assert self.session is not None
+        key = self._key(spec, "subscriber", params)
+        prepare(Handoff)
+        publishers: dict[str, zenoh.Publisher] = {}  # next key → publisher (the services' few keys)
+
+        def put_on(msg: Handoff, hop: str, t0: float) -> None:
+            msg = dataclasses.replace(msg, service_us={**msg.service_us, hop: round((time.perf_counter() - t0) * 1e6)})
+            to = handoff_key(self.keys, msg)
+            if to.endswith("/result"):  # a controller's key: one put, no declaration kept per controller
+                self.session.put(to, msg.encode(), congestion_control=zenoh.CongestionControl.BLOCK)  # type: ignore[union-attr]
+                return
+            if to not in publishers:
+                publishers[to] = self.session.declare_publisher(to, congestion_control=zenoh.CongestionControl.BLOCK)  # type: ignore[union-attr]
+            publishers[to].put(msg.encode())
+
+        def hop_job(msg: Handoff, t0: float) -> None:
+            hop = msg.next_hop
+            try:
+                out = hops[hop](msg)
+            except RequestError as exc:
+                self.rejects.reject(key, str(exc))
+                out = dataclasses.replace(msg, error=ErrorReply(code=exc.code, reason=str(exc)), failed_hop=hop)
+            except Exception as exc:  # a bug in a hop must not take the service down
+                self.log.exception("hop %s on %s failed", hop, key)
+                out = dataclasses.replace(msg, error=ErrorReply(code="internal", reason=f"{type(exc).__name__}: {exc}"),
+                                          failed_hop=hop)
+            try:
+                put_on(out, hop, t0)
+            except Exception:  # the session closing under it: logged, the service goes on
+                self.log.exception("handing on from %s failed", key)
+                return
+            self.stats[f"hops:{hop}"] += 1
+            self.stats[f"hops_s:{hop}"] += time.perf_counter() - t0
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            t0 = time.perf_counter()
+            try:
+                msg = decode(sample.payload.to_bytes(), Handoff)
+            except ProtocolError as exc:
+                self.rejects.reject(key, str(exc))
+                return
+            if msg.next_hop not in hops:
+                why = f"next hop {msg.next_hop or '(none)'!r} is not served here (only {', '.join(hops)})"
+                self.rejects.reject(key, why)
+                with contextlib.suppress(Exception):
+                    put_on(dataclasses.replace(msg, error=ErrorReply(code="bad-request", reason=why),
+                                               failed_hop=msg.next_hop), msg.next_hop or "none", t0)
+                return
+            if run is not None:
+                run(lambda: hop_job(msg, t0))
+                return
+            if not self._admit():
+                self.stats["busy"] += 1
+                with contextlib.suppress(Exception):
+                    put_on(dataclasses.replace(msg, error=ErrorReply(code="busy", reason=f"{self.instance_id} is busy"),
+                                               failed_hop=msg.next_hop), msg.next_hop, t0)
+                return
+
+            def job() -> None:
+                try:
+                    hop_job(msg, t0)
+                finally:
+                    self._release()
+
+            try:
+                self._pool.submit(job)
+            except RuntimeError:  # the pool is shut down: the service is stopping
+                self._release()
+
+        self._declared.append(self.session.declare_subscriber(key, on_sample))
+        self._key_names.append(key)
 
     def _put(self, pub: zenoh.Publisher, key: str, payload: bytes, attachment: bytes | None) -> None:
         try:
