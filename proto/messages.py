@@ -404,7 +404,9 @@ class Handoff(Message):
     ``sim/obs`` as ever) → ``observations``, the last ``history`` (To) of them, oldest first (the
     chain ends with ``done`` when the episode does); ``encode`` → ``z`` of those (To, D), and
     drops them; ``score`` → ``verdict`` on z's last row. ``service_us``: each hop's own time (µs:
-    decode, work, encode), so that the controller can tell the transport from the work."""
+    decode, work, encode), so that the controller can tell the transport from the work; it travels
+    beside the payload, in the attachment (:mod:`aba_proto.timing`), and the controller's client
+    fills it in on arrival."""
 
     TYPE: ClassVar[str] = "Handoff"
     VERSION: ClassVar[int] = 1

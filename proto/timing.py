@@ -7,7 +7,9 @@ reply's encoding (decode, work, encode); for an observation, that control step (
 rendering, encoding). A caller's round trip minus this is what the transport cost it: the hops,
 the queues and the hand-offs between threads and processes (``aba bench stack``).
 
-The attachment is a msgpack map ``{"service_us": <int>}``. Reading it never raises: a missing or
+The attachment is a msgpack map ``{"service_us": <int>}``; a hand-off of the hand-off loop
+(``aba_proto.Handoff``) carries ``{"hops_us": {<hop>: <int>, ...}}`` instead, each hop adding its
+own time (decode, work, encode) to those before it. Reading it never raises: a missing or
 malformed attachment (an older service, another sender) reads as None.
 """
 
@@ -34,3 +36,26 @@ def unpack_service_time(raw: bytes | None) -> float | None:
     if isinstance(value, bool) or not isinstance(value, int) or value < 0:
         return None
     return value / 1e6
+
+
+HOPS_KEY = "hops_us"
+
+
+def pack_hop_times(times: dict[str, int]) -> bytes:
+    """The hand-off loop's attachment: each hop so far → its own time (whole µs, ≥ 0)."""
+    return msgpack.packb({HOPS_KEY: {str(k): max(0, int(v)) for k, v in times.items()}})
+
+
+def unpack_hop_times(raw: bytes | None) -> dict[str, int]:
+    """The hop times of a hand-off attachment; {} where there are none or they are malformed
+    (never raises: the times are for measuring, a bad attachment must not stop the chain)."""
+    if not raw:
+        return {}
+    try:
+        value = msgpack.unpackb(raw).get(HOPS_KEY)
+    except Exception:  # msgpack raises several types; any of them means "no hop times"
+        return {}
+    if not isinstance(value, dict) or len(value) > 64:
+        return {}
+    return {k: v for k, v in value.items() if isinstance(k, str) and isinstance(v, int) and not isinstance(v, bool)
+            and v >= 0}

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import dataclasses
 import logging
 import queue
 import threading
@@ -47,7 +48,7 @@ from aba_proto import (
     prepare,
 )
 from aba_proto.keys import handoff_key
-from aba_proto.timing import unpack_service_time
+from aba_proto.timing import unpack_hop_times, unpack_service_time
 
 from .retry import Deadline, Retrier, RetryPolicy, ServiceError
 from .transport import LINK_LOST, has_router
@@ -324,7 +325,9 @@ class HandoffClient:
 
     def _on(self, sample: zenoh.Sample) -> None:
         try:
-            self._results.put(decode(sample.payload.to_bytes(), Handoff))
+            got = decode(sample.payload.to_bytes(), Handoff)
+            att = sample.attachment
+            self._results.put(dataclasses.replace(got, service_us=unpack_hop_times(att.to_bytes() if att else None)))
         except ProtocolError as exc:
             self._bad += 1
             if self._bad == 1:

@@ -20,7 +20,6 @@ flow control bounds them.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import logging
 import os
@@ -39,7 +38,7 @@ import zenoh
 from aba import __version__
 from aba_proto import ErrorReply, Handoff, Keys, Message, ProtocolError, ServiceStatus, decode, prepare
 from aba_proto.keys import DEFAULT_NAMESPACE, SPEC, KeySpec, check_chunk, handoff_key
-from aba_proto.timing import pack_service_time
+from aba_proto.timing import pack_hop_times, pack_service_time, unpack_hop_times
 
 from .transport import (
     CREDENTIALS_ENV,
@@ -353,30 +352,45 @@ class Service:
         key: a Handoff whose next hop is one of ``hops`` goes to that hop's handler, which returns it
         with its part written (and its hop taken off the route, or ``stopped``/``done`` set); it is then
         put on to the next hop's service, or back to the controller. A handler's ``RequestError`` (or
-        bug) goes back to the controller as the Handoff's ``error`` and ``failed_hop``, so that it does
-        not wait out its timeout; a payload that is not a Handoff is rejected and logged once.
+        bug), and a hop not served here, go back to the controller as the Handoff's ``error`` and
+        ``failed_hop``, so that it does not wait out its timeout; a payload that is not a Handoff is
+        rejected and logged once.
 
-        ``run(job)``: where the hops run (default: the service's thread pool, one of its query slots
-        held, ``busy`` when none is free; the detector passes one that runs ``job`` at once, the sim
-        its physics thread). The hop's own time (decode, work; µs) goes into ``service_us``."""
+        ``run(job)``: where a hop runs, decoding included (the sim: its physics thread). Default: at
+        once, on Zenoh's callback thread, as the detector answers its score: a chain hands a service
+        one hop at a time, and a hand-off to a pool thread would cost a wake-up on every hop (the
+        policy runs one forward pass at a time, a matcher worker one match). Other samples and
+        queries for this process wait meanwhile. The hop's own time (decode, work, encode; µs) goes
+        on beside the payload, added to the times of the hops before it (``aba_proto.timing``)."""
         assert self.session is not None
         key = self._key(spec, "subscriber", params)
         prepare(Handoff)
         publishers: dict[str, zenoh.Publisher] = {}  # next key → publisher (the services' few keys)
 
-        def put_on(msg: Handoff, hop: str, t0: float) -> None:
-            msg = dataclasses.replace(msg, service_us={**msg.service_us, hop: round((time.perf_counter() - t0) * 1e6)})
+        def put_on(msg: Handoff, hop: str, t0: float, before: dict[str, int]) -> None:
             to = handoff_key(self.keys, msg)
+            payload = msg.encode()
+            times = pack_hop_times({**before, hop: round((time.perf_counter() - t0) * 1e6)})
             if to.endswith("/result"):  # a controller's key: one put, no declaration kept per controller
-                self.session.put(to, msg.encode(), congestion_control=zenoh.CongestionControl.BLOCK)  # type: ignore[union-attr]
+                self.session.put(to, payload, attachment=times,  # type: ignore[union-attr]
+                                 congestion_control=zenoh.CongestionControl.BLOCK)
                 return
             if to not in publishers:
                 publishers[to] = self.session.declare_publisher(to, congestion_control=zenoh.CongestionControl.BLOCK)  # type: ignore[union-attr]
-            publishers[to].put(msg.encode())
+            publishers[to].put(payload, attachment=times)
 
-        def hop_job(msg: Handoff, t0: float) -> None:
+        def job(payload: bytes, attachment: bytes | None) -> None:
+            t0 = time.perf_counter()
+            try:
+                msg = decode(payload, Handoff)
+            except ProtocolError as exc:
+                self.rejects.reject(key, str(exc))
+                return
+            before = unpack_hop_times(attachment)
             hop = msg.next_hop
             try:
+                if hop not in hops:
+                    raise RequestError(f"next hop {hop or '(none)'!r} is not served here (only {', '.join(hops)})")
                 out = hops[hop](msg)
             except RequestError as exc:
                 self.rejects.reject(key, str(exc))
@@ -386,7 +400,7 @@ class Service:
                 out = dataclasses.replace(msg, error=ErrorReply(code="internal", reason=f"{type(exc).__name__}: {exc}"),
                                           failed_hop=hop)
             try:
-                put_on(out, hop, t0)
+                put_on(out, hop or "none", t0, before)
             except Exception:  # the session closing under it: logged, the service goes on
                 self.log.exception("handing on from %s failed", key)
                 return
@@ -394,39 +408,12 @@ class Service:
             self.stats[f"hops_s:{hop}"] += time.perf_counter() - t0
 
         def on_sample(sample: zenoh.Sample) -> None:
-            t0 = time.perf_counter()
-            try:
-                msg = decode(sample.payload.to_bytes(), Handoff)
-            except ProtocolError as exc:
-                self.rejects.reject(key, str(exc))
-                return
-            if msg.next_hop not in hops:
-                why = f"next hop {msg.next_hop or '(none)'!r} is not served here (only {', '.join(hops)})"
-                self.rejects.reject(key, why)
-                with contextlib.suppress(Exception):
-                    put_on(dataclasses.replace(msg, error=ErrorReply(code="bad-request", reason=why),
-                                               failed_hop=msg.next_hop), msg.next_hop or "none", t0)
-                return
-            if run is not None:
-                run(lambda: hop_job(msg, t0))
-                return
-            if not self._admit():
-                self.stats["busy"] += 1
-                with contextlib.suppress(Exception):
-                    put_on(dataclasses.replace(msg, error=ErrorReply(code="busy", reason=f"{self.instance_id} is busy"),
-                                               failed_hop=msg.next_hop), msg.next_hop, t0)
-                return
-
-            def job() -> None:
-                try:
-                    hop_job(msg, t0)
-                finally:
-                    self._release()
-
-            try:
-                self._pool.submit(job)
-            except RuntimeError:  # the pool is shut down: the service is stopping
-                self._release()
+            att = sample.attachment
+            payload, attachment = sample.payload.to_bytes(), (att.to_bytes() if att is not None else None)
+            if run is None:
+                job(payload, attachment)
+            else:
+                run(lambda: job(payload, attachment))
 
         self._declared.append(self.session.declare_subscriber(key, on_sample))
         self._key_names.append(key)

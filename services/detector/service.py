@@ -68,7 +68,7 @@ class DetectorService(Service):
         # scoring takes well under a millisecond: answer on Zenoh's callback thread (no hand-off to
         # a pool thread), and publish the verdict for monitors only once the reply is out
         self.queryable(SPEC.detector_score, self._score, concurrent=False, after_reply=self._publish)
-        self.handoff(SPEC.detector_handoff, {"score": self._hop_score}, run=lambda job: job())
+        self.handoff(SPEC.detector_handoff, {"score": self._hop_score})
 
     def detector(self, task: str) -> tuple[OODDetector, EmbeddingBank]:
         with self._lock:

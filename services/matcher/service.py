@@ -174,13 +174,13 @@ class MatcherService(Service):
         assert h.match is not None  # Handoff checks it for a match hop
         reply = self._match(h.match)
         if h.stop_above_entropy is not None and reply.entropy > h.stop_above_entropy:
-            return dataclasses.replace(h, route=h.route[1:], match_reply=reply, stopped="high-entropy")
+            return dataclasses.replace(h, route=h.route[1:], match=None, match_reply=reply, stopped="high-entropy")
         if reply.z_hat is None:
             raise RequestError("the match has no ẑ to act on", code="bad-request")
         z = np.asarray(reply.z_hat, np.float32).copy()
         if h.current_proprio and h.z is not None:
             z[:, -PROPRIO_DIM:] = h.z[:, -PROPRIO_DIM:]
-        return dataclasses.replace(h, route=h.route[1:], match_reply=reply, z=z)
+        return dataclasses.replace(h, route=h.route[1:], match=None, match_reply=reply, z=z)  # the request stays behind
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:

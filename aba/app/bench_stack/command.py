@@ -3,6 +3,8 @@
 (a) **inproc**: every service's code in one process, no Zenoh (:mod:`.inproc`), run in a child
     process of its own so that its CPU time and peak memory are its own;
 (b) **hub**: the services as processes on the embedded hub (``aba up``'s default);
+(b′) **handoff**: the hand-off loop (:mod:`aba.app.handoff`: each chunk's calls handed from
+    service to service instead of queried one by one) on the same services as (b);
 (c) **zenohd**: the same services through ``zenohd`` 1.10.2 with ``deploy/zenohd.json5`` (TLS,
     authentication, access control), where the binary is built (skipped, saying so, where not).
 
@@ -43,12 +45,13 @@ from .timing import STAGES, Chunk, ChunkLog
 from .timing import pct as _pct
 
 
-def _episode(session: Any, keys: Any, ep: dict, log: ChunkLog, pool: Any, clients: Any) -> dict:
-    """One episode of the plan, timed into ``log``; its outcome."""
+def _episode(session: Any, keys: Any, ep: dict, log: ChunkLog, pool: Any, clients: Any, handoff: bool = False) -> dict:
+    """One episode of the plan, timed into ``log``; its outcome. ``handoff``: by the hand-off loop."""
+    from ..episode import AbaConfig
     from ..rollout import run_episode
 
     rec = run_episode(session, keys, ep["task"], ep["condition"], ep["seed"], ep["method"], timeout=60,
-                      pool=log.wrap(pool), clients=log.factory(clients))
+                      pool=log.wrap(pool), clients=log.factory(clients), config=AbaConfig(handoff=handoff))
     return {**ep, "success": rec.success, "steps": rec.steps, "reason": rec.reason, "interventions": rec.interventions}
 
 
@@ -161,16 +164,41 @@ class _Distributed(_Mode):
             self.pids["zenohd"] = router_pid
 
     def episode(self, ep: dict, counted: bool = True) -> None:
+        self.run(self, ep, counted, self.clients)
+
+    def run(self, mode: _Mode, ep: dict, counted: bool, clients: Any, handoff: bool = False) -> None:
+        """One episode on these services, counted in ``mode`` (this one, or the hand-off loop's)."""
         c0 = {name: cpu_s(pid) for name, pid in self.pids.items()}
-        log = self.log if counted else ChunkLog()
-        done = _episode(self.session, self.keys, ep, log, self.pool, self.clients)
+        log = mode.log if counted else ChunkLog()
+        done = _episode(self.session, self.keys, ep, log, self.pool, clients, handoff)
         if counted:  # the controller's CPU here includes the other modes' clients only while they run: none
-            self.episodes.append(done)
+            mode.episodes.append(done)
             for name, pid in self.pids.items():
-                self.cpu[name] = self.cpu.get(name, 0.0) + cpu_s(pid) - c0[name]
+                mode.cpu[name] = mode.cpu.get(name, 0.0) + cpu_s(pid) - c0[name]
 
     def close(self) -> None:
         self.peak = {name: memory_of(pid)["peak_rss_mb"] for name, pid in self.pids.items() if name != "controller (this process)"}
+
+
+class _Handoff(_Mode):
+    """Mode (b′) **handoff**: the hand-off loop (:mod:`aba.app.handoff`) on the hub's services (the
+    same processes as mode (b), its episodes interleaved with theirs); peak RSS is theirs."""
+
+    def __init__(self, hub: _Distributed) -> None:
+        from aba.runtime.retry import Retrier
+
+        from ..rollout import zenoh_clients
+
+        super().__init__()
+        self.hub = hub
+        self.clients = zenoh_clients(hub.session, hub.keys, 60.0, Retrier(), handoff=True)
+
+    def episode(self, ep: dict, counted: bool = True) -> None:
+        self.hub.run(self, ep, counted, self.clients, handoff=True)
+
+    def close(self) -> None:
+        self.peak = {name: memory_of(pid)["peak_rss_mb"] for name, pid in self.hub.pids.items()
+                     if name != "controller (this process)"}
 
 
 def _per_step(per_step: list[float], steps: list[int]) -> dict[str, float]:
@@ -258,9 +286,10 @@ def run(checkpoints: Path, task: str, nominal: str, ood: str, episodes: int, see
 
     plan = [{"task": task, "condition": cond, "method": "aba", "seed": seed + i}
             for i in range(episodes) for cond in (nominal, ood)]
-    doc: dict[str, Any] = {"what": "the closed loop in one process (inproc), as services on the embedded hub (hub) "
-                                   f"and through zenohd {ZENOHD_VERSION} with TLS and access control (zenohd), the "
-                                   "three up at once and their episodes interleaved; see aba/app/bench_stack/command.py",
+    doc: dict[str, Any] = {"what": "the closed loop in one process (inproc), as services on the embedded hub (hub), "
+                                   "the hand-off loop on the same services (handoff) and through zenohd "
+                                   f"{ZENOHD_VERSION} with TLS and access control (zenohd), all up at once and "
+                                   "their episodes interleaved; see aba/app/bench_stack/command.py",
                            "command": command_line(), "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
                                                                   "loadavg_start": list(os.getloadavg())},
                            "plan": plan, "split": split_of(seed), "low_latency": low_latency, "modes": {}}
@@ -271,9 +300,13 @@ def run(checkpoints: Path, task: str, nominal: str, ood: str, episodes: int, see
         if "inproc" in modes:
             runners["inproc"] = _InProcess(checkpoints, [task])
             stack.callback(runners["inproc"].close)
-        if "hub" in modes:
-            runners["hub"] = _Distributed(stack, checkpoints, [task])
-            stack.callback(runners["hub"].close)
+        hub_system = _Distributed(stack, checkpoints, [task]) if {"hub", "handoff"} & set(modes) else None
+        if hub_system is not None and "hub" in modes:
+            runners["hub"] = hub_system
+            stack.callback(hub_system.close)
+        if hub_system is not None and "handoff" in modes:
+            runners["handoff"] = _Handoff(hub_system)
+            stack.callback(runners["handoff"].close)
         if "zenohd" in modes:
             binary = find_zenohd()
             if binary is None:
@@ -295,8 +328,8 @@ def run(checkpoints: Path, task: str, nominal: str, ood: str, episodes: int, see
         for i, ep in enumerate(plan):  # interleaved, the order rotating: drift in the load falls on all alike
             for name in names[i % len(names):] + names[: i % len(names)]:
                 runners[name].episode(ep)
-        hub = runners.get("hub")
-        if isinstance(hub, _Distributed) and floor_queries > 0:
+        hub = hub_system
+        if hub is not None and floor_queries > 0:
             from .floor import CHAIN_LEGS, Echo, chain_trips, relays, round_trips
 
             key = f"{hub.keys.root}/bench/echo"
@@ -324,15 +357,16 @@ def command(
     ood: str = typer.Option("pencil", help="the OOD condition (ABA intervenes)"),
     episodes: int = typer.Option(3, min=1, max=100, help="episodes per condition and mode (after one warm-up)"),
     seed: int = typer.Option(5200, min=0, help="seed of the first episode of each condition (validation split)"),
-    mode: list[str] = typer.Option(["inproc", "hub", "zenohd"], "--mode", help="inproc, hub, zenohd (repeatable)"),
+    mode: list[str] = typer.Option(["inproc", "hub", "handoff", "zenohd"], "--mode",
+                                   help="inproc, hub, handoff, zenohd (repeatable)"),
     out: Path | None = typer.Option(None, help="also write the JSON document here"),
     low_latency: bool = typer.Option(False, "--low-latency", help="hold the CPUs out of deep idle throughout "
                                      "(/dev/cpu_dma_latency at 0, as `aba up --low-latency`; needs root)"),
 ) -> None:
     """The whole loop in one process, on the embedded hub and through zenohd, per stage (prints JSON)."""
-    bad = sorted(set(mode) - {"inproc", "hub", "zenohd"})
+    bad = sorted(set(mode) - {"inproc", "hub", "handoff", "zenohd"})
     if bad:
-        raise typer.BadParameter(f"unknown mode(s) {bad}: use inproc, hub, zenohd", param_hint="--mode")
+        raise typer.BadParameter(f"unknown mode(s) {bad}: use inproc, hub, handoff, zenohd", param_hint="--mode")
     from aba.runtime.latency import LatencyError
 
     try:
