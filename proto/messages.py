@@ -394,19 +394,24 @@ class Handoff(Message):
     ``route`` instead of each service answering the controller; the last hop (or one that fails,
     or the sim when the episode ends) puts it on ``loop/<reply_to>/result``.
 
-    Each hop reads what the hops before it wrote and writes its own part: ``match`` runs
-    ``match`` (a MatchRequest) on worker ``matcher`` → ``match_reply``, and ``z`` becomes its ẑ
-    (To, D) (with ``current_proprio``, z's own proprioception spliced in), unless the reply's mode
-    entropy is above ``stop_above_entropy``: then the chain goes back to the controller (which asks
-    the expert) with the rest of ``route`` left and ``stopped`` saying why; ``act`` plans from ``z`` (To, D) with noise
-    ``seed`` → ``plan`` and ``chunk`` (its first ``n_execute`` executable rows; 0: all the
-    policy's Ta), from control step ``step``; ``execute`` runs ``chunk`` (observations published on
-    ``sim/obs`` as ever) → ``observations``, the last ``history`` (To) of them, oldest first (the
-    chain ends with ``done`` when the episode does); ``encode`` → ``z`` of those (To, D), and
-    drops them; ``score`` → ``verdict`` on z's last row. ``service_us``: each hop's own time (µs:
-    decode, work, encode), so that the controller can tell the transport from the work; it travels
-    beside the payload, in the attachment (:mod:`aba_proto.timing`), and the controller's client
-    fills it in on arrival."""
+    Each hop reads what the hops before it wrote and writes its own part:
+
+    * ``match`` (a matcher worker, ``matcher``): ``match`` (a MatchRequest) → ``match_reply``, and
+      ``z`` becomes its ẑ (To, D) (with ``current_proprio``, z's own proprioception spliced in);
+      unless the reply's mode entropy is above ``stop_above_entropy``: then the chain goes back to
+      the controller (which asks the expert) with the rest of ``route`` left and ``stopped`` saying
+      why. The request stays behind.
+    * ``act`` (the policy): plans from ``z`` (To, D) with noise ``seed`` → ``chunk``, the plan's
+      first ``n_execute`` executable rows (0: all the policy's Ta) from control step ``step``.
+    * ``execute`` (the sim): runs ``chunk``, publishing the observations on ``sim/obs`` as ever →
+      ``observations``, the last ``history`` (To) of them, oldest first and without segmentation,
+      and ``step`` becomes the last one's; when the episode ends there, ``done`` and back.
+    * ``encode`` (the policy): → ``z`` of those observations (To, D), which it drops.
+    * ``score`` (the detector): → ``verdict`` on z's last row.
+
+    ``service_us``: each hop's own time (µs: decode, work, encode), so that the controller can tell
+    the transport from the work; it travels beside the payload, in the attachment
+    (:mod:`aba_proto.timing`), and the controller's client fills it in on arrival."""
 
     TYPE: ClassVar[str] = "Handoff"
     VERSION: ClassVar[int] = 1
@@ -426,7 +431,6 @@ class Handoff(Message):
     match: MatchRequest | None = None
     z: np.ndarray | None = array("float32", (None, None), default=None)
     match_reply: MatchReply | None = None
-    plan: ActReply | None = None
     chunk: ActionChunk | None = None
     observations: list[Observation] = field(default_factory=list)
     verdict: OODVerdict | None = None

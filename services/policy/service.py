@@ -191,7 +191,7 @@ class PolicyService(Service):
 
 
     def _hop_act(self, h: Handoff) -> Handoff:
-        """Plan from ``h.z`` (To, D) → the plan and the ActionChunk of its executable rows."""
+        """Plan from ``h.z`` (To, D) → the ActionChunk of its executable rows."""
         if h.z is None:
             raise RequestError("the act hop needs z (To, D)", code="bad-request")
         t0 = time.perf_counter()
@@ -200,7 +200,7 @@ class PolicyService(Service):
         n = plan.execute_len if h.n_execute == 0 else min(h.n_execute, plan.execute_len)
         rows = plan.actions[0, plan.execute_start: plan.execute_start + n]
         chunk = ActionChunk(h.episode_id, h.step, actions=rows, n_execute=len(rows), source=h.source)
-        return dataclasses.replace(h, route=h.route[1:], plan=plan, chunk=chunk)
+        return dataclasses.replace(h, route=h.route[1:], chunk=chunk)
 
     def _hop_encode(self, h: Handoff) -> Handoff:
         """z (To, D) of ``h.observations`` (oldest first), which are dropped from the hand-off."""

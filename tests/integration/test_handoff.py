@@ -5,6 +5,7 @@ and a chain that fails at a hop comes back with the hop's reason instead of timi
 from __future__ import annotations
 
 import dataclasses
+import queue
 import uuid
 from pathlib import Path
 
@@ -106,3 +107,27 @@ def test_vanilla_is_refused_by_the_handoff_loop(system) -> None:
     session, keys, pool = system
     with pytest.raises(ValueError, match="intervention methods"):
         run_episode(session, keys, TASK, "pen", 5200, "vanilla", pool=pool, config=AbaConfig(handoff=True))
+
+
+def test_bad_hand_offs_are_refused_and_the_services_go_on(system) -> None:
+    session, keys, _pool = system
+    got: queue.SimpleQueue = queue.SimpleQueue()
+    sub = session.declare_subscriber(keys.loop_result("probe-1"), lambda s: got.put(decode(s.payload.to_bytes(), Handoff)))
+    try:
+        session.put(keys.policy_handoff, b"not msgpack at all")  # not a Handoff: rejected and logged, nothing back
+        wrong = Handoff("w1", "ep", TASK, "probe-1", ["act"], 0, z=np.zeros((2, 4), np.float32))
+        session.put(keys.detector_handoff, wrong.encode())  # a hop the detector does not serve: back, with why
+        back = got.get(timeout=10)
+        assert back.chain_id == "w1" and back.failed_hop == "act" and back.error is not None
+        assert "not served here (only score)" in back.error.reason
+    finally:
+        sub.undeclare()
+    statuses = {}
+    for reply in session.get(keys.status_all, target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
+                             timeout=10):
+        st = decode(reply.ok.payload.to_bytes(), ServiceStatus)
+        statuses[st.service] = st
+    assert any("msgpack" in reason for reason in statuses["policy"].rejected), statuses["policy"].rejected
+    assert any("not served here" in reason for reason in statuses["detector"].rejected)
+    rec, _, _ = _episode(system, "pencil", 5202, True)  # and the loop runs on
+    assert not rec.reason.startswith("error") and rec.interventions > 0, rec.reason
