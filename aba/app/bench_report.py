@@ -34,7 +34,7 @@ def _stack(d: dict[str, Any]) -> tuple[list[str], list[tuple[str, str, bool | No
              f"and {d['machine']['loadavg_end'][0]:.2f} at the end; split: {d['split']}; "
              f"{len(d['plan'])} episodes per mode.", "",
              _row("mode", "nominal Hz", "OOD Hz", "nominal ms/step p50 / p99", "OOD ms/step p50 / p99",
-                  "OOD chunk p50 ms: encode / detect / match / act / sim"),
+                  "OOD chunk p50 ms: encode / detect / match / act / sim / hand-offs"),
              _row(*["---"] * 6)]
     for mode, m in d["modes"].items():
         if "skipped" in m:
@@ -47,7 +47,7 @@ def _stack(d: dict[str, Any]) -> tuple[list[str], list[tuple[str, str, bool | No
             return f"{s['per_step_ms']['p50']:.1f} / {s['per_step_ms']['p99']:.1f}" if s else "–"
 
         stages = " / ".join(f"{ood['per_chunk_ms'].get(k, {}).get('p50', 0):.1f}"
-                            for k in ("encode", "detect", "match", "act", "sim")) if ood else "–"
+                            for k in ("encode", "detect", "match", "act", "sim", "handoff")) if ood else "–"
         lines.append(_row(mode, nom.get("control_hz", "–"), ood.get("control_hz", "–"), step(nom), step(ood), stages))
     lines += ["", "Transport per control step (the distributed loop minus the in-process one, ms; paired chunk by "
               "chunk where the modes ran the same chunks; a chunk's difference is divided by its control steps, "
@@ -73,18 +73,22 @@ def _stack(d: dict[str, Any]) -> tuple[list[str], list[tuple[str, str, bool | No
         if "skipped" not in m:
             lines.append(_row(mode, ", ".join(f"{k} {v:.4f}" for k, v in m["cpu_s_per_step"].items()),
                               ", ".join(f"{k} {v:.0f}" for k, v in m["peak_rss_mb"].items())))
-    hub = d.get("transport_ms_per_step", {}).get("hub", {})
-    hub_p99 = hub.get("paired_per_step_ms", {}).get("p99")
-    measured_p99 = hub.get("measured", {}).get("per_step_ms", {}).get("p99")
-    nominal_hz = d["modes"].get("hub", {}).get("stages", {}).get("nominal", {}).get("control_hz")
     how = ", CPUs held out of deep idle (--low-latency)" if d.get("low_latency") else ""
-    checks = [(f"transport over the in-process loop ≤ 1 ms per control step at p99 (embedded hub, paired{how})",
-               f"{hub_p99} ms" if hub_p99 is not None else "not measured",
-               None if hub_p99 is None else hub_p99 <= 1.0),
-              (f"transport measured in the loop ≤ 1 ms per control step at p99 (embedded hub{how})",
-               f"{measured_p99} ms" if measured_p99 is not None else "not measured",
-               None if measured_p99 is None else measured_p99 <= 1.0),
-              (f"nominal control ≥ 30 Hz including rendering (embedded hub{how})",
+    checks = []
+    for mode, loop in (("hub", "query loop"), ("handoff", "hand-off loop")):
+        t = d.get("transport_ms_per_step", {}).get(mode)
+        if t is None:
+            continue
+        paired_p99 = t.get("paired_per_step_ms", {}).get("p99")
+        measured_p99 = t.get("measured", {}).get("per_step_ms", {}).get("p99")
+        checks += [(f"transport over the in-process loop ≤ 1 ms per control step at p99 (embedded hub, {loop}, "
+                    f"paired{how})", f"{paired_p99} ms" if paired_p99 is not None else "not measured",
+                    None if paired_p99 is None else paired_p99 <= 1.0),
+                   (f"transport measured in the loop ≤ 1 ms per control step at p99 (embedded hub, {loop}{how})",
+                    f"{measured_p99} ms" if measured_p99 is not None else "not measured",
+                    None if measured_p99 is None else measured_p99 <= 1.0)]
+    nominal_hz = d["modes"].get("hub", {}).get("stages", {}).get("nominal", {}).get("control_hz")
+    checks += [(f"nominal control ≥ 30 Hz including rendering (embedded hub{how})",
                f"{nominal_hz} Hz" if nominal_hz is not None else "not measured",
                None if nominal_hz is None else nominal_hz >= 30.0)]
     return lines, checks
@@ -97,15 +101,23 @@ def _measured_transport(d: dict[str, Any]) -> list[str]:
             if t.get("measured", {}).get("per_step_ms")]
     lines: list[str] = []
     if rows:
-        stages = ("encode", "detect", "match", "act", "sim")
+        stages = ("encode", "detect", "match", "act", "sim", "handoff")
         lines += ["", "Transport measured in the loop itself (each call's round trip minus the service's own time, "
                   "which every reply and observation carries: the hops, queues and hand-offs alone; a chunk's sum "
-                  "divided by its control steps, each step counted once, ms):", "",
+                  "divided by its control steps, each step counted once, ms). In the hand-off loop (handoff) a "
+                  "chunk is one chain: each hop's own time is its stage's, and what the chain took beyond them is "
+                  "its `handoff` stage; its first chunk's encode and verdict, the expert's questions and the "
+                  "matches they bring are queries, as in the query loop (hub). `no expert`: the steps of the "
+                  "chunks that asked the expert nothing (a question adds its own round trip, and the first "
+                  "match's, to its chunk):", "",
                   _row("mode", "per control step p50 / p99", "nominal p50 / p99", "OOD p50 / p99",
-                       "per chunk p50 / p99", "per call p50: " + " / ".join(stages)), _row(*["---"] * 6)]
+                       "no expert p50 / p99 (chunks with a question)", "per chunk p50 / p99",
+                       "per call p50: " + " / ".join(stages)), _row(*["---"] * 7)]
         for mode, m in rows:
             pair = [f"{m[k]['p50']} / {m[k]['p99']}" if k in m else "–"
-                    for k in ("per_step_ms", "nominal", "ood", "per_chunk_ms")]
+                    for k in ("per_step_ms", "nominal", "ood", "no_expert", "per_chunk_ms")]
+            if "expert_chunks" in m:
+                pair[3] += f" ({m['expert_chunks']})"
             lines.append(_row(mode, *pair, " / ".join(str(m["per_call_ms"].get(k, {}).get("p50", "–")) for k in stages)))
     floor, hub = d.get("floor_ms"), d.get("transport_ms_per_step", {}).get("hub", {}).get("measured", {})
     if floor and hub.get("ood_chunk_calls_p50"):
@@ -131,6 +143,12 @@ def _measured_transport(d: dict[str, Any]) -> list[str]:
                   f"{idle['p50']} / {steps:g} = {idle['p50'] / steps:.3f} ms per control step at the median and "
                   f"{idle['p99'] / steps:.3f} ms at p99 over an OOD chunk; the controller's queries, one round trip "
                   f"each, cannot."]
+        handoff = d.get("transport_ms_per_step", {}).get("handoff", {}).get("measured", {})
+        if handoff.get("ood") and hub.get("ood"):
+            lines += ["", f"The hand-off loop (handoff) is that loop, with real payloads and the controller still "
+                      f"deciding each chunk (one more leg): {handoff['ood']['p50']} / {handoff['ood']['p99']} ms per "
+                      f"control step over its OOD chunks, against {hub['ood']['p50']} / {hub['ood']['p99']} ms for "
+                      f"the query loop in the same run."]
     return lines
 
 

@@ -1,7 +1,7 @@
-"""`aba bench stack`'s smoke test: the in-process twin and the services on the embedded hub run
-the same episodes (the same chunks, step for step: the twin is the same loop with the services'
-own code), and the document has every stage, the CPU and memory of every process, and the
-transport. Real services and Zenoh on 127.0.0.1; the numbers are the benchmark's, not asserted."""
+"""`aba bench stack`'s smoke test: the in-process twin, the services on the embedded hub and the
+hand-off loop on the same services run the same episodes (the same chunks, step for step: the
+twin is the same loop with the services' own code), and the document has every stage, the CPU
+and memory of every process, and the transport. Real services and Zenoh on 127.0.0.1; the numbers are the benchmark's, not asserted."""
 
 from __future__ import annotations
 
@@ -13,11 +13,19 @@ CKPT = Path(__file__).resolve().parents[2] / "checkpoints"
 
 
 def test_the_twin_and_the_services_run_the_same_loop() -> None:
-    doc = run(CKPT, "object-in-cup", "pen", "pencil", episodes=1, seed=5200, modes=("inproc", "hub"), warmup=False)
-    inproc, hub = doc["modes"]["inproc"], doc["modes"]["hub"]
+    doc = run(CKPT, "object-in-cup", "pen", "pencil", episodes=1, seed=5200, modes=("inproc", "hub", "handoff"),
+              warmup=False)
+    inproc, hub, handoff = doc["modes"]["inproc"], doc["modes"]["hub"], doc["modes"]["handoff"]
     assert [(e["condition"], e["steps"], e["success"]) for e in inproc["episodes"]] == \
-        [(e["condition"], e["steps"], e["success"]) for e in hub["episodes"]]
+        [(e["condition"], e["steps"], e["success"]) for e in hub["episodes"]] == \
+        [(e["condition"], e["steps"], e["success"]) for e in handoff["episodes"]]
     assert doc["transport_ms_per_step"]["hub"]["paired"], doc["transport_ms_per_step"]
+    assert doc["transport_ms_per_step"]["handoff"]["paired"], doc["transport_ms_per_step"]
+    # the hand-off loop: one chain per chunk, its hops' own time in their stages, the rest hand-offs
+    chained = doc["transport_ms_per_step"]["handoff"]["measured"]
+    assert chained["untimed_chunks"] == 0 and chained["per_call_ms"]["handoff"]["calls"] >= chained["chunks"]
+    assert chained["per_call_ms"]["handoff"]["p50"] > 0 and chained["per_call_ms"]["act"]["p50"] == 0.0
+    assert {"encode", "detect", "match", "act", "sim", "handoff"} <= set(handoff["stages"]["ood"]["per_chunk_ms"])
     # every call of the distributed loop carried its server timing: the transport is measured in
     # the loop itself, stage by stage (a round trip contains the service's own time)
     measured = doc["transport_ms_per_step"]["hub"]["measured"]

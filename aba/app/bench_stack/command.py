@@ -211,8 +211,9 @@ def _per_step(per_step: list[float], steps: list[int]) -> dict[str, float]:
 def measured_transport(dist: dict[str, Any]) -> dict[str, Any]:
     """The transport measured in the distributed loop itself (ms): each call's round trip minus the
     service's own time (its server timing), summed per chunk and divided by the chunk's control
-    steps; p50/p99 over control steps and over chunks, per stage, and how many chunks carried no
-    timings (left out)."""
+    steps; p50/p99 over control steps and over chunks, per stage, over nominal and OOD chunks and
+    over the chunks that asked the expert nothing (``no_expert``: a question adds its own round
+    trips, and the first match's, to its chunk), and how many chunks carried no timings (left out)."""
     chunks = [Chunk(**c) for c in dist["chunks"]]
     timed = [c for c in chunks if c.transport_ms is not None]
     out: dict[str, Any] = {"chunks": len(timed), "untimed_chunks": len(chunks) - len(timed)}
@@ -224,9 +225,11 @@ def measured_transport(dist: dict[str, Any]) -> dict[str, Any]:
     out["per_chunk_ms"] = {"p50": _pct([c.transport_ms for c in timed], 50),
                            "p99": _pct([c.transport_ms for c in timed], 99)}
     ood = [c for c in timed if c.ood]
-    for kind, sub in (("nominal", [c for c in timed if not c.ood]), ("ood", ood)):
+    quiet = [c for c in timed if "expert" not in c.ms]  # the chunks that asked the expert nothing
+    for kind, sub in (("nominal", [c for c in timed if not c.ood]), ("ood", ood), ("no_expert", quiet)):
         if sub:
             out[kind] = _per_step([c.transport_ms / max(c.steps, 1) for c in sub], [c.steps for c in sub])  # type: ignore[operator]
+    out["expert_chunks"] = len(timed) - len(quiet)
     if ood:  # how many dependent exchanges an OOD chunk makes, over how many control steps
         out["ood_chunk_calls_p50"] = float(np.median([c.calls for c in ood]))
         out["ood_chunk_steps_p50"] = float(np.median([c.steps for c in ood]))
