@@ -19,7 +19,7 @@ their floors). What is decided stays in the controller, as in the query loop:
 
 The episodes are the query loop's: the same calls with the same inputs in the same order (the
 first chunk's encode and verdict are queries; ``tests/integration/test_handoff.py`` compares
-the two loops' records). Vanilla, which goes on without verdicts, runs only the query loop.
+the two loops' records). Vanilla, which goes on without verdicts, always runs the query loop.
 
 Recovery: a chain is sent once (it executes a chunk). One that fails (a hop's error, carried
 back) or does not come back within the timeout ends the episode with the reason, as a query

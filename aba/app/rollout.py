@@ -202,7 +202,7 @@ def open_chunks(session: zenoh.Session | None, keys: Keys, task: str, condition:
                         split=split_of(seed))
     if clients is None:
         assert session is not None, "open_chunks needs a session or a client factory"
-        clients = zenoh_clients(session, keys, timeout, retrier, handoff=config.handoff)
+        clients = zenoh_clients(session, keys, timeout, retrier, handoff=config.handoff and method.intervenes)
     wants_expert = method.intervenes and use_expert and (method.asks_expert or method.records_aba_set)
     made = clients(task, method.intervenes, wants_expert)
     inter = None
@@ -233,9 +233,7 @@ def run_episode(session: zenoh.Session | None, keys: Keys, task: str, condition:
     ``clients``: see :func:`open_chunks` (``session`` may then be None, with ``pool`` given)."""
     m = methods.get(method)
     config = config or AbaConfig()
-    if config.handoff and not m.intervenes:
-        raise ValueError(f"the hand-off loop runs the intervention methods; {method} runs the query loop "
-                         "(it goes on without verdicts, which a chain cannot)")
+    handoff = config.handoff and m.intervenes  # vanilla goes on without verdicts, which a chain cannot: queries
     retrier = Retrier(retry)
     own_pool = pool is None and m.intervenes
     if own_pool:
@@ -254,7 +252,7 @@ def run_episode(session: zenoh.Session | None, keys: Keys, task: str, condition:
         if on_obs is not None:
             on_obs(obs)
         history: deque[Observation] = deque([obs] * obs_horizon, maxlen=obs_horizon)
-        if config.handoff:
+        if handoff:
             from .handoff import run_chunks
 
             obs = run_chunks(loop, pool, obs, history, lambda step: seed * 100_003 + step, on_obs, on_chunk, latencies)

@@ -103,10 +103,12 @@ def test_a_failing_hop_comes_back_with_its_reason(system) -> None:
         hand.close()
 
 
-def test_vanilla_is_refused_by_the_handoff_loop(system) -> None:
+def test_vanilla_runs_the_query_loop_even_when_the_handoff_loop_is_asked_for(system) -> None:
     session, keys, pool = system
-    with pytest.raises(ValueError, match="intervention methods"):
-        run_episode(session, keys, TASK, "pen", 5200, "vanilla", pool=pool, config=AbaConfig(handoff=True))
+    before = _hops(system)
+    rec = run_episode(session, keys, TASK, "pen", 5200, "vanilla", pool=pool, config=AbaConfig(handoff=True))
+    assert not rec.reason.startswith("error") and rec.chunks > 0, rec.reason
+    assert _hops(system) == before
 
 
 def test_bad_hand_offs_are_refused_and_the_services_go_on(system) -> None:
