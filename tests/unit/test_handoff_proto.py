@@ -105,3 +105,20 @@ def test_the_stack_benchmark_books_hops_as_work_and_the_rest_as_hand_offs() -> N
     assert c.steps == 4 and c.ood and c.calls == 2
     assert c.ms["sim"] == c.service_ms["sim"] == 40.0 and c.service_ms["handoff"] == 0.0
     assert c.transport_ms == pytest.approx(80.0 - 75.5)
+
+
+def test_query_loop_chunks_are_booked_as_chains_for_the_pairing() -> None:
+    from aba.app.bench_stack.command import as_chains
+
+    def c(steps: int, **ms: float) -> dict:
+        return {"steps": steps, "ood": False, "ms": ms}
+
+    episodes = [c(8, encode=1, detect=2, act=3, sim=4), c(8, encode=10, detect=20, act=30, sim=40), c(2, encode=5, sim=6)]
+    other = [c(4, encode=7, detect=8, act=9, sim=9)]
+    got = as_chains(episodes + other, [18, 4])
+    assert [g["ms"] for g in got] == [{"encode": 11, "detect": 22, "act": 3, "sim": 4},
+                                      {"act": 30, "sim": 40, "encode": 5},
+                                      {"sim": 6},
+                                      {"encode": 7, "detect": 8, "act": 9, "sim": 9}]
+    assert sum(sum(g["ms"].values()) for g in got) == sum(sum(x["ms"].values()) for x in episodes + other)
+    assert as_chains(episodes, [17]) == episodes  # steps that do not add up: left as they are

@@ -238,17 +238,46 @@ def measured_transport(dist: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def transport(dist: dict[str, Any], inproc: dict[str, Any]) -> dict[str, Any]:
+def as_chains(chunks: list[dict], episode_steps: list[int]) -> list[dict]:
+    """Query-loop chunks booked as the hand-off loop books its own: its chain plans and executes a
+    chunk, then encodes and scores the next chunk's observation, so every chunk's encode and detect
+    go to the chunk before it in its episode (the first keeps its own, which that loop makes by
+    queries). ``episode_steps``: each episode's control steps, in order (its chunks' steps sum to
+    it); where they do not add up, the chunks are returned as they are."""
+    out: list[dict] = []
+    i = 0
+    for steps in episode_steps:
+        episode, total = [], 0
+        while total < steps and i < len(chunks):
+            episode.append(chunks[i])
+            total += chunks[i]["steps"]
+            i += 1
+        if total != steps:
+            return chunks
+        for k, c in enumerate(episode):
+            ms = {s: v for s, v in c["ms"].items() if k == 0 or s not in ("encode", "detect")}
+            for s in ("encode", "detect") if k + 1 < len(episode) else ():
+                if s in episode[k + 1]["ms"]:
+                    ms[s] = ms.get(s, 0.0) + episode[k + 1]["ms"][s]
+            out.append({**c, "ms": ms})
+    return out if i == len(chunks) else chunks
+
+
+def transport(dist: dict[str, Any], inproc: dict[str, Any], chained: bool = False) -> dict[str, Any]:
     """What the distribution adds per control step (ms): p50/p99 of each side's per-step time,
     differenced, per chunk kind; and chunk by chunk where both executed the same chunks — split
     into the transport measured in the loop (:func:`measured_transport`) and the services' own
-    time there against the same code's time in one process (``service_vs_inproc``)."""
+    time there against the same code's time in one process (``service_vs_inproc``). ``chained``:
+    ``dist`` is the hand-off loop, its chunks paired with the in-process ones booked its way
+    (:func:`as_chains`)."""
     out: dict[str, Any] = {"measured": measured_transport(dist)}
     for kind in ("nominal", "ood"):
         a, b = inproc["stages"].get(kind), dist["stages"].get(kind)
         if a and b:
             out[kind] = {q: round(b["per_step_ms"][q] - a["per_step_ms"][q], 3) for q in ("p50", "p99")}
     ca, cb = inproc["chunks"], dist["chunks"]
+    if chained:
+        ca = as_chains(ca, [e["steps"] for e in inproc["episodes"]])
     paired = len(ca) == len(cb) and all(x["steps"] == y["steps"] and x["ood"] == y["ood"] for x, y in zip(ca, cb,
                                                                                                            strict=True))
     out["paired"] = paired
@@ -345,7 +374,7 @@ def run(checkpoints: Path, task: str, nominal: str, ood: str, episodes: int, see
         doc["modes"][name] = runner.result()
     base = doc["modes"].get("inproc")
     if base is not None:
-        doc["transport_ms_per_step"] = {m: transport(d, base) for m, d in doc["modes"].items()
+        doc["transport_ms_per_step"] = {m: transport(d, base, chained=m == "handoff") for m, d in doc["modes"].items()
                                         if m != "inproc" and "stages" in d}
     doc["machine"]["loadavg_end"] = list(os.getloadavg())
     for d in doc["modes"].values():
