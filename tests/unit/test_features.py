@@ -18,7 +18,7 @@ from services.matcher.feature_bank import (
     load_feature_bank,
     load_or_build_feature_bank,
 )
-from services.matcher.features import STANDIN_NAME, FeatureError, FeatureExtractor, make_extractor
+from services.matcher.features import STANDIN_NAME, FeatureError, FeatureExtractor, _read_state_dict, make_extractor
 from services.policy.synthetic import write_synthetic_dataset
 
 TINY_VIT = {"embed_dim": 48, "depth": 2, "num_heads": 2}
@@ -85,7 +85,7 @@ def test_standin_matches_the_package_model(standin: FeatureExtractor) -> None:
     from efficientnet_lite_pytorch import EfficientNet
 
     net = EfficientNet.from_name("efficientnet-lite0", image_size=128)
-    net.load_state_dict(torch.load(EfficientnetLite0ModelFile.get_model_file_path(), weights_only=True))
+    net.load_state_dict(_read_state_dict(Path(EfficientnetLite0ModelFile.get_model_file_path())))
     net.eval()
     img = _images(2, size=128)["front"]
     x = (torch.from_numpy(img).permute(0, 3, 1, 2).float() - 127.0) / 128.0
@@ -204,3 +204,15 @@ def test_build_with_progress_and_out(tmp_path: Path, standin: FeatureExtractor) 
     bank = build_feature_bank(ds, standin, out=out, batch_size=4, progress=True)
     assert bank.shape == (6, 10, 320) and out.is_file()
     assert np.array_equal(load_feature_bank(out)[0], bank)
+
+
+class _NotATensor:
+    """What torch's safe loader refuses and its full unpickler would build."""
+
+
+def test_only_the_pinned_stand_in_file_is_read_with_the_full_unpickler(tmp_path: Path) -> None:
+    """A legacy-format torch file that is not the stand-in's is never given to the full unpickler."""
+    legacy = tmp_path / "other.pth"
+    torch.save({"w": _NotATensor()}, legacy, _use_new_zipfile_serialization=False)
+    with pytest.raises(FeatureError, match="cannot read weights file"):
+        _read_state_dict(legacy)
