@@ -9,8 +9,9 @@ the compiled decoder accepts too, with equal values.
 
 Modelled field types: ``bool``, ``int``, ``float``, ``str`` and ``bytes``, ``np.ndarray`` (an
 :class:`~aba_proto.codec.ArraySpec` field), ``X | None``, ``list[X]`` and ``dict[str, X]`` of
-those, with the codec's limits (string length, container items). A class with any other field
-type (a nested message, ``Any``) has no fast decoder.
+those, and nested messages (their bodies, modelled the same way), with the codec's limits (string
+length, container items). A class with any other field type (``Any``, a dict with other keys)
+has no fast decoder.
 
 Cost (``python -m aba_proto.bench``, docs/results/bench-codec.json): a MatchReply with six arrays
 decodes in a fraction of the compiled decoder's time.
@@ -58,6 +59,9 @@ def _model(hint: Any, spec: codec.ArraySpec | None) -> tuple[Any, Convert]:
     if hint is np.ndarray:
         parts = codec._compile_array_parts(spec)  # the compiled decoder's own array checks
         return _Nd, (lambda raw, path: parts(raw.dtype, raw.shape, raw.data, path))
+    if isinstance(hint, type) and issubclass(hint, codec.Message):  # a nested message: its body
+        body, to_message = _body(hint)
+        return body, (lambda raw, path: to_message(raw))
     if hint in (bool, int, float, bytes):
         return hint, None
     if hint is str:
@@ -79,50 +83,68 @@ def _model(hint: Any, spec: codec.ArraySpec | None) -> tuple[Any, Convert]:
     raise _Unmodelled(repr(hint))
 
 
-def build(cls: type[codec.M]) -> typing.Callable[[Any], codec.M | None] | None:
-    """The fast decoder of ``cls`` (payload → message, or None where the compiled decoder must
-    decide), or None when a field type is not modelled."""
+_BODIES: dict[type, tuple[Any, typing.Callable[[Any], Any]]] = {}
+
+
+def _body(cls: type[codec.M]) -> tuple[Any, typing.Callable[[Any], codec.M]]:
+    """(the msgspec Struct of ``cls``'s body, a function from a decoded one to the message, which
+    raises where a check fails); :class:`_Unmodelled` when a field type is not modelled. A nested
+    message travels as its body (``codec._to_wire``), so it is modelled by the same pair."""
+    if cls in _BODIES:
+        return _BODIES[cls]
     schema = codec._schema(cls)
     required, defaulted, convs = [], [], []
-    try:
-        for name, hint, spec, f in schema:
-            t, conv = _model(hint, spec)
-            if f.default is not dataclasses.MISSING:
-                defaulted.append((name, t, f.default))
-            elif f.default_factory is not dataclasses.MISSING:
-                defaulted.append((name, t, msgspec.field(default_factory=f.default_factory)))
-            else:
-                required.append((name, t))
-            if conv is not None:
-                convs.append((name, conv, f"{cls.TYPE}.{name}"))
-    except _Unmodelled:
-        return None
+    for name, hint, spec, f in schema:
+        t, conv = _model(hint, spec)
+        if f.default is not dataclasses.MISSING:
+            defaulted.append((name, t, f.default))
+        elif f.default_factory is not dataclasses.MISSING:
+            defaulted.append((name, t, msgspec.field(default_factory=f.default_factory)))
+        else:
+            required.append((name, t))
+        if conv is not None:
+            convs.append((name, conv, f"{cls.TYPE}.{name}"))
     # msgspec wants the fields with defaults last; the message's order is restored by name
     body = msgspec.defstruct(f"{cls.__name__}Body", [*required, *defaulted], forbid_unknown_fields=True)
-    envelope = msgspec.defstruct(f"{cls.__name__}Envelope", [("type", Literal[cls.TYPE]),  # type: ignore[valid-type]
-                                                             ("v", Literal[cls.VERSION]), ("body", body)],
-                                 forbid_unknown_fields=True)
-    decoder = msgspec.msgpack.Decoder(envelope)
     names = tuple(x[0] for x in [*required, *defaulted])
     steps = tuple(convs)
     plain = codec._plain_init(cls, tuple(name for name, *_ in schema))
     post_init = getattr(cls, "__post_init__", None)
     new, astuple = object.__new__, msgspec.structs.astuple
 
+    def to_message(decoded: Any) -> codec.M:
+        values = dict(zip(names, astuple(decoded), strict=True))
+        for name, conv, path in steps:
+            raw = values[name]
+            if raw is not None:  # None only where the field is optional: msgspec checked
+                values[name] = conv(raw, path)
+        if plain is None:
+            return cls(**values)
+        obj = new(cls)
+        obj.__dict__.update(values)
+        if post_init is not None:
+            post_init(obj)
+        return obj
+
+    _BODIES[cls] = (body, to_message)
+    return body, to_message
+
+
+def build(cls: type[codec.M]) -> typing.Callable[[Any], codec.M | None] | None:
+    """The fast decoder of ``cls`` (payload → message, or None where the compiled decoder must
+    decide), or None when a field type is not modelled."""
+    try:
+        body, to_message = _body(cls)
+    except _Unmodelled:
+        return None
+    envelope = msgspec.defstruct(f"{cls.__name__}Envelope", [("type", Literal[cls.TYPE]),  # type: ignore[valid-type]
+                                                             ("v", Literal[cls.VERSION]), ("body", body)],
+                                 forbid_unknown_fields=True)
+    decoder = msgspec.msgpack.Decoder(envelope)
+
     def decode(data: Any) -> codec.M | None:
         try:
-            values = dict(zip(names, astuple(decoder.decode(data).body), strict=True))
-            for name, conv, path in steps:
-                raw = values[name]
-                if raw is not None:  # None only where the field is optional: msgspec checked
-                    values[name] = conv(raw, path)
-            if plain is None:
-                return cls(**values)
-            obj = new(cls)
-            obj.__dict__.update(values)
-            if post_init is not None:
-                post_init(obj)
-            return obj
+            return to_message(decoder.decode(data).body)
         except Exception:  # msgspec's DecodeError / ValidationError, a failed check: the compiled decoder decides
             return None
 

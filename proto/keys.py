@@ -153,7 +153,7 @@ KEY_TABLE: tuple[KeySpec, ...] = (
     KeySpec("sim_handoff", "aba/<ns>/sim/handoff", "subscriber", "sim",
             "a Handoff whose next hop is `execute` (its ActionChunk, refused like one on `sim/action`); the "
             "observations go out on `sim/obs` as ever, the last To of them on with the Handoff", messages=(Handoff,)),
-    KeySpec("loop_result", "aba/<ns>/loop/<id>/result", "subscriber", "a controller running the hand-off loop",
+    KeySpec("loop_result", "aba/<ns>/loop/<id>/result", "subscriber", "each controller running the hand-off loop",
             "a Handoff back with the controller `<id>`: its chain done, stopped for the expert, ended with the "
             "episode, or failed (`error`, `failed_hop`)", messages=(Handoff,)),
 )

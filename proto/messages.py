@@ -419,8 +419,8 @@ class Handoff(Message):
     episode_id: str
     task: str
     reply_to: str
-    route: list[str]
-    step: int
+    route: list[str] = field(default_factory=list)
+    step: int = 0
     seed: int = 0
     n_execute: int = 0
     source: str = ""

@@ -81,8 +81,8 @@ def test_fuzz_targets_cover_every_key_a_client_sends_to() -> None:
     for spec in KEY_TABLE:
         if spec.kind == "queryable" and spec.params == ("service", "id"):
             expected = [keys.expr(spec, service=s, id=i) for s, i in INSTANCES]
-        elif spec.kind == "queryable" and spec.params == ("id",):
-            expected = [keys.expr(spec, id=i) for i in ("m-a", "m-b")]
+        elif spec.params == ("id",):  # one key per matcher worker; a controller's key is not a service's
+            expected = [keys.expr(spec, id=i) for i in ("m-a", "m-b")] if spec.pattern.split("/")[2] == "matcher" else []
         elif spec.kind in ("queryable", "subscriber"):
             expected = [keys.expr(spec)]
         else:
@@ -145,7 +145,8 @@ def test_fuzz_counts_every_reply_and_the_service_survives(sim: tuple[_Sim, str])
     try:
         wait_alive(session, svc.keys, "sim", 30)  # its queryables reached the hub before the first query
         targets = [t for t in fuzz_targets(svc.keys, [], [("sim", "sim-0")]) if t.service == "sim"]
-        assert {t.entry for t in targets} == {"status", "sim_reset", "sim_action"}
+        assert {t.entry for t in targets} == {"status", "sim_reset", "sim_action", "sim_handoff"}
+        targets = [t for t in targets if t.entry != "sim_handoff"]  # the keys this sim serves
         report = fuzz(session, targets, per_key=30, seed=5, pids={"sim-0": os.getpid()}, timeout_s=10.0,
                       in_flight=4, progress=False, max_large=0, settle_s=0.5)
     finally:
