@@ -18,7 +18,13 @@ from services.matcher.feature_bank import (
     load_feature_bank,
     load_or_build_feature_bank,
 )
-from services.matcher.features import STANDIN_NAME, FeatureError, FeatureExtractor, _read_state_dict, make_extractor
+from services.matcher.features import (
+    STANDIN_NAME,
+    FeatureError,
+    FeatureExtractor,
+    _read_state_dict,
+    make_extractor,
+)
 from services.policy.synthetic import write_synthetic_dataset
 
 TINY_VIT = {"embed_dim": 48, "depth": 2, "num_heads": 2}
