@@ -135,6 +135,7 @@ class _Chunks:
                  rec: EpisodeRecord, inter: Intervention | None) -> None:
         self.sim, self.policy, self.detector = clients.sim, clients.policy, clients.detector
         self.handoff = clients.handoff
+        self.handoff_recoveries = 0  # hand-off loop chunks that went on by queries (aba.app.handoff)
         self.method, self.episode_id, self.config, self.rec, self.inter = method, episode_id, config, rec, inter
 
     def verdict(self, step: int, z_now: np.ndarray) -> ChunkInfo:
@@ -282,7 +283,8 @@ def run_episode(session: zenoh.Session | None, keys: Keys, task: str, condition:
     finally:
         if inter is not None:
             inter.finish()
-        rec.retries = {**retrier.snapshot(), **({"matcher/match": rec.matcher_retries} if rec.matcher_retries else {})}
+        rec.retries = {**retrier.snapshot(), **({"matcher/match": rec.matcher_retries} if rec.matcher_retries else {}),
+                       **({"handoff": loop.handoff_recoveries} if loop.handoff_recoveries else {})}
         rec.recovery_s = round(retrier.recovery_s + (inter.recovery_s if inter is not None else 0.0), 3)
         if own_pool and pool is not None:
             pool.close()

@@ -53,7 +53,7 @@ from aba_proto.timing import unpack_hop_times, unpack_service_time
 from .retry import Deadline, Retrier, RetryPolicy, ServiceError
 from .transport import LINK_LOST, has_router
 
-__all__ = ["DetectorClient", "ExpertClient", "HandoffClient", "LeastLoaded", "MatcherPool", "PolicyClient", "Retrier", "RetryPolicy",
+__all__ = ["DetectorClient", "ExpertClient", "HandoffClient", "HandoffError", "LeastLoaded", "MatcherPool", "PolicyClient", "Retrier", "RetryPolicy",
            "ServiceError", "SimClient", "SimLost", "query"]
 
 
@@ -305,23 +305,45 @@ class ExpertClient:
                         lambda: query(self.session, self.keys.expert_feedback, request, FeedbackReply, self.timeout))
 
 
+class HandoffError(ServiceError):
+    """A hand-off chain that failed: ``result`` is the Handoff that came back with the failing
+    hop's error (what the hops before it wrote), None when the chain never came back."""
+
+    def __init__(self, reason: str, code: str, result: Handoff | None = None) -> None:
+        super().__init__(reason, code)
+        self.result = result
+
+
+#: the service of each hop (a matcher hop: the chain's worker)
+_HOP_SERVICE = {"match": "matcher", "act": "policy", "encode": "policy", "execute": "sim", "score": "detector"}
+
+
 class HandoffClient:
     """A controller's end of the hand-off loop (``aba.app.handoff``): :meth:`run` sends a Handoff
     to its route's first service and waits for it to come back on ``loop/<id>/result``.
 
     ``id``: the controller's key chunk (default ``ctl-<random>``), unique per client. A chain is
-    sent once, never again (it executes a chunk); one that does not come back within ``timeout``
-    raises ServiceError ``timeout``, one that failed raises the failing hop's error. A result of
-    another chain (a late one) is dropped; a payload that is not a Handoff is dropped with a log line."""
+    sent once, never again (it executes a chunk). It fails with :class:`HandoffError`: the failing
+    hop's error when one comes back; ``unavailable`` at once when a service on its route has no
+    live instance (liveliness tokens), or goes away while the chain is on its way (a hand-off to
+    it is lost); ``timeout`` when it does not come back within ``timeout`` s. A result of another chain (a late one) is
+    dropped; a payload that is not a Handoff is dropped with a log line."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, timeout: float = 30.0, id: str | None = None) -> None:
         prepare(Handoff)
         self.session, self.keys, self.timeout = session, keys, timeout
         self.id = id or f"ctl-{uuid.uuid4().hex[:12]}"
-        self._results: queue.SimpleQueue[Handoff] = queue.SimpleQueue()
+        self._results: queue.SimpleQueue[Handoff | tuple[str, str]] = queue.SimpleQueue()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._bad = 0
-        self._sub = session.declare_subscriber(keys.loop_result(self.id), self._on)
+        self._live: set[tuple[str, str]] = set()  # (service, instance) with a liveliness token
+        self._lock = threading.Lock()
+        self._subs = [session.declare_subscriber(keys.loop_result(self.id), self._on),
+                      session.liveliness().declare_subscriber(keys.alive_all, self._on_alive)]
+        for reply in session.liveliness().get(keys.alive_all, timeout=5.0):  # those already up
+            if reply.ok is not None and (parsed := keys.parse_alive(str(reply.ok.key_expr))) is not None:
+                with self._lock:
+                    self._live.add(parsed)
 
     def _on(self, sample: zenoh.Sample) -> None:
         try:
@@ -333,10 +355,34 @@ class HandoffClient:
             if self._bad == 1:
                 log.warning("dropped a payload on %s that is not a Handoff: %s", sample.key_expr, exc)
 
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        parsed = self.keys.parse_alive(str(sample.key_expr))
+        if parsed is None:
+            return
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._live.add(parsed)
+                return
+            self._live.discard(parsed)
+        self._results.put(parsed)  # (service, instance): it went away
+
+    def _missing(self, chain: Handoff) -> list[str]:
+        """The services of ``chain``'s route with no live instance (its matcher: that worker)."""
+        with self._lock:
+            live = set(self._live)
+        need = {_HOP_SERVICE[h] for h in chain.route}
+        return sorted(s for s in need if not any(svc == s and (s != "matcher" or i == chain.matcher) for svc, i in live))
+
     def run(self, chain: Handoff) -> Handoff:
         """Send ``chain`` on; the Handoff that comes back (its hops' server timings summed for
         :func:`take_service_s`)."""
         _TIMING.service_s = None
+        while not self._results.empty():  # what came before this chain: late results, old departures
+            self._results.get_nowait()
+        missing = self._missing(chain)
+        if missing:  # a hand-off to it would be lost
+            raise HandoffError(f"hand-off chain {chain.chain_id}: no live {', '.join(missing)}", "unavailable")
+        on_route = {_HOP_SERVICE[h] for h in chain.route}
         key = handoff_key(self.keys, chain)
         if key not in self._publishers:
             self._publishers[key] = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -345,21 +391,28 @@ class HandoffClient:
         while True:
             left = deadline - time.monotonic()
             if left <= 0:
-                raise ServiceError(f"hand-off chain {chain.chain_id} ({' → '.join(chain.route)}) did not come back "
+                raise HandoffError(f"hand-off chain {chain.chain_id} ({' → '.join(chain.route)}) did not come back "
                                    f"within {self.timeout:g} s", "timeout")
             try:
                 got = self._results.get(timeout=left)
             except queue.Empty:
                 continue
+            if isinstance(got, tuple):
+                service, instance = got
+                if service in on_route and (service != "matcher" or instance == chain.matcher):
+                    raise HandoffError(f"hand-off chain {chain.chain_id}: {instance} went away while the chain was "
+                                       "on its way", "unavailable")
+                continue
             if got.chain_id != chain.chain_id:
                 continue
             if got.error is not None:
-                raise ServiceError(f"hand-off hop {got.failed_hop or '?'}: {got.error.reason}", got.error.code)
+                raise HandoffError(f"hand-off hop {got.failed_hop or '?'}: {got.error.reason}", got.error.code, got)
             _TIMING.service_s = sum(got.service_us.values()) / 1e6
             return got
 
     def close(self) -> None:
-        self._sub.undeclare()
+        for sub in self._subs:
+            sub.undeclare()
         for pub in self._publishers.values():
             pub.undeclare()
 
