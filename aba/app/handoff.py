@@ -18,8 +18,8 @@ their floors). What is decided stays in the controller, as in the query loop:
 * it keeps the record; the observations come to it on ``sim/obs`` as ever.
 
 The episodes are the query loop's: the same calls with the same inputs in the same order (the
-first chunk's encode and verdict are queries; ``tests/integration/test_handoff.py`` compares
-the two loops' records). Vanilla, which goes on without verdicts, always runs the query loop.
+first chunk's encode and verdict are a chain of their own, ``encode → score``;
+``tests/integration/test_handoff.py`` compares the two loops' records). Vanilla, which goes on without verdicts, always runs the query loop.
 
 Recovery: a chain is sent once (it executes a chunk). One that fails for a reason worth another
 try — a service on its route went away while it was on its way (its liveliness token ended),
@@ -105,6 +105,27 @@ def _by_chain(loop: _Chunks, pool: MatcherPool, hand: HandoffClient, obs: Observ
     got.result = result
 
 
+def _first_verdict(loop: _Chunks, hand: HandoffClient, obs: Observation,
+                   history: deque[Observation]) -> tuple[np.ndarray, ChunkInfo]:
+    """The first chunk's z (To, D) and verdict: a chain ``encode → score`` with the episode's first
+    observations; by queries where it fails for a reason worth another try."""
+    assert loop.inter is not None
+    chain = Handoff(f"{loop.episode_id}-{obs.step}-v", loop.episode_id, loop.inter.task, hand.id, ["encode", "score"],
+                    obs.step, history=len(history), observations=[dataclasses.replace(o, segmentation=None)
+                                                                  for o in history])
+    try:
+        result = hand.run(chain)
+    except HandoffError as exc:
+        if not exc.retryable:
+            raise
+        loop.handoff_recoveries += 1
+        log.warning("%s step %d: %s; the first verdict by queries", loop.episode_id, obs.step, exc)
+        z = loop.policy.encode(*_stack(history))
+        return z, loop.verdict(obs.step, z[-1])
+    assert result.z is not None and result.verdict is not None
+    return result.z, loop.count(result.verdict)
+
+
 def run_chunks(loop: _Chunks, pool: MatcherPool | None, obs: Observation, history: deque[Observation],
                noise_seed: Callable[[int], int], on_obs: Callable[[Observation], None] | None,
                on_chunk: Callable[[ChunkInfo], None] | None, latencies: list[float]) -> Observation:
@@ -125,8 +146,7 @@ def run_chunks(loop: _Chunks, pool: MatcherPool | None, obs: Observation, histor
         raise ValueError("the hand-off loop needs the episode's HandoffClient (zenoh_clients(..., handoff=True))")
     if inter is None or pool is None:
         raise ValueError("the hand-off loop runs the intervention methods (with a matcher pool)")
-    z = loop.policy.encode(*_stack(history))  # (To, D): the first chunk's z and verdict by queries
-    info = loop.verdict(obs.step, z[-1])
+    z, info = _first_verdict(loop, hand, obs, history)
     while not obs.done:
         got = _Progress()
         try:

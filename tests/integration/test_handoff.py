@@ -71,7 +71,7 @@ def test_the_handoff_loop_runs_the_query_loops_episode(system, condition: str) -
     assert _hops(system) == before  # the query loop hands nothing on
     rh, ch, oh = _episode(system, condition, seed, True)
     hops = {k: v - before.get(k, 0.0) for k, v in _hops(system).items()}
-    assert hops["act"] == hops["execute"] == rh.chunks and hops["encode"] == hops["score"] == rh.chunks - 1
+    assert hops["act"] == hops["execute"] == rh.chunks and hops["encode"] == hops["score"] == rh.chunks  # + the first verdict
     assert hops.get("match", 0.0) == rh.interventions
     assert not rq.reason.startswith("error") and not rh.reason.startswith("error"), (rq.reason, rh.reason)
     for field in ("success", "steps", "chunks", "ood_chunks", "interventions", "feedback_requests", "subgoals",
