@@ -221,9 +221,10 @@ for _spec in KEY_TABLE:
     setattr(Keys, _spec.name, _accessor(_spec))
 
 
-#: the key of each hop's service in the hand-off loop (``matcher_handoff`` takes the worker's id)
-HOP_KEYS = {"match": "matcher_handoff", "act": "policy_handoff", "encode": "policy_handoff",
-            "execute": "sim_handoff", "score": "detector_handoff"}
+#: the service that runs each hop of the hand-off loop (a match: the chain's matcher worker)
+HOP_SERVICES = {"match": "matcher", "act": "policy", "encode": "policy", "execute": "sim", "score": "detector"}
+#: the key each hop goes to: its service's ``<service>_handoff`` entry (``matcher_handoff`` takes the worker's id)
+HOP_KEYS = {hop: f"{service}_handoff" for hop, service in HOP_SERVICES.items()}
 
 
 def handoff_key(keys: Keys, msg: Handoff) -> str:

@@ -67,3 +67,14 @@ def rot6d_to_matrix(r6: np.ndarray) -> np.ndarray:
     y = b / nb
     z = np.cross(x, y)
     return np.stack([x, y, z], axis=-1)
+
+
+def embedding_to_act(z_hat: np.ndarray, z: np.ndarray, current_proprio: bool) -> np.ndarray:
+    """The embedding history (To, D) a plan is made from on an intervened step: the retrieved
+    ``z_hat`` (float32, a copy), its last PROPRIO_DIM columns (the policy embedding ends with the
+    normalised proprioception) replaced by those of the observation's own ``z`` under
+    ``current_proprio`` (the ablation ``--splice-proprio``)."""
+    z_in = np.asarray(z_hat, np.float32).copy()
+    if current_proprio:
+        z_in[:, -PROPRIO_DIM:] = np.asarray(z)[:, -PROPRIO_DIM:]
+    return z_in

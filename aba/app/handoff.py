@@ -42,7 +42,7 @@ import numpy as np
 
 from aba.runtime.clients import HandoffClient, HandoffError, MatcherPool
 from aba_proto import Handoff, MatchReply, Observation
-from aba_proto.spaces import PROPRIO_DIM
+from aba_proto.spaces import embedding_to_act
 
 from .episode import ChunkInfo
 from .rollout import _Chunks, _stack, configured_execute
@@ -51,14 +51,6 @@ log = logging.getLogger(__name__)
 
 #: a chunk's route when it acts on z (nominal) or after its match (OOD)
 ROUTE = ("act", "execute", "encode", "score")
-
-
-def _z_in(loop: _Chunks, reply_z_hat: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """ẑ to act on, as the query loop makes it (``current_proprio`` splices z's proprioception)."""
-    z_in = np.asarray(reply_z_hat, np.float32).copy()
-    if loop.config.current_proprio:
-        z_in[:, -PROPRIO_DIM:] = z[:, -PROPRIO_DIM:]
-    return z_in
 
 
 @dataclass
@@ -99,7 +91,8 @@ def _by_chain(loop: _Chunks, pool: MatcherPool, hand: HandoffClient, obs: Observ
         if result.stopped:  # the rest of the chain, from act, on the final match's ẑ
             assert got.reply.z_hat is not None
             result = hand.run(dataclasses.replace(
-                result, chain_id=f"{chain.chain_id}-r", route=result.route, z=_z_in(loop, got.reply.z_hat, z),
+                result, chain_id=f"{chain.chain_id}-r", route=result.route,
+                z=embedding_to_act(got.reply.z_hat, z, loop.config.current_proprio),
                 match=None, matcher="", stopped="", stop_above_entropy=None, service_us={}))
     got.plan_ms += result.service_us.get("act", 0) / 1e3
     got.result = result
@@ -169,7 +162,7 @@ def run_chunks(loop: _Chunks, pool: MatcherPool | None, obs: Observation, histor
         plan = None
         if got.result is None:  # by queries: the same plan, and the sim's chunk (run once, at its start step)
             t1 = time.perf_counter()
-            z_in = _z_in(loop, got.reply.z_hat, z) if info.ood and got.reply and got.reply.z_hat is not None else z
+            z_in = embedding_to_act(got.reply.z_hat, z, loop.config.current_proprio) if got.reply is not None else z
             plan = loop.policy.act_from_embeddings(z_in[None], seed=noise_seed(obs.step))
             got.plan_ms += (time.perf_counter() - t1) * 1e3
         latencies.append(got.plan_ms)

@@ -66,7 +66,7 @@ from aba.runtime.clients import (
 from aba.runtime.retry import Retrier, RetryPolicy
 from aba.runtime.transport import LINK_LOST, link_lost
 from aba_proto import ActionChunk, ActReply, EpisodeSummary, Keys, Observation, OODVerdict
-from aba_proto.spaces import PROPRIO_DIM
+from aba_proto.spaces import embedding_to_act
 
 from .episode import AbaConfig, ChunkInfo, EpisodeRecord
 from .intervention import IdFrameFn, Intervention, SceneLabelFn
@@ -174,9 +174,7 @@ class _Chunks:
         z_in = z_hist
         if info.ood:
             reply, info.asked = self.inter.retrieve(obs, z_hist[-1])
-            z_in = np.asarray(reply.z_hat, np.float32).copy()
-            if self.config.current_proprio:
-                z_in[:, -PROPRIO_DIM:] = z_hist[:, -PROPRIO_DIM:]
+            z_in = embedding_to_act(reply.z_hat, z_hist, self.config.current_proprio)
             self.rec.interventions += 1
             info.match, info.description = reply, self.inter.description
         return self.policy.act_from_embeddings(z_in[None], seed=noise_seed), info

@@ -47,14 +47,14 @@ from aba_proto import (
     decode,
     prepare,
 )
-from aba_proto.keys import handoff_key
+from aba_proto.keys import HOP_SERVICES, handoff_key
 from aba_proto.timing import unpack_hop_times, unpack_service_time
 
 from .retry import Deadline, Retrier, RetryPolicy, ServiceError
 from .transport import LINK_LOST, has_router
 
-__all__ = ["DetectorClient", "ExpertClient", "HandoffClient", "HandoffError", "LeastLoaded", "MatcherPool", "PolicyClient", "Retrier", "RetryPolicy",
-           "ServiceError", "SimClient", "SimLost", "query"]
+__all__ = ["DetectorClient", "ExpertClient", "HandoffClient", "HandoffError", "LeastLoaded", "MatcherPool",
+           "PolicyClient", "Retrier", "RetryPolicy", "ServiceError", "SimClient", "SimLost", "query"]
 
 
 class SimLost(ServiceError):
@@ -314,10 +314,6 @@ class HandoffError(ServiceError):
         self.result = result
 
 
-#: the service of each hop (a matcher hop: the chain's worker)
-_HOP_SERVICE = {"match": "matcher", "act": "policy", "encode": "policy", "execute": "sim", "score": "detector"}
-
-
 class HandoffClient:
     """A controller's end of the hand-off loop (``aba.app.handoff``): :meth:`run` sends a Handoff
     to its route's first service and waits for it to come back on ``loop/<id>/result``.
@@ -326,8 +322,8 @@ class HandoffClient:
     sent once, never again (it executes a chunk). It fails with :class:`HandoffError`: the failing
     hop's error when one comes back; ``unavailable`` at once when a service on its route has no
     live instance (liveliness tokens), or goes away while the chain is on its way (a hand-off to
-    it is lost); ``timeout`` when it does not come back within ``timeout`` s. A result of another chain (a late one) is
-    dropped; a payload that is not a Handoff is dropped with a log line."""
+    it is lost); ``timeout`` when it does not come back within ``timeout`` s. A result of another
+    chain (a late one) is dropped; a payload that is not a Handoff is dropped with a log line."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, timeout: float = 30.0, id: str | None = None) -> None:
         prepare(Handoff)
@@ -366,12 +362,17 @@ class HandoffClient:
             self._live.discard(parsed)
         self._results.put(parsed)  # (service, instance): it went away
 
+    @staticmethod
+    def _on_route(chain: Handoff, service: str, instance: str) -> bool:
+        """Whether that instance may run one of ``chain``'s hops (a matcher: only the chain's worker)."""
+        return any(HOP_SERVICES[h] == service for h in chain.route) and (service != "matcher" or instance == chain.matcher)
+
     def _missing(self, chain: Handoff) -> list[str]:
-        """The services of ``chain``'s route with no live instance (its matcher: that worker)."""
+        """The services of ``chain``'s route with no live instance that may run their hops."""
         with self._lock:
             live = set(self._live)
-        need = {_HOP_SERVICE[h] for h in chain.route}
-        return sorted(s for s in need if not any(svc == s and (s != "matcher" or i == chain.matcher) for svc, i in live))
+        need = {HOP_SERVICES[h] for h in chain.route}
+        return sorted(s for s in need if not any(svc == s and self._on_route(chain, svc, i) for svc, i in live))
 
     def run(self, chain: Handoff) -> Handoff:
         """Send ``chain`` on; the Handoff that comes back (its hops' server timings summed for
@@ -382,7 +383,6 @@ class HandoffClient:
         missing = self._missing(chain)
         if missing:  # a hand-off to it would be lost
             raise HandoffError(f"hand-off chain {chain.chain_id}: no live {', '.join(missing)}", "unavailable")
-        on_route = {_HOP_SERVICE[h] for h in chain.route}
         key = handoff_key(self.keys, chain)
         if key not in self._publishers:
             self._publishers[key] = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -397,10 +397,9 @@ class HandoffClient:
                 got = self._results.get(timeout=left)
             except queue.Empty:
                 continue
-            if isinstance(got, tuple):
-                service, instance = got
-                if service in on_route and (service != "matcher" or instance == chain.matcher):
-                    raise HandoffError(f"hand-off chain {chain.chain_id}: {instance} went away while the chain was "
+            if isinstance(got, tuple):  # a departure
+                if self._on_route(chain, *got):
+                    raise HandoffError(f"hand-off chain {chain.chain_id}: {got[1]} went away while the chain was "
                                        "on its way", "unavailable")
                 continue
             if got.chain_id != chain.chain_id:

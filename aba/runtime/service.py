@@ -356,7 +356,8 @@ class Service:
         ``failed_hop``, so that it does not wait out its timeout; a payload that is not a Handoff is
         rejected and logged once.
 
-        ``run(job)``: where a hop runs, decoding included (the sim: its physics thread). Default: at
+        ``run(job)``: where a hop runs, decoding included (the sim: its physics thread); a
+        ``RequestError`` from it refuses the sample (logged once, counted). Default: at
         once, on Zenoh's callback thread, as the detector answers its score: a chain hands a service
         one hop at a time, and a hand-off to a pool thread would cost a wake-up on every hop (the
         policy runs one forward pass at a time, a matcher worker one match). Other samples and
@@ -371,7 +372,7 @@ class Service:
             to = handoff_key(self.keys, msg)
             payload = msg.encode()
             times = pack_hop_times({**before, hop: round((time.perf_counter() - t0) * 1e6)})
-            if to.endswith("/result"):  # a controller's key: one put, no declaration kept per controller
+            if to == self.keys.loop_result(msg.reply_to):  # a controller's key: one put, no declaration kept
                 self.session.put(to, payload, attachment=times,  # type: ignore[union-attr]
                                  congestion_control=zenoh.CongestionControl.BLOCK)
                 return
@@ -412,8 +413,11 @@ class Service:
             payload, attachment = sample.payload.to_bytes(), (att.to_bytes() if att is not None else None)
             if run is None:
                 job(payload, attachment)
-            else:
+                return
+            try:
                 run(lambda: job(payload, attachment))
+            except RequestError as exc:  # ``run`` refused it (a full queue): as a subscriber's handler would
+                self.rejects.reject(key, str(exc))
 
         self._declared.append(self.session.declare_subscriber(key, on_sample))
         self._key_names.append(key)

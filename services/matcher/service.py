@@ -35,7 +35,7 @@ from aba_proto import Handoff, MatchReply, MatchRequest
 from aba_proto.keys import SPEC
 from aba_proto.language import TEMPLATES_HELP, LanguageError
 from aba_proto.messages import MATCH_METHODS
-from aba_proto.spaces import PROPRIO_DIM
+from aba_proto.spaces import embedding_to_act
 
 from .errors import MatcherError, NoCandidatesError
 from .id_side import TaskSide
@@ -177,9 +177,7 @@ class MatcherService(Service):
             return dataclasses.replace(h, route=h.route[1:], match=None, match_reply=reply, stopped="high-entropy")
         if reply.z_hat is None:
             raise RequestError("the match has no ẑ to act on", code="bad-request")
-        z = np.asarray(reply.z_hat, np.float32).copy()
-        if h.current_proprio and h.z is not None:
-            z[:, -PROPRIO_DIM:] = h.z[:, -PROPRIO_DIM:]
+        z = embedding_to_act(reply.z_hat, h.z, h.current_proprio and h.z is not None)
         return dataclasses.replace(h, route=h.route[1:], match=None, match_reply=reply, z=z)  # the request stays behind
 
 

@@ -160,17 +160,7 @@ class SimService(Service):
     def _on_action(self, chunk: ActionChunk) -> None:
         if self._episode is None or chunk.episode_id != self._episode.episode_id:
             raise RequestError(f"ActionChunk for episode {chunk.episode_id!r}, which is not the current episode")
-        if not self._pending.acquire(blocking=False):
-            raise RequestError("action queue full (chunks arrive faster than they execute)")
-        self._physics.submit(self._execute_guarded, chunk)
-
-    def _execute_guarded(self, chunk: ActionChunk) -> None:
-        try:
-            self._execute(chunk)
-        except Exception:
-            self.log.exception("executing chunk for %s failed", chunk.episode_id)
-        finally:
-            self._pending.release()
+        self._on_physics(lambda: self._execute(chunk))
 
     def _execute(self, chunk: ActionChunk) -> None:
         try:
@@ -199,14 +189,16 @@ class SimService(Service):
                 self._publish_episode(summary)
 
     def _on_physics(self, job: Callable[[], None]) -> None:
-        """Run a hand-off hop on the physics thread (a full queue: refused, like a chunk on ``sim/action``)."""
+        """Run ``job`` (a chunk from ``sim/action``, a hand-off hop) on the physics thread, holding one
+        of MAX_PENDING_CHUNKS slots; RequestError when every slot is taken."""
         if not self._pending.acquire(blocking=False):
-            self.rejects.reject(self.keys.sim_handoff, "action queue full (chunks arrive faster than they execute)")
-            return
+            raise RequestError("action queue full (chunks arrive faster than they execute)")
 
         def guarded() -> None:
             try:
                 job()
+            except Exception:
+                self.log.exception("a job on the physics thread failed")
             finally:
                 self._pending.release()
 

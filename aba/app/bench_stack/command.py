@@ -176,8 +176,12 @@ class _Distributed(_Mode):
             for name, pid in self.pids.items():
                 mode.cpu[name] = mode.cpu.get(name, 0.0) + cpu_s(pid) - c0[name]
 
+    def peaks(self) -> dict[str, float]:
+        """Peak RSS (MiB) of every service process (not this one)."""
+        return {name: memory_of(pid)["peak_rss_mb"] for name, pid in self.pids.items() if name != "controller (this process)"}
+
     def close(self) -> None:
-        self.peak = {name: memory_of(pid)["peak_rss_mb"] for name, pid in self.pids.items() if name != "controller (this process)"}
+        self.peak = self.peaks()
 
 
 class _Handoff(_Mode):
@@ -197,8 +201,7 @@ class _Handoff(_Mode):
         self.hub.run(self, ep, counted, self.clients, handoff=True)
 
     def close(self) -> None:
-        self.peak = {name: memory_of(pid)["peak_rss_mb"] for name, pid in self.hub.pids.items()
-                     if name != "controller (this process)"}
+        self.peak = self.hub.peaks()
 
 
 def _per_step(per_step: list[float], steps: list[int]) -> dict[str, float]:
@@ -241,8 +244,8 @@ def measured_transport(dist: dict[str, Any]) -> dict[str, Any]:
 def as_chains(chunks: list[dict], episode_steps: list[int]) -> list[dict]:
     """Query-loop chunks booked as the hand-off loop books its own: its chain plans and executes a
     chunk, then encodes and scores the next chunk's observation, so every chunk's encode and detect
-    go to the chunk before it in its episode (the first keeps its own, which that loop makes by
-    queries). ``episode_steps``: each episode's control steps, in order (its chunks' steps sum to
+    go to the chunk before it in its episode (the first keeps its own, which that loop makes
+    before its first chunk's chain). ``episode_steps``: each episode's control steps, in order (its chunks' steps sum to
     it); where they do not add up, the chunks are returned as they are."""
     out: list[dict] = []
     i = 0
