@@ -145,7 +145,7 @@ def test_a_person_answers_in_the_browser_and_the_episode_succeeds(tmp_path: Path
         assert "pencil" in a.eval_on_selector_all("#cameras .layer", "ns => ns.map(n => n.dataset.label)")
         assert a.locator("#candidates img").count() >= 1  # the retrieved ID frames
         assert "no description yet" in a.inner_text("#q-why")
-        assert "s left" in a.inner_text("#q-countdown")
+        a.wait_for_function("document.querySelector('#q-countdown .left').textContent.endsWith(' s left')", timeout=5000)
 
         # the answer box completes the templates, then the labels in view, then the ID labels
         a.fill("#answer", "")  # (a proposal may have pre-filled it)

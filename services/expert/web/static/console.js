@@ -56,6 +56,7 @@ function onState(s) {
   renderQuestion(s.questions.find((q) => q.id === selected) || null);
   renderEpisodes(s.episodes);
   renderMemory(s.memory);
+  tick();  // the countdowns just drawn show their time now, not at the next interval
 }
 
 function renderQueue(questions) {
