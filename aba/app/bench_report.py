@@ -149,6 +149,26 @@ def _measured_transport(d: dict[str, Any]) -> list[str]:
                       f"deciding each chunk (one more leg): {handoff['ood']['p50']} / {handoff['ood']['p99']} ms per "
                       f"control step over its OOD chunks, against {hub['ood']['p50']} / {hub['ood']['p99']} ms for "
                       f"the query loop in the same run."]
+    lines += _segments(d)
+    return lines
+
+
+def _segments(d: dict[str, Any]) -> list[str]:
+    """Where the hand-off chains' transport went, segment by segment, where the document has it."""
+    lines: list[str] = []
+    for mode, t in d.get("transport_ms_per_step", {}).items():
+        seg = dict(t.get("measured", {}).get("chain_segments_us", {}))
+        explained = seg.pop("explained", None)
+        if not seg:
+            continue
+        lines += ["", f"Where the chains' transport went ({mode}; µs over the chains that had the segment; stamps on "
+                  "the host's monotonic clock, `aba_proto.timing.chain_segments`): a leg `a→b` runs from a's put to "
+                  "b's arrival (the put, Zenoh's queues, the hub, the wake-up), `wait@hop` from a hop's arrival to "
+                  "its work (the sim's physics thread), `encode@controller` and `wake@controller` are the "
+                  "controller's encoding of the chain and its decoding of the result and thread hand-off"
+                  + (f"; together {100 * explained:.0f}% of the `handoff` stage" if explained is not None else "")
+                  + ":", "", _row("segment", "p50 µs", "p99 µs", "chains"), _row(*["---"] * 4)]
+        lines += [_row(k, v["p50"], v["p99"], v["n"]) for k, v in seg.items()]
     return lines
 
 

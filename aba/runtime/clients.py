@@ -48,7 +48,13 @@ from aba_proto import (
     prepare,
 )
 from aba_proto.keys import HOP_SERVICES, handoff_key
-from aba_proto.timing import unpack_hop_times, unpack_service_time
+from aba_proto.timing import (
+    HopStamp,
+    chain_segments,
+    unpack_hop_stamps,
+    unpack_hop_times,
+    unpack_service_time,
+)
 
 from .retry import Deadline, Retrier, RetryPolicy, ServiceError
 from .transport import LINK_LOST, has_router
@@ -82,6 +88,15 @@ def take_service_s() -> float | None:
     Round trip minus this = what the transport cost the call."""
     value = getattr(_TIMING, "service_s", None)
     _TIMING.service_s = None
+    return value
+
+
+def take_chain_segments() -> dict[str, float]:
+    """Where this thread's last hand-off chain's transport went (µs per leg, wait and controller
+    step: :func:`aba_proto.timing.chain_segments`), and forget it; {} where that chain failed or
+    carried no stamps, or none ran since the last take."""
+    value = getattr(_TIMING, "segments", None) or {}
+    _TIMING.segments = None
     return value
 
 
@@ -329,7 +344,8 @@ class HandoffClient:
         prepare(Handoff)
         self.session, self.keys, self.timeout = session, keys, timeout
         self.id = id or f"ctl-{uuid.uuid4().hex[:12]}"
-        self._results: queue.SimpleQueue[Handoff | tuple[str, str]] = queue.SimpleQueue()
+        # a result with its attachment's hop stamps and its arrival (ns), or a departure (service, instance)
+        self._results: queue.SimpleQueue[tuple[Handoff, list[HopStamp], int] | tuple[str, str]] = queue.SimpleQueue()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._bad = 0
         self._live: set[tuple[str, str]] = set()  # (service, instance) with a liveliness token
@@ -342,10 +358,12 @@ class HandoffClient:
                     self._live.add(parsed)
 
     def _on(self, sample: zenoh.Sample) -> None:
+        arrived_ns = time.monotonic_ns()
         try:
             got = decode(sample.payload.to_bytes(), Handoff)
-            att = sample.attachment
-            self._results.put(dataclasses.replace(got, service_us=unpack_hop_times(att.to_bytes() if att else None)))
+            att = sample.attachment.to_bytes() if sample.attachment is not None else None
+            self._results.put((dataclasses.replace(got, service_us=unpack_hop_times(att)), unpack_hop_stamps(att),
+                               arrived_ns))
         except ProtocolError as exc:
             self._bad += 1
             if self._bad == 1:
@@ -376,8 +394,8 @@ class HandoffClient:
 
     def run(self, chain: Handoff) -> Handoff:
         """Send ``chain`` on; the Handoff that comes back (its hops' server timings summed for
-        :func:`take_service_s`)."""
-        _TIMING.service_s = None
+        :func:`take_service_s`, where its transport went for :func:`take_chain_segments`)."""
+        _TIMING.service_s = _TIMING.segments = None
         while not self._results.empty():  # what came before this chain: late results, old departures
             self._results.get_nowait()
         missing = self._missing(chain)
@@ -386,7 +404,10 @@ class HandoffClient:
         key = handoff_key(self.keys, chain)
         if key not in self._publishers:
             self._publishers[key] = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
-        self._publishers[key].put(chain.encode())
+        started_ns = time.monotonic_ns()
+        payload = chain.encode()
+        sent_ns = time.monotonic_ns()
+        self._publishers[key].put(payload)
         deadline = time.monotonic() + self.timeout
         while True:
             left = deadline - time.monotonic()
@@ -397,17 +418,20 @@ class HandoffClient:
                 got = self._results.get(timeout=left)
             except queue.Empty:
                 continue
-            if isinstance(got, tuple):  # a departure
-                if self._on_route(chain, *got):
+            if isinstance(got[0], str):  # a departure
+                if self._on_route(chain, *got):  # type: ignore[arg-type]
                     raise HandoffError(f"hand-off chain {chain.chain_id}: {got[1]} went away while the chain was "
                                        "on its way", "unavailable")
                 continue
-            if got.chain_id != chain.chain_id:
+            result, stamps, arrived_ns = got  # type: ignore[misc]
+            if result.chain_id != chain.chain_id:
                 continue
-            if got.error is not None:
-                raise HandoffError(f"hand-off hop {got.failed_hop or '?'}: {got.error.reason}", got.error.code, got)
-            _TIMING.service_s = sum(got.service_us.values()) / 1e6
-            return got
+            if result.error is not None:
+                raise HandoffError(f"hand-off hop {result.failed_hop or '?'}: {result.error.reason}", result.error.code,
+                                   result)
+            _TIMING.service_s = sum(result.service_us.values()) / 1e6
+            _TIMING.segments = chain_segments(started_ns, sent_ns, stamps, arrived_ns, time.monotonic_ns())
+            return result
 
     def close(self) -> None:
         for sub in self._subs:

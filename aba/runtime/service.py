@@ -38,7 +38,7 @@ import zenoh
 from aba import __version__
 from aba_proto import ErrorReply, Handoff, Keys, Message, ProtocolError, ServiceStatus, decode, prepare
 from aba_proto.keys import DEFAULT_NAMESPACE, SPEC, KeySpec, check_chunk, handoff_key
-from aba_proto.timing import pack_hop_times, pack_service_time, unpack_hop_times
+from aba_proto.timing import HopStamp, pack_hop_times, pack_service_time, unpack_hop_stamps, unpack_hop_times
 
 from .transport import (
     CREDENTIALS_ENV,
@@ -362,16 +362,19 @@ class Service:
         one hop at a time, and a hand-off to a pool thread would cost a wake-up on every hop (the
         policy runs one forward pass at a time, a matcher worker one match). Other samples and
         queries for this process wait meanwhile. The hop's own time (decode, work, encode; µs) goes
-        on beside the payload, added to the times of the hops before it (``aba_proto.timing``)."""
+        on beside the payload, added to the times of the hops before it, with its stamps: arrival,
+        start of work, hand-on (``aba_proto.timing.HopStamp``)."""
         assert self.session is not None
         key = self._key(spec, "subscriber", params)
         prepare(Handoff)
         publishers: dict[str, zenoh.Publisher] = {}  # next key → publisher (the services' few keys)
 
-        def put_on(msg: Handoff, hop: str, t0: float, before: dict[str, int]) -> None:
+        def put_on(msg: Handoff, hop: str, t0: float, before: dict[str, int], stamps: list[HopStamp],
+                   arrived_ns: int, started_ns: int) -> None:
             to = handoff_key(self.keys, msg)
             payload = msg.encode()
-            times = pack_hop_times({**before, hop: round((time.perf_counter() - t0) * 1e6)})
+            times = pack_hop_times({**before, hop: round((time.perf_counter() - t0) * 1e6)},
+                                   [*stamps, HopStamp(hop, arrived_ns, started_ns, time.monotonic_ns())])
             if to == self.keys.loop_result(msg.reply_to):  # a controller's key: one put, no declaration kept
                 self.session.put(to, payload, attachment=times,  # type: ignore[union-attr]
                                  congestion_control=zenoh.CongestionControl.BLOCK)
@@ -380,8 +383,8 @@ class Service:
                 publishers[to] = self.session.declare_publisher(to, congestion_control=zenoh.CongestionControl.BLOCK)  # type: ignore[union-attr]
             publishers[to].put(payload, attachment=times)
 
-        def job(payload: bytes, attachment: bytes | None) -> None:
-            t0 = time.perf_counter()
+        def job(payload: bytes, attachment: bytes | None, arrived_ns: int) -> None:
+            t0, started_ns = time.perf_counter(), time.monotonic_ns()
             try:
                 msg = decode(payload, Handoff)
             except ProtocolError as exc:
@@ -401,7 +404,7 @@ class Service:
                 out = dataclasses.replace(msg, error=ErrorReply(code="internal", reason=f"{type(exc).__name__}: {exc}"),
                                           failed_hop=hop)
             try:
-                put_on(out, hop or "none", t0, before)
+                put_on(out, hop or "none", t0, before, unpack_hop_stamps(attachment), arrived_ns, started_ns)
             except Exception:  # the session closing under it: logged, the service goes on
                 self.log.exception("handing on from %s failed", key)
                 return
@@ -409,13 +412,14 @@ class Service:
             self.stats[f"hops_s:{hop}"] += time.perf_counter() - t0
 
         def on_sample(sample: zenoh.Sample) -> None:
+            arrived_ns = time.monotonic_ns()
             att = sample.attachment
             payload, attachment = sample.payload.to_bytes(), (att.to_bytes() if att is not None else None)
             if run is None:
-                job(payload, attachment)
+                job(payload, attachment, arrived_ns)
                 return
             try:
-                run(lambda: job(payload, attachment))
+                run(lambda: job(payload, attachment, arrived_ns))
             except RequestError as exc:  # ``run`` refused it (a full queue): as a subscriber's handler would
                 self.rejects.reject(key, str(exc))
 

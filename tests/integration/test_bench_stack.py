@@ -5,6 +5,7 @@ and memory of every process, and the transport. Real services and Zenoh on 127.0
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 from aba.app.bench_stack.command import run
@@ -26,6 +27,12 @@ def test_the_twin_and_the_services_run_the_same_loop() -> None:
     assert chained["untimed_chunks"] == 0 and chained["per_call_ms"]["handoff"]["calls"] >= chained["chunks"]
     assert chained["per_call_ms"]["handoff"]["p50"] > 0 and chained["per_call_ms"]["act"]["p50"] == 0.0
     assert {"encode", "detect", "match", "act", "sim", "handoff"} <= set(handoff["stages"]["ood"]["per_chunk_ms"])
+    # where the chains' transport went: every leg of the OOD route, stamped on one clock, inside the chain's time
+    legs = chained["chain_segments_us"]
+    route = ["controller", "match", "act", "execute", "encode", "score", "controller"]
+    assert {f"{a}→{b}" for a, b in itertools.pairwise(route)} | {"wait@execute", "wake@controller"} <= set(legs), legs
+    assert all(v["p50"] >= 0 and v["n"] > 0 for k, v in legs.items() if k != "explained")
+    assert 0.3 < legs["explained"] <= 1.01, legs
     # every call of the distributed loop carried its server timing: the transport is measured in
     # the loop itself, stage by stage (a round trip contains the service's own time)
     measured = doc["transport_ms_per_step"]["hub"]["measured"]

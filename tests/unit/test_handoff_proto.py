@@ -13,7 +13,7 @@ import pytest
 from aba.app.bench_stack.timing import ChunkLog
 from aba_proto import ActionChunk, ErrorReply, Handoff, Keys, MatchRequest, ProtocolError, decode
 from aba_proto.keys import handoff_key
-from aba_proto.timing import pack_hop_times, unpack_hop_times
+from aba_proto.timing import HopStamp, chain_segments, pack_hop_times, unpack_hop_stamps, unpack_hop_times
 
 KEYS = Keys("ns0")
 IMG = np.zeros((8, 8, 3), np.uint8)
@@ -92,6 +92,31 @@ def test_hop_times_read_back_and_anything_else_reads_as_none() -> None:
     assert unpack_hop_times(msgpack.packb({"hops_us": {"act": "x", "score": True, "encode": 7}})) == {"encode": 7}
 
 
+def test_hop_stamps_read_back_in_route_order_and_anything_else_reads_as_none() -> None:
+    stamps = [HopStamp("act", 110, 120, 200), HopStamp("execute", 260, 300, 900)]
+    raw = pack_hop_times({"act": 80, "execute": 600}, stamps)
+    assert unpack_hop_stamps(raw) == stamps and unpack_hop_times(raw) == {"act": 80, "execute": 600}
+    assert unpack_hop_stamps(pack_hop_times({"act": 1})) == []  # an older hop: times, no stamps
+    for bad in ([["act", 1, 2]], [["act", 1, -2, 3]], [["act", 1, True, 3]], [[5, 1, 2, 3]], "x",
+                [["act", 1, 2, 3]] * 65):
+        assert unpack_hop_stamps(msgpack.packb({"hops_us": {}, "stamps_ns": bad})) == []
+    for raw in (None, b"", b"\xc1", msgpack.packb([1])):
+        assert unpack_hop_stamps(raw) == []
+
+
+def test_a_chains_transport_splits_into_its_legs_and_waits() -> None:
+    stamps = [HopStamp("act", 110, 120, 200), HopStamp("execute", 260, 300, 900)]
+    seg = chain_segments(0, 50, stamps, 1_000, 1_100)
+    assert seg == {"encode@controller": 0.05, "controller→act": 0.06, "wait@act": 0.01, "act→execute": 0.06,
+                   "wait@execute": 0.04, "execute→controller": 0.1, "wake@controller": 0.1}
+    work = (200 - 120 + 900 - 300) / 1e3
+    assert sum(seg.values()) + work == pytest.approx(1.1)  # the segments and the hops' work fill the chain
+    # stamps that do not follow one another (another host's clock) or none: no segments
+    assert chain_segments(0, 50, [HopStamp("act", 10, 120, 200)], 1_000, 1_100) == {}
+    assert chain_segments(0, 50, [HopStamp("act", 110, 120, 100)], 1_000, 1_100) == {}
+    assert chain_segments(0, 50, [], 1_000, 1_100) == {}
+
+
 def test_the_stack_benchmark_books_hops_as_work_and_the_rest_as_hand_offs() -> None:
     log = ChunkLog()
     chunk = ActionChunk("ep", 3, actions=np.zeros((4, 10), np.float32), n_execute=4)
@@ -105,6 +130,21 @@ def test_the_stack_benchmark_books_hops_as_work_and_the_rest_as_hand_offs() -> N
     assert c.steps == 4 and c.ood and c.calls == 2
     assert c.ms["sim"] == c.service_ms["sim"] == 40.0 and c.service_ms["handoff"] == 0.0
     assert c.transport_ms == pytest.approx(80.0 - 75.5)
+    assert c.segments_us == []  # chains without stamps
+
+
+def test_the_stack_benchmark_says_where_the_chains_transport_went() -> None:
+    from aba.app.bench_stack.command import chain_segments as summary
+
+    log = ChunkLog()
+    chunk = ActionChunk("ep", 3, actions=np.zeros((4, 10), np.float32), n_execute=4)
+    done = dataclasses.replace(_chain(), step=7, chunk=chunk, service_us={"act": 2_000, "execute": 4_000})
+    for leg in (100.0, 300.0):
+        log.record_handoff(6.5, done, {"controller→act": leg, "act→execute": 100.0, "execute→controller": 100.0})
+    got = summary(log.chunks)
+    assert got["controller→act"] == {"p50": 200.0, "p99": 298.0, "n": 2} and got["act→execute"]["n"] == 2
+    assert got["explained"] == pytest.approx(0.8)  # 0.3 + 0.5 ms of segments in 2 × 0.5 ms of hand-offs
+    assert summary([]) == {}
 
 
 def test_query_loop_chunks_are_booked_as_chains_for_the_pairing() -> None:

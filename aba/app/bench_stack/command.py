@@ -238,6 +238,28 @@ def measured_transport(dist: dict[str, Any]) -> dict[str, Any]:
         out["ood_chunk_steps_p50"] = float(np.median([c.steps for c in ood]))
     out["per_call_ms"] = {st: {"p50": _pct(v, 50), "p99": _pct(v, 99), "calls": len(v)}
                           for st in STAGES if (v := [c.ms[st] - c.service_ms[st] for c in timed if st in c.ms])}
+    segments = chain_segments(timed)
+    if segments:
+        out["chain_segments_us"] = segments
+    return out
+
+
+def chain_segments(chunks: list[Chunk]) -> dict[str, Any]:
+    """Where the hand-off chains' transport went: p50/p99 (µs) of each segment over the chains that
+    had it (``aba_proto.timing.chain_segments``: the legs, the waits for a hop's thread, the
+    controller's encoding and wake-up), in route order; and ``explained``: the segments' sum over
+    the ``handoff`` stage's (a chain's time beyond its hops' own work), all chains together. {}
+    without chains (the query loop)."""
+    chains = [seg for c in chunks for seg in c.segments_us]
+    if not chains:
+        return {}
+    names = list(max(chains, key=len))
+    names += [k for seg in chains for k in seg if k not in names]
+    out: dict[str, Any] = {k: {"p50": round(_pct(v, 50), 1), "p99": round(_pct(v, 99), 1), "n": len(v)}
+                           for k in names if (v := [seg[k] for seg in chains if k in seg])}
+    handoff_ms = sum(c.ms.get("handoff", 0.0) - c.service_ms.get("handoff", 0.0) for c in chunks if c.segments_us)
+    if handoff_ms > 0:
+        out["explained"] = round(sum(sum(seg.values()) for seg in chains) / 1e3 / handoff_ms, 3)
     return out
 
 

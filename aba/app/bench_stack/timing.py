@@ -9,8 +9,9 @@ plan to the end of its execution; ``steps`` is how many control steps it execute
 
 The hand-off loop (:mod:`aba.app.handoff`) makes one call per chunk, a chain (``run``): each hop's
 own time goes to its stage (as its time and its service time alike), and the rest of the chain's
-time, what the hand-offs cost, to the stage ``handoff`` (no service time). Its chunk closes with
-the chain that executed it, which also brought the next chunk's encode and verdict.
+time, what the hand-offs cost, to the stage ``handoff`` (no service time), and where that went,
+leg by leg, to the chunk's ``segments_us``. Its chunk closes with the chain that executed it,
+which also brought the next chunk's encode and verdict.
 
 Beside each stage's time, its server timing (:mod:`aba_proto.timing`: what the service itself
 spent, summed over the stage's calls; for ``sim``, over the chunk's steps) where the calls
@@ -27,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from aba.runtime.clients import take_service_s
+from aba.runtime.clients import take_chain_segments, take_service_s
 
 from ..rollout import ClientFactory, EpisodeClients
 
@@ -51,6 +52,9 @@ class Chunk:
     untimed: list[str] = field(default_factory=list)
     #: calls the chunk made, one after another (each waits for the one before)
     calls: int = 0
+    #: per hand-off chain of the chunk, where its transport went (µs per segment:
+    #: ``aba_proto.timing.chain_segments``); none in the query loop
+    segments_us: list[dict[str, float]] = field(default_factory=list)
 
     @property
     def total_ms(self) -> float:
@@ -87,8 +91,11 @@ class ChunkLog:
             self.chunks.append(self._open)
             self._open = Chunk()
 
-    def record_handoff(self, ms: float, result: Any) -> None:
-        """A hand-off chain of ``ms`` that came back as ``result`` (a Handoff; see the module docstring)."""
+    def record_handoff(self, ms: float, result: Any, segments: dict[str, float] | None = None) -> None:
+        """A hand-off chain of ``ms`` that came back as ``result`` (a Handoff; see the module
+        docstring), ``segments`` where its transport went (µs)."""
+        if segments:
+            self._open.segments_us.append({k: round(v, 1) for k, v in segments.items()})
         work = 0.0
         for hop, us in result.service_us.items():
             stage = HOP_STAGES.get(hop)
@@ -170,7 +177,7 @@ def _timed_call(fn: Callable[..., Any], stage: str, log: ChunkLog) -> Callable[.
         ms = (time.perf_counter() - t0) * 1e3
         service_s = take_service_s()
         if stage == "handoff":
-            log.record_handoff(ms, result)
+            log.record_handoff(ms, result, take_chain_segments())
         else:
             log.record(stage, ms, result, None if service_s is None else service_s * 1e3)
         return result
