@@ -278,7 +278,8 @@ def open_session(tc: TransportConfig, sleep: Callable[[float], None] = time.slee
     A client whose router is not reachable (nothing accepts a connection at its endpoints) tries
     again with back-off (0.5 s doubling to 5 s, each retry logged) for ``tc.connect_wait_s``; a
     router that is there but refuses the session (wrong credentials, an unknown certificate) is an
-    error at once, named."""
+    error, named, once a second try 0.5 s later is refused too (a router still starting accepts
+    connections before it opens sessions)."""
     for ep in tc.listen:
         proto, _, addr = ep.partition("/")
         host, _, port = addr.rpartition(":")
@@ -286,7 +287,7 @@ def open_session(tc: TransportConfig, sleep: Callable[[float], None] = time.slee
             raise TransportError(f"port {port} on {host} is already in use (another `aba up`?); choose another with --port")
     layout = use_runtime_layout()
     where = ", ".join(tc.listen or tc.connect)
-    t0, attempt = clock(), 0
+    t0, attempt, refused = clock(), 0, 0
     while True:
         attempt += 1
         try:
@@ -307,12 +308,20 @@ def open_session(tc: TransportConfig, sleep: Callable[[float], None] = time.slee
         who = f" as user {tc.credentials.user!r} (check the credentials)" if tc.credentials is not None else ""
         reachable = router_reachable(tc.connect) if tc.mode == "client" else True
         waited = clock() - t0
-        if reachable or tc.connect_wait_s <= 0:
+        refused = refused + 1 if reachable else 0
+        # a router that accepts connections but refused this session twice in a row refuses it: once
+        # may be a router still starting (its port open, its session layer not yet), seen under load
+        if (reachable and (refused > 1 or waited >= tc.connect_wait_s)) or tc.connect_wait_s <= 0:
             raise TransportError(f"cannot open a Zenoh {tc.mode} session on {where}{who}: {error}") from None
         if waited >= tc.connect_wait_s:
             raise TransportError(f"no router reachable at {where} after {waited:.0f} s ({attempt} attempts, "
                                  f"--connect-wait {tc.connect_wait_s:g}): {error}") from None
         wait = min(5.0, 0.5 * 2.0 ** min(attempt - 1, 8), tc.connect_wait_s - waited)
-        log.warning("no router reachable at %s yet (attempt %d); retrying in %.1f s, for up to %.0f s more",
-                    where, attempt, wait, tc.connect_wait_s - waited)
+        if reachable:
+            wait = min(0.5, wait)
+            log.warning("the router at %s is there but did not open a session (attempt %d: %s); once more in "
+                        "%.1f s, in case it is still starting", where, attempt, error, wait)
+        else:
+            log.warning("no router reachable at %s yet (attempt %d); retrying in %.1f s, for up to %.0f s more",
+                        where, attempt, wait, tc.connect_wait_s - waited)
         sleep(wait)

@@ -85,6 +85,69 @@ def test_the_pool_sends_to_the_least_loaded_worker() -> None:
     assert sorted(lone) == ["m0", "m0", "m1", "m1", "m2", "m2"]
 
 
+class _Refuser:
+    """A TCP port on 127.0.0.1 that accepts connections and closes them at once: a router that is
+    there (its port open) but opens no session."""
+
+    def __init__(self) -> None:
+        import socket
+        import threading
+
+        self.sock = socket.create_server(("127.0.0.1", 0))
+        self.sock.settimeout(0.2)
+        self.port, self.stop = self.sock.getsockname()[1], threading.Event()
+        self.thread = threading.Thread(target=self._serve, daemon=True)
+        self.thread.start()
+
+    def _serve(self) -> None:
+        for _ in range(10_000):  # bounded: 0.2 s per idle turn
+            if self.stop.is_set():
+                return
+            try:
+                conn, _ = self.sock.accept()
+            except OSError:
+                continue
+            conn.close()
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(5)
+        self.sock.close()
+
+
+def test_a_router_that_refuses_twice_is_an_error_and_one_still_starting_is_joined() -> None:
+    """A port that accepts connections but opens no session: refused, named, after one more try
+    0.5 s later. The same port taken over by a real hub during that half second (a router that was
+    still starting): the second try joins it."""
+    from aba.runtime.transport import TransportError, client_config, hub_config, open_session, tcp_endpoint
+
+    waits: list[float] = []
+    refuser = _Refuser()
+    try:
+        tc = replace(client_config(tcp_endpoint("127.0.0.1", refuser.port)), connect_wait_s=20.0)
+        with pytest.raises(TransportError, match="cannot open a Zenoh client session"):
+            open_session(tc, sleep=waits.append)
+        assert waits == [0.5], waits
+    finally:
+        refuser.close()
+
+    refuser, hub = _Refuser(), []
+
+    def start_the_hub(s: float) -> None:  # the router finishes starting meanwhile
+        waits.append(s)
+        refuser.close()
+        hub.append(open_session(hub_config(refuser.port)))
+
+    try:
+        tc = replace(client_config(tcp_endpoint("127.0.0.1", refuser.port)), connect_wait_s=20.0)
+        open_session(tc, sleep=start_the_hub).close()
+        assert waits == [0.5, 0.5] and len(hub) == 1
+    finally:
+        refuser.close()
+        for h in hub:
+            h.close()
+
+
 def test_a_client_waits_for_an_unreachable_router_with_back_off() -> None:
     """Nothing listens on the port: the client tries again (0.5 s doubling to 5 s) for its
     connect wait, then names the endpoint and how long it tried; without a wait it fails at once."""
