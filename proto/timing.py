@@ -72,34 +72,17 @@ def pack_hop_times(times: dict[str, int], stamps: Sequence[HopStamp] = ()) -> by
     return msgpack.packb(out)
 
 
-def unpack_hop_times(raw: bytes | None) -> dict[str, int]:
-    """The hop times of a hand-off attachment; {} where there are none or they are malformed
-    (never raises: the times are for measuring, a bad attachment must not stop the chain)."""
-    if not raw:
-        return {}
-    try:
-        value = msgpack.unpackb(raw).get(HOPS_KEY)
-    except Exception:  # msgpack raises several types; any of them means "no hop times"
-        return {}
-    if not isinstance(value, dict) or len(value) > 64:
-        return {}
-    return {k: v for k, v in value.items() if isinstance(k, str) and isinstance(v, int) and not isinstance(v, bool)
-            and v >= 0}
-
-
 def _int(v: object) -> bool:
     return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
 
-def unpack_hop_stamps(raw: bytes | None) -> list[HopStamp]:
-    """The hops' stamps of a hand-off attachment, in route order; [] where there are none or they
-    are malformed (never raises, as :func:`unpack_hop_times`)."""
-    if not raw:
-        return []
-    try:
-        value = msgpack.unpackb(raw).get(STAMPS_KEY)
-    except Exception:  # msgpack raises several types; any of them means "no stamps"
-        return []
+def _times(value: object) -> dict[str, int]:
+    if not isinstance(value, dict) or len(value) > MAX_HOPS:
+        return {}
+    return {k: v for k, v in value.items() if isinstance(k, str) and _int(v)}
+
+
+def _stamps(value: object) -> list[HopStamp]:
     if not isinstance(value, list) or len(value) > MAX_HOPS:
         return []
     out = []
@@ -108,6 +91,20 @@ def unpack_hop_stamps(raw: bytes | None) -> list[HopStamp]:
             return []
         out.append(HopStamp(*s))
     return out
+
+
+def unpack_hops(raw: bytes | None) -> tuple[dict[str, int], list[HopStamp]]:
+    """A hand-off attachment, read once: its hop times and its hops' stamps in route order; ({}, [])
+    where there are none, and each {} or [] where it is malformed (never raises: they are for
+    measuring, a bad attachment must not stop the chain)."""
+    if not raw:
+        return {}, []
+    try:
+        value = msgpack.unpackb(raw)
+        times, stamps = value.get(HOPS_KEY), value.get(STAMPS_KEY)
+    except Exception:  # msgpack raises several types, and a non-map has no .get: no hop times
+        return {}, []
+    return _times(times), _stamps(stamps)
 
 
 def chain_segments(started_ns: int, sent_ns: int, stamps: Sequence[HopStamp], arrived_ns: int,

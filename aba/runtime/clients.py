@@ -18,7 +18,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable, Iterable
-from typing import TypeVar
+from typing import NamedTuple, TypeVar
 
 import numpy as np
 import zenoh
@@ -48,13 +48,7 @@ from aba_proto import (
     prepare,
 )
 from aba_proto.keys import HOP_SERVICES, handoff_key
-from aba_proto.timing import (
-    HopStamp,
-    chain_segments,
-    unpack_hop_stamps,
-    unpack_hop_times,
-    unpack_service_time,
-)
+from aba_proto.timing import HopStamp, chain_segments, unpack_hops, unpack_service_time
 
 from .retry import Deadline, Retrier, RetryPolicy, ServiceError
 from .transport import LINK_LOST, has_router
@@ -329,6 +323,14 @@ class HandoffError(ServiceError):
         self.result = result
 
 
+class _Arrival(NamedTuple):
+    """A chain's result as it came in: the Handoff, its hops' stamps and its arrival (ns)."""
+
+    result: Handoff
+    stamps: list[HopStamp]
+    arrived_ns: int
+
+
 class HandoffClient:
     """A controller's end of the hand-off loop (``aba.app.handoff``): :meth:`run` sends a Handoff
     to its route's first service and waits for it to come back on ``loop/<id>/result``.
@@ -344,8 +346,8 @@ class HandoffClient:
         prepare(Handoff)
         self.session, self.keys, self.timeout = session, keys, timeout
         self.id = id or f"ctl-{uuid.uuid4().hex[:12]}"
-        # a result with its attachment's hop stamps and its arrival (ns), or a departure (service, instance)
-        self._results: queue.SimpleQueue[tuple[Handoff, list[HopStamp], int] | tuple[str, str]] = queue.SimpleQueue()
+        # a result as it came in, or a departure (service, instance)
+        self._results: queue.SimpleQueue[_Arrival | tuple[str, str]] = queue.SimpleQueue()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._bad = 0
         self._live: set[tuple[str, str]] = set()  # (service, instance) with a liveliness token
@@ -361,9 +363,8 @@ class HandoffClient:
         arrived_ns = time.monotonic_ns()
         try:
             got = decode(sample.payload.to_bytes(), Handoff)
-            att = sample.attachment.to_bytes() if sample.attachment is not None else None
-            self._results.put((dataclasses.replace(got, service_us=unpack_hop_times(att)), unpack_hop_stamps(att),
-                               arrived_ns))
+            times, stamps = unpack_hops(sample.attachment.to_bytes() if sample.attachment is not None else None)
+            self._results.put(_Arrival(dataclasses.replace(got, service_us=times), stamps, arrived_ns))
         except ProtocolError as exc:
             self._bad += 1
             if self._bad == 1:
@@ -418,19 +419,19 @@ class HandoffClient:
                 got = self._results.get(timeout=left)
             except queue.Empty:
                 continue
-            if isinstance(got[0], str):  # a departure
-                if self._on_route(chain, *got):  # type: ignore[arg-type]
+            if not isinstance(got, _Arrival):  # a departure
+                if self._on_route(chain, *got):
                     raise HandoffError(f"hand-off chain {chain.chain_id}: {got[1]} went away while the chain was "
                                        "on its way", "unavailable")
                 continue
-            result, stamps, arrived_ns = got  # type: ignore[misc]
+            result = got.result
             if result.chain_id != chain.chain_id:
                 continue
             if result.error is not None:
                 raise HandoffError(f"hand-off hop {result.failed_hop or '?'}: {result.error.reason}", result.error.code,
                                    result)
             _TIMING.service_s = sum(result.service_us.values()) / 1e6
-            _TIMING.segments = chain_segments(started_ns, sent_ns, stamps, arrived_ns, time.monotonic_ns())
+            _TIMING.segments = chain_segments(started_ns, sent_ns, got.stamps, got.arrived_ns, time.monotonic_ns())
             return result
 
     def close(self) -> None:

@@ -38,7 +38,7 @@ import zenoh
 from aba import __version__
 from aba_proto import ErrorReply, Handoff, Keys, Message, ProtocolError, ServiceStatus, decode, prepare
 from aba_proto.keys import DEFAULT_NAMESPACE, SPEC, KeySpec, check_chunk, handoff_key
-from aba_proto.timing import HopStamp, pack_hop_times, pack_service_time, unpack_hop_stamps, unpack_hop_times
+from aba_proto.timing import HopStamp, pack_hop_times, pack_service_time, unpack_hops
 
 from .transport import (
     CREDENTIALS_ENV,
@@ -390,7 +390,7 @@ class Service:
             except ProtocolError as exc:
                 self.rejects.reject(key, str(exc))
                 return
-            before = unpack_hop_times(attachment)
+            before, stamps = unpack_hops(attachment)
             hop = msg.next_hop
             try:
                 if hop not in hops:
@@ -404,7 +404,7 @@ class Service:
                 out = dataclasses.replace(msg, error=ErrorReply(code="internal", reason=f"{type(exc).__name__}: {exc}"),
                                           failed_hop=hop)
             try:
-                put_on(out, hop or "none", t0, before, unpack_hop_stamps(attachment), arrived_ns, started_ns)
+                put_on(out, hop or "none", t0, before, stamps, arrived_ns, started_ns)
             except Exception:  # the session closing under it: logged, the service goes on
                 self.log.exception("handing on from %s failed", key)
                 return

@@ -13,7 +13,7 @@ import pytest
 from aba.app.bench_stack.timing import ChunkLog
 from aba_proto import ActionChunk, ErrorReply, Handoff, Keys, MatchRequest, ProtocolError, decode
 from aba_proto.keys import handoff_key
-from aba_proto.timing import HopStamp, chain_segments, pack_hop_times, unpack_hop_stamps, unpack_hop_times
+from aba_proto.timing import HopStamp, chain_segments, pack_hop_times, unpack_hops
 
 KEYS = Keys("ns0")
 IMG = np.zeros((8, 8, 3), np.uint8)
@@ -84,24 +84,24 @@ def test_a_stopped_ended_or_failed_chain_goes_back_to_the_controller(kw: dict) -
 
 
 def test_hop_times_read_back_and_anything_else_reads_as_none() -> None:
-    assert unpack_hop_times(pack_hop_times({"act": 12, "execute": 40_000})) == {"act": 12, "execute": 40_000}
-    assert unpack_hop_times(pack_hop_times({"act": -5})) == {"act": 0}
+    assert unpack_hops(pack_hop_times({"act": 12, "execute": 40_000}))[0] == {"act": 12, "execute": 40_000}
+    assert unpack_hops(pack_hop_times({"act": -5}))[0] == {"act": 0}
     for raw in (None, b"", b"\xc1", msgpack.packb([1]), msgpack.packb({"hops_us": [1]}),
                 msgpack.packb({"service_us": 5})):
-        assert unpack_hop_times(raw) == {}
-    assert unpack_hop_times(msgpack.packb({"hops_us": {"act": "x", "score": True, "encode": 7}})) == {"encode": 7}
+        assert unpack_hops(raw)[0] == {}
+    assert unpack_hops(msgpack.packb({"hops_us": {"act": "x", "score": True, "encode": 7}}))[0] == {"encode": 7}
 
 
 def test_hop_stamps_read_back_in_route_order_and_anything_else_reads_as_none() -> None:
     stamps = [HopStamp("act", 110, 120, 200), HopStamp("execute", 260, 300, 900)]
     raw = pack_hop_times({"act": 80, "execute": 600}, stamps)
-    assert unpack_hop_stamps(raw) == stamps and unpack_hop_times(raw) == {"act": 80, "execute": 600}
-    assert unpack_hop_stamps(pack_hop_times({"act": 1})) == []  # an older hop: times, no stamps
+    assert unpack_hops(raw)[1] == stamps and unpack_hops(raw)[0] == {"act": 80, "execute": 600}
+    assert unpack_hops(pack_hop_times({"act": 1}))[1] == []  # an older hop: times, no stamps
     for bad in ([["act", 1, 2]], [["act", 1, -2, 3]], [["act", 1, True, 3]], [[5, 1, 2, 3]], "x",
                 [["act", 1, 2, 3]] * 65):
-        assert unpack_hop_stamps(msgpack.packb({"hops_us": {}, "stamps_ns": bad})) == []
+        assert unpack_hops(msgpack.packb({"hops_us": {}, "stamps_ns": bad}))[1] == []
     for raw in (None, b"", b"\xc1", msgpack.packb([1])):
-        assert unpack_hop_stamps(raw) == []
+        assert unpack_hops(raw)[1] == []
 
 
 def test_a_chains_transport_splits_into_its_legs_and_waits() -> None:
@@ -134,7 +134,7 @@ def test_the_stack_benchmark_books_hops_as_work_and_the_rest_as_hand_offs() -> N
 
 
 def test_the_stack_benchmark_says_where_the_chains_transport_went() -> None:
-    from aba.app.bench_stack.command import chain_segments as summary
+    from aba.app.bench_stack.command import segments_summary as summary
 
     log = ChunkLog()
     chunk = ActionChunk("ep", 3, actions=np.zeros((4, 10), np.float32), n_execute=4)

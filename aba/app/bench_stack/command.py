@@ -238,13 +238,13 @@ def measured_transport(dist: dict[str, Any]) -> dict[str, Any]:
         out["ood_chunk_steps_p50"] = float(np.median([c.steps for c in ood]))
     out["per_call_ms"] = {st: {"p50": _pct(v, 50), "p99": _pct(v, 99), "calls": len(v)}
                           for st in STAGES if (v := [c.ms[st] - c.service_ms[st] for c in timed if st in c.ms])}
-    segments = chain_segments(timed)
+    segments = segments_summary(timed)
     if segments:
         out["chain_segments_us"] = segments
     return out
 
 
-def chain_segments(chunks: list[Chunk]) -> dict[str, Any]:
+def segments_summary(chunks: list[Chunk]) -> dict[str, Any]:
     """Where the hand-off chains' transport went: p50/p99 (µs) of each segment over the chains that
     had it (``aba_proto.timing.chain_segments``: the legs, the waits for a hop's thread, the
     controller's encoding and wake-up), in route order; and ``explained``: the segments' sum over
