@@ -130,56 +130,32 @@ class SimClient:
     reset): the next episode starts once a restarted sim is back. An action chunk is sent once,
     never again: the sim executes a chunk only when its ``start_step`` is the current step, and a
     sim that goes away mid-episode (its liveliness token ends) ends the episode at once with
-    :class:`SimLost`, so no control step is executed twice or lost unnoticed.
-
-    The published observations are queued as they arrive, undecoded, and decoded when taken
-    (:meth:`collect`): a callback that decoded each one (about 170 µs of CPU, under the GIL, per
-    75 KB observation on these machines) ran while the hand-off loop's chain went on through the
-    other services and this process's hub, and slowed its legs (``aba bench stack``)."""
+    :class:`SimLost`, so no control step is executed twice or lost unnoticed."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, timeout: float = 30.0, retrier: Retrier | None = None) -> None:
         prepare(Observation, EpisodeSummary, ErrorReply)  # the decoders built before the first episode
         self.session, self.keys, self.timeout, self.retrier = session, keys, timeout, retrier
-        self._obs: queue.Queue[tuple[bytes, float | None] | object] = queue.Queue()  # (payload, service s), _LOST
+        self._obs: queue.Queue[Observation | object] = queue.Queue()
         self._summaries: queue.Queue[EpisodeSummary] = queue.Queue()
         self._episode = ""
         self._step_s: dict[int, float | None] = {}  # step → its server timing, until its chunk is returned
         self._lost: str | None = None  # why the sim of the episode in progress went away
         self._live: set[str] = set()
         self._subs = [
-            session.declare_subscriber(keys.sim_obs, self._on_obs),
-            session.declare_subscriber(keys.sim_episode, self._on_summary),
+            session.declare_subscriber(keys.sim_obs, lambda s: self._on(s, Observation, self._obs)),
+            session.declare_subscriber(keys.sim_episode, lambda s: self._on(s, EpisodeSummary, self._summaries)),
             session.liveliness().declare_subscriber(keys.alive_of("sim"), self._on_alive, history=True),
         ]
 
-    def _on_obs(self, sample: zenoh.Sample) -> None:
-        self._obs.put((sample.payload.to_bytes(), _attachment_s(sample)))
-
-    def _on_summary(self, sample: zenoh.Sample) -> None:
+    def _on(self, sample: zenoh.Sample, cls: type[Message], q: queue.Queue) -> None:
         try:
-            msg = decode(sample.payload.to_bytes(), EpisodeSummary)
+            msg = decode(sample.payload.to_bytes(), cls)
         except ProtocolError:
             return
         if msg.episode_id == self._episode:
-            self._summaries.put(msg)
-
-    def _take(self, timeout: float) -> Observation | object:
-        """The next observation of this episode (decoded here, with its step's server timing kept),
-        or ``_LOST``; queue.Empty when none comes within ``timeout`` s. Others' and malformed
-        payloads are dropped (the sim's key carries every episode's observations)."""
-        deadline = time.monotonic() + timeout
-        while True:
-            got = self._obs.get(timeout=max(deadline - time.monotonic(), 0.0))
-            if got is _LOST:
-                return got
-            payload, service_s = got  # type: ignore[misc]
-            try:
-                obs = decode(payload, Observation)
-            except ProtocolError:
-                continue
-            if obs.episode_id == self._episode:
-                self._step_s[obs.step] = service_s
-                return obs
+            if cls is Observation:  # its step's server timing, before the observation can be taken
+                self._step_s[msg.step] = _attachment_s(sample)  # type: ignore[attr-defined]
+            q.put(msg)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         parsed = self.keys.parse_alive(str(sample.key_expr))
@@ -219,7 +195,7 @@ class SimClient:
         deadline = time.monotonic() + 2.0
         while time.monotonic() < deadline:
             try:
-                got = self._take(timeout=0.05)
+                got = self._obs.get(timeout=0.05)
             except queue.Empty:
                 continue
             if got is _LOST:
@@ -248,7 +224,7 @@ class SimClient:
                 raise ServiceError(f"sim: no observation for step {start_step + len(out) + 1} within {self.timeout:.0f} s",
                                    "timeout")
             try:
-                obs = self._take(timeout=left)
+                obs = self._obs.get(timeout=left)
             except queue.Empty:
                 continue
             if obs is _LOST:
