@@ -131,6 +131,15 @@ def _measured_transport(d: dict[str, Any]) -> list[str]:
                   f"{steps:g} = {calls * idle['p50'] / steps:.3f} ms per control step at the median, whatever the "
                   f"services do; with one in a hundred of those empty exchanges taking {idle['p99']} ms, "
                   f"the tail is bound higher still."]
+        if hub.get("expert_chunk_calls_p50"):
+            q_calls, q_steps, share = hub["expert_chunk_calls_p50"], hub["expert_chunk_steps_p50"], hub["expert_steps_share"]
+            lines += ["", f"The chunks with a question to the expert ({hub['expert_chunks']}, {100 * share:.1f}% of the "
+                      f"control steps) made {q_calls:g} calls over {q_steps:g} control steps (medians): the question and "
+                      f"the match it brings come on top of the chunk's own. At the same floor such a chunk cannot "
+                      f"carry less than {q_calls:g} × {idle['p50']} / {q_steps:g} = {q_calls * idle['p50'] / q_steps:.3f} "
+                      f"ms per control step at the median"
+                      + ("; with more than 1% of the control steps in them, they alone can set the p99 over all "
+                         "control steps." if share > 0.01 else ".")]
     chain = d.get("floor_chain_ms")
     if chain and hub.get("ood_chunk_steps_p50"):
         steps, idle = hub["ood_chunk_steps_p50"], chain["gap_40ms"]

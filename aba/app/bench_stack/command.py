@@ -216,7 +216,8 @@ def measured_transport(dist: dict[str, Any]) -> dict[str, Any]:
     service's own time (its server timing), summed per chunk and divided by the chunk's control
     steps; p50/p99 over control steps and over chunks, per stage, over nominal and OOD chunks and
     over the chunks that asked the expert nothing (``no_expert``: a question adds its own round
-    trips, and the first match's, to its chunk), and how many chunks carried no timings (left out)."""
+    trips, and the first match's, to its chunk), the share of control steps in the chunks with a
+    question and their calls and steps (medians), and how many chunks carried no timings (left out)."""
     chunks = [Chunk(**c) for c in dist["chunks"]]
     timed = [c for c in chunks if c.transport_ms is not None]
     out: dict[str, Any] = {"chunks": len(timed), "untimed_chunks": len(chunks) - len(timed)}
@@ -233,6 +234,11 @@ def measured_transport(dist: dict[str, Any]) -> dict[str, Any]:
         if sub:
             out[kind] = _per_step([c.transport_ms / max(c.steps, 1) for c in sub], [c.steps for c in sub])  # type: ignore[operator]
     out["expert_chunks"] = len(timed) - len(quiet)
+    asked = [c for c in timed if "expert" in c.ms]
+    if asked:  # the share of control steps in chunks with a question, and what such a chunk makes
+        out["expert_steps_share"] = round(sum(max(c.steps, 1) for c in asked) / sum(max(c.steps, 1) for c in timed), 4)
+        out["expert_chunk_calls_p50"] = float(np.median([c.calls for c in asked]))
+        out["expert_chunk_steps_p50"] = float(np.median([c.steps for c in asked]))
     if ood:  # how many dependent exchanges an OOD chunk makes, over how many control steps
         out["ood_chunk_calls_p50"] = float(np.median([c.calls for c in ood]))
         out["ood_chunk_steps_p50"] = float(np.median([c.steps for c in ood]))
