@@ -152,6 +152,16 @@ def _measured_transport(d: dict[str, Any]) -> list[str]:
                   f"{idle['p50']} / {steps:g} = {idle['p50'] / steps:.3f} ms per control step at the median and "
                   f"{idle['p99'] / steps:.3f} ms at p99 over an OOD chunk; the controller's queries, one round trip "
                   f"each, cannot."]
+        if "working" in chain:
+            w = chain["working"]
+            worked = w["gap_40ms"]
+            lines += ["", f"The same {chain['legs']} legs with each relay computing {w['work_ms']:g} ms before it hands "
+                      f"on (numpy over a few MB, as a service computes before its hand-on while the other processes "
+                      f"and the hub sleep), after the same pause, took {worked['p50']} / {worked['p99']} ms beyond "
+                      f"that work: {worked['p50'] / steps:.3f} ms per control step at the median and "
+                      f"{worked['p99'] / steps:.3f} ms at p99 over an OOD chunk. A hand-on after work wakes processes "
+                      f"that went idle meanwhile; that is the floor of a dataflow whose hops do work, as the loop's "
+                      f"do."]
         handoff = d.get("transport_ms_per_step", {}).get("handoff", {}).get("measured", {})
         if handoff.get("ood") and hub.get("ood"):
             lines += ["", f"The hand-off loop (handoff) is that loop, with real payloads and the controller still "

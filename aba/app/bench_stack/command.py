@@ -393,7 +393,7 @@ def run(checkpoints: Path, task: str, nominal: str, ood: str, episodes: int, see
                 runners[name].episode(ep)
         hub = hub_system
         if hub is not None and floor_queries > 0:
-            from .floor import CHAIN_LEGS, Echo, chain_trips, relays, round_trips
+            from .floor import CHAIN_LEGS, WORK_MS, Echo, chain_trips, relays, round_trips
 
             key = f"{hub.keys.root}/bench/echo"
             with Echo(hub.endpoint, key):
@@ -401,6 +401,10 @@ def run(checkpoints: Path, task: str, nominal: str, ood: str, episodes: int, see
             with relays(hub.endpoint, f"{hub.keys.root}/bench/chain", CHAIN_LEGS) as (first, last):
                 doc["floor_chain_ms"] = {"legs": CHAIN_LEGS,
                                          **chain_trips(hub.session, first, last, n=floor_queries)}
+            with relays(hub.endpoint, f"{hub.keys.root}/bench/working", CHAIN_LEGS, WORK_MS) as (first, last):
+                doc["floor_chain_ms"]["working"] = {  # after the loop's pause, each relay working first
+                    "work_ms": WORK_MS, **chain_trips(hub.session, first, last, n=max(floor_queries // 2, 1),
+                                                      gaps=(0.04,))}
     for name, runner in runners.items():
         doc["modes"][name] = runner.result()
     base = doc["modes"].get("inproc")

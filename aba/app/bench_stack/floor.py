@@ -12,9 +12,14 @@ waits while the sim renders a chunk, then its queries wake processes that slept 
   its result on to the next one (the sim's observation to the policy, its embedding to the
   detector, …) instead of back to the controller. L hand-offs cost about L one-way legs where the
   controller's queries cost L round trips.
+* **working chain** — the chain again, but each relay first computes for ``WORK_MS`` (numpy over a
+  few MB, as a service's hop computes before it hands on) and the times exclude that work (each
+  relay appends its own to the payload). While one relay works the others and the hub sleep,
+  as the services do while the policy plans or the sim renders, so each hand-on wakes processes
+  that went idle: the floor of a dataflow whose hops do work, above the plain chain's.
 
-``python -m aba.app.bench_stack.floor ENDPOINT echo KEY`` / ``… ENDPOINT relay IN OUT``: the
-helper processes (one line ``ready`` on stdout once declared; they end when their stdin closes).
+``python -m aba.app.bench_stack.floor ENDPOINT echo KEY`` / ``… ENDPOINT relay IN OUT [WORK_MS]``:
+the helper processes (one line ``ready`` on stdout once declared; they end when their stdin closes).
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ from __future__ import annotations
 import contextlib
 import itertools
 import queue
+import struct
 import subprocess
 import sys
 import time
@@ -35,11 +41,24 @@ GAPS_S = (0.0, 0.04)
 #: one-way legs of the chain: an OOD chunk's five exchanges (sim → policy → detector → matcher →
 #: policy → sim) as hand-offs
 CHAIN_LEGS = 5
+#: each relay's work in the working chain (ms): about a hop's in the loop (the policy's act
+#: ~25 ms, the matcher's match ~16, encode ~6)
+WORK_MS = 15.0
+_WORK_US = struct.Struct("<q")  # a working relay's own time, appended to the payload (µs)
+
+
+def _work(ms: float, buf: np.ndarray) -> int:
+    """Compute over ``buf`` until ``ms`` have passed; the µs it took."""
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < ms / 1e3:
+        np.multiply(buf, 1.0000001, out=buf)
+    return round((time.perf_counter() - t0) * 1e6)
 
 
 def serve(endpoint: str, role: str, keys: Sequence[str]) -> None:
     """A helper: ``echo KEY`` answers every query on KEY with an empty reply; ``relay IN OUT``
-    puts every sample it gets on IN on to OUT, unchanged. Until stdin closes."""
+    puts every sample it gets on IN on to OUT, unchanged; ``relay IN OUT WORK_MS`` computes for
+    WORK_MS first and appends the µs it took. Until stdin closes."""
     from aba.runtime.transport import client_config, open_session
 
     session = open_session(client_config(endpoint))
@@ -49,6 +68,14 @@ def serve(endpoint: str, role: str, keys: Sequence[str]) -> None:
                 query.reply(query.key_expr, b"")
 
         declared = session.declare_queryable(keys[0], answer)
+    elif role == "relay" and len(keys) == 3:
+        out, work_ms, buf = session.declare_publisher(keys[1]), float(keys[2]), np.ones(256 * 1024)  # 2 MiB
+
+        def work_and_hand_on(sample: Any) -> None:
+            payload = sample.payload.to_bytes()
+            out.put(payload + _WORK_US.pack(_work(work_ms, buf)))
+
+        declared = session.declare_subscriber(keys[0], work_and_hand_on)
     elif role == "relay":
         out = session.declare_publisher(keys[1])
         declared = session.declare_subscriber(keys[0], lambda sample: out.put(sample.payload))
@@ -92,18 +119,21 @@ class Echo(Helper):
 
 
 @contextlib.contextmanager
-def relays(endpoint: str, root: str, legs: int = CHAIN_LEGS) -> Iterator[tuple[str, str]]:
-    """``legs - 1`` relay processes handing a put on from ``<root>/0`` to ``<root>/<legs - 1>``;
-    yields the first and the last key (the sender puts on one, listens on the other)."""
+def relays(endpoint: str, root: str, legs: int = CHAIN_LEGS, work_ms: float = 0.0) -> Iterator[tuple[str, str]]:
+    """``legs - 1`` relay processes handing a put on from ``<root>/0`` to ``<root>/<legs - 1>``,
+    each computing ``work_ms`` first when > 0; yields the first and the last key (the sender puts
+    on one, listens on the other)."""
+    work = (f"{work_ms:g}",) if work_ms > 0 else ()
     with contextlib.ExitStack() as stack:
         for i in range(legs - 1):
-            stack.enter_context(Helper(endpoint, "relay", f"{root}/{i}", f"{root}/{i + 1}"))
+            stack.enter_context(Helper(endpoint, "relay", f"{root}/{i}", f"{root}/{i + 1}", *work))
         yield f"{root}/0", f"{root}/{legs - 1}"
 
 
-def _timed(exchange: Callable[[], bool], n: int, gaps: tuple[float, ...], warmup: int,
+def _timed(exchange: Callable[[], float | None], n: int, gaps: tuple[float, ...], warmup: int,
            what: str) -> dict[str, dict[str, float]]:
-    """p50/p99 (ms) over ``n`` exchanges after ``warmup``, per idle pause before each."""
+    """p50/p99 (ms) over ``n`` exchanges after ``warmup``, per idle pause before each; an exchange
+    returns the ms of its own to leave out (the relays' work), None when it got no answer."""
     out = {}
     for gap in gaps:
         times = []
@@ -111,12 +141,12 @@ def _timed(exchange: Callable[[], bool], n: int, gaps: tuple[float, ...], warmup
             if gap:
                 time.sleep(gap)
             t0 = time.perf_counter()
-            ok = exchange()
+            own_ms = exchange()
             ms = (time.perf_counter() - t0) * 1e3
-            if not ok:
+            if own_ms is None:
                 raise RuntimeError(f"{what} did not answer")
             if i >= warmup:
-                times.append(ms)
+                times.append(ms - own_ms)
         a = np.asarray(times)
         out[f"gap_{round(gap * 1e3)}ms"] = {"p50": round(float(np.percentile(a, 50)), 3),
                                             "p99": round(float(np.percentile(a, 99)), 3), "n": n}
@@ -136,35 +166,39 @@ def round_trips(session: Any, key: str, n: int = 200, gaps: tuple[float, ...] = 
                 warmup: int = 10) -> dict[str, dict[str, float]]:
     """Round trips (ms) of an empty query on ``key``: p50/p99 over ``n`` after ``warmup``, per idle
     pause before each query (``"gap_<ms>ms"``)."""
-    _until(lambda: bool([r for r in session.get(key, timeout=1.0) if r.ok is not None]), f"the echo on {key}")
-    return _timed(lambda: bool([r for r in session.get(key, timeout=5.0) if r.ok is not None]), n, gaps, warmup,
-                  f"the echo on {key}")
+    def once(timeout: float) -> float | None:
+        return 0.0 if [r for r in session.get(key, timeout=timeout) if r.ok is not None] else None
+
+    _until(lambda: once(1.0) is not None, f"the echo on {key}")
+    return _timed(lambda: once(5.0), n, gaps, warmup, f"the echo on {key}")
 
 
 def chain_trips(session: Any, first: str, last: str, n: int = 200, gaps: tuple[float, ...] = GAPS_S,
                 warmup: int = 10) -> dict[str, dict[str, float]]:
-    """Times (ms) from a put on ``first`` until the relays have handed it back on ``last``: p50/p99
-    over ``n`` after ``warmup``, per idle pause before each put. Each put carries its sequence
-    number; one that is overtaken or lost fails the measurement (a 5 s bound)."""
+    """Times (ms) from a put on ``first`` until the relays have handed it back on ``last``, less
+    the working relays' own time: p50/p99 over ``n`` after ``warmup``, per idle pause before each
+    put. Each put carries its sequence number; one that is overtaken or lost fails the measurement
+    (a 5 s bound)."""
     back: queue.SimpleQueue[bytes] = queue.SimpleQueue()
     sub = session.declare_subscriber(last, lambda sample: back.put(sample.payload.to_bytes()))
     pub = session.declare_publisher(first)
     seq = itertools.count(1)
 
-    def once(timeout: float) -> bool:
+    def once(timeout: float) -> float | None:
         tag = next(seq).to_bytes(8, "little")
         pub.put(tag)
         deadline = time.monotonic() + timeout
         while (left := deadline - time.monotonic()) > 0:
             try:
-                if back.get(timeout=left) == tag:
-                    return True
+                got = back.get(timeout=left)
             except queue.Empty:
                 break
-        return False
+            if got[:8] == tag:
+                return sum(us for (us,) in _WORK_US.iter_unpack(got[8:])) / 1e3
+        return None
 
     try:
-        _until(lambda: once(0.2), f"the relay chain {first} → {last}")
+        _until(lambda: once(0.2) is not None, f"the relay chain {first} → {last}")
         return _timed(lambda: once(5.0), n, gaps, warmup, f"the relay chain {first} → {last}")
     finally:
         sub.undeclare()
