@@ -131,10 +131,11 @@ def _measured_transport(d: dict[str, Any]) -> list[str]:
                   f"{steps:g} = {calls * idle['p50'] / steps:.3f} ms per control step at the median, whatever the "
                   f"services do; with one in a hundred of those empty exchanges taking {idle['p99']} ms, "
                   f"the tail is bound higher still."]
-        if hub.get("expert_chunk_calls_p50"):
+        if hub.get("expert_chunk_calls_p50") and hub.get("expert_chunk_steps_p50"):
             q_calls, q_steps, share = hub["expert_chunk_calls_p50"], hub["expert_chunk_steps_p50"], hub["expert_steps_share"]
-            lines += ["", f"The chunks with a question to the expert ({hub['expert_chunks']}, {100 * share:.1f}% of the "
-                      f"control steps) made {q_calls:g} calls over {q_steps:g} control steps (medians): the question and "
+            lines += ["", f"The query loop's chunks with a question to the expert ({hub['expert_chunks']} chunks, "
+                      f"{100 * share:.1f}% of the control steps) made {q_calls:g} calls over {q_steps:g} control steps "
+                      f"(medians): the question and "
                       f"the match it brings come on top of the chunk's own. At the same floor such a chunk cannot "
                       f"carry less than {q_calls:g} × {idle['p50']} / {q_steps:g} = {q_calls * idle['p50'] / q_steps:.3f} "
                       f"ms per control step at the median"
@@ -152,16 +153,16 @@ def _measured_transport(d: dict[str, Any]) -> list[str]:
                   f"{idle['p50']} / {steps:g} = {idle['p50'] / steps:.3f} ms per control step at the median and "
                   f"{idle['p99'] / steps:.3f} ms at p99 over an OOD chunk; the controller's queries, one round trip "
                   f"each, cannot."]
-        if "working" in chain:
-            w = chain["working"]
-            worked = w["gap_40ms"]
-            lines += ["", f"The same {chain['legs']} legs with each relay computing {w['work_ms']:g} ms before it hands "
-                      f"on (numpy over a few MB, as a service computes before its hand-on while the other processes "
-                      f"and the hub sleep), after the same pause, took {worked['p50']} / {worked['p99']} ms beyond "
-                      f"that work: {worked['p50'] / steps:.3f} ms per control step at the median and "
-                      f"{worked['p99'] / steps:.3f} ms at p99 over an OOD chunk. A hand-on after work wakes processes "
-                      f"that went idle meanwhile; that is the floor of a dataflow whose hops do work, as the loop's "
-                      f"do."]
+        working = d.get("floor_working_ms")
+        if working:
+            worked = working["gap_40ms"]
+            hops = ", ".join(f"{hop} {ms:g}" for hop, ms in working["work_ms"].items())
+            lines += ["", f"The same {working['legs']} legs with each relay computing as long as the hop it stands for "
+                      f"first (ms: {hops}; numpy over 2 MiB), its work left out, after the same pause: "
+                      f"{worked['p50']} / {worked['p99']} ms, {worked['p50'] / steps:.3f} ms per control step at the "
+                      f"median and {worked['p99'] / steps:.3f} ms at p99 over an OOD chunk. While one process works "
+                      f"the others and the hub go idle, and its hand-on wakes them: the floor of a dataflow whose "
+                      f"hops do work, as the loop's do."]
         handoff = d.get("transport_ms_per_step", {}).get("handoff", {}).get("measured", {})
         if handoff.get("ood") and hub.get("ood"):
             lines += ["", f"The hand-off loop (handoff) is that loop, with real payloads and the controller still "

@@ -50,7 +50,8 @@ def test_the_twin_and_the_services_run_the_same_loop() -> None:
     assert set(doc["floor_ms"]) == {"gap_0ms", "gap_40ms"} and doc["floor_ms"]["gap_40ms"]["n"] == 200
     chain = doc["floor_chain_ms"]
     assert chain["legs"] == 5 and chain["gap_40ms"]["n"] == 200 and chain["gap_40ms"]["p50"] > 0
-    # the working chain: the relays' 4 × 15 ms of work left out, what remains is the legs alone
-    working = chain["working"]
-    assert working["work_ms"] == 15 and set(working) == {"work_ms", "gap_40ms"} and working["gap_40ms"]["n"] == 100
-    assert 0 < working["gap_40ms"]["p50"] < 4 * working["work_ms"] / 2, working
+    # the working chain: every relay's own time came back with each put (or the run would have
+    # failed), to be left out (tests/unit/test_floor.py)
+    working = doc["floor_working_ms"]
+    assert working["legs"] == 5 and list(working["work_ms"]) == ["encode", "score", "match", "act"]
+    assert set(working) == {"legs", "work_ms", "gap_40ms"} and working["gap_40ms"]["n"] == 200

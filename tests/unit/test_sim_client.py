@@ -1,6 +1,6 @@
-"""SimClient's observation queue: payloads queued undecoded as they arrive, decoded when taken;
-another episode's and malformed ones dropped, the step's server timing kept. A real hub on
-loopback stands in for the sim's side (the client's code is under test, not the sim's)."""
+"""SimClient's observations: it takes only its episode's, in order, drops malformed payloads and
+those of other episodes, stops where the episode ends, and sums its steps' server timings. A real
+hub on loopback stands in for the sim's side (the client's code is under test, not the sim's)."""
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ def _obs(episode: str, step: int) -> bytes:
                        images={"front": np.full((8, 8, 3), step, np.uint8)}, done=step == 3).encode()
 
 
-def test_collect_decodes_this_episodes_observations_when_taken() -> None:
+def test_collect_takes_this_episodes_observations_with_their_timing() -> None:
     port = free_port()
     hub = open_session(hub_config(port))
     sim_side = open_session(client_config(tcp_endpoint("127.0.0.1", port)))
@@ -28,7 +28,11 @@ def test_collect_decodes_this_episodes_observations_when_taken() -> None:
     client = SimClient(hub, keys, timeout=2.0)
     try:
         client._episode = "ep-a"  # as reset sets it (reset itself needs a sim)
-        time.sleep(0.3)  # the subscriber declared at the hub before the first put
+        deadline = time.monotonic() + 10.0  # until the sim's side knows of the subscriber (bounded)
+        while client._obs.empty():
+            assert time.monotonic() < deadline, "the client's subscriber never got a put"
+            sim_side.put(keys.sim_obs, _obs("ep-a", 0))  # step 0: before the chunk, skipped by collect
+            time.sleep(0.05)
         for payload in (_obs("ep-b", 1), b"\x81\xa4junk", _obs("ep-a", 1), _obs("ep-b", 2), _obs("ep-a", 2),
                         _obs("ep-a", 3)):
             sim_side.put(keys.sim_obs, payload, attachment=pack_service_time(0.004))
@@ -37,8 +41,8 @@ def test_collect_decodes_this_episodes_observations_when_taken() -> None:
         assert got[-1].done and int(got[1].images["front"][0, 0, 0]) == 2
         served = take_service_s()
         assert served is not None and served == pytest.approx(3 * 0.004, abs=1e-5)
+        client.timeout = 0.3
         with pytest.raises(ServiceError, match="no observation for step 4"):  # nothing more of ep-a
-            client.timeout = 0.3
             client.collect(3, 1)
     finally:
         client.close()

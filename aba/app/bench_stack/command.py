@@ -233,8 +233,8 @@ def measured_transport(dist: dict[str, Any]) -> dict[str, Any]:
     for kind, sub in (("nominal", [c for c in timed if not c.ood]), ("ood", ood), ("no_expert", quiet)):
         if sub:
             out[kind] = _per_step([c.transport_ms / max(c.steps, 1) for c in sub], [c.steps for c in sub])  # type: ignore[operator]
-    out["expert_chunks"] = len(timed) - len(quiet)
     asked = [c for c in timed if "expert" in c.ms]
+    out["expert_chunks"] = len(asked)
     if asked:  # the share of control steps in chunks with a question, and what such a chunk makes
         out["expert_steps_share"] = round(sum(max(c.steps, 1) for c in asked) / sum(max(c.steps, 1) for c in timed), 4)
         out["expert_chunk_calls_p50"] = float(np.median([c.calls for c in asked]))
@@ -393,7 +393,7 @@ def run(checkpoints: Path, task: str, nominal: str, ood: str, episodes: int, see
                 runners[name].episode(ep)
         hub = hub_system
         if hub is not None and floor_queries > 0:
-            from .floor import CHAIN_LEGS, WORK_MS, Echo, chain_trips, relays, round_trips
+            from .floor import CHAIN_LEGS, HOP_WORK_MS, Echo, chain_trips, relays, round_trips
 
             key = f"{hub.keys.root}/bench/echo"
             with Echo(hub.endpoint, key):
@@ -401,10 +401,11 @@ def run(checkpoints: Path, task: str, nominal: str, ood: str, episodes: int, see
             with relays(hub.endpoint, f"{hub.keys.root}/bench/chain", CHAIN_LEGS) as (first, last):
                 doc["floor_chain_ms"] = {"legs": CHAIN_LEGS,
                                          **chain_trips(hub.session, first, last, n=floor_queries)}
-            with relays(hub.endpoint, f"{hub.keys.root}/bench/working", CHAIN_LEGS, WORK_MS) as (first, last):
-                doc["floor_chain_ms"]["working"] = {  # after the loop's pause, each relay working first
-                    "work_ms": WORK_MS, **chain_trips(hub.session, first, last, n=max(floor_queries // 2, 1),
-                                                      gaps=(0.04,))}
+            work = list(HOP_WORK_MS.values())
+            with relays(hub.endpoint, f"{hub.keys.root}/bench/working", CHAIN_LEGS, work) as (first, last):
+                doc["floor_working_ms"] = {  # after the loop's pause, each relay working first
+                    "legs": CHAIN_LEGS, "work_ms": dict(HOP_WORK_MS),
+                    **chain_trips(hub.session, first, last, n=floor_queries, gaps=(0.04,), working=len(work))}
     for name, runner in runners.items():
         doc["modes"][name] = runner.result()
     base = doc["modes"].get("inproc")

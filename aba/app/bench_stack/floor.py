@@ -1,8 +1,9 @@
 """The floor under the loop's transport: exchanges with other processes on the same hub that
-run no project code, carry no payload and do no work.
+run no project code; the first two shapes carry no payload and do no work.
 
-Two shapes, each measured back to back and after an idle pause like the loop's (the controller
-waits while the sim renders a chunk, then its queries wake processes that slept meanwhile):
+Three shapes, the first two measured back to back and after an idle pause like the loop's (the
+controller waits while the sim renders a chunk, then its queries wake processes that slept
+meanwhile), the third after that pause:
 
 * **round trip** — an empty query to an echo process, answered at once on Zenoh's callback
   thread. A loop whose chunk makes N dependent exchanges over S control steps cannot carry less
@@ -12,11 +13,11 @@ waits while the sim renders a chunk, then its queries wake processes that slept 
   its result on to the next one (the sim's observation to the policy, its embedding to the
   detector, …) instead of back to the controller. L hand-offs cost about L one-way legs where the
   controller's queries cost L round trips.
-* **working chain** — the chain again, but each relay first computes for ``WORK_MS`` (numpy over a
-  few MB, as a service's hop computes before it hands on) and the times exclude that work (each
-  relay appends its own to the payload). While one relay works the others and the hub sleep,
-  as the services do while the policy plans or the sim renders, so each hand-on wakes processes
-  that went idle: the floor of a dataflow whose hops do work, above the plain chain's.
+* **working chain** — the chain again, but each relay first computes as long as the hop it
+  stands for (``HOP_WORK_MS``: numpy over 2 MiB) and the times leave that work out (each relay
+  appends its own time to the payload, 8 bytes). While one relay works, the others and the hub
+  sleep, as the services do while the policy plans or the matcher matches, so each hand-on wakes
+  processes that went idle: the floor of a dataflow whose hops do work, above the plain chain's.
 
 ``python -m aba.app.bench_stack.floor ENDPOINT echo KEY`` / ``… ENDPOINT relay IN OUT [WORK_MS]``:
 the helper processes (one line ``ready`` on stdout once declared; they end when their stdin closes).
@@ -41,9 +42,9 @@ GAPS_S = (0.0, 0.04)
 #: one-way legs of the chain: an OOD chunk's five exchanges (sim → policy → detector → matcher →
 #: policy → sim) as hand-offs
 CHAIN_LEGS = 5
-#: each relay's work in the working chain (ms): about a hop's in the loop (the policy's act
-#: ~25 ms, the matcher's match ~16, encode ~6)
-WORK_MS = 15.0
+#: the working chain's relays and their work (ms), one per hop after the sim's (the sender's):
+#: about the in-process twin's stage times on an OOD chunk (BENCHMARKS.md)
+HOP_WORK_MS = {"encode": 6.0, "score": 1.0, "match": 18.0, "act": 28.0}
 _WORK_US = struct.Struct("<q")  # a working relay's own time, appended to the payload (µs)
 
 
@@ -58,7 +59,7 @@ def _work(ms: float, buf: np.ndarray) -> int:
 def serve(endpoint: str, role: str, keys: Sequence[str]) -> None:
     """A helper: ``echo KEY`` answers every query on KEY with an empty reply; ``relay IN OUT``
     puts every sample it gets on IN on to OUT, unchanged; ``relay IN OUT WORK_MS`` computes for
-    WORK_MS first and appends the µs it took. Until stdin closes."""
+    WORK_MS first and appends the µs it took (:func:`own_ms` reads them). Until stdin closes."""
     from aba.runtime.transport import client_config, open_session
 
     session = open_session(client_config(endpoint))
@@ -118,14 +119,25 @@ class Echo(Helper):
         super().__init__(endpoint, "echo", key)
 
 
+def own_ms(appended: bytes, relays: int) -> float | None:
+    """The working relays' own time (ms) from what they appended to a payload (one int64 µs
+    each); None unless exactly ``relays`` times are there."""
+    if len(appended) != relays * _WORK_US.size:
+        return None
+    return sum(us for (us,) in _WORK_US.iter_unpack(appended)) / 1e3
+
+
 @contextlib.contextmanager
-def relays(endpoint: str, root: str, legs: int = CHAIN_LEGS, work_ms: float = 0.0) -> Iterator[tuple[str, str]]:
+def relays(endpoint: str, root: str, legs: int = CHAIN_LEGS,
+           work_ms: Sequence[float] = ()) -> Iterator[tuple[str, str]]:
     """``legs - 1`` relay processes handing a put on from ``<root>/0`` to ``<root>/<legs - 1>``,
-    each computing ``work_ms`` first when > 0; yields the first and the last key (the sender puts
-    on one, listens on the other)."""
-    work = (f"{work_ms:g}",) if work_ms > 0 else ()
+    the i-th computing ``work_ms[i]`` first where given (then one per relay); yields the first and
+    the last key (the sender puts on one, listens on the other)."""
+    if work_ms and len(work_ms) != legs - 1:
+        raise ValueError(f"{legs - 1} relays need {legs - 1} work times, not {len(work_ms)}")
     with contextlib.ExitStack() as stack:
         for i in range(legs - 1):
+            work = (f"{work_ms[i]:g}",) if work_ms else ()
             stack.enter_context(Helper(endpoint, "relay", f"{root}/{i}", f"{root}/{i + 1}", *work))
         yield f"{root}/0", f"{root}/{legs - 1}"
 
@@ -174,11 +186,12 @@ def round_trips(session: Any, key: str, n: int = 200, gaps: tuple[float, ...] = 
 
 
 def chain_trips(session: Any, first: str, last: str, n: int = 200, gaps: tuple[float, ...] = GAPS_S,
-                warmup: int = 10) -> dict[str, dict[str, float]]:
+                warmup: int = 10, working: int = 0) -> dict[str, dict[str, float]]:
     """Times (ms) from a put on ``first`` until the relays have handed it back on ``last``, less
-    the working relays' own time: p50/p99 over ``n`` after ``warmup``, per idle pause before each
-    put. Each put carries its sequence number; one that is overtaken or lost fails the measurement
-    (a 5 s bound)."""
+    the own time of its ``working`` relays (each appends its own): p50/p99 over ``n`` after
+    ``warmup``, per idle pause before each put. Each put carries its sequence number; one that is
+    overtaken or lost, or that comes back without one time per working relay, fails the
+    measurement (a 5 s bound)."""
     back: queue.SimpleQueue[bytes] = queue.SimpleQueue()
     sub = session.declare_subscriber(last, lambda sample: back.put(sample.payload.to_bytes()))
     pub = session.declare_publisher(first)
@@ -194,7 +207,7 @@ def chain_trips(session: Any, first: str, last: str, n: int = 200, gaps: tuple[f
             except queue.Empty:
                 break
             if got[:8] == tag:
-                return sum(us for (us,) in _WORK_US.iter_unpack(got[8:])) / 1e3
+                return own_ms(got[8:], working)
         return None
 
     try:
