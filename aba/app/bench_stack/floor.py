@@ -153,12 +153,12 @@ def _timed(exchange: Callable[[], float | None], n: int, gaps: tuple[float, ...]
             if gap:
                 time.sleep(gap)
             t0 = time.perf_counter()
-            own_ms = exchange()
+            own = exchange()
             ms = (time.perf_counter() - t0) * 1e3
-            if own_ms is None:
+            if own is None:
                 raise RuntimeError(f"{what} did not answer")
             if i >= warmup:
-                times.append(ms - own_ms)
+                times.append(ms - own)
         a = np.asarray(times)
         out[f"gap_{round(gap * 1e3)}ms"] = {"p50": round(float(np.percentile(a, 50)), 3),
                                             "p99": round(float(np.percentile(a, 99)), 3), "n": n}
