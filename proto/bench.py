@@ -2,12 +2,9 @@
 
 ``python -m aba_proto.bench [--out docs/results/bench-codec.json] [--repeat 31] [--number 200]``
 
-Per class: the median (and the min) over ``repeat`` timeit runs of ``number`` calls each, in µs per call, of
-:func:`aba_proto.encode`; :func:`aba_proto.decode` with the class expected, as every client and
-service calls it (``decode``: the msgspec fast path, :mod:`aba_proto.fastpath`); without one
-(``decode_compiled``: the per-class compiled decoders, which also decide whatever the fast path
-declines); and, as the baseline, the reference decoder (the generic, hint-walking one, kept in
-the codec as the specification the compiled decoders are tested against).
+Per class: the median (and the min) over ``repeat`` timeit runs of ``number`` calls each, in µs per
+call, of :func:`aba_proto.encode` and of :func:`aba_proto.decode` with the class expected, as every
+client and service calls it.
 """
 
 from __future__ import annotations
@@ -62,18 +59,13 @@ def run(repeat: int = 31, number: int = 200) -> dict[str, Any]:
     per_class: dict[str, Any] = {}
     for msg in sample_messages():
         data = msg.encode()
-        reference = getattr(codec, "_decode_reference", codec.decode)
         row: dict[str, Any] = {"bytes": len(data)}
-        for key, fn in (("encode", msg.encode), ("decode", lambda d=data, c=type(msg): codec.decode(d, c)),
-                        ("decode_compiled", lambda d=data: codec.decode(d)),
-                        ("decode_reference", lambda d=data, f=reference: f(d))):
+        for key, fn in (("encode", msg.encode), ("decode", lambda d=data, c=type(msg): codec.decode(d, c))):
             row[f"{key}_us"], row[f"{key}_min_us"] = _us(fn, number, repeat)
-        row["decode_speedup"] = round(row["decode_reference_us"] / row["decode_us"], 2)
         per_class[type(msg).TYPE] = row
     return {
         "what": "aba_proto codec: µs per call, median (and min) of `repeat` timeit runs of `number` calls; "
-                "decode = with the class expected, as clients call it (the msgspec fast path), decode_compiled = "
-                "without (the per-class compiled decoders), decode_reference = the generic reference decoder",
+                "decode with the class expected, as clients and services call it",
         "repeat": repeat,
         "number": number,
         "python": sys.version.split()[0],

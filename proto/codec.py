@@ -15,19 +15,16 @@ dtype, shape and byte count agree and respect the field's declared constraints a
 Anything wrong raises exactly one exception type, :class:`ProtocolError`, whose ``field`` names
 the offending field path (e.g. ``Observation.images['front']``).
 
-Each message class's body is decoded by a decoder compiled on its first use from its schema
-(field list, one checker closure per field, defaults), with no typing introspection per message;
-the generic hint-walking decoder (:func:`_decode_body`) is kept as their specification, and
-``python -m aba_proto.bench`` times the two (docs/results/bench-codec.json). With one class
-expected (as every client and service decodes), :mod:`aba_proto.fastpath` tries first: msgspec
-parses and type-checks in C, and what it declines is decided here, unchanged.
+Each message class's body is decoded by a decoder compiled once, on its first use (or by
+:func:`prepare`), from its schema: one checker closure per field with the hint's branches chosen
+then, so no typing introspection runs per message. A field type the codec cannot check is a
+schema bug and fails loudly at compile time.
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
-import math
 import types
 import typing
 from dataclasses import dataclass
@@ -182,34 +179,6 @@ def encode(msg: Message) -> bytes:
 # --------------------------------------------------------------------------- decoding
 
 
-def _from_wire_array(raw: Any, path: str, spec: ArraySpec | None) -> np.ndarray:
-    if not isinstance(raw, dict) or raw.get("__nd__") != 1:
-        raise ProtocolError("expected an encoded ndarray", path)
-    if set(raw) != {"__nd__", "dtype", "shape", "data"}:
-        raise ProtocolError(f"ndarray keys {sorted(map(str, raw))} != [__nd__, data, dtype, shape]", path)
-    dtype, shape, data = raw["dtype"], raw["shape"], raw["data"]
-    dt = _DTYPE_OF.get(dtype) if isinstance(dtype, str) else None
-    if dt is None:
-        raise ProtocolError(f"dtype {brief(dtype)} not allowed", path)
-    if (
-        not isinstance(shape, list)
-        or len(shape) > MAX_ARRAY_NDIM
-        or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape)
-    ):
-        raise ProtocolError(f"bad shape {brief(shape)}", path)
-    count = math.prod(shape)
-    if count > MAX_ARRAY_ELEMENTS:
-        raise ProtocolError(f"{count} elements exceed the limit of {MAX_ARRAY_ELEMENTS}", path)
-    if not isinstance(data, bytes):
-        raise ProtocolError("array data is not bytes", path)
-    if len(data) != count * dt.itemsize:
-        raise ProtocolError(f"{len(data)} bytes do not match shape {shape} of {dtype}", path)
-    arr = np.frombuffer(data, dtype=dt).reshape(shape)
-    if spec is not None:
-        spec.check(arr, path)
-    return arr
-
-
 _OPTIONAL: dict[Any, tuple[bool, Any]] = {}
 
 
@@ -229,61 +198,6 @@ def _is_optional(hint: Any) -> tuple[bool, Any]:
     return out
 
 
-def _from_wire(raw: Any, hint: Any, path: str, spec: ArraySpec | None = None) -> Any:
-    optional, inner = _is_optional(hint)
-    if optional:
-        return None if raw is None else _from_wire(raw, inner, path, spec)
-    hint = inner
-    if hint is np.ndarray:
-        return _from_wire_array(raw, path, spec)
-    if isinstance(hint, type) and issubclass(hint, Message):
-        return _decode_body(hint, raw, path)
-    if hint is bool:
-        if not isinstance(raw, bool):
-            raise ProtocolError(f"expected bool, got {type(raw).__name__}", path)
-        return raw
-    if hint is int:
-        if not isinstance(raw, int) or isinstance(raw, bool):
-            raise ProtocolError(f"expected int, got {type(raw).__name__}", path)
-        return raw
-    if hint is float:
-        if isinstance(raw, bool) or not isinstance(raw, int | float):
-            raise ProtocolError(f"expected float, got {type(raw).__name__}", path)
-        return float(raw)
-    if hint is str:
-        if not isinstance(raw, str):
-            raise ProtocolError(f"expected str, got {type(raw).__name__}", path)
-        if len(raw) > MAX_STRING_CHARS:
-            raise ProtocolError(f"string of {len(raw)} chars exceeds {MAX_STRING_CHARS}", path)
-        return raw
-    if hint is bytes:
-        if not isinstance(raw, bytes):
-            raise ProtocolError(f"expected bytes, got {type(raw).__name__}", path)
-        return raw
-    origin = get_origin(hint)
-    if origin is list:
-        (item,) = get_args(hint)
-        if not isinstance(raw, list):
-            raise ProtocolError(f"expected list, got {type(raw).__name__}", path)
-        if len(raw) > MAX_CONTAINER_ITEMS:
-            raise ProtocolError(f"list of {len(raw)} items exceeds {MAX_CONTAINER_ITEMS}", path)
-        return [_from_wire(v, item, f"{path}[{i}]", spec) for i, v in enumerate(raw)]
-    if origin is dict:
-        kt, vt = get_args(hint)
-        if not isinstance(raw, dict):
-            raise ProtocolError(f"expected map, got {type(raw).__name__}", path)
-        if len(raw) > MAX_CONTAINER_ITEMS:
-            raise ProtocolError(f"map of {len(raw)} items exceeds {MAX_CONTAINER_ITEMS}", path)
-        out = {}
-        for k, v in raw.items():
-            key = _from_wire(k, kt, f"{path}.<key>")
-            out[key] = _from_wire(v, vt, f"{path}[{brief(k)}]", spec)
-        return out
-    if hint is Any:
-        return raw
-    raise ProtocolError(f"unsupported field type {hint!r}", path)  # a schema bug, reported loudly
-
-
 #: per message class: (name, type hint, ArraySpec or None, dataclasses.Field) of each field
 _SCHEMAS: dict[type, tuple[tuple[str, Any, ArraySpec | None, dataclasses.Field], ...]] = {}
 _FIELD_NAMES: dict[type, frozenset[str]] = {}
@@ -300,37 +214,11 @@ def _schema(cls: type[Message]) -> tuple[tuple[str, Any, ArraySpec | None, datac
         return out
 
 
-def _decode_body(cls: type[M], body: Any, path: str) -> M:
-    if not isinstance(body, dict):
-        raise ProtocolError(f"body is {type(body).__name__}, expected a map", path)
-    schema = _schema(cls)
-    unknown = _names([k for k in body if k not in _FIELD_NAMES[cls]])
-    if unknown:
-        raise ProtocolError(f"unknown field(s) {unknown}", path)
-    values = {}
-    for name, hint, spec, f in schema:
-        if name not in body:
-            if f.default is not dataclasses.MISSING:
-                values[name] = f.default
-                continue
-            if f.default_factory is not dataclasses.MISSING:
-                values[name] = f.default_factory()
-                continue
-            raise ProtocolError("missing field", f"{path}.{name}")
-        values[name] = _from_wire(body[name], hint, f"{path}.{name}", spec)
-    try:
-        return cls(**values)
-    except (ValueError, TypeError) as exc:  # __post_init__ validation of the message class
-        raise ProtocolError(str(exc), path) from None
-
-
 # --------------------------------------------------------------------------- compiled decoders
 #
-# The reference path above (_decode_body / _from_wire) walks the type hints of every field of
-# every message. Below, each message class gets a decoder built once, on its first use, from the
-# same schema: a tuple of (field, checker closure, default) with the hint's branches resolved at
-# build time. They accept exactly what the reference accepts and raise the same ProtocolError
-# (reason and field path); tests/unit/test_codec_compiled.py holds them to that.
+# Each message class gets a decoder built once from its schema: a tuple of (field, checker
+# closure, default) with each hint's branch chosen at build time. tests/unit/test_codec.py holds
+# them to the outcomes pinned for the malformed-input corpora (tests/unit/codec_corpus.py).
 
 Checker = typing.Callable[[Any, str], Any]
 _DECODERS: dict[type, typing.Callable[[Any, str], Any]] = {}
@@ -341,8 +229,7 @@ _ND_KEYS = frozenset({"__nd__", "dtype", "shape", "data"})
 
 
 def _compile_array_parts(spec: ArraySpec | None) -> typing.Callable[[Any, Any, Any, str], np.ndarray]:
-    """The checks of one encoded ndarray's parts (dtype name, shape list, data bytes) → the array;
-    shared by the compiled decoders and the msgspec fast path (:mod:`aba_proto.fastpath`)."""
+    """The checks of one encoded ndarray's parts (dtype name, shape list, data bytes) → the array."""
     # the spec's dtype check done on the wire name: ``dt`` (hence the array's dtype) is
     # np.dtype(name), so "name in allowed_names" is "arr.dtype in spec._allowed"
     allowed_names = (
@@ -447,7 +334,7 @@ _SCALARS: tuple[tuple[Any, Checker], ...] = (
 
 
 def _compile_hint(hint: Any, spec: ArraySpec | None) -> Checker:
-    """The checker of one hint: the branch of :func:`_from_wire` it takes, chosen once."""
+    """The checker of one field hint, chosen once; ``TypeError`` for a hint the codec cannot check."""
     optional, inner = _is_optional(hint)
     if optional:
         dec_inner = _compile_hint(inner, spec)
@@ -470,7 +357,7 @@ def _compile_hint(hint: Any, spec: ArraySpec | None) -> Checker:
         if hint is scalar:
             return chk
     origin = get_origin(hint)
-    if origin is list:
+    if origin is list and len(get_args(hint)) == 1:
         (item,) = get_args(hint)
         dec_item = _compile_hint(item, spec)
 
@@ -482,7 +369,7 @@ def _compile_hint(hint: Any, spec: ArraySpec | None) -> Checker:
             return [dec_item(v, f"{path}[{i}]") for i, v in enumerate(raw)]
 
         return dec_list
-    if origin is dict:
+    if origin is dict and len(get_args(hint)) == 2:
         kt, vt = get_args(hint)
         dec_key, dec_value = _compile_hint(kt, None), _compile_hint(vt, spec)
 
@@ -499,17 +386,19 @@ def _compile_hint(hint: Any, spec: ArraySpec | None) -> Checker:
             return out
 
         return dec_dict
+    raise TypeError(f"unsupported field type {hint!r}")  # a schema bug, reported when the decoder is built
 
-    def dec_unsupported(raw: Any, path: str) -> Any:
-        raise ProtocolError(f"unsupported field type {hint!r}", path)  # a schema bug, reported loudly
 
-    return dec_unsupported
+#: the Python type a wire value of a field may have to be taken as it is, per simple hint
+_EXACT: dict[Any, type] = {bool: bool, int: int, float: float, str: str, bytes: bytes}
+_ABSENT = object()
 
 
 def _compile_message(cls: type[M]) -> typing.Callable[[Any, str], M]:
     schema = _schema(cls)
     names = _FIELD_NAMES[cls]
-    fields: list[tuple[str, Checker, int, Any, str]] = []
+    top = cls.TYPE  # the path of a top-level message: its field paths are built once
+    fields = []
     for name, hint, spec, f in schema:
         if f.default is not dataclasses.MISSING:
             kind, default = _DEFAULT, f.default
@@ -519,34 +408,36 @@ def _compile_message(cls: type[M]) -> typing.Callable[[Any, str], M]:
             kind, default = _NO_DEFAULT, None
         try:
             chk = _compile_hint(hint, spec)
-        except Exception:  # a malformed hint (e.g. a bare ``list``): fail as the reference does, when used
-
-            def chk(raw: Any, path: str, hint: Any = hint, spec: ArraySpec | None = spec) -> Any:
-                return _from_wire(raw, hint, path, spec)
-
-        fields.append((name, chk, kind, default, "." + name))
+        except TypeError as exc:
+            raise TypeError(f"{cls.__name__}.{name}: {exc}") from None
+        # a value of exactly the field's simple type needs no checker (a str still its length)
+        exact = _EXACT.get(_is_optional(hint)[1])
+        fields.append((name, chk, exact, kind, default, "." + name, f"{top}.{name}"))
     plan = tuple(fields)
-    top = cls.TYPE  # the path of a top-level message: its field paths are built once
-    top_paths = tuple(top + suffix for *_, suffix in plan)
     issuperset = names.issuperset
+    max_chars = MAX_STRING_CHARS
 
     def decode_body(body: Any, path: str) -> M:
-        if not isinstance(body, dict):
+        if type(body) is not dict and not isinstance(body, dict):
             raise ProtocolError(f"body is {type(body).__name__}, expected a map", path)
         if not issuperset(body):
             unknown = _names([k for k in body if k not in names])
             raise ProtocolError(f"unknown field(s) {unknown}", path)
-        paths = top_paths if path == top else [path + suffix for *_, suffix in plan]
+        nested = path != top
         values = {}
-        for (name, chk, kind, default, _suffix), fpath in zip(plan, paths, strict=True):
-            if name in body:
-                values[name] = chk(body[name], fpath)
-            elif kind == _DEFAULT:
-                values[name] = default
-            elif kind == _FACTORY:
-                values[name] = default()
+        for name, chk, exact, kind, default, suffix, top_path in plan:
+            raw = body.get(name, _ABSENT)
+            if raw is _ABSENT:
+                if kind == _DEFAULT:
+                    values[name] = default
+                elif kind == _FACTORY:
+                    values[name] = default()
+                else:
+                    raise ProtocolError("missing field", path + suffix if nested else top_path)
+            elif type(raw) is exact and (exact is not str or len(raw) <= max_chars):
+                values[name] = raw
             else:
-                raise ProtocolError("missing field", fpath)
+                values[name] = chk(raw, path + suffix if nested else top_path)
         if build is None:
             try:
                 return cls(**values)
@@ -631,51 +522,17 @@ def _open(data: Any, expect: Any) -> tuple[type[Message], Any, str]:
     return cls, env["body"], mtype
 
 
-_FAST: dict[type, typing.Callable[[Any], Any] | None] = {}
-_UNBUILT = object()
-
-
-def _fast_decoder(cls: type[M]) -> typing.Callable[[Any], M | None] | None:
-    """The msgspec fast path of ``cls`` (:mod:`aba_proto.fastpath`), built on first use; None
-    when it does not model the class's fields."""
-    try:
-        return _FAST[cls]
-    except KeyError:
-        from . import fastpath
-
-        fast = _FAST[cls] = fastpath.build(cls)
-        return fast
-
-
 def prepare(*classes: type[Message]) -> None:
     """Build the decoders of ``classes`` now (otherwise built by their first message): a service
     calls it for what it will receive, so its first query is not the one that pays for them."""
     for cls in classes:
         _decoder(cls)
-        _fast_decoder(cls)
 
 
 def decode(data: bytes | bytearray | memoryview, expect: type[M] | tuple[type[Message], ...] | None = None) -> M:
     """msgpack bytes → validated Message. Raises only :class:`ProtocolError`.
 
     ``expect`` restricts the accepted message class(es); a valid message of another type is refused.
-    With one class expected, the msgspec fast path tries first; what it does not accept is
-    decided here, as without it (same result, same errors).
     """
-    if type(expect) is not tuple and expect is not None and type(data) is bytes and len(data) <= MAX_MESSAGE_BYTES:
-        fast = _FAST.get(expect, _UNBUILT)
-        if fast is _UNBUILT:
-            fast = _fast_decoder(expect)
-        if fast is not None:
-            msg = fast(data)
-            if msg is not None:
-                return msg
     cls, body, mtype = _open(data, expect)
     return _decoder(cls)(body, mtype)  # type: ignore[return-value]
-
-
-def _decode_reference(data: bytes | bytearray | memoryview, expect: Any = None) -> Message:
-    """:func:`decode` through the generic hint-walking path: the specification of the compiled
-    decoders (tests and ``python -m aba_proto.bench`` compare the two)."""
-    cls, body, mtype = _open(data, expect)
-    return _decode_body(cls, body, mtype)

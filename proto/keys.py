@@ -34,7 +34,6 @@ from .messages import (
     EpisodeSummary,
     FeedbackReply,
     FeedbackRequest,
-    Handoff,
     MatchReply,
     MatchRequest,
     Observation,
@@ -140,22 +139,6 @@ KEY_TABLE: tuple[KeySpec, ...] = (
     KeySpec("expert_log", "aba/<ns>/expert/log", "publisher", "expert",
             "every question and answer, for monitors and records (a few per episode: none may be dropped)",
             messages=(FeedbackRequest, FeedbackReply), delivery="block"),
-    # the hand-off loop (aba.app.handoff): a chunk's Handoff goes from service to service
-    KeySpec("policy_handoff", "aba/<ns>/policy/handoff", "subscriber", "policy",
-            "a Handoff whose next hop is `act` (plan from z) or `encode` (z of the observations); handed on",
-            messages=(Handoff,)),
-    KeySpec("detector_handoff", "aba/<ns>/detector/handoff", "subscriber", "detector",
-            "a Handoff whose next hop is `score` (the verdict on z); handed on (also published on "
-            "`detector/verdict`)", messages=(Handoff,)),
-    KeySpec("matcher_handoff", "aba/<ns>/matcher/<id>/handoff", "subscriber", "each matcher worker",
-            "a Handoff whose next hop is `match` (its MatchRequest on this worker); handed on, or back to the "
-            "controller when the mode entropy is above the chain's bound", messages=(Handoff,)),
-    KeySpec("sim_handoff", "aba/<ns>/sim/handoff", "subscriber", "sim",
-            "a Handoff whose next hop is `execute` (its ActionChunk, refused like one on `sim/action`); the "
-            "observations go out on `sim/obs` as ever, the last To of them on with the Handoff", messages=(Handoff,)),
-    KeySpec("loop_result", "aba/<ns>/loop/<id>/result", "subscriber", "each controller running the hand-off loop",
-            "a Handoff back with the controller `<id>`: its chain done, stopped for the expert, ended with the "
-            "episode, or failed (`error`, `failed_hop`)", messages=(Handoff,)),
 )
 SPECS: dict[str, KeySpec] = {k.name: k for k in KEY_TABLE}
 #: the entries by attribute: ``SPEC.sim_obs``
@@ -219,21 +202,6 @@ def _accessor(spec: KeySpec) -> property | Callable[..., str]:
 
 for _spec in KEY_TABLE:
     setattr(Keys, _spec.name, _accessor(_spec))
-
-
-#: the service that runs each hop of the hand-off loop (a match: the chain's matcher worker)
-HOP_SERVICES = {"match": "matcher", "act": "policy", "encode": "policy", "execute": "sim", "score": "detector"}
-#: the key each hop goes to: its service's ``<service>_handoff`` entry (``matcher_handoff`` takes the worker's id)
-HOP_KEYS = {hop: f"{service}_handoff" for hop, service in HOP_SERVICES.items()}
-
-
-def handoff_key(keys: Keys, msg: Handoff) -> str:
-    """Where ``msg`` goes next: its next hop's service, or back to the controller
-    (``loop/<reply_to>/result``) when its route is done, it stopped, failed or the episode ended."""
-    if msg.stopped or msg.error is not None or msg.done or not msg.route:
-        return keys.loop_result(msg.reply_to)
-    spec = SPECS[HOP_KEYS[msg.route[0]]]
-    return keys.expr(spec, id=msg.matcher) if spec.params else keys.expr(spec)
 
 
 def keys_markdown() -> str:

@@ -29,9 +29,6 @@ class AbaConfig:
                                   min=1, max=64)
     execute_intervened: int | None = setting(4, "actions executed per plan acted on ẑ (the interventions' OOD "
                                              "chunks) before the next detect and match", min=1, max=64)
-    handoff: bool = setting(False, "the hand-off loop: each chunk's calls handed from service to service "
-                            "(aba.app.handoff) instead of each one a query from the controller; the same episodes "
-                            "(the intervention methods; vanilla always queries)")
 
     def __post_init__(self) -> None:
         validate(self)

@@ -167,16 +167,6 @@ class Intervention:
         """The retrieval of one OOD step → (final match, whether the expert was asked)."""
         return self.refine(obs, z, self._match(obs, z, self.first_text()))
 
-    def stop_above_entropy(self) -> float | None:
-        """The hand-off chain's bound on a first match's mode entropy, above which :meth:`refine`
-        would call again (the expert, a shadow retrieval), so the chain must go back to the
-        controller: None (never), -1 (always) or the entropy threshold."""
-        if not self.method.asks_expert or self.expert is None:
-            return -1.0 if self.method.records_aba_set and self.expert is not None else None
-        if not self.description:
-            return -1.0
-        return None if self.config.max_refinements == 0 else self.config.entropy_threshold
-
     def refine(self, obs: Observation, z: np.ndarray, reply: MatchReply) -> tuple[MatchReply, bool]:
         """An OOD step's retrieval after its first match ``reply`` (made with :meth:`first_text`):
         the shadow retrieval, or the expert's (refined) description and the matches it brings

@@ -56,7 +56,6 @@ from aba.domain.seeds import split_of
 from aba.runtime.clients import (
     DetectorClient,
     ExpertClient,
-    HandoffClient,
     MatcherPool,
     PolicyClient,
     ServiceError,
@@ -103,18 +102,14 @@ class EpisodeClients:
     policy: PolicyClient
     detector: DetectorClient
     expert: ExpertClient | None
-    #: the hand-off loop's end (``AbaConfig.handoff``; :func:`zenoh_clients` with ``handoff``)
-    handoff: HandoffClient | None = None
 
 
 #: makes an episode's clients: (task, whether the method intervenes, whether it asks the expert)
 ClientFactory = Callable[[str, bool, bool], EpisodeClients]
 
 
-def zenoh_clients(session: zenoh.Session, keys: Keys, timeout: float, retrier: Retrier,
-                  handoff: bool = False) -> ClientFactory:
-    """The factory of the Zenoh clients of one episode (the default of :func:`open_chunks`);
-    ``handoff``: with the hand-off loop's client too."""
+def zenoh_clients(session: zenoh.Session, keys: Keys, timeout: float, retrier: Retrier) -> ClientFactory:
+    """The factory of the Zenoh clients of one episode (the default of :func:`open_chunks`)."""
 
     def make(task: str, intervenes: bool, wants_expert: bool) -> EpisodeClients:
         return EpisodeClients(
@@ -122,8 +117,7 @@ def zenoh_clients(session: zenoh.Session, keys: Keys, timeout: float, retrier: R
             policy=PolicyClient(session, keys, task, timeout=timeout, retrier=retrier),
             # vanilla goes on without verdicts: it does not wait for a detector to come back
             detector=DetectorClient(session, keys, task, timeout=timeout, retrier=retrier if intervenes else None),
-            expert=ExpertClient(session, keys, retrier=retrier) if wants_expert else None,
-            handoff=HandoffClient(session, keys, timeout=timeout) if handoff else None)
+            expert=ExpertClient(session, keys, retrier=retrier) if wants_expert else None)
 
     return make
 
@@ -134,8 +128,6 @@ class _Chunks:
     def __init__(self, clients: EpisodeClients, method: Method, episode_id: str, config: AbaConfig,
                  rec: EpisodeRecord, inter: Intervention | None) -> None:
         self.sim, self.policy, self.detector = clients.sim, clients.policy, clients.detector
-        self.handoff = clients.handoff
-        self.handoff_recoveries = 0  # hand-off loop chunks that went on by queries (aba.app.handoff)
         self.method, self.episode_id, self.config, self.rec, self.inter = method, episode_id, config, rec, inter
 
     def verdict(self, step: int, z_now: np.ndarray) -> ChunkInfo:
@@ -201,7 +193,7 @@ def open_chunks(session: zenoh.Session | None, keys: Keys, task: str, condition:
                         split=split_of(seed))
     if clients is None:
         assert session is not None, "open_chunks needs a session or a client factory"
-        clients = zenoh_clients(session, keys, timeout, retrier, handoff=config.handoff and method.intervenes)
+        clients = zenoh_clients(session, keys, timeout, retrier)
     wants_expert = method.intervenes and use_expert and (method.asks_expert or method.records_aba_set)
     made = clients(task, method.intervenes, wants_expert)
     inter = None
@@ -232,7 +224,6 @@ def run_episode(session: zenoh.Session | None, keys: Keys, task: str, condition:
     ``clients``: see :func:`open_chunks` (``session`` may then be None, with ``pool`` given)."""
     m = methods.get(method)
     config = config or AbaConfig()
-    handoff = config.handoff and m.intervenes  # vanilla goes on without verdicts, which a chain cannot: queries
     retrier = Retrier(retry)
     own_pool = pool is None and m.intervenes
     if own_pool:
@@ -251,10 +242,6 @@ def run_episode(session: zenoh.Session | None, keys: Keys, task: str, condition:
         if on_obs is not None:
             on_obs(obs)
         history: deque[Observation] = deque([obs] * obs_horizon, maxlen=obs_horizon)
-        if handoff:
-            from .handoff import run_chunks
-
-            obs = run_chunks(loop, pool, obs, history, lambda step: seed * 100_003 + step, on_obs, on_chunk, latencies)
         while not obs.done:
             t1 = time.perf_counter()
             plan, info = loop.plan(obs, history, noise_seed=seed * 100_003 + obs.step)
@@ -281,14 +268,11 @@ def run_episode(session: zenoh.Session | None, keys: Keys, task: str, condition:
     finally:
         if inter is not None:
             inter.finish()
-        rec.retries = {**retrier.snapshot(), **({"matcher/match": rec.matcher_retries} if rec.matcher_retries else {}),
-                       **({"handoff": loop.handoff_recoveries} if loop.handoff_recoveries else {})}
+        rec.retries = {**retrier.snapshot(), **({"matcher/match": rec.matcher_retries} if rec.matcher_retries else {})}
         rec.recovery_s = round(retrier.recovery_s + (inter.recovery_s if inter is not None else 0.0), 3)
         if own_pool and pool is not None:
             pool.close()
         loop.sim.close()
-        if loop.handoff is not None:
-            loop.handoff.close()
     _finish(rec, summary, time.monotonic() - t0, latencies)
     return rec
 

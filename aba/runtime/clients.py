@@ -11,14 +11,12 @@ from __future__ import annotations
 
 import collections
 import contextlib
-import dataclasses
 import logging
 import queue
 import threading
 import time
-import uuid
 from collections.abc import Callable, Iterable
-from typing import NamedTuple, TypeVar
+from typing import TypeVar
 
 import numpy as np
 import zenoh
@@ -35,7 +33,6 @@ from aba_proto import (
     ErrorReply,
     FeedbackReply,
     FeedbackRequest,
-    Handoff,
     Keys,
     MatchReply,
     MatchRequest,
@@ -47,13 +44,12 @@ from aba_proto import (
     decode,
     prepare,
 )
-from aba_proto.keys import HOP_SERVICES, handoff_key
-from aba_proto.timing import HopStamp, chain_segments, unpack_hops, unpack_service_time
+from aba_proto.timing import unpack_service_time
 
 from .retry import Deadline, Retrier, RetryPolicy, ServiceError
 from .transport import LINK_LOST, has_router
 
-__all__ = ["DetectorClient", "ExpertClient", "HandoffClient", "HandoffError", "LeastLoaded", "MatcherPool",
+__all__ = ["DetectorClient", "ExpertClient", "LeastLoaded", "MatcherPool",
            "PolicyClient", "Retrier", "RetryPolicy", "ServiceError", "SimClient", "SimLost", "query"]
 
 
@@ -82,15 +78,6 @@ def take_service_s() -> float | None:
     Round trip minus this = what the transport cost the call."""
     value = getattr(_TIMING, "service_s", None)
     _TIMING.service_s = None
-    return value
-
-
-def take_chain_segments() -> dict[str, float]:
-    """Where this thread's last hand-off chain's transport went (µs per leg, wait and controller
-    step: :func:`aba_proto.timing.chain_segments`), and forget it; {} where that chain failed or
-    carried no stamps, or none ran since the last take."""
-    value = getattr(_TIMING, "segments", None) or {}
-    _TIMING.segments = None
     return value
 
 
@@ -214,8 +201,7 @@ class SimClient:
 
     def collect(self, start_step: int, n: int) -> list[Observation]:
         """The observations of the ``n`` steps after ``start_step`` (fewer when the episode ends
-        among them), as the sim publishes them: those of a chunk sent here (:meth:`execute`) or
-        handed to the sim by the hand-off loop; :class:`SimLost` when the sim goes away meanwhile."""
+        among them), as the sim publishes them; :class:`SimLost` when the sim goes away meanwhile."""
         out: list[Observation] = []
         deadline = time.monotonic() + self.timeout
         while len(out) < n:
@@ -312,133 +298,6 @@ class ExpertClient:
     def ask(self, request: FeedbackRequest) -> FeedbackReply:
         return _retried(self.retrier, "expert/feedback",  # type: ignore[return-value]
                         lambda: query(self.session, self.keys.expert_feedback, request, FeedbackReply, self.timeout))
-
-
-class HandoffError(ServiceError):
-    """A hand-off chain that failed: ``result`` is the Handoff that came back with the failing
-    hop's error (what the hops before it wrote), None when the chain never came back."""
-
-    def __init__(self, reason: str, code: str, result: Handoff | None = None) -> None:
-        super().__init__(reason, code)
-        self.result = result
-
-
-class _Arrival(NamedTuple):
-    """A chain's result as it came in: the Handoff, its hops' stamps and its arrival (ns)."""
-
-    result: Handoff
-    stamps: list[HopStamp]
-    arrived_ns: int
-
-
-class HandoffClient:
-    """A controller's end of the hand-off loop (``aba.app.handoff``): :meth:`run` sends a Handoff
-    to its route's first service and waits for it to come back on ``loop/<id>/result``.
-
-    ``id``: the controller's key chunk (default ``ctl-<random>``), unique per client. A chain is
-    sent once, never again (it executes a chunk). It fails with :class:`HandoffError`: the failing
-    hop's error when one comes back; ``unavailable`` at once when a service on its route has no
-    live instance (liveliness tokens), or goes away while the chain is on its way (a hand-off to
-    it is lost); ``timeout`` when it does not come back within ``timeout`` s. A result of another
-    chain (a late one) is dropped; a payload that is not a Handoff is dropped with a log line."""
-
-    def __init__(self, session: zenoh.Session, keys: Keys, timeout: float = 30.0, id: str | None = None) -> None:
-        prepare(Handoff)
-        self.session, self.keys, self.timeout = session, keys, timeout
-        self.id = id or f"ctl-{uuid.uuid4().hex[:12]}"
-        # a result as it came in, or a departure (service, instance)
-        self._results: queue.SimpleQueue[_Arrival | tuple[str, str]] = queue.SimpleQueue()
-        self._publishers: dict[str, zenoh.Publisher] = {}
-        self._bad = 0
-        self._live: set[tuple[str, str]] = set()  # (service, instance) with a liveliness token
-        self._lock = threading.Lock()
-        self._subs = [session.declare_subscriber(keys.loop_result(self.id), self._on),
-                      session.liveliness().declare_subscriber(keys.alive_all, self._on_alive)]
-        for reply in session.liveliness().get(keys.alive_all, timeout=5.0):  # those already up
-            if reply.ok is not None and (parsed := keys.parse_alive(str(reply.ok.key_expr))) is not None:
-                with self._lock:
-                    self._live.add(parsed)
-
-    def _on(self, sample: zenoh.Sample) -> None:
-        arrived_ns = time.monotonic_ns()
-        try:
-            got = decode(sample.payload.to_bytes(), Handoff)
-            times, stamps = unpack_hops(sample.attachment.to_bytes() if sample.attachment is not None else None)
-            self._results.put(_Arrival(dataclasses.replace(got, service_us=times), stamps, arrived_ns))
-        except ProtocolError as exc:
-            self._bad += 1
-            if self._bad == 1:
-                log.warning("dropped a payload on %s that is not a Handoff: %s", sample.key_expr, exc)
-
-    def _on_alive(self, sample: zenoh.Sample) -> None:
-        parsed = self.keys.parse_alive(str(sample.key_expr))
-        if parsed is None:
-            return
-        with self._lock:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self._live.add(parsed)
-                return
-            self._live.discard(parsed)
-        self._results.put(parsed)  # (service, instance): it went away
-
-    @staticmethod
-    def _on_route(chain: Handoff, service: str, instance: str) -> bool:
-        """Whether that instance may run one of ``chain``'s hops (a matcher: only the chain's worker)."""
-        return any(HOP_SERVICES[h] == service for h in chain.route) and (service != "matcher" or instance == chain.matcher)
-
-    def _missing(self, chain: Handoff) -> list[str]:
-        """The services of ``chain``'s route with no live instance that may run their hops."""
-        with self._lock:
-            live = set(self._live)
-        need = {HOP_SERVICES[h] for h in chain.route}
-        return sorted(s for s in need if not any(svc == s and self._on_route(chain, svc, i) for svc, i in live))
-
-    def run(self, chain: Handoff) -> Handoff:
-        """Send ``chain`` on; the Handoff that comes back (its hops' server timings summed for
-        :func:`take_service_s`, where its transport went for :func:`take_chain_segments`)."""
-        _TIMING.service_s = _TIMING.segments = None
-        while not self._results.empty():  # what came before this chain: late results, old departures
-            self._results.get_nowait()
-        missing = self._missing(chain)
-        if missing:  # a hand-off to it would be lost
-            raise HandoffError(f"hand-off chain {chain.chain_id}: no live {', '.join(missing)}", "unavailable")
-        key = handoff_key(self.keys, chain)
-        if key not in self._publishers:
-            self._publishers[key] = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
-        started_ns = time.monotonic_ns()
-        payload = chain.encode()
-        sent_ns = time.monotonic_ns()
-        self._publishers[key].put(payload)
-        deadline = time.monotonic() + self.timeout
-        while True:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise HandoffError(f"hand-off chain {chain.chain_id} ({' → '.join(chain.route)}) did not come back "
-                                   f"within {self.timeout:g} s", "timeout")
-            try:
-                got = self._results.get(timeout=left)
-            except queue.Empty:
-                continue
-            if not isinstance(got, _Arrival):  # a departure
-                if self._on_route(chain, *got):
-                    raise HandoffError(f"hand-off chain {chain.chain_id}: {got[1]} went away while the chain was "
-                                       "on its way", "unavailable")
-                continue
-            result = got.result
-            if result.chain_id != chain.chain_id:
-                continue
-            if result.error is not None:
-                raise HandoffError(f"hand-off hop {result.failed_hop or '?'}: {result.error.reason}", result.error.code,
-                                   result)
-            _TIMING.service_s = sum(result.service_us.values()) / 1e6
-            _TIMING.segments = chain_segments(started_ns, sent_ns, got.stamps, got.arrived_ns, time.monotonic_ns())
-            return result
-
-    def close(self) -> None:
-        for sub in self._subs:
-            sub.undeclare()
-        for pub in self._publishers.values():
-            pub.undeclare()
 
 
 class LeastLoaded:
@@ -559,17 +418,6 @@ class MatcherPool:
             worker = self._dispatch.pick(usable or self._live, avoid)
             if worker is not None:
                 self.sent[worker] = self.sent.get(worker, 0) + 1
-            return worker
-
-    def choose(self) -> str | None:
-        """A live worker, by the same rule as :meth:`match`, for a request that does not go
-        through the pool (the hand-off loop's match hop); not counted as in flight. None: none live."""
-        with self._cond:
-            now = self._clock()
-            usable = [w for w in self._live if self._ejected.get(w, (0.0, 0))[0] <= now]
-            worker = self._dispatch.pick(usable or self._live, set())
-            if worker is not None:
-                self.inflight[worker] -= 1
             return worker
 
     def _eject(self, worker: str, exc: ServiceError) -> None:

@@ -20,7 +20,6 @@ flow control bounds them.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
 import os
 import re
@@ -36,9 +35,9 @@ from typing import Any, TypeVar
 import zenoh
 
 from aba import __version__
-from aba_proto import ErrorReply, Handoff, Keys, Message, ProtocolError, ServiceStatus, decode, prepare
-from aba_proto.keys import DEFAULT_NAMESPACE, SPEC, KeySpec, check_chunk, handoff_key
-from aba_proto.timing import HopStamp, pack_hop_times, pack_service_time, unpack_hops
+from aba_proto import ErrorReply, Keys, Message, ProtocolError, ServiceStatus, decode, prepare
+from aba_proto.keys import DEFAULT_NAMESPACE, SPEC, KeySpec, check_chunk
+from aba_proto.timing import pack_service_time
 
 from .transport import (
     CREDENTIALS_ENV,
@@ -345,86 +344,6 @@ class Service:
                 pub.put(payload, attachment=attachment)
 
         return publish
-
-    def handoff(self, spec: KeySpec, hops: dict[str, Callable[[Handoff], Handoff]],
-                run: Callable[[Callable[[], None]], object] | None = None, **params: str) -> None:
-        """Take part in the hand-off loop (``aba_proto.Handoff``, ``aba.app.handoff``) on ``spec``'s
-        key: a Handoff whose next hop is one of ``hops`` goes to that hop's handler, which returns it
-        with its part written (and its hop taken off the route, or ``stopped``/``done`` set); it is then
-        put on to the next hop's service, or back to the controller. A handler's ``RequestError`` (or
-        bug), and a hop not served here, go back to the controller as the Handoff's ``error`` and
-        ``failed_hop``, so that it does not wait out its timeout; a payload that is not a Handoff is
-        rejected and logged once.
-
-        ``run(job)``: where a hop runs, decoding included (the sim: its physics thread); a
-        ``RequestError`` from it refuses the sample (logged once, counted). Default: at
-        once, on Zenoh's callback thread, as the detector answers its score: a chain hands a service
-        one hop at a time, and a hand-off to a pool thread would cost a wake-up on every hop (the
-        policy runs one forward pass at a time, a matcher worker one match). Other samples and
-        queries for this process wait meanwhile. The hop's own time (decode, work, encode; µs) goes
-        on beside the payload, added to the times of the hops before it, with its stamps: arrival,
-        start of work, hand-on (``aba_proto.timing.HopStamp``)."""
-        assert self.session is not None
-        key = self._key(spec, "subscriber", params)
-        prepare(Handoff)
-        publishers: dict[str, zenoh.Publisher] = {}  # next key → publisher (the services' few keys)
-
-        def put_on(msg: Handoff, hop: str, t0: float, before: dict[str, int], stamps: list[HopStamp],
-                   arrived_ns: int, started_ns: int) -> None:
-            to = handoff_key(self.keys, msg)
-            payload = msg.encode()
-            times = pack_hop_times({**before, hop: round((time.perf_counter() - t0) * 1e6)},
-                                   [*stamps, HopStamp(hop, arrived_ns, started_ns, time.monotonic_ns())])
-            if to == self.keys.loop_result(msg.reply_to):  # a controller's key: one put, no declaration kept
-                self.session.put(to, payload, attachment=times,  # type: ignore[union-attr]
-                                 congestion_control=zenoh.CongestionControl.BLOCK)
-                return
-            if to not in publishers:
-                publishers[to] = self.session.declare_publisher(to, congestion_control=zenoh.CongestionControl.BLOCK)  # type: ignore[union-attr]
-            publishers[to].put(payload, attachment=times)
-
-        def job(payload: bytes, attachment: bytes | None, arrived_ns: int) -> None:
-            t0, started_ns = time.perf_counter(), time.monotonic_ns()
-            try:
-                msg = decode(payload, Handoff)
-            except ProtocolError as exc:
-                self.rejects.reject(key, str(exc))
-                return
-            before, stamps = unpack_hops(attachment)
-            hop = msg.next_hop
-            try:
-                if hop not in hops:
-                    raise RequestError(f"next hop {hop or '(none)'!r} is not served here (only {', '.join(hops)})")
-                out = hops[hop](msg)
-            except RequestError as exc:
-                self.rejects.reject(key, str(exc))
-                out = dataclasses.replace(msg, error=ErrorReply(code=exc.code, reason=str(exc)), failed_hop=hop)
-            except Exception as exc:  # a bug in a hop must not take the service down
-                self.log.exception("hop %s on %s failed", hop, key)
-                out = dataclasses.replace(msg, error=ErrorReply(code="internal", reason=f"{type(exc).__name__}: {exc}"),
-                                          failed_hop=hop)
-            try:
-                put_on(out, hop or "none", t0, before, stamps, arrived_ns, started_ns)
-            except Exception:  # the session closing under it: logged, the service goes on
-                self.log.exception("handing on from %s failed", key)
-                return
-            self.stats[f"hops:{hop}"] += 1
-            self.stats[f"hops_s:{hop}"] += time.perf_counter() - t0
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            arrived_ns = time.monotonic_ns()
-            att = sample.attachment
-            payload, attachment = sample.payload.to_bytes(), (att.to_bytes() if att is not None else None)
-            if run is None:
-                job(payload, attachment, arrived_ns)
-                return
-            try:
-                run(lambda: job(payload, attachment, arrived_ns))
-            except RequestError as exc:  # ``run`` refused it (a full queue): as a subscriber's handler would
-                self.rejects.reject(key, str(exc))
-
-        self._declared.append(self.session.declare_subscriber(key, on_sample))
-        self._key_names.append(key)
 
     def _put(self, pub: zenoh.Publisher, key: str, payload: bytes, attachment: bytes | None) -> None:
         try:

@@ -4,13 +4,11 @@
 (``<checkpoints>/<task>/embedding_bank.npz``) with the calibrated threshold stored beside it
 (``ood_calibration.json``; computed from held-out ID episodes and saved on first use when
 absent). Every verdict is also published on ``detector/verdict`` for monitors.
-``detector/handoff``: the hand-off loop's ``score`` hop (the same verdict, handed on).
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import threading
 from pathlib import Path
 
@@ -18,7 +16,7 @@ from aba.domain.embedding_bank import BankError, EmbeddingBank, load_bank
 from aba.domain.ood_calibration import CALIBRATION_FILE, Calibration
 from aba.runtime.service import RequestError, Service, single_threaded_numerics
 from aba.runtime.transport import TransportConfig
-from aba_proto import Embedding, Handoff, OODVerdict
+from aba_proto import Embedding, OODVerdict
 from aba_proto.keys import SPEC
 
 from .detector import OODDetector, calibrate_bank
@@ -68,7 +66,6 @@ class DetectorService(Service):
         # scoring takes well under a millisecond: answer on Zenoh's callback thread (no hand-off to
         # a pool thread), and publish the verdict for monitors only once the reply is out
         self.queryable(SPEC.detector_score, self._score, concurrent=False, after_reply=self._publish)
-        self.handoff(SPEC.detector_handoff, {"score": self._hop_score})
 
     def detector(self, task: str) -> tuple[OODDetector, EmbeddingBank]:
         with self._lock:
@@ -92,15 +89,6 @@ class DetectorService(Service):
                              is_ood=bool(ood[0]), nearest_traj=int(bank.episode[row]), nearest_step=int(bank.step[row]))
         self.stats["ood" if verdict.is_ood else "nominal"] += 1
         return verdict
-
-
-    def _hop_score(self, h: Handoff) -> Handoff:
-        """The verdict on z's last row (the newest observation, at ``h.step``)."""
-        if h.z is None:
-            raise RequestError("the score hop needs z (To, D)", code="bad-request")
-        verdict = self._score(Embedding(h.episode_id, h.step, z=h.z[-1], task=h.task))
-        self._outbox.submit(self._publish, verdict)  # for monitors, off the chain's path
-        return dataclasses.replace(h, route=h.route[1:], verdict=verdict)
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:

@@ -2,8 +2,7 @@
 
 Each worker answers ``aba/<ns>/matcher/<id>/match`` (MatchRequest → MatchReply) on its own key and
 holds the liveliness token ``aba/<ns>/alive/matcher/<id>``; callers (``aba.runtime.clients.MatcherPool``)
-spread requests over the live workers and retry on another when one dies. The hand-off loop's
-``match`` hop comes on ``aba/<ns>/matcher/<id>/handoff`` (the same matching, handed on). A worker serves one
+spread requests over the live workers and retry on another when one dies. A worker serves one
 request at a time (``workers=1``): the matching is CPU-bound, so parallelism comes from more
 worker processes (``aba up --matchers N``), not threads.
 
@@ -19,7 +18,6 @@ Errors (an ``ErrorReply`` with a code; the worker goes on): ``unknown-task``, ``
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import threading
 import time
 from collections.abc import Callable
@@ -31,11 +29,10 @@ from aba.domain.catalog import BASE_LABELS, labels_in_view, load_catalog
 from aba.runtime.service import RequestError, Service, single_threaded_numerics
 from aba.runtime.settings import add_arguments, from_arguments
 from aba.runtime.transport import TransportConfig
-from aba_proto import Handoff, MatchReply, MatchRequest
+from aba_proto import MatchReply, MatchRequest
 from aba_proto.keys import SPEC
 from aba_proto.language import TEMPLATES_HELP, LanguageError
 from aba_proto.messages import MATCH_METHODS
-from aba_proto.spaces import embedding_to_act
 
 from .errors import MatcherError, NoCandidatesError
 from .id_side import TaskSide
@@ -124,7 +121,6 @@ class MatcherService(Service):
                 with self._lock:
                     self._sides.pop(task, None)
         self.queryable(SPEC.matcher_match, self._match, id=self.instance_id)
-        self.handoff(SPEC.matcher_handoff, {"match": self._hop_match}, id=self.instance_id)
 
     def extra_stats(self) -> dict[str, float]:
         lat = self._latency[-200:]
@@ -165,20 +161,6 @@ class MatcherService(Service):
             self.stats["relaxed"] += 1
         return MatchReply(req.request_id, self.instance_id, **result.reply_fields(), z_hat=z_hat, labels=labels,
                           method=req.method)
-
-
-    def _hop_match(self, h: Handoff) -> Handoff:
-        """The hand-off loop's ``match`` hop: ``h.match`` → ``match_reply``, and z := its ẑ (with
-        z's own proprioception spliced in under ``current_proprio``); the chain goes back to the
-        controller instead when the mode entropy is above ``stop_above_entropy``."""
-        assert h.match is not None  # Handoff checks it for a match hop
-        reply = self._match(h.match)
-        if h.stop_above_entropy is not None and reply.entropy > h.stop_above_entropy:
-            return dataclasses.replace(h, route=h.route[1:], match=None, match_reply=reply, stopped="high-entropy")
-        if reply.z_hat is None:
-            raise RequestError("the match has no ẑ to act on", code="bad-request")
-        z = embedding_to_act(reply.z_hat, h.z, h.current_proprio and h.z is not None)
-        return dataclasses.replace(h, route=h.route[1:], match=None, match_reply=reply, z=z)  # the request stays behind
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:

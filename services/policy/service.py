@@ -2,9 +2,7 @@
 
 Keys (proto/KEYS.md): ``policy/encode`` (EncodeRequest → EncodeReply), ``policy/act``
 (ActRequest → ActReply) and ``policy/act_from_embeddings`` (ActFromEmbeddingsRequest →
-ActReply; B histories in one batched pass, which is also the behaviour-mode batch API); and
-``policy/handoff``, the hand-off loop's ``act`` and ``encode`` hops (the same calls, the result
-handed on to the next service).
+ActReply; B histories in one batched pass, which is also the behaviour-mode batch API).
 
 One process serves every task whose checkpoint it finds: ``<checkpoints>/<task>/`` (loaded on
 first use, validated by ``load_policy``; a missing or bad checkpoint is refused with its reason).
@@ -16,7 +14,6 @@ OpenVINO (the default) runs one forward pass of a network at a time (see ``onnx_
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
 import threading
 import time
@@ -29,12 +26,10 @@ from aba.runtime.service import RequestError, Service
 from aba.runtime.transport import TransportConfig
 from aba_proto import (
     ActFromEmbeddingsRequest,
-    ActionChunk,
     ActReply,
     ActRequest,
     EncodeReply,
     EncodeRequest,
-    Handoff,
 )
 from aba_proto.keys import SPEC
 
@@ -165,7 +160,6 @@ class PolicyService(Service):
         self.queryable(SPEC.policy_encode, self._encode)
         self.queryable(SPEC.policy_act, self._act)
         self.queryable(SPEC.policy_act_from_embeddings, self._act_from_embeddings)
-        self.handoff(SPEC.policy_handoff, {"act": self._hop_act, "encode": self._hop_encode})
         self.log.info("checkpoints under %s: %s", self.runtime.root, self.runtime.available_tasks() or "none")
 
     def _encode(self, req: EncodeRequest | None) -> EncodeReply:
@@ -188,29 +182,6 @@ class PolicyService(Service):
         t0 = time.perf_counter()
         actions = self.runtime.act_from_embeddings(req.task, req.z, req.seed, req.shared_noise)
         return self._reply(req.request_id, req.task, actions, req.z, t0)
-
-
-    def _hop_act(self, h: Handoff) -> Handoff:
-        """Plan from ``h.z`` (To, D) → the ActionChunk of its executable rows."""
-        if h.z is None:
-            raise RequestError("the act hop needs z (To, D)", code="bad-request")
-        t0 = time.perf_counter()
-        z = h.z[None]
-        plan = self._reply(h.chain_id, h.task, self.runtime.act_from_embeddings(h.task, z, h.seed), z, t0)
-        n = plan.execute_len if h.n_execute == 0 else min(h.n_execute, plan.execute_len)
-        rows = plan.actions[0, plan.execute_start: plan.execute_start + n]
-        chunk = ActionChunk(h.episode_id, h.step, actions=rows, n_execute=len(rows), source=h.source)
-        return dataclasses.replace(h, route=h.route[1:], chunk=chunk)
-
-    def _hop_encode(self, h: Handoff) -> Handoff:
-        """z (To, D) of ``h.observations`` (oldest first), which are dropped from the hand-off."""
-        if not h.observations:
-            raise RequestError("the encode hop needs the observations", code="bad-request")
-        cams = h.observations[-1].images.keys()
-        images = {c: np.stack([o.images[c] for o in h.observations]) for c in cams}
-        proprio = np.stack([o.proprio for o in h.observations]).astype(np.float32)
-        z = self.runtime.encode(h.task, images, proprio)
-        return dataclasses.replace(h, route=h.route[1:], z=z, observations=[])
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:

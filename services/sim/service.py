@@ -13,11 +13,6 @@ Keys (see proto/KEYS.md):
   with a logged reason. When the episode ends (task done or step limit) the last observation has
   ``done=True`` and an EpisodeSummary goes out on ``sim/episode``.
 
-* ``sim/handoff`` (subscriber, Handoff): the hand-off loop's ``execute`` hop: its ActionChunk, refused
-  like one on ``sim/action`` (the refusal goes back to the controller), executed and published the
-  same way; then the last To observations (without segmentation) go on with the Handoff to
-  ``encode``, or back to the controller when the episode ended.
-
 Physics and rendering run on one worker thread (MuJoCo's EGL context belongs to the thread
 that made it): Zenoh callbacks only hand work to it.
 """
@@ -25,8 +20,6 @@ that made it): Zenoh callbacks only hand work to it.
 from __future__ import annotations
 
 import argparse
-import collections
-import dataclasses
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -38,14 +31,13 @@ import numpy as np
 from aba.domain.catalog import CatalogError, load_catalog
 from aba.runtime.service import RequestError, Service
 from aba.runtime.transport import TransportConfig
-from aba_proto import ActionChunk, EpisodeSummary, Handoff, Observation, ResetRequest
+from aba_proto import ActionChunk, EpisodeSummary, Observation, ResetRequest
 from aba_proto.keys import SPEC
 
 from .env import AbaSimEnv
 from .sensors import set_render_threads
 
 MAX_PENDING_CHUNKS = 4
-MAX_HISTORY = 16  # the observations kept for the hand-off loop's encode hop (its To at most)
 DEFAULT_RENDER_THREADS: int | None = None  # $LP_NUM_THREADS if set, else 1: see sensors.set_render_threads
 RESET_TIMEOUT_S = 60.0
 
@@ -96,7 +88,6 @@ class SimService(Service):
         self._done = False
         self._physics = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-physics")
         self._pending = threading.Semaphore(MAX_PENDING_CHUNKS)
-        self._recent: collections.deque[Observation] = collections.deque(maxlen=MAX_HISTORY)
 
     def setup(self) -> None:
         # the steps publish as they go, the puts on the outbox thread in order (the summary after the
@@ -105,7 +96,6 @@ class SimService(Service):
         self._publish_episode = self.publisher(SPEC.sim_episode, background=True)
         self.queryable(SPEC.sim_reset, self._on_reset)
         self.subscriber(SPEC.sim_action, self._on_action)
-        self.handoff(SPEC.sim_handoff, {"execute": self._hop_execute}, run=self._on_physics)
 
     def teardown(self) -> None:
         self._physics.submit(self._close_envs).result(timeout=10)
@@ -151,8 +141,6 @@ class SimService(Service):
         self._env, self._episode, self._step, self._done = env, req, int(obs["step"]), False
         msg = observation_message(obs, req.episode_id, req.task, req.condition)
         self._first = msg
-        self._recent.clear()
-        self._recent.extend([msg] * MAX_HISTORY)  # as the controller's history starts: the first one repeated
         self.stats["episodes"] += 1
         self._publish_obs(msg)
         return msg
@@ -181,7 +169,6 @@ class SimService(Service):
         started = time.perf_counter()  # each observation carries its step's time: physics, rendering, encoding
         for msg, summary in chunk_steps(env, ep, chunk.actions[: chunk.n_execute]):
             self._step, self._done = msg.step, msg.done
-            self._recent.append(msg)
             self._publish_obs(msg, started)
             started = time.perf_counter()
             self.stats["steps"] += 1
@@ -189,7 +176,7 @@ class SimService(Service):
                 self._publish_episode(summary)
 
     def _on_physics(self, job: Callable[[], None]) -> None:
-        """Run ``job`` (a chunk from ``sim/action``, a hand-off hop) on the physics thread, holding one
+        """Run ``job`` (a chunk from ``sim/action``) on the physics thread, holding one
         of MAX_PENDING_CHUNKS slots; RequestError when every slot is taken."""
         if not self._pending.acquire(blocking=False):
             raise RequestError("action queue full (chunks arrive faster than they execute)")
@@ -204,20 +191,6 @@ class SimService(Service):
 
         self._physics.submit(guarded)
 
-    def _hop_execute(self, h: Handoff) -> Handoff:
-        """Execute ``h.chunk``; the last ``h.history`` observations (oldest first) go on to encode."""
-        if h.chunk is None:
-            raise RequestError("the execute hop needs the ActionChunk", code="bad-request")
-        if h.chunk.episode_id != h.episode_id:
-            raise RequestError("the hand-off's ActionChunk is for another episode", code="bad-request")
-        if h.history > MAX_HISTORY:
-            raise RequestError(f"history {h.history} > the {MAX_HISTORY} observations kept", code="bad-request")
-        self._run_chunk(h.chunk)
-        if self._done:
-            return dataclasses.replace(h, route=[], step=self._step, done=True)
-        recent = list(self._recent)[-h.history:]
-        return dataclasses.replace(h, route=h.route[1:], step=self._step,
-                                   observations=[dataclasses.replace(o, segmentation=None) for o in recent])
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:

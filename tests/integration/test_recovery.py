@@ -18,7 +18,7 @@ import zenoh
 
 from aba.app.chaos.audit import StepAudit
 from aba.app.episode import EpisodeRecord
-from aba.app.rollout import AbaConfig, run_episode
+from aba.app.rollout import run_episode
 from aba.runtime.clients import MatcherPool
 from aba.runtime.launcher import Launcher, RestartPolicy, default_specs
 from aba.runtime.retry import RetryPolicy
@@ -68,17 +68,16 @@ class _Rig:
                 self._kill, self.killed_at = None, obs.step
                 self.launcher.kill(kill[2])  # SIGKILL, a process this test's launcher started
 
-    def episode(self, seed: int, kill: str | None = None, at_step: int = 0, handoff: bool = False) -> EpisodeRecord:
+    def episode(self, seed: int, kill: str | None = None, at_step: int = 0) -> EpisodeRecord:
         """One ABA episode of ``seed``; ``kill``: SIGKILL that instance once the sim published
-        ``at_step`` (-1: once the expert got the episode's first question); ``handoff``: by the
-        hand-off loop."""
+        ``at_step`` (-1: once the expert got the episode's first question)."""
         self.killed_at = None
         if kill is not None:
             with self._lock:
                 self._kill = (f"{TASK}-{CONDITION}-{seed}-", at_step, kill)
         self.pool.wait_for(1, timeout=60)
         rec = run_episode(self.session, self.keys, TASK, CONDITION, seed, "aba", pool=self.pool, timeout=ATTEMPT_S,
-                          retry=RETRY, config=AbaConfig(handoff=handoff))
+                          retry=RETRY)
         if kill is not None:
             assert self.killed_at is not None, f"{kill} was never killed (episode: {rec.reason})"
         return rec
@@ -151,22 +150,6 @@ def test_a_killed_service_is_restarted_and_the_episode_completes(rig: _Rig, vict
     else:  # the pool sent the requests to the other worker meanwhile
         assert rec.interventions > 0
     assert rec.feedback_requests >= 1
-    rig.wait_back(victim, before)
-    assert rig.launcher.restart_counts()[victim] == before + 1
-
-
-# the hand-off loop: a chain with a hop at the killed service is lost; the controller sees the
-# service's token end, and that chunk goes on by queries (retried on the restarted instance), the
-# sim refusing a second copy of a chunk it ran already
-@pytest.mark.parametrize("victim", ["policy-0", "detector-0", "matcher-0"])
-def test_the_handoff_loop_recovers_from_a_killed_service(rig: _Rig, victim: str) -> None:
-    seed = 1020 + sorted(["policy-0", "detector-0", "matcher-0"]).index(victim)
-    before = rig.launcher.restart_counts()[victim]
-    rec = rig.episode(seed, kill=victim, at_step=6, handoff=True)
-    _completed_once_each(rig, seed, rec)
-    if victim != "matcher-0":  # a matcher worker is on a chain's route only when the pool chose it
-        assert rec.retries.get("handoff", 0) >= 1, rec.retries  # a chunk went on by queries
-    assert rec.interventions > 0 and rec.feedback_requests >= 1
     rig.wait_back(victim, before)
     assert rig.launcher.restart_counts()[victim] == before + 1
 

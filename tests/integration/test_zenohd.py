@@ -26,8 +26,7 @@ import pytest
 import zenoh
 
 from aba.app.credentials import write_credentials, write_tls
-from aba.app.rollout import AbaConfig, run_episode
-from aba.runtime.clients import MatcherPool
+from aba.app.rollout import run_episode
 from aba.runtime.launcher import Launcher, RestartPolicy, default_specs
 from aba.runtime.retry import RetryPolicy
 from aba.runtime.transport import (
@@ -140,22 +139,6 @@ def test_an_episode_runs_through_zenohd_with_access_control(system: Launcher, ro
         assert rec.steps > 0 and not rec.reason.startswith("error"), rec.reason
         assert {s.service for s in system.statuses()} == {"sim", "policy", "detector", "matcher", "expert"}
     finally:
-        session.close()
-
-
-def test_the_handoff_loop_runs_through_zenohd_with_access_control(system: Launcher, router: Router, creds: Path) -> None:
-    """The deployment's rules let every hop hand a chunk on (brain: to any service; the robot: on to
-    the policy, or back to the controller when the episode ends) and the chain come back."""
-    session = _session(router, creds, "brain")
-    pool = MatcherPool(session, system.keys)
-    try:
-        pool.wait_for(1, timeout=60)
-        rec = run_episode(session, system.keys, TASK, "doritos", 1000, "aba", pool=pool, timeout=60,
-                          config=AbaConfig(handoff=True))
-        assert rec.steps > 0 and not rec.reason.startswith("error"), rec.reason
-        assert rec.interventions > 0  # the match hop ran too
-    finally:
-        pool.close()
         session.close()
 
 

@@ -1,6 +1,6 @@
-"""aba bench stack's transport measured in the loop, from chunks made here (the loop itself is
-exercised in tests/integration/test_bench_stack.py): per control step, over the chunks with and
-without a question to the expert, and the question chunks' share of the steps."""
+"""aba bench stack's transport and targets, from chunks made here (the loop itself is exercised in
+tests/integration/test_bench_stack.py): the transport measured per chunk, the control-rate ratio
+against the in-process twin and the transport's share of the twin's chunk time."""
 
 from __future__ import annotations
 
@@ -8,29 +8,43 @@ import dataclasses
 
 import pytest
 
-from aba.app.bench_stack.command import measured_transport
-from aba.app.bench_stack.timing import Chunk
+from aba.app.bench_stack.command import measured_transport, targets, transport
+from aba.app.bench_stack.timing import Chunk, ChunkLog
 
 
-def _chunk(steps: int, transport_ms: float, ood: bool, asked: bool = False) -> Chunk:
-    ms = {"encode": 5.0 + transport_ms / 2, "sim": 100.0 + transport_ms / 2}
-    served = {"encode": 5.0, "sim": 100.0}
-    if asked:
-        ms["expert"], served["expert"] = 3.0, 3.0
-    return Chunk(ms=ms, steps=steps, ood=ood, service_ms=served, calls=7 if asked else 5)
+def _chunk(steps: int, transport_ms: float, ood: bool, work_ms: float = 100.0) -> Chunk:
+    ms = {"encode": 5.0 + transport_ms / 2, "sim": work_ms + transport_ms / 2}
+    return Chunk(ms=ms, steps=steps, ood=ood, service_ms={"encode": 5.0, "sim": work_ms}, calls=5)
 
 
-def test_question_chunks_are_told_apart_with_their_share_of_the_steps() -> None:
-    chunks = [_chunk(8, 4.0, False)] * 9 + [_chunk(4, 4.0, True)] * 8 + [_chunk(4, 12.0, True, asked=True)] * 2
+def _mode(chunks: list[Chunk]) -> dict:
+    log = ChunkLog()
+    log.chunks = chunks
+    return {"chunks": [dataclasses.asdict(c) for c in chunks], "stages": log.summary()}
+
+
+def test_transport_is_the_round_trips_minus_the_services_time_per_chunk() -> None:
+    chunks = [_chunk(8, 4.0, False)] * 9 + [_chunk(4, 12.0, True)]
     m = measured_transport({"chunks": [dataclasses.asdict(c) for c in chunks]})
-    assert m["chunks"] == 19 and m["untimed_chunks"] == 0 and m["expert_chunks"] == 2
-    assert m["expert_steps_share"] == pytest.approx(8 / (72 + 32 + 8), abs=1e-4)
-    assert m["expert_chunk_calls_p50"] == 7 and m["expert_chunk_steps_p50"] == 4
-    assert m["no_expert"]["p99"] == pytest.approx(1.0)  # 4 ms over 4 steps: the quiet chunks' worst
-    assert m["per_step_ms"]["p99"] == pytest.approx(3.0)  # 7% of the steps are the question chunks' 12/4
-    assert m["nominal"]["p50"] == pytest.approx(0.5) and m["ood_chunk_calls_p50"] == 5
+    assert m["chunks"] == 10 and m["untimed_chunks"] == 0
+    assert m["nominal"]["p99"] == pytest.approx(4.0) and m["ood"]["p50"] == pytest.approx(12.0)
+    assert m["per_call_ms"]["sim"]["p50"] == pytest.approx(2.0)
 
 
-def test_no_question_no_share() -> None:
-    m = measured_transport({"chunks": [dataclasses.asdict(_chunk(8, 2.0, False))]})
-    assert m["expert_chunks"] == 0 and "expert_steps_share" not in m and "no_expert" in m
+def test_targets_against_the_twin_paired_chunk_by_chunk() -> None:
+    twin = [_chunk(8, 0.0, False), _chunk(4, 0.0, True)]
+    for c in twin:  # the twin's calls carry no server timing
+        c.service_ms, c.untimed = {}, list(c.ms)
+    near = transport(_mode([_chunk(8, 2.0, False), _chunk(4, 3.0, True)]), _mode(twin))
+    assert near["paired"] and near["transport_share"]["p99"] == pytest.approx(3.0 / 105.0, abs=1e-3)
+    assert near["control_rate_ratio"]["nominal"] == pytest.approx(105 / 107, abs=1e-3)
+    assert near["targets"]["control_rate_ratio"]["met"] and near["targets"]["transport_share_p99"]["met"]
+    far = transport(_mode([_chunk(8, 2.0, False), _chunk(4, 30.0, True)]), _mode(twin))
+    assert far["targets"]["control_rate_ratio"]["met"] is False and far["targets"]["transport_share_p99"]["met"] is False
+
+
+def test_unpaired_chunks_leave_the_share_unmeasured() -> None:
+    t = transport(_mode([_chunk(8, 2.0, False)]), _mode([_chunk(8, 0.0, False), _chunk(4, 0.0, True)]))
+    assert not t["paired"] and "transport_share" not in t
+    assert targets(t)["transport_share_p99"] == {"value": None, "max": 0.10, "met": None}
+    assert t["targets"]["control_rate_ratio"]["met"] is None  # no OOD chunks on one side

@@ -145,8 +145,7 @@ def test_fuzz_counts_every_reply_and_the_service_survives(sim: tuple[_Sim, str])
     try:
         wait_alive(session, svc.keys, "sim", 30)  # its queryables reached the hub before the first query
         targets = [t for t in fuzz_targets(svc.keys, [], [("sim", "sim-0")]) if t.service == "sim"]
-        assert {t.entry for t in targets} == {"status", "sim_reset", "sim_action", "sim_handoff"}
-        targets = [t for t in targets if t.entry != "sim_handoff"]  # the keys this sim serves
+        assert {t.entry for t in targets} == {"status", "sim_reset", "sim_action"}
         report = fuzz(session, targets, per_key=30, seed=5, pids={"sim-0": os.getpid()}, timeout_s=10.0,
                       in_flight=4, progress=False, max_large=0, settle_s=0.5)
     finally:

@@ -23,7 +23,6 @@ from aba_proto import (
     ErrorReply,
     FeedbackReply,
     FeedbackRequest,
-    Handoff,
     MatchReply,
     MatchRequest,
     Message,
@@ -37,14 +36,14 @@ from aba_proto import (
 )
 from aba_proto.codec import MAX_ARRAY_ELEMENTS
 
-rng = np.random.default_rng(0)
-
-
-def _img(h: int = 8, w: int = 10) -> np.ndarray:
-    return rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
-
 
 def samples() -> list[Message]:
+    """One message of every registered type, the same at every call (a fresh seeded generator)."""
+    rng = np.random.default_rng(0)
+
+    def _img(h: int = 8, w: int = 10) -> np.ndarray:
+        return rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+
     imgs = {"front": _img(), "wrist": _img()}
     seg = {"front": rng.integers(0, 5, (8, 10), dtype=np.uint8)}
     return [
@@ -74,15 +73,6 @@ def samples() -> list[Message]:
         ActFromEmbeddingsRequest("r5", "sweep-trash", z=rng.random((3, 2, 64), dtype=np.float32), seed=1, shared_noise=True),
         ActReply("r5", actions=rng.random((3, 16, 10), dtype=np.float32), z=rng.random((3, 2, 64), dtype=np.float32),
                  execute_start=1, execute_len=8, latency_ms=12.5),
-        Handoff("c1", "ep1", "object-in-cup", "ctl-1", ["encode", "score"], 7, seed=3, n_execute=4, source="aba",
-                z=rng.random((2, 64), dtype=np.float32), stop_above_entropy=0.6,
-                match_reply=MatchReply("r1", "matcher-0", traj_ids=np.arange(2, dtype=np.int32),
-                                       steps=np.arange(2, dtype=np.int32), scores=np.ones(2, np.float32),
-                                       mode_labels=np.zeros(2, np.int32), proprio_dist=np.zeros(2, np.float32)),
-                chunk=ActionChunk("ep1", 3, actions=rng.random((4, 10), dtype=np.float32), n_execute=4),
-                observations=[Observation("ep1", 6, 0.6, proprio=np.zeros(10, np.float32), images=imgs),
-                              Observation("ep1", 7, 0.7, proprio=np.zeros(10, np.float32), images=imgs)],
-                verdict=OODVerdict("ep1", 7, score=0.5, threshold=0.9, is_ood=True), service_us={"act": 12}),
     ]
 
 

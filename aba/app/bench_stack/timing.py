@@ -7,12 +7,6 @@ Stages (what the controller waits for, ms): ``encode`` (policy/encode), ``detect
 control steps: physics and rendering, one observation per step). A chunk is the calls from one
 plan to the end of its execution; ``steps`` is how many control steps it executed.
 
-The hand-off loop (:mod:`aba.app.handoff`) makes one call per chunk, a chain (``run``): each hop's
-own time goes to its stage (as its time and its service time alike), and the rest of the chain's
-time, what the hand-offs cost, to the stage ``handoff`` (no service time), and where that went,
-leg by leg, to the chunk's ``segments_us``. Its chunk closes with the chain that executed it,
-which also brought the next chunk's encode and verdict.
-
 Beside each stage's time, its server timing (:mod:`aba_proto.timing`: what the service itself
 spent, summed over the stage's calls; for ``sim``, over the chunk's steps) where the calls
 carried one; the in-process twin's calls carry none. A stage's time minus its service time is
@@ -28,15 +22,13 @@ from typing import Any
 
 import numpy as np
 
-from aba.runtime.clients import take_chain_segments, take_service_s
+from aba.runtime.clients import take_service_s
 
 from ..rollout import ClientFactory, EpisodeClients
 
-STAGES = ("encode", "detect", "match", "expert", "act", "sim", "handoff")
+STAGES = ("encode", "detect", "match", "expert", "act", "sim")
 _METHODS = {"encode": "encode", "score": "detect", "match": "match", "ask": "expert", "act": "act",
-            "act_from_embeddings": "act", "execute": "sim", "run": "handoff"}
-#: the hand-off loop's hops as stages
-HOP_STAGES = {"match": "match", "act": "act", "execute": "sim", "encode": "encode", "score": "detect"}
+            "act_from_embeddings": "act", "execute": "sim"}
 
 
 @dataclass
@@ -52,9 +44,6 @@ class Chunk:
     untimed: list[str] = field(default_factory=list)
     #: calls the chunk made, one after another (each waits for the one before)
     calls: int = 0
-    #: per hand-off chain of the chunk, where its transport went (µs per segment:
-    #: ``aba_proto.timing.chain_segments``); none in the query loop
-    segments_us: list[dict[str, float]] = field(default_factory=list)
 
     @property
     def total_ms(self) -> float:
@@ -91,29 +80,6 @@ class ChunkLog:
             self.chunks.append(self._open)
             self._open = Chunk()
 
-    def record_handoff(self, ms: float, result: Any, segments: dict[str, float] | None = None) -> None:
-        """A hand-off chain of ``ms`` that came back as ``result`` (a Handoff; see the module
-        docstring), ``segments`` where its transport went (µs)."""
-        if segments:
-            self._open.segments_us.append({k: round(v, 1) for k, v in segments.items()})
-        work = 0.0
-        for hop, us in result.service_us.items():
-            stage = HOP_STAGES.get(hop)
-            if stage is None:
-                continue
-            self._open.ms[stage] = self._open.ms.get(stage, 0.0) + us / 1e3
-            self._open.service_ms[stage] = self._open.service_ms.get(stage, 0.0) + us / 1e3
-            work += us / 1e3
-        self._open.ms["handoff"] = self._open.ms.get("handoff", 0.0) + ms - work
-        self._open.service_ms["handoff"] = self._open.service_ms.get("handoff", 0.0)
-        self._open.calls += 1
-        if "match" in result.service_us:
-            self._open.ood = True
-        if "execute" in result.service_us:  # its chunk was executed: the chunk closes
-            self._open.steps = int(result.step - result.chunk.start_step)
-            self.chunks.append(self._open)
-            self._open = Chunk()
-
     def wrap(self, obj: Any) -> Any:
         """``obj`` with its loop methods timed into this log (other attributes pass through)."""
         return _Timed(obj, self)
@@ -124,8 +90,7 @@ class ChunkLog:
         def make(task: str, intervenes: bool, wants_expert: bool) -> EpisodeClients:
             c = inner(task, intervenes, wants_expert)
             return EpisodeClients(sim=self.wrap(c.sim), policy=self.wrap(c.policy), detector=self.wrap(c.detector),
-                                  expert=self.wrap(c.expert) if c.expert is not None else None,
-                                  handoff=self.wrap(c.handoff) if c.handoff is not None else None)
+                                  expert=self.wrap(c.expert) if c.expert is not None else None)
 
         return make
 
@@ -176,10 +141,7 @@ def _timed_call(fn: Callable[..., Any], stage: str, log: ChunkLog) -> Callable[.
         result = fn(*args, **kwargs)
         ms = (time.perf_counter() - t0) * 1e3
         service_s = take_service_s()
-        if stage == "handoff":
-            log.record_handoff(ms, result, take_chain_segments())
-        else:
-            log.record(stage, ms, result, None if service_s is None else service_s * 1e3)
+        log.record(stage, ms, result, None if service_s is None else service_s * 1e3)
         return result
 
     return call

@@ -1,27 +1,36 @@
-"""The per-class compiled decoders agree with the reference (hint-walking) decoder: same messages
-for valid input; for bad input the same exception type, message text, reason and field path."""
+"""The codec's malformed-input corpora and their pinned outcomes.
+
+Each corpus is a deterministic list of inputs (payloads or message bodies) that the decoder must
+refuse with one :class:`~aba_proto.ProtocolError` (or accept): every way a sample message's body,
+its arrays, its nested messages and its envelope can go wrong. ``tests/fixtures/codec_corpus.json``
+holds the digest of each input's outcome — ``ok`` with the decoded message, or the error's type,
+text, reason and field path — as the decoder gave them when the corpora were made; the tests hold
+the decoder to them, so an error message that changes is a change someone meant (then regenerate:
+``python -m tests.unit.codec_corpus``).
+"""
 
 from __future__ import annotations
 
-import copy
 import dataclasses
+import hashlib
 import json
+import sys
+from collections.abc import Callable, Iterator
 from dataclasses import InitVar, dataclass, field
+from pathlib import Path
 from typing import Any, ClassVar
 
 import msgpack
 import numpy as np
-import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 from aba_proto import Message, codec, registered_types
 from aba_proto.bench import sample_messages
 from aba_proto.codec import MAX_ARRAY_ELEMENTS, MAX_CONTAINER_ITEMS, MAX_STRING_CHARS, array
 
-from .test_proto import json_like, samples
+from .test_proto import samples
 
-# ------------------------------------------------------------------ nested test messages (unregistered)
+GOLDEN = Path(__file__).resolve().parents[1] / "fixtures" / "codec_corpus.json"
+
 
 
 @dataclass(frozen=True, eq=False)
@@ -103,8 +112,6 @@ class _WithOwnInit(Message):
         object.__setattr__(self, "a", a * 2)
 
 
-# ------------------------------------------------------------------ comparing the two paths
-
 
 def assert_same(a: object, b: object) -> None:
     """Equal values of equal types, NaN equal to NaN (reinterpreted bytes may hold NaNs)."""
@@ -127,29 +134,6 @@ def assert_same(a: object, b: object) -> None:
     else:
         assert a == b
 
-
-def _outcome(fn: Any, *args: Any) -> tuple:
-    try:
-        return ("ok", fn(*args))
-    except Exception as exc:  # the type matters: compared below
-        return ("error", type(exc), str(exc), getattr(exc, "reason", None), getattr(exc, "field", None))
-
-
-def _agree(compiled: tuple, reference: tuple) -> tuple:
-    if reference[0] == "ok":
-        assert compiled[0] == "ok", compiled
-        assert_same(reference[1], compiled[1])
-    else:
-        assert compiled == reference
-    return reference
-
-
-def _agree_payload(data: Any, expect: Any = None) -> tuple:
-    return _agree(_outcome(codec.decode, data, expect), _outcome(codec._decode_reference, data, expect))
-
-
-def _agree_body(cls: type[Message], body: Any, path: str) -> tuple:
-    return _agree(_outcome(codec._decoder(cls), body, path), _outcome(codec._decode_body, cls, body, path))
 
 
 def _pack(env: Any) -> bytes:
@@ -226,89 +210,57 @@ def _mutated_bodies(body: dict) -> list[dict]:
     return out
 
 
-# ------------------------------------------------------------------ tests
-
-VALID = [*samples(), *sample_messages()]
-
-
-@pytest.mark.parametrize("msg", VALID, ids=lambda m: type(m).TYPE)
-def test_valid_messages_decode_the_same(msg: Message) -> None:
-    data = msg.encode()
-    kind, decoded = _agree_payload(data)
-    assert kind == "ok"
-    assert_same(msg, decoded)
-    _agree_payload(data, type(msg))
-    _agree_payload(bytearray(data))
-    _agree_payload(memoryview(data))
+def outcome(fn: Callable[..., Any], *args: Any) -> str:
+    """What ``fn(*args)`` gave: ``ok`` and the decoded message's wire form, or the exception's
+    type, text, reason and field."""
+    try:
+        got = fn(*args)
+    except Exception as exc:  # the type is part of the outcome
+        text = f"error|{type(exc).__name__}|{exc}|{getattr(exc, 'reason', None)}|{getattr(exc, 'field', None)}"
+    else:
+        text = f"ok|{type(got).__name__}|" + msgpack.packb(codec._to_wire(got), use_bin_type=True).hex()
+    return text
 
 
-@pytest.mark.parametrize("msg", samples(), ids=lambda m: type(m).TYPE)
-def test_malformed_bodies_fail_the_same(msg: Message) -> None:
-    env = _env(msg)
-    errors = 0
-    for body in _mutated_bodies(env["body"]):
-        out = _agree_payload(_pack({**env, "body": body}))
-        errors += out[0] == "error"
-        _agree_body(type(msg), body, type(msg).TYPE)
-        _agree_body(type(msg), body, "Outer.inner[3]")  # the same class decoded at a nested path
-    assert errors > 10
+def digest(*outcomes: str) -> str:
+    """One input's outcomes, as the fixture holds them."""
+    return hashlib.sha256("\n".join(outcomes).encode()).hexdigest()[:12]
 
 
-def test_nested_optional_list_and_dict_of_messages_agree() -> None:
-    msg = _outer()
-    body = codec._to_wire(msg)
-    kind, decoded = _agree_body(_Outer, body, "TestOuter")
-    assert kind == "ok" and isinstance(decoded.many[1], _Inner) and decoded.maybe.a == 2
-    assert_same(msg, decoded)
-    bodies = _mutated_bodies(body)
-    bodies += [{**body, "maybe": None}, {k: v for k, v in body.items() if k != "maybe"},
-               {**body, "inner": {"a": -1}}, {**body, "many": [{"a": -2}]}, {**body, "by_name": {"x": {"a": "1"}}},
-               {**body, "by_name": {1: {"a": 1}}}, {**body, "nums": {"1": 0.5}}, {**body, "nums": {True: 0.5}},
-               {**body, "nums": {1: "x", "y": 2}}, {**body, "inner": {}}, {**body, "inner": {"a": 1, "b": 2}}]
-    errors = 0
-    for b in bodies:
-        for path in ("TestOuter", "X.outer", ""):
-            errors += _agree_body(_Outer, b, path)[0] == "error"
-    assert errors > 100
+def is_error(fn: Callable[..., Any], *args: Any) -> bool:
+    try:
+        fn(*args)
+    except codec.ProtocolError:
+        return True
+    return False
 
 
-def test_non_dict_bodies_agree() -> None:
-    for body in (None, 1, "x", [], [("a", 1)], b"body"):
-        assert _agree_body(_Outer, body, "TestOuter")[0] == "error"
-
-
-def test_envelope_errors_agree() -> None:
+def _payload_cases() -> Iterator[tuple[Any, Any]]:
+    """(payload, expect) of the envelope faults and of the cases tests/unit/test_proto.py pins."""
     data = sample_messages()[0].encode()
     env = _env(sample_messages()[0])
     payloads: list[Any] = [None, "text", 3, [data], b"", b"\xc1", data[:-1], data + b"\x00", _pack([1, 2]), _pack(None),
                            _pack({"type": "OODVerdict", "v": 1}), _pack({**env, "extra": 1}), _pack({**env, 1: 1})]
-    for mtype in ("Teleport", 3, None, b"OODVerdict", "oodverdict"):
-        payloads.append(_pack({**env, "type": mtype}))
-    for v in (0, 2, True, 1.0, "1", None):
-        payloads.append(_pack({**env, "v": v}))
-    for p in payloads:
-        assert _agree_payload(p)[0] == "error"
-    for expect in (registered_types()["Observation"], (registered_types()["Observation"], registered_types()["Embedding"])):
-        assert _agree_payload(data, expect)[0] == "error"
-    assert _agree_payload(data, (registered_types()["Embedding"], registered_types()["OODVerdict"]))[0] == "ok"
-
-
-def test_the_cases_of_test_proto_fail_the_same() -> None:
-    """The malformed inputs tests/unit/test_proto.py pins, through both paths."""
+    payloads += [_pack({**env, "type": t}) for t in ("Teleport", 3, None, b"OODVerdict", "oodverdict")]
+    payloads += [_pack({**env, "v": v}) for v in (0, 2, True, 1.0, "1", None)]
+    yield from ((p, None) for p in payloads)
+    types = registered_types()
+    yield data, types["Observation"]
+    yield data, (types["Observation"], types["Embedding"])
+    yield data, (types["Embedding"], types["OODVerdict"])
     s = samples()
     cases: list[bytes] = []
-    env = _env(s[2])
-    cases.append(_pack({**env, "v": 2}))
-    cases.append(_pack({**env, "type": "Teleport"}))
-    env = _env(s[0])
-    del env["body"]["step"]
-    cases.append(_pack(env))
-    env = _env(s[0])
-    env["body"]["teleport"] = 1
-    cases.append(_pack(env))
-    env = _env(s[0])
-    env["body"]["step"] = "three"
-    cases.append(_pack(env))
+    e = _env(s[2])
+    cases += [_pack({**e, "v": 2}), _pack({**e, "type": "Teleport"})]
+    e = _env(s[0])
+    del e["body"]["step"]
+    cases.append(_pack(e))
+    e = _env(s[0])
+    e["body"]["teleport"] = 1
+    cases.append(_pack(e))
+    e = _env(s[0])
+    e["body"]["step"] = "three"
+    cases.append(_pack(e))
     for mutate in (
         lambda b: b["proprio"].update(dtype="float64"),
         lambda b: b["images"]["front"].update(shape=[8, 10, 4]),
@@ -317,91 +269,54 @@ def test_the_cases_of_test_proto_fail_the_same() -> None:
         lambda b: b["segmentation"].update(front={"__nd__": 1, "dtype": "uint8", "shape": [4, 4],
                                                   "data": np.zeros((4, 4), np.uint8).tobytes()}),
     ):
-        env = _env(s[0])
-        mutate(env["body"])
-        cases.append(_pack(env))
-    env = _env(s[1])
-    env["body"]["n_execute"] = 17
-    cases.append(_pack(env))
-    env = _env(s[2])
-    env["body"]["z"]["shape"] = [MAX_ARRAY_ELEMENTS + 1]
-    cases.append(_pack(env))
-    for data in cases:
-        assert _agree_payload(data)[0] == "error"
-    _agree_payload(s[2].encode(), registered_types()["Observation"])
+        e = _env(s[0])
+        mutate(e["body"])
+        cases.append(_pack(e))
+    e = _env(s[1])
+    e["body"]["n_execute"] = 17
+    cases.append(_pack(e))
+    e = _env(s[2])
+    e["body"]["z"]["shape"] = [MAX_ARRAY_ELEMENTS + 1]
+    cases.append(_pack(e))
+    yield from ((p, None) for p in cases)
+    yield s[2].encode(), types["Observation"]
 
 
-def test_compiled_once_per_class() -> None:
-    cls = type(sample_messages()[1])
-    first = codec._decoder(cls)
-    codec.decode(sample_messages()[1].encode())
-    assert codec._decoder(cls) is first
+def _nested_bodies() -> list[Any]:
+    """Bodies of the nested test message, right and wrong."""
+    body = codec._to_wire(_outer())
+    bodies: list[Any] = [body, *_mutated_bodies(body)]
+    bodies += [{**body, "maybe": None}, {k: v for k, v in body.items() if k != "maybe"},
+               {**body, "inner": {"a": -1}}, {**body, "many": [{"a": -2}]}, {**body, "by_name": {"x": {"a": "1"}}},
+               {**body, "by_name": {1: {"a": 1}}}, {**body, "nums": {"1": 0.5}}, {**body, "nums": {True: 0.5}},
+               {**body, "nums": {1: "x", "y": 2}}, {**body, "inner": {}}, {**body, "inner": {"a": 1, "b": 2}}]
+    return [*bodies, None, 1, "x", [], [("a", 1)], b"body"]
 
 
-def test_decoding_does_not_introspect_per_message(monkeypatch: pytest.MonkeyPatch) -> None:
-    data = [m.encode() for m in sample_messages()]
-    for d in data:
-        codec.decode(d)  # compiled
-
-    def fail(*_a: Any, **_k: Any) -> Any:
-        raise AssertionError("introspection on the decode path")
-
-    monkeypatch.setattr(codec, "get_type_hints", fail)
-    monkeypatch.setattr(codec, "get_origin", fail)
-    monkeypatch.setattr(codec, "get_args", fail)
-    monkeypatch.setattr(codec, "_is_optional", fail)
-    monkeypatch.setattr(codec, "_from_wire", fail)
-    monkeypatch.setattr(codec.dataclasses, "fields", fail)
-    for d in data:
-        codec.decode(d)
-
-
-def test_bench_writes_the_classes(tmp_path: Any) -> None:
-    from aba_proto import bench
-
-    out = tmp_path / "bench.json"
-    bench.main(["--repeat", "3", "--number", "2", "--out", str(out)])
-    doc = json.loads(out.read_text())
-    assert set(doc["classes"]) == {"OODVerdict", "MatchReply", "Embedding", "ActionChunk", "Observation"}
-    for row in doc["classes"].values():
-        assert row["encode_us"] > 0 and row["decode_us"] > 0 and row["decode_reference_us"] > 0
+def corpora() -> dict[str, list[Callable[[], str]]]:
+    """Corpus name → its inputs, each a thunk that decodes one input and gives its outcome digest.
+    A body is decoded three ways: in its payload, as a top-level body and at a nested path."""
+    out: dict[str, list[Callable[[], str]]] = {}
+    for msg in samples():
+        env, cls = _env(msg), type(msg)
+        out[f"bodies/{cls.TYPE}"] = [
+            (lambda b=b, env=env, cls=cls: digest(outcome(codec.decode, _pack({**env, "body": b})),
+                                                  outcome(codec._decoder(cls), b, cls.TYPE),
+                                                  outcome(codec._decoder(cls), b, "Outer.inner[3]")))
+            for b in _mutated_bodies(env["body"])]
+    out["nested"] = [(lambda b=b: digest(*(outcome(codec._decoder(_Outer), b, p) for p in ("TestOuter", "X.outer", ""))))
+                     for b in _nested_bodies()]
+    out["envelopes"] = [(lambda p=p, x=x: digest(outcome(codec.decode, p, x))) for p, x in _payload_cases()]
+    inits = [(cls, b) for cls in (_WithInitVar, _WithNonInitField, _WithOwnInit, _Inner)
+             for b in ({"a": 1}, {"a": -1}, {"a": 11}, {"a": 1, "b": 2}, {}, {"a": "x"})]
+    out["inits"] = [(lambda c=c, b=b: digest(outcome(codec._decoder(c), b, c.TYPE))) for c, b in inits]
+    return out
 
 
-@settings(max_examples=300, deadline=None)
-@given(st.sampled_from(sorted(registered_types())), st.dictionaries(st.text(max_size=12), json_like, max_size=8))
-def test_random_bodies_fail_the_same(mtype: str, body: dict) -> None:
-    cls = registered_types()[mtype]
-    _agree_payload(_pack({"type": mtype, "v": cls.VERSION, "body": body}))
+def run_corpora() -> dict[str, list[str]]:
+    return {name: [thunk() for thunk in inputs] for name, inputs in corpora().items()}
 
 
-_ENVS = [_env(m) for m in samples()]
-
-
-@settings(max_examples=300, deadline=None)
-@given(st.sampled_from(range(len(_ENVS))), st.data())
-def test_random_field_replacements_fail_the_same(i: int, draw: st.DataObject) -> None:
-    env = copy.deepcopy(_ENVS[i])
-    name = draw.draw(st.sampled_from(sorted(env["body"])))
-    env["body"][name] = draw.draw(json_like)
-    _agree_payload(_pack(env))
-
-
-def test_fields_of_every_registered_class_compile() -> None:
-    for cls in registered_types().values():
-        assert callable(codec._decoder(cls))
-        assert [f.name for f in dataclasses.fields(cls)] == [name for name, *_ in codec._schema(cls)]
-
-
-@pytest.mark.parametrize("cls", [_WithInitVar, _WithNonInitField, _WithOwnInit, _Inner, _Outer])
-def test_classes_whose_init_is_not_plain_are_built_by_calling_them(cls: type[Message]) -> None:
-    plain = codec._plain_init(cls, tuple(name for name, *_ in codec._schema(cls)))
-    assert plain is (True if cls in (_Inner, _Outer) else None)
-    for body in ({"a": 1}, {"a": -1}, {"a": 11}, {"a": 1, "b": 2}, {}, {"a": "x"}):
-        _agree_body(cls, body, cls.TYPE)
-    if cls is _WithOwnInit:
-        assert codec._decoder(cls)({"a": 3}, cls.TYPE).a == 6
-
-
-def test_malformed_schemas_fail_as_the_reference_does() -> None:
-    for body in ({}, {"a": 1}, {"items": []}, {"odd": [1]}, {"a": "x", "items": [1]}):
-        _agree_body(_BareHints, body, _BareHints.TYPE)
+if __name__ == "__main__":
+    GOLDEN.write_text(json.dumps(run_corpora(), sort_keys=True).replace("], ", "],\n") + "\n")
+    sys.stdout.write(f"wrote {GOLDEN}\n")
