@@ -9,6 +9,9 @@ RUN apt-get update \
 WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY aba ./aba
+COPY runtime ./runtime
+COPY domain ./domain
+COPY lab ./lab
 COPY proto ./proto
 COPY services ./services
 COPY checkpoints ./checkpoints
@@ -16,4 +19,4 @@ RUN pip install --no-cache-dir .
 
 ENV MUJOCO_GL=egl PYTHONUNBUFFERED=1
 # Default command: show the flags; compose.yaml gives each container its service.
-CMD ["python", "-m", "aba.app.cli", "--help"]
+CMD ["python", "-m", "aba", "--help"]

@@ -1,3 +1,6 @@
-"""Adapting by Analogy: shared runtime (transport, service base, launcher) and the ``aba`` CLI."""
+"""Adapting by Analogy, the application: the ABA control loop (:mod:`.loop`), a running system
+(:mod:`.system`), the demo, the operator tools (:mod:`.tools`) and the ``aba`` command (:mod:`.cli`)."""
 
-__version__ = "0.1.0"
+from aba_runtime import __version__
+
+__all__ = ["__version__"]

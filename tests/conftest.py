@@ -10,8 +10,8 @@ from collections.abc import Iterator
 import pytest
 import zenoh
 
-from aba.runtime.launcher import Launcher, default_specs
-from aba.runtime.transport import client_config, free_port, open_session
+from aba_runtime.launcher import Launcher, default_specs
+from aba_runtime.transport import client_config, free_port, open_session
 
 # pin the services to (at most) two cores, as on the CI machine
 CPUS = "0,1" if (os.cpu_count() or 1) >= 2 else "0"

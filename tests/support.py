@@ -7,10 +7,8 @@ from collections.abc import Callable
 
 import numpy as np
 import pytest
-import typer
 import zenoh
 
-from aba.app import bench_aba
 from aba_proto import FeedbackRequest, Keys
 
 #: embedding dimension of the detector's synthetic ID data
@@ -41,16 +39,6 @@ def feedback_request(task: str, labels: list[str], step: int = 0, episode: str =
                      description: str = "") -> FeedbackRequest:
     return FeedbackRequest(f"r{step}", episode, step, task, reason="ood", labels=labels, error=error,
                            description=description, images={"front": np.zeros((8, 8, 3), np.uint8)})
-
-
-def bench_cli() -> typer.Typer:
-    """``bench aba`` as aba/app/cli.py registers it (``bench_app.command("aba")(bench_aba.command)``)."""
-    app, bench = typer.Typer(), typer.Typer()
-    bench.command("aba")(bench_aba.command)
-    bench.command("noop")(lambda: None)  # a second command keeps "aba" a subcommand
-    app.add_typer(bench, name="bench")
-    app.command("noop")(lambda: None)
-    return app
 
 
 def assert_positive_stats(s: dict) -> None:

@@ -11,7 +11,7 @@
 * :mod:`aba.tools.recording` — the recording format: channel naming, Foxglove schemas, the
   reader that validates a file and names what is wrong with it.
 
-They sit beside the services in the layering (they import ``aba_proto``, ``aba.runtime`` and
-``aba.domain``, never a service) and only subscribe and query status — except ``replay``, whose
+They sit beside the services in the layering (they import ``aba_proto``, ``aba_runtime`` and
+``aba_domain``, never a service) and only subscribe and query status — except ``replay``, whose
 job is to publish.
 """

@@ -1,5 +1,5 @@
 """The operator tools' commands: ``aba monitor``, ``aba record``, ``aba replay`` (registered in
-``aba/app/cli.py``). Exit codes: 0 done, 1 the system or the disk failed (unreachable hub, write
+``aba/cli/main.py``). Exit codes: 0 done, 1 the system or the disk failed (unreachable hub, write
 error), 2 usage errors and unreadable recordings."""
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ def _keys(namespace: str) -> Keys:
 def _session(connect: list[str], shared_memory: bool = True) -> Any:  # a zenoh.Session
     from dataclasses import replace
 
-    from aba.runtime.transport import TransportError, client_config, open_session
+    from aba_runtime.transport import TransportError, client_config, open_session
 
     try:
         return open_session(replace(client_config(*connect), shared_memory=shared_memory))
@@ -55,9 +55,8 @@ def monitor(
                                    "(0: every one)"),
 ) -> None:
     """A live dashboard of a running system: services, per-key traffic, the episode in progress. Read-only."""
-    from aba.runtime.service import StopSignals
-
-    from .monitor import Monitor, render
+    from aba.tools.monitor import Monitor, render
+    from aba_runtime.service import StopSignals
 
     keys = _keys(namespace)
     if as_json and not once:
@@ -69,7 +68,7 @@ def monitor(
     session = _session(connect)
     bridge = None
     if foxglove:
-        from .foxglove_live import FoxgloveBridge
+        from aba.tools.foxglove_live import FoxgloveBridge
 
         try:
             bridge = FoxgloveBridge(foxglove_host, foxglove_port, image_hz=image_hz)
@@ -139,10 +138,9 @@ def record(
     """Record every message under the namespace into an MCAP file (raw + Foxglove channels); Ctrl-C ends it cleanly."""
     import zenoh
 
-    from aba import __version__
-    from aba.runtime.service import StopSignals
-
-    from .recorder import Recorder, RecordWriteError
+    from aba.tools.recorder import Recorder, RecordWriteError
+    from aba_runtime import __version__
+    from aba_runtime.service import StopSignals
 
     keys = _keys(namespace)
     pattern = keys_pattern or f"{keys.root}/**"
@@ -191,10 +189,9 @@ def replay(
     as_json: bool = typer.Option(False, "--json", help="print one JSON document"),
 ) -> None:
     """Republish a recording's raw channels with their original timing (or --rate X faster); --inspect lists it."""
-    from aba.runtime.service import StopSignals
-
-    from .recording import RecordingError, load_recording
-    from .replay import replay as run_replay
+    from aba.tools.recording import RecordingError, load_recording
+    from aba.tools.replay import replay as run_replay
+    from aba_runtime.service import StopSignals
 
     if namespace is not None:
         _keys(namespace)

@@ -27,7 +27,7 @@ import threading
 import time
 from typing import Any
 
-from .recording import DECODED, KIND, SCHEMAS, FoxgloveDecoder
+from aba.tools.recording import DECODED, KIND, SCHEMAS, FoxgloveDecoder
 
 DEFAULT_PORT = 8765
 

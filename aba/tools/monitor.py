@@ -33,7 +33,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from aba.domain import methods
+from aba_domain import methods
 from aba_proto import (
     ActionChunk,
     EpisodeSummary,

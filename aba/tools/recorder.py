@@ -19,13 +19,13 @@ Two parts:
   query). The callback only timestamps the payload and queues it (≤ ``queue_mb`` pending; beyond
   that samples are dropped and counted, so a slow disk never blocks the system's routing); the
   calling thread writes, the decoded forms are made in the background (above). It stops on
-  SIGINT/SIGTERM (:class:`aba.runtime.service.StopSignals`), after ``max_seconds``, or at
+  SIGINT/SIGTERM (:class:`aba_runtime.service.StopSignals`), after ``max_seconds``, or at
   ``max_mb``, and always closes the file. Every sample Zenoh received before the stop is written:
   a Python callback runs on a thread of its own, fed by a queue, so samples are still handed to it
   after ``undeclare()`` returns; the recorder writes on until the subscriber's handler is dropped
   (its last sample delivered; bounded by ``drain_s``), then closes.
 * :class:`EpisodeRecording` — one rollout's recording inside a process that runs the episode
-  (``aba eval --record failures|all``): a :class:`Recorder` on the process's own session, run on a
+  (``aba lab eval --record failures|all``): a :class:`Recorder` on the process's own session, run on a
   background thread from before the episode to after it, the file deleted after a success when
   only failures are kept.
 
@@ -51,9 +51,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from aba import __version__
-
-from .recording import (
+from aba.tools.recording import (
     DECODED,
     KIND,
     MAGIC,
@@ -65,6 +63,7 @@ from .recording import (
     FoxgloveDecoder,
     warm_up,
 )
+from aba_runtime import __version__
 
 
 class RecordWriteError(RuntimeError):

@@ -23,9 +23,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from aba.tools.recording import Recording, iter_raw, load_recording
 from aba_proto.keys import PREFIX, check_chunk
-
-from .recording import Recording, iter_raw, load_recording
 
 
 def remap(key: str, namespace: str | None) -> str:

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from aba.domain.ood_calibration import Calibration
+from aba_domain.ood_calibration import Calibration
 
 
 def _unit(z: np.ndarray) -> np.ndarray:
@@ -167,6 +167,6 @@ class OODDetector:
 
 
 def calibrate_bank(bank: Any, alpha: float = 0.05, k: int = 1) -> Calibration:
-    """:func:`calibrate` on an embedding bank (:class:`aba.domain.embedding_bank.EmbeddingBank`), tagged with its
+    """:func:`calibrate` on an embedding bank (:class:`aba_domain.embedding_bank.EmbeddingBank`), tagged with its
     checkpoint's sha256."""
     return calibrate(bank.z, bank.episode, alpha=alpha, k=k, model_sha256=str(bank.meta.get("model_sha256", "")))

@@ -15,7 +15,7 @@ Evidence, per camera (front and wrist):
 * **colour statistics** of the object's pixels — median saturation and value (HSV, OpenCV's
   0–255) — where the ID side has them: the checkpoint's proposal profile
   (``proposal-profile.npz``, built from the ID demonstrations' images and segmentation by
-  ``aba proposal-profile``, :meth:`IdProfile.from_dataset`). Without that file the profile comes
+  ``aba bank``, :meth:`IdProfile.from_dataset`). Without that file the profile comes
   from the mask index alone and only shape compares (the colour columns are NaN and skipped).
 * **label similarity** where labels exist: character-trigram overlap of the OOD and ID labels
   ("crumpled napkin" / "crumpled paper"; "pencil" / "pen").
@@ -40,8 +40,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from aba.domain.catalog import BASE_LABELS, TASKS
-from aba.domain.mask_index import MaskIndex, MaskIndexError, load_index
+from aba_domain.catalog import BASE_LABELS, TASKS
+from aba_domain.mask_index import MaskIndex, MaskIndexError, load_index
 from aba_proto import FeedbackRequest
 
 log = logging.getLogger(__name__)
@@ -153,7 +153,7 @@ class IdProfile:
     def from_dataset(cls, dataset: Path, max_rows: int = 3000, seed: int = 0, chunk: int = 512) -> IdProfile:
         """From a replay buffer's images and simulator segmentation: shape and colour of every ID
         object (the buffer's conditions' objects) in up to ``max_rows`` rows drawn at random."""
-        from aba.domain.replay_buffer import ReplayBuffer
+        from aba_domain.replay_buffer import ReplayBuffer
 
         buf = ReplayBuffer.open(dataset)
         labels = buf.object_labels()
@@ -183,7 +183,7 @@ class IdProfile:
 
     def save(self, path: Path) -> Path:
         """Write to one ``.npz`` (atomic): ``stats_<i>_<cam>``, ``steps_<i>_<cam>`` per label index i."""
-        from aba.domain.npz import save_npz
+        from aba_domain.npz import save_npz
 
         cams = sorted({c for v in self.stats.values() for c in v})
         arrays = {}
@@ -199,10 +199,10 @@ class IdProfile:
     def load(cls, path: Path, task: str | None = None) -> IdProfile:
         """Read :meth:`save`'s file; ``ProfileError`` names it when it is unreadable, of another
         version or statistics, or (``task``) of another task."""
-        from aba.domain.npz import load_npz
+        from aba_domain.npz import load_npz
 
         path, arrays, meta = load_npz(path, "proposal profile", ProfileError,
-                                      hint=" (build it with `aba proposal-profile`)")
+                                      hint=" (build it with `aba bank`)")
         if meta.get("version") != PROFILE_VERSION or meta.get("stats") != list(STATS):
             raise ProfileError(f"{path}: proposal profile version {meta.get('version')} with statistics "
                                f"{meta.get('stats')}; this code reads version {PROFILE_VERSION} with {list(STATS)}")

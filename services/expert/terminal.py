@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from aba.runtime.images import caption
 from aba_proto import FeedbackRequest
 from aba_proto.language import LanguageError, parse
+from aba_runtime.images import caption
 
 
 def _sheet(req: FeedbackRequest) -> np.ndarray | None:

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aba.domain.mask_index import MaskIndex, bbox_of
+from aba_domain.mask_index import MaskIndex, bbox_of
 from aba_proto.language import KINDS, Correspondence
 
 from .errors import MatcherError

@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from aba.domain import palette
-from aba.domain.catalog import FIXTURES, resolve_catalog
+from aba_domain import palette
+from aba_domain.catalog import FIXTURES, resolve_catalog
 
 # colour models (0…1 RGB + the material's specular) of the scene parts that are not catalogue
 # entries; the floor is lit, the (unlit) sky gradient has no highlights. Shading ranges (k) per

@@ -22,8 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from aba.domain.mask_index import episode_digest
-from aba.domain.replay_buffer import ReplayBuffer
+from aba_domain.mask_index import episode_digest
+from aba_domain.replay_buffer import ReplayBuffer
 
 from .features import FeatureError, FeatureExtractor, make_extractor
 

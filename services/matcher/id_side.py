@@ -4,7 +4,7 @@ From the task's checkpoint folder (``<checkpoints>/<task>/``):
 
 * ``embedding_bank.npz`` — z (N, D), trajectory/step layout, proprioception (``services.policy``);
 * ``plan_bank.npz`` — the policy's plan (N, Tp, 10) for every row, one shared noise
-  (``aba.domain.plan_bank``), for the behaviour modes;
+  (``aba_domain.plan_bank``), for the behaviour modes;
 * ``masks-<backend>.npz`` — the packed ID segmentation index of that backend (``sim`` or ``cv``,
   ``services.matcher.index``), built by ``aba bank``; when it is absent the index is built from the
   dataset ``<data>/<task>.zarr`` (and cached next to it).
@@ -27,9 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from aba.domain.embedding_bank import EmbeddingBank, load_bank
-from aba.domain.mask_index import MaskIndexError, episode_digest, load_index
-from aba.domain.plan_bank import load_plans
+from aba_domain.embedding_bank import EmbeddingBank, load_bank
+from aba_domain.mask_index import MaskIndexError, episode_digest, load_index
+from aba_domain.plan_bank import load_plans
 
 from .errors import MatcherError
 from .index import load_or_build_index

@@ -1,4 +1,4 @@
-"""Builds the ID side's mask index (:mod:`aba.domain.mask_index`): every row of a replay buffer
+"""Builds the ID side's mask index (:mod:`aba_domain.mask_index`): every row of a replay buffer
 segmented once with a backend (``sim`` or ``cv``) and packed.
 """
 
@@ -10,9 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
-from aba.domain.catalog import FIXTURES
-from aba.domain.mask_index import MaskIndex, MaskIndexError, bbox_of, episode_digest, load_index
-from aba.domain.replay_buffer import ReplayBuffer
+from aba_domain.catalog import FIXTURES
+from aba_domain.mask_index import MaskIndex, MaskIndexError, bbox_of, episode_digest, load_index
+from aba_domain.replay_buffer import ReplayBuffer
 
 from .segmentation import Segmenter, make_segmenter
 

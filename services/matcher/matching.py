@@ -28,11 +28,11 @@ from typing import Any
 
 import numpy as np
 
-from aba.domain.catalog import FIXTURES
-from aba.domain.mask_index import MaskIndex
-from aba.domain.replay_buffer import ReplayBuffer
-from aba.runtime.settings import setting, validate
+from aba_domain.catalog import FIXTURES
+from aba_domain.mask_index import MaskIndex
+from aba_domain.replay_buffer import ReplayBuffer
 from aba_proto.language import Correspondence, parse
+from aba_runtime.settings import setting, validate
 
 from .alignment import BandMasks, QueryMasks, alignment_scores, rank
 from .baselines import cosine_scores

@@ -20,7 +20,7 @@ looks for its whole vocabulary (``cv``: every label of the task).
 ``segment_batch`` returns a label-id image per frame (``(N, H, W) uint8`` in the backend's
 ``label_table``), the compact form the ID index (``services.matcher.index``) is built from.
 
-How well ``cv`` matches ``sim`` is measured by ``aba bench matcher`` (:mod:`aba.app.bench_matcher`).
+How well ``cv`` matches ``sim`` is measured by ``aba bench matcher``.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from aba.domain.catalog import FIXTURES, NON_MASK_LABELS, resolve_catalog
+from aba_domain.catalog import FIXTURES, NON_MASK_LABELS, resolve_catalog
 
 from .colour_model import ColourModel, ColourParams, task_labels
 

@@ -1,8 +1,8 @@
 """Builds the banks the matcher and detector read, from a trained checkpoint.
 
-* the **embedding bank** (:mod:`aba.domain.embedding_bank`): z = E(o) of every dataset row,
+* the **embedding bank** (:mod:`aba_domain.embedding_bank`): z = E(o) of every dataset row,
   computed in eval mode (center crop) with the EMA weights, rows in the dataset's frame order;
-* the **plan bank** (:mod:`aba.domain.plan_bank`): ABA clusters the plans π(·|o) of all
+* the **plan bank** (:mod:`aba_domain.plan_bank`): ABA clusters the plans π(·|o) of all
   candidates o ∈ O_q into behaviour modes (paper Sec. 4.3). A candidate's plan depends only on
   its ID observation history (and the sampling noise), not on the OOD query, so the plans of all N
   bank rows are computed once, with the policy's batch API (``act_from_embeddings`` on the bank's
@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from aba.domain.embedding_bank import BANK_FILE, EmbeddingBank, load_bank
-from aba.domain.plan_bank import PLAN_FILE, save_plans
-from aba.domain.replay_buffer import ReplayBuffer, dataset_path
+from aba_domain.embedding_bank import BANK_FILE, EmbeddingBank, load_bank
+from aba_domain.plan_bank import PLAN_FILE, save_plans
+from aba_domain.replay_buffer import ReplayBuffer, dataset_path
 
 from .checkpoint import load_policy
 from .train import cpu_count

@@ -1,5 +1,5 @@
 """The diffusion_policy sequence sampler over a replay buffer loaded in memory
-(:class:`aba.domain.replay_buffer.ReplayBuffer`).
+(:class:`aba_domain.replay_buffer.ReplayBuffer`).
 
 Sampling (To = obs_horizon, Tp = pred_horizon, Ta = action_horizon): a sample is anchored at the
 current step ``t`` of an episode of length L; observations ``t-To+1 .. t`` (indices before the
@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from aba.domain.replay_buffer import DatasetError, ReplayBuffer
+from aba_domain.replay_buffer import DatasetError, ReplayBuffer
 
 from .config import PolicyConfig
 

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from aba.runtime.cache import cache_root
+from aba_runtime.cache import cache_root
 
 log = logging.getLogger(__name__)
 

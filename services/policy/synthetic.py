@@ -1,4 +1,4 @@
-"""A small synthetic replay buffer (the layout of :mod:`aba.domain.replay_buffer`), for tests and benchmarks.
+"""A small synthetic replay buffer (the layout of :mod:`aba_domain.replay_buffer`), for tests and benchmarks.
 
 Each episode moves the TCP in a straight line towards a goal whose position is drawn as a
 coloured square in the front image (the wrist image shows a square whose size follows the
@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from aba.domain.replay_buffer import ReplayBuffer, dataset_path
+from aba_domain.replay_buffer import ReplayBuffer, dataset_path
 from aba_proto.spaces import ACTION_DIM, PROPRIO_DIM
 
 from .config import PolicyConfig

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from aba.domain.replay_buffer import DatasetError, ReplayBuffer, dataset_path
+from aba_domain.replay_buffer import DatasetError, ReplayBuffer, dataset_path
 
 from .checkpoint import (
     TRAIN_STATE_FILE,
@@ -249,7 +249,7 @@ def train(
         time_budget_s: stop (checkpointed) once this much wall time has been spent in this call.
         num_threads: torch intra-op threads (default: all cores this process may use).
         on_checkpoint: called with ``(out_dir, step)`` after each checkpoint is written, training
-            paused (e.g. validation rollouts for checkpoint selection, :mod:`aba.app.selection`).
+            paused (e.g. keeping candidates for selection: ``aba train --keep-every``).
             Not called for the interrupt checkpoint; called again for the resumed checkpoint (so
             the hook must skip work it has finished).
 

@@ -2,14 +2,14 @@
 
 ``collect(task, ...)`` runs the scripted demonstrator on the task's ID conditions in parallel
 worker processes (multiprocessing *spawn*), keeps only successful demonstrations, and writes
-``<out>/<task>.zarr`` in the layout of :mod:`aba.domain.replay_buffer`.
+``<out>/<task>.zarr`` in the layout of :mod:`aba_domain.replay_buffer`.
 
 Robustness: every attempt is written to ``<out>/<task>.parts/<condition>/<attempt>.npz`` (or a
 ``.fail.json`` marker) through a temporary file and an atomic rename, so an interrupted run
 leaves no half-written episode; calling ``collect`` again resumes from the finished attempts.
 The buffer itself is written to ``<task>.zarr.tmp`` and renamed into place. Attempt ``a`` of
 condition number ``c`` uses seed ``seed + 100003 * c + a`` (never a rollout seed:
-:mod:`aba.domain.seeds`); the buffer keeps the first ``n``
+:mod:`aba_domain.seeds`); the buffer keeps the first ``n``
 successful attempts per condition, so the result does not depend on the number of workers.
 """
 
@@ -29,11 +29,11 @@ from typing import Any
 import numpy as np
 import zarr
 
-from aba.domain.catalog import Catalog, check_task, resolve_catalog
-from aba.domain.replay_buffer import ARRAYS, ReplayBuffer
-from aba.domain.seeds import check_demonstration_seed
-from aba.runtime.lifetime import die_with_parent
+from aba_domain.catalog import Catalog, check_task, resolve_catalog
+from aba_domain.replay_buffer import ARRAYS, ReplayBuffer
+from aba_domain.seeds import check_demonstration_seed
 from aba_proto import spaces
+from aba_runtime.lifetime import die_with_parent
 
 from .sensors import CAMERAS
 

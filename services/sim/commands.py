@@ -1,4 +1,4 @@
-"""CLI commands of the simulation (plain typer-annotated functions; ``aba.app.cli`` registers them).
+"""CLI commands of the simulation (plain typer-annotated functions; ``aba.cli.main`` registers them).
 
 * ``collect``: scripted demonstrations → ``<out>/<task>.zarr`` (see ``services.sim.collect``)
 * ``render``: one PNG of a condition's first observation: both cameras, RGB and segmentation
@@ -17,8 +17,8 @@ from typing import Annotated
 import numpy as np
 import typer
 
-from aba.domain.catalog import Catalog, CatalogError, check_task, resolve_catalog
-from aba.runtime.images import caption
+from aba_domain.catalog import Catalog, CatalogError, check_task, resolve_catalog
+from aba_runtime.images import caption
 
 log = logging.getLogger(__name__)
 

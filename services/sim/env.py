@@ -26,7 +26,7 @@ from typing import Any, ClassVar
 import gymnasium as gym
 import numpy as np
 
-from aba.domain.catalog import Catalog, CatalogError, check_task, resolve_catalog
+from aba_domain.catalog import Catalog, CatalogError, check_task, resolve_catalog
 from aba_proto import spaces
 
 from .core import WORKSPACE_HI, WORKSPACE_LO, Simulation

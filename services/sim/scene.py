@@ -15,8 +15,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from aba.domain.catalog import BackgroundSpec, Catalog, ObjectSpec, Part
-from aba.domain.palette import (
+from aba_domain.catalog import BackgroundSpec, Catalog, ObjectSpec, Part
+from aba_domain.palette import (
     DEFAULT_SPECULAR,
     FLOOR_RGB,
     MUG_RGB,

@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from aba.app.rollout import AbaConfig, run_episode
-from aba.app.video import IdFrames
-from aba.runtime.clients import MatcherPool, ServiceError
-from aba.runtime.launcher import Launcher, ProcessSpec, default_specs
-from aba.runtime.transport import client_config, free_port, open_session
+from aba.loop.rollout import AbaConfig, run_episode
+from aba.video import IdFrames
 from aba_proto import Keys, MatchRequest
+from aba_runtime.clients import MatcherPool, ServiceError
+from aba_runtime.launcher import Launcher, ProcessSpec, default_specs
+from aba_runtime.transport import client_config, free_port, open_session
 
 from ..conftest import CPUS
 from ..support import wait_alive
@@ -130,7 +130,7 @@ def test_expert_that_never_answers_times_out_to_the_fallback(tmp_path: Path) -> 
     with _launch(_specs(expert=None)) as launcher:
         launcher.wait_ready(90)
         # a real person at `aba expert` who never types: the gateway times out after 1 s
-        human = subprocess.Popen([sys.executable, "-m", "aba.app.cli", "expert", "--connect", launcher.endpoint,
+        human = subprocess.Popen([sys.executable, "-m", "aba", "expert", "--connect", launcher.endpoint,
                                   "--namespace", launcher.namespace, "--timeout", "1"],
                                  stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tmp_path)
         try:
@@ -200,8 +200,8 @@ def test_empty_candidate_set_relaxes_by_default_and_errors_when_asked() -> None:
         session = open_session(client_config(launcher.endpoint))
         keys = Keys(launcher.namespace)
         try:
-            from aba.runtime.clients import query
             from aba_proto import MatchReply
+            from aba_runtime.clients import query
 
             img, seg = np.zeros((96, 96, 3), np.uint8), np.zeros((96, 96), np.uint8)
             far = np.array([5, 5, 5, 1, 0, 0, 0, 1, 0, 0.04], np.float32)  # 5 m away from every ID pose

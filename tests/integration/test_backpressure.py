@@ -13,11 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
-from aba.runtime.clients import PolicyClient, ServiceError, query
-from aba.runtime.launcher import Launcher, ProcessSpec, RestartPolicy
-from aba.runtime.retry import Retrier, RetryPolicy
-from aba.runtime.transport import client_config, free_port, open_session
 from aba_proto import Keys, ServiceStatus
+from aba_runtime.clients import PolicyClient, ServiceError, query
+from aba_runtime.launcher import Launcher, ProcessSpec, RestartPolicy
+from aba_runtime.retry import Retrier, RetryPolicy
+from aba_runtime.transport import client_config, free_port, open_session
 
 from ..conftest import CPUS
 

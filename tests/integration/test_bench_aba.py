@@ -9,9 +9,10 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from aba.domain.embedding_bank import BANK_FILE, load_bank
+from aba.cli.main import app
+from aba_domain.embedding_bank import BANK_FILE, load_bank
 
-from ..support import assert_positive_stats, bench_cli
+from ..support import assert_positive_stats
 
 ROOT = Path(__file__).resolve().parents[2]
 CKPT = ROOT / "checkpoints"
@@ -24,7 +25,7 @@ def test_cli_through_the_services_and_the_pool(tmp_path: Path) -> None:
             "--detector-queries", "10", "--detector-service-queries", "5", "--queries", "2", "--service-queries", "2",
             "--seeds", "1", "--stride", "20", "--pool-task", "sweep-trash", "--pool-backend", "sim",
             "--pool-requests", "30", "--pool-threads", "2", "--pool-repeats", "3", "--quiet", "--out", str(out)]
-    r = CliRunner().invoke(bench_cli(), argv)
+    r = CliRunner().invoke(app, argv)
     assert r.exit_code == 0, r.output
     rep = json.loads(out.read_text())
     assert rep == json.loads(r.stdout)

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from aba.app.bench_stack.command import run
+from aba_lab.bench.stack.command import run
 
 CKPT = Path(__file__).resolve().parents[2] / "checkpoints"
 

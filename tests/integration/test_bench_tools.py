@@ -1,4 +1,4 @@
-"""`aba bench record`, one pair: the benchmark runs its episodes through real services with the real
+"""`aba bench tools`, one pair: the benchmark runs its episodes through real services with the real
 `aba record` and `aba monitor` attached, and reports what it measured (no time is asserted: the
 numbers are the benchmark's, in docs/results/bench-tools.json)."""
 
@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from aba.app.bench_tools import run
+from aba_lab.bench.tools import run
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -1,4 +1,4 @@
-"""`aba chaos` end to end, scaled down: a supervised system on 127.0.0.1 is fuzzed on every key,
+"""`aba lab chaos` end to end, scaled down: a supervised system on 127.0.0.1 is fuzzed on every key,
 loaded by two controllers at once, and SIGKILLed three times while episodes run; chaos.json and
 RELIABILITY.md come out of the measured run. (The full run, ≥ 50 faults and 10,000 malformed
 messages per key, is the command in RELIABILITY.md.) Real processes, real Zenoh; the command ends
@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def test_aba_chaos_measures_faults_fuzz_and_load(tmp_path: Path) -> None:
     out, report = tmp_path / "chaos", tmp_path / "RELIABILITY.md"
-    cmd = [sys.executable, "-m", "aba.app.cli", "chaos", "--out", str(out), "--report", str(report),
+    cmd = [sys.executable, "-m", "aba", "lab", "chaos", "--out", str(out),
            "--faults", "3", "--every", "3", "--max-minutes", "8", "--fuzz-per-key", "40", "--load", "1,2",
            "--load-seconds", "4", "--episode", "sweep-trash/doritos/aba", "--checkpoints", str(ROOT / "checkpoints"),
            "--cpus", "0,1"]
@@ -44,12 +44,14 @@ def test_aba_chaos_measures_faults_fuzz_and_load(tmp_path: Path) -> None:
     assert [x["controllers"] for x in doc["load"]] == [1, 2]
     assert all(x["chunks"] > 0 and x["errors"] == 0 for x in doc["load"]), doc["load"]
 
+    subprocess.run([sys.executable, "-m", "aba", "lab", "report", "reliability", "--out", str(out), "--report",
+                    str(report)], cwd=ROOT, check=True, capture_output=True, timeout=120)
     text = report.read_text()
     assert "| ≥ 50 faults injected | **FAIL** | 3 |" in text  # the scaled-down run says it is short of the target
     assert "| zero control steps lost or executed twice (sim's step audit) | pass |" in text
     assert "## Fuzz" in text and "## Load" in text
     # regenerated from the JSON alone, the same report
     again = tmp_path / "again.md"
-    subprocess.run([sys.executable, "-m", "aba.app.cli", "chaos", "--report-only", "--out", str(out), "--report",
+    subprocess.run([sys.executable, "-m", "aba", "lab", "report", "reliability", "--out", str(out), "--report",
                     str(again)], cwd=ROOT, check=True, capture_output=True, timeout=120)
     assert again.read_text() == text

@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def test_demo_runs_vanilla_and_aba_and_writes_records_and_gifs(tmp_path: Path) -> None:
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), OMP_WAIT_POLICY="PASSIVE", COLUMNS="160")
-    res = subprocess.run([sys.executable, "-m", "aba.app.cli", "demo", "--episodes", "1", "--out", str(tmp_path)],
+    res = subprocess.run([sys.executable, "-m", "aba", "demo", "--episodes", "1", "--out", str(tmp_path)],
                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     doc = json.loads((tmp_path / "demo.json").read_text())

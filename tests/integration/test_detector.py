@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from aba.domain.embedding_bank import EmbeddingBank
-from aba.runtime.clients import ServiceError, query, take_service_s
-from aba.runtime.transport import client_config, open_session
+from aba_domain.embedding_bank import EmbeddingBank
 from aba_proto import Embedding, OODVerdict, decode
+from aba_runtime.clients import ServiceError, query, take_service_s
+from aba_runtime.transport import client_config, open_session
 
 from ..conftest import make_launcher
 from ..support import EMBED_DIM as D

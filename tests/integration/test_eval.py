@@ -1,4 +1,4 @@
-"""`aba eval`: the protocol runner end to end (2 conditions × 2 methods × 1 rollout) through the
+"""`aba lab eval`: the protocol runner end to end (2 conditions × 2 methods × 1 rollout) through the
 real services on test seeds, its records, the report, resuming after an interruption, and the test
 ledger refusing the same test seeds for the same checkpoint again."""
 
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from aba.app.evaluate import read_records
+from aba.records import read_records
 
 ROOT = Path(__file__).resolve().parents[2]
 ARGS = ["--tasks", "sweep-trash", "--conditions", "paper", "--conditions", "doritos", "--methods", "vanilla",
@@ -25,7 +25,7 @@ KEYS = {f"sweep-trash/{c}/{m}/10000" for c in ("paper", "doritos") for m in ("va
 def _eval(out: Path, *extra: str) -> subprocess.Popen:
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), OMP_WAIT_POLICY="PASSIVE")
     ledger = out.parent / "test-ledger.jsonl"  # never the repository's ledger
-    return subprocess.Popen([sys.executable, "-m", "aba.app.cli", "eval", *ARGS, "--out", str(out), "--ledger",
+    return subprocess.Popen([sys.executable, "-m", "aba", "lab", "eval", *ARGS, "--out", str(out), "--ledger",
                              str(ledger), *extra], cwd=ROOT,
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             start_new_session=True)
@@ -41,7 +41,7 @@ def test_eval_end_to_end_with_resume_after_interruption(tmp_path: Path) -> None:
             break
         time.sleep(0.2)
     assert proc.poll() is None, proc.communicate()[0][-3000:]
-    # interrupt (SIGTERM: a background job may have SIGINT ignored; `aba eval` treats both alike),
+    # interrupt (SIGTERM: a background job may have SIGINT ignored; `aba lab eval` treats both alike),
     # signalling only the process group we started
     os.killpg(proc.pid, signal.SIGTERM)
     try:
@@ -49,12 +49,16 @@ def test_eval_end_to_end_with_resume_after_interruption(tmp_path: Path) -> None:
     except subprocess.TimeoutExpired:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(10)
-        pytest.fail("aba eval did not exit within 60 s of SIGTERM")
+        pytest.fail("aba lab eval did not exit within 60 s of SIGTERM")
     first = read_records(records)
     assert 1 <= len(first) < len(KEYS)
-    resumed = _eval(out, "--report", "--results-md", str(tmp_path / "RESULTS.md"), "--figures", str(tmp_path / "fig"))
+    resumed = _eval(out)
     log, _ = resumed.communicate(timeout=600)
     assert resumed.returncode == 0, log[-3000:]
+    report = subprocess.run([sys.executable, "-m", "aba", "lab", "report", "results", "--out", str(out), "--results-md",
+                             str(tmp_path / "RESULTS.md"), "--figures", str(tmp_path / "fig")], cwd=ROOT,
+                            capture_output=True, text=True, timeout=300)
+    assert report.returncode == 0, report.stdout[-2000:] + report.stderr[-2000:]
     recs = read_records(records)
     lines = [json.loads(x)["key"] for x in records.read_text().splitlines()]
     assert sorted(lines) == sorted(KEYS)  # nothing repeated, nothing dropped
@@ -67,7 +71,7 @@ def test_eval_end_to_end_with_resume_after_interruption(tmp_path: Path) -> None:
     shipped = json.loads((ROOT / "checkpoints" / "sweep-trash" / "config.json").read_text())
     assert {(r["policy"]["sha256"], r["policy"]["step"]) for r in recs} == {(shipped["model_sha256"][:12], shipped["step"])}
     md = (tmp_path / "RESULTS.md").read_text()
-    assert "doritos" in md and "aba eval" in md and shipped["model_sha256"][:12] in md
+    assert "doritos" in md and "aba lab report results" in md and shipped["model_sha256"][:12] in md
     assert any((tmp_path / "fig").glob("*.png"))
     ledger = [json.loads(x) for x in (tmp_path / "test-ledger.jsonl").read_text().splitlines()]
     assert sorted(e["key"] for e in ledger) == sorted(KEYS)
@@ -84,7 +88,7 @@ def test_eval_record_all_keeps_one_valid_recording_per_rollout(tmp_path: Path) -
 
     out = tmp_path / "eval"
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), OMP_WAIT_POLICY="PASSIVE")
-    res = subprocess.run([sys.executable, "-m", "aba.app.cli", "eval", "--tasks", "sweep-trash", "--conditions",
+    res = subprocess.run([sys.executable, "-m", "aba", "lab", "eval", "--tasks", "sweep-trash", "--conditions",
                           "paper", "--methods", "vanilla", "--episodes", "2", "--workers", "1", "--seed", "1000",
                           "--record", "all", "--out", str(out), "--ledger", str(tmp_path / "ledger.jsonl")],
                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)

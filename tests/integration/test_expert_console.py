@@ -26,15 +26,15 @@ from pathlib import Path
 
 import pytest
 
-from aba.app.rollout import run_episode
-from aba.app.video import IdFrames
-from aba.domain.catalog import default_catalog, labels_in_view
-from aba.runtime.clients import MatcherPool
-from aba.runtime.launcher import Launcher, default_specs
-from aba.runtime.transport import client_config, free_port, open_session
+from aba.loop.rollout import run_episode
+from aba.video import IdFrames
+from aba_domain.catalog import default_catalog, labels_in_view
 from aba_proto import Keys
+from aba_runtime.clients import MatcherPool
+from aba_runtime.launcher import Launcher, default_specs
+from aba_runtime.transport import client_config, free_port, open_session
 from services.expert.oracle import load_correspondences
-from services.expert.web.service import TOKEN_ENV
+from services.expert.web.app import TOKEN_ENV
 
 from ..conftest import CPUS
 

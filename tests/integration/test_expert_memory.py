@@ -12,11 +12,12 @@ from pathlib import Path
 
 import pytest
 
-from aba.domain.catalog import labels_in_view
-from aba.runtime.clients import query
-from aba.runtime.transport import client_config, free_port, hub_config, open_session
+from aba_domain.catalog import labels_in_view
 from aba_proto import FeedbackReply, FeedbackRequest
+from aba_runtime.clients import query
+from aba_runtime.transport import client_config, free_port, hub_config, open_session
 from services.expert.__main__ import main as expert_main
+from services.expert.gateway import Gateway
 from services.expert.memory import CorrespondenceMemory
 from services.expert.oracle import OracleExpert, load_correspondences
 from services.expert.proposals import Proposer
@@ -49,8 +50,8 @@ def test_memory_answers_the_next_episode_and_the_expert_still_refines(tmp_path: 
     ep = f"tcp/127.0.0.1:{port}"
     memory_file = tmp_path / "memory.sqlite"
     oracle = OracleExpert(load_correspondences(), confirm_proposals=True)
-    svc = ExpertService(client_config(ep), "mem1", "expert-mem", backend=oracle, timeout_s=20.0,
-                        memory=CorrespondenceMemory(memory_file), proposer=Proposer(CKPT))
+    svc = ExpertService(client_config(ep), "mem1", "expert-mem", gateway=Gateway(backend=oracle, timeout_s=20.0,
+                        memory=CorrespondenceMemory(memory_file), proposer=Proposer(CKPT)))
     client = open_session(client_config(ep))
     q = _pencil_question("e1")
     try:
@@ -69,23 +70,23 @@ def test_memory_answers_the_next_episode_and_the_expert_still_refines(tmp_path: 
         assert again.expert == "memory" and again.text == refined.text and again.proposal == ""
         still = ask(_with(q, "e2", "high-entropy", description=again.text))  # the modes still disagree
         assert still.expert == "oracle" and still.text == again.text  # it had nothing to add: settled
-        assert svc.stats["memory_answers"] == 1 and svc.per_episode == {"e1": 2, "e2": 1}
-        [entry] = svc.memory.entries()  # type: ignore[union-attr]
+        assert svc.gateway.stats["memory_answers"] == 1 and svc.gateway.per_episode == {"e1": 2, "e2": 1}
+        [entry] = svc.gateway.memory.entries()  # type: ignore[union-attr]
         assert (entry.task, entry.obj, entry.uses, entry.settled) == ("object-in-cup", "pencil", 1, True)
         # the same question again (the modes still disagree, that description in force): the person's answer
         settled = ask(_with(q, "e2", "high-entropy", description=again.text))
-        assert settled.expert == "memory" and settled.text == again.text and svc.stats["memory_settled"] == 1
+        assert settled.expert == "memory" and settled.text == again.text and svc.gateway.stats["memory_settled"] == 1
         assert ask(_with(q, "e2", "high-entropy", description=first.text)).expert == "oracle"  # not what was settled
-        assert svc.per_episode == {"e1": 2, "e2": 2}
+        assert svc.gateway.per_episode == {"e1": 2, "e2": 2}
         # the matcher refused the remembered text in e3: forgotten, and the expert is asked
         assert ask(_with(q, "e3")).expert == "memory"
         retry = ask(_with(q, "e3", "unparseable", error="bad-description: unknown ID label"))
-        assert retry.expert == "oracle" and svc.stats["memory_forgotten"] == 1
+        assert retry.expert == "oracle" and svc.gateway.stats["memory_forgotten"] == 1
     finally:
         svc.close()
     # a new gateway on the same file remembers what the last one kept (the re-asked answer)
-    svc2 = ExpertService(client_config(ep), "mem2", "expert-mem2", backend=OracleExpert(load_correspondences()),
-                         memory=CorrespondenceMemory(memory_file))
+    svc2 = ExpertService(client_config(ep), "mem2", "expert-mem2", gateway=Gateway(backend=OracleExpert(load_correspondences()),
+                         memory=CorrespondenceMemory(memory_file)))
     try:
         svc2.start()
         wait_alive(client, svc2.keys, "expert")

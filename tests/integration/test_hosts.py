@@ -28,9 +28,9 @@ from pathlib import Path
 
 import pytest
 
-from aba.app.credentials import write_credentials, write_tls
-from aba.runtime.transport import CREDENTIALS_ENV, TLS_CA_ENV
-from aba.runtime.zenohd import deploy_overrides, zenohd_argv
+from aba.credentials import write_credentials, write_tls
+from aba_runtime.transport import CREDENTIALS_ENV, TLS_CA_ENV
+from aba_runtime.zenohd import deploy_overrides, zenohd_argv
 
 from ..hosts import Hosts, unavailable
 from .test_zenohd import zenohd_binary
@@ -63,7 +63,7 @@ class Deployment:
 
     def aba(self, *args: str, role: str = "brain", timeout: float = 300) -> subprocess.CompletedProcess:
         """``aba ARGS`` in the robot host, to its end (bounded)."""
-        argv = ["ip", "netns", "exec", self.hosts.ns["robot"], sys.executable, "-m", "aba.app.cli", *args]
+        argv = ["ip", "netns", "exec", self.hosts.ns["robot"], sys.executable, "-m", "aba", *args]
         return subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=timeout,
                               env={**os.environ, **self.env(role)})
 
@@ -113,7 +113,7 @@ def deployment(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Deployment]
 
 
 def _rollout(d: Deployment, episodes: int, seed: int, retry_deadline: float = 90) -> subprocess.Popen:
-    argv = ["ip", "netns", "exec", d.hosts.ns["robot"], sys.executable, "-m", "aba.app.cli", "rollout", "--task", TASK,
+    argv = ["ip", "netns", "exec", d.hosts.ns["robot"], sys.executable, "-m", "aba", "rollout", "--task", TASK,
             "--condition", CONDITION, "--method", "aba", "--episodes", str(episodes), "--seed", str(seed),
             "--connect", d.endpoint("robot"), "--namespace", d.namespace, "--json", "--retry-deadline", str(retry_deadline)]
     return subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -148,7 +148,7 @@ def _wait_started(d: Deployment, resets_before: int, proc: subprocess.Popen, tim
 #: run in the robot host: prints "ready" once subscribed to the sim's observations, then "obs" at the first one
 _WATCH_OBS = """
 import sys, threading
-from aba.runtime.transport import client_config, open_session
+from aba_runtime.transport import client_config, open_session
 from aba_proto import Keys
 session = open_session(client_config(sys.argv[1]))
 seen = threading.Event()

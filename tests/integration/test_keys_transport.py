@@ -10,14 +10,14 @@ from pathlib import Path
 
 import pytest
 
-from aba.runtime.transport import TransportError, hub_config, open_session
+from aba_runtime.transport import TransportError, hub_config, open_session
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 _THREADS_OF_A_SESSION = """
 import os
-from aba.runtime.transport import TransportError, free_port, hub_config, open_session
+from aba_runtime.transport import TransportError, free_port, hub_config, open_session
 try:
     s = open_session(hub_config(free_port()))
 except TransportError as exc:
@@ -40,7 +40,7 @@ def _session_in_a_fresh_process(layout: str | None) -> subprocess.CompletedProce
 
 @pytest.mark.parametrize("layout", [None, "", "  "])
 def test_the_runtime_layout_runs_net_and_acceptor_tasks_on_the_rx_threads(layout: str | None) -> None:
-    from aba.runtime.transport import ZENOH_RUNTIME
+    from aba_runtime.transport import ZENOH_RUNTIME
 
     out = _session_in_a_fresh_process(layout)
     assert out.returncode == 0, out.stderr
@@ -74,8 +74,8 @@ def test_port_in_use_is_named() -> None:
 def test_link_lost_asks_zenoh_and_probes_the_endpoints_the_session_was_opened_with() -> None:
     """A session whose router Zenoh still lists, but which nothing accepts connections for any
     more at its endpoints, has lost its link (a partition seen only by a query's timeout)."""
-    from aba.runtime import transport
-    from aba.runtime.transport import client_config, free_port, link_lost
+    from aba_runtime import transport
+    from aba_runtime.transport import client_config, free_port, link_lost
 
     port = free_port()
     hub = open_session(hub_config(port))

@@ -14,15 +14,15 @@ import msgpack
 import pytest
 import zenoh
 
-from aba.runtime.launcher import Launcher, LaunchError, default_specs
-from aba.runtime.transport import client_config, free_port, open_session
 from aba_proto import SERVICES, ActionChunk, ErrorReply, Keys, ServiceStatus, decode
 from aba_proto.messages import Embedding
+from aba_runtime.launcher import Launcher, LaunchError, default_specs
+from aba_runtime.transport import client_config, free_port, open_session
 
 from ..conftest import make_launcher
 from ..support import process_gone, wait_alive
 
-ABA = [sys.executable, "-m", "aba.app.cli"]
+ABA = [sys.executable, "-m", "aba"]
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -148,7 +148,7 @@ def test_every_service_survives_garbage_on_every_key(system: Launcher, client: z
 
 def test_services_attach_to_an_external_router() -> None:
     """`aba up --router`: the launcher is a client too; a separate router process routes."""
-    from aba.runtime.transport import hub_config
+    from aba_runtime.transport import hub_config
 
     port = free_port()
     router = open_session(hub_config(port))  # stands in for zenohd: a router in another session
@@ -172,8 +172,8 @@ def test_cli_help_lists_subcommands() -> None:
 def test_a_burst_of_sigterms_still_ends_a_service() -> None:
     """The stop handler only records the signal: one that took a lock (Event.set) deadlocked when
     a second SIGTERM landed inside the first handler — a launcher's SIGTERM then the parent-death
-    one — and the process never exited (seen as leftover services after `aba eval` was stopped)."""
-    from aba.runtime.transport import hub_config
+    one — and the process never exited (seen as leftover services after `aba lab eval` was stopped)."""
+    from aba_runtime.transport import hub_config
 
     port = free_port()
     hub = open_session(hub_config(port))

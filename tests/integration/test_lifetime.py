@@ -1,5 +1,5 @@
 """Processes that start workers take them along when they die: a SIGKILLed `aba collect` leaves no
-demonstration worker behind (parent-death signal, ``aba.runtime.lifetime``). Real processes;
+demonstration worker behind (parent-death signal, ``aba_runtime.lifetime``). Real processes;
 only the processes this test started are signalled, by their pid; every wait is bounded."""
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ def _children(pid: int) -> list[int]:
 
 
 def test_a_killed_collect_leaves_no_worker_behind(tmp_path: Path) -> None:
-    proc = subprocess.Popen([sys.executable, "-m", "aba.app.cli", "collect", "--task", "sweep-trash", "--episodes",
+    proc = subprocess.Popen([sys.executable, "-m", "aba", "collect", "--task", "sweep-trash", "--episodes",
                              "40", "--workers", "2", "--out", str(tmp_path)], cwd=ROOT, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     try:

@@ -1,6 +1,6 @@
 """No result lost: `aba rollout` keeps every finished episode whatever fails later (records streamed
 to ``--out`` as they finish, ``--json`` complete up to the failure, an exit code and message that say
-what failed), and `aba eval` keeps its finished records when a worker dies. Real services under the
+what failed), and `aba lab eval` keeps its finished records when a worker dies. Real services under the
 launcher, real Zenoh on 127.0.0.1; every process is ended by its pid, every wait is bounded."""
 
 from __future__ import annotations
@@ -17,10 +17,10 @@ from pathlib import Path
 
 import pytest
 
-from aba.app.evaluate import read_records
-from aba.runtime.launcher import Launcher, RestartPolicy, default_specs
-from aba.runtime.transport import client_config, free_port, open_session
+from aba.records import read_records
 from aba_proto import Keys, Observation, decode
+from aba_runtime.launcher import Launcher, RestartPolicy, default_specs
+from aba_runtime.transport import client_config, free_port, open_session
 
 from ..conftest import CPUS
 from ..support import process_gone, until
@@ -47,7 +47,7 @@ def system() -> Iterator[Launcher]:
 
 
 def _rollout(system: Launcher, out: Path, seed: int, episodes: int) -> subprocess.Popen[str]:
-    return subprocess.Popen([sys.executable, "-m", "aba.app.cli", "rollout", "--task", TASK, "--condition", CONDITION,
+    return subprocess.Popen([sys.executable, "-m", "aba", "rollout", "--task", TASK, "--condition", CONDITION,
                              "--episodes", str(episodes), "--seed", str(seed), "--json", "--out", str(out),
                              "--connect", system.endpoint, "--namespace", system.namespace],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, start_new_session=True)
@@ -150,11 +150,11 @@ def _cmdline(pid: int) -> str:
 
 
 def test_eval_keeps_finished_records_when_a_worker_dies(tmp_path: Path) -> None:
-    """A worker process of `aba eval` (its services with it) SIGKILLed after its first record: the
+    """A worker process of `aba lab eval` (its services with it) SIGKILLed after its first record: the
     run stops with exit code 1 saying so, and the records already written stay."""
     out = tmp_path / "eval"
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), OMP_WAIT_POLICY="PASSIVE")
-    proc = subprocess.Popen([sys.executable, "-m", "aba.app.cli", "eval", "--tasks", TASK, "--conditions", CONDITION,
+    proc = subprocess.Popen([sys.executable, "-m", "aba", "lab", "eval", "--tasks", TASK, "--conditions", CONDITION,
                              "--methods", "vanilla", "--episodes", "4", "--workers", "1", "--out", str(out),
                              "--ledger", str(tmp_path / "ledger.jsonl")], cwd=ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
@@ -166,7 +166,7 @@ def test_eval_keeps_finished_records_when_a_worker_dies(tmp_path: Path) -> None:
                    and any("services." in _cmdline(g) for g in _children(c))]
         assert len(workers) == 1, [(c, _cmdline(c)) for c in _children(proc.pid)]
         services = _children(workers[0])
-        os.kill(workers[0], signal.SIGKILL)  # the worker of the `aba eval` this test started
+        os.kill(workers[0], signal.SIGKILL)  # the worker of the `aba lab eval` this test started
         log, _ = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:

@@ -10,8 +10,8 @@ import pytest
 import torch
 import zenoh
 
-from aba.runtime.clients import PolicyClient, ServiceError
-from aba.runtime.transport import client_config, open_session
+from aba_runtime.clients import PolicyClient, ServiceError
+from aba_runtime.transport import client_config, open_session
 from services.policy.checkpoint import save_checkpoint
 from services.policy.model import DiffusionPolicy
 from services.policy.synthetic import tiny_config

@@ -11,11 +11,11 @@ import uuid
 
 import numpy as np
 
-from aba.runtime.clients import MatcherPool
-from aba.runtime.retry import RetryPolicy
-from aba.runtime.transport import client_config, free_port, hub_config, open_session, tcp_endpoint
 from aba_proto import Keys, MatchReply, MatchRequest, decode
 from aba_proto.messages import PROPRIO_DIM
+from aba_runtime.clients import MatcherPool
+from aba_runtime.retry import RetryPolicy
+from aba_runtime.transport import client_config, free_port, hub_config, open_session, tcp_endpoint
 
 
 def _request(i: int) -> MatchRequest:

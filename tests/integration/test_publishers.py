@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import zenoh
 
-from aba.runtime.transport import client_config, free_port, hub_config, open_session, tcp_endpoint
 from aba_proto.keys import SPEC
+from aba_runtime.transport import client_config, free_port, hub_config, open_session, tcp_endpoint
 from services.detector.service import DetectorService
 from services.sim.service import SimService
 

@@ -16,14 +16,14 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from aba.app.chaos.audit import StepAudit
-from aba.app.episode import EpisodeRecord
-from aba.app.rollout import run_episode
-from aba.runtime.clients import MatcherPool
-from aba.runtime.launcher import Launcher, RestartPolicy, default_specs
-from aba.runtime.retry import RetryPolicy
-from aba.runtime.transport import client_config, free_port, open_session
+from aba.loop.episode import EpisodeRecord
+from aba.loop.rollout import run_episode
+from aba_lab.chaos.audit import StepAudit
 from aba_proto import FeedbackReply, FeedbackRequest, Keys, Observation, decode
+from aba_runtime.clients import MatcherPool
+from aba_runtime.launcher import Launcher, RestartPolicy, default_specs
+from aba_runtime.retry import RetryPolicy
+from aba_runtime.transport import client_config, free_port, open_session
 
 from ..conftest import CPUS
 from ..support import until
@@ -38,7 +38,7 @@ ATTEMPT_S = 150.0  # per query: the first reset of a scene and a cold policy are
 
 class _Rig:
     """The supervised system, a client session, the pool, and the sim's step audit
-    (:class:`aba.app.chaos.audit.StepAudit`) with a kill hook at a chosen step."""
+    (:class:`aba_lab.chaos.audit.StepAudit`) with a kill hook at a chosen step."""
 
     def __init__(self, launcher: Launcher) -> None:
         self.launcher = launcher

@@ -29,7 +29,7 @@ def random_checkpoints(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_rollout_json_through_the_services(random_checkpoints: Path, tmp_path: Path) -> None:
     gif = tmp_path / "r.gif"
-    res = subprocess.run([sys.executable, "-m", "aba.app.cli", "rollout", "--task", "sweep-trash", "--condition", "paper",
+    res = subprocess.run([sys.executable, "-m", "aba", "rollout", "--task", "sweep-trash", "--condition", "paper",
                           "--episodes", "1", "--seed", "3", "--json", "--video", str(gif),
                           "--checkpoints", str(random_checkpoints)], capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert res.returncode == 0, res.stderr[-2000:]
@@ -49,6 +49,6 @@ def test_rollout_json_through_the_services(random_checkpoints: Path, tmp_path: P
     ["--task", "sweep-trash", "--condition", "paper", "--episodes", "0"],
 ])
 def test_bad_rollout_arguments_exit_2(argv: list[str]) -> None:
-    res = subprocess.run([sys.executable, "-m", "aba.app.cli", "rollout", *argv], capture_output=True, text=True, timeout=60,
+    res = subprocess.run([sys.executable, "-m", "aba", "rollout", *argv], capture_output=True, text=True, timeout=60,
                          cwd=ROOT)
     assert res.returncode == 2, res.stdout + res.stderr

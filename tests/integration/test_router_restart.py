@@ -18,12 +18,12 @@ from pathlib import Path
 
 import pytest
 
-from aba.app.chaos.audit import StepAudit
-from aba.app.rollout import run_episode
-from aba.runtime.launcher import Launcher, RestartPolicy, default_specs
-from aba.runtime.retry import RetryPolicy
-from aba.runtime.transport import client_config, free_port, open_session, tcp_endpoint
+from aba.loop.rollout import run_episode
+from aba_lab.chaos.audit import StepAudit
 from aba_proto import SERVICES, Keys, Observation
+from aba_runtime.launcher import Launcher, RestartPolicy, default_specs
+from aba_runtime.retry import RetryPolicy
+from aba_runtime.transport import client_config, free_port, open_session, tcp_endpoint
 
 from ..conftest import CPUS
 from ..support import until, wait_alive
@@ -41,7 +41,7 @@ class _Router:
         self.port, self.proc = port, None
 
     def start(self) -> None:
-        self.proc = subprocess.Popen([sys.executable, "-m", "aba.app.cli", "hub", "--port", str(self.port)],
+        self.proc = subprocess.Popen([sys.executable, "-m", "aba", "hub", "--port", str(self.port)],
                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
         line = self.proc.stdout.readline()  # "hub listening on …", or the error it exits with
         assert "listening" in line, line + self.proc.stdout.read()

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from aba.runtime.clients import ServiceError, SimClient, take_service_s
-from aba.runtime.launcher import Launcher
 from aba_proto import ActionChunk
+from aba_runtime.clients import ServiceError, SimClient, take_service_s
+from aba_runtime.launcher import Launcher
 from services.sim.env import AbaSimEnv
 
 

@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 import zenoh
 
-from aba.runtime.clients import MatcherPool, PolicyClient, query
-from aba.runtime.launcher import Launcher, LaunchError, ProcessSpec, RestartPolicy, default_specs
-from aba.runtime.transport import client_config, free_port, open_session
 from aba_proto import SERVICES, Keys, MatchReply, MatchRequest, ServiceStatus, decode
+from aba_runtime.clients import MatcherPool, PolicyClient, query
+from aba_runtime.launcher import Launcher, LaunchError, ProcessSpec, RestartPolicy, default_specs
+from aba_runtime.transport import client_config, free_port, open_session
 
 from ..conftest import CPUS
 from ..support import process_gone, until
@@ -29,7 +29,7 @@ from ..support import process_gone, until
 ROOT = Path(__file__).resolve().parents[2]
 CKPT = ROOT / "checkpoints"
 TASK = "sweep-trash"
-ABA = [sys.executable, "-m", "aba.app.cli"]
+ABA = [sys.executable, "-m", "aba"]
 
 
 def _statuses(session: zenoh.Session, keys: Keys) -> dict[str, ServiceStatus]:

@@ -29,17 +29,17 @@ import pytest
 import zenoh
 from mcap.reader import NonSeekingReader, SeekingReader
 
-from aba.app.rollout import run_episode
-from aba.runtime.clients import MatcherPool, SimClient
-from aba.runtime.launcher import Launcher, default_specs
-from aba.runtime.transport import client_config, free_port, hub_config, open_session, tcp_endpoint
+from aba.loop.rollout import run_episode
 from aba.tools.monitor import Monitor
 from aba.tools.recording import iter_raw, load_recording
 from aba_proto import SERVICES, Keys, Observation
+from aba_runtime.clients import MatcherPool, SimClient
+from aba_runtime.launcher import Launcher, default_specs
+from aba_runtime.transport import client_config, free_port, hub_config, open_session, tcp_endpoint
 
 from ..conftest import CPUS
 
-ABA = [sys.executable, "-m", "aba.app.cli"]
+ABA = [sys.executable, "-m", "aba"]
 ROOT = Path(__file__).resolve().parents[2]
 CKPT = ROOT / "checkpoints"
 TASK, CONDITION, SEED = "sweep-trash", "doritos", 1000  # OOD: the loop asks the expert and intervenes
@@ -361,7 +361,7 @@ def test_max_mb_ends_the_recording_with_a_valid_file(hub: tuple[str, zenoh.Sessi
 #: `aba` with a 400 kB limit on the size of the files it writes (Python ignores SIGXFSZ: a write past
 #: it fails with EFBIG, as a full disk fails with ENOSPC)
 ABA_SMALL_FILES = [sys.executable, "-c", "import resource, sys; resource.setrlimit(resource.RLIMIT_FSIZE, "
-                   "(400_000, 400_000)); from aba.app.cli import main; sys.argv[0] = 'aba'; main()"]
+                   "(400_000, 400_000)); from aba.cli.main import main; sys.argv[0] = 'aba'; main()"]
 
 
 def test_a_write_error_stops_the_recorder_with_a_clear_error_and_a_valid_file(hub: tuple[str, zenoh.Session],

@@ -25,11 +25,12 @@ import numpy as np
 import pytest
 import zenoh
 
-from aba.app.credentials import write_credentials, write_tls
-from aba.app.rollout import run_episode
-from aba.runtime.launcher import Launcher, RestartPolicy, default_specs
-from aba.runtime.retry import RetryPolicy
-from aba.runtime.transport import (
+from aba.credentials import write_credentials, write_tls
+from aba.loop.rollout import run_episode
+from aba_proto import ActionChunk, Keys, ResetRequest, ServiceStatus, decode
+from aba_runtime.launcher import Launcher, RestartPolicy, default_specs
+from aba_runtime.retry import RetryPolicy
+from aba_runtime.transport import (
     Credentials,
     TransportConfig,
     TransportError,
@@ -37,8 +38,7 @@ from aba.runtime.transport import (
     free_port,
     open_session,
 )
-from aba.runtime.zenohd import ZENOHD_VERSION, deploy_overrides, find_zenohd, zenohd_argv
-from aba_proto import ActionChunk, Keys, ResetRequest, ServiceStatus, decode
+from aba_runtime.zenohd import ZENOHD_VERSION, deploy_overrides, find_zenohd, zenohd_argv
 
 from ..conftest import CPUS
 from ..support import until
@@ -202,7 +202,7 @@ def test_a_zenohd_restart_is_survived_by_the_next_episode(system: Launcher, rout
 
 
 def test_the_deployment_benchmark_measures_both_routers_side_by_side() -> None:
-    from aba.app.bench_deploy import SIZES, run
+    from aba_lab.bench.deploy import SIZES, run
 
     doc = run(rounds=10, warmup=2)
     for router in ("hub", "zenohd"):

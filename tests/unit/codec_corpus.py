@@ -23,8 +23,8 @@ from typing import Any, ClassVar
 import msgpack
 import numpy as np
 
+from aba_lab.bench.codec import sample_messages
 from aba_proto import Message, codec, registered_types
-from aba_proto.bench import sample_messages
 from aba_proto.codec import MAX_ARRAY_ELEMENTS, MAX_CONTAINER_ITEMS, MAX_STRING_CHARS, array
 
 from .test_proto import samples

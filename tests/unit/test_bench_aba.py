@@ -14,11 +14,12 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from aba.app.bench_aba import run_benchmark, wait_until_quiet
-from aba.app.bench_aba.machine import BUSY_PATTERN, CpuWindow, busy_processes, process_cpu_s
-from aba.domain.embedding_bank import BANK_FILE, load_bank
+from aba.cli.main import app
+from aba_domain.embedding_bank import BANK_FILE, load_bank
+from aba_lab.bench.aba import run_benchmark, wait_until_quiet
+from aba_lab.bench.aba.machine import BUSY_PATTERN, CpuWindow, busy_processes, process_cpu_s
 
-from ..support import assert_positive_stats, bench_cli
+from ..support import assert_positive_stats
 
 ROOT = Path(__file__).resolve().parents[2]
 CKPT = ROOT / "checkpoints"
@@ -98,5 +99,5 @@ def test_cpu_window_counts_this_process_each_process_and_its_threads() -> None:
 @pytest.mark.parametrize("argv", [["--backend", "gpu"], ["--task", "nope"], ["--pool-threads", "0"],
                                   ["--checkpoints", "/nonexistent"]])
 def test_cli_refuses_bad_options(argv: list[str]) -> None:
-    r = CliRunner().invoke(bench_cli(), ["bench", "aba", *argv, "--no-services", "--quiet"])
+    r = CliRunner().invoke(app, ["bench", "aba", *argv, "--no-services", "--quiet"])
     assert r.exit_code == 2, r.output

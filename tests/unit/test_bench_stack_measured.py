@@ -8,8 +8,8 @@ import dataclasses
 
 import pytest
 
-from aba.app.bench_stack.command import measured_transport, targets, transport
-from aba.app.bench_stack.timing import Chunk, ChunkLog
+from aba_lab.bench.stack.command import measured_transport, targets, transport
+from aba_lab.bench.stack.timing import Chunk, ChunkLog
 
 
 def _chunk(steps: int, transport_ms: float, ood: bool, work_ms: float = 100.0) -> Chunk:

@@ -1,10 +1,10 @@
-"""The interval `aba bench record` puts around its median overhead."""
+"""The interval `aba bench tools` puts around its median overhead."""
 
 from __future__ import annotations
 
 import math
 
-from aba.app.bench_tools import median_interval
+from aba_lab.bench.tools import median_interval
 
 
 def _coverage(n: int, k: int) -> float:

@@ -1,4 +1,4 @@
-"""``aba chaos``'s fuzz: every malformed payload of every kind is refused by the codec, the targets
+"""``aba lab chaos``'s fuzz: every malformed payload of every kind is refused by the codec, the targets
 are every key of the key table a client sends to, and a fuzz against an in-process service
 counts its replies and survives."""
 
@@ -11,7 +11,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from aba.app.chaos.fuzz import (
+from aba_lab.chaos.fuzz import (
     KINDS,
     FuzzTarget,
     example_message,
@@ -20,10 +20,10 @@ from aba.app.chaos.fuzz import (
     malformed_payloads,
     split_drops,
 )
-from aba.runtime.service import Service
-from aba.runtime.transport import client_config, free_port, hub_config, open_session
 from aba_proto import ActionChunk, Keys, Message, Observation, ProtocolError, decode, registered_types
 from aba_proto.keys import KEY_TABLE, SPEC
+from aba_runtime.service import Service
+from aba_runtime.transport import client_config, free_port, hub_config, open_session
 
 from ..support import wait_alive
 

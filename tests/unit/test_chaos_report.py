@@ -6,8 +6,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from aba.app.chaos.audit import check_steps
-from aba.app.chaos.report import MAX_RECOVERY_S, MIN_FAULTS, MIN_FUZZ_PER_KEY, checks, render, write_report
+from aba_lab.chaos.audit import check_steps
+from aba_lab.chaos.report import MAX_RECOVERY_S, MIN_FAULTS, MIN_FUZZ_PER_KEY, checks, render, write_report
 
 
 def test_a_complete_episode_shows_each_step_once() -> None:
@@ -36,7 +36,7 @@ def _doc(n_faults: int = MIN_FAULTS, recovery: float = 3.0, lost: int = 0, per_k
                  "ended": "completed", "reason": "", "steps": 10, "seen": 11, "lost": lost, "duplicated": 0,
                  "out_of_order": 0, "retries": {"policy/act": 2}, "recovery_s": 1.0, "faults": n_faults}]
     return {
-        "meta": {"command": "aba chaos", "json": "x/chaos.json", "out": "x", "git": "`abc`", "machine": "m",
+        "meta": {"command": "aba lab chaos", "json": "x/chaos.json", "out": "x", "git": "`abc`", "machine": "m",
                  "date": "d", "cpus": "all 2", "every_s": 8.0, "seed": 6000, "split": "validation",
                  "episodes": "object-in-cup/pencil/aba", "load_condition": "object-in-cup/pencil/aba"},
         "faults": {"faults": faults, "episodes": episodes, "wall_s": 60.0, "restarts": {}, "failure": None},

@@ -13,8 +13,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from aba_lab.bench.codec import sample_messages
 from aba_proto import Message, ProtocolError, codec, registered_types
-from aba_proto.bench import sample_messages
 
 from .codec_corpus import (
     GOLDEN,
@@ -120,10 +120,13 @@ def test_a_field_type_the_codec_cannot_check_fails_when_its_decoder_is_built() -
 
 
 def test_the_bench_times_every_class(tmp_path: Any) -> None:
-    from aba_proto import bench
+    from typer.testing import CliRunner
+
+    from aba.cli.main import app
 
     out = tmp_path / "bench.json"
-    bench.main(["--repeat", "3", "--number", "2", "--out", str(out)])
+    r = CliRunner().invoke(app, ["bench", "codec", "--repeat", "3", "--number", "2", "--out", str(out)])
+    assert r.exit_code == 0, r.output
     doc = json.loads(out.read_text())
     assert set(doc["classes"]) == {"OODVerdict", "MatchReply", "Embedding", "ActionChunk", "Observation"}
     for row in doc["classes"].values():

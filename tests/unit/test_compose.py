@@ -66,7 +66,7 @@ def test_matcher_scales_out_with_unique_worker_ids(compose: dict) -> None:
 
 def test_service_commands_parse(compose: dict) -> None:
     """Every container's flags are accepted by the real entry point's parser."""
-    from aba.runtime.service import service_arg_parser
+    from aba_runtime.service import service_arg_parser
 
     for name in SERVICES:
         args = service_arg_parser(name, "").parse_args(compose["services"][name]["command"][3:])

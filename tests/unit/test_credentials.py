@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from aba.runtime.transport import CREDENTIALS_ENV, Credentials, client_config, load_credentials
+from aba_runtime.transport import CREDENTIALS_ENV, Credentials, client_config, load_credentials
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -56,7 +56,7 @@ def test_a_service_with_a_missing_credentials_file_exits_2_naming_it(tmp_path: P
 
 def test_aba_credentials_writes_private_files_and_refuses_to_overwrite(tmp_path: Path) -> None:
     out = tmp_path / "secrets"
-    run = [sys.executable, "-m", "aba.app.cli", "credentials", "--out", str(out)]
+    run = [sys.executable, "-m", "aba", "credentials", "--out", str(out)]
     assert subprocess.run(run, cwd=ROOT, capture_output=True, timeout=60).returncode == 0
     users = (out / "users").read_text().splitlines()
     assert sorted(u.split(":")[0] for u in users) == ["brain", "expert", "monitor", "robot"]
@@ -69,7 +69,7 @@ def test_aba_credentials_writes_private_files_and_refuses_to_overwrite(tmp_path:
 
 
 def test_aba_up_credentials_need_a_router() -> None:
-    proc = subprocess.run([sys.executable, "-m", "aba.app.cli", "up", "--credentials", "secrets"], cwd=ROOT,
+    proc = subprocess.run([sys.executable, "-m", "aba", "up", "--credentials", "secrets"], cwd=ROOT,
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "--router" in proc.stderr
 
@@ -78,8 +78,8 @@ def test_aba_credentials_tls_makes_a_ca_and_a_router_certificate_it_signed(tmp_p
     from cryptography import x509
     from cryptography.hazmat.primitives.asymmetric import ec
 
-    from aba.app.credentials import write_tls
-    from aba.runtime.transport import check_tls_ca
+    from aba.credentials import write_tls
+    from aba_runtime.transport import check_tls_ca
 
     files = write_tls(tmp_path, ["127.0.0.1", "zenohd"], days=2)
     assert {f.name for f in files} == {"ca.pem", "ca.key", "router.pem", "router.key"}

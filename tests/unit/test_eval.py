@@ -1,4 +1,4 @@
-"""`aba eval`: the protocol runner end to end (2 conditions × 2 methods × 1 rollout) through the
+"""`aba lab eval`: the protocol runner end to end (2 conditions × 2 methods × 1 rollout) through the
 real services, its records, the report, and resuming after an interruption."""
 
 from __future__ import annotations
@@ -6,7 +6,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from aba.app.evaluate import plan_jobs, read_ledger, read_records, reconcile_ledger, repair_records
+from aba.records import read_records, repair_records
+from aba_lab.eval.protocol import plan_jobs, read_ledger, reconcile_ledger
 
 
 def test_plan_jobs_same_seeds_for_every_method_and_groups() -> None:
@@ -44,7 +45,7 @@ def test_a_rollout_that_ended_on_a_service_error_is_kept_aside_not_counted(tmp_p
 
     from rich.console import Console
 
-    from aba.app.evaluate import ERRORS_FILE, _collect
+    from aba_lab.eval.protocol import ERRORS_FILE, _collect
 
     rq: queue.Queue = queue.Queue()
     ok = {"key": "t/c/vanilla/10000", "split": "test", "success": True, "reason": "success", "policy": {}}

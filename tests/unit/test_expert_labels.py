@@ -6,11 +6,11 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from aba.app.episode import AbaConfig, EpisodeRecord
-from aba.app.experiment import System, SystemOptions
-from aba.app.intervention import Intervention
-from aba.domain import methods
-from aba.domain.catalog import default_catalog, labels_in_view
+from aba.loop.episode import AbaConfig, EpisodeRecord
+from aba.loop.intervention import Intervention
+from aba.system import System, SystemOptions
+from aba_domain import methods
+from aba_domain.catalog import default_catalog, labels_in_view
 from aba_proto import MatchReply, Observation
 
 CAT = default_catalog()

@@ -163,9 +163,9 @@ class _Gateway:
 ])
 def test_memory_answers_do_not_count_as_questions_to_the_person(entropies: list[float], asked: list[str],
                                                                 to_person: int) -> None:
-    from aba.app.episode import AbaConfig, EpisodeRecord
-    from aba.app.intervention import Intervention
-    from aba.domain import methods
+    from aba.loop.episode import AbaConfig, EpisodeRecord
+    from aba.loop.intervention import Intervention
+    from aba_domain import methods
     from aba_proto import Observation
 
     rec = EpisodeRecord(task="object-in-cup", condition="pencil", method="aba", seed=0, subgoals={},
@@ -184,17 +184,16 @@ def test_memory_answers_do_not_count_as_questions_to_the_person(entropies: list[
 def test_memory_answers_only_when_every_object_in_view_is_remembered() -> None:
     """Two objects in view, one remembered: the other was never described, so the person is asked;
     both remembered: their descriptions joined, each line once."""
-    from aba.runtime.transport import client_config
-    from services.expert.service import ExpertService
+    from services.expert.gateway import Gateway
 
     from ..support import feedback_request
 
-    svc = ExpertService(client_config("tcp/127.0.0.1:9"), "u1", "expert-u", memory=CorrespondenceMemory(None))
+    gateway = Gateway(memory=CorrespondenceMemory(None))
     req = feedback_request("object-in-cup", ["pencil", "battery"])
     req = type(req)(req.request_id, "e", 0, req.task, "no-description", images=req.images, labels=req.labels)
-    svc.memory.remember("object-in-cup", "pencil", "match pencil with pen")  # type: ignore[union-attr]
-    assert svc._recall(req) is None
-    svc.memory.remember("object-in-cup", "battery", "match battery with marker\nmatch pencil with pen")  # type: ignore[union-attr]
-    assert svc._recall(req) == "match pencil with pen\nmatch battery with marker"
+    gateway.memory.remember("object-in-cup", "pencil", "match pencil with pen")  # type: ignore[union-attr]
+    assert gateway.recall(req) is None
+    gateway.memory.remember("object-in-cup", "battery", "match battery with marker\nmatch pencil with pen")  # type: ignore[union-attr]
+    assert gateway.recall(req) == "match pencil with pen\nmatch battery with marker"
     high = type(req)("r2", "e", 0, req.task, "high-entropy", images=req.images, labels=req.labels)
-    assert svc._recall(high) is None  # the modes disagree: that question goes to the person
+    assert gateway.recall(high) is None  # the modes disagree: that question goes to the person

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from aba.domain.catalog import labels_in_view
-from aba.domain.mask_index import index_from_label_images
+from aba_domain.catalog import labels_in_view
+from aba_domain.mask_index import index_from_label_images
 from aba_proto import FeedbackRequest
 from services.expert.oracle import OracleExpert, load_correspondences
 from services.expert.proposals import (
@@ -127,16 +127,17 @@ def test_a_profile_from_demonstrations_has_colour_and_survives_a_round_trip(smal
 def test_the_cli_refuses_a_dataset_the_checkpoint_was_not_trained_on(small_datasets: Path, tmp_path: Path) -> None:
     from typer.testing import CliRunner
 
-    from aba.app.cli import app
+    from aba.cli.main import app
 
     ckpt = tmp_path / "ckpt"
     ckpt.mkdir()
     (ckpt / "config.json").write_text((CKPT / "sweep-trash" / "config.json").read_text())
-    r = CliRunner().invoke(app, ["proposal-profile", "--task", "sweep-trash", "--ckpt", str(ckpt),
-                                 "--data", str(small_datasets), "--max-rows", "200"])
+    r = CliRunner().invoke(app, ["bank", "--task", "sweep-trash", "--ckpt", str(ckpt), "--data", str(small_datasets)])
     assert r.exit_code == 2 and "is not the data" in r.output and not (ckpt / "proposal-profile.npz").exists()
-    r = CliRunner().invoke(app, ["proposal-profile", "--task", "nowhere", "--ckpt", str(ckpt)])
-    assert r.exit_code == 2 and "unknown task" in r.output
+    assert not (ckpt / "embedding_bank.npz").exists()  # refused before anything was built
+    r = CliRunner().invoke(app, ["bank", "--task", "nowhere", "--ckpt", str(ckpt)])
+    said = " ".join(w for w in r.output.split() if w != "│")  # the words, out of rich's box
+    assert r.exit_code == 2 and "is a checkpoint of 'sweep-trash', not 'nowhere'" in said
 
 
 def _synthetic_profile(alike: bool = False) -> IdProfile:

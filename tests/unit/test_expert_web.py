@@ -13,10 +13,9 @@ from starlette.testclient import TestClient, WebSocketDenialResponse
 
 from aba_proto import EpisodeSummary, FeedbackRequest
 from services.expert.__main__ import expert_argv
-from services.expert.web.app import make_app
+from services.expert.web.app import make_app, parse_http
 from services.expert.web.console import AnswerRefused, Console
 from services.expert.web.plain import to_template
-from services.expert.web.service import parse_http
 from services.expert.web.views import mask_layers, preview, vocabulary
 
 TOKEN = "t0ken-for-tests"
@@ -243,7 +242,7 @@ def test_the_memory_is_listed_edited_and_forgotten_over_the_socket(tmp_path) -> 
 
 
 def test_id_frames_drawn_from_the_mask_index_are_split_into_labelled_layers(tmp_path) -> None:
-    from aba.domain.mask_index import mask_colour
+    from aba_domain.mask_index import mask_colour
 
     labels = ["robot", "mug", "pen", "marker"]
     frame = np.zeros((8, 8, 3), np.uint8)
@@ -280,7 +279,7 @@ def test_the_countdown_is_the_gateways_and_memory_answers_join_the_episode() -> 
 def test_aba_up_refuses_a_bad_console_address() -> None:
     from typer.testing import CliRunner
 
-    from aba.app.cli import app
+    from aba.cli.main import app
 
     result = CliRunner().invoke(app, ["up", "--expert", "web", "--expert-http", "nope", "--check"])
     assert result.exit_code == 2 and "--expert-http" in result.output

@@ -167,7 +167,7 @@ def test_dinov2_from_file_round_trip(tmp_path: Path) -> None:
 
 def test_feature_bank_cache_round_trip(tmp_path: Path, standin: FeatureExtractor,
                                        monkeypatch: pytest.MonkeyPatch) -> None:
-    from aba.domain.replay_buffer import ReplayBuffer
+    from aba_domain.replay_buffer import ReplayBuffer
 
     ds = write_synthetic_dataset(tmp_path, num_episodes=2, episode_length=(5, 7), image_size=32)
     buf = ReplayBuffer.open(ds)

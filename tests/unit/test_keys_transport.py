@@ -7,10 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from aba.runtime.clients import LeastLoaded
-from aba.runtime.transport import TransportConfig, hub_config
 from aba_proto import Keys, OODVerdict
 from aba_proto.keys import KEY_TABLE, SERVICES, SPEC, KeySpec, keys_markdown
+from aba_runtime.clients import LeastLoaded
+from aba_runtime.transport import TransportConfig, hub_config
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -119,7 +119,7 @@ def test_a_router_that_refuses_twice_is_an_error_and_one_still_starting_is_joine
     """A port that accepts connections but opens no session: refused, named, after one more try
     0.5 s later. The same port taken over by a real hub during that half second (a router that was
     still starting): the second try joins it."""
-    from aba.runtime.transport import TransportError, client_config, hub_config, open_session, tcp_endpoint
+    from aba_runtime.transport import TransportError, client_config, hub_config, open_session, tcp_endpoint
 
     waits: list[float] = []
     refuser = _Refuser()
@@ -151,7 +151,7 @@ def test_a_router_that_refuses_twice_is_an_error_and_one_still_starting_is_joine
 def test_a_client_waits_for_an_unreachable_router_with_back_off() -> None:
     """Nothing listens on the port: the client tries again (0.5 s doubling to 5 s) for its
     connect wait, then names the endpoint and how long it tried; without a wait it fails at once."""
-    from aba.runtime.transport import TransportError, client_config, free_port, open_session
+    from aba_runtime.transport import TransportError, client_config, free_port, open_session
 
     now = [0.0]
     waits: list[float] = []

@@ -1,4 +1,4 @@
-"""The low-latency hold (aba.runtime.latency): the PM QoS request written as the kernel reads it
+"""The low-latency hold (aba_runtime.latency): the PM QoS request written as the kernel reads it
 (a native 32-bit integer), held while open, released on close; a device that cannot be written
 is a clear LatencyError. A plain file stands in for /dev/cpu_dma_latency."""
 
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from aba.runtime.latency import CpuLatencyHold, LatencyError
+from aba_runtime.latency import CpuLatencyHold, LatencyError
 
 
 def test_the_request_is_written_and_held_until_closed(tmp_path: Path) -> None:

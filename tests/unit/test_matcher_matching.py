@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from aba.domain.mask_index import index_from_label_images
+from aba_domain.mask_index import index_from_label_images
 from aba_proto.language import Correspondence, Feature
 from services.matcher.alignment import BandMasks, QueryMasks, alignment_scores, iou, region_mask
 from services.matcher.baselines import cosine_scores

@@ -13,7 +13,7 @@ from services.matcher.matching import Matcher, MatcherConfig
 
 @pytest.fixture(scope="module")
 def setup(small_datasets: Path):
-    from aba.domain.replay_buffer import ReplayBuffer
+    from aba_domain.replay_buffer import ReplayBuffer
 
     data = small_datasets / "sweep-trash.zarr"
     buf = ReplayBuffer.open(data)

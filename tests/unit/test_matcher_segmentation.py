@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from aba.app.bench_matcher import dataset_frames, evaluate_segmenter
-from aba.domain.mask_index import MaskIndexError, bbox_of, index_from_label_images, load_index
+from aba_domain.mask_index import MaskIndexError, bbox_of, index_from_label_images, load_index
+from aba_lab.bench.matcher import dataset_frames, evaluate_segmenter
 from services.matcher.colour_model import task_labels
 from services.matcher.index import build_index
 from services.matcher.segmentation import (
@@ -93,7 +93,7 @@ def test_cv_masks_on_real_frames(task: str, small_datasets: Path) -> None:
 
 def test_build_index_from_real_dataset(small_datasets: Path) -> None:
     path = small_datasets / "sweep-trash.zarr"
-    from aba.domain.replay_buffer import ReplayBuffer
+    from aba_domain.replay_buffer import ReplayBuffer
 
     index = build_index(path)
     buf = ReplayBuffer.open(path)

@@ -1,4 +1,4 @@
-"""``aba eval --expert-memory``'s plan and summary: validation seeds only, both arms of every OOD
+"""``aba lab eval --expert-memory``'s plan and summary: validation seeds only, both arms of every OOD
 condition, and the summary's numbers computed from the records (first episode vs the rest,
 nothing-to-add questions, proposal outcomes against the oracle's file)."""
 
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from aba.app.memory_eval import plan, proposal_outcome, write_summary
+from aba_lab.eval.memory import plan, proposal_outcome, write_summary
 
 
 def test_plan_covers_both_arms_of_every_ood_condition_on_validation_seeds() -> None:
@@ -72,8 +72,8 @@ def test_proposal_outcome_of_an_episode_without_a_question() -> None:
 def test_cli_refuses_seeds_outside_validation(tmp_path: Path, argv: list[str], fragment: str) -> None:
     from typer.testing import CliRunner
 
-    from aba.app.cli import app
+    from aba.cli.main import app
 
-    r = CliRunner().invoke(app, ["eval", "--expert-memory", "--out", str(tmp_path), *argv])
+    r = CliRunner().invoke(app, ["lab", "eval", "--expert-memory", "--out", str(tmp_path), *argv])
     assert r.exit_code == 2 and fragment in " ".join(r.output.split()), r.output
     assert not (tmp_path / "records.jsonl").exists()

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from aba.domain.npz import load_npz, save_npz
+from aba_domain.npz import load_npz, save_npz
 
 
 def _artefact(tmp_path: Path) -> tuple[Path, np.ndarray]:

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from aba.domain.embedding_bank import load_bank
-from aba.domain.plan_bank import PLAN_FILE, PlanBankError, load_plans
+from aba_domain.embedding_bank import load_bank
+from aba_domain.plan_bank import PLAN_FILE, PlanBankError, load_plans
 from services.matcher.errors import MatcherError
 from services.matcher.id_side import TaskSide, bank_episode_ends
 from services.policy.bank_builder import build_bank, build_plan_bank, compute_plans
@@ -61,7 +61,7 @@ def test_plan_bank_errors(ckpt: Path, tmp_path: Path) -> None:
 
 
 def test_task_side_from_the_shipped_checkpoint() -> None:
-    from aba.domain.catalog import load_catalog
+    from aba_domain.catalog import load_catalog
 
     side = TaskSide("sweep-trash", ROOT / "checkpoints" / "sweep-trash", ROOT / "no-data", load_catalog().labels())
     bank = side.bank

@@ -7,14 +7,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-import typer
 from typer.testing import CliRunner
 
-from aba.app import cli_train
-from aba.domain.embedding_bank import BANK_FILE, BankError, load_bank
-from services.policy import commands
+from aba.cli.main import app
+from aba_domain.embedding_bank import BANK_FILE, BankError, load_bank
+from aba_lab.bench.policy import run_benchmark
 from services.policy.bank_builder import build_bank
-from services.policy.bench import run_benchmark
 from services.policy.checkpoint import CheckpointError, load_policy
 from services.policy.synthetic import tiny_config, write_synthetic_dataset
 from services.policy.train import train
@@ -29,14 +27,6 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     return data, ckpt
 
 
-def _app() -> typer.Typer:
-    app = typer.Typer()
-    app.command("train")(cli_train.train)
-    app.command("bank")(commands.bank)
-    app.command("bench")(commands.bench)
-    return app
-
-
 def test_bank_rows_and_histories(trained: tuple[Path, Path]) -> None:
     data, ckpt = trained
     path = build_bank(ckpt, data)
@@ -48,7 +38,7 @@ def test_bank_rows_and_histories(trained: tuple[Path, Path]) -> None:
     assert bank.episode.shape == bank.step.shape == (n,) and bank.proprio.shape == (n, 10)
     assert bank.num_episodes == 3 and bank.step[0] == 0
     # rows are E(o) of single observations in eval mode
-    from aba.domain.replay_buffer import ReplayBuffer
+    from aba_domain.replay_buffer import ReplayBuffer
 
     d = ReplayBuffer.open(data / "toy.zarr").load()
     z5 = policy.encode({c: torch.from_numpy(d.images[c][5:6]) for c in policy.config.cameras}, d.state[5:6])
@@ -72,14 +62,13 @@ def test_bank_task_mismatch(trained: tuple[Path, Path]) -> None:
 def test_cli_bad_inputs_exit_2(trained: tuple[Path, Path], tmp_path: Path) -> None:
     data, ckpt = trained
     runner = CliRunner()
-    app = _app()
     r = runner.invoke(app, ["train", "--task", "nope", "--data", str(data), "--out", str(tmp_path / "o")])
     assert r.exit_code == 2 and "not found" in r.output
     r = runner.invoke(app, ["train", "--task", "toy", "--data", str(data), "--steps", "0"])
     assert r.exit_code == 2
-    r = runner.invoke(app, ["train", "--task", "toy", "--data", str(data), "--ckpt-every", "300", "--select-every", "500"])
+    r = runner.invoke(app, ["train", "--task", "toy", "--data", str(data), "--ckpt-every", "300", "--keep-every", "500"])
     assert r.exit_code == 2 and "multiple" in r.output
-    r = runner.invoke(app, ["train", "--task", "toy", "--data", str(data), "--select-every", "500", "--val-seed", "10000"])
+    r = runner.invoke(app, ["lab", "select", "--task", "object-in-cup", "--run", str(tmp_path), "--val-seed", "10000"])
     assert r.exit_code == 2 and "validation" in r.output
     r = runner.invoke(app, ["bank", "--task", "sweep-trash", "--ckpt", str(ckpt), "--data", str(data)])
     assert r.exit_code == 2 and "toy" in r.output
@@ -91,7 +80,7 @@ def test_cli_bad_inputs_exit_2(trained: tuple[Path, Path], tmp_path: Path) -> No
 
 def test_cli_bank_ok(trained: tuple[Path, Path]) -> None:
     data, ckpt = trained
-    r = CliRunner().invoke(_app(), ["bank", "--task", "toy", "--ckpt", str(ckpt), "--data", str(data)])
+    r = CliRunner().invoke(app, ["bank", "--task", "toy", "--ckpt", str(ckpt), "--data", str(data), "--no-indexes", "--no-profile"])
     assert r.exit_code == 0, r.output
     assert "embedding_bank.npz" in r.output
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from aba.domain.replay_buffer import DatasetError, ReplayBuffer
+from aba_domain.replay_buffer import DatasetError, ReplayBuffer
 from services.policy.dataset import SequenceDataset
 from services.policy.synthetic import tiny_config, write_synthetic_dataset
 

@@ -14,7 +14,7 @@ import torch
 from services.policy import onnx_inference
 from services.policy.checkpoint import load_policy
 from services.policy.onnx_inference import ACTION_TOLERANCE, accelerate
-from services.policy.service import PolicyRuntime
+from services.policy.runtime import PolicyRuntime
 
 CKPT = Path(__file__).resolve().parents[2] / "checkpoints"
 pytestmark = pytest.mark.skipif(not onnx_inference.available(), reason="onnxruntime is not installed")

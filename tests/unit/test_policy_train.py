@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from aba.domain.replay_buffer import DatasetError
+from aba_domain.replay_buffer import DatasetError
 from services.policy.checkpoint import TRAIN_STATE_FILE, CheckpointError, load_policy, load_train_state
 from services.policy.synthetic import tiny_config, write_synthetic_dataset
 from services.policy.train import LOSS_PLOT_FILE, lr_factor, train

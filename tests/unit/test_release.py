@@ -7,10 +7,11 @@ from pathlib import Path
 
 import pytest
 
-from aba.app.evaluate import EvalSettings, policy_identity, read_records
-from aba.app.release import RECORDS, ReleaseError, records_digest, refuse_non_test, release_problems
-from aba.app.report import write_report
-from aba.domain.seeds import TEST, VALIDATION, check_demonstration_seed, split_of
+from aba.records import read_records
+from aba_domain.seeds import TEST, VALIDATION, check_demonstration_seed, split_of
+from aba_lab.eval.protocol import EvalSettings, policy_identity
+from aba_lab.release import RECORDS, ReleaseError, records_digest, refuse_non_test, release_problems
+from aba_lab.report import write_report
 
 CKPT = Path(__file__).resolve().parents[2] / "checkpoints"
 
@@ -40,14 +41,14 @@ def test_eval_settings_keep_their_seeds_inside_the_split() -> None:
 
 def test_the_report_refuses_validation_records(tmp_path: Path) -> None:
     with pytest.raises(ReleaseError, match="not from the test split"):
-        write_report([_record(1000)], tmp_path / "RESULTS.md", tmp_path / "fig", command="aba eval")
+        write_report([_record(1000)], tmp_path / "RESULTS.md", tmp_path / "fig", command="aba lab eval")
     with pytest.raises(ReleaseError, match="1 of 2"):  # a record whose split says test but whose seed does not
         refuse_non_test([_record(TEST.start), {**_record(TEST.start + 1), "seed": 1001}])
 
 
 def test_release_check_names_each_problem(tmp_path: Path) -> None:
     good = [_record(TEST.start + i) for i in range(3)]
-    md = write_report(good, tmp_path / "RESULTS.md", tmp_path / "fig", command="aba eval --split test").read_text()
+    md = write_report(good, tmp_path / "RESULTS.md", tmp_path / "fig", command="aba lab eval --split test").read_text()
     assert f"Records digest: `{records_digest(good)}`" in md
     assert release_problems(good, md, CKPT) == []
     assert any("not a test-split record" in p for p in release_problems([*good, _record(2000)], md, CKPT))

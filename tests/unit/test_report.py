@@ -1,4 +1,4 @@
-"""aba/app/report: RESULTS.md, CSVs and PNGs from synthetic rollout records with known outcomes."""
+"""lab/report: RESULTS.md, CSVs and PNGs from synthetic rollout records with known outcomes."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ from typing import Any
 
 import pytest
 
-from aba.app.release import ReleaseError
-from aba.app.report import mean_se, retrieval_precision, wilson, write_report
+from aba_lab.release import ReleaseError
+from aba_lab.report import mean_se, retrieval_precision, wilson, write_report
 
 SUBGOALS = {"sweep-trash": {"A": "aligned", "B": "swept"},
             "object-in-cup": {"A": "grasped", "B": "mode", "C": "in mug"}}
@@ -34,7 +34,7 @@ PLANTED_FEEDBACK = ("object-in-cup", "pen-bg")  # 20 requests in 100 steps: 20 %
 
 def make_record(task: str, condition: str, group: str, variant: str, seed: int, success: bool, *,
                 feedback: int = 0, steps: int = 80, precision_hit: int | None = None) -> dict[str, Any]:
-    """A record as ``aba eval`` writes it (EpisodeRecord fields + key, group, variant, worker)."""
+    """A record as ``aba lab eval`` writes it (EpisodeRecord fields + key, group, variant, worker)."""
     names = SUBGOALS[task]
     # a failed rollout meets sub-goal A on even seeds only and nothing after it
     subgoals = {k: (success or (k == "A" and seed % 2 == 0)) for k in names}
@@ -92,7 +92,7 @@ def read_csv(path: Path) -> list[dict[str, str]]:
 def report(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, str]:
     root = tmp_path_factory.mktemp("report")
     results_md, figures = root / "out" / "RESULTS.md", root / "docs" / "results" / "eval"
-    path = write_report(synthetic_records(), results_md, figures, command="aba eval --episodes 4 --report")
+    path = write_report(synthetic_records(), results_md, figures, command="aba lab eval --episodes 4 --report")
     assert path == results_md
     return results_md, figures, results_md.read_text()
 
@@ -177,7 +177,7 @@ def test_groups_feedback_retrieval_csv(report: tuple[Path, Path, str]) -> None:
 def test_markdown_content(report: tuple[Path, Path, str]) -> None:
     _, _, md = report
     assert md.startswith("# Results")
-    assert "`aba eval --episodes 4 --report`" in md
+    assert "`aba lab eval --episodes 4 --report`" in md
     assert "4 rollout(s) per condition × variant cell" in md
     assert "Seeds: 10100–10103" in md and "Records digest: `" in md
     assert re.search(r"Code: git (`[0-9a-f]+`|unknown)", md)
@@ -248,7 +248,7 @@ def test_partial_records_still_report(tmp_path: Path) -> None:
             step.pop("aba", None)  # records from before the shadow lists existed
         r.pop("group")  # and without the group field
     recs = [r for r in recs if not (r["condition"] == "paper" and r["variant"] == "aba" and r["seed"] > 10101)]
-    md_path = write_report(recs, tmp_path / "RESULTS.md", tmp_path / "fig", command="aba eval --report-only")
+    md_path = write_report(recs, tmp_path / "RESULTS.md", tmp_path / "fig", command="aba lab report results")
     md = md_path.read_text()
     assert "Variants not in these records: DINOEmbed (EfficientNet-Lite0 stand-in)" in md
     assert "No baseline rollouts with ABA's shadow retrievals" in md

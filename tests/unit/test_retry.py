@@ -1,13 +1,13 @@
-"""The retry and deadline arithmetic of aba.runtime.retry, and the service's admission bound, on a
+"""The retry and deadline arithmetic of aba_runtime.retry, and the service's admission bound, on a
 fake clock (no waiting, no Zenoh)."""
 
 from __future__ import annotations
 
 import pytest
 
-from aba.runtime.retry import RETRY_CODES, Deadline, Retrier, RetryPolicy, ServiceError
-from aba.runtime.service import MAX_QUEUED_LIMIT, Service
-from aba.runtime.transport import TransportConfig
+from aba_runtime.retry import RETRY_CODES, Deadline, Retrier, RetryPolicy, ServiceError
+from aba_runtime.service import MAX_QUEUED_LIMIT, Service
+from aba_runtime.transport import TransportConfig
 
 
 class FakeClock:

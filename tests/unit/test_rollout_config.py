@@ -6,9 +6,9 @@ import dataclasses
 
 import pytest
 
-from aba.app.episode import AbaConfig
-from aba.app.evaluate import RECORDED_LOOP_SETTINGS
-from aba.app.rollout import actions_to_execute
+from aba.loop.episode import AbaConfig
+from aba.loop.rollout import actions_to_execute
+from aba_lab.eval.protocol import RECORDED_LOOP_SETTINGS
 
 
 def test_chunks_acted_on_z_hat_replan_after_execute_intervened_actions() -> None:

@@ -1,7 +1,7 @@
-"""Checkpoint selection by validation rollouts: the training hook's calls and the selector's
-bookkeeping (which steps it judges, which it keeps, resume, the split it refuses). The rollouts
-themselves are replaced here by a fixed table: they run for real in the integration tests of
-``aba eval``, which ``judge`` calls."""
+"""Checkpoint selection by validation rollouts: the training hook's calls, the candidates it keeps,
+and the selector's bookkeeping (which it judges, the best, a rerun after more training, the split
+it refuses). The rollouts are replaced here by a fixed table: they run for real in the
+integration tests of ``aba lab eval``, which ``judge`` calls."""
 
 from __future__ import annotations
 
@@ -11,7 +11,8 @@ from typing import Any
 
 import pytest
 
-from aba.app.selection import BEST_DIR, SELECTION_FILE, ValidationSelector, read_selection
+from aba.cli.train import CandidateKeeper
+from aba_lab.eval.selection import BEST_DIR, SELECTION_FILE, Selector, read_selection
 from services.policy.synthetic import tiny_config, write_synthetic_dataset
 from services.policy.train import train
 
@@ -35,7 +36,17 @@ def test_train_calls_the_hook_after_each_checkpoint(tmp_path: Path) -> None:
     assert calls == [(out, 5), (out, 6), (out, 7)]
 
 
-class _TableSelector(ValidationSelector):
+def test_the_keeper_copies_every_nth_step_and_the_last(tmp_path: Path) -> None:
+    keep = CandidateKeeper("object-in-cup", tmp_path / "run", total_steps=3500, every=1000)
+    for step in (500, 1000, 1500, 2000, 3000, 3500):
+        keep(_checkpoint(tmp_path / "run", step), step)
+    kept = sorted(p.name for p in (tmp_path / "run" / "candidates").iterdir())
+    assert kept == ["step-001000", "step-002000", "step-003000", "step-003500"]
+    weights = tmp_path / "run" / "candidates" / "step-002000" / "object-in-cup" / "model.safetensors"
+    assert weights.read_text() == "weights 2000"
+
+
+class _TableSelector(Selector):
     """Judges by a table step → successes instead of rollouts."""
 
     def __init__(self, table: dict[int, dict[str, int]], **kw: Any) -> None:
@@ -57,22 +68,22 @@ def _checkpoint(folder: Path, step: int) -> Path:
     return folder
 
 
-def test_selector_keeps_the_best_and_resumes(tmp_path: Path) -> None:
+def test_selector_keeps_the_best_and_judges_each_candidate_once(tmp_path: Path) -> None:
     table = {1000: {"pen": 14, "marker": 18}, 2000: {"pen": 18, "marker": 19}, 3000: {"pen": 19, "marker": 18},
              3500: {"pen": 12, "marker": 12}}
-    sel = _TableSelector(table, out=tmp_path / "run", total_steps=3500, select_every=1000, episodes=20)
-    ckpt = tmp_path / "run"
-    for step in (500, 1000, 1500, 2000, 3000, 3500):
-        sel(_checkpoint(ckpt, step), step)
-    assert sel.judged == [1000, 2000, 3000, 3500]  # every 1000th and the last; 500 and 1500 skipped
-    best = sel.best()
+    keep = CandidateKeeper("object-in-cup", tmp_path / "run", total_steps=3500, every=1000)
+    for step in (1000, 2000):
+        keep(_checkpoint(tmp_path / "run", step), step)
+    sel = _TableSelector(table, out=tmp_path / "run", episodes=20)
+    assert sel.run() is not None and sel.judged == [1000, 2000]
+    for step in (3000, 3500):  # training went on in another sitting
+        keep(_checkpoint(tmp_path / "run", step), step)
+    again = _TableSelector(table, out=tmp_path / "run", episodes=20)
+    best = again.run()
+    assert again.judged == [3000, 3500]  # the steps judged before are not judged twice
     assert best is not None and (best.step, best.total, best.of) == (3000, 37, 40)  # a tie goes to the later
     assert (tmp_path / "run" / BEST_DIR / "model.safetensors").read_text() == "weights 3000"
     assert [e["step"] for e in read_selection(tmp_path / "run")] == [1000, 2000, 3000, 3500]
-
-    again = _TableSelector(table, out=tmp_path / "run", total_steps=3500, select_every=1000, episodes=20)
-    again(_checkpoint(ckpt, 3000), 3000)  # a resumed run does not judge a step twice
-    assert again.judged == []
     with (tmp_path / "run" / SELECTION_FILE).open("a") as f:
         f.write('{"step": 40')  # a torn last line is ignored
     assert again.best() == best
@@ -80,8 +91,8 @@ def test_selector_keeps_the_best_and_resumes(tmp_path: Path) -> None:
 
 def test_selector_refuses_test_seeds_and_unknown_conditions(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="validation"):
-        ValidationSelector("object-in-cup", tmp_path, 100, 50, 20, seed=10000)
+        Selector("object-in-cup", tmp_path, 20, seed=10000)
     with pytest.raises(ValueError, match="unknown condition"):
-        ValidationSelector("object-in-cup", tmp_path, 100, 50, 20, conditions=["crayon"])
+        Selector("object-in-cup", tmp_path, 20, conditions=["crayon"])
     with pytest.raises(ValueError, match="positive"):
-        ValidationSelector("object-in-cup", tmp_path, 100, 0, 20)
+        Selector("object-in-cup", tmp_path, 0)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from aba.domain.catalog import BASE_LABELS, CatalogError, load_catalog
+from aba_domain.catalog import BASE_LABELS, CatalogError, load_catalog
 
 SWEEP = ["paper", "mms", "paper-bg", "mms-bg", "doritos", "napkin", "thumb-tack"]
 CUP = ["pen", "marker", "pen-bg", "marker-bg", "pencil", "battery", "block"]

@@ -9,10 +9,10 @@ import time
 import numpy as np
 import pytest
 
-from aba.runtime.clients import ServiceError, SimClient, take_service_s
-from aba.runtime.transport import client_config, free_port, hub_config, open_session, tcp_endpoint
 from aba_proto import Keys, Observation
 from aba_proto.timing import pack_service_time
+from aba_runtime.clients import ServiceError, SimClient, take_service_s
+from aba_runtime.transport import client_config, free_port, hub_config, open_session, tcp_endpoint
 
 
 def _obs(episode: str, step: int) -> bytes:

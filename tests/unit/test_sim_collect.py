@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import zarr
 
-from aba.domain.catalog import load_catalog
-from aba.domain.replay_buffer import ReplayBuffer
+from aba_domain.catalog import load_catalog
+from aba_domain.replay_buffer import ReplayBuffer
 from services.sim.collect import collect, resolve_episodes
 
 

@@ -9,31 +9,27 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from services.sim import commands
-
 
 @pytest.fixture(scope="module")
 def app() -> typer.Typer:
-    """The real `aba` CLI, where the sim commands are registered."""
-    from aba.app.cli import app
+    """The real `aba` CLI: `collect` at the top, the pictures under `lab`."""
+    from aba.cli.main import app
 
-    for fn in (commands.collect, commands.render, commands.demo_video, commands.contact_sheet):
-        assert any(c.callback is fn for c in app.registered_commands), fn.__name__
     return app
 
 
 def test_render_png(app: typer.Typer, tmp_path: Path) -> None:
     out = tmp_path / "r.png"
-    res = CliRunner().invoke(app, ["render", "--task", "object-in-cup", "--condition", "marker", "--out", str(out), "--size", "64"])
+    res = CliRunner().invoke(app, ["lab", "render", "--task", "object-in-cup", "--condition", "marker", "--out", str(out), "--size", "64"])
     assert res.exit_code == 0, res.output
     img = imageio.imread(out)
     assert img.shape[1] == 128 and img.shape[0] > 128  # two cameras side by side, RGB over segmentation
 
 
 @pytest.mark.parametrize("argv", [
-    ["render", "--task", "cooking", "--condition", "pen"],
-    ["render", "--task", "object-in-cup", "--condition", "paper"],
-    ["demo-video", "--task", "sweep-trash", "--condition", "banana"],
+    ["lab", "render", "--task", "cooking", "--condition", "pen"],
+    ["lab", "render", "--task", "object-in-cup", "--condition", "paper"],
+    ["lab", "demo-video", "--task", "sweep-trash", "--condition", "banana"],
     ["collect", "--task", "juggling"],
     ["collect", "--task", "sweep-trash", "--episodes", "0"],
 ])
@@ -46,6 +42,6 @@ def test_bad_names_exit_2(app: typer.Typer, argv: list[str], tmp_path: Path) -> 
 def test_bad_catalog_file_exit_2(app: typer.Typer, tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text("[objects.pen]\nmass = 'heavy'\n")
-    res = CliRunner().invoke(app, ["render", "--task", "object-in-cup", "--condition", "pen", "--catalog", str(bad)])
+    res = CliRunner().invoke(app, ["lab", "render", "--task", "object-in-cup", "--condition", "pen", "--catalog", str(bad)])
     assert res.exit_code == 2
     assert "mass" in res.output

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from aba.domain.catalog import default_catalog
+from aba_domain.catalog import default_catalog
 from services.sim.core import Simulation
 from services.sim.scene import build_scene
 from services.sim.scripted import run_demo

@@ -139,7 +139,7 @@ def test_render_threads_set_the_software_renderers_threads_and_refuse_nonsense(m
     negative count is a clear error. That Mesa reads it at the first context is Mesa's."""
     import argparse
 
-    from aba.runtime.transport import TransportConfig
+    from aba_runtime.transport import TransportConfig
     from services.sim.sensors import set_render_threads
     from services.sim.service import add_args, build
 

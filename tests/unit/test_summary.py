@@ -1,4 +1,4 @@
-"""``aba summary``: success per cell of validation/tuning record folders and selection runs."""
+"""``aba lab summary``: success per cell of validation/tuning record folders and selection runs."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from aba.app.report.summary import summarize
+from aba_lab.report.summary import summarize
 
 
 def _write(path: Path, lines: list[dict]) -> None:

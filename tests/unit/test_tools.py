@@ -184,7 +184,7 @@ def test_a_flipped_byte_inside_a_chunk_is_found(tmp_path: Path) -> None:
 
 
 def test_replay_and_inspect_exit_2_on_a_bad_file(tmp_path: Path) -> None:
-    from aba.app.cli import app
+    from aba.cli.main import app
 
     bad = tmp_path / "t.mcap"
     bad.write_bytes(_valid(tmp_path).read_bytes()[:-20])

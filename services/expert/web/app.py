@@ -38,6 +38,10 @@ from starlette.websockets import WebSocket, WebSocketDisconnect
 from .console import AnswerRefused, Console
 
 log = logging.getLogger(__name__)
+#: the environment variable that gives the gateway its console token (``aba up`` sets it, so that it
+#: knows the URL and a restarted gateway keeps it); unset: a random one
+TOKEN_ENV = "ABA_EXPERT_TOKEN"
+DEFAULT_HTTP = "127.0.0.1:8765"
 COOKIE = "aba_console_token"
 MAX_MESSAGE = 64 * 1024  # bytes of one browser message
 MEMORY_POLL_S = 2.0
@@ -46,6 +50,21 @@ _STATIC = {"console.js": "text/javascript", "console.css": "text/css"}
 
 class ConsoleAddressError(ValueError):
     """The console cannot listen where it was told (a bad address, or the port is taken)."""
+
+
+def parse_http(value: str) -> tuple[str, int]:
+    """``HOST:PORT`` (or ``:PORT``, ``PORT``; IPv6 as ``[::1]:PORT``) → (host, port); ValueError names the problem."""
+    host, sep, port = value.rpartition(":")
+    if not sep:
+        host, port = "", value
+    host = host.strip("[]") or "127.0.0.1"
+    try:
+        n = int(port)
+    except ValueError:
+        raise ValueError(f"--http {value!r}: expected HOST:PORT, e.g. {DEFAULT_HTTP}") from None
+    if not 0 <= n <= 65535:
+        raise ValueError(f"--http {value!r}: port must be in 0..65535")
+    return host, n
 
 
 def new_token() -> str:

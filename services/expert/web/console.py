@@ -25,8 +25,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from aba.domain.catalog import Catalog, default_catalog
-from aba.domain.mask_index import MaskIndexError, index_labels
+from aba_domain.catalog import Catalog, default_catalog
+from aba_domain.mask_index import MaskIndexError, index_labels
 from aba_proto import EpisodeSummary, FeedbackRequest
 
 from .views import Vocabulary, preview, question_view, vocabulary

@@ -6,7 +6,7 @@ Vocabularies are the matcher's: OOD labels are every catalogue label but the bac
 table, ID labels the robot, the task's fixture and the objects of the task's ID conditions (what the
 matcher's mask index holds; the index's own label list when the gateway has the checkpoints).
 The retrieved ID frames, when drawn from the mask index, are split back into one layer per ID
-label by their colours (``aba.domain.mask_index.mask_colour``). A preview parses with :func:`aba_proto.language.parse` against them,
+label by their colours (``aba_domain.mask_index.mask_colour``). A preview parses with :func:`aba_proto.language.parse` against them,
 so what it accepts is what the matcher accepts.
 """
 
@@ -20,8 +20,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from aba.domain.catalog import FIXTURES, NON_MASK_LABELS, Catalog, default_catalog
-from aba.domain.mask_index import mask_colour
+from aba_domain.catalog import FIXTURES, NON_MASK_LABELS, Catalog, default_catalog
+from aba_domain.mask_index import mask_colour
 from aba_proto import FeedbackRequest
 from aba_proto.language import TEMPLATES_HELP, LanguageError, parse, render
 

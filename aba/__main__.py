@@ -1,0 +1,5 @@
+"""``python -m aba``: the ``aba`` command line."""
+
+from aba.cli.main import main
+
+main()

@@ -1,0 +1,1 @@
+"""The ``aba`` command line (:mod:`.main`); measurement commands come from installed plugins."""

@@ -1,0 +1,207 @@
+"""The experiment commands of the ``aba`` CLI: ``rollout`` and ``demo``.
+
+The control loop's options come from :class:`aba.loop.episode.AbaConfig` (:mod:`aba.cli.options`),
+the method names from :mod:`aba_domain.methods`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import signal
+import sys
+import traceback
+from dataclasses import asdict
+from pathlib import Path
+
+import typer
+from rich.console import Console
+
+from aba.cli.options import with_settings
+from aba.loop.episode import AbaConfig, EpisodeRecord, summarise
+from aba.system import InputError, System, SystemOptions, check_inputs, command_line
+from aba_domain import methods
+from aba_runtime.clients import ServiceError
+from aba_runtime.launcher import LaunchError, RestartPolicy
+from aba_runtime.retry import RetryPolicy
+from aba_runtime.transport import TransportError
+
+console = Console(highlight=False)
+METHOD_HELP = ", ".join(methods.NAMES)
+
+
+def _ensure_features(method: str, task: str) -> None:
+    """Build the frozen-feature ID bank before the system starts: a matcher building it on its
+    first request would hold every request behind it."""
+    if methods.get(method).needs_features:
+        from services.matcher.feature_bank import ensure_feature_banks
+        from services.matcher.features import FeatureError
+
+        try:
+            ensure_feature_banks([task])
+        except FeatureError as exc:
+            raise typer.BadParameter(str(exc), param_hint="--method") from None
+
+
+def _rollout_document(task: str, condition: str, method: str, config: AbaConfig, records: list[EpisodeRecord],
+                      planned: int, error: str | None, pool: dict | None = None) -> dict:
+    """The ``--json`` document: every finished episode, their summary, what stopped the run early,
+    and the matcher pool's accounting of its requests (``MatcherPool.accounting``)."""
+    s = summarise(records)
+    return {"task": task, "condition": condition, "method": method, "backend": methods.get(method).backend,
+            "command": command_line(), "config": asdict(config), "episodes": [r.to_json() for r in records],
+            "planned_episodes": planned, "error": error, "matcher_pool": pool,
+            "summary": {"success_rate": s.success_rate, **{f"subgoal_{k}": v for k, v in s.subgoal_rates.items()},
+                        "episodes": s.episodes, "mean_steps": s.mean_steps,
+                        "mean_feedback_requests": s.mean_feedback_requests, "feedback_per_step": s.feedback_per_step,
+                        "ood_chunk_rate": s.ood_chunk_rate}}
+
+
+def _stopped_by(exc: BaseException, records: list[EpisodeRecord], episodes: int, seed: int, started: bool) -> str:
+    """What stopped ``aba rollout`` early, in words (for the message and the JSON's ``error``)."""
+    if isinstance(exc, KeyboardInterrupt):
+        what = "interrupted"
+    elif isinstance(exc, LaunchError | TransportError | ServiceError):
+        what = str(exc)
+    else:  # an unexpected failure: still keep what finished, and name it
+        what = f"{type(exc).__name__}: {exc}"
+    if not started:
+        return f"the system did not come up: {what}"
+    i = len(records)
+    return f"episode {i + 1} of {episodes} (seed {seed + i}) did not finish: {what}"
+
+
+@with_settings(RetryPolicy, param="retry")
+@with_settings(RestartPolicy, param="restart")
+@with_settings(AbaConfig)
+def rollout(
+    task: str = typer.Option(..., help="sweep-trash or object-in-cup"),
+    condition: str = typer.Option(..., help="one of the task's conditions (e.g. paper, pen, doritos)"),
+    method: str = typer.Option("vanilla", help=METHOD_HELP),
+    episodes: int = typer.Option(1, min=1, max=10_000, help="number of rollouts"),
+    seed: int = typer.Option(0, min=0, help="seed of the first rollout; rollout i uses seed + i"),
+    as_json: bool = typer.Option(False, "--json", help="print one JSON document (episodes, summary) on stdout, "
+                                 "also when the run stops early (then with its error)"),
+    out_file: Path | None = typer.Option(None, "--out", help="append each episode's record to this JSON-lines file "
+                                         "as it finishes (flushed and fsynced)"),
+    video: Path | None = typer.Option(None, help="write a GIF of the first rollout here"),
+    connect: str | None = typer.Option(None, help="use a running system (e.g. tcp/127.0.0.1:7447) instead of starting one"),
+    namespace: str = typer.Option("sim0", help="key namespace of the system"),
+    checkpoints: Path = typer.Option(Path("checkpoints"), help="policy checkpoints (one folder per task), when starting the system"),
+    catalog: list[Path] | None = typer.Option(None, "--catalog", help="extra catalogue file (TOML/YAML), repeatable"),
+    expert_file: list[Path] | None = typer.Option(None, "--expert-file",
+                                                  help="extra oracle correspondence file (TOML/YAML), repeatable"),
+    matchers: int = typer.Option(1, min=1, max=64, help="matcher worker processes, when starting the system"),
+    expert_timeout: float = typer.Option(30.0, min=0.1, help="seconds the expert gateway waits before its fallback"),
+    config: AbaConfig = AbaConfig(),
+    restart: RestartPolicy = RestartPolicy(),
+    retry: RetryPolicy = RetryPolicy(),
+) -> None:
+    """Run closed-loop episodes through the real services and report sub-goals (and, for aba, feedback).
+
+    A service that dies is restarted (--restart, when this command starts the system) and the
+    episode in progress goes on: its repeatable queries are retried within --retry-deadline; a
+    lost sim ends that episode ("sim lost") and the next one starts once it is back.
+    Every finished episode is kept whatever fails later: streamed to ``--out`` as it finishes, and
+    in the ``--json`` document with the reason the run stopped; the exit code is 1 when the run
+    stopped early or an episode ended on a service error (130 when interrupted)."""
+    from rich.progress import Progress
+
+    from aba.records import repair_records, write_line
+    from aba.video import AnnotatedVideo
+    from aba_runtime.images import write_gif
+
+    try:
+        check_inputs(task, [condition], [method], catalog or [], expert_file or [])
+    except InputError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    _ensure_features(method, task)
+    out = Console(stderr=True, highlight=False)
+    inter = methods.get(method).intervenes
+    overlay = AnnotatedVideo(checkpoints / task, task, condition, method) if video is not None else None
+    frames: list = []
+    records: list[EpisodeRecord] = []
+    options = SystemOptions(checkpoints=checkpoints, catalog=catalog or [], expert_file=expert_file or [],
+                            matchers=matchers, expert_timeout=expert_timeout, preload=(task,) if inter else (),
+                            namespace=namespace, connect=connect, log_path=Path("runs") / "rollout-services.log",
+                            restart=restart, retry=retry)
+
+    def first() -> bool:  # the video shows the first rollout
+        return overlay is not None and not records
+
+    def _interrupt(*_: object) -> None:
+        raise KeyboardInterrupt  # SIGTERM stops the rollout like Ctrl-C: services ended, records kept
+
+    signal.signal(signal.SIGTERM, _interrupt)
+    if out_file is not None:
+        out_file.parent.mkdir(parents=True, exist_ok=True)
+        repair_records(out_file)  # a line torn by an earlier crash: new lines start on a fresh one
+    error: str | None = None
+    interrupted, started = False, False
+    pool_accounting: dict | None = None
+    with contextlib.ExitStack() as stack:
+        sink = stack.enter_context(out_file.open("a")) if out_file is not None else None
+        try:
+            system = stack.enter_context(System(options))
+            started = True
+            bar = stack.enter_context(Progress(console=out, transient=as_json))
+            job = bar.add_task(f"{task}/{condition} {method}", total=episodes)
+            for i in range(episodes):
+                rec = system.episode(task, condition, seed + i, method, config,
+                                     on_obs=lambda o: frames.append(overlay.frame(o)) if first() else None,
+                                     on_chunk=lambda c: overlay.update(c) if first() else None)
+                records.append(rec)
+                if sink is not None:
+                    write_line(sink, {**rec.to_json(), "variant": method})
+                if not as_json:
+                    flags = " ".join(f"{k}={'✓' if v else '✗'}" for k, v in rec.subgoals.items())
+                    fb = f" feedback={rec.feedback_requests} ood={rec.ood_chunks}/{rec.chunks}" if inter else ""
+                    out.print(f"seed {rec.seed}: {flags} success={rec.success} steps={rec.steps}{fb}")
+                bar.advance(job)
+        except Exception as exc:  # whatever fails, the finished episodes are kept and reported below
+            error = _stopped_by(exc, records, episodes, seed, started)
+            if not isinstance(exc, LaunchError | TransportError | ServiceError):
+                out.print(traceback.format_exc(), markup=False)
+        except KeyboardInterrupt as exc:
+            error, interrupted = _stopped_by(exc, records, episodes, seed, started), True
+        if started and system.pool is not None:
+            pool_accounting = system.pool.accounting()
+    if video is not None and frames:
+        write_gif(frames, video)
+        out.print(f"video: {video}")
+    if as_json:
+        doc = _rollout_document(task, condition, method, config, records, episodes, error, pool_accounting)
+        sys.stdout.write(json.dumps(doc) + "\n")
+        sys.stdout.flush()
+    else:
+        s = summarise(records)
+        rates = "  ".join(f"{k}: {v:.0%}" for k, v in s.subgoal_rates.items())
+        out.print(f"[bold]{task}/{condition} {method}[/]: success {s.success_rate:.0%} over {s.episodes}  ({rates})")
+    errored = [r for r in records if r.reason.startswith("error")]
+    kept = f"{len(records)} finished episode(s) kept" + (f" in {out_file}" if out_file is not None else "")
+    if errored:
+        out.print("[red]error:[/] ", end="")
+        out.print(f"{len(errored)} of {len(records)} finished episodes ended on a service error, first seed "
+                  f"{errored[0].seed}: {errored[0].reason}", markup=False, soft_wrap=True)
+    if error is not None:
+        out.print("[red]error:[/] ", end="")
+        out.print(f"{error}; {kept}", markup=False, soft_wrap=True)
+        raise typer.Exit(130 if interrupted else 1)
+    if errored:
+        raise typer.Exit(1)
+
+
+def demo(
+    episodes: int = typer.Option(5, min=1, max=100, help="episodes per condition and method"),
+    seed: int = typer.Option(1000, min=0, help="seed of the first episode"),
+    out: Path = typer.Option(Path("runs") / "demo", help="folder for demo.json, the GIFs and the services' log"),
+    checkpoints: Path = typer.Option(Path("checkpoints"), help="checkpoints (one folder per task)"),
+) -> None:
+    """The main job: Vanilla vs ABA on one novel-object condition per task, with the oracle expert."""
+    from aba.demo import run_demo
+
+    try:
+        run_demo(episodes=episodes, seed=seed, out=out, checkpoints=checkpoints, console=console)
+    except (LaunchError, TransportError, ServiceError) as exc:
+        console.print(f"[red]error:[/] {exc}")
+        raise typer.Exit(1) from None

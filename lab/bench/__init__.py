@@ -1,0 +1,1 @@
+"""The benchmarks behind BENCHMARKS.md, one module (or package) per part measured."""

@@ -1,0 +1,125 @@
+"""Inference latency benchmark: one action chunk = encode To observations + DDIM denoising."""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from services.policy.checkpoint import load_policy
+from services.policy.config import PolicyConfig
+from services.policy.model import DiffusionPolicy
+from services.policy.onnx_inference import RUNTIME_OF_BACKEND, accelerate
+
+log = logging.getLogger(__name__)
+
+
+def _percentiles(seconds: list[float]) -> dict[str, float]:
+    ms = np.asarray(seconds) * 1000.0
+    return {
+        "p50_ms": float(np.percentile(ms, 50)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "mean_ms": float(ms.mean()),
+    }
+
+
+@torch.no_grad()
+def run_benchmark(
+    ckpt: str | Path | None = None,
+    iters: int = 100,
+    warmup: int = 10,
+    batch_size: int = 1,
+    num_threads: int | None = None,
+    config: PolicyConfig | None = None,
+    backends: tuple[str, ...] = ("torch",),
+    block: int = 10,
+) -> dict[str, Any]:
+    """Latency of one action chunk (``encode_history`` + ``act_from_embeddings``) on CPU for the
+    checkpoint's DDIM step count, per inference backend (``torch``, ``onnx``: ONNX Runtime,
+    ``openvino``: OpenVINO, see :mod:`.onnx_inference`), in one run: blocks of ``block`` chunks
+    per backend, interleaved, the same inputs and noise.
+
+    Random weights (default :class:`PolicyConfig`, or ``config``) when ``ckpt`` is None.
+
+    Returns:
+        ``{"p50_ms", "p99_ms", "mean_ms", "encode_p50_ms", "denoise_p50_ms", "ddim_steps",
+        "batch_size", "threads", "params", "checkpoint", "device", "iters"}`` of the first
+        backend (times in milliseconds), and with several backends ``"backends"`` (the same
+        numbers per backend), ``"speedup_p50"`` (first / each) and ``"max_action_diff"`` (the
+        largest difference of any backend's actions from the first's).
+    """
+    from services.policy.train import cpu_count
+
+    torch.set_num_threads(num_threads or cpu_count())
+    policies: dict[str, DiffusionPolicy] = {}
+    for backend in backends:
+        if ckpt is not None:
+            policy, info = load_policy(ckpt)
+            sha = info.model_sha256
+        else:
+            torch.manual_seed(0)
+            policy, sha = DiffusionPolicy(config or PolicyConfig()).eval(), "random-weights-seed0"
+        if backend in RUNTIME_OF_BACKEND:
+            accelerate(policy, sha, threads=torch.get_num_threads(), runtime=RUNTIME_OF_BACKEND[backend])
+        elif backend != "torch":
+            raise ValueError(f"unknown backend {backend!r}: torch, onnx or openvino")
+        policies[backend] = policy
+    c = next(iter(policies.values())).config
+    g = torch.Generator().manual_seed(0)
+    h, w = c.image_size
+    images = {
+        cam: torch.randint(0, 256, (batch_size, c.obs_horizon, h, w, 3), generator=g, dtype=torch.uint8)
+        for cam in c.cameras
+    }
+    proprio = torch.rand(batch_size, c.obs_horizon, c.proprio_dim, generator=g)
+    times: dict[str, tuple[list[float], list[float], list[float]]] = {b: ([], [], []) for b in policies}
+    actions_of: dict[str, dict[int, torch.Tensor]] = {b: {} for b in policies}  # per iteration (its seed)
+    names = list(policies)
+    # blocks of ``block`` consecutive chunks per backend, the backends' order rotating block by block:
+    # drift in the machine's load falls on all alike, and each backend runs back to back as in the
+    # service (alternating every chunk would time each from caches the other backend just filled)
+    for b0 in range(0, warmup + iters, block):
+        k = b0 // block
+        for backend in names[k % len(names):] + names[: k % len(names)]:
+            policy = policies[backend]
+            for i in range(b0, min(b0 + block, warmup + iters)):
+                t0 = time.perf_counter()
+                z = policy.encode_history(images, proprio)
+                t1 = time.perf_counter()
+                actions = policy.act_from_embeddings(z, generator=torch.Generator().manual_seed(i))
+                t2 = time.perf_counter()
+                actions_of[backend][i] = actions
+                if i >= warmup:
+                    total, enc, den = times[backend]
+                    total.append(t2 - t0)
+                    enc.append(t1 - t0)
+                    den.append(t2 - t1)
+    # the same inputs and seed through each backend: their actions against the first's
+    max_diff = max((float((a - actions_of[names[0]][i]).abs().max()) for b in names[1:] for i, a in actions_of[b].items()),
+                   default=0.0)
+    per: dict[str, dict[str, Any]] = {}
+    for backend, (total, enc, den) in times.items():
+        per[backend] = _percentiles(total)
+        per[backend].update(encode_p50_ms=float(np.median(enc) * 1000), denoise_p50_ms=float(np.median(den) * 1000))
+    result: dict[str, Any] = dict(per[backends[0]])
+    result.update(
+        ddim_steps=c.num_inference_steps,
+        batch_size=batch_size,
+        threads=torch.get_num_threads(),
+        params=next(iter(policies.values())).num_parameters() if backends[0] == "torch" else None,
+        checkpoint=None if ckpt is None else str(ckpt),
+        device="cpu",
+        iters=iters,
+        backend=backends[0],
+    )
+    if len(backends) > 1:
+        result["backends"] = per
+        result["speedup_p50"] = {b: round(per[backends[0]]["p50_ms"] / per[b]["p50_ms"], 3) for b in backends[1:]}
+        result["max_action_diff"] = max_diff
+        result["block"] = block
+    log.info("inference p50 %.1f ms, p99 %.1f ms", result["p50_ms"], result["p99_ms"])
+    return result
