@@ -25,9 +25,10 @@ from aba.loop.episode import AbaConfig, ChunkInfo, EpisodeRecord
 from aba.loop.rollout import run_episode
 from aba_domain import methods
 from aba_proto import Keys, Observation
-from aba_runtime.clients import MatcherPool
-from aba_runtime.launcher import Launcher, LaunchError, RestartPolicy, default_specs
+from aba_runtime.launcher import Launcher, LaunchError
+from aba_runtime.pool import MatcherPool
 from aba_runtime.retry import RetryPolicy
+from aba_runtime.supervision import RestartPolicy, default_specs
 from aba_runtime.transport import client_config, free_port, open_session
 
 

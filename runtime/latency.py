@@ -3,9 +3,9 @@
 Linux's PM QoS interface: while a process holds ``/dev/cpu_dma_latency`` open with a 32-bit
 value written to it, no CPU enters an idle state whose exit latency exceeds that many µs (0: the
 CPUs poll instead of halting). Real-time robot PCs run this way (``cyclictest`` does the same by
-default). It matters most where processes hand work to each other and sleep in between: on these
-machines (a KVM guest, cpuidle ``haltpoll``) an empty Zenoh round trip after a 40 ms pause took
-about twice as long without it (``aba bench stack`` measures the floor, with and without).
+default). It matters most where processes hand work to each other and sleep in between, as the
+services do: waking from a deep idle state is part of every round trip after a pause
+(``aba bench stack --low-latency`` measures the loop with the CPUs held).
 
 The price: idle CPUs spin rather than halt (power, and on a shared host, cycles the host could
 give to others), so it is opt-in (``aba up --low-latency``, ``aba bench stack --low-latency``),

@@ -16,7 +16,7 @@ is not restarted (a bad flag or file does not get better by retrying), nor one w
 exceed the policy's budget (a crash loop): then :attr:`Launcher.failure` says why, and the owner
 (``aba up``) stops the system — unless it is one worker of a pool (:data:`POOLED`, the matcher)
 whose other workers are still supervised: then the launcher says it gave up on that worker and
-the pool goes on without it.
+the pool goes on without it. The specs and the restart rules are plain data in ``aba_runtime.supervision``.
 """
 
 from __future__ import annotations
@@ -30,16 +30,24 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import zenoh
 
-from aba_proto import SERVICES, Keys, ServiceStatus, decode
+from aba_proto import Keys, ServiceStatus, decode
 from aba_proto.codec import ProtocolError
 from aba_runtime.lifetime import load_prctl, set_pdeathsig
-from aba_runtime.settings import setting, validate
+from aba_runtime.supervision import (
+    POOLED,
+    NoRestart,
+    ProcessSpec,
+    RestartHistory,
+    RestartPolicy,
+    default_specs,
+    describe_exit,
+)
 from aba_runtime.transport import (
     CREDENTIALS_ENV,
     DEFAULT_CONNECT_WAIT_S,
@@ -55,110 +63,10 @@ from aba_runtime.transport import (
 )
 
 log = logging.getLogger(__name__)
-RESTART_MODES = ("never", "on-failure", "always")
-#: services run as a pool of interchangeable workers: losing one for good leaves the others serving
-POOLED = frozenset({"matcher"})
 
 
 class LaunchError(RuntimeError):
     """A service did not come up (names it) or the hub could not start."""
-
-
-class NoRestart(Exception):
-    """The policy does not restart an exited process; the message says why."""
-
-
-@dataclass(frozen=True)
-class RestartPolicy:
-    """When and how soon the launcher restarts a service that exited (compose's ``restart:``).
-
-    ``on-failure`` restarts after a non-zero exit code or a signal, ``always`` after any exit,
-    ``never`` reports the exit only. The n-th consecutive quick failure waits
-    ``backoff_s · 2^(n-1)``, at most ``max_backoff_s``; a run that lasted ``reset_after_s``
-    starts the sequence over. More than ``max_restarts`` restarts of one instance within
-    ``window_s`` is a crash loop: the launcher gives up on it.
-    """
-
-    mode: str = setting("on-failure", "restart a service that exits: never, on-failure (non-zero exit code or "
-                        "signal) or always", choices=RESTART_MODES, flag="--restart")
-    backoff_s: float = setting(0.5, "seconds before the first restart; doubles with each quick failure",
-                               min=0.01, max=600, flag="--restart-backoff")
-    max_backoff_s: float = setting(10.0, "the longest wait before a restart (s)", min=0.01, max=3600,
-                                   flag="--restart-max-backoff")
-    reset_after_s: float = setting(30.0, "a service up this long (s) starts again from the first back-off",
-                                   min=0.1, flag="--restart-reset-after")
-    max_restarts: int = setting(5, "restarts of one service within --restart-window before the launcher gives "
-                                "up and stops", min=0, max=10_000, flag="--max-restarts")
-    window_s: float = setting(60.0, "the window (s) --max-restarts counts in", min=0.1, flag="--restart-window")
-
-    def __post_init__(self) -> None:
-        validate(self)
-        if self.max_backoff_s < self.backoff_s:
-            raise ValueError(f"RestartPolicy.max_backoff_s ({self.max_backoff_s}) must be >= backoff_s ({self.backoff_s})")
-
-    def restarts(self, returncode: int) -> bool:
-        """Does an exit with ``returncode`` (negative: killed by that signal) call for a restart?"""
-        return self.mode == "always" or (self.mode == "on-failure" and returncode != 0)
-
-    def backoff(self, failures: int) -> float:
-        """The wait before the restart after ``failures`` (≥ 1) consecutive quick failures."""
-        return min(self.max_backoff_s, self.backoff_s * 2.0 ** min(max(failures, 1) - 1, 64))
-
-
-@dataclass
-class RestartHistory:
-    """One instance's restarts under a policy: the arithmetic only, the clock passed in."""
-
-    policy: RestartPolicy
-    count: int = 0  # restarts so far
-    streak: int = 0  # consecutive quick failures: sets the next back-off
-    recent: collections.deque[float] = field(default_factory=collections.deque)  # restart times in the window
-
-    def on_exit(self, returncode: int, uptime_s: float, now: float) -> float:
-        """Seconds to wait before restarting after an exit; raises :class:`NoRestart` saying why not."""
-        p = self.policy
-        if not p.restarts(returncode):
-            raise NoRestart(f"not restarted (--restart {p.mode})")
-        while self.recent and now - self.recent[0] > p.window_s:
-            self.recent.popleft()
-        if len(self.recent) >= p.max_restarts:
-            raise NoRestart(f"crash loop: {len(self.recent)} restarts within {p.window_s:g} s "
-                            f"(--max-restarts {p.max_restarts}); giving up")
-        self.streak = 1 if uptime_s >= p.reset_after_s else self.streak + 1
-        self.count += 1
-        self.recent.append(now)
-        return p.backoff(self.streak)
-
-
-def describe_exit(returncode: int) -> str:
-    """``exit code 1`` or ``killed by SIGKILL``."""
-    if returncode < 0:
-        try:
-            return f"killed by {signal.Signals(-returncode).name}"
-        except ValueError:
-            return f"killed by signal {-returncode}"
-    return f"exit code {returncode}"
-
-
-@dataclass(frozen=True)
-class ProcessSpec:
-    """One process to start: service name, instance id, extra flags for its entry point."""
-
-    service: str
-    instance_id: str
-    extra_args: tuple[str, ...] = ()
-
-
-def default_specs(matchers: int = 1, extra: dict[str, Sequence[str]] | None = None) -> list[ProcessSpec]:
-    """One instance of each service, ``matchers`` matcher workers."""
-    if matchers < 1:
-        raise ValueError("--matchers must be >= 1")
-    extra = extra or {}
-    specs = []
-    for name in SERVICES:
-        count = matchers if name == "matcher" else 1
-        specs += [ProcessSpec(name, f"{name}-{i}", tuple(extra.get(name, ()))) for i in range(count)]
-    return specs
 
 
 @dataclass

@@ -36,9 +36,8 @@ DEFAULT_CONNECT_WAIT_S = 60.0
 #: Zenoh's runtime layout (RON, the ``ZENOH_RUNTIME`` environment variable, read once per process
 #: when Zenoh starts its first runtime): the ``net`` runtime (among its tasks: one timeout task per
 #: query) and the acceptor are handed over to the two ``rx`` threads, which are awake anyway while
-#: replies come in. With their own threads, each query woke a sleeping thread or two more on both
-#: ends; on 2 cores that cost the matcher pool's 2-worker speed-up its last few percent (`aba bench
-#: aba` records the layout it ran with). An explicit, non-empty ``ZENOH_RUNTIME`` is left alone.
+#: replies come in, instead of waking threads of their own on every query (``aba bench aba``
+#: records the layout it ran with). An explicit, non-empty ``ZENOH_RUNTIME`` is left alone.
 ZENOH_RUNTIME = "(net: (handover: rx), acc: (handover: rx))"
 
 

@@ -17,7 +17,7 @@ from pathlib import Path
 from aba_runtime.cache import cache_root
 
 ZENOHD_VERSION = "1.10.2"
-DEPLOY_CONFIG = Path(__file__).resolve().parents[2] / "deploy" / "zenohd.json5"
+DEPLOY_CONFIG = Path(__file__).resolve().parents[1] / "deploy" / "zenohd.json5"
 
 
 def find_zenohd() -> str | None:

@@ -11,8 +11,9 @@ import json
 import signal
 import sys
 import traceback
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import typer
 from rich.console import Console
@@ -22,8 +23,9 @@ from aba.loop.episode import AbaConfig, EpisodeRecord, summarise
 from aba.system import InputError, System, SystemOptions, check_inputs, command_line
 from aba_domain import methods
 from aba_runtime.clients import ServiceError
-from aba_runtime.launcher import LaunchError, RestartPolicy
+from aba_runtime.launcher import LaunchError
 from aba_runtime.retry import RetryPolicy
+from aba_runtime.supervision import RestartPolicy
 from aba_runtime.transport import TransportError
 
 console = Console(highlight=False)
@@ -105,90 +107,125 @@ def rollout(
     Every finished episode is kept whatever fails later: streamed to ``--out`` as it finishes, and
     in the ``--json`` document with the reason the run stopped; the exit code is 1 when the run
     stopped early or an episode ended on a service error (130 when interrupted)."""
-    from rich.progress import Progress
-
-    from aba.records import repair_records, write_line
     from aba.video import AnnotatedVideo
-    from aba_runtime.images import write_gif
 
     try:
         check_inputs(task, [condition], [method], catalog or [], expert_file or [])
     except InputError as exc:
         raise typer.BadParameter(str(exc)) from None
     _ensure_features(method, task)
-    out = Console(stderr=True, highlight=False)
-    inter = methods.get(method).intervenes
     overlay = AnnotatedVideo(checkpoints / task, task, condition, method) if video is not None else None
-    frames: list = []
-    records: list[EpisodeRecord] = []
     options = SystemOptions(checkpoints=checkpoints, catalog=catalog or [], expert_file=expert_file or [],
-                            matchers=matchers, expert_timeout=expert_timeout, preload=(task,) if inter else (),
-                            namespace=namespace, connect=connect, log_path=Path("runs") / "rollout-services.log",
-                            restart=restart, retry=retry)
-
-    def first() -> bool:  # the video shows the first rollout
-        return overlay is not None and not records
+                            matchers=matchers, expert_timeout=expert_timeout,
+                            preload=(task,) if methods.get(method).intervenes else (), namespace=namespace,
+                            connect=connect, log_path=Path("runs") / "rollout-services.log", restart=restart,
+                            retry=retry)
 
     def _interrupt(*_: object) -> None:
         raise KeyboardInterrupt  # SIGTERM stops the rollout like Ctrl-C: services ended, records kept
 
     signal.signal(signal.SIGTERM, _interrupt)
-    if out_file is not None:
-        out_file.parent.mkdir(parents=True, exist_ok=True)
-        repair_records(out_file)  # a line torn by an earlier crash: new lines start on a fresh one
+    run = _Run(task, condition, method, config, episodes, seed, Console(stderr=True, highlight=False), overlay)
+    run.run(options, out_file, quiet=as_json)
+    run.finish(out_file, video, as_json)
+
+
+@dataclass
+class _Run:
+    """One ``aba rollout``: its episodes, each kept as it finishes, and what stopped it early."""
+
+    task: str
+    condition: str
+    method: str
+    config: AbaConfig
+    episodes: int
+    seed: int
+    out: Console
+    overlay: Any = None  # the first episode's video (aba.video.AnnotatedVideo)
+    records: list[EpisodeRecord] = field(default_factory=list)
+    frames: list = field(default_factory=list)
     error: str | None = None
-    interrupted, started = False, False
-    pool_accounting: dict | None = None
-    with contextlib.ExitStack() as stack:
-        sink = stack.enter_context(out_file.open("a")) if out_file is not None else None
-        try:
-            system = stack.enter_context(System(options))
-            started = True
-            bar = stack.enter_context(Progress(console=out, transient=as_json))
-            job = bar.add_task(f"{task}/{condition} {method}", total=episodes)
-            for i in range(episodes):
-                rec = system.episode(task, condition, seed + i, method, config,
-                                     on_obs=lambda o: frames.append(overlay.frame(o)) if first() else None,
-                                     on_chunk=lambda c: overlay.update(c) if first() else None)
-                records.append(rec)
-                if sink is not None:
-                    write_line(sink, {**rec.to_json(), "variant": method})
-                if not as_json:
-                    flags = " ".join(f"{k}={'✓' if v else '✗'}" for k, v in rec.subgoals.items())
-                    fb = f" feedback={rec.feedback_requests} ood={rec.ood_chunks}/{rec.chunks}" if inter else ""
-                    out.print(f"seed {rec.seed}: {flags} success={rec.success} steps={rec.steps}{fb}")
-                bar.advance(job)
-        except Exception as exc:  # whatever fails, the finished episodes are kept and reported below
-            error = _stopped_by(exc, records, episodes, seed, started)
-            if not isinstance(exc, LaunchError | TransportError | ServiceError):
-                out.print(traceback.format_exc(), markup=False)
-        except KeyboardInterrupt as exc:
-            error, interrupted = _stopped_by(exc, records, episodes, seed, started), True
-        if started and system.pool is not None:
-            pool_accounting = system.pool.accounting()
-    if video is not None and frames:
-        write_gif(frames, video)
-        out.print(f"video: {video}")
-    if as_json:
-        doc = _rollout_document(task, condition, method, config, records, episodes, error, pool_accounting)
-        sys.stdout.write(json.dumps(doc) + "\n")
-        sys.stdout.flush()
-    else:
-        s = summarise(records)
-        rates = "  ".join(f"{k}: {v:.0%}" for k, v in s.subgoal_rates.items())
-        out.print(f"[bold]{task}/{condition} {method}[/]: success {s.success_rate:.0%} over {s.episodes}  ({rates})")
-    errored = [r for r in records if r.reason.startswith("error")]
-    kept = f"{len(records)} finished episode(s) kept" + (f" in {out_file}" if out_file is not None else "")
-    if errored:
-        out.print("[red]error:[/] ", end="")
-        out.print(f"{len(errored)} of {len(records)} finished episodes ended on a service error, first seed "
-                  f"{errored[0].seed}: {errored[0].reason}", markup=False, soft_wrap=True)
-    if error is not None:
-        out.print("[red]error:[/] ", end="")
-        out.print(f"{error}; {kept}", markup=False, soft_wrap=True)
-        raise typer.Exit(130 if interrupted else 1)
-    if errored:
-        raise typer.Exit(1)
+    interrupted: bool = False
+    pool: dict | None = None
+
+    def _watching(self) -> bool:  # the video shows the first rollout
+        return self.overlay is not None and not self.records
+
+    def run(self, options: SystemOptions, out_file: Path | None, quiet: bool) -> None:
+        """Every episode, each streamed to ``out_file`` as it finishes; whatever fails, the
+        finished ones are kept and the reason is noted."""
+        from rich.progress import Progress
+
+        from aba.records import repair_records, write_line
+
+        if out_file is not None:
+            out_file.parent.mkdir(parents=True, exist_ok=True)
+            repair_records(out_file)  # a line torn by an earlier crash: new lines start on a fresh one
+        started = False
+        with contextlib.ExitStack() as stack:
+            sink = stack.enter_context(out_file.open("a")) if out_file is not None else None
+            try:
+                system = stack.enter_context(System(options))
+                started = True
+                bar = stack.enter_context(Progress(console=self.out, transient=quiet))
+                job = bar.add_task(f"{self.task}/{self.condition} {self.method}", total=self.episodes)
+                for i in range(self.episodes):
+                    rec = system.episode(self.task, self.condition, self.seed + i, self.method, self.config,
+                                         on_obs=lambda o: self.frames.append(self.overlay.frame(o))
+                                         if self._watching() else None,
+                                         on_chunk=lambda c: self.overlay.update(c) if self._watching() else None)
+                    self.records.append(rec)
+                    if sink is not None:
+                        write_line(sink, {**rec.to_json(), "variant": self.method})
+                    if not quiet:
+                        self._print(rec)
+                    bar.advance(job)
+            except Exception as exc:  # whatever fails, the finished episodes are kept and reported
+                self.error = _stopped_by(exc, self.records, self.episodes, self.seed, started)
+                if not isinstance(exc, LaunchError | TransportError | ServiceError):
+                    self.out.print(traceback.format_exc(), markup=False)
+            except KeyboardInterrupt as exc:
+                self.error, self.interrupted = _stopped_by(exc, self.records, self.episodes, self.seed, started), True
+            if started and system.pool is not None:
+                self.pool = system.pool.accounting()
+
+    def _print(self, rec: EpisodeRecord) -> None:
+        flags = " ".join(f"{k}={'✓' if v else '✗'}" for k, v in rec.subgoals.items())
+        fb = (f" feedback={rec.feedback_requests} ood={rec.ood_chunks}/{rec.chunks}"
+              if methods.get(self.method).intervenes else "")
+        self.out.print(f"seed {rec.seed}: {flags} success={rec.success} steps={rec.steps}{fb}")
+
+    def finish(self, out_file: Path | None, video: Path | None, as_json: bool) -> None:
+        """The video, the JSON document or the summary line, and the exit code (1: stopped early
+        or an episode ended on a service error; 130: interrupted)."""
+        from aba_runtime.images import write_gif
+
+        out = self.out
+        if video is not None and self.frames:
+            write_gif(self.frames, video)
+            out.print(f"video: {video}")
+        if as_json:
+            doc = _rollout_document(self.task, self.condition, self.method, self.config, self.records,
+                                    self.episodes, self.error, self.pool)
+            sys.stdout.write(json.dumps(doc) + "\n")
+            sys.stdout.flush()
+        else:
+            s = summarise(self.records)
+            rates = "  ".join(f"{k}: {v:.0%}" for k, v in s.subgoal_rates.items())
+            out.print(f"[bold]{self.task}/{self.condition} {self.method}[/]: success {s.success_rate:.0%} over "
+                      f"{s.episodes}  ({rates})")
+        errored = [r for r in self.records if r.reason.startswith("error")]
+        kept = f"{len(self.records)} finished episode(s) kept" + (f" in {out_file}" if out_file is not None else "")
+        if errored:
+            out.print("[red]error:[/] ", end="")
+            out.print(f"{len(errored)} of {len(self.records)} finished episodes ended on a service error, first "
+                      f"seed {errored[0].seed}: {errored[0].reason}", markup=False, soft_wrap=True)
+        if self.error is not None:
+            out.print("[red]error:[/] ", end="")
+            out.print(f"{self.error}; {kept}", markup=False, soft_wrap=True)
+            raise typer.Exit(130 if self.interrupted else 1)
+        if errored:
+            raise typer.Exit(1)
 
 
 def demo(

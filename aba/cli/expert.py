@@ -30,7 +30,7 @@ def expert(
     if templates:
         typer.echo(TEMPLATES_HELP)
         return
-    from aba_runtime.service import StopSignals
+    from aba_runtime.signals import StopSignals
     from aba_runtime.transport import TransportError, client_config
     from services.expert.memory import MemoryFileError
     from services.expert.service import ExpertService, make_gateway
@@ -42,7 +42,7 @@ def expert(
         console.print(f"[red]error:[/] {exc}")
         raise typer.Exit(2) from None
     svc = ExpertService(client_config(connect), namespace, "expert-human", gateway=gateway, web=server)
-    signals = StopSignals()  # before the service is seen alive (see aba_runtime.service.run_service)
+    signals = StopSignals()  # before the service is seen alive (see aba_runtime.process.run_service)
     try:
         svc.start()
     except (TransportError, ValueError) as exc:

@@ -10,8 +10,9 @@ from rich.console import Console
 from rich.table import Table
 
 from aba.cli.options import with_settings
-from aba_runtime.launcher import Launcher, LaunchError, RestartPolicy, default_specs
-from aba_runtime.service import StopSignals
+from aba_runtime.launcher import Launcher, LaunchError
+from aba_runtime.signals import StopSignals
+from aba_runtime.supervision import RestartPolicy, default_specs
 from aba_runtime.transport import DEFAULT_PORT, TransportError
 
 console = Console(highlight=False)
@@ -38,6 +39,24 @@ def _status_table(launcher: Launcher) -> Table:
 def _supervision_event(message: str) -> None:
     console.print(f"[bold yellow]{'launcher':>10}[/] | ", end="")
     console.print(message, markup=False, soft_wrap=True)  # one line per event, whatever the width
+
+
+def _web_console(expert_http: str) -> tuple[dict[str, str], dict[str, list[str]], str]:
+    """For ``--expert web``: the gateway's environment (its console token, kept over restarts and
+    never on a command line), its extra arguments, and the console's URL to print."""
+    import secrets
+
+    from services.expert.web.app import TOKEN_ENV, parse_http
+
+    try:
+        host, http_port = parse_http(expert_http)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--expert-http") from None
+    token = secrets.token_urlsafe(24)
+    shown = f"[{host}]" if ":" in host else host
+    url = (f"http://{shown}:{http_port}/?token={token}" if http_port else
+           "see the expert's log line 'expert console: …' (--expert-http port 0)")
+    return {TOKEN_ENV: token}, {"expert": ["--expert", "web", "--http", expert_http]}, url
 
 
 @with_settings(RestartPolicy, param="restart")
@@ -69,24 +88,8 @@ def up(
 
     if expert not in ("oracle", "web", "none"):
         raise typer.BadParameter("choose oracle, web or none", param_hint="--expert")
-    signals = StopSignals()  # Ctrl-C / SIGTERM: a flag only (see aba_runtime.service.StopSignals)
-    env, console_url = {}, ""
-    extra: dict[str, list[str]] = {}
-    if expert == "web":
-        import secrets
-
-        from services.expert.web.app import TOKEN_ENV, parse_http
-
-        try:
-            host, http_port = parse_http(expert_http)
-        except ValueError as exc:
-            raise typer.BadParameter(str(exc), param_hint="--expert-http") from None
-        token = secrets.token_urlsafe(24)  # in the gateway's environment, not its command line; kept over restarts
-        env[TOKEN_ENV] = token
-        extra["expert"] = ["--expert", "web", "--http", expert_http]
-        shown = f"[{host}]" if ":" in host else host
-        console_url = (f"http://{shown}:{http_port}/?token={token}" if http_port else
-                       "see the expert's log line 'expert console: …' (--expert-http port 0)")
+    signals = StopSignals()  # Ctrl-C / SIGTERM: a flag only (see aba_runtime.signals.StopSignals)
+    env, extra, console_url = _web_console(expert_http) if expert == "web" else ({}, {}, "")
     specs = [s for s in default_specs(matchers, extra) if not (expert == "none" and s.service == "expert")]
     if credentials is not None and router is None:
         raise typer.BadParameter("--credentials is for an external router: add --router", param_hint="--credentials")

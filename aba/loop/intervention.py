@@ -22,7 +22,8 @@ import numpy as np
 from aba.loop.episode import AbaConfig, EpisodeRecord
 from aba_domain.methods import Method
 from aba_proto import FeedbackRequest, MatchReply, MatchRequest, Observation
-from aba_runtime.clients import ExpertClient, MatcherPool, ServiceError
+from aba_runtime.clients import ExpertClient, ServiceError
+from aba_runtime.pool import MatcherPool
 
 log = logging.getLogger(__name__)
 IdFrameFn = Callable[[int, int], np.ndarray]  # (trajectory id, step) → (H, W, 3) uint8 ID frame

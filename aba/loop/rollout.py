@@ -8,25 +8,20 @@ controller is light: no model, no physics and no matching run in it.
 ``method`` (a name of :mod:`aba_domain.methods`) selects the loop (the paper's Sec. 4 and its baselines):
 
 * ``vanilla`` — the policy with no intervention (the detector's verdicts are still recorded).
-* ``aba`` (``aba-cv``: the OOD side segmented from RGB alone) — per chunk: z = E(o) (policy ``encode``), OOD verdict (detector). Nominal: act on z.
-  OOD: match with the description l in force (matcher pool); when there is no l yet, or while the
-  mode entropy of the retrieved set is above ``entropy_threshold``, ask the expert for a (refined)
-  l and match again (at most ``max_refinements`` times per step; an answer that does not parse is
-  sent back with the error, at most ``max_reasks`` times); then act on ẑ, the mean embedding
-  history of the top-M retrieved ID observations (``act_from_embeddings``). l persists across
-  steps and may be refined later in the episode. A chunk acted on ẑ executes
-  ``execute_intervened`` actions (default 4 of the policy's Ta = 8) before the next detect/match:
-  ẑ stands in for an observation the policy never saw, so the plan is re-grounded twice as often
-  (on object-in-cup tuning seeds this turned most ABA grasp misses into grasps; Vanilla, which
-  never acts on ẑ, executes Ta as trained — it was worse with 4; records: ``docs/results/tuning/``).
+* ``aba`` (``aba-cv``: the OOD side segmented from RGB alone) — per chunk: z = E(o) (policy
+  ``encode``) and the OOD verdict (detector). Nominal: act on z. OOD: retrieve with the
+  description l in force (:class:`~aba.loop.intervention.Intervention`: the matcher pool, and the
+  expert when there is no l yet or the retrieved set's modes disagree), then act on ẑ, the mean
+  embedding history of the top-M retrieved ID observations (``act_from_embeddings``). A chunk
+  acted on ẑ executes ``execute_intervened`` actions before the next verdict: ẑ stands in for an
+  observation the policy never saw, so its plan is re-grounded sooner (the settings:
+  :class:`~aba.loop.episode.AbaConfig`).
 * ``policy-embed`` / ``dino-embed`` — the same intervention on OOD steps, with retrieval by cosine
-  similarity of the policy embedding / of frozen foundation-model features, and no expert.
+  similarity of the policy embedding / of frozen image features, and no expert.
 
 ẑ is the mean of the retrieved E(o) *whole*, as in the paper: the policy's embedding is [camera
 features…, normalised proprioception (10)], and the retrieved rows' proprioception comes along
-with their images. ``AbaConfig.current_proprio=True`` splices in the robot's current
-proprioception instead; on hard object-in-cup placements that made grasps miss (the averaged
-images and the current pose disagree), so it is off by default (README, "The ABA loop").
+with their images (``AbaConfig.current_proprio`` splices in the robot's own instead).
 
 Recovery: the queries that are safe to repeat (encode, act, act_from_embeddings, score, match,
 the expert's question, the sim's reset) are retried on a restarted or another instance within
@@ -60,12 +55,12 @@ from aba_proto.spaces import embedding_to_act
 from aba_runtime.clients import (
     DetectorClient,
     ExpertClient,
-    MatcherPool,
     PolicyClient,
     ServiceError,
     SimClient,
     SimLost,
 )
+from aba_runtime.pool import MatcherPool
 from aba_runtime.retry import Retrier, RetryPolicy
 from aba_runtime.transport import LINK_LOST, link_lost
 

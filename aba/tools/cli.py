@@ -56,7 +56,7 @@ def monitor(
 ) -> None:
     """A live dashboard of a running system: services, per-key traffic, the episode in progress. Read-only."""
     from aba.tools.monitor import Monitor, render
-    from aba_runtime.service import StopSignals
+    from aba_runtime.signals import StopSignals
 
     keys = _keys(namespace)
     if as_json and not once:
@@ -138,9 +138,10 @@ def record(
     """Record every message under the namespace into an MCAP file (raw + Foxglove channels); Ctrl-C ends it cleanly."""
     import zenoh
 
-    from aba.tools.recorder import Recorder, RecordWriteError
+    from aba.tools.recorder import Recorder
+    from aba.tools.recording_writer import RecordWriteError
     from aba_runtime import __version__
-    from aba_runtime.service import StopSignals
+    from aba_runtime.signals import StopSignals
 
     keys = _keys(namespace)
     pattern = keys_pattern or f"{keys.root}/**"
@@ -189,9 +190,10 @@ def replay(
     as_json: bool = typer.Option(False, "--json", help="print one JSON document"),
 ) -> None:
     """Republish a recording's raw channels with their original timing (or --rate X faster); --inspect lists it."""
-    from aba.tools.recording import RecordingError, load_recording
+    from aba.tools.recording import RecordingError
+    from aba.tools.recording_reader import load_recording
     from aba.tools.replay import replay as run_replay
-    from aba_runtime.service import StopSignals
+    from aba_runtime.signals import StopSignals
 
     if namespace is not None:
         _keys(namespace)

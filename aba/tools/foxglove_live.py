@@ -5,8 +5,8 @@ A :class:`FoxgloveBridge` runs a ``foxglove-sdk`` WebSocket server (its own
 ``aba record`` writes into its files — the cameras and the segmentation as
 ``foxglove.CompressedImage`` (PNG), the proprioception, action chunks, OOD verdicts and episode
 summaries as plottable JSON, the expert's questions and answers as ``foxglove.Log`` — made by the
-same :class:`aba.tools.recording.FoxgloveDecoder`, with the same JSON schemas
-(:data:`aba.tools.recording.SCHEMAS`). Foxglove Studio (or the app) opens it with *Open
+same :class:`aba.tools.foxglove_schemas.FoxgloveDecoder`, with the same JSON schemas
+(:data:`aba.tools.foxglove_schemas.SCHEMAS`). Foxglove Studio (or the app) opens it with *Open
 connection → Foxglove WebSocket → ws://127.0.0.1:8765*.
 
 It takes no Zenoh declaration of its own: the monitor's one subscriber hands it every sample
@@ -27,7 +27,8 @@ import threading
 import time
 from typing import Any
 
-from aba.tools.recording import DECODED, KIND, SCHEMAS, FoxgloveDecoder
+from aba.tools.foxglove_schemas import SCHEMAS, FoxgloveDecoder
+from aba.tools.recording import DECODED, KIND
 
 DEFAULT_PORT = 8765
 

@@ -10,7 +10,7 @@ the replay exits, do not refer to the exited process's shared memory (which a su
 longer map). Replay into a namespace where no controller drives the
 same sim: the recorded ``sim/action`` chunks would drive it.
 
-The file is validated first (:func:`aba.tools.recording.load_recording`), so a corrupt, truncated
+The file is validated first (:func:`aba.tools.recording_reader.load_recording`), so a corrupt, truncated
 or foreign file is refused before anything is published.
 """
 
@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from aba.tools.recording import Recording, iter_raw, load_recording
+from aba.tools.recording_reader import Recording, iter_raw, load_recording
 from aba_proto.keys import PREFIX, check_chunk
 
 

@@ -1,5 +1,5 @@
 """``aba bench footprint``: the memory one system takes, per process, and what one more matcher
-worker adds (issue 18's footprint targets).
+worker adds (the footprint targets).
 
 It starts a system under the launcher on 127.0.0.1 (its own port and namespace) with
 ``--matchers`` workers, runs ``--episodes`` ABA episodes of an OOD condition so that every
@@ -28,7 +28,7 @@ from typing import Any
 
 import typer
 
-#: issue 18's targets (MiB)
+#: the footprint targets (MiB)
 SYSTEM_TARGET_MB = 2.5 * 1024
 EXTRA_WORKER_TARGET_MB = 400.0
 
@@ -54,8 +54,9 @@ def run(checkpoints: Path, task: str, condition: str, matchers: int, episodes: i
     from aba.system import command_line
     from aba_domain.seeds import split_of
     from aba_lab.report.provenance import git_output
-    from aba_runtime.clients import MatcherPool
-    from aba_runtime.launcher import Launcher, default_specs
+    from aba_runtime.launcher import Launcher
+    from aba_runtime.pool import MatcherPool
+    from aba_runtime.supervision import default_specs
     from aba_runtime.transport import client_config, free_port, open_session
 
     extra = {"policy": ["--checkpoints", str(checkpoints)], "detector": ["--checkpoints", str(checkpoints)],

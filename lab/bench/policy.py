@@ -27,6 +27,70 @@ def _percentiles(seconds: list[float]) -> dict[str, float]:
     }
 
 
+def _load_policies(ckpt: str | Path | None, config: PolicyConfig | None,
+                   backends: tuple[str, ...]) -> dict[str, DiffusionPolicy]:
+    """One policy per backend: the checkpoint's (or random weights, seed 0), accelerated for
+    ``onnx``/``openvino``."""
+    policies: dict[str, DiffusionPolicy] = {}
+    for backend in backends:
+        if ckpt is not None:
+            policy, info = load_policy(ckpt)
+            sha = info.model_sha256
+        else:
+            torch.manual_seed(0)
+            policy, sha = DiffusionPolicy(config or PolicyConfig()).eval(), "random-weights-seed0"
+        if backend in RUNTIME_OF_BACKEND:
+            accelerate(policy, sha, threads=torch.get_num_threads(), runtime=RUNTIME_OF_BACKEND[backend])
+        elif backend != "torch":
+            raise ValueError(f"unknown backend {backend!r}: torch, onnx or openvino")
+        policies[backend] = policy
+    return policies
+
+
+def _inputs(c: PolicyConfig, batch_size: int) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """Random camera images and proprioception (generator seed 0), the same for every backend."""
+    g = torch.Generator().manual_seed(0)
+    h, w = c.image_size
+    images = {
+        cam: torch.randint(0, 256, (batch_size, c.obs_horizon, h, w, 3), generator=g, dtype=torch.uint8)
+        for cam in c.cameras
+    }
+    proprio = torch.rand(batch_size, c.obs_horizon, c.proprio_dim, generator=g)
+    return images, proprio
+
+
+_Times = dict[str, tuple[list[float], list[float], list[float]]]
+
+
+def _time_blocks(policies: dict[str, DiffusionPolicy], images: dict[str, torch.Tensor], proprio: torch.Tensor,
+                 warmup: int, iters: int, block: int) -> tuple[_Times, dict[str, dict[int, torch.Tensor]]]:
+    """(total, encode, denoise) seconds per backend of each timed chunk, and each chunk's actions
+    per backend (by iteration, its noise seed)."""
+    times: _Times = {b: ([], [], []) for b in policies}
+    actions_of: dict[str, dict[int, torch.Tensor]] = {b: {} for b in policies}  # per iteration (its seed)
+    names = list(policies)
+    # blocks of ``block`` consecutive chunks per backend, the backends' order rotating block by block:
+    # drift in the machine's load falls on all alike, and each backend runs back to back as in the
+    # service (alternating every chunk would time each from caches the other backend just filled)
+    for b0 in range(0, warmup + iters, block):
+        k = b0 // block
+        for backend in names[k % len(names):] + names[: k % len(names)]:
+            policy = policies[backend]
+            for i in range(b0, min(b0 + block, warmup + iters)):
+                t0 = time.perf_counter()
+                z = policy.encode_history(images, proprio)
+                t1 = time.perf_counter()
+                actions = policy.act_from_embeddings(z, generator=torch.Generator().manual_seed(i))
+                t2 = time.perf_counter()
+                actions_of[backend][i] = actions
+                if i >= warmup:
+                    total, enc, den = times[backend]
+                    total.append(t2 - t0)
+                    enc.append(t1 - t0)
+                    den.append(t2 - t1)
+    return times, actions_of
+
+
 @torch.no_grad()
 def run_benchmark(
     ckpt: str | Path | None = None,
@@ -55,49 +119,11 @@ def run_benchmark(
     from services.policy.train import cpu_count
 
     torch.set_num_threads(num_threads or cpu_count())
-    policies: dict[str, DiffusionPolicy] = {}
-    for backend in backends:
-        if ckpt is not None:
-            policy, info = load_policy(ckpt)
-            sha = info.model_sha256
-        else:
-            torch.manual_seed(0)
-            policy, sha = DiffusionPolicy(config or PolicyConfig()).eval(), "random-weights-seed0"
-        if backend in RUNTIME_OF_BACKEND:
-            accelerate(policy, sha, threads=torch.get_num_threads(), runtime=RUNTIME_OF_BACKEND[backend])
-        elif backend != "torch":
-            raise ValueError(f"unknown backend {backend!r}: torch, onnx or openvino")
-        policies[backend] = policy
+    policies = _load_policies(ckpt, config, backends)
     c = next(iter(policies.values())).config
-    g = torch.Generator().manual_seed(0)
-    h, w = c.image_size
-    images = {
-        cam: torch.randint(0, 256, (batch_size, c.obs_horizon, h, w, 3), generator=g, dtype=torch.uint8)
-        for cam in c.cameras
-    }
-    proprio = torch.rand(batch_size, c.obs_horizon, c.proprio_dim, generator=g)
-    times: dict[str, tuple[list[float], list[float], list[float]]] = {b: ([], [], []) for b in policies}
-    actions_of: dict[str, dict[int, torch.Tensor]] = {b: {} for b in policies}  # per iteration (its seed)
+    images, proprio = _inputs(c, batch_size)
+    times, actions_of = _time_blocks(policies, images, proprio, warmup, iters, block)
     names = list(policies)
-    # blocks of ``block`` consecutive chunks per backend, the backends' order rotating block by block:
-    # drift in the machine's load falls on all alike, and each backend runs back to back as in the
-    # service (alternating every chunk would time each from caches the other backend just filled)
-    for b0 in range(0, warmup + iters, block):
-        k = b0 // block
-        for backend in names[k % len(names):] + names[: k % len(names)]:
-            policy = policies[backend]
-            for i in range(b0, min(b0 + block, warmup + iters)):
-                t0 = time.perf_counter()
-                z = policy.encode_history(images, proprio)
-                t1 = time.perf_counter()
-                actions = policy.act_from_embeddings(z, generator=torch.Generator().manual_seed(i))
-                t2 = time.perf_counter()
-                actions_of[backend][i] = actions
-                if i >= warmup:
-                    total, enc, den = times[backend]
-                    total.append(t2 - t0)
-                    enc.append(t1 - t0)
-                    den.append(t2 - t1)
     # the same inputs and seed through each backend: their actions against the first's
     max_diff = max((float((a - actions_of[names[0]][i]).abs().max()) for b in names[1:] for i, a in actions_of[b].items()),
                    default=0.0)

@@ -108,8 +108,9 @@ def _episode(session: Any, launcher: Any, pool: Any, task: str, condition: str, 
 def run(checkpoints: Path, task: str, condition: str, method: str, pairs: int, seed: int, out_dir: Path) -> dict[str, Any]:
     """Run the benchmark (see the module docstring); the JSON document."""
     from aba.loop.rollout import run_episode
-    from aba_runtime.clients import MatcherPool
-    from aba_runtime.launcher import Launcher, default_specs
+    from aba_runtime.launcher import Launcher
+    from aba_runtime.pool import MatcherPool
+    from aba_runtime.supervision import default_specs
     from aba_runtime.transport import client_config, free_port, open_session
 
     extra = {"policy": ["--checkpoints", str(checkpoints)], "detector": ["--checkpoints", str(checkpoints)],

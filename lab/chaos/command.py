@@ -22,8 +22,9 @@ from aba.cli.options import with_settings
 from aba.system import command_line
 from aba_domain.seeds import VALIDATION, split_of
 from aba_lab.report.provenance import provenance
-from aba_runtime.launcher import Launcher, LaunchError, RestartPolicy, default_specs
+from aba_runtime.launcher import Launcher, LaunchError
 from aba_runtime.retry import RetryPolicy
+from aba_runtime.supervision import RestartPolicy, default_specs
 from aba_runtime.transport import client_config, free_port, open_session
 
 console = Console(highlight=False, stderr=True)
@@ -131,7 +132,8 @@ def chaos(
 
 
 def _fuzz_phase(launcher: Launcher, per_key: int, seed: int) -> dict:
-    from aba_lab.chaos.fuzz import fuzz, fuzz_targets
+    from aba_lab.chaos.fuzz import fuzz
+    from aba_lab.chaos.fuzz_keys import fuzz_targets
 
     console.print(f"[bold]fuzz[/]: {per_key:,} malformed messages per key")
     instances = [(s.service, s.instance_id) for s in launcher.specs]

@@ -28,8 +28,8 @@ from aba.loop.episode import EpisodeRecord
 from aba.loop.rollout import run_episode
 from aba_lab.chaos.audit import StepAudit
 from aba_proto import Observation
-from aba_runtime.clients import MatcherPool
 from aba_runtime.launcher import Launcher
+from aba_runtime.pool import MatcherPool
 from aba_runtime.retry import RetryPolicy
 from aba_runtime.transport import client_config, open_session
 

@@ -25,7 +25,8 @@ from aba.loop.episode import AbaConfig
 from aba.loop.rollout import open_chunks, run_episode
 from aba_domain import methods
 from aba_proto import Keys, Observation
-from aba_runtime.clients import MatcherPool, ServiceError
+from aba_runtime.clients import ServiceError
+from aba_runtime.pool import MatcherPool
 from aba_runtime.retry import Retrier, RetryPolicy
 from aba_runtime.transport import client_config, open_session
 

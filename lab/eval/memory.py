@@ -39,7 +39,7 @@ from aba_lab.eval.protocol import read_invocations
 ARMS = ("memory", "no-memory")
 MEMORY_FILE = "memory.sqlite"
 SUMMARY_FILE = "SUMMARY.md"
-#: the targets (issue 16): requests per episode after the first, with memory
+#: the targets: requests per episode after the first, with memory
 REQUESTS_AFTER_FIRST_MAX = 0.5
 PROPOSAL_OBJECTS_MIN = 5  # of the 6 OOD objects, the proposal names the oracle's ID object
 

@@ -22,7 +22,7 @@ infrastructure failed, the policy was not judged) is not a record: it goes to
 when the evaluation is rerun; the run says how many there were and exits non-zero.
 
 Recordings (``--record failures|all``): each worker records its rollout's namespace while the
-rollout runs (:class:`aba.tools.recorder.EpisodeRecording`) into
+rollout runs (:class:`aba.tools.episode_recording.EpisodeRecording`) into
 ``<out>/recordings/<task>-<condition>-<method>-<seed>.mcap``, named in the record's ``recording``.
 """
 
@@ -140,7 +140,7 @@ def _worker(index: int, jobs: mp.Queue, results: mp.Queue, opts: dict[str, Any])
 
     from aba.loop.episode import AbaConfig
     from aba.system import System, SystemOptions
-    from aba.tools.recorder import EpisodeRecording
+    from aba.tools.episode_recording import EpisodeRecording
 
     logging.basicConfig(level=logging.WARNING)
     options = SystemOptions(checkpoints=Path(opts["checkpoints"]), catalog=[Path(p) for p in opts["catalog"]],

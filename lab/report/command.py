@@ -100,3 +100,18 @@ def memory(
     except RuntimeError as exc:
         raise typer.BadParameter(str(exc), param_hint="--out") from None
     console.print(f"summary: {path}")
+
+
+@report_app.command()
+def readme(
+    path: Path = typer.Option(Path("README.md"), help="the README whose generated blocks to rewrite"),
+) -> None:
+    """README.md's generated blocks: the headline results (from RESULTS.md) and the layout's sizes."""
+    from aba_lab.report.readme import render
+
+    try:
+        text = render(path.read_text(), path.resolve().parent)
+    except (OSError, ValueError, IndexError) as exc:
+        raise typer.BadParameter(str(exc), param_hint="--path") from None
+    path.write_text(text)
+    console.print(f"wrote the generated blocks of {path}")

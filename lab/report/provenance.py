@@ -25,7 +25,7 @@ def provenance() -> dict[str, str]:
     """Git commit and tree state of this code, the machine and the date (UTC, to the minute)."""
     from importlib import metadata
 
-    root = Path(__file__).resolve().parents[2]  # the ``aba`` package
+    root = Path(__file__).resolve().parents[2]  # the repository
     commit = git_output(["rev-parse", "--short", "HEAD"], root)
     status = git_output(["status", "--porcelain", "--untracked-files=no"], root)
     if commit is None:

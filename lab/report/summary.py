@@ -7,7 +7,7 @@ candidates, confirmations, ablations) are read and filed under ``docs/results/``
 
 One row per (folder, policy, task, condition, method): the split and seed range the rollouts
 used, the policy (weights' sha256 prefix @ training step), successes / rollouts and the Wilson
-95 % interval. The ``selection.jsonl`` of an ``aba train --select-every`` run is read too.
+95 % interval. The ``selection.jsonl`` of an ``aba lab select`` run is read too.
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ def record_rows(folder: Path) -> list[list[str]]:
 
 
 def selection_rows(folder: Path) -> list[list[str]]:
-    """One row per judged checkpoint of an ``aba train --select-every`` run in ``folder``."""
+    """One row per judged checkpoint of an ``aba lab select`` run in ``folder``."""
     rows = []
     for e in read_selection(folder):
         s = ", ".join(f"{c} {fmt_rate(k, int(e['episodes']), True)}" for c, k in e["successes"].items())
@@ -59,7 +59,7 @@ def summarize(folders: Sequence[Path]) -> str:
     out = []
     sel = [row for f in folders for row in selection_rows(Path(f))]
     if sel:
-        out += ["Checkpoint candidates judged by Vanilla rollouts (`aba train --select-every`):\n",
+        out += ["Checkpoint candidates judged by Vanilla rollouts (`aba lab select`):\n",
                 md_table(["run", "split", "seeds", "policy", "success per ID condition", "total"], sel,
                          align="lllllr"), ""]
     rec = [row for f in folders for row in record_rows(Path(f))]

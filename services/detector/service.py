@@ -12,7 +12,8 @@ import argparse
 from pathlib import Path
 
 from aba_proto.keys import SPEC
-from aba_runtime.service import Service, single_threaded_numerics
+from aba_runtime.process import single_threaded_numerics
+from aba_runtime.service import Service
 from aba_runtime.transport import TransportConfig
 
 from .scoring import Scoring

@@ -6,7 +6,7 @@
 import sys
 from collections.abc import Sequence
 
-from aba_runtime.service import service_main
+from aba_runtime.process import service_main
 
 from .service import ExpertService, add_args, build
 

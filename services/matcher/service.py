@@ -1,7 +1,7 @@
 """The matcher worker's Zenoh adapter: one worker of the matcher pool.
 
 Each worker answers ``aba/<ns>/matcher/<id>/match`` (MatchRequest → MatchReply) on its own key and
-holds the liveliness token ``aba/<ns>/alive/matcher/<id>``; callers (``aba_runtime.clients.MatcherPool``)
+holds the liveliness token ``aba/<ns>/alive/matcher/<id>``; callers (``aba_runtime.pool.MatcherPool``)
 spread requests over the live workers and retry on another when one dies. A worker serves one
 request at a time (``workers=1``): the matching is CPU-bound, so parallelism comes from more
 worker processes (``aba up --matchers N``), not threads.
@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from aba_proto.keys import SPEC
-from aba_runtime.service import Service, single_threaded_numerics
+from aba_runtime.process import single_threaded_numerics
+from aba_runtime.service import Service
 from aba_runtime.settings import add_arguments, from_arguments
 from aba_runtime.transport import TransportConfig
 
@@ -43,7 +44,7 @@ class MatcherService(Service):
         self.preload = preload
 
     def setup(self) -> None:
-        # torch is not imported here: it costs ~0.5 GB per worker and only DINOEmbed needs it
+        # torch is not imported here: it is large and only DINOEmbed needs it
         # (TaskSide.features loads it on the first dino-embed request, with one thread)
         single_threaded_numerics()
         self.retrieval.preload(self.preload)

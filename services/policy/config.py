@@ -76,8 +76,8 @@ class PolicyConfig:
     num_train_timesteps: int = 100
     beta_schedule: str = "squaredcos_cap_v2"
     prediction_type: str = "sample"
-    """What the U-Net predicts: "sample" (x0; learned conditioning ~5x faster than "epsilon" in our
-    checks), "epsilon" (diffusion_policy's default) or "v_prediction"."""
+    """What the U-Net predicts: "sample" (x0, which learns the conditioning sooner than "epsilon"),
+    "epsilon" (diffusion_policy's default) or "v_prediction"."""
     num_inference_steps: int = 8
     """DDIM steps at inference (timestep_spacing='trailing')."""
     clip_sample: bool = True

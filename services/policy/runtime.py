@@ -31,10 +31,9 @@ class PolicyRuntime:
     """The policies of every task, loaded lazily from ``<root>/<task>/`` (no transport here).
 
     ``inference``: ``openvino`` or ``onnx`` runs the U-Net and the encoders through OpenVINO or
-    ONNX Runtime (same actions within ``onnx_inference.ACTION_TOLERANCE``; on this CPU ONNX Runtime
-    is about twice as fast as torch, OpenVINO faster again); where the runtime is not installed, or
-    its check against torch fails, the policy takes the next backend of :data:`INFERENCE_BACKENDS`
-    and says so once."""
+    ONNX Runtime (same actions within ``onnx_inference.ACTION_TOLERANCE``; ``aba bench policy``
+    compares their speed); where the runtime is not installed, or its check against torch fails,
+    the policy takes the next backend of :data:`INFERENCE_BACKENDS` and says so once."""
 
     def __init__(self, root: Path, device: str = "cpu", inference: str = "openvino") -> None:
         if inference not in INFERENCE_BACKENDS:

@@ -1,6 +1,6 @@
 """Entry point: `python -m services.sim --help`."""
 
-from aba_runtime.service import service_main
+from aba_runtime.process import service_main
 
 from .service import SimService, add_args, build
 

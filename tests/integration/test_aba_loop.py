@@ -18,15 +18,15 @@ import pytest
 from aba.loop.rollout import AbaConfig, run_episode
 from aba.video import IdFrames
 from aba_proto import Keys, MatchRequest
-from aba_runtime.clients import MatcherPool, ServiceError
-from aba_runtime.launcher import Launcher, ProcessSpec, default_specs
+from aba_runtime.clients import ServiceError
+from aba_runtime.launcher import Launcher
+from aba_runtime.pool import MatcherPool
+from aba_runtime.supervision import ProcessSpec, default_specs
 from aba_runtime.transport import client_config, free_port, open_session
 
-from ..conftest import CPUS
+from ..conftest import CKPT, CPUS, shipped_args
 from ..support import wait_alive
 
-ROOT = Path(__file__).resolve().parents[2]
-CKPT = ROOT / "checkpoints"
 TASK, CONDITION, SEED = "sweep-trash", "doritos", 1000
 MATCHER_ARGS = ("--checkpoints", str(CKPT), "--preload", TASK)
 
@@ -36,9 +36,7 @@ def _launch(specs: list[ProcessSpec]) -> Launcher:
 
 
 def _specs(matchers: int = 1, expert: tuple[str, ...] | None = ()) -> list[ProcessSpec]:
-    extra = {"policy": ["--checkpoints", str(CKPT)], "detector": ["--checkpoints", str(CKPT)],
-             "matcher": list(MATCHER_ARGS), "expert": list(expert or ())}
-    specs = default_specs(matchers, extra)
+    specs = default_specs(matchers, shipped_args((TASK,), expert=list(expert or ())))
     return [s for s in specs if not (expert is None and s.service == "expert")]
 
 

@@ -9,20 +9,18 @@ import time
 import uuid
 from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
 import numpy as np
 
 from aba_proto import Keys, ServiceStatus
 from aba_runtime.clients import PolicyClient, ServiceError, query
-from aba_runtime.launcher import Launcher, ProcessSpec, RestartPolicy
+from aba_runtime.launcher import Launcher
 from aba_runtime.retry import Retrier, RetryPolicy
+from aba_runtime.supervision import ProcessSpec, RestartPolicy
 from aba_runtime.transport import client_config, free_port, open_session
 
-from ..conftest import CPUS
+from ..conftest import CKPT, CPUS
 
-ROOT = Path(__file__).resolve().parents[2]
-CKPT = ROOT / "checkpoints"
 TASK = "sweep-trash"
 BURST = 12
 SLOTS = 3  # --workers 1 --max-queued 2

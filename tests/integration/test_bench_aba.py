@@ -12,10 +12,8 @@ from typer.testing import CliRunner
 from aba.cli.main import app
 from aba_domain.embedding_bank import BANK_FILE, load_bank
 
+from ..conftest import CKPT
 from ..support import assert_positive_stats
-
-ROOT = Path(__file__).resolve().parents[2]
-CKPT = ROOT / "checkpoints"
 
 
 @pytest.mark.slow

@@ -5,11 +5,9 @@ targets. Real services and Zenoh on 127.0.0.1; the numbers are the benchmark's, 
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from aba_lab.bench.stack.command import run
 
-CKPT = Path(__file__).resolve().parents[2] / "checkpoints"
+from ..conftest import CKPT
 
 
 def test_the_twin_and_the_services_run_the_same_loop() -> None:

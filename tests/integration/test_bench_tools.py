@@ -8,7 +8,7 @@ from pathlib import Path
 
 from aba_lab.bench.tools import run
 
-ROOT = Path(__file__).resolve().parents[2]
+from ..conftest import ROOT
 
 
 def test_bench_record_measures_a_pair_with_and_without_the_recorder(tmp_path: Path) -> None:

@@ -11,7 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
+from ..conftest import ROOT
 
 
 def test_aba_chaos_measures_faults_fuzz_and_load(tmp_path: Path) -> None:

@@ -8,7 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
+from ..conftest import ROOT
 
 
 def test_demo_runs_vanilla_and_aba_and_writes_records_and_gifs(tmp_path: Path) -> None:

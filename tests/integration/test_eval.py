@@ -16,7 +16,8 @@ import pytest
 
 from aba.records import read_records
 
-ROOT = Path(__file__).resolve().parents[2]
+from ..conftest import ROOT
+
 ARGS = ["--tasks", "sweep-trash", "--conditions", "paper", "--conditions", "doritos", "--methods", "vanilla",
         "--methods", "aba", "--episodes", "1", "--workers", "1", "--split", "test"]
 KEYS = {f"sweep-trash/{c}/{m}/10000" for c in ("paper", "doritos") for m in ("vanilla", "aba")}
@@ -83,7 +84,7 @@ def test_eval_end_to_end_with_resume_after_interruption(tmp_path: Path) -> None:
 def test_eval_record_all_keeps_one_valid_recording_per_rollout(tmp_path: Path) -> None:
     from mcap.reader import NonSeekingReader, SeekingReader
 
-    from aba.tools.recording import iter_raw, load_recording
+    from aba.tools.recording_reader import iter_raw, load_recording
     from aba_proto import EpisodeSummary, decode
 
     out = tmp_path / "eval"

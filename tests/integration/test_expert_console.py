@@ -30,16 +30,14 @@ from aba.loop.rollout import run_episode
 from aba.video import IdFrames
 from aba_domain.catalog import default_catalog, labels_in_view
 from aba_proto import Keys
-from aba_runtime.clients import MatcherPool
-from aba_runtime.launcher import Launcher, default_specs
+from aba_runtime.launcher import Launcher
+from aba_runtime.pool import MatcherPool
 from aba_runtime.transport import client_config, free_port, open_session
 from services.expert.oracle import load_correspondences
 from services.expert.web.app import TOKEN_ENV
 
-from ..conftest import CPUS
+from ..conftest import CKPT, shipped_launcher
 
-ROOT = Path(__file__).resolve().parents[2]
-CKPT = ROOT / "checkpoints"
 TASK, CONDITION, SEED = "object-in-cup", "pencil", 5000
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
@@ -113,14 +111,11 @@ def _no_token(port: int) -> tuple[int, int]:
 def test_a_person_answers_in_the_browser_and_the_episode_succeeds(tmp_path: Path) -> None:
     sync_api = pytest.importorskip("playwright.sync_api", reason="the Python driver is in the dev extras (playwright)")
     token, port = uuid.uuid4().hex, free_port()
-    extra = {"policy": ["--checkpoints", str(CKPT)], "detector": ["--checkpoints", str(CKPT)],
-             "matcher": ["--checkpoints", str(CKPT), "--preload", TASK],
-             "expert": ["--expert", "web", "--http", f"127.0.0.1:{port}", "--timeout", "60",
-                        "--memory", str(tmp_path / "memory.sqlite"), "--checkpoints", str(CKPT)]}
+    expert = ["--expert", "web", "--http", f"127.0.0.1:{port}", "--timeout", "60",
+              "--memory", str(tmp_path / "memory.sqlite"), "--checkpoints", str(CKPT)]
     say = load_correspondences().objects["pencil"].say
     url = f"http://127.0.0.1:{port}/?token={token}"
-    launcher = Launcher(namespace=f"t{uuid.uuid4().hex[:10]}", port=free_port(), specs=default_specs(1, extra),
-                        cpus=CPUS, env={TOKEN_ENV: token})
+    launcher = shipped_launcher(preload=(TASK,), more={"expert": expert}, env={TOKEN_ENV: token})
     with launcher, sync_api.sync_playwright() as pw:
         launcher.wait_ready(90)
         assert _no_token(port) == (401, 401)

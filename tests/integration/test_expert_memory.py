@@ -23,9 +23,8 @@ from services.expert.oracle import OracleExpert, load_correspondences
 from services.expert.proposals import Proposer
 from services.expert.service import ExpertService
 
+from ..conftest import CKPT
 from ..support import wait_alive
-
-CKPT = Path(__file__).resolve().parents[2] / "checkpoints"
 
 
 def _pencil_question(episode: str, reason: str = "no-description", description: str = "",

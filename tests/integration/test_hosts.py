@@ -32,11 +32,10 @@ from aba.credentials import write_credentials, write_tls
 from aba_runtime.transport import CREDENTIALS_ENV, TLS_CA_ENV
 from aba_runtime.zenohd import deploy_overrides, zenohd_argv
 
+from ..conftest import CKPT, ROOT
 from ..hosts import Hosts, unavailable
 from .test_zenohd import zenohd_binary
 
-ROOT = Path(__file__).resolve().parents[2]
-CKPT = ROOT / "checkpoints"
 TASK, CONDITION = "object-in-cup", "pencil"
 PORT = 7447  # each namespace has its own ports: nothing else listens there
 _why = unavailable() or (None if zenohd_binary() else "zenohd 1.10.2 is not built here (`.ci/run` builds it)")

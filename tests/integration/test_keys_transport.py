@@ -6,14 +6,12 @@ import os
 import socket
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
 from aba_runtime.transport import TransportError, hub_config, open_session
 
-ROOT = Path(__file__).resolve().parents[2]
-
+from ..conftest import ROOT
 
 _THREADS_OF_A_SESSION = """
 import os

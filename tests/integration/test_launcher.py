@@ -8,7 +8,6 @@ import subprocess
 import sys
 import time
 import uuid
-from pathlib import Path
 
 import msgpack
 import pytest
@@ -16,14 +15,14 @@ import zenoh
 
 from aba_proto import SERVICES, ActionChunk, ErrorReply, Keys, ServiceStatus, decode
 from aba_proto.messages import Embedding
-from aba_runtime.launcher import Launcher, LaunchError, default_specs
+from aba_runtime.launcher import Launcher, LaunchError
+from aba_runtime.supervision import default_specs
 from aba_runtime.transport import client_config, free_port, open_session
 
-from ..conftest import make_launcher
+from ..conftest import ROOT, make_launcher
 from ..support import process_gone, wait_alive
 
 ABA = [sys.executable, "-m", "aba"]
-ROOT = Path(__file__).resolve().parents[2]
 
 
 def _statuses(session: zenoh.Session, keys: Keys) -> list[ServiceStatus]:

@@ -10,9 +10,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from ..conftest import ROOT
 from ..support import process_gone, until
-
-ROOT = Path(__file__).resolve().parents[2]
 
 
 def _children(pid: int) -> list[int]:

@@ -11,22 +11,19 @@ import signal
 import subprocess
 import sys
 import threading
-import uuid
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from aba.records import read_records
 from aba_proto import Keys, Observation, decode
-from aba_runtime.launcher import Launcher, RestartPolicy, default_specs
-from aba_runtime.transport import client_config, free_port, open_session
+from aba_runtime.launcher import Launcher
+from aba_runtime.supervision import RestartPolicy
+from aba_runtime.transport import client_config, open_session
 
-from ..conftest import CPUS
+from ..conftest import ROOT
 from ..support import process_gone, until
 
-ROOT = Path(__file__).resolve().parents[2]
-CKPT = ROOT / "checkpoints"
 TASK, CONDITION = "sweep-trash", "paper"
 
 
@@ -34,22 +31,13 @@ def _lines(path: Path) -> list[dict]:
     return [json.loads(x) for x in path.read_text().splitlines()] if path.is_file() else []
 
 
-@pytest.fixture(scope="module")
-def system() -> Iterator[Launcher]:
-    """The services with the shipped checkpoints, supervised (a killed sim comes back)."""
-    extra = {"policy": ["--checkpoints", str(CKPT)], "detector": ["--checkpoints", str(CKPT)],
-             "matcher": ["--checkpoints", str(CKPT), "--no-preload"]}
-    launcher = Launcher(namespace=f"t{uuid.uuid4().hex[:10]}", port=free_port(), specs=default_specs(1, extra),
-                        cpus=CPUS, restart=RestartPolicy())
-    with launcher:
-        launcher.wait_ready(120)
-        yield launcher
+SHIPPED = {"preload": None, "restart": RestartPolicy()}  # a killed sim comes back
 
 
-def _rollout(system: Launcher, out: Path, seed: int, episodes: int) -> subprocess.Popen[str]:
+def _rollout(shipped_system: Launcher, out: Path, seed: int, episodes: int) -> subprocess.Popen[str]:
     return subprocess.Popen([sys.executable, "-m", "aba", "rollout", "--task", TASK, "--condition", CONDITION,
                              "--episodes", str(episodes), "--seed", str(seed), "--json", "--out", str(out),
-                             "--connect", system.endpoint, "--namespace", system.namespace],
+                             "--connect", shipped_system.endpoint, "--namespace", shipped_system.namespace],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, start_new_session=True)
 
 
@@ -67,10 +55,10 @@ def _same_episodes(doc: dict, lines: list[dict]) -> None:
     assert all(x["variant"] == "vanilla" for x in lines)
 
 
-def test_rollout_interrupted_keeps_the_finished_episodes(system: Launcher, tmp_path: Path) -> None:
+def test_rollout_interrupted_keeps_the_finished_episodes(shipped_system: Launcher, tmp_path: Path) -> None:
     out = tmp_path / "episodes.jsonl"
-    until("the sim up", lambda: ("sim", "sim-0") in system.alive, 60)
-    proc = _rollout(system, out, seed=20, episodes=4)
+    until("the sim up", lambda: ("sim", "sim-0") in shipped_system.alive, 60)
+    proc = _rollout(shipped_system, out, seed=20, episodes=4)
     try:
         until("a first finished episode", lambda: _lines(out) or proc.poll() is not None, 240)
         assert proc.poll() is None, proc.communicate()[1][-3000:]
@@ -91,12 +79,12 @@ def test_rollout_interrupted_keeps_the_finished_episodes(system: Launcher, tmp_p
     assert f"{n} finished episode(s) kept in {out}" in stderr
 
 
-def test_rollout_keeps_finished_episodes_when_the_sim_dies_mid_episode(system: Launcher, tmp_path: Path) -> None:
+def test_rollout_keeps_finished_episodes_when_the_sim_dies_mid_episode(shipped_system: Launcher, tmp_path: Path) -> None:
     out = tmp_path / "episodes.jsonl"
-    keys = Keys(system.namespace)
+    keys = Keys(shipped_system.namespace)
     second = f"{TASK}-{CONDITION}-1-"  # episode ids of seed 1
     in_second = threading.Event()
-    session = open_session(client_config(system.endpoint))
+    session = open_session(client_config(shipped_system.endpoint))
 
     def on_obs(sample) -> None:
         obs = decode(sample.payload.to_bytes(), Observation)
@@ -104,13 +92,13 @@ def test_rollout_keeps_finished_episodes_when_the_sim_dies_mid_episode(system: L
             in_second.set()
 
     sub = session.declare_subscriber(keys.sim_obs, on_obs)
-    until("the sim up", lambda: ("sim", "sim-0") in system.alive, 60)
-    restarts = system.restart_counts()["sim-0"]
-    proc = _rollout(system, out, seed=0, episodes=3)
+    until("the sim up", lambda: ("sim", "sim-0") in shipped_system.alive, 60)
+    restarts = shipped_system.restart_counts()["sim-0"]
+    proc = _rollout(shipped_system, out, seed=0, episodes=3)
     try:
         until("the second episode under way", lambda: in_second.is_set() or proc.poll() is not None, 300)
         assert proc.poll() is None, proc.communicate()[1][-3000:]
-        system.kill("sim-0")  # SIGKILL, mid-episode; the supervisor restarts it
+        shipped_system.kill("sim-0")  # SIGKILL, mid-episode; the supervisor restarts it
         stdout, stderr = _finish(proc, 300)
     finally:
         sub.undeclare()
@@ -128,7 +116,7 @@ def test_rollout_keeps_finished_episodes_when_the_sim_dies_mid_episode(system: L
     assert killed["reason"].startswith("error: sim lost:") and killed["sim_lost"], killed["reason"]
     assert "1 of 3 finished episodes ended on a service error, first seed 1: error: sim lost:" in stderr
     # the supervisor brought the sim back, so the episode after the failed one ran to its end
-    assert system.restart_counts()["sim-0"] == restarts + 1
+    assert shipped_system.restart_counts()["sim-0"] == restarts + 1
     assert not third["reason"].startswith("error") and third["steps"] > 0, third["reason"]
 
 

@@ -13,7 +13,7 @@ import numpy as np
 
 from aba_proto import Keys, MatchReply, MatchRequest, decode
 from aba_proto.messages import PROPRIO_DIM
-from aba_runtime.clients import MatcherPool
+from aba_runtime.pool import MatcherPool
 from aba_runtime.retry import RetryPolicy
 from aba_runtime.transport import client_config, free_port, hub_config, open_session, tcp_endpoint
 

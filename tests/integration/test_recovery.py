@@ -9,9 +9,7 @@ episode's record says "sim lost" and the next episode succeeds. Real processes, 
 from __future__ import annotations
 
 import threading
-import uuid
 from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
 import zenoh
@@ -20,16 +18,15 @@ from aba.loop.episode import EpisodeRecord
 from aba.loop.rollout import run_episode
 from aba_lab.chaos.audit import StepAudit
 from aba_proto import FeedbackReply, FeedbackRequest, Keys, Observation, decode
-from aba_runtime.clients import MatcherPool
-from aba_runtime.launcher import Launcher, RestartPolicy, default_specs
+from aba_runtime.launcher import Launcher
+from aba_runtime.pool import MatcherPool
 from aba_runtime.retry import RetryPolicy
-from aba_runtime.transport import client_config, free_port, open_session
+from aba_runtime.supervision import RestartPolicy
+from aba_runtime.transport import client_config, open_session
 
-from ..conftest import CPUS
+from ..conftest import shipped_launcher
 from ..support import until
 
-ROOT = Path(__file__).resolve().parents[2]
-CKPT = ROOT / "checkpoints"
 TASK, CONDITION = "object-in-cup", "pencil"
 RETRY = RetryPolicy(retry_deadline_s=240.0)  # a restarted policy loads torch and its checkpoint on 2 busy cores
 ATTEMPT_S = 150.0  # per query: the first reset of a scene and a cold policy are slow on 2 busy cores
@@ -104,11 +101,9 @@ class _Rig:
 
 @pytest.fixture(scope="module")
 def rig() -> Iterator[_Rig]:
-    extra = {"policy": ["--checkpoints", str(CKPT)], "detector": ["--checkpoints", str(CKPT)],
-             "matcher": ["--checkpoints", str(CKPT), "--preload", TASK],
-             "expert": ["--slow-ms", "1000"]}  # each answer takes 1 s: the expert can be killed mid-question
-    launcher = Launcher(namespace=f"t{uuid.uuid4().hex[:10]}", port=free_port(), specs=default_specs(2, extra),
-                        cpus=CPUS, restart=RestartPolicy(mode="on-failure"))
+    # each answer takes 1 s: the expert can be killed mid-question
+    launcher = shipped_launcher(2, preload=(TASK,), more={"expert": ["--slow-ms", "1000"]},
+                                restart=RestartPolicy(mode="on-failure"))
     with launcher:
         launcher.wait_ready(180)
         r = _Rig(launcher)

@@ -14,7 +14,7 @@ from services.policy.checkpoint import save_checkpoint
 from services.policy.config import PolicyConfig
 from services.policy.model import DiffusionPolicy
 
-ROOT = Path(__file__).resolve().parents[2]
+from ..conftest import ROOT
 
 
 @pytest.fixture(scope="module")

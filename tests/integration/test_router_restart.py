@@ -14,22 +14,19 @@ import threading
 import time
 import uuid
 from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
 
 from aba.loop.rollout import run_episode
 from aba_lab.chaos.audit import StepAudit
 from aba_proto import SERVICES, Keys, Observation
-from aba_runtime.launcher import Launcher, RestartPolicy, default_specs
 from aba_runtime.retry import RetryPolicy
+from aba_runtime.supervision import RestartPolicy
 from aba_runtime.transport import client_config, free_port, open_session, tcp_endpoint
 
-from ..conftest import CPUS
+from ..conftest import ROOT, shipped_launcher
 from ..support import until, wait_alive
 
-ROOT = Path(__file__).resolve().parents[2]
-CKPT = ROOT / "checkpoints"
 TASK, CONDITION = "sweep-trash", "paper"
 RETRY = RetryPolicy(retry_deadline_s=90.0)
 
@@ -62,10 +59,7 @@ def router() -> Iterator[_Router]:
 
 def test_a_router_restart_is_survived_by_reconnecting(router: _Router) -> None:
     ep = tcp_endpoint("127.0.0.1", router.port)
-    extra = {"policy": ["--checkpoints", str(CKPT)], "detector": ["--checkpoints", str(CKPT)],
-             "matcher": ["--checkpoints", str(CKPT)]}
-    launcher = Launcher(namespace=f"t{uuid.uuid4().hex[:10]}", router=ep, specs=default_specs(1, extra), cpus=CPUS,
-                        restart=RestartPolicy(mode="on-failure"))
+    launcher = shipped_launcher(router=ep, restart=RestartPolicy(mode="on-failure"))
     with launcher:
         launcher.wait_ready(180)
         pids = {iid: p.pid for iid, p in launcher.procs.items()}

@@ -19,15 +19,15 @@ import pytest
 import zenoh
 
 from aba_proto import SERVICES, Keys, MatchReply, MatchRequest, ServiceStatus, decode
-from aba_runtime.clients import MatcherPool, PolicyClient, query
-from aba_runtime.launcher import Launcher, LaunchError, ProcessSpec, RestartPolicy, default_specs
+from aba_runtime.clients import PolicyClient, query
+from aba_runtime.launcher import Launcher, LaunchError
+from aba_runtime.pool import MatcherPool
+from aba_runtime.supervision import ProcessSpec, RestartPolicy, default_specs
 from aba_runtime.transport import client_config, free_port, open_session
 
-from ..conftest import CPUS
+from ..conftest import CKPT, CPUS, ROOT, shipped_args
 from ..support import process_gone, until
 
-ROOT = Path(__file__).resolve().parents[2]
-CKPT = ROOT / "checkpoints"
 TASK = "sweep-trash"
 ABA = [sys.executable, "-m", "aba"]
 
@@ -51,9 +51,7 @@ def _launcher(specs: list[ProcessSpec], policy: RestartPolicy) -> Launcher:
 
 
 def test_killed_matcher_and_policy_are_restarted_while_the_rest_keep_serving() -> None:
-    extra = {"policy": ["--checkpoints", str(CKPT)], "detector": ["--checkpoints", str(CKPT)],
-             "matcher": ["--checkpoints", str(CKPT), "--preload", TASK]}
-    with _launcher(default_specs(2, extra), RestartPolicy()) as launcher:
+    with _launcher(default_specs(2, shipped_args((TASK,))), RestartPolicy()) as launcher:
         launcher.wait_ready(120)
         session = open_session(client_config(launcher.endpoint))
         keys = Keys(launcher.namespace)

@@ -17,7 +17,6 @@ import subprocess
 import sys
 import threading
 import time
-import uuid
 from collections import defaultdict
 from collections.abc import Iterator
 from pathlib import Path
@@ -31,17 +30,16 @@ from mcap.reader import NonSeekingReader, SeekingReader
 
 from aba.loop.rollout import run_episode
 from aba.tools.monitor import Monitor
-from aba.tools.recording import iter_raw, load_recording
+from aba.tools.recording_reader import iter_raw, load_recording
 from aba_proto import SERVICES, Keys, Observation
-from aba_runtime.clients import MatcherPool, SimClient
-from aba_runtime.launcher import Launcher, default_specs
+from aba_runtime.clients import SimClient
+from aba_runtime.launcher import Launcher
+from aba_runtime.pool import MatcherPool
 from aba_runtime.transport import client_config, free_port, hub_config, open_session, tcp_endpoint
 
-from ..conftest import CPUS
+from ..conftest import ROOT
 
 ABA = [sys.executable, "-m", "aba"]
-ROOT = Path(__file__).resolve().parents[2]
-CKPT = ROOT / "checkpoints"
 TASK, CONDITION, SEED = "sweep-trash", "doritos", 1000  # OOD: the loop asks the expert and intervenes
 
 
@@ -96,22 +94,15 @@ def _stop(proc: subprocess.Popen) -> None:
         proc.wait(10)
 
 
-@pytest.fixture(scope="module")
-def system() -> Iterator[Launcher]:
-    extra = {"policy": ["--checkpoints", str(CKPT)], "detector": ["--checkpoints", str(CKPT)],
-             "matcher": ["--checkpoints", str(CKPT), "--preload", TASK]}
-    with Launcher(namespace=f"t{uuid.uuid4().hex[:10]}", port=free_port(), specs=default_specs(1, extra),
-                  cpus=CPUS) as launcher:
-        launcher.wait_ready(120)
-        yield launcher
+SHIPPED = {"preload": (TASK,)}
 
 
 @pytest.fixture(scope="module")
-def episode(system: Launcher, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+def episode(shipped_system: Launcher, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     """One ABA episode with a recorder and a monitor attached, and a test subscriber as the
     reference of what went over the wire."""
     out = tmp_path_factory.mktemp("rec") / "episode.mcap"
-    ep, ns, keys = system.endpoint, system.namespace, system.keys
+    ep, ns, keys = shipped_system.endpoint, shipped_system.namespace, shipped_system.keys
     wire: dict[str, list[bytes]] = defaultdict(list)
     session = open_session(client_config(ep))
     warm = SimClient(session, keys, timeout=180)  # the sim builds (and caches) the scene before anything watches
@@ -257,14 +248,14 @@ class _Recording:
         return _Live()
 
 
-def test_the_monitor_declares_no_publisher_and_sends_nothing(system: Launcher) -> None:
-    keys = system.keys
-    watcher = open_session(client_config(system.endpoint))
+def test_the_monitor_declares_no_publisher_and_sends_nothing(shipped_system: Launcher) -> None:
+    keys = shipped_system.keys
+    watcher = open_session(client_config(shipped_system.endpoint))
     samples: list[str] = []
     queries: list[str] = []
     w_sub = watcher.declare_subscriber(f"{keys.root}/**", lambda s: samples.append(str(s.key_expr)))
     w_q = watcher.declare_queryable(f"{keys.root}/**", lambda q: queries.append(str(q.key_expr)))  # answers nothing
-    session = open_session(client_config(system.endpoint))
+    session = open_session(client_config(shipped_system.endpoint))
     spy = _Recording(session)
     try:
         mon = Monitor(spy, keys, window=1.0, status_timeout=2.0)
@@ -472,7 +463,7 @@ def test_monitor_foxglove_serves_a_camera_image_to_a_websocket_client(hub: tuple
 
 def test_episode_recording_keeps_failures_and_deletes_successes(hub: tuple[str, zenoh.Session],
                                                                 tmp_path: Path) -> None:
-    from aba.tools.recorder import EpisodeRecording
+    from aba.tools.episode_recording import EpisodeRecording
 
     _ep, session = hub
     keys = Keys("evalrec")

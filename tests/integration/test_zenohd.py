@@ -17,7 +17,6 @@ is ended by its pid, every wait is bounded."""
 from __future__ import annotations
 
 import subprocess
-import uuid
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -28,8 +27,9 @@ import zenoh
 from aba.credentials import write_credentials, write_tls
 from aba.loop.rollout import run_episode
 from aba_proto import ActionChunk, Keys, ResetRequest, ServiceStatus, decode
-from aba_runtime.launcher import Launcher, RestartPolicy, default_specs
+from aba_runtime.launcher import Launcher
 from aba_runtime.retry import RetryPolicy
+from aba_runtime.supervision import RestartPolicy
 from aba_runtime.transport import (
     Credentials,
     TransportConfig,
@@ -40,11 +40,9 @@ from aba_runtime.transport import (
 )
 from aba_runtime.zenohd import ZENOHD_VERSION, deploy_overrides, find_zenohd, zenohd_argv
 
-from ..conftest import CPUS
+from ..conftest import shipped_launcher
 from ..support import until
 
-ROOT = Path(__file__).resolve().parents[2]
-CKPT = ROOT / "checkpoints"
 TASK, CONDITION = "sweep-trash", "paper"
 
 
@@ -106,11 +104,8 @@ def router(creds: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Ro
 
 @pytest.fixture(scope="module")
 def system(router: Router, creds: Path) -> Iterator[Launcher]:
-    extra = {"policy": ["--checkpoints", str(CKPT)], "detector": ["--checkpoints", str(CKPT)],
-             "matcher": ["--checkpoints", str(CKPT)]}
-    launcher = Launcher(namespace=f"t{uuid.uuid4().hex[:10]}", router=router.endpoint, credentials=creds,
-                        tls_ca=str(creds / "ca.pem"), specs=default_specs(1, extra), cpus=CPUS,
-                        restart=RestartPolicy(mode="on-failure"))
+    launcher = shipped_launcher(router=router.endpoint, credentials=creds, tls_ca=str(creds / "ca.pem"),
+                                restart=RestartPolicy(mode="on-failure"))
     with launcher:
         launcher.wait_ready(180)
         yield launcher

@@ -24,7 +24,7 @@ import msgpack
 import numpy as np
 
 from aba_lab.bench.codec import sample_messages
-from aba_proto import Message, codec, registered_types
+from aba_proto import Message, codec, decoders, registered_types, schema
 from aba_proto.codec import MAX_ARRAY_ELEMENTS, MAX_CONTAINER_ITEMS, MAX_STRING_CHARS, array
 
 from .test_proto import samples
@@ -218,7 +218,7 @@ def outcome(fn: Callable[..., Any], *args: Any) -> str:
     except Exception as exc:  # the type is part of the outcome
         text = f"error|{type(exc).__name__}|{exc}|{getattr(exc, 'reason', None)}|{getattr(exc, 'field', None)}"
     else:
-        text = f"ok|{type(got).__name__}|" + msgpack.packb(codec._to_wire(got), use_bin_type=True).hex()
+        text = f"ok|{type(got).__name__}|" + msgpack.packb(schema._to_wire(got), use_bin_type=True).hex()
     return text
 
 
@@ -284,7 +284,7 @@ def _payload_cases() -> Iterator[tuple[Any, Any]]:
 
 def _nested_bodies() -> list[Any]:
     """Bodies of the nested test message, right and wrong."""
-    body = codec._to_wire(_outer())
+    body = schema._to_wire(_outer())
     bodies: list[Any] = [body, *_mutated_bodies(body)]
     bodies += [{**body, "maybe": None}, {k: v for k, v in body.items() if k != "maybe"},
                {**body, "inner": {"a": -1}}, {**body, "many": [{"a": -2}]}, {**body, "by_name": {"x": {"a": "1"}}},
@@ -301,15 +301,15 @@ def corpora() -> dict[str, list[Callable[[], str]]]:
         env, cls = _env(msg), type(msg)
         out[f"bodies/{cls.TYPE}"] = [
             (lambda b=b, env=env, cls=cls: digest(outcome(codec.decode, _pack({**env, "body": b})),
-                                                  outcome(codec._decoder(cls), b, cls.TYPE),
-                                                  outcome(codec._decoder(cls), b, "Outer.inner[3]")))
+                                                  outcome(decoders._decoder(cls), b, cls.TYPE),
+                                                  outcome(decoders._decoder(cls), b, "Outer.inner[3]")))
             for b in _mutated_bodies(env["body"])]
-    out["nested"] = [(lambda b=b: digest(*(outcome(codec._decoder(_Outer), b, p) for p in ("TestOuter", "X.outer", ""))))
+    out["nested"] = [(lambda b=b: digest(*(outcome(decoders._decoder(_Outer), b, p) for p in ("TestOuter", "X.outer", ""))))
                      for b in _nested_bodies()]
     out["envelopes"] = [(lambda p=p, x=x: digest(outcome(codec.decode, p, x))) for p, x in _payload_cases()]
     inits = [(cls, b) for cls in (_WithInitVar, _WithNonInitField, _WithOwnInit, _Inner)
              for b in ({"a": 1}, {"a": -1}, {"a": 11}, {"a": 1, "b": 2}, {}, {"a": "x"})]
-    out["inits"] = [(lambda c=c, b=b: digest(outcome(codec._decoder(c), b, c.TYPE))) for c, b in inits]
+    out["inits"] = [(lambda c=c, b=b: digest(outcome(decoders._decoder(c), b, c.TYPE))) for c, b in inits]
     return out
 
 

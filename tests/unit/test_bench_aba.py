@@ -9,7 +9,6 @@ import re
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
@@ -19,14 +18,8 @@ from aba_domain.embedding_bank import BANK_FILE, load_bank
 from aba_lab.bench.aba import run_benchmark, wait_until_quiet
 from aba_lab.bench.aba.machine import BUSY_PATTERN, CpuWindow, busy_processes, process_cpu_s
 
+from ..conftest import CKPT
 from ..support import assert_positive_stats
-
-ROOT = Path(__file__).resolve().parents[2]
-CKPT = ROOT / "checkpoints"
-
-
-
-
 
 
 def test_in_process_report_on_shipped_checkpoints() -> None:

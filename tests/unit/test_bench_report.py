@@ -7,7 +7,7 @@ from pathlib import Path
 
 from aba_lab.report.benchmarks import render
 
-ROOT = Path(__file__).resolve().parents[2]
+from ..conftest import ROOT
 
 
 def test_benchmarks_md_is_generated_from_the_measured_documents(monkeypatch) -> None:

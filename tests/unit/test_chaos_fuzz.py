@@ -11,15 +11,10 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from aba_lab.chaos.fuzz import (
-    KINDS,
-    FuzzTarget,
-    example_message,
-    fuzz,
-    fuzz_targets,
-    malformed_payloads,
-    split_drops,
-)
+from aba_lab.chaos.fuzz import fuzz
+from aba_lab.chaos.fuzz_keys import FuzzTarget, fuzz_targets
+from aba_lab.chaos.fuzz_payloads import KINDS, example_message, malformed_payloads
+from aba_lab.chaos.fuzz_send import split_drops
 from aba_proto import ActionChunk, Keys, Message, Observation, ProtocolError, decode, registered_types
 from aba_proto.keys import KEY_TABLE, SPEC
 from aba_runtime.service import Service

@@ -57,7 +57,8 @@ import torch
 from services.policy.checkpoint import MODEL_FILE, load_policy, sha256_file
 from services.policy.model import DiffusionPolicy
 
-ROOT = Path(__file__).resolve().parents[2]
+from ..conftest import ROOT
+
 CHECKPOINTS = ROOT / "checkpoints"
 FIXTURE = ROOT / "tests" / "fixtures" / "checkpoint_outputs.npz"
 TASKS = {"sweep-trash": "paper", "object-in-cup": "pen"}  # task → ID condition of the input

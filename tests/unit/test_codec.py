@@ -5,6 +5,7 @@ bodies and field replacements raise only ProtocolError; decoders are built once 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 from typing import Any
 
@@ -14,7 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from aba_lab.bench.codec import sample_messages
-from aba_proto import Message, ProtocolError, codec, registered_types
+from aba_proto import Message, ProtocolError, codec, decoders, registered_types, schema
 
 from .codec_corpus import (
     GOLDEN,
@@ -78,9 +79,9 @@ def test_random_field_replacements_raise_only_protocol_error(i: int, draw: st.Da
 
 def test_a_decoder_is_built_once_per_class() -> None:
     cls = type(sample_messages()[1])
-    first = codec._decoder(cls)
+    first = decoders._decoder(cls)
     codec.decode(sample_messages()[1].encode())
-    assert codec._decoder(cls) is first
+    assert decoders._decoder(cls) is first
 
 
 def test_decoding_does_not_introspect_per_message(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -91,30 +92,35 @@ def test_decoding_does_not_introspect_per_message(monkeypatch: pytest.MonkeyPatc
     def fail(*_a: Any, **_k: Any) -> Any:
         raise AssertionError("introspection on the decode path")
 
-    for name in ("get_type_hints", "get_origin", "get_args", "_is_optional", "_compile_hint", "_schema"):
-        monkeypatch.setattr(codec, name, fail)
-    monkeypatch.setattr(codec.dataclasses, "fields", fail)
+    names = {"get_type_hints", "get_origin", "get_args", "_is_optional", "_compile_hint", "_schema"}
+    patched = set()
+    for module in (schema, decoders, codec):  # each name wherever the decode path could look it up
+        for name in names & set(vars(module)):
+            monkeypatch.setattr(module, name, fail)
+            patched.add(name)
+    assert patched == names
+    monkeypatch.setattr(dataclasses, "fields", fail)
     for d in data:
         codec.decode(d)
 
 
 def test_every_registered_class_has_a_decoder_over_its_fields() -> None:
     for cls in registered_types().values():
-        assert callable(codec._decoder(cls))
-        assert [f.name for f in codec.dataclasses.fields(cls)] == [name for name, *_ in codec._schema(cls)]
+        assert callable(decoders._decoder(cls))
+        assert [f.name for f in dataclasses.fields(cls)] == [name for name, *_ in schema._schema(cls)]
 
 
 @pytest.mark.parametrize("cls", [_WithInitVar, _WithNonInitField, _WithOwnInit, _Inner, _Outer])
 def test_classes_whose_init_is_not_plain_are_built_by_calling_them(cls: type[Message]) -> None:
-    plain = codec._plain_init(cls, tuple(name for name, *_ in codec._schema(cls)))
+    plain = decoders._plain_init(cls, tuple(name for name, *_ in schema._schema(cls)))
     assert plain is (True if cls in (_Inner, _Outer) else None)
     if cls is _WithOwnInit:  # its own __init__ ran: it doubles the value
-        assert codec._decoder(cls)({"a": 3}, cls.TYPE).a == 6
+        assert decoders._decoder(cls)({"a": 3}, cls.TYPE).a == 6
 
 
 def test_a_field_type_the_codec_cannot_check_fails_when_its_decoder_is_built() -> None:
     with pytest.raises(TypeError, match=r"_BareHints\.items: unsupported field type"):
-        codec._decoder(_BareHints)
+        decoders._decoder(_BareHints)
     with pytest.raises(TypeError, match="unsupported field type"):
         codec.prepare(_BareHints)
 

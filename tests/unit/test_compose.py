@@ -5,14 +5,13 @@ from __future__ import annotations
 import re
 import shutil
 import subprocess
-from pathlib import Path
 
 import pytest
 import yaml
 
 from aba_proto import SERVICES
 
-ROOT = Path(__file__).resolve().parents[2]
+from ..conftest import ROOT
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +65,7 @@ def test_matcher_scales_out_with_unique_worker_ids(compose: dict) -> None:
 
 def test_service_commands_parse(compose: dict) -> None:
     """Every container's flags are accepted by the real entry point's parser."""
-    from aba_runtime.service import service_arg_parser
+    from aba_runtime.process import service_arg_parser
 
     for name in SERVICES:
         args = service_arg_parser(name, "").parse_args(compose["services"][name]["command"][3:])

@@ -12,7 +12,7 @@ import pytest
 
 from aba_runtime.transport import CREDENTIALS_ENV, Credentials, client_config, load_credentials
 
-ROOT = Path(__file__).resolve().parents[2]
+from ..conftest import ROOT
 
 
 def test_a_credentials_file_is_one_user_password_line(tmp_path: Path) -> None:

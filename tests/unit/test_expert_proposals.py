@@ -28,9 +28,8 @@ from services.expert.proposals import (
     propose,
 )
 
+from ..conftest import CKPT
 from ..support import feedback_request
-
-CKPT = Path(__file__).resolve().parents[2] / "checkpoints"
 
 USER_TOML = """
 [objects.crayon]

@@ -3,16 +3,15 @@
 from __future__ import annotations
 
 from dataclasses import replace
-from pathlib import Path
 
 import pytest
 
 from aba_proto import Keys, OODVerdict
 from aba_proto.keys import KEY_TABLE, SERVICES, SPEC, KeySpec, keys_markdown
-from aba_runtime.clients import LeastLoaded
+from aba_runtime.pool import LeastLoaded
 from aba_runtime.transport import TransportConfig, hub_config
 
-ROOT = Path(__file__).resolve().parents[2]
+from ..conftest import ROOT
 
 
 def test_keys_md_is_generated_from_the_key_table() -> None:

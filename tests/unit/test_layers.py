@@ -16,7 +16,8 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
+from ..conftest import ROOT
+
 #: top-level folder → (package name, layer rank), bottom first
 FOLDERS = {"proto": ("aba_proto", 0), "runtime": ("aba_runtime", 1), "domain": ("aba_domain", 2),
            "services": ("services", 3), "aba": ("aba", 4), "lab": ("aba_lab", 5)}
@@ -133,6 +134,34 @@ def circles(graph: dict[str, set[str]]) -> list[list[str]]:
         if v not in index:
             visit(v)
     return out
+
+
+MAX_MODULE_LINES, MAX_FUNCTION_LINES = 400, 80
+
+
+def too_long(root: Path = ROOT) -> list[str]:
+    """Modules over :data:`MAX_MODULE_LINES` lines and functions over :data:`MAX_FUNCTION_LINES`."""
+    out = []
+    for path in sources(root):
+        text = path.read_text()
+        if text.count("\n") > MAX_MODULE_LINES:
+            out.append(f"{path.relative_to(root)}: {text.count(chr(10))} lines")
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                n = (node.end_lineno or node.lineno) - node.lineno + 1
+                if n > MAX_FUNCTION_LINES:
+                    out.append(f"{path.relative_to(root)}:{node.lineno}: {node.name} is {n} lines")
+    return out
+
+
+def test_modules_and_functions_stay_short() -> None:
+    assert too_long() == []
+
+
+def test_a_long_module_and_a_long_function_are_found(tmp_path: Path) -> None:
+    body = "\n".join(f"    x{i} = {i}" for i in range(MAX_FUNCTION_LINES))
+    tree = _tree(tmp_path, {"aba/long.py": "\n" * (MAX_MODULE_LINES + 1), "aba/f.py": f"def f():\n{body}\n"})
+    assert [p.split(":")[0] for p in too_long(tree)] == ["aba/f.py", "aba/long.py"]
 
 
 def test_every_top_level_source_folder_is_a_layer() -> None:

@@ -17,7 +17,7 @@ from services.policy.checkpoint import load_policy
 from services.policy.synthetic import tiny_config, write_synthetic_dataset
 from services.policy.train import train
 
-ROOT = Path(__file__).resolve().parents[2]
+from ..conftest import ROOT
 
 
 @pytest.fixture(scope="module")

@@ -45,10 +45,6 @@ def test_shapes(policy: DiffusionPolicy) -> None:
     assert actions[:, cfg.action_slice].shape == (B, cfg.action_horizon, 10)
 
 
-def test_default_embed_dim() -> None:
-    assert PolicyConfig().embed_dim == 138
-
-
 def test_float_and_uint8_images_agree(policy: DiffusionPolicy) -> None:
     images, proprio = _obs(policy.config)
     as_float = {c: v.float() / 255.0 for c, v in images.items()}

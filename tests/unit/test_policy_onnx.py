@@ -16,7 +16,8 @@ from services.policy.checkpoint import load_policy
 from services.policy.onnx_inference import ACTION_TOLERANCE, accelerate
 from services.policy.runtime import PolicyRuntime
 
-CKPT = Path(__file__).resolve().parents[2] / "checkpoints"
+from ..conftest import CKPT
+
 pytestmark = pytest.mark.skipif(not onnx_inference.available(), reason="onnxruntime is not installed")
 RUNTIMES = [pytest.param(r, marks=pytest.mark.skipif(not onnx_inference.available(r), reason=f"{r} is not installed"))
             for r in onnx_inference.RUNTIMES]

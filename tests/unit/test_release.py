@@ -13,7 +13,7 @@ from aba_lab.eval.protocol import EvalSettings, policy_identity
 from aba_lab.release import RECORDS, ReleaseError, records_digest, refuse_non_test, release_problems
 from aba_lab.report import write_report
 
-CKPT = Path(__file__).resolve().parents[2] / "checkpoints"
+from ..conftest import CKPT
 
 
 def _record(seed: int, task: str = "sweep-trash", **extra: object) -> dict:

@@ -6,7 +6,7 @@ import signal
 
 import pytest
 
-from aba_runtime.launcher import NoRestart, RestartHistory, RestartPolicy, describe_exit
+from aba_runtime.supervision import NoRestart, RestartHistory, RestartPolicy, describe_exit
 
 
 def test_which_exits_restart() -> None:

@@ -12,9 +12,11 @@ import pytest
 from mcap.reader import NonSeekingReader, SeekingReader
 from typer.testing import CliRunner
 
+from aba.tools.foxglove_schemas import decode_for_foxglove
 from aba.tools.monitor import STEP_LIMITS, MonitorState, sparkline
-from aba.tools.recorder import RecordingWriter, RecordWriteError
-from aba.tools.recording import RecordingError, decode_for_foxglove, iter_raw, load_recording
+from aba.tools.recording import RecordingError
+from aba.tools.recording_reader import iter_raw, load_recording
+from aba.tools.recording_writer import RecordingWriter, RecordWriteError
 from aba_proto import (
     ActionChunk,
     EpisodeSummary,

@@ -26,7 +26,8 @@ from aba_lab.bench.aba.queries import detector_inputs, match_request
 
 def launch(matchers: int, matcher_args: list[str], checkpoints: Path) -> Any:
     """Every service on loopback with ``matchers`` matcher workers, ready (or stopped and raising)."""
-    from aba_runtime.launcher import Launcher, default_specs
+    from aba_runtime.launcher import Launcher
+    from aba_runtime.supervision import default_specs
     from aba_runtime.transport import free_port
 
     extra = {"policy": ["--checkpoints", str(checkpoints)], "detector": ["--checkpoints", str(checkpoints)],
@@ -135,7 +136,7 @@ def _pools(launcher: Any, n_max: int, counts: tuple[int, ...], opened: list[Any]
     """A ``MatcherPool`` per worker count over the first n workers of the running system, each
     ready (all pools opened are appended to ``opened`` to be closed)."""
     from aba_proto import Keys
-    from aba_runtime.clients import MatcherPool
+    from aba_runtime.pool import MatcherPool
 
     every = MatcherPool(launcher.session, Keys(launcher.namespace), timeout=60)
     opened.append(every)

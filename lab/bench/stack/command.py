@@ -127,9 +127,10 @@ class _Distributed(_Mode):
     def __init__(self, stack: contextlib.ExitStack, checkpoints: Path, tasks: list[str], router: str | None = None,
                  secrets: Path | None = None, router_pid: int | None = None) -> None:
         from aba.loop.rollout import zenoh_clients
-        from aba_runtime.clients import MatcherPool
-        from aba_runtime.launcher import Launcher, default_specs
+        from aba_runtime.launcher import Launcher
+        from aba_runtime.pool import MatcherPool
         from aba_runtime.retry import Retrier
+        from aba_runtime.supervision import default_specs
         from aba_runtime.transport import client_config, free_port, load_credentials, open_session
 
         super().__init__()

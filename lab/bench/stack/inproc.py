@@ -96,7 +96,7 @@ class LocalDetector(DetectorClient):
 
 
 class LocalPool:
-    """The matcher worker's core in place of the :class:`~aba_runtime.clients.MatcherPool`."""
+    """The matcher worker's core in place of the :class:`~aba_runtime.pool.MatcherPool`."""
 
     def __init__(self, retrieval: Any) -> None:
         self.retrieval, self.retries, self.recovery_s = retrieval, 0, 0.0
@@ -122,7 +122,7 @@ class InProcessSystem:
     ``run_episode(None, ..., pool=system.pool, clients=system.clients)``."""
 
     def __init__(self, checkpoints: Path, preload: tuple[str, ...] = ()) -> None:
-        from aba_runtime.service import single_threaded_numerics
+        from aba_runtime.process import single_threaded_numerics
         from services.detector.scoring import Scoring
         from services.matcher.retrieval import Retrieval
         from services.policy.runtime import PolicyRuntime
