@@ -78,6 +78,23 @@ def select(
         console.print(f"best by validation rollouts: step {best.step} ({best.total}/{best.of}) in {run / 'best'}")
 
 
+@lab_app.command()
+def compare(
+    before: Path = typer.Argument(..., help="a folder of records.jsonl (aba lab eval --out)"),
+    after: Path = typer.Argument(..., help="the same rollouts, run again"),
+) -> None:
+    """Whether two runs of the same rollouts behaved alike, seed by seed (outcome fields); exit 1 if not."""
+    from aba_lab.eval.compare import compare_folders
+
+    d = compare_folders(before, after)
+    console.print(f"{d['compared']} rollouts in both; {len(d['changed'])} differ; only in {before}: "
+                  f"{len(d['only_before'])}; only in {after}: {len(d['only_after'])}")
+    for key, fields in list(d["changed"].items())[:20]:
+        console.print(f"  {key}: " + ", ".join(f"{f} {x!r} → {y!r}" for f, (x, y) in fields.items()), markup=False)
+    if d["changed"] or d["only_before"] or d["only_after"] or not d["compared"]:
+        raise typer.Exit(1)
+
+
 @lab_app.command("release-check")
 def release_check(
     records: Path = typer.Option(Path("docs") / "results" / "eval" / "records.jsonl", help="RESULTS.md's records"),
