@@ -336,11 +336,19 @@ class Service:
         )
 
     def start(self) -> None:
-        """Open the session, run :meth:`setup`, then announce liveliness."""
+        """Open the session, run :meth:`setup`, then announce liveliness. A setup that fails
+        closes what it opened (the session's threads would keep the process alive) and raises."""
         self.session = open_session(self.transport)
-        self.queryable(SPEC.status, lambda _msg: self.status(), concurrent=False, service=self.name,
-                       id=self.instance_id)
-        self.setup()
+        try:
+            self.queryable(SPEC.status, lambda _msg: self.status(), concurrent=False, service=self.name,
+                           id=self.instance_id)
+            self.setup()
+        except BaseException:
+            try:
+                self.close()
+            except Exception:  # the setup's own error is the one to report
+                self.log.exception("closing after a failed start failed")
+            raise
         self.state = "ready"
         self._token = self.session.liveliness().declare_token(self.keys.alive(self.name, self.instance_id))
         self.log.info("%s ready as %s (pid %d)", self.name, self.instance_id, os.getpid())

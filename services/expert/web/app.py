@@ -233,8 +233,7 @@ class WebServer:
     """uvicorn serving :func:`make_app` on ``host:port`` in a daemon thread."""
 
     def __init__(self, console: Console, host: str = "127.0.0.1", port: int = 8765, token: str | None = None) -> None:
-        self.token = token or new_token()
-        self.host = host
+        self.console, self.token, self.host = console, token or new_token(), host
         config = uvicorn.Config(make_app(console, self.token), host=host, port=port, log_level="warning",
                                 ws="websockets-sansio", lifespan="off", access_log=False,
                                 timeout_graceful_shutdown=1)
@@ -268,5 +267,6 @@ class WebServer:
 
     def stop(self) -> None:
         self.server.should_exit = True
-        self._thread.join(timeout=3)
+        if self._thread.is_alive():  # a gateway whose start failed never started it
+            self._thread.join(timeout=3)
         self.server.force_exit = True
