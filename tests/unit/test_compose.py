@@ -5,6 +5,7 @@ from __future__ import annotations
 import re
 import shutil
 import subprocess
+import tomllib
 
 import pytest
 import yaml
@@ -51,8 +52,11 @@ def test_services_share_one_buildable_image(compose: dict) -> None:
         build = compose["services"][name]["build"]
         assert (ROOT / build["context"] / build["dockerfile"]).is_file()
     dockerfile = (ROOT / "Dockerfile").read_text()
-    for folder in ("aba", "proto", "services"):
-        assert f"COPY {folder} ./{folder}" in dockerfile
+    packages = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    folders = {p.split(".")[0] for p in packages["packages"]}
+    folders = {packages["package-dir"].get(f, f) for f in folders}  # aba_runtime is runtime/, ...
+    for folder in sorted(folders):  # every package the image's `pip install .` builds is in the image
+        assert f"COPY {folder} ./{folder}" in dockerfile, folder
 
 
 def test_matcher_scales_out_with_unique_worker_ids(compose: dict) -> None:
