@@ -7,6 +7,8 @@
 # as its role with a `user:password` file. Both come as compose secrets; make them once with
 # `aba credentials --tls --out secrets` (the folder is git-ignored). Tools on the host use
 # ABA_ZENOH_TLS_CA=secrets/ca.pem ABA_ZENOH_CREDENTIALS=secrets/monitor.
+# Your objects: the sim and the matchers read every catalogue file in $ABA_CATALOG (default
+# ./deploy/catalog), the expert's oracle every correspondence file in $ABA_EXPERT (./deploy/expert).
 
 x-aba-service: &aba-service
   image: aba:latest
@@ -36,7 +38,10 @@ services:
 
   sim:
     <<: *aba-service
-    command: ["python", "-m", "services.sim", "--connect", "tls/zenohd:7447", "--namespace", "sim0", "--id", "sim-0"]
+    command: ["python", "-m", "services.sim", "--connect", "tls/zenohd:7447", "--namespace", "sim0", "--id", "sim-0",
+              "--catalog", "/etc/aba/catalog"]
+    volumes:
+      - ${ABA_CATALOG:-./deploy/catalog}:/etc/aba/catalog:ro
     environment:
       <<: *aba-env
       ABA_ZENOH_CREDENTIALS: /run/secrets/robot
@@ -53,13 +58,19 @@ services:
   matcher:
     <<: *aba-service
     # no --id: each replica derives a unique worker id from its container hostname and pid
-    command: ["python", "-m", "services.matcher", "--connect", "tls/zenohd:7447", "--namespace", "sim0"]
+    command: ["python", "-m", "services.matcher", "--connect", "tls/zenohd:7447", "--namespace", "sim0",
+              "--catalog", "/etc/aba/catalog"]
+    volumes:
+      - ${ABA_CATALOG:-./deploy/catalog}:/etc/aba/catalog:ro
     deploy:
       replicas: 3
 
   expert:
     <<: *aba-service
-    command: ["python", "-m", "services.expert", "--connect", "tls/zenohd:7447", "--namespace", "sim0", "--id", "expert-0"]
+    command: ["python", "-m", "services.expert", "--connect", "tls/zenohd:7447", "--namespace", "sim0", "--id", "expert-0",
+              "--expert-file", "/etc/aba/expert"]
+    volumes:
+      - ${ABA_EXPERT:-./deploy/expert}:/etc/aba/expert:ro
     environment:
       <<: *aba-env
       ABA_ZENOH_CREDENTIALS: /run/secrets/expert

@@ -62,27 +62,40 @@ class SystemOptions:
     expert_args: Sequence[str] = ()  # more flags for the expert gateway (e.g. --memory FILE --confirm-proposals)
 
 
+def check_user_files(catalog: Sequence[Path] = (), expert_file: Sequence[Path] = ()) -> None:
+    """Raise :class:`InputError` naming a user file (or folder of them) that is missing or does
+    not validate: catalogue files, the oracle's correspondence files."""
+    from aba_domain.catalog import CatalogError, load_catalog
+    from services.expert.oracle import ExpertFileError, load_correspondences
+
+    for f in [*catalog, *expert_file]:
+        if not Path(f).exists():
+            raise InputError(f"{f}: no such file or folder")
+    try:
+        load_correspondences(list(expert_file))
+        load_catalog(list(catalog))
+    except (CatalogError, ExpertFileError) as exc:
+        raise InputError(str(exc)) from None
+
+
 def check_inputs(task: str, conditions: Sequence[str], method_names: Sequence[str] = (),
                  catalog: Sequence[Path] = (), expert_file: Sequence[Path] = ()) -> None:
-    """Raise :class:`InputError` naming the first bad argument or file."""
+    """Raise :class:`InputError` naming the first bad argument or file (``conditions`` checked
+    against the catalogue with ``catalog``)."""
     from aba_domain.catalog import CatalogError, check_task, load_catalog
-    from services.expert.oracle import ExpertFileError, load_correspondences
 
     for m in method_names:
         try:
             methods.get(m)
         except ValueError as exc:
             raise InputError(str(exc)) from None
-    for f in [*catalog, *expert_file]:
-        if not Path(f).is_file():
-            raise InputError(f"{f}: no such file")
+    check_user_files(catalog, expert_file)
     try:
-        load_correspondences(list(expert_file))
         check_task(task)
         cat = load_catalog(list(catalog))
         for c in conditions:
             cat.condition(c, task)
-    except (CatalogError, ExpertFileError) as exc:
+    except CatalogError as exc:
         raise InputError(str(exc)) from None
 
 
@@ -97,7 +110,6 @@ class System:
         self.pool: MatcherPool | None = None
         self.keys = Keys(self.options.namespace)
         self._frames: dict[str, Any] = {}
-        self._label_table: dict[int, str] | None = None  # the catalogue's, loaded on first use
 
     def _specs(self) -> list:
         o = self.options
@@ -143,26 +155,8 @@ class System:
         if methods.get(method).intervenes:
             self.pool.wait_for(1, timeout=self.options.ready_timeout)
         return run_episode(self.session, self.keys, task, condition, seed, method, config=config, pool=self.pool,
-                           on_obs=on_obs, on_chunk=on_chunk, id_frames=self._id_frames(task),
-                           scene_labels=self.scene_labels, retry=self.options.retry,
-                           label_names=self.label_names())
-
-    def label_names(self) -> list[str]:
-        """The catalogue's semantic label table as a list (segmentation id i → name)."""
-        from aba_domain.catalog import load_catalog
-
-        if self._label_table is None:
-            self._label_table = load_catalog(list(self.options.catalog)).labels()
-        return [self._label_table[i] for i in range(len(self._label_table))]
-
-    def scene_labels(self, obs: Observation) -> list[str]:
-        """The object labels in view, from the simulator's segmentation and the catalogue's label
-        table (the sim service's, same catalogue files); told to the expert (aba/loop/rollout.py)."""
-        from aba_domain.catalog import labels_in_view, load_catalog
-
-        if self._label_table is None:
-            self._label_table = load_catalog(list(self.options.catalog)).labels()
-        return labels_in_view(obs.segmentation, self._label_table)
+                           on_obs=on_obs, on_chunk=on_chunk, id_frames=self._id_frames(task), name_scene=True,
+                           retry=self.options.retry)
 
     def _id_frames(self, task: str) -> Callable[[int, int], np.ndarray]:
         """Draws retrieved ID frames for the expert's questions, from the local checkpoint's mask

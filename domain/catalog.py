@@ -10,7 +10,7 @@ the entry and the field. Units: metres, kilograms, degrees, rgba in 0…1.
 from __future__ import annotations
 
 import tomllib
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 import yaml
+
+from aba_domain.user_files import user_files
 
 TASKS = ("sweep-trash", "object-in-cup")
 SWEEP_CATEGORIES = ("recycling", "organic")
@@ -347,9 +349,10 @@ def builtin_catalog_path() -> Path:
     return Path(str(resources.files("aba_domain").joinpath("catalog.toml")))
 
 
-def load_catalog(extra: list[Path] | None = None) -> Catalog:
-    """The built-in catalogue merged with the user files in ``extra`` (TOML or YAML), in order."""
-    paths = [builtin_catalog_path(), *[Path(p) for p in (extra or [])]]
+def load_catalog(extra: Sequence[str | Path] | None = None) -> Catalog:
+    """The built-in catalogue merged with the user files in ``extra`` (TOML or YAML files, or
+    folders of them: :func:`user_files`), in order."""
+    paths = [builtin_catalog_path(), *user_files(extra or [])]
     raw: dict[str, dict[str, dict[str, Any]]] = {s: {} for s in _SECTIONS}
     prov: dict[str, dict[str, dict[str, str]]] = {s: {} for s in _SECTIONS}
     for path in paths:

@@ -42,7 +42,9 @@ def _check_images(images: dict[str, np.ndarray], seg: dict[str, np.ndarray] | No
 @dataclass(frozen=True, eq=False)
 class Observation(Message):
     """One control step's sensing. images[cam]: (H, W, 3) uint8 RGB; segmentation[cam]: (H, W)
-    uint8 semantic label ids (table in the sim's label map); proprio: (10,) float32, see spaces."""
+    uint8 semantic label ids; proprio: (10,) float32, see spaces. ``label_names``: the sim's label
+    table (id i → ``label_names[i]``, the catalogue it was started with, a user's objects too), on
+    the episode's first observation (the reply to its reset) only."""
 
     TYPE: ClassVar[str] = "Observation"
     VERSION: ClassVar[int] = 1
@@ -55,6 +57,7 @@ class Observation(Message):
     task: str = ""
     condition: str = ""
     done: bool = False
+    label_names: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         _require(self.step >= 0, "step must be >= 0")
@@ -221,7 +224,9 @@ class FeedbackReply(Message):
     """The expert's answer: templated correspondence text (see ``aba expert --templates``).
     ``expert`` says who answered: the backend's name (``oracle``, ``terminal``, ...) or
     ``memory`` when the gateway answered from its correspondence memory without asking anyone;
-    ``proposal`` is the description the gateway proposed to the expert ("" when none)."""
+    ``proposal`` is the description the gateway proposed to the expert ("" when none); ``note``
+    says why the answer is what it is, where that is worth recording (e.g. the oracle has no
+    correspondence for an object in view, so it passed)."""
 
     TYPE: ClassVar[str] = "FeedbackReply"
     VERSION: ClassVar[int] = 1
@@ -231,6 +236,7 @@ class FeedbackReply(Message):
     timed_out: bool = False
     latency_s: float = 0.0
     proposal: str = ""
+    note: str = ""
 
 
 @register

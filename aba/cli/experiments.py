@@ -73,6 +73,24 @@ def _stopped_by(exc: BaseException, records: list[EpisodeRecord], episodes: int,
     return f"episode {i + 1} of {episodes} (seed {seed + i}) did not finish: {what}"
 
 
+def _check_rollout_inputs(task: str, condition: str, method: str, catalog: list[Path], expert_file: list[Path],
+                          connect: str | None, starting: dict[str, bool]) -> None:
+    """Bad input exits 2 with what to do. With ``--connect`` the options that shape the services
+    this command would start are refused (the running system's services are used as they are),
+    and the condition is the connected sim's to know (it refuses one it lacks, with the hint)."""
+    if connect is not None:
+        given = [flag for flag, on in {"--catalog": bool(catalog), "--expert-file": bool(expert_file), **starting}.items()
+                 if on]
+        if given:
+            raise typer.BadParameter(f"{', '.join(given)} configure the services this command starts; with --connect "
+                                     "the running system's are used as they are: give them to `aba up` instead",
+                                     param_hint="--connect")
+    try:
+        check_inputs(task, [condition] if connect is None else [], [method], catalog, expert_file)
+    except InputError as exc:
+        raise typer.BadParameter(str(exc)) from None
+
+
 @with_settings(RetryPolicy, param="retry")
 @with_settings(RestartPolicy, param="restart")
 @with_settings(AbaConfig)
@@ -90,9 +108,10 @@ def rollout(
     connect: str | None = typer.Option(None, help="use a running system (e.g. tcp/127.0.0.1:7447) instead of starting one"),
     namespace: str = typer.Option("sim0", help="key namespace of the system"),
     checkpoints: Path = typer.Option(Path("checkpoints"), help="policy checkpoints (one folder per task), when starting the system"),
-    catalog: list[Path] | None = typer.Option(None, "--catalog", help="extra catalogue file (TOML/YAML), repeatable"),
-    expert_file: list[Path] | None = typer.Option(None, "--expert-file",
-                                                  help="extra oracle correspondence file (TOML/YAML), repeatable"),
+    catalog: list[Path] | None = typer.Option(None, "--catalog", help="extra catalogue file (TOML/YAML) or folder, "
+                                              "repeatable, when starting the system"),
+    expert_file: list[Path] | None = typer.Option(None, "--expert-file", help="extra oracle correspondence file "
+                                                  "(TOML/YAML) or folder, repeatable, when starting the system"),
     matchers: int = typer.Option(1, min=1, max=64, help="matcher worker processes, when starting the system"),
     expert_timeout: float = typer.Option(30.0, min=0.1, help="seconds the expert gateway waits before its fallback"),
     config: AbaConfig = AbaConfig(),
@@ -109,10 +128,9 @@ def rollout(
     stopped early or an episode ended on a service error (130 when interrupted)."""
     from aba.video import AnnotatedVideo
 
-    try:
-        check_inputs(task, [condition], [method], catalog or [], expert_file or [])
-    except InputError as exc:
-        raise typer.BadParameter(str(exc)) from None
+    _check_rollout_inputs(task, condition, method, catalog or [], expert_file or [], connect,
+                          {"--matchers": matchers != 1, "--expert-timeout": expert_timeout != 30.0,
+                           "--restart": restart != RestartPolicy()})
     _ensure_features(method, task)
     overlay = AnnotatedVideo(checkpoints / task, task, condition, method) if video is not None else None
     options = SystemOptions(checkpoints=checkpoints, catalog=catalog or [], expert_file=expert_file or [],

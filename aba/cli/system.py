@@ -59,6 +59,21 @@ def _web_console(expert_http: str) -> tuple[dict[str, str], dict[str, list[str]]
     return {TOKEN_ENV: token}, {"expert": ["--expert", "web", "--http", expert_http]}, url
 
 
+def _user_args(catalog: list[Path], expert_file: list[Path], expert_timeout: float) -> dict[str, list[str]]:
+    """Each service's arguments for a user's catalogue (the sim and the matcher), correspondence
+    files (the gateway's oracle) and the gateway's timeout; a file that cannot be read or does not
+    validate is refused before anything starts."""
+    from aba.system import InputError, check_user_files
+
+    try:
+        check_user_files(catalog, expert_file)
+    except InputError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--catalog/--expert-file") from None
+    cat = [a for f in catalog for a in ("--catalog", str(f))]
+    return {"sim": cat, "matcher": cat,
+            "expert": [*[a for f in expert_file for a in ("--expert-file", str(f))], "--timeout", f"{expert_timeout:g}"]}
+
+
 @with_settings(RestartPolicy, param="restart")
 def up(
     check: bool = typer.Option(False, "--check", help="bring everything up, print the live services, shut down, exit 0"),
@@ -72,6 +87,12 @@ def up(
                                "(its URL is printed); none: answer yourself with `aba expert`"),
     expert_http: str = typer.Option("127.0.0.1:8765", "--expert-http", metavar="HOST:PORT",
                                     help="with --expert web: where the console listens (loopback by default)"),
+    catalog: list[Path] | None = typer.Option(None, "--catalog", help="your catalogue file (TOML/YAML) or folder of "
+                                              "them: your objects and conditions, for the sim and the matcher"),
+    expert_file: list[Path] | None = typer.Option(None, "--expert-file", help="the oracle's correspondences for your "
+                                                  "objects (TOML/YAML file or folder), repeatable"),
+    expert_timeout: float = typer.Option(30.0, "--expert-timeout", min=0.1,
+                                         help="seconds the gateway waits for an answer before its fallback"),
     credentials: Path | None = typer.Option(None, help="with --router under access control: a folder of user:password "
                                             "files, one per role (robot, brain, expert); each service gets its role's"),
     tls_ca: Path | None = typer.Option(None, "--tls-ca", help="with a tls/ --router: the CA certificate (PEM) every "
@@ -90,6 +111,8 @@ def up(
         raise typer.BadParameter("choose oracle, web or none", param_hint="--expert")
     signals = StopSignals()  # Ctrl-C / SIGTERM: a flag only (see aba_runtime.signals.StopSignals)
     env, extra, console_url = _web_console(expert_http) if expert == "web" else ({}, {}, "")
+    for service, args in _user_args(catalog or [], expert_file or [], expert_timeout).items():
+        extra[service] = [*extra.get(service, []), *args]
     specs = [s for s in default_specs(matchers, extra) if not (expert == "none" and s.service == "expert")]
     if credentials is not None and router is None:
         raise typer.BadParameter("--credentials is for an external router: add --router", param_hint="--credentials")

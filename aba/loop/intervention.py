@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from aba.loop.episode import AbaConfig, EpisodeRecord
+from aba_domain.catalog import labels_in_view
 from aba_domain.methods import Method
 from aba_proto import FeedbackRequest, MatchReply, MatchRequest, Observation
 from aba_runtime.clients import ExpertClient, ServiceError
@@ -27,8 +28,6 @@ from aba_runtime.pool import MatcherPool
 
 log = logging.getLogger(__name__)
 IdFrameFn = Callable[[int, int], np.ndarray]  # (trajectory id, step) → (H, W, 3) uint8 ID frame
-# observation → the object labels a person watching the scene sees (the simulator's segmentation)
-SceneLabelFn = Callable[[Observation], list[str]]
 
 
 class Intervention:
@@ -37,15 +36,15 @@ class Intervention:
 
     def __init__(self, task: str, method: Method, episode_id: str, config: AbaConfig, pool: MatcherPool,
                  expert: ExpertClient | None, rec: EpisodeRecord, id_frames: IdFrameFn | None = None,
-                 scene_labels: SceneLabelFn | None = None, label_names: Sequence[str] = ()) -> None:
+                 name_scene: bool = False, label_names: Sequence[str] = ()) -> None:
         if not method.intervenes:
             raise ValueError(f"{method.name} does not intervene")
         self.task, self.method, self.episode_id = task, method, episode_id
         self.backend = method.backend or "sim"  # the baselines' shadow ABA segments from the simulator
         self.config, self.pool, self.expert, self.rec = config, pool, expert, rec
         self.id_frames = id_frames
-        self.scene_labels = scene_labels
-        self.label_names = list(label_names)  # segmentation id i → label (the catalogue's table)
+        self.name_scene = name_scene
+        self.label_names = list(label_names)  # segmentation id i → label (the sim's table)
         self.description = ""
         self._n = 0
         self.match_ms: list[float] = []
@@ -94,13 +93,13 @@ class Intervention:
 
     def labels_for_expert(self, obs: Observation, reply: MatchReply) -> list[str]:
         """What the expert is told is in view. The expert stands for a person watching the scene,
-        who sees the objects as they are: with ``scene_labels`` (in simulation), the simulator's
-        segmentation names them, whichever backend the matcher segments with; without it, the
-        labels the matcher segmented (``MatchReply.labels``). With the ``cv`` backend those are
-        the robot's own guesses from RGB, and an expert told a pen is a jenga block would answer
-        about the wrong object."""
-        if self.scene_labels is not None and obs.segmentation:
-            return self.scene_labels(obs)
+        who sees the objects as they are: with ``name_scene`` (in simulation), the simulator's
+        segmentation names them with its label table, whichever backend the matcher segments
+        with; without it, the labels the matcher segmented (``MatchReply.labels``). With the
+        ``cv`` backend those are the robot's own guesses from RGB, and an expert told a pen is a
+        jenga block would answer about the wrong object."""
+        if self.name_scene and obs.segmentation and self.label_names:
+            return labels_in_view(obs.segmentation, dict(enumerate(self.label_names)))
         return list(reply.labels)
 
     def _segments(self, obs: Observation) -> dict[str, Any]:
@@ -129,7 +128,7 @@ class Intervention:
                 self.rec.feedback_requests += 1
             self.rec.expert_timeouts += int(answer.timed_out)
             entry = {"step": obs.step, "reason": reason, "text": answer.text, "timed_out": answer.timed_out, "error": "",
-                     "expert": answer.expert, "proposal": answer.proposal}
+                     "expert": answer.expert, "proposal": answer.proposal, **({"note": answer.note} if answer.note else {})}
             self.rec.descriptions.append(entry)
             try:
                 new = self._match(obs, z, answer.text)

@@ -46,7 +46,7 @@ import numpy as np
 import zenoh
 
 from aba.loop.episode import AbaConfig, ChunkInfo, EpisodeRecord
-from aba.loop.intervention import IdFrameFn, Intervention, SceneLabelFn
+from aba.loop.intervention import IdFrameFn, Intervention
 from aba_domain import methods
 from aba_domain.methods import Method
 from aba_domain.seeds import split_of
@@ -175,7 +175,7 @@ class _Chunks:
 
 def open_chunks(session: zenoh.Session | None, keys: Keys, task: str, condition: str, seed: int, method: Method,
                 config: AbaConfig, pool: MatcherPool | None, timeout: float, retrier: Retrier, use_expert: bool = True,
-                id_frames: IdFrameFn | None = None, scene_labels: SceneLabelFn | None = None,
+                id_frames: IdFrameFn | None = None, name_scene: bool = False,
                 label_names: Sequence[str] = (), clients: ClientFactory | None = None) -> _Chunks:
     """One episode's clients, record (``.rec``) and intervention (``.inter``, None for vanilla),
     under a fresh episode id ``<task>-<condition>-<seed>-<hex>``: what :func:`run_episode` drives,
@@ -193,7 +193,7 @@ def open_chunks(session: zenoh.Session | None, keys: Keys, task: str, condition:
     inter = None
     if method.intervenes:
         assert pool is not None
-        inter = Intervention(task, method, episode_id, config, pool, made.expert, rec, id_frames, scene_labels,
+        inter = Intervention(task, method, episode_id, config, pool, made.expert, rec, id_frames, name_scene,
                              label_names)
     return _Chunks(made, method, episode_id, config, rec, inter)
 
@@ -202,7 +202,7 @@ def run_episode(session: zenoh.Session | None, keys: Keys, task: str, condition:
                 method: str = "vanilla", obs_horizon: int = 2, on_obs: Callable[[Observation], None] | None = None,
                 timeout: float = 60.0, config: AbaConfig | None = None, pool: MatcherPool | None = None,
                 on_chunk: Callable[[ChunkInfo], None] | None = None, use_expert: bool = True,
-                id_frames: IdFrameFn | None = None, scene_labels: SceneLabelFn | None = None,
+                id_frames: IdFrameFn | None = None, name_scene: bool = False,
                 retry: RetryPolicy | None = None, label_names: Sequence[str] = (),
                 clients: ClientFactory | None = None) -> EpisodeRecord:
     """Run one episode of ``method`` (a name of :mod:`aba_domain.methods`) to its end.
@@ -211,10 +211,12 @@ def run_episode(session: zenoh.Session | None, keys: Keys, task: str, condition:
     decision. ``pool``: a shared :class:`MatcherPool` (made here when absent and the method
     intervenes). ``id_frames(traj, step)`` → (H, W, 3) uint8 draws a retrieved ID frame
     (``aba.video.IdFrames.frame``): with it, every question to the expert carries the top-M
-    retrieved frames. ``scene_labels(obs)``: the labels the expert is told are in view (see
-    :meth:`Intervention.labels_for_expert`); without it, the matcher's. ``label_names``: the
-    segmentation's label table (id i → name); with it, questions carry the segmentation. ``retry``: how long the
-    queries safe to repeat are retried (default :class:`RetryPolicy`; ``timeout`` is per attempt, s).
+    retrieved frames. ``name_scene``: the expert is told the objects in view by the simulator's
+    segmentation (see :meth:`Intervention.labels_for_expert`); without it, the matcher's labels.
+    The segmentation's label table (id i → name) is the sim's own, from the episode's first
+    observation (``label_names`` where that has none); with it, questions carry the
+    segmentation. ``retry``: how long the queries safe to repeat are retried (default
+    :class:`RetryPolicy`; ``timeout`` is per attempt, s).
     ``clients``: see :func:`open_chunks` (``session`` may then be None, with ``pool`` given)."""
     m = methods.get(method)
     config = config or AbaConfig()
@@ -225,7 +227,7 @@ def run_episode(session: zenoh.Session | None, keys: Keys, task: str, condition:
         pool = MatcherPool(session, keys, retry=retrier.policy)
         pool.wait_for(1, timeout=timeout)
     loop = open_chunks(session, keys, task, condition, seed, m, config, pool, timeout, retrier, use_expert,
-                       id_frames, scene_labels, label_names, clients)
+                       id_frames, name_scene, label_names, clients)
     rec, inter = loop.rec, loop.inter
     episode_id = loop.episode_id
     t0 = time.monotonic()
@@ -233,6 +235,8 @@ def run_episode(session: zenoh.Session | None, keys: Keys, task: str, condition:
     obs: Observation | None = None
     try:
         obs = loop.sim.reset(episode_id, task, condition, seed)
+        if inter is not None and obs.label_names:  # the sim's table: the one its segmentation is in
+            inter.label_names = list(obs.label_names)
         if on_obs is not None:
             on_obs(obs)
         history: deque[Observation] = deque([obs] * obs_horizon, maxlen=obs_horizon)
@@ -250,6 +254,8 @@ def run_episode(session: zenoh.Session | None, keys: Keys, task: str, condition:
             obs = got[-1]
         summary = loop.sim.summary()
     except ServiceError as exc:  # the episode is recorded as failed, with the reason, and the run goes on
+        if obs is None and exc.code == "unknown-name":
+            raise  # the sim refused the reset's task or condition: the caller's input, not a failure to record
         log.error("episode %s (seed %d) failed: %s", episode_id, seed, exc)
         rec.steps = obs.step if obs is not None else 0
         why = str(exc)

@@ -55,6 +55,40 @@ def results_block(root: Path) -> str:
 BLOCKS: dict[str, Callable[[Path], str]] = {"results": results_block, "layout": layout_block}
 
 
+#: how far the layout block's line counts may drift from the tree's before the block is stale
+LAYOUT_TOLERANCE = 0.05
+
+
+def stale(readme: str, root: Path) -> list[str]:
+    """The generated blocks that need rewriting: ``results`` when it differs at all, ``layout``
+    when its text differs or a line count is off by more than :data:`LAYOUT_TOLERANCE`."""
+    fresh = render(readme, root)
+    out = []
+    for name in BLOCKS:
+        old, new = _block(readme, name), _block(fresh, name)
+        if name == "layout":
+            old_n, new_n = _numbers(old), _numbers(new)
+            same_text = _NUMBER.sub("#", old) == _NUMBER.sub("#", new) and len(old_n) == len(new_n)
+            if same_text and all(abs(a - b) <= LAYOUT_TOLERANCE * b for a, b in zip(old_n, new_n, strict=True)):
+                continue
+        elif old == new:
+            continue
+        out.append(name)
+    return out
+
+
+_NUMBER = re.compile(r"\d[\d,]*")
+
+
+def _numbers(text: str) -> list[int]:
+    return [int(m.replace(",", "")) for m in _NUMBER.findall(text)]
+
+
+def _block(readme: str, name: str) -> str:
+    m = re.search(rf"<!-- generated:{name} -->\n(.*?)<!-- /generated:{name} -->", readme, re.S)
+    return m.group(1) if m else ""
+
+
 def render(readme: str, root: Path) -> str:
     """``readme`` with every generated block rewritten from ``root``'s tree and reports."""
     for name, make in BLOCKS.items():

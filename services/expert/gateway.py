@@ -175,8 +175,9 @@ class Gateway:
         if not timed_out:
             self._remember(req, text)
             self._settle(req, text)
+        note = hooks.note(req) if hasattr(hooks, "note") else ""  # e.g. the oracle has no entry for an object
         reply = FeedbackReply(req.request_id, text=text, expert=self.backend.name, timed_out=timed_out,
-                              latency_s=time.monotonic() - t0, proposal=proposal.text if proposal else "")
+                              latency_s=time.monotonic() - t0, proposal=proposal.text if proposal else "", note=note)
         self.on_log(reply)
         return reply
 

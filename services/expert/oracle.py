@@ -20,8 +20,10 @@ file names (``corresponds_to``; the identity for an ID object), and otherwise an
 
 from __future__ import annotations
 
+import logging
 import tomllib
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -29,11 +31,14 @@ from typing import TYPE_CHECKING, Any
 
 import yaml
 
+from aba_domain.user_files import user_files
 from aba_proto import FeedbackRequest
 from aba_proto.language import LanguageError, parse
 
 if TYPE_CHECKING:
     from .proposals import Proposal
+
+log = logging.getLogger(__name__)
 
 
 class ExpertFileError(ValueError):
@@ -118,13 +123,14 @@ def _merge(into: Correspondences, raw: dict[str, Any], path: Path) -> None:
                                           tuple(sorted(phases, key=lambda p: p.from_step)))
 
 
-def load_correspondences(extra: list[Path] | None = None) -> Correspondences:
-    """The built-in file, then each user file on top (entries added or replaced whole)."""
+def load_correspondences(extra: Sequence[str | Path] | None = None) -> Correspondences:
+    """The built-in file, then each user file on top (entries added or replaced whole); ``extra``
+    holds files or folders of them (:func:`aba_domain.user_files.user_files`)."""
     out = Correspondences()
     builtin = resources.files("services.expert").joinpath("correspondences.toml")
     with resources.as_file(builtin) as path:
         _merge(out, _read(Path(path)), Path(path))
-    for p in extra or []:
+    for p in user_files(extra or []):
         _merge(out, _read(Path(p)), Path(p))
     return out
 
@@ -140,6 +146,7 @@ class OracleExpert:
         self.asked: Counter[tuple[str, str, int]] = Counter()  # (episode, label, phase) → answers given
         self.confirmed = 0  # proposals accepted (confirm_proposals)
         self.rejected = 0  # proposals answered with the oracle's own text instead
+        self._unknown: set[tuple[str, str]] = set()  # (task, object) already logged as unknown
 
     def expected_id_object(self, task: str, label: str) -> str | None:
         """The ID object the file pairs ``label`` with in ``task`` (itself for an ID object), or None."""
@@ -165,6 +172,23 @@ class OracleExpert:
                 return proposal.text
             self.rejected += 1
         return self._own_answer(req)
+
+    def note(self, req: FeedbackRequest) -> str:
+        """What to record beside the answer to ``req``: the objects in view that the files have no
+        correspondence for and that are no ID object of the task, which the oracle cannot describe
+        (it passes on them). Logged once per object."""
+        ids = self.table.id_labels.get(req.task, ())
+        unknown = [lb for lb in dict.fromkeys(req.labels) if lb and lb not in ids
+                   and (lb not in self.table.objects or self.table.objects[lb].task != req.task)]
+        for lb in unknown:
+            if (req.task, lb) not in self._unknown:
+                self._unknown.add((req.task, lb))
+                log.warning("the oracle has no correspondence for %r in %s: it passes on it (add it with "
+                            "--expert-file FILE)", lb, req.task)
+        if not unknown:
+            return ""
+        return (f"the oracle has no correspondence for {', '.join(repr(x) for x in unknown)} in {req.task} "
+                "(--expert-file FILE adds one)")
 
     def _count(self, req: FeedbackRequest, label: str) -> None:
         entry = self.table.objects.get(label)

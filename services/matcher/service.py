@@ -61,7 +61,7 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                         help="folder with one checkpoint folder per task (bank, plans, mask indexes)")
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA,
                         help="folder with <task>.zarr datasets (only for dino-embed and missing indexes)")
-    parser.add_argument("--catalog", action="append", type=Path, default=[], help="extra catalogue file (TOML/YAML)")
+    parser.add_argument("--catalog", action="append", type=Path, default=[], help="extra catalogue file (TOML/YAML) or folder of them, repeatable")
     add_arguments(parser, MatcherConfig, only=("lambda_q", "on_empty", "n_clusters"))
     parser.add_argument("--preload", action="append", default=None,
                         help="task to load at start-up (repeatable; default: every task with a checkpoint)")

@@ -11,6 +11,7 @@ The Zenoh adapter (:mod:`.service`) runs these on its physics thread and publish
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -64,6 +65,9 @@ class Episodes:
         self._env: AbaSimEnv | None = None
         self._episode: ResetRequest | None = None
         self._first: Observation | None = None  # the current episode's first observation (repeated resets)
+        table = self.catalog.labels()
+        #: the segmentation's label table (id i → name), sent with each episode's first observation
+        self.label_names = [table[i] for i in range(len(table))]
 
     @property
     def episode_id(self) -> str | None:
@@ -80,7 +84,9 @@ class Episodes:
                 self._envs[key] = AbaSimEnv(task, condition, image_size=self.image_size, catalog=self.catalog,
                                             render_segmentation=self.segmentation)
             except (CatalogError, KeyError, ValueError) as exc:
-                raise RequestError(str(exc), code="unknown-name") from None
+                raise RequestError(f"{exc} (this sim knows the conditions of its catalogue: start the system with "
+                                   "--catalog FILE, e.g. `aba up --catalog FILE`, to add yours)",
+                                   code="unknown-name") from None
         return self._envs[key]
 
     def reset(self, req: ResetRequest) -> tuple[Observation, bool]:
@@ -95,7 +101,8 @@ class Episodes:
         env = self._env_for(req.task, req.condition)
         obs, _info = env.reset(seed=req.seed)
         self._env, self._episode, self.step, self.done = env, req, int(obs["step"]), False
-        self._first = observation_message(obs, req.episode_id, req.task, req.condition)
+        first = observation_message(obs, req.episode_id, req.task, req.condition)
+        self._first = dataclasses.replace(first, label_names=self.label_names)
         return self._first, True
 
     def run_chunk(self, chunk: ActionChunk) -> Iterator[tuple[Observation, EpisodeSummary | None]]:

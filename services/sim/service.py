@@ -119,7 +119,7 @@ class SimService(Service):
 
 def add_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--image-size", type=int, default=96, help="camera resolution in pixels (square)")
-    parser.add_argument("--catalog", action="append", type=Path, default=[], help="extra catalogue file (TOML/YAML)")
+    parser.add_argument("--catalog", action="append", type=Path, default=[], help="extra catalogue file (TOML/YAML) or folder of them, repeatable")
     parser.add_argument("--no-segmentation", action="store_true", help="do not render segmentation")
     parser.add_argument("--render-threads", type=int, default=DEFAULT_RENDER_THREADS,
                         help="threads of the software renderer (llvmpipe) per frame; 0: none besides the sim's own "

@@ -28,7 +28,6 @@ import pytest
 
 from aba.loop.rollout import run_episode
 from aba.video import IdFrames
-from aba_domain.catalog import default_catalog, labels_in_view
 from aba_proto import Keys
 from aba_runtime.launcher import Launcher
 from aba_runtime.pool import MatcherPool
@@ -54,13 +53,10 @@ def _episode(launcher: Launcher, out: dict) -> None:
     session = open_session(client_config(launcher.endpoint))
     keys = Keys(launcher.namespace)
     pool = MatcherPool(session, keys)
-    table = default_catalog().labels()
     try:
         pool.wait_for(1, timeout=30)
         out["rec"] = run_episode(session, keys, TASK, CONDITION, SEED, "aba", pool=pool, timeout=30,
-                                 id_frames=IdFrames(CKPT / TASK, TASK).frame,
-                                 scene_labels=lambda obs: labels_in_view(obs.segmentation, table),
-                                 label_names=[table[i] for i in range(len(table))])
+                                 id_frames=IdFrames(CKPT / TASK, TASK).frame, name_scene=True)
     except BaseException as exc:
         out["error"] = exc
     finally:

@@ -38,6 +38,7 @@ VALID = [*samples(), *sample_messages()]
 def test_every_corpus_input_keeps_its_pinned_outcome() -> None:
     pinned, got = json.loads(GOLDEN.read_text()), run_corpora()
     assert sorted(got) == sorted(pinned)
+    assert {name: len(v) for name, v in got.items()} == {name: len(v) for name, v in pinned.items()}
     changed = {name: [i for i, (a, b) in enumerate(zip(pinned[name], got[name], strict=True)) if a != b]
                for name in pinned}
     assert not any(changed.values()), f"inputs whose outcome changed (regenerate only on purpose): {changed}"

@@ -68,11 +68,16 @@ def test_matcher_scales_out_with_unique_worker_ids(compose: dict) -> None:
 
 
 def test_service_commands_parse(compose: dict) -> None:
-    """Every container's flags are accepted by the real entry point's parser."""
+    """Every container's flags are accepted by the real entry point's parser (the common flags and
+    the service's own)."""
+    import importlib
+
     from aba_runtime.process import service_arg_parser
 
     for name in SERVICES:
-        args = service_arg_parser(name, "").parse_args(compose["services"][name]["command"][3:])
+        parser = service_arg_parser(name, "")
+        importlib.import_module(f"services.{name}.service").add_args(parser)
+        args = parser.parse_args(compose["services"][name]["command"][3:])
         assert args.namespace == "sim0"
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from aba_lab.report.readme import render
+from aba_lab.report.readme import render, stale
 
 from ..conftest import ROOT
 
@@ -60,4 +60,13 @@ def test_the_readme_is_short() -> None:
 
 def test_the_readmes_generated_blocks_are_current() -> None:
     text = (ROOT / "README.md").read_text()
-    assert render(text, ROOT) == text, "regenerate: aba lab report readme"
+    assert stale(text, ROOT) == [], "regenerate: aba lab report readme"
+    assert stale(render(text, ROOT), ROOT) == []
+
+
+def test_a_stale_block_is_found() -> None:
+    text = (ROOT / "README.md").read_text()
+    fresh = render(text, ROOT)
+    assert stale(fresh.replace("Task success on the **test** seeds", "Task success on the seeds"), ROOT) == ["results"]
+    doubled = re.sub(r"(\| `proto/` .*\| )([\d,]+)( \|)", lambda m: m.group(1) + "9,999,999" + m.group(3), fresh)
+    assert stale(doubled, ROOT) == ["layout"]

@@ -8,7 +8,6 @@ import numpy as np
 
 from aba.loop.episode import AbaConfig, EpisodeRecord
 from aba.loop.intervention import Intervention
-from aba.system import System, SystemOptions
 from aba_domain import methods
 from aba_domain.catalog import default_catalog, labels_in_view
 from aba_proto import MatchReply, Observation
@@ -34,12 +33,15 @@ def _reply(labels: list[str]) -> MatchReply:
                       proprio_dist=np.zeros(n, np.float32), top_m=1, labels=labels)
 
 
-def _intervention(scene_labels: object) -> Intervention:
+TABLE = [CAT.labels()[i] for i in range(len(CAT.labels()))]  # the sim's label table, as its reset sends it
+
+
+def _intervention(name_scene: bool, label_names: list[str] = TABLE) -> Intervention:
     rec = EpisodeRecord(task="object-in-cup", condition="pen", method="aba", seed=0, subgoals={}, subgoal_names={},
                         success=False, steps=0)
     pool = SimpleNamespace(retries=0)
     return Intervention("object-in-cup", methods.get("aba-cv"), "e", AbaConfig(), pool,  # type: ignore[arg-type]
-                        None, rec, scene_labels=scene_labels)  # type: ignore[arg-type]
+                        None, rec, name_scene=name_scene, label_names=label_names)
 
 
 def test_labels_in_view_names_objects_not_scenery() -> None:
@@ -52,9 +54,9 @@ def test_labels_in_view_names_objects_not_scenery() -> None:
 def test_the_expert_hears_what_is_in_view_not_the_matchers_guess() -> None:
     """cv segmented the pen as a jenga block; a person watching sees a pen (the oracle answers
     about the object it is told of, so this decides whether it pairs the right objects)."""
-    system = System(SystemOptions())
-    inter = _intervention(system.scene_labels)
+    inter = _intervention(True)
     assert inter.labels_for_expert(_obs(["pen"]), _reply(["jenga block"])) == ["pen"]
-    # no segmentation (e.g. a real robot) or no scene labels: the matcher's labels
+    # no segmentation (e.g. a real robot), not naming the scene, or no label table: the matcher's labels
     assert inter.labels_for_expert(_obs(["pen"], segmentation=False), _reply(["jenga block"])) == ["jenga block"]
-    assert _intervention(None).labels_for_expert(_obs(["pen"]), _reply(["jenga block"])) == ["jenga block"]
+    assert _intervention(False).labels_for_expert(_obs(["pen"]), _reply(["jenga block"])) == ["jenga block"]
+    assert _intervention(True, []).labels_for_expert(_obs(["pen"]), _reply(["jenga block"])) == ["jenga block"]
