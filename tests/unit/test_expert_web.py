@@ -13,10 +13,11 @@ from starlette.testclient import TestClient, WebSocketDenialResponse
 
 from aba_proto import EpisodeSummary, FeedbackRequest
 from services.expert.__main__ import expert_argv
+from services.expert.plain import to_template
+from services.expert.reading import read_answer, vocabulary
 from services.expert.web.app import make_app, parse_http
 from services.expert.web.console import AnswerRefused, Console
-from services.expert.web.plain import to_template
-from services.expert.web.views import mask_layers, preview, vocabulary
+from services.expert.web.views import mask_layers
 
 TOKEN = "t0ken-for-tests"
 
@@ -57,22 +58,39 @@ def _asked(console: Console, req: FeedbackRequest) -> tuple[threading.Thread, li
     ("use the pencil as a marker and align the left edges", "match pencil with marker\nalign left edge"),
     ("overlap the pencil with the pen", "overlap pencil with pen"),
     ("looks fine, keep going", "pass"),
-    ("the crayon works like the pen", None),  # no known OOD label: not mapped
-    ("I have no opinion on the pen", None),
+    ("the crayon works like the pen", "match pencil with pen"),  # a name it does not know: the object in view
+    ("it's basically a pen", "match pencil with pen"),  # no object named: the one OOD object in view
+    ("it goes in like the pen", "match pencil with pen"),
+    ("I have no opinion on the pen", None),  # it says no
+    ("the pen", None),  # no likeness said
 ])
 def test_plain_sentences_map_onto_the_templates(sentence: str, template: str | None) -> None:
     v = vocabulary(_req())
     assert to_template(sentence, v.ood, v.id, v.in_view) == template
 
 
+def test_several_objects_in_view_and_none_named_the_reading_asks_which() -> None:
+    v = vocabulary(_req(labels=("pencil", "battery")))
+    r = read_answer("it's basically a pen", v)
+    assert not r["ok"] and r["error"] == "which object do you mean: pencil or battery?"
+    assert r["choices"] == [{"ood": "pencil", "text": "match pencil with pen"},
+                            {"ood": "battery", "text": "match battery with pen"}]
+    assert read_answer("the battery is basically a marker", v)["text"] == "match battery with marker"
+
+
+def test_an_unread_sentence_gets_a_suggestion_for_what_is_in_view() -> None:
+    r = read_answer("hmm, tricky one", vocabulary(_req()))
+    assert not r["ok"] and r["suggestion"] == "match pencil with pen" and len(r["forms"]) == 4 and r["help"]
+
+
 def test_preview_pairs_maps_or_gives_the_parsers_error() -> None:
     v = vocabulary(_req())
-    p = preview("match pencil with pen; align left edge", v)
+    p = read_answer("match pencil with pen; align left edge", v)
     assert p["ok"] and not p["mapped"] and p["pairs"] == [{"ood": "pencil", "id": "pen", "kinds": ["overlap", "left"],
                                                            "in_view": True}]
-    p = preview("pencils work like pens", v)
+    p = read_answer("pencils work like pens", v)
     assert p["ok"] and p["mapped"] and p["text"] == "match pencil with pen"
-    p = preview("match pencil with crayon", v)
+    p = read_answer("match pencil with crayon", v)
     assert not p["ok"] and "unknown ID label 'crayon'" in p["error"] and "match <ood label> with <id label>" in p["help"]
     assert "pen" in v.id and "marker" in v.id and "pencil" not in v.id
 

@@ -29,7 +29,8 @@ from aba_domain.catalog import Catalog, default_catalog
 from aba_domain.mask_index import MaskIndexError, index_labels
 from aba_proto import EpisodeSummary, FeedbackRequest
 
-from .views import Vocabulary, preview, question_view, vocabulary
+from ..reading import Vocabulary, read_answer, vocabulary
+from .views import question_view
 
 log = logging.getLogger(__name__)
 
@@ -220,7 +221,7 @@ class Console:
             q = self._questions.get(request_id)
         if q is None:
             raise AnswerRefused(f"no question {request_id!r}")
-        return preview(text, q.vocab)
+        return read_answer(text, q.vocab)
 
     def submit(self, request_id: str, text: str, who: str = "") -> str:
         """Answer ``request_id`` with ``text`` (it must parse as a template: a plain sentence is
@@ -234,7 +235,7 @@ class Console:
             if q.state != "pending":
                 by = f" by {q.answered_by}" if q.answered_by and q.state == "answered" else ""
                 raise AnswerRefused(f"question {request_id} is already {q.state}{by}: {q.answer!r}")
-            p = preview(text, q.vocab)
+            p = read_answer(text, q.vocab)
             if not p["ok"]:
                 raise AnswerRefused(f"not sent, it does not parse: {p['error']}")
             if p["mapped"]:
@@ -293,7 +294,7 @@ class Console:
                 raise AnswerRefused(f"nothing remembered for {obj!r} in {task}")
         elif op == "remember":
             fake = FeedbackRequest("memory", "memory", 0, task, "memory", labels=[obj])
-            p = preview(description if isinstance(description, str) else "", vocabulary(fake, self.catalog))
+            p = read_answer(description if isinstance(description, str) else "", vocabulary(fake, self.catalog))
             if not p["ok"] or p["mapped"]:
                 raise AnswerRefused(f"not saved, it does not parse: {p.get('error') or 'confirm the template text'}")
             self.memory.remember(task, obj, p["text"])

@@ -1,31 +1,25 @@
 """What the console shows of a question, as JSON-ready data: images as PNG data URLs, the
-segmentation as one alpha mask per label (the browser tints and highlights them), the label
-vocabularies the answer is parsed against, and the live preview of an answer.
+segmentation as one alpha mask per label (the browser tints and highlights them), and the label
+vocabularies the answer is read against (:mod:`services.expert.reading`).
 
-Vocabularies are the matcher's: OOD labels are every catalogue label but the background and the
-table, ID labels the robot, the task's fixture and the objects of the task's ID conditions (what the
-matcher's mask index holds; the index's own label list when the gateway has the checkpoints).
 The retrieved ID frames, when drawn from the mask index, are split back into one layer per ID
-label by their colours (``aba_domain.mask_index.mask_colour``). A preview parses with :func:`aba_proto.language.parse` against them,
-so what it accepts is what the matcher accepts.
+label by their colours (``aba_domain.mask_index.mask_colour``).
 """
 
 from __future__ import annotations
 
 import base64
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import cv2
 import numpy as np
 
-from aba_domain.catalog import FIXTURES, NON_MASK_LABELS, Catalog, default_catalog
+from aba_domain.catalog import NON_MASK_LABELS
 from aba_domain.mask_index import mask_colour
 from aba_proto import FeedbackRequest
-from aba_proto.language import TEMPLATES_HELP, LanguageError, parse, render
 
-from .plain import to_template
+from ..reading import Vocabulary
 
 #: why the robot asks, in words (FeedbackRequest.reason → text)
 REASONS = {
@@ -84,69 +78,6 @@ def drawn_mask_layers(img: np.ndarray, labels: Sequence[str]) -> list[dict[str, 
         return []
     return [_layer(colours[c][0], np.all(img == np.array(c, np.uint8), axis=-1))
             for c in present if c != (0, 0, 0) and len(colours[c]) == 1]
-
-
-@dataclass(frozen=True)
-class Vocabulary:
-    """The labels an answer is parsed against, and those in view."""
-
-    ood: tuple[str, ...]
-    id: tuple[str, ...]
-    in_view: tuple[str, ...]
-
-    def as_json(self) -> dict[str, list[str]]:
-        return {"ood": list(self.ood), "id": list(self.id), "in_view": list(self.in_view)}
-
-
-def _vocabularies(catalog: Catalog, task: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
-    ood = tuple(v for v in catalog.labels().values() if v not in NON_MASK_LABELS)
-    ids = ["robot", FIXTURES.get(task, "")]
-    for cond in catalog.id_conditions(task):
-        ids.append(catalog.object(cond.object).label)
-    return ood, tuple(dict.fromkeys(x for x in ids if x))
-
-
-def vocabulary(req: FeedbackRequest, catalog: Catalog | None = None,
-               index_labels: Sequence[str] | None = None) -> Vocabulary:
-    """The matcher's vocabularies for ``req.task`` (module docstring) and the labels in view;
-    ``index_labels``: the task's mask index labels, the matcher's own ID vocabulary, when known."""
-    try:
-        ood, ids = _vocabularies(catalog or default_catalog(), req.task)
-    except Exception:  # an unknown task: no vocabulary, labels kept as written
-        ood, ids = (), ()
-    if index_labels:
-        ids = tuple(index_labels)
-    named = [n for n in req.label_names if n and n not in NON_MASK_LABELS]  # the sim's own table (user objects too)
-    ood = tuple(dict.fromkeys([*ood, *named, *req.labels]))
-    return Vocabulary(ood, ids, tuple(req.labels))
-
-
-def preview(text: str, vocab: Vocabulary) -> dict[str, Any]:
-    """Parse ``text`` as the matcher would. ``ok``: it parses (``text`` the canonical template
-    text, ``pairs`` what it pairs); else, when a plain sentence maps onto the templates, ``ok``
-    with ``mapped`` and the template text to confirm; else ``error`` (the parser's first line) and
-    ``help`` (the accepted forms and known labels)."""
-    ood, ids = (list(vocab.ood) or None), (list(vocab.id) or None)
-    try:
-        corr = parse(text, ood, ids)
-        mapped = ""
-    except LanguageError as exc:
-        template = to_template(text, vocab.ood, vocab.id, vocab.in_view)
-        corr = None
-        if template is not None:
-            try:
-                corr, mapped = parse(template, ood, ids), template
-            except LanguageError:
-                corr = None
-        if corr is None:
-            first, _, rest = str(exc).partition("\n")
-            return {"ok": False, "error": first, "help": rest.strip() or TEMPLATES_HELP}
-    pairs = []
-    for ood_label, id_label in corr.pairs:
-        kinds = [f.kind for f in corr.features if (f.ood_label, f.id_label) == (ood_label, id_label)]
-        pairs.append({"ood": ood_label, "id": id_label, "kinds": kinds, "in_view": ood_label in vocab.in_view})
-    return {"ok": True, "pass": corr.is_pass, "text": mapped or text.strip(), "canonical": render(corr),
-            "mapped": bool(mapped), "pairs": pairs}
 
 
 def question_view(req: FeedbackRequest, segmentation: Mapping[str, np.ndarray] | None,
