@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from aba_proto.language import parse
@@ -64,10 +65,38 @@ def test_bad_correspondence_files_name_file_entry_and_field(tmp_path: Path, text
     assert str(f) in str(info.value)
 
 
-def test_terminal_expert_asks_again_after_unparseable_text(tmp_path: Path) -> None:
-    answers = iter(["sweep the doritos down please", "match doritos with m&ms"])
+def _terminal(tmp_path: Path, answers: list[str], said: list[str]) -> TerminalExpert:
+    it = iter(answers)
+    return TerminalExpert(view_dir=tmp_path, ask=lambda _p: next(it), say=said.append)
+
+
+def test_terminal_expert_asks_again_with_a_suggestion_after_text_it_cannot_read(tmp_path: Path) -> None:
     said: list[str] = []
-    expert = TerminalExpert(view_dir=tmp_path, ask=lambda _p: next(answers), say=said.append)
+    expert = _terminal(tmp_path, ["sweep the doritos down please", "match doritos with m&ms"], said)
     assert expert.answer(feedback_request("sweep-trash", ["doritos"], step=7)) == "match doritos with m&ms"
-    assert any("match <ood label> with <id label>" in s for s in said)  # the grammar was shown
+    assert any(s.strip().startswith("try: match doritos with") for s in said), said  # a suggestion, not the grammar
     assert (tmp_path / "ep-7.png").is_file()
+
+
+def test_terminal_expert_reads_plain_words_and_offers_the_proposal(tmp_path: Path) -> None:
+    from services.expert.proposals import Proposal
+
+    said: list[str] = []
+    req = feedback_request("object-in-cup", ["pencil"], step=2)
+    # a plain sentence naming no object: the one in view, shown as its template and confirmed
+    assert _terminal(tmp_path, ["it's basically a pen", "y"], said).answer(req) == "match pencil with pen"
+    assert any("understood as: 'match pencil with pen'" in s for s in said)
+    proposal = Proposal("match pencil with pen", "pencil", "pen", 0.9, "")
+    said.clear()  # Enter takes the proposal it was shown
+    assert _terminal(tmp_path, [""], said).answer(req, proposal) == "match pencil with pen"
+    assert any("proposal: match pencil with pen" in s for s in said)
+
+
+def test_the_terminal_sheet_shows_each_camera_at_192_px_at_least() -> None:
+    from services.expert.terminal import MIN_CAMERA_PX, sheet
+
+    req = feedback_request("object-in-cup", ["pencil"])
+    img = sheet(type(req)(req.request_id, req.episode_id, 0, req.task, "no-description",
+                          images={"front": np.zeros((96, 96, 3), np.uint8), "wrist": np.zeros((96, 96, 3), np.uint8)},
+                          candidate_images=[np.zeros((96, 96, 3), np.uint8)] * 3))
+    assert img is not None and img.shape[0] >= MIN_CAMERA_PX + MIN_CAMERA_PX // 2 and img.shape[1] >= 2 * MIN_CAMERA_PX
