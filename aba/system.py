@@ -158,7 +158,7 @@ class System:
                            on_obs=on_obs, on_chunk=on_chunk, id_frames=self._id_frames(task), name_scene=True,
                            retry=self.options.retry)
 
-    def _id_frames(self, task: str) -> Callable[[int, int], np.ndarray]:
+    def _id_frames(self, task: str) -> Callable[[int, int, int], np.ndarray]:
         """Draws retrieved ID frames for the expert's questions, from the local checkpoint's mask
         index (or the dataset's RGB when ``data/<task>.zarr`` is there); loaded on first use."""
         from aba.video import IdFrames

@@ -9,24 +9,34 @@ import numpy as np
 from aba_domain.mask_index import mask_colour
 from aba_runtime.images import caption, upscale
 
+#: the colour of each behaviour mode's planned path on an ID frame (mode i: ``MODE_COLOURS[i % 4]``)
+MODE_COLOURS = ((255, 140, 0), (0, 190, 255), (255, 45, 150), (130, 220, 40))
+
 
 class IdFrames:
-    """The ID frame of a retrieved (trajectory, step): the dataset's front RGB image when the
-    dataset ``<data>/<task>.zarr`` is there, else the ID segmentation masks of that row drawn in
-    colour (``mask_colour``, from the checkpoint's ``masks-sim.npz``, which ships with the checkpoint)."""
+    """The ID frame of a retrieved (trajectory, step), as a person sees it: the checkpoint's
+    ``id-frames.npz`` (the demonstration's front image, in colour) with the row's planned
+    end-effector path drawn over it in its behaviour mode's colour; else the dataset's front image
+    (``<data>/<task>.zarr``); else the row's ID segmentation masks in colour (``masks-sim.npz``)."""
 
     def __init__(self, ckpt_dir: Path, task: str, data_dir: Path = Path("data")) -> None:
         self.ckpt_dir, self.task, self.dataset = Path(ckpt_dir), task, Path(data_dir) / f"{task}.zarr"
-        self._rgb = self._index = self._first = None
+        self._rgb = self._index = self._first = self._store = self._plans = None
         self.kind = ""
 
     def _load(self) -> None:
         from aba_domain.embedding_bank import load_bank
+        from aba_domain.id_frames import ID_FRAMES_FILE, IdFrameStore
 
         bank = load_bank(self.ckpt_dir)
         n_traj = int(bank.episode.max()) + 1
         self._first = np.searchsorted(bank.episode, np.arange(n_traj))
-        if self.dataset.exists():
+        if (self.ckpt_dir / ID_FRAMES_FILE).is_file():
+            from aba_domain.plan_bank import load_plans
+
+            self._store, self.kind = IdFrameStore(self.ckpt_dir, expect_rows=len(bank)), "RGB"
+            self._plans = load_plans(self.ckpt_dir, expect_rows=len(bank))
+        elif self.dataset.exists():
             from aba_domain.replay_buffer import ReplayBuffer
 
             self._rgb, self.kind = ReplayBuffer.open(self.dataset).data["img_front"], "RGB"
@@ -35,11 +45,13 @@ class IdFrames:
 
             self._index, self.kind = load_index(self.ckpt_dir / "masks-sim.npz"), "masks"
 
-    def frame(self, traj: int, step: int) -> np.ndarray:
-        """(H, W, 3) uint8."""
+    def frame(self, traj: int, step: int, mode: int | None = None) -> np.ndarray:
+        """(H, W, 3) uint8; with the ID frames, the row's plan drawn in ``mode``'s colour."""
         if self._first is None:
             self._load()
         row = int(self._first[traj]) + int(step)
+        if self._store is not None:
+            return self._with_plan(self._store.image(row), row, mode)
         if self._rgb is not None:
             return np.asarray(self._rgb[row])
         ix = self._index
@@ -47,6 +59,22 @@ class IdFrames:
         for li, lb in enumerate(ix.labels):
             m = ix.masks([row], "front", lb)[0]
             out[m] = mask_colour(li)
+        return out
+
+    def _with_plan(self, img: np.ndarray, row: int, mode: int | None) -> np.ndarray:
+        """``img`` with the row's planned TCP path (its Tp positions) from a dot to an arrowhead."""
+        import cv2
+
+        uv = self._store.project(np.asarray(self._plans[row, :, :3], np.float64))
+        uv = uv[np.isfinite(uv).all(axis=1)]
+        if len(uv) < 2:
+            return img
+        colour = MODE_COLOURS[(mode or 0) % len(MODE_COLOURS)]
+        pts = np.round(uv * 4).astype(np.int32)  # 2 fractional bits: a smooth line on a small image
+        out = np.ascontiguousarray(img.copy())
+        cv2.polylines(out, [pts[:-1]], False, colour, 1, cv2.LINE_AA, shift=2)
+        cv2.arrowedLine(out, tuple(pts[-2]), tuple(pts[-1]), colour, 1, cv2.LINE_AA, shift=2, tipLength=0.6)
+        cv2.circle(out, tuple(pts[0]), 4, colour, -1, cv2.LINE_AA, shift=2)
         return out
 
 
@@ -65,7 +93,7 @@ class AnnotatedVideo:
         m = info.match
         if m is not None and len(m.traj_ids):
             try:
-                self._retrieved = self.id_frames.frame(int(m.traj_ids[0]), int(m.steps[0]))
+                self._retrieved = self.id_frames.frame(int(m.traj_ids[0]), int(m.steps[0]), int(m.mode_labels[0]))
             except Exception:  # a missing index only costs the picture
                 self._retrieved = None
         elif not info.ood:

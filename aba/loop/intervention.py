@@ -27,7 +27,8 @@ from aba_runtime.clients import ExpertClient, ServiceError
 from aba_runtime.pool import MatcherPool
 
 log = logging.getLogger(__name__)
-IdFrameFn = Callable[[int, int], np.ndarray]  # (trajectory id, step) → (H, W, 3) uint8 ID frame
+#: (trajectory id, step, behaviour mode) → (H, W, 3) uint8 ID frame, the mode shown by what it does
+IdFrameFn = Callable[[int, int, int], np.ndarray]
 
 
 class Intervention:
@@ -84,8 +85,9 @@ class Intervention:
         if self.id_frames is None:
             return []
         try:
-            return [np.ascontiguousarray(self.id_frames(int(t), int(s)), dtype=np.uint8)
-                    for t, s in zip(reply.traj_ids[: reply.top_m], reply.steps[: reply.top_m], strict=True)]
+            top = reply.top_m
+            return [np.ascontiguousarray(self.id_frames(int(t), int(s), int(m)), dtype=np.uint8)
+                    for t, s, m in zip(reply.traj_ids[:top], reply.steps[:top], reply.mode_labels[:top], strict=True)]
         except Exception as exc:  # only the pictures are lost
             log.warning("%s: no ID frames for the expert (%s: %s)", self.task, type(exc).__name__, exc)
             self.id_frames = None

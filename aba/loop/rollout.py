@@ -209,7 +209,7 @@ def run_episode(session: zenoh.Session | None, keys: Keys, task: str, condition:
 
     ``on_obs`` sees every observation (e.g. to record a video), ``on_chunk`` every chunk's
     decision. ``pool``: a shared :class:`MatcherPool` (made here when absent and the method
-    intervenes). ``id_frames(traj, step)`` → (H, W, 3) uint8 draws a retrieved ID frame
+    intervenes). ``id_frames(traj, step, mode)`` → (H, W, 3) uint8 draws a retrieved ID frame
     (``aba.video.IdFrames.frame``): with it, every question to the expert carries the top-M
     retrieved frames. ``name_scene``: the expert is told the objects in view by the simulator's
     segmentation (see :meth:`Intervention.labels_for_expert`); without it, the matcher's labels.

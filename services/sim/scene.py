@@ -62,6 +62,20 @@ def look_at_xyaxes(pos: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.nd
     return np.concatenate([right, np.cross(right, fwd)])
 
 
+def front_projection(image_size: int) -> np.ndarray:
+    """(3, 4) pinhole projection of the front camera at ``image_size``² pixels: world point (m, as
+    a homogeneous column) → (u, v, w) with pixel (u/w, v/w), origin at the top-left. MuJoCo's
+    camera looks along its −z with y up, and ``fovy`` is the vertical field of view."""
+    pos, target = np.asarray(FRONT_CAMERA["pos"], float), np.asarray(FRONT_CAMERA["target"], float)
+    xy = look_at_xyaxes(pos, target, np.array([0.0, 0.0, 1.0]))
+    x, y = xy[:3], xy[3:]
+    z = np.cross(x, y)
+    f = 0.5 * image_size / np.tan(np.deg2rad(float(FRONT_CAMERA["fovy"])) / 2)
+    rot = np.stack([x, -y, -z])  # rows: image right, image down, forward
+    k = np.array([[f, 0.0, image_size / 2], [0.0, f, image_size / 2], [0.0, 0.0, 1.0]])
+    return k @ np.concatenate([rot, -(rot @ pos)[:, None]], axis=1)
+
+
 # ----------------------------------------------------------------------------- meshes
 def _prism_vertices(n: int, radius: float, half: float, phase: float = 0.0) -> np.ndarray:
     ang = phase + 2 * np.pi * np.arange(n) / n

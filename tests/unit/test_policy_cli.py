@@ -80,7 +80,7 @@ def test_cli_bad_inputs_exit_2(trained: tuple[Path, Path], tmp_path: Path) -> No
 
 def test_cli_bank_ok(trained: tuple[Path, Path]) -> None:
     data, ckpt = trained
-    r = CliRunner().invoke(app, ["bank", "--task", "toy", "--ckpt", str(ckpt), "--data", str(data), "--no-indexes", "--no-profile"])
+    r = CliRunner().invoke(app, ["bank", "--task", "toy", "--ckpt", str(ckpt), "--data", str(data), "--skip", "indexes", "--skip", "profile", "--skip", "frames"])
     assert r.exit_code == 0, r.output
     assert "embedding_bank.npz" in r.output
 
