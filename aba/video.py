@@ -6,11 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
+from aba_domain.id_frames import mode_colour
 from aba_domain.mask_index import mask_colour
 from aba_runtime.images import caption, upscale
-
-#: the colour of each behaviour mode's planned path on an ID frame (mode i: ``MODE_COLOURS[i % 4]``)
-MODE_COLOURS = ((255, 140, 0), (0, 190, 255), (255, 45, 150), (130, 220, 40))
 
 
 class IdFrames:
@@ -69,7 +67,7 @@ class IdFrames:
         uv = uv[np.isfinite(uv).all(axis=1)]
         if len(uv) < 2:
             return img
-        colour = MODE_COLOURS[(mode or 0) % len(MODE_COLOURS)]
+        colour = mode_colour(mode or 0)
         pts = np.round(uv * 4).astype(np.int32)  # 2 fractional bits: a smooth line on a small image
         out = np.ascontiguousarray(img.copy())
         cv2.polylines(out, [pts[:-1]], False, colour, 1, cv2.LINE_AA, shift=2)

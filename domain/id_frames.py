@@ -23,6 +23,15 @@ ID_FRAMES_FILE = "id-frames.npz"
 WEBP_QUALITY = 30
 
 
+#: the colour (RGB) of each behaviour mode's planned path over an ID frame: mode i, ``MODE_COLOURS[i % 4]``
+MODE_COLOURS = ((255, 140, 0), (0, 190, 255), (255, 45, 150), (130, 220, 40))
+
+
+def mode_colour(mode: int) -> tuple[int, int, int]:
+    """The RGB colour behaviour mode ``mode``'s path is drawn in."""
+    return MODE_COLOURS[int(mode) % len(MODE_COLOURS)]
+
+
 class IdFramesError(ValueError):
     """ID frames that are missing, malformed or of another dataset; the message names the file."""
 

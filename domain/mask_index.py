@@ -107,6 +107,12 @@ class MaskIndex:
         p = self.packed(np.asarray(rows), cam, label)
         return np.unpackbits(p, axis=1, count=h * w).reshape(-1, h, w).astype(bool)
 
+    def frame_masks(self, row: int, cam: str) -> dict[str, np.ndarray]:
+        """label → (H, W) bool mask of one row's camera, for the labels present in it."""
+        h, w = self.shape
+        bits = np.unpackbits(self.bits[cam][int(row)], axis=1, count=h * w).reshape(-1, h, w).astype(bool)
+        return {lb: bits[i] for i, lb in enumerate(self.labels) if self.area[int(row), self.cameras.index(cam), i] > 0}
+
     @property
     def memory_bytes(self) -> int:
         return int(sum(b.nbytes for b in self.bits.values()) + self.area.nbytes + self.bbox.nbytes)

@@ -189,7 +189,9 @@ class MatchReply(Message):
 @dataclass(frozen=True, eq=False)
 class FeedbackRequest(Message):
     """The robot asks the expert for (refined) correspondence text. ``candidate_images`` are the
-    retrieved ID frames, best first; ``candidate_modes`` their behaviour-mode labels; ``labels``
+    retrieved ID frames, best first; ``candidate_modes`` their behaviour-mode labels and
+    ``candidate_ids`` (M, 2) which rows they show (trajectory id, step: a console with the
+    checkpoint outlines their objects from its mask index); ``labels``
     the object labels in view (in simulation the simulator's segmentation, what a person watching
     sees; otherwise those the matcher segmented); ``error`` why the previous answer
     was not accepted (empty when it was). ``segmentation[cam]``: (H, W) uint8 label ids of the
@@ -208,6 +210,7 @@ class FeedbackRequest(Message):
     images: dict[str, np.ndarray] = array(_IMAGE, (None, None, 3), default_factory=dict)
     candidate_images: list[np.ndarray] = array(_IMAGE, (None, None, 3), default_factory=list)
     candidate_modes: np.ndarray | None = array("int32", (None,), default=None)
+    candidate_ids: np.ndarray | None = array("int32", (None, 2), default=None)
     error: str = ""
     labels: list[str] = field(default_factory=list)
     segmentation: dict[str, np.ndarray] | None = array(_IMAGE, (None, None), default=None)

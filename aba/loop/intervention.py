@@ -121,7 +121,9 @@ class Intervention:
             req = FeedbackRequest(f"{self.episode_id}-q{self._n}", self.episode_id, obs.step, self.task, reason,
                                   description=self.description, entropy=float(reply.entropy), images=obs.images,
                                   candidate_images=candidates,
-                                  candidate_modes=reply.mode_labels[: reply.top_m].astype(np.int32), error=error,
+                                  candidate_modes=reply.mode_labels[: reply.top_m].astype(np.int32),
+                                  candidate_ids=np.stack([reply.traj_ids, reply.steps], axis=1)[: len(candidates)]
+                                  .astype(np.int32) if candidates else None, error=error,
                                   labels=self.labels_for_expert(obs, reply), **self._segments(obs))
             answer = self.expert.ask(req)
             if answer.expert == "memory":

@@ -10,7 +10,11 @@ images) and sends it; the second browser sees it answered. The robot's later que
 (refinements) are answered as the oracle would, and the episode succeeds; the gateway's
 correspondence memory lists what it remembered. A request or socket
 without the token gets 401. With ``ABA_CONSOLE_SCREENSHOT=FILE`` the screenshot is written there
-too (docs/expert-console.png comes from this test).
+too (docs/expert-console.png comes from this test, at 1500 × 900).
+
+A user's own object (``docs/examples/screwdriver``: the sim and the matcher given its catalogue)
+is answered with a sentence that does not name it ("it goes in like the pen": the one OOD object
+in view is meant), and that episode succeeds too.
 """
 
 from __future__ import annotations
@@ -49,13 +53,13 @@ pytestmark = [
 ]
 
 
-def _episode(launcher: Launcher, out: dict) -> None:
+def _episode(launcher: Launcher, out: dict, condition: str = CONDITION, seed: int = SEED) -> None:
     session = open_session(client_config(launcher.endpoint))
     keys = Keys(launcher.namespace)
     pool = MatcherPool(session, keys)
     try:
         pool.wait_for(1, timeout=30)
-        out["rec"] = run_episode(session, keys, TASK, CONDITION, SEED, "aba", pool=pool, timeout=30,
+        out["rec"] = run_episode(session, keys, TASK, condition, seed, "aba", pool=pool, timeout=30,
                                  id_frames=IdFrames(CKPT / TASK, TASK).frame, name_scene=True)
     except BaseException as exc:
         out["error"] = exc
@@ -116,7 +120,7 @@ def test_a_person_answers_in_the_browser_and_the_episode_succeeds(tmp_path: Path
         launcher.wait_ready(90)
         assert _no_token(port) == (401, 401)
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-        a = browser.new_context(viewport={"width": 1280, "height": 960}).new_page()
+        a = browser.new_context(viewport={"width": 1500, "height": 900}).new_page()
         b = browser.new_context().new_page()
         errors: list[str] = []
         for page in (a, b):
@@ -201,3 +205,56 @@ def test_a_person_answers_in_the_browser_and_the_episode_succeeds(tmp_path: Path
     assert rec.success, rec
     assert rec.feedback_requests == len(done) and rec.expert_timeouts == 0
     assert rec.descriptions[0]["text"] == "match pencil with pen"
+
+
+EXAMPLE = Path(__file__).resolve().parents[2] / "docs" / "examples" / "screwdriver"
+
+
+def test_a_users_object_is_answered_without_its_name_and_the_episode_succeeds(tmp_path: Path) -> None:
+    sync_api = pytest.importorskip("playwright.sync_api", reason="the Python driver is in the dev extras (playwright)")
+    token, port = uuid.uuid4().hex, free_port()
+    catalog = ["--catalog", str(EXAMPLE / "catalog.toml")]
+    expert = ["--expert", "web", "--http", f"127.0.0.1:{port}", "--timeout", "60",
+              "--memory", str(tmp_path / "memory.sqlite"), "--checkpoints", str(CKPT)]
+    say = load_correspondences([EXAMPLE / "expert.toml"]).objects["screwdriver"].say
+    launcher = shipped_launcher(preload=(TASK,), more={"expert": expert, "sim": catalog, "matcher": catalog},
+                                env={TOKEN_ENV: token})
+    with launcher, sync_api.sync_playwright() as pw:
+        launcher.wait_ready(90)
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        page = browser.new_context(viewport={"width": 1500, "height": 900}).new_page()
+        errors: list[str] = []
+        page.on("pageerror", lambda exc: errors.append(str(exc)))
+        page.goto(f"http://127.0.0.1:{port}/?token={token}")
+        out: dict = {}
+        episode = threading.Thread(target=_episode, args=(launcher, out, "screwdriver", 7100), daemon=True)
+        episode.start()
+        done: set[str] = set()
+        first = _wait_question(page, done, episode)
+        assert first is not None, out
+        _open(page, first)
+        assert "screwdriver" in page.eval_on_selector_all("#cameras .layer", "ns => ns.map(n => n.dataset.label)")
+        page.fill("#answer", "")
+        page.type("#answer", "it goes in like the pen", delay=10)
+        page.wait_for_selector('#preview .pair[data-ood="screwdriver"][data-id="pen"]')
+        assert page.inner_text("#send") == "Send as: match screwdriver with pen"
+        page.click("#send")
+        done.add(first)
+        k = 1
+        while (qid := _wait_question(page, done, episode)) is not None:  # refinements, as the user's file says
+            _open(page, qid)
+            text = "\n".join(say[: k + 1])
+            page.fill("#answer", text)
+            page.wait_for_function("t => !document.querySelector('#send').disabled && "
+                                   "document.querySelector('#answer').value === t", arg=text)
+            page.click("#send")
+            done.add(qid)
+            k += 1
+        episode.join(60)
+        assert "error" not in out, out.get("error")
+        page.wait_for_selector("#episodes .outcome.success")
+        assert errors == []
+        browser.close()
+    rec = out["rec"]
+    assert rec.success, rec
+    assert rec.descriptions[0]["text"] == "match screwdriver with pen"

@@ -279,6 +279,31 @@ def test_id_frames_drawn_from_the_mask_index_are_split_into_labelled_layers(tmp_
     assert Console(timeout_s=5, checkpoints=tmp_path).index_labels("object-in-cup") is None  # none there: the catalogue's
 
 
+def test_rgb_id_frames_are_outlined_from_their_rows_in_the_mask_index() -> None:
+    """A question's RGB frames name their rows (``candidate_ids``); the console outlines each
+    row's ID objects from the checkpoint's mask index, and gives each mode its path's colour."""
+    from aba.video import IdFrames
+    from aba_domain.id_frames import mode_colour
+
+    ckpt = Path(__file__).resolve().parents[2] / "checkpoints"
+    ids = np.array([[0, 5], [7, 30]], np.int32)
+    frames = IdFrames(ckpt / "object-in-cup", "object-in-cup")
+    imgs = [frames.frame(int(t), int(s), m) for (t, s), m in zip(ids, (0, 1), strict=True)]
+    req = FeedbackRequest("q1", "ep1", 3, "object-in-cup", "no-description", images={"front": imgs[0]},
+                          candidate_images=imgs, candidate_modes=np.array([0, 1], np.int32), candidate_ids=ids,
+                          labels=["pencil"])
+    console = Console(timeout_s=5, checkpoints=ckpt)
+    t, _ = _asked(console, req)
+    [q] = console.snapshot()["questions"]
+    view = console._questions[q["id"]].view
+    cands = view["candidates"]
+    assert [c["mode_colour"] for c in cands] == ["#{:02x}{:02x}{:02x}".format(*mode_colour(m)) for m in (0, 1)]
+    for c in cands:
+        assert {"robot", "mug"} <= {x["label"] for x in c["layers"]}, c["layers"]  # outlined although in colour
+    console.submit(q["id"], "pass", "test")
+    t.join(5)
+
+
 def test_the_countdown_is_the_gateways_and_memory_answers_join_the_episode() -> None:
     console = Console(timeout_s=10)
     console.arrived("q1")

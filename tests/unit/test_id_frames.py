@@ -6,7 +6,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from aba_domain.id_frames import ID_FRAMES_FILE, IdFramesError, IdFrameStore, encode_frames, save_id_frames
+from aba_domain.id_frames import (
+    ID_FRAMES_FILE,
+    IdFramesError,
+    IdFrameStore,
+    encode_frames,
+    mode_colour,
+    save_id_frames,
+)
 from services.sim.env import AbaSimEnv
 from services.sim.scene import front_projection
 
@@ -71,7 +78,7 @@ def test_projection_lands_on_the_rendered_object(task: str, condition: str, labe
 
 
 def test_plans_are_drawn_in_their_mode_colour(tmp_path) -> None:
-    from aba.video import MODE_COLOURS, IdFrames
+    from aba.video import IdFrames
 
     grey = np.full((1, SIZE, SIZE, 3), 128, np.uint8)
     data, offsets = encode_frames(grey)
@@ -87,5 +94,5 @@ def test_plans_are_drawn_in_their_mode_colour(tmp_path) -> None:
         changed = np.abs(img.astype(int) - plain).sum(axis=2) > 60
         assert changed.sum() > 30  # a visible line
         mean = img[changed].mean(axis=0)
-        assert np.argmax(mean) == int(np.argmax(MODE_COLOURS[m]))  # in the mode's own colour
+        assert np.argmax(mean) == int(np.argmax(mode_colour(m)))  # in the mode's own colour
     assert not np.array_equal(drawn[0], drawn[1])

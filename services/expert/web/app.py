@@ -7,8 +7,11 @@ every change; the browser sends JSON messages
 - ``{"op": "preview", "id": <question>, "text": …}`` → ``{"type": "preview", "id", "text", "result"}``
 - ``{"op": "answer", "id": <question>, "text": …}`` → ``{"type": "answered", …}`` or an ``error``
 - ``{"op": "remember" | "forget" | "unsettle", "task", "obj", "description"}`` (the correspondence memory)
+  → ``{"type": "memory", "op", "task", "obj"}``
 
-A malformed message gets ``{"type": "error", "error": …}`` and the socket stays open.
+A malformed or refused message gets ``{"type": "error", "error": …}`` and the socket stays open; the
+error of a memory edit names its ``op``, ``task`` and ``obj`` (the page says it at that row). An
+answer is recorded as from ``browser <host>``: the host only, as the port changes on every reconnect.
 
 Access: every request and socket needs the token (``?token=``, an ``Authorization: Bearer``
 header, or the cookie the page's first request sets); without it, 401. A socket from another
@@ -46,6 +49,7 @@ COOKIE = "aba_console_token"
 MAX_MESSAGE = 64 * 1024  # bytes of one browser message
 MEMORY_POLL_S = 2.0
 _STATIC = {"console.js": "text/javascript", "console.css": "text/css"}
+MEMORY_OPS = ("remember", "forget", "unsettle")
 
 
 class ConsoleAddressError(ValueError):
@@ -170,10 +174,18 @@ def _handle(console: Console, msg: Any, who: str) -> dict[str, Any]:
             return {"type": "preview", "id": qid, "text": text, "result": console.preview(qid, text)}
         sent = console.submit(qid, text, who)
         return {"type": "answered", "id": qid, "text": sent}
-    if op in ("remember", "forget", "unsettle"):
+    if op in MEMORY_OPS:
         console.memory_edit(op, msg.get("task", ""), msg.get("obj", ""), msg.get("description", ""))
-        return {"type": "memory", "op": op, "obj": msg.get("obj", "")}
+        return {"type": "memory", "op": op, "task": msg.get("task", ""), "obj": msg.get("obj", "")}
     raise ValueError(f"unknown op {op!r} (preview, answer, remember, forget, unsettle)")
+
+
+def _error(msg: Any, error: str) -> dict[str, Any]:
+    """The error reply to ``msg``; that of a memory edit names its row (module docstring)."""
+    reply: dict[str, Any] = {"type": "error", "error": error, "id": msg.get("id") if isinstance(msg, dict) else None}
+    if isinstance(msg, dict) and msg.get("op") in MEMORY_OPS:
+        reply.update({k: msg[k] for k in ("op", "task", "obj") if isinstance(msg.get(k), str)})
+    return reply
 
 
 async def _serve_socket(ws: WebSocket, console: Console) -> None:
@@ -183,7 +195,7 @@ async def _serve_socket(ws: WebSocket, console: Console) -> None:
     dirty.set()
     unsubscribe = console.subscribe(lambda: loop.call_soon_threadsafe(dirty.set))
     client = ws.client
-    who = f"browser {client.host}:{client.port}" if client else "a browser"
+    who = f"browser {client.host}" if client else "a browser"  # not its port: a new one at each reconnect
 
     async def push() -> None:
         memory = None
@@ -217,10 +229,10 @@ async def _serve_socket(ws: WebSocket, console: Console) -> None:
                     raise ValueError(f"not JSON: {exc}") from None
                 reply = await asyncio.to_thread(_handle, console, msg, who)
             except (AnswerRefused, ValueError) as exc:
-                reply = {"type": "error", "error": str(exc), "id": msg.get("id") if isinstance(msg, dict) else None}
+                reply = _error(msg, str(exc))
             except Exception as exc:  # a bug of ours: that message fails, the console goes on
                 log.exception("console message failed")
-                reply = {"type": "error", "error": f"internal error ({type(exc).__name__}: {exc}); see the gateway's log"}
+                reply = _error(msg, f"internal error ({type(exc).__name__}: {exc}); see the gateway's log")
             await ws.send_text(json.dumps(reply))
     except (WebSocketDisconnect, RuntimeError):
         pass

@@ -25,8 +25,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from aba_domain.catalog import Catalog, default_catalog
-from aba_domain.mask_index import MaskIndexError, index_labels
+from aba_domain.embedding_bank import BankError, load_bank
+from aba_domain.mask_index import MaskIndex, MaskIndexError, index_labels, load_index
 from aba_proto import EpisodeSummary, FeedbackRequest
 
 from ..reading import Vocabulary, read_answer, vocabulary
@@ -87,6 +90,7 @@ class Console:
         self.timeout_s = float(timeout_s)
         self.checkpoints = None if checkpoints is None else Path(checkpoints)
         self._index_labels: dict[str, list[str] | None] = {}
+        self._id_rows: dict[str, tuple[MaskIndex, np.ndarray] | None] = {}  # task → (mask index, episode starts)
         self.catalog = catalog or default_catalog()
         self.table = self.catalog.labels()
         self.memory: Any = None  # a CorrespondenceMemory, when the gateway has one
@@ -147,7 +151,7 @@ class Console:
         index_labels = self.index_labels(req.task)
         vocab = vocabulary(req, self.catalog, index_labels)
         table = dict(enumerate(req.label_names)) if req.label_names else self.table
-        view = question_view(req, req.segmentation, table, vocab, index_labels)
+        view = question_view(req, req.segmentation, table, vocab, index_labels, self.candidate_masks(req))
         with self._lock:
             asked_at = self._arrived.pop(req.request_id, None) or time.time()
         q = Question(req, vocab, view, asked_at, asked_at + self.timeout_s)
@@ -207,6 +211,30 @@ class Console:
                 log.warning("ID labels of %s from the catalogue instead: %s", task, exc)
                 self._index_labels[task] = None
         return self._index_labels[task]
+
+    def candidate_masks(self, req: FeedbackRequest) -> list[dict[str, np.ndarray]] | None:
+        """Each retrieved frame's ID masks (label → (H, W) bool, front camera), looked up by its
+        ``candidate_ids`` in the checkpoint's mask index; None without them (the frames are then
+        shown without outlines, logged once per task)."""
+        if self.checkpoints is None or req.candidate_ids is None or not len(req.candidate_ids):
+            return None
+        if req.task not in self._id_rows:
+            try:
+                index = load_index(self.checkpoints / req.task / "masks-sim.npz")
+                episode = load_bank(self.checkpoints / req.task).episode
+                starts = np.searchsorted(episode, np.arange(int(episode.max()) + 1))
+                self._id_rows[req.task] = (index, starts) if len(episode) == len(index) else None
+            except (MaskIndexError, BankError) as exc:
+                log.warning("the ID frames of %s are shown without outlines: %s", req.task, exc)
+                self._id_rows[req.task] = None
+        found = self._id_rows[req.task]
+        if found is None:
+            return None
+        index, starts = found
+        try:
+            return [index.frame_masks(int(starts[t]) + int(s), "front") for t, s in req.candidate_ids]
+        except (IndexError, KeyError, ValueError):
+            return None
 
     def _trim(self) -> None:
         done = [k for k, q in self._questions.items() if q.state != "pending"]

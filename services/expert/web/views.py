@@ -2,8 +2,8 @@
 segmentation as one alpha mask per label (the browser tints and highlights them), and the label
 vocabularies the answer is read against (:mod:`services.expert.reading`).
 
-The retrieved ID frames, when drawn from the mask index, are split back into one layer per ID
-label by their colours (``aba_domain.mask_index.mask_colour``).
+The retrieved ID frames get one layer per ID label from their rows' masks in the checkpoint's
+mask index or, when drawn from that index, back from their colours (``mask_colour``).
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from aba_domain.catalog import NON_MASK_LABELS
+from aba_domain.id_frames import mode_colour
 from aba_domain.mask_index import mask_colour
 from aba_proto import FeedbackRequest
 
@@ -80,12 +81,22 @@ def drawn_mask_layers(img: np.ndarray, labels: Sequence[str]) -> list[dict[str, 
             for c in present if c != (0, 0, 0) and len(colours[c]) == 1]
 
 
+def candidate_layers(img: np.ndarray, masks: Mapping[str, np.ndarray] | None,
+                     index_labels: Sequence[str] | None) -> list[dict[str, Any]]:
+    """The label layers of one retrieved ID frame: from its row's masks (``masks``: label → (H, W)
+    bool, the mask index's) when they fit the image, else recovered from a frame drawn from the
+    mask index (:func:`drawn_mask_layers`), else none."""
+    if masks is not None and all(m.shape == img.shape[:2] for m in masks.values()):
+        return [_layer(lb, m) for lb, m in masks.items() if lb not in NON_MASK_LABELS and m.any()]
+    return drawn_mask_layers(img, index_labels) if index_labels else []
+
+
 def question_view(req: FeedbackRequest, segmentation: Mapping[str, np.ndarray] | None,
-                  table: Mapping[int, str], vocab: Vocabulary,
-                  index_labels: Sequence[str] | None = None) -> dict[str, Any]:
+                  table: Mapping[int, str], vocab: Vocabulary, index_labels: Sequence[str] | None = None,
+                  candidate_masks: Sequence[Mapping[str, np.ndarray]] | None = None) -> dict[str, Any]:
     """The images of a question: each camera with its label layers (when the request carries its
-    segmentation), and the retrieved ID frames with their behaviour modes and, when the mask
-    index's labels are known (``index_labels``) and the frames are drawn from it, their layers."""
+    segmentation), and the retrieved ID frames with their behaviour modes and their layers
+    (:func:`candidate_layers`; ``candidate_masks``: each frame's masks, from the mask index)."""
     cams = []
     for cam, img in req.images.items():
         seg = (segmentation or {}).get(cam)
@@ -94,7 +105,10 @@ def question_view(req: FeedbackRequest, segmentation: Mapping[str, np.ndarray] |
                      "layers": layers})
     modes: Sequence[Any] = req.candidate_modes.tolist() if req.candidate_modes is not None else []
     cands = [{"src": png_data_url(img), "rank": i + 1, "mode": int(modes[i]) if i < len(modes) else None,
-              "w": int(img.shape[1]), "h": int(img.shape[0]), "layers": drawn_mask_layers(img, index_labels) if index_labels else []}
+              "mode_colour": "#{:02x}{:02x}{:02x}".format(*mode_colour(modes[i])) if i < len(modes) else None,
+              "w": int(img.shape[1]), "h": int(img.shape[0]),
+              "layers": candidate_layers(img, candidate_masks[i] if candidate_masks and i < len(candidate_masks) else None,
+                                         index_labels)}
              for i, img in enumerate(req.candidate_images)]
     colours = {lb: "#{:02x}{:02x}{:02x}".format(*(int(c) for c in mask_colour(i)))
                for i, lb in enumerate(index_labels or ())}

@@ -8,7 +8,12 @@ const TEMPLATES = ["match ", "overlap ", "align left edge of ", "align right edg
                    "align base of ", "align left and right edges", "pass"];
 const token = new URLSearchParams(location.search).get("token") || "";
 let ws = null, state = null, selected = null, shownId = null, clockOffset = 0;
-let previewTimer = null, lastPreview = null;
+let previewTimer = null, lastPreview = null, proposalText = "";
+let allFormsOpen = false;  // the folded grammar stays open across previews once the person opened it
+const MEMORY_OPS = ["remember", "forget", "unsettle"];
+const memoryNotes = new Map();  // row key → {text, bad}: the outcome of that row's last edit, kept across redraws
+let memoryStale = false;  // a redraw was skipped while a row's description was being edited
+let pressingMemory = false;  // a pointer is down in the memory table
 
 const $ = (id) => document.getElementById(id);
 function el(tag, attrs = {}, ...children) {
@@ -21,6 +26,11 @@ function el(tag, attrs = {}, ...children) {
   for (const c of children) e.append(c instanceof Node ? c : document.createTextNode(String(c)));
   return e;
 }
+
+// A description's clauses: the parser takes them one a line or separated by ";".
+function clauses(text) { return String(text || "").split(/\s*[\n;]\s*/).filter(Boolean); }
+// Clauses shown on one line (status, lists): "; " between them, never run together.
+function inline(text) { return clauses(text).join("; "); }
 
 function connect() {
   const proto = location.protocol === "https:" ? "wss" : "ws";
@@ -35,9 +45,16 @@ function connect() {
     try { msg = JSON.parse(ev.data); } catch { return; }
     if (msg.type === "state") onState(msg);
     else if (msg.type === "preview") onPreview(msg);
-    else if (msg.type === "answered") { $("send-result").textContent = "sent: " + msg.text; }
-    else if (msg.type === "error") { $("send-result").textContent = msg.error; }
+    else if (msg.type === "answered") { $("send-result").textContent = "sent: " + inline(msg.text); }
+    else if (msg.type === "memory") setMemoryNote(msg.task, msg.obj, msg.op === "remember" ? "saved" : "", false);
+    else if (msg.type === "error") onError(msg);
   };
+}
+
+// A refused memory edit is said at its row; any other error under the question's Send button.
+function onError(msg) {
+  if (MEMORY_OPS.includes(msg.op)) setMemoryNote(msg.task, msg.obj, msg.error, true);
+  else $("send-result").textContent = msg.error;
 }
 
 function send(obj) {
@@ -87,7 +104,7 @@ function renderQuestion(q) {
     $("q-title").textContent = `${q.task} — episode ${q.episode}, step ${q.step}`;
     $("q-why").textContent = q.why || q.reason;
     const meta = [`mode entropy ${Number(q.entropy).toFixed(2)}`];
-    if (q.description) meta.push(`description in force: “${q.description}”`);
+    if (q.description) meta.push(`description in force: “${inline(q.description)}”`);
     $("q-meta").textContent = meta.join(" · ");
     $("q-error").hidden = !q.error;
     $("q-error").textContent = q.error ? `your last answer was not accepted: ${q.error}` : "";
@@ -96,19 +113,33 @@ function renderQuestion(q) {
     renderPreview(null);
     if (q.proposal && q.state === "pending") { $("answer").value = q.proposal.text; setTimeout(onInput, 0); }
   }
-  $("q-countdown").dataset.deadline = q.deadline;
-  $("q-countdown").dataset.asked = q.asked_at;
+  renderCountdown(q);
   const st = $("q-status");
   if (q.state === "pending") { st.hidden = true; }
   else {
     st.hidden = false;
     st.className = "status " + q.state;
-    st.textContent = q.state === "answered" ? `answered by ${q.answered_by}: ${q.answer}`
-      : `timed out: the robot went on with “${q.answer}”`;
+    st.textContent = q.state === "answered" ? `answered by ${q.answered_by}: ${inline(q.answer)}`
+      : `timed out: the robot went on with “${inline(q.answer)}”`;
   }
   const open = q.state === "pending";
   $("answer").disabled = !open;
   updateSend();
+}
+
+// A pending question's clock runs (tick() redraws every [data-deadline]); once it is answered or
+// timed out the clock says so and stops.
+function renderCountdown(q) {
+  const cd = $("q-countdown");
+  cd.classList.toggle("over", q.state !== "pending");
+  if (q.state === "pending") {
+    cd.dataset.deadline = q.deadline;
+    cd.dataset.asked = q.asked_at;
+    return;
+  }
+  delete cd.dataset.deadline;
+  cd.querySelector(".left").textContent = q.state === "answered" ? "answered" : "timed out";
+  cd.querySelector(".bar").style.width = "0";
 }
 
 function renderImages(q) {
@@ -134,14 +165,19 @@ function renderImages(q) {
   cands.replaceChildren();
   for (const c of q.candidates || []) {
     const stage = el("div", {class: "stage"},
-      el("img", {src: c.src, alt: `retrieved ID frame ${c.rank}`, width: 104, height: 104}));
+      el("img", {src: c.src, alt: `retrieved ID frame ${c.rank}`, width: 144, height: 144}));
     for (const layer of c.layers || []) {
       const m = el("div", {class: "layer", dataset: {label: layer.label}});
       m.style.webkitMaskImage = m.style.maskImage = `url("${layer.src}")`;
       stage.append(m);
     }
-    cands.append(el("figure", {class: "candidate"}, stage,
-      el("figcaption", {}, `#${c.rank}` + (c.mode === null ? "" : ` · mode ${c.mode}`))));
+    const caption = el("figcaption", {}, `#${c.rank}`);
+    if (c.mode !== null) {  // the mode in the colour its planned path is drawn in
+      const swatch = el("span", {class: "mode", dataset: {mode: String(c.mode)}}, `mode ${c.mode}`);
+      if (c.mode_colour) swatch.style.borderColor = c.mode_colour;
+      caption.append(" · ", swatch);
+    }
+    cands.append(el("figure", {class: "candidate"}, stage, caption));
   }
   if (!(q.candidates || []).length) cands.append(el("p", {class: "muted"}, "no ID frames with this question"));
   chips($("in-view"), "in view:", q.vocab.in_view, "ood");
@@ -160,7 +196,8 @@ function chips(where, title, labels, side) {
 function renderProposal(p) {
   $("proposal").hidden = !p;
   if (!p) return;
-  $("proposal-text").textContent = p.text;
+  proposalText = p.text;  // "Use it" puts it in the answer box as it is, a clause a line
+  $("proposal-text").textContent = inline(p.text);
   $("proposal-why").textContent = `(${Math.round(100 * p.confidence)} %: ${p.why})`;
 }
 
@@ -170,11 +207,7 @@ function renderPreview(msg) {
   document.querySelectorAll(".paired").forEach((n) => { n.classList.remove("paired"); n.style.removeProperty("--c"); });
   if (!msg) return;
   const r = msg.result;
-  if (!r.ok) {
-    box.className = "preview bad";
-    box.append(el("div", {class: "perror"}, r.error), el("pre", {class: "help"}, r.help));
-    return;
-  }
+  if (!r.ok) { renderRefusal(box, r); return; }
   box.className = "preview good";
   if (r.mapped) box.append(el("div", {class: "mapped"}, "Understood as the template:"), el("pre", {class: "template"}, r.text));
   if (r.pass) box.append(el("div", {}, "pass: no refinement, the robot keeps what it has"));
@@ -194,6 +227,35 @@ function renderPreview(msg) {
   });
 }
 
+// An answer that does not read: the error, then what to try (a template for the objects in view,
+// or one button per object when the sentence named none of several), the short list of forms,
+// and the whole grammar folded away (it is long).
+function renderRefusal(box, r) {
+  box.className = "preview bad";
+  box.append(el("div", {class: "perror"}, r.error));
+  if (r.choices && r.choices.length) {
+    box.append(el("div", {class: "chips"}, el("span", {class: "muted"}, "which one:"),
+      ...r.choices.map((c) => fillButton(c.ood, c.text, "choice"))));
+  } else if (r.suggestion) {
+    box.append(el("div", {class: "chips"}, el("span", {class: "muted"}, "try:"),
+      fillButton(inline(r.suggestion), r.suggestion, "suggested")));
+  }
+  if (r.forms && r.forms.length) box.append(el("ul", {class: "forms"}, ...r.forms.map((f) => el("li", {}, el("code", {}, f)))));
+  if (r.help) {
+    const all = el("details", {class: "all-forms"}, el("summary", {}, "all forms"), el("pre", {class: "help"}, r.help));
+    all.open = allFormsOpen;
+    all.addEventListener("toggle", () => { allFormsOpen = all.open; });
+    box.append(all);
+  }
+}
+
+// A button that puts `text` in the answer box (and previews it).
+function fillButton(label, text, cls) {
+  const b = el("button", {type: "button", class: `chip ${cls}`}, label);
+  b.addEventListener("click", () => { $("answer").value = text; $("answer").focus(); onInput(); });
+  return b;
+}
+
 function onPreview(msg) {
   if (msg.id !== shownId || msg.text !== $("answer").value) return; // stale
   lastPreview = msg;
@@ -206,7 +268,7 @@ function updateSend() {
   const btn = $("send");
   const r = lastPreview && lastPreview.text === $("answer").value ? lastPreview.result : null;
   btn.disabled = !(q && q.state === "pending" && r && r.ok);
-  btn.textContent = r && r.ok && r.mapped ? `Send as: ${r.text.replace(/\n/g, "; ")}` : "Send";
+  btn.textContent = r && r.ok && r.mapped ? `Send as: ${inline(r.text)}` : "Send";
 }
 
 function suggest() {
@@ -258,7 +320,7 @@ function renderEpisodes(episodes) {
     const ol = el("ol", {});
     for (const row of ep.questions) {
       ol.append(el("li", {class: row.state}, `step ${row.step} (${row.reason}): `,
-        el("span", {class: "a"}, row.state === "pending" ? "waiting…" : row.answer),
+        el("span", {class: "a"}, row.state === "pending" ? "waiting…" : inline(row.answer)),
         row.answered_by ? el("span", {class: "muted"}, ` — ${row.answered_by}`) : ""));
     }
     d.append(ol);
@@ -278,24 +340,71 @@ function renderMemory(entries) {
   table.hidden = entries === null;
   if (entries === null) return;
   const body = table.tBodies[0];
-  if (document.activeElement && body.contains(document.activeElement)) return; // do not wipe an edit
+  // Not while a description is being typed in: a redraw would wipe the edit. Only then: a clicked
+  // button keeps the focus, and the table must show what its edit did.
+  memoryStale = editingMemory();
+  if (memoryStale) return;
   body.replaceChildren();
-  if (!entries.length) body.append(el("tr", {}, el("td", {colspan: "6", class: "muted"}, "nothing remembered yet")));
-  for (const e of entries) {
-    const input = el("input", {value: e.description, "aria-label": `description of ${e.obj}`});
-    const save = el("button", {type: "button"}, "save");
-    save.addEventListener("click", () => send({op: "remember", task: e.task, obj: e.obj, description: input.value}));
-    const forget = el("button", {type: "button"}, "forget");
-    forget.addEventListener("click", () => send({op: "forget", task: e.task, obj: e.obj}));
-    const buttons = [save, forget];
-    if (e.settled) {  // the person had nothing to add when the modes disagreed: that question is not asked again
-      const unsettle = el("button", {type: "button", title: "ask me again when the modes disagree"}, "ask again");
-      unsettle.addEventListener("click", () => send({op: "unsettle", task: e.task, obj: e.obj}));
-      buttons.push(unsettle);
-    }
-    body.append(el("tr", {dataset: {obj: e.obj}}, el("td", {}, e.task), el("td", {}, e.obj),
-      el("td", {}, input), el("td", {}, String(e.uses)), el("td", {}, e.settled ? "settled" : ""),
-      el("td", {}, ...buttons)));
+  if (!entries.length) body.append(el("tr", {}, el("td", {colspan: "4", class: "muted"}, "nothing remembered yet")));
+  for (const e of entries) body.append(memoryRow(e));
+}
+
+// The redraw held off while a description was edited, once the focus has left the table. Not
+// when it went to a button of the table: its edit brings a fresh state (and a refused edit stays
+// in its box to be fixed). Nor while a press there is under way (a browser that does not focus
+// buttons): the redraw would take away the button about to be clicked.
+function redrawHeldMemory() {
+  if (memoryStale && !pressingMemory && !$("memory").contains(document.activeElement) && state) renderMemory(state.memory);
+}
+
+function editingMemory() {
+  const a = document.activeElement;
+  return !!a && a.tagName === "TEXTAREA" && $("memory").contains(a);
+}
+
+const memoryKey = (task, obj) => JSON.stringify([task, obj]);
+
+function memoryRow(e) {
+  const box = el("textarea", {rows: String(Math.max(1, clauses(e.description).length)), spellcheck: "false",
+                              "aria-label": `description of ${e.obj}`});
+  box.value = clauses(e.description).join("\n");  // a clause a line, as the parser reads it back
+  const edit = (op) => {
+    setMemoryNote(e.task, e.obj, "", false);
+    send({op, task: e.task, obj: e.obj, description: box.value});
+  };
+  box.addEventListener("keydown", (ev) => {
+    if (ev.key === "Enter" && (ev.ctrlKey || ev.metaKey)) { ev.preventDefault(); edit("remember"); }
+  });
+  const buttons = [button("save", () => edit("remember")), button("forget", () => edit("forget"))];
+  if (e.settled) {  // the person had nothing to add when the modes disagreed: that question is not asked again
+    buttons.push(button("ask again", () => edit("unsettle"), "ask me again when the modes disagree"));
+  }
+  const note = memoryNotes.get(memoryKey(e.task, e.obj));
+  const said = el("div", {class: "row-note" + (note && note.bad ? " error" : ""), role: "status"}, note ? note.text : "");
+  return el("tr", {dataset: {obj: e.obj, task: e.task}},
+    el("td", {class: "what"}, el("div", {class: "obj"}, e.obj), el("div", {class: "muted"}, e.task),
+      e.settled ? el("div", {class: "settled"}, "settled") : ""),
+    el("td", {class: "description"}, box, said),
+    el("td", {class: "uses"}, String(e.uses)),
+    el("td", {class: "actions"}, ...buttons));
+}
+
+function button(text, onClick, title) {
+  const b = el("button", title ? {type: "button", title} : {type: "button"}, text);
+  b.addEventListener("click", onClick);
+  return b;
+}
+
+// What became of a row's last edit ("saved", or why it was refused), kept across redraws and
+// written into the row in place: a redraw may be held off while its box is being edited.
+function setMemoryNote(task, obj, text, bad) {
+  const key = memoryKey(task, obj);
+  if (text) memoryNotes.set(key, {text, bad}); else memoryNotes.delete(key);
+  for (const tr of $("memory").tBodies[0].rows) {
+    if (tr.dataset.task !== task || tr.dataset.obj !== obj) continue;
+    const said = tr.querySelector(".row-note");
+    said.textContent = text;
+    said.classList.toggle("error", bad);
   }
 }
 
@@ -324,9 +433,12 @@ document.addEventListener("DOMContentLoaded", () => {
     send({op: "answer", id: shownId, text: r.text});
   });
   $("proposal-use").addEventListener("click", () => {
-    $("answer").value = $("proposal-text").textContent;
+    $("answer").value = proposalText;
     onInput();
   });
+  $("memory").addEventListener("pointerdown", () => { pressingMemory = true; });
+  document.addEventListener("pointerup", () => setTimeout(() => { pressingMemory = false; redrawHeldMemory(); }, 0));
+  $("memory").addEventListener("focusout", () => setTimeout(redrawHeldMemory, 0));
   setInterval(tick, 250);
   connect();
 });
