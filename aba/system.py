@@ -159,8 +159,8 @@ class System:
                            retry=self.options.retry)
 
     def _id_frames(self, task: str) -> Callable[[int, int, int], np.ndarray]:
-        """Draws retrieved ID frames for the expert's questions, from the local checkpoint's mask
-        index (or the dataset's RGB when ``data/<task>.zarr`` is there); loaded on first use."""
+        """Draws retrieved ID frames for the expert's questions (:class:`aba.video.IdFrames`: the
+        checkpoint's ID frames with the row's plan); loaded on first use."""
         from aba.video import IdFrames
 
         if task not in self._frames:

@@ -22,6 +22,7 @@ arm's file stays: what the gateway remembered persists, as it does for a person)
 from __future__ import annotations
 
 import json
+import math
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -41,7 +42,8 @@ MEMORY_FILE = "memory.sqlite"
 SUMMARY_FILE = "SUMMARY.md"
 #: the targets: requests per episode after the first, with memory
 REQUESTS_AFTER_FIRST_MAX = 0.5
-PROPOSAL_OBJECTS_MIN = 5  # of the 6 OOD objects, the proposal names the oracle's ID object
+#: the share of the OOD objects for which the proposal names the oracle's ID object, at least
+PROPOSAL_SHARE_MIN = 7 / 8
 
 
 @dataclass(frozen=True)
@@ -289,9 +291,9 @@ def write_summary(out: Path, catalog: Sequence[Path] = (), expert_file: Sequence
             objects[key] = objects.get(key, True) and p["names_oracle"]
             made[key] = made.get(key, True) and p["correct"] > p["wrong"]
     n_ok, n_made = sum(objects.values()), sum(made.values())
+    need = math.ceil(PROPOSAL_SHARE_MIN * len(objects) - 1e-9)
     lines += ["", f"OOD objects whose most frequent outcome (no proposal counted as one) names the oracle's ID object: "
-              f"**{n_ok} of {len(objects)}** (target ≥ {PROPOSAL_OBJECTS_MIN} of 6) "
-              f"{'✓' if n_ok >= PROPOSAL_OBJECTS_MIN else '✗'}"
+              f"**{n_ok} of {len(objects)}** (target ≥ {need} of {len(objects)}) {'✓' if n_ok >= need else '✗'}"
               + "".join(f"; {o}: {'✓' if ok else '✗'}" for (_, o), ok in sorted(objects.items())), "",
               f"Counting only the proposals made (more correct than wrong ones; \"no proposal\" is the answer to weak "
               f"evidence, not a wrong guess): {n_made} of {len(made)}"

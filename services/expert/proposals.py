@@ -13,7 +13,9 @@ Evidence, per camera (front and wrist):
   in log units, as a robust z-score against the ID frames (median, 1.4826·MAD, at least
   ``min_scale``), and the squared z-scores are averaged: d² (0 = typical of that ID object).
 * **colour statistics** of the object's pixels — median saturation and value (HSV, OpenCV's
-  0–255) — where the ID side has them: the checkpoint's proposal profile
+  0–255), compared as fractions of full scale (a colour is not a size: in log units a white
+  object's saturation 0 and a grey one's 17 would lie 19 deviations apart), at least
+  ``COLOUR_MIN_SCALE`` — where the ID side has them: the checkpoint's proposal profile
   (``proposal-profile.npz``, built from the ID demonstrations' images and segmentation by
   ``aba bank``, :meth:`IdProfile.from_dataset`). Without that file the profile comes
   from the mask index alone and only shape compares (the colour columns are NaN and skipped).
@@ -55,6 +57,7 @@ PROFILE_FILE = "proposal-profile.npz"
 PROFILE_VERSION = 1
 MIN_PIXELS = 3  # a mask smaller than this says nothing about shape
 MIN_ROWS = 20  # ID frames needed for a step-matched wrist reference
+COLOUR_MIN_SCALE = 0.08  # of full scale (about 20 of OpenCV's 0–255): the colour statistics' least deviation
 
 
 @dataclass(frozen=True)
@@ -257,6 +260,13 @@ def _object_masks(request: FeedbackRequest) -> dict[str, dict[str, np.ndarray]]:
     return out
 
 
+def _units(stats: np.ndarray) -> np.ndarray:
+    """(N, 7) ``STATS`` → the units they are compared in: shape in log(1 + x), colour as a
+    fraction of full scale (0–255 → 0–1)."""
+    k = len(SHAPE_STATS)
+    return np.concatenate([np.log(stats[:, :k] + 1.0), stats[:, k:] / 255.0], axis=1)
+
+
 def appearance_distance(ood: dict[str, np.ndarray], ref: dict[str, np.ndarray], ref_steps: dict[str, np.ndarray],
                         step: int, step_window: int = 5, min_scale: float = 0.15,
                         shape_only: bool = False) -> float | None:
@@ -276,9 +286,10 @@ def appearance_distance(ood: dict[str, np.ndarray], ref: dict[str, np.ndarray], 
         cols = np.isfinite(x) & np.isfinite(rows).all(axis=0)
         if shape_only:
             cols[len(SHAPE_STATS):] = False
-        lr, lx = np.log(rows[:, cols] + 1.0), np.log(x[cols] + 1.0)
+        lr, lx = _units(rows)[:, cols], _units(x[None])[0, cols]
         med = np.median(lr, axis=0)
-        scale = np.maximum(1.4826 * np.median(np.abs(lr - med), axis=0), min_scale)
+        least = np.where(np.arange(len(STATS)) < len(SHAPE_STATS), min_scale, COLOUR_MIN_SCALE)[cols]
+        scale = np.maximum(1.4826 * np.median(np.abs(lr - med), axis=0), least)
         z2.append(((lx - med) / scale) ** 2)
     return float(np.mean(np.concatenate(z2))) if z2 else None
 

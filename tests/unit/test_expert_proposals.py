@@ -21,6 +21,7 @@ from services.expert.proposals import (
     ProfileError,
     Proposal,
     Proposer,
+    appearance_distance,
     colour_stats,
     label_similarity,
     mask_stats,
@@ -298,3 +299,16 @@ def test_oracle_refines_from_the_description_in_force() -> None:
     assert oracle.answer(req) == "\n".join(lines[:2])
     full = feedback_request("object-in-cup", ["battery"], description="\n".join(lines), episode="e3")
     assert oracle.answer(full) == "\n".join(lines)
+
+
+def test_colour_is_compared_on_its_own_scale_not_in_log_units() -> None:
+    """A light grey object is near a white ID object that never varies (saturation 17 of 255 is
+    a small step from 0), and far from a saturated one: in log units the grey would lie 19
+    deviations from the white."""
+    shape = [5.0, 4.0, 1.25, 18.0, 1.0]
+    white = {"front": np.tile([*shape, 0.0, 255.0], (50, 1))}
+    red = {"front": np.tile([*shape, 220.0, 250.0], (50, 1))}
+    steps = {"front": np.arange(50)}
+    grey = {"front": np.array([*shape, 17.0, 240.0])}
+    near, far = (appearance_distance(grey, ref, steps, 0) for ref in (white, red))
+    assert near is not None and far is not None and near < 1.0 < far
