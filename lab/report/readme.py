@@ -42,8 +42,10 @@ def results_block(root: Path) -> str:
     text = (root / "RESULTS.md").read_text()
     rollouts = re.search(r"^- Rollouts: (\d+)", text, re.M)
     seeds = re.search(r"^- Seeds: (\S+)", text, re.M)
-    section = text.split("## Task success per condition group", 1)[1]
-    table = [ln for ln in section.split("\n\n", 2)[1].splitlines() if ln.startswith("|")]
+    section = text.split("\n## Task success per condition group", 1)[1].split("\n## ", 1)[0]
+    table = next((block.splitlines() for block in section.split("\n\n") if block.startswith("|")), [])
+    if not table:
+        raise ValueError("RESULTS.md: no table under 'Task success per condition group'")
     checks = text.split("\n## Checks\n", 1)[1].split("\n## ", 1)[0]
     verdicts = [ln for ln in checks.splitlines() if ln.startswith("- **")]
     return "\n".join([f"Task success on the **test** seeds ({seeds.group(1) if seeds else '?'}, "

@@ -11,7 +11,8 @@ Evidence, per camera (front and wrist):
   camera moves with the arm, so only ID frames within ``step_window`` control steps of the
   question's step do (all of them when fewer than ``MIN_ROWS`` do). Each statistic is compared
   in log units, as a robust z-score against the ID frames (median, 1.4826·MAD, at least
-  ``min_scale``), and the squared z-scores are averaged: d² (0 = typical of that ID object).
+  ``min_scale``), and the squared z-scores are averaged (a colour statistic's weighted by
+  ``COLOUR_WEIGHT``): d² (0 = typical of that ID object).
 * **colour statistics** of the object's pixels — median saturation and value (HSV, OpenCV's
   0–255), compared as fractions of full scale (a colour is not a size: in log units a white
   object's saturation 0 and a grey one's 17 would lie 19 deviations apart), at least
@@ -58,6 +59,9 @@ PROFILE_VERSION = 1
 MIN_PIXELS = 3  # a mask smaller than this says nothing about shape
 MIN_ROWS = 20  # ID frames needed for a step-matched wrist reference
 COLOUR_MIN_SCALE = 0.08  # of full scale (about 20 of OpenCV's 0–255): the colour statistics' least deviation
+#: the weight of a colour statistic's squared z-score against a shape statistic's: a novel object
+#: is expected to have a novel colour, and what it does follows its shape more than its colour
+COLOUR_WEIGHT = 0.5
 
 
 @dataclass(frozen=True)
@@ -270,10 +274,10 @@ def _units(stats: np.ndarray) -> np.ndarray:
 def appearance_distance(ood: dict[str, np.ndarray], ref: dict[str, np.ndarray], ref_steps: dict[str, np.ndarray],
                         step: int, step_window: int = 5, min_scale: float = 0.15,
                         shape_only: bool = False) -> float | None:
-    """Mean squared robust z-score (log units) of the OOD object's ``STATS`` per camera (``ood[cam]``,
-    (7,)) against an ID object's (``ref[cam]``, (N, 7)), over the statistics both sides have (a
-    NaN column, colour without images, is skipped; ``shape_only``: the ``SHAPE_STATS`` alone);
-    None when no camera compares."""
+    """Mean squared robust z-score of the OOD object's ``STATS`` per camera (``ood[cam]``, (7,); in
+    the units of :func:`_units`, colour weighted by ``COLOUR_WEIGHT``) against an ID object's
+    (``ref[cam]``, (N, 7)), over the statistics both sides have (a NaN column, colour without
+    images, is skipped; ``shape_only``: the ``SHAPE_STATS`` alone); None when no camera compares."""
     z2: list[np.ndarray] = []
     for cam, x in ood.items():
         rows, steps = ref.get(cam), ref_steps.get(cam)
@@ -290,7 +294,8 @@ def appearance_distance(ood: dict[str, np.ndarray], ref: dict[str, np.ndarray], 
         med = np.median(lr, axis=0)
         least = np.where(np.arange(len(STATS)) < len(SHAPE_STATS), min_scale, COLOUR_MIN_SCALE)[cols]
         scale = np.maximum(1.4826 * np.median(np.abs(lr - med), axis=0), least)
-        z2.append(((lx - med) / scale) ** 2)
+        weight = np.where(np.arange(len(STATS)) < len(SHAPE_STATS), 1.0, COLOUR_WEIGHT)[cols]
+        z2.append(weight * ((lx - med) / scale) ** 2)
     return float(np.mean(np.concatenate(z2))) if z2 else None
 
 

@@ -70,3 +70,12 @@ def test_a_stale_block_is_found() -> None:
     assert stale(fresh.replace("Task success on the **test** seeds", "Task success on the seeds"), ROOT) == ["results"]
     doubled = re.sub(r"(\| `proto/` .*\| )([\d,]+)( \|)", lambda m: m.group(1) + "9,999,999" + m.group(3), fresh)
     assert stale(doubled, ROOT) == ["layout"]
+
+
+def test_the_results_block_carries_the_headline_table() -> None:
+    """The block holds RESULTS.md's per-group table: a header, its rule and a row per task and group."""
+    from aba_lab.report.readme import results_block
+
+    rows = [ln for ln in results_block(ROOT).splitlines() if ln.startswith("|")]
+    assert len(rows) >= 2 + 2 * 3 and set(rows[1]) <= set("|-: "), rows[:3]
+    assert any("sweep-trash" in r for r in rows) and any("object-in-cup" in r for r in rows)
