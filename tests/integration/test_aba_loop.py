@@ -12,6 +12,7 @@ import time
 import uuid
 from pathlib import Path
 
+import imageio.v3 as iio
 import numpy as np
 import pytest
 
@@ -23,6 +24,7 @@ from aba_runtime.launcher import Launcher
 from aba_runtime.pool import MatcherPool
 from aba_runtime.supervision import ProcessSpec, default_specs
 from aba_runtime.transport import client_config, free_port, open_session
+from services.expert.terminal import MIN_CAMERA_PX
 
 from ..conftest import CKPT, CPUS, shipped_args
 from ..support import wait_alive
@@ -149,12 +151,13 @@ def test_expert_that_never_answers_times_out_to_the_fallback(tmp_path: Path) -> 
     assert rec.expert_timeouts >= 1 and all(d["timed_out"] for d in rec.descriptions)
     assert rec.descriptions[0]["text"] == "pass"  # the documented fallback with no description yet
     assert not rec.reason.startswith("error"), rec.reason
-    # what the person was shown: the two cameras, then the top-M (5) retrieved ID frames
+    # what the person was shown: the two cameras (each >= MIN_CAMERA_PX tall) over the top-M (5)
+    # retrieved ID frames at half that height
     sheets = sorted((tmp_path / "expert_view").glob("*.png"))
     assert sheets, "the terminal expert wrote no image sheet"
-    import imageio.v3 as iio
-
-    assert iio.imread(sheets[0]).shape[1] == 96 * (2 + AbaConfig().top_m)
+    h, w = iio.imread(sheets[0]).shape[:2]
+    assert h >= MIN_CAMERA_PX + MIN_CAMERA_PX // 2
+    assert w >= max(2 * MIN_CAMERA_PX, AbaConfig().top_m * MIN_CAMERA_PX // 2)
 
 
 def test_bad_match_requests_get_clear_errors_and_the_worker_goes_on() -> None:

@@ -90,6 +90,21 @@ def _open(page, qid: str) -> None:
     page.wait_for_function("qid => document.querySelector('#queue .question.selected')?.dataset.id === qid", arg=qid)
 
 
+def _answer_refinements(page, done: set[str], episode: threading.Thread, say: list[str]) -> None:
+    """Answer the robot's later questions (refinements) until the episode ends: the k-th with the
+    first k + 1 lines of ``say``, as the oracle would."""
+    k = 1
+    while (qid := _wait_question(page, done, episode)) is not None:
+        _open(page, qid)
+        text = "\n".join(say[: k + 1])
+        page.fill("#answer", text)
+        page.wait_for_function("t => !document.querySelector('#send').disabled && "
+                               "document.querySelector('#answer').value === t", arg=text)
+        page.click("#send")
+        done.add(qid)
+        k += 1
+
+
 def _no_token(port: int) -> tuple[int, int]:
     """HTTP status of a state request and of a socket opened without the token."""
     from websockets.exceptions import InvalidStatus
@@ -184,17 +199,7 @@ def test_a_person_answers_in_the_browser_and_the_episode_succeeds(tmp_path: Path
         # the gateway remembered it, and the console lists it
         b.wait_for_selector('#memory tr[data-obj="pencil"]')
 
-        # the robot's refinements, answered as the oracle would (one more line each time)
-        k = 1
-        while (qid := _wait_question(a, done, episode)) is not None:
-            _open(a, qid)
-            text = "\n".join(say[: k + 1])
-            a.fill("#answer", text)
-            a.wait_for_function("t => !document.querySelector('#send').disabled && "
-                                "document.querySelector('#answer').value === t", arg=text)
-            a.click("#send")
-            done.add(qid)
-            k += 1
+        _answer_refinements(a, done, episode, say)  # as the oracle would
         episode.join(60)
         assert "error" not in out, out.get("error")
         rec = out["rec"]
@@ -240,16 +245,7 @@ def test_a_users_object_is_answered_without_its_name_and_the_episode_succeeds(tm
         assert page.inner_text("#send") == "Send as: match screwdriver with pen"
         page.click("#send")
         done.add(first)
-        k = 1
-        while (qid := _wait_question(page, done, episode)) is not None:  # refinements, as the user's file says
-            _open(page, qid)
-            text = "\n".join(say[: k + 1])
-            page.fill("#answer", text)
-            page.wait_for_function("t => !document.querySelector('#send').disabled && "
-                                   "document.querySelector('#answer').value === t", arg=text)
-            page.click("#send")
-            done.add(qid)
-            k += 1
+        _answer_refinements(page, done, episode, say)  # as the user's file says
         episode.join(60)
         assert "error" not in out, out.get("error")
         page.wait_for_selector("#episodes .outcome.success")
