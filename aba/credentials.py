@@ -7,7 +7,8 @@
   more certificates) and the router's certificate and key (``router.pem``, ``router.key``) for the
   given host names and addresses, ECDSA P-256, made with the ``cryptography`` package.
 
-Every file is written readable by its owner only; existing files are kept unless ``--force``.
+Every file is written readable by its owner only (0600, also when ``--force`` replaces a file; a
+symlink in its place is replaced, not followed); existing files are kept unless ``--force``.
 """
 
 from __future__ import annotations
@@ -29,9 +30,18 @@ DEFAULT_HOSTS = ("127.0.0.1", "localhost", "zenohd")
 
 
 def _write_private(path: Path, data: bytes) -> None:
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
+    """``data`` into ``path``, mode 0600 whatever was there: written to a new file beside it, then
+    renamed over it, so an existing file's mode is not kept and a symlink is replaced, never followed."""
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.chmod(tmp, 0o600)  # whatever the umask
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def write_credentials(out: Path) -> list[Path]:

@@ -98,7 +98,8 @@ class Launcher:
     specs: list[ProcessSpec] = field(default_factory=default_specs)
     router: str | None = None
     sink: Callable[[str, str], None] | None = None
-    env: dict[str, str] = field(default_factory=dict)
+    env: dict[str, str] = field(default_factory=dict)  # for every process
+    service_env: dict[str, dict[str, str]] = field(default_factory=dict)  # for one service's only (secrets)
     cpus: str | None = None
     restart: RestartPolicy = field(default_factory=lambda: RestartPolicy(mode="never"))
     on_event: Callable[[str], None] | None = None
@@ -191,7 +192,8 @@ class Launcher:
         if self.cpus:
             argv = ["taskset", "-c", self.cpus, *argv]
         # OpenMP threads wait passively: busy-waiting torch threads starve the other services on 2 cores
-        env = {"OMP_WAIT_POLICY": "PASSIVE", **os.environ, "PYTHONUNBUFFERED": "1", **self.env}
+        env = {"OMP_WAIT_POLICY": "PASSIVE", **os.environ, "PYTHONUNBUFFERED": "1", **self.env,
+               **self.service_env.get(spec.service, {})}
         if self.credentials is not None:  # each service authenticates as its role
             env[CREDENTIALS_ENV] = str(self.credentials / ROLES[spec.service])
         if self.tls_ca is not None:

@@ -42,8 +42,9 @@ def _supervision_event(message: str) -> None:
 
 
 def _web_console(expert_http: str) -> tuple[dict[str, str], dict[str, list[str]], str]:
-    """For ``--expert web``: the gateway's environment (its console token, kept over restarts and
-    never on a command line), its extra arguments, and the console's URL to print."""
+    """For ``--expert web``: the gateway's own environment (its console token, kept over restarts,
+    never on a command line nor in another service's environment), its extra arguments, and the
+    console's URL to print."""
     import secrets
 
     from services.expert.web.app import TOKEN_ENV, parse_http
@@ -118,7 +119,8 @@ def up(
         raise typer.BadParameter("--credentials is for an external router: add --router", param_hint="--credentials")
     launcher = Launcher(namespace=namespace, port=port, specs=specs, router=router, credentials=credentials,
                         tls_ca=str(tls_ca) if tls_ca is not None else None,
-                        sink=None if quiet else _log_sink, restart=restart, on_event=_supervision_event, env=env)
+                        sink=None if quiet else _log_sink, restart=restart, on_event=_supervision_event,
+                        service_env={"expert": env})
     hold = CpuLatencyHold()
     try:
         if low_latency:

@@ -19,6 +19,7 @@ parser does; descriptions are stored as given. ``path=None`` keeps the memory in
 
 from __future__ import annotations
 
+import os
 import sqlite3
 import threading
 import time
@@ -67,6 +68,18 @@ def check_description(description: str) -> str:
     return text
 
 
+def _owner_only(path: Path) -> None:
+    """Create ``path`` mode 0600, or make an existing file of ours 0600 (it holds what people said;
+    SQLite gives its journal the database's mode)."""
+    try:
+        os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+    except FileExistsError:
+        if path.stat().st_uid == os.getuid() and path.stat().st_mode & 0o077:
+            os.chmod(path, 0o600)
+    except OSError as exc:
+        raise MemoryFileError(f"{path}: cannot create the correspondence memory ({exc})") from None
+
+
 class CorrespondenceMemory:
     """Remembered descriptions per ``(task, object)``; see the module docstring."""
 
@@ -81,6 +94,7 @@ class CorrespondenceMemory:
                 self.path.parent.mkdir(parents=True, exist_ok=True)
             except OSError as exc:
                 raise MemoryFileError(f"{self.path}: cannot create its folder ({exc})") from None
+            _owner_only(self.path)
         try:
             self._db = sqlite3.connect(where, timeout=timeout_s, check_same_thread=False, isolation_level=None)
         except sqlite3.Error as exc:

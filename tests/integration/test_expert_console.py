@@ -123,6 +123,13 @@ def _no_token(port: int) -> tuple[int, int]:
     return http, ws
 
 
+def _holding(launcher: Launcher, secret: str) -> set[str]:
+    """The services whose process environment holds ``secret`` (read from /proc)."""
+    service = {s.instance_id: s.service for s in launcher.specs}
+    return {service[iid] for iid, p in launcher.procs.items()
+            if secret.encode() in Path(f"/proc/{p.pid}/environ").read_bytes()}
+
+
 def test_a_person_answers_in_the_browser_and_the_episode_succeeds(tmp_path: Path) -> None:
     sync_api = pytest.importorskip("playwright.sync_api", reason="the Python driver is in the dev extras (playwright)")
     token, port = uuid.uuid4().hex, free_port()
@@ -130,10 +137,11 @@ def test_a_person_answers_in_the_browser_and_the_episode_succeeds(tmp_path: Path
               "--memory", str(tmp_path / "memory.sqlite"), "--checkpoints", str(CKPT)]
     say = load_correspondences().objects["pencil"].say
     url = f"http://127.0.0.1:{port}/?token={token}"
-    launcher = shipped_launcher(preload=(TASK,), more={"expert": expert}, env={TOKEN_ENV: token})
+    launcher = shipped_launcher(preload=(TASK,), more={"expert": expert}, service_env={"expert": {TOKEN_ENV: token}})
     with launcher, sync_api.sync_playwright() as pw:
         launcher.wait_ready(90)
         assert _no_token(port) == (401, 401)
+        assert _holding(launcher, token) == {"expert"}  # the token is in the gateway's environment only
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         a = browser.new_context(viewport={"width": 1500, "height": 900}).new_page()
         b = browser.new_context().new_page()
@@ -223,7 +231,7 @@ def test_a_users_object_is_answered_without_its_name_and_the_episode_succeeds(tm
               "--memory", str(tmp_path / "memory.sqlite"), "--checkpoints", str(CKPT)]
     say = load_correspondences([EXAMPLE / "expert.toml"]).objects["screwdriver"].say
     launcher = shipped_launcher(preload=(TASK,), more={"expert": expert, "sim": catalog, "matcher": catalog},
-                                env={TOKEN_ENV: token})
+                                service_env={"expert": {TOKEN_ENV: token}})
     with launcher, sync_api.sync_playwright() as pw:
         launcher.wait_ready(90)
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)

@@ -68,6 +68,24 @@ def test_aba_credentials_writes_private_files_and_refuses_to_overwrite(tmp_path:
     assert again.returncode == 2 and "--force" in again.stderr
 
 
+def test_force_leaves_0600_files_and_replaces_a_symlink_without_following_it(tmp_path: Path) -> None:
+    from aba.credentials import write_credentials
+
+    out = tmp_path / "secrets"
+    out.mkdir()
+    (out / "brain").write_text("old:one\n")
+    (out / "brain").chmod(0o644)  # an existing, world-readable file
+    target = tmp_path / "elsewhere"
+    target.write_text("keep me\n")
+    (out / "monitor").symlink_to(target)  # a symlink where a secret goes
+    write_credentials(out)
+    assert stat.S_IMODE((out / "brain").stat().st_mode) == 0o600
+    assert load_credentials(out / "brain").user == "brain"
+    assert not (out / "monitor").is_symlink() and stat.S_IMODE((out / "monitor").stat().st_mode) == 0o600
+    assert target.read_text() == "keep me\n"  # not written through the link
+    assert sorted(p.name for p in out.iterdir()) == ["brain", "expert", "monitor", "robot", "users"]  # no temp left
+
+
 def test_aba_up_credentials_need_a_router() -> None:
     proc = subprocess.run([sys.executable, "-m", "aba", "up", "--credentials", "secrets"], cwd=ROOT,
                           capture_output=True, text=True, timeout=60)

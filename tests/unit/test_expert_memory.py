@@ -4,6 +4,7 @@ atomic, and a corrupt or foreign file refused with its name and left untouched."
 from __future__ import annotations
 
 import sqlite3
+import stat
 import threading
 from pathlib import Path
 
@@ -32,6 +33,16 @@ def test_remember_recall_forget_persist_across_instances(tmp_path: Path) -> None
         assert mem.forget("object-in-cup", "pencil") and not mem.forget("object-in-cup", "pencil")
     with CorrespondenceMemory(f) as mem:
         assert [e.obj for e in mem.entries()] == ["jenga block"]
+
+
+def test_the_memory_file_is_readable_by_its_owner_only(tmp_path: Path) -> None:
+    new, old = tmp_path / "new.sqlite", tmp_path / "old.sqlite"
+    with CorrespondenceMemory(new) as mem:
+        mem.remember("object-in-cup", "pencil", "match pencil with pen")
+    sqlite3.connect(old).close()
+    old.chmod(0o644)  # made by an earlier version, world-readable
+    CorrespondenceMemory(old).close()
+    assert [stat.S_IMODE(f.stat().st_mode) for f in (new, old)] == [0o600, 0o600]
 
 
 def test_settled_holds_for_its_text_only_and_a_new_description_unsettles(tmp_path: Path) -> None:

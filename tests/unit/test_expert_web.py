@@ -162,6 +162,36 @@ def test_every_request_and_socket_needs_the_token() -> None:
     assert client.get("/static/nothing.js").status_code == 404
 
 
+def test_the_cookie_is_named_for_the_port_so_two_consoles_on_a_host_keep_theirs() -> None:
+    app = make_app(Console(timeout_s=5), TOKEN)
+    a, b = TestClient(app, base_url="http://127.0.0.1:8001"), TestClient(app, base_url="http://127.0.0.1:8002")
+    a.get(f"/?token={TOKEN}")
+    assert set(a.cookies.keys()) == {"aba_console_token_8001"}
+    assert a.get("/api/state").status_code == 200  # by the cookie alone
+    b.cookies.set("aba_console_token_8001", TOKEN)  # the other console's cookie does not open this one
+    assert b.get("/api/state").status_code == 401
+
+
+def test_uvicorn_itself_refuses_a_socket_message_over_the_limit() -> None:
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+
+    from services.expert.web.app import MAX_MESSAGE, WebServer
+
+    server = WebServer(Console(timeout_s=5), "127.0.0.1", 0, TOKEN)
+    server.start()
+    try:
+        with connect(f"ws://127.0.0.1:{server.port}/ws?token={TOKEN}", open_timeout=5, max_size=None) as ws:
+            assert '"state"' in ws.recv(timeout=5)
+            ws.send("x" * (MAX_MESSAGE + 1))
+            with pytest.raises(ConnectionClosed) as closed:
+                for _ in range(10):
+                    ws.recv(timeout=5)
+        assert closed.value.rcvd is not None and closed.value.rcvd.code == 1009  # message too big
+    finally:
+        server.stop()
+
+
 def test_socket_previews_answers_and_survives_malformed_messages() -> None:
     console = Console(timeout_s=10)
     client = TestClient(make_app(console, TOKEN))

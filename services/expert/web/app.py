@@ -14,7 +14,7 @@ error of a memory edit names its ``op``, ``task`` and ``obj`` (the page says it 
 answer is recorded as from ``browser <host>``: the host only, as the port changes on every reconnect.
 
 Access: every request and socket needs the token (``?token=``, an ``Authorization: Bearer``
-header, or the cookie the page's first request sets); without it, 401. A socket from another
+header, or the cookie the page's first request sets, named for the port); without it, 401. A socket from another
 origin is refused (403). Nothing the page shows is inserted as HTML.
 """
 
@@ -45,8 +45,8 @@ log = logging.getLogger(__name__)
 #: knows the URL and a restarted gateway keeps it); unset: a random one
 TOKEN_ENV = "ABA_EXPERT_TOKEN"
 DEFAULT_HTTP = "127.0.0.1:8765"
-COOKIE = "aba_console_token"
-MAX_MESSAGE = 64 * 1024  # bytes of one browser message
+COOKIE = "aba_console_token"  # + "_<port>": two consoles on one host keep their own cookies
+MAX_MESSAGE = 64 * 1024  # bytes of one browser message (uvicorn closes a bigger one's socket: 1009)
 MEMORY_POLL_S = 2.0
 _STATIC = {"console.js": "text/javascript", "console.css": "text/css"}
 MEMORY_OPS = ("remember", "forget", "unsettle")
@@ -75,6 +75,12 @@ def new_token() -> str:
     return secrets.token_urlsafe(24)
 
 
+def cookie_name(scope: Scope) -> str:
+    """The token cookie's name for the port this request came in on (cookies are per host, not port)."""
+    server = scope.get("server") or ("", 0)
+    return f"{COOKIE}_{server[1]}"
+
+
 def _given_token(scope: Scope) -> str:
     query = parse_qs(scope.get("query_string", b"").decode("latin-1"))
     if query.get("token"):
@@ -85,7 +91,7 @@ def _given_token(scope: Scope) -> str:
         return auth[7:].strip()
     for part in headers.get("cookie", "").split(";"):
         name, _, value = part.strip().partition("=")
-        if name == COOKIE:
+        if name == cookie_name(scope):
             return value
     return ""
 
@@ -140,7 +146,7 @@ def make_app(console: Console, token: str) -> ASGIApp:
                         headers={"Cache-Control": "no-store", "X-Content-Type-Options": "nosniff",
                                  "Content-Security-Policy": "default-src 'self'; img-src 'self' data:; "
                                                             "connect-src 'self'; script-src 'self'; style-src 'self'"})
-        resp.set_cookie(COOKIE, token, httponly=True, samesite="strict")
+        resp.set_cookie(cookie_name(request.scope), token, httponly=True, samesite="strict")
         return resp
 
     async def static(request: Request) -> Response:
@@ -247,7 +253,7 @@ class WebServer:
     def __init__(self, console: Console, host: str = "127.0.0.1", port: int = 8765, token: str | None = None) -> None:
         self.console, self.token, self.host = console, token or new_token(), host
         config = uvicorn.Config(make_app(console, self.token), host=host, port=port, log_level="warning",
-                                ws="websockets-sansio", lifespan="off", access_log=False,
+                                ws="websockets-sansio", ws_max_size=MAX_MESSAGE, lifespan="off", access_log=False,
                                 timeout_graceful_shutdown=1)
         self.server = uvicorn.Server(config)
         self._thread = threading.Thread(target=self.server.run, name="expert-web", daemon=True)
