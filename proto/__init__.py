@@ -6,7 +6,7 @@
 - :mod:`aba_proto.spaces`: the action and proprioception vector layouts.
 """
 
-from .codec import Message, ProtocolError, decode, encode, prepare, registered_types
+from .codec import MEDIA_TYPE, Message, ProtocolError, decode, encode, encoding_of, prepare, registered_types
 from .keys import DEFAULT_NAMESPACE, SERVICES, Keys
 from .messages import (
     ActFromEmbeddingsRequest,
@@ -30,6 +30,7 @@ from .messages import (
 
 __all__ = [
     "DEFAULT_NAMESPACE",
+    "MEDIA_TYPE",
     "SERVICES",
     "ActFromEmbeddingsRequest",
     "ActReply",
@@ -53,6 +54,7 @@ __all__ = [
     "ServiceStatus",
     "decode",
     "encode",
+    "encoding_of",
     "prepare",
     "registered_types",
 ]

@@ -96,6 +96,10 @@ def array(dtypes: str | tuple[str, ...], shape: tuple[int | None, ...] | None = 
     return dataclasses.field(metadata={"array": ArraySpec(tuple(dtypes), shape)}, **kw)
 
 
+#: the media type of every payload, declared as its Zenoh encoding (:func:`encoding_of`)
+MEDIA_TYPE = "application/msgpack"
+
+
 class Message:
     """Base class of wire messages: a frozen dataclass with ``TYPE`` and ``VERSION``."""
 
@@ -105,6 +109,12 @@ class Message:
     def encode(self) -> bytes:
         """This message as msgpack bytes (:func:`encode`)."""
         return encode(self)
+
+
+def encoding_of(cls: type[Message]) -> str:
+    """The Zenoh encoding a payload of ``cls`` declares, so that any subscriber can tell what it
+    gets without decoding it: ``application/msgpack;aba.<TYPE>;v=<VERSION>``."""
+    return f"{MEDIA_TYPE};aba.{cls.TYPE};v={cls.VERSION}"
 
 
 _REGISTRY: dict[str, type[Message]] = {}

@@ -42,7 +42,7 @@ from aba_proto import (
 )
 from aba_proto.timing import unpack_service_time
 from aba_runtime.retry import Retrier, RetryPolicy, ServiceError
-from aba_runtime.transport import LINK_LOST, has_router
+from aba_runtime.transport import LINK_LOST, encoding, has_router, session_user
 
 __all__ = ["DetectorClient", "ExpertClient", "PolicyClient", "Retrier", "RetryPolicy", "ServiceError", "SimClient",
            "SimLost", "query", "take_service_s"]
@@ -84,9 +84,10 @@ def query(session: zenoh.Session, key: str, request: Message | None, expect: typ
     """One request → one reply of type ``expect`` from the first answering queryable on ``key``
     (its server timing kept for :func:`take_service_s`)."""
     payload = request.encode() if request is not None else None
+    enc = encoding(type(request)) if request is not None else None
     _TIMING.service_s = None  # a query that fails leaves none
     t0 = time.monotonic()
-    for reply in session.get(key, payload=payload, timeout=timeout):
+    for reply in session.get(key, payload=payload, encoding=enc, timeout=timeout):
         if reply.ok is not None:
             _TIMING.service_s = _attachment_s(reply.ok)
             return decode(reply.ok.payload.to_bytes(), expect)
@@ -98,7 +99,16 @@ def query(session: zenoh.Session, key: str, request: Message | None, expect: typ
         raise ServiceError(f"{key}: {err.reason}", err.code)
     if time.monotonic() - t0 >= 0.95 * timeout:  # Zenoh ends a query that timed out without a reply
         raise ServiceError(f"{key}: no reply within {timeout:g} s", "timeout")
-    raise ServiceError(f"{key}: no service answered", "unavailable")
+    raise ServiceError(f"{key}: no service answered{_role_hint(session)}", "unavailable")
+
+
+def _role_hint(session: zenoh.Session) -> str:
+    """Under access control the router drops a query its role may not make, and it reads as no answer."""
+    user = session_user(session)
+    if user is None:
+        return ""
+    return (f" (this session is connected as {user!r}: under access control that role may not be allowed to "
+            f"query this key; rollouts need 'brain', see deploy/zenohd.json5)")
 
 
 _LOST = object()  # put on the observation queue when the sim's liveliness token ends
@@ -190,7 +200,7 @@ class SimClient:
         :class:`SimLost` when the sim goes away meanwhile."""
         if self._lost is not None:
             raise SimLost(self._lost)
-        self.session.put(self.keys.sim_action, chunk.encode())
+        self.session.put(self.keys.sim_action, chunk.encode(), encoding=encoding(ActionChunk))
         return self.collect(chunk.start_step, chunk.n_execute)
 
     def collect(self, start_step: int, n: int) -> list[Observation]:

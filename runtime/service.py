@@ -36,8 +36,9 @@ from aba_proto import ErrorReply, Keys, Message, ProtocolError, ServiceStatus, d
 from aba_proto.keys import DEFAULT_NAMESPACE, SPEC, KeySpec, check_chunk
 from aba_proto.timing import pack_service_time
 from aba_runtime import __version__
+from aba_runtime.rejects import RejectLog
 from aba_runtime.signals import StopSignals
-from aba_runtime.transport import TransportConfig, open_session
+from aba_runtime.transport import TransportConfig, encoding, open_session
 
 log = logging.getLogger(__name__)
 M = TypeVar("M", bound=Message)
@@ -49,44 +50,24 @@ def default_instance_id(service: str) -> str:
     return f"{service}-{host}-{os.getpid()}"
 
 
-class RejectLog:
-    """Counts refused messages per reason; logs each distinct (key, reason) once.
-
-    Bounded whatever senders do: a reason is cut to ``reason_chars`` characters, at most
-    ``max_reasons`` distinct reasons are counted by name (the rest under :data:`OTHER_REASONS`,
-    so the status reply stays small), and at most ``max_logged`` distinct ones are logged (then
-    one line says the rest are only counted)."""
-
-    OTHER_REASONS = "other (distinct reasons beyond those counted by name)"
-
-    def __init__(self, logger: logging.Logger, max_reasons: int = 100, max_logged: int = 200,
-                 reason_chars: int = 200) -> None:
-        self._log = logger
-        self._seen: set[tuple[str, str]] = set()
-        self.counts: Counter[str] = Counter()
-        self._lock = threading.Lock()
-        self.max_reasons, self.max_logged, self.reason_chars = max_reasons, max_logged, reason_chars
-        self._quiet = False
-
-    def reject(self, key: str, reason: str) -> None:
-        reason = reason[: self.reason_chars]
-        with self._lock:
-            named = reason in self.counts or len(self.counts) < self.max_reasons
-            self.counts[reason if named else self.OTHER_REASONS] += 1
-            first = (key, reason) not in self._seen and len(self._seen) < self.max_logged
-            if first:
-                self._seen.add((key, reason))
-            silence = not first and not self._quiet and len(self._seen) >= self.max_logged
-            self._quiet = self._quiet or silence
-        if first:
-            self._log.warning("rejected message on %s: %s (further identical rejections are only counted)", key, reason)
-        elif silence:
-            self._log.warning("%d distinct rejection reasons logged; from now on rejections are only counted "
-                              "(the status reply's `rejected`)", self.max_logged)
-
-
 DEFAULT_MAX_QUEUED = 8
 MAX_QUEUED_LIMIT = 10_000
+
+
+def _read_request(query: zenoh.Query, request: type[Message] | None) -> Message | None:
+    """The query's payload as ``request`` (None: the key takes none); ProtocolError if it is not."""
+    if request is None:
+        if query.payload is not None and len(query.payload.to_bytes()) > 0:
+            raise ProtocolError("this key takes no request payload")
+        return None
+    if query.payload is None:
+        raise ProtocolError(f"empty payload, expected {request.TYPE}")
+    return decode(query.payload.to_bytes(), request)
+
+
+def _reply_error(query: zenoh.Query, code: str, reason: str, field_path: str = "") -> None:
+    """Refuse ``query`` with an :class:`ErrorReply` (its encoding declared)."""
+    query.reply_err(ErrorReply(code=code, reason=reason, field_path=field_path).encode(), encoding=encoding(ErrorReply))
 
 
 class Service:
@@ -181,29 +162,22 @@ class Service:
             t0 = time.perf_counter()
             with query:  # the reply is final only once the query object is dropped
                 try:
-                    msg = None
-                    if request is None:
-                        if query.payload is not None and len(query.payload.to_bytes()) > 0:
-                            raise ProtocolError("this key takes no request payload")
-                    else:
-                        if query.payload is None:
-                            raise ProtocolError(f"empty payload, expected {request.TYPE}")
-                        msg = decode(query.payload.to_bytes(), request)
-                    reply = handler(msg)
+                    reply = handler(_read_request(query, request))
                     payload = reply.encode()
-                    # the server timing (aba_proto.timing): decode, handler and encode, so that a
-                    # caller can tell this service's work from the transport's in its round trip
-                    query.reply(query.key_expr, payload, attachment=pack_service_time(time.perf_counter() - t0))
+                    # with the server timing (aba_proto.timing: decode, handler, encode), on this
+                    # queryable's own key (a wildcard query learns who answered; access control checks it)
+                    query.reply(key, payload, encoding=encoding(type(reply)),
+                                attachment=pack_service_time(time.perf_counter() - t0))
                     sent = reply
                 except ProtocolError as exc:
                     self.rejects.reject(key, str(exc))
-                    query.reply_err(ErrorReply(code="protocol", reason=str(exc), field_path=exc.field).encode())
+                    _reply_error(query, "protocol", str(exc), exc.field)
                 except RequestError as exc:
                     self.rejects.reject(key, str(exc))
-                    query.reply_err(ErrorReply(code=exc.code, reason=str(exc)).encode())
+                    _reply_error(query, exc.code, str(exc))
                 except Exception as exc:  # a bug in a handler must not take the service down
                     self.log.exception("handler for %s failed", key)
-                    query.reply_err(ErrorReply(code="internal", reason=f"{type(exc).__name__}: {exc}").encode())
+                    _reply_error(query, "internal", f"{type(exc).__name__}: {exc}")
             if sent is None:
                 return
             # service time: payload in → reply sent (decode, handler, encode, and the reply's hand-over)
@@ -246,7 +220,7 @@ class Service:
         if self.stats["busy"] == 1:
             self.log.warning("%s: busy, refusing queries (%s); callers may retry", key, reason)
         with query:
-            query.reply_err(ErrorReply(code="busy", reason=f"{self.instance_id} is busy: {reason}").encode())
+            _reply_error(query, "busy", f"{self.instance_id} is busy: {reason}")
 
     def subscriber(self, spec: KeySpec, handler: Callable[[M], None], **params: str) -> None:
         """Receive samples on ``spec``'s key (one this service subscribes to); only payloads of the
@@ -303,19 +277,20 @@ class Service:
         def publish(msg: Message, started: float | None = None) -> None:
             if not isinstance(msg, kinds):
                 raise TypeError(f"{key} carries {', '.join(m.TYPE for m in kinds)}, not {type(msg).__name__}")
-            payload = msg.encode()
+            payload, enc = msg.encode(), encoding(type(msg))
             # the work on msg began at ``started`` (time.perf_counter()): its server timing goes along
             attachment = None if started is None else pack_service_time(time.perf_counter() - started)
             if background:
-                self._outbox.submit(self._put, pub, key, payload, attachment)
+                self._outbox.submit(self._put, pub, key, payload, enc, attachment)
             else:
-                pub.put(payload, attachment=attachment)
+                pub.put(payload, encoding=enc, attachment=attachment)
 
         return publish
 
-    def _put(self, pub: zenoh.Publisher, key: str, payload: bytes, attachment: bytes | None) -> None:
+    def _put(self, pub: zenoh.Publisher, key: str, payload: bytes, enc: zenoh.Encoding,
+             attachment: bytes | None) -> None:
         try:
-            pub.put(payload, attachment=attachment)
+            pub.put(payload, encoding=enc, attachment=attachment)
         except Exception:  # the session closing under it, or Zenoh refusing: logged, the service goes on
             self.log.exception("publishing on %s failed", key)
 

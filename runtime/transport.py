@@ -15,6 +15,7 @@ Every process also gets the same layout of Zenoh's internal runtimes (:data:`ZEN
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -25,6 +26,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import zenoh
+
+from aba_proto import Message, encoding_of
 
 DEFAULT_PORT = 7447
 LOOPBACK = "127.0.0.1"
@@ -211,6 +214,22 @@ def free_port(host: str = LOOPBACK) -> int:
 _ROUTER_ZIDS: set[str] = set()
 #: a client session's id → the endpoints it connects to (what :func:`link_lost` probes)
 _CONNECT: dict[str, tuple[str, ...]] = {}
+#: a session's id → the user (role) it authenticated as, for errors that access control may explain
+_USER: dict[str, str] = {}
+
+
+@functools.cache
+def encoding(cls: type[Message]) -> zenoh.Encoding:
+    """The Zenoh encoding every payload of ``cls`` is sent with (:func:`aba_proto.encoding_of`)."""
+    return zenoh.Encoding(encoding_of(cls))
+
+
+def session_user(session: zenoh.Session) -> str | None:
+    """The user name this process opened ``session`` with, or None (no credentials, or not ours)."""
+    try:
+        return _USER.get(str(session.info.zid()))
+    except Exception:
+        return None
 
 
 def has_router(session: zenoh.Session) -> bool:
@@ -303,6 +322,8 @@ def open_session(tc: TransportConfig, sleep: Callable[[float], None] = time.slee
                 _ROUTER_ZIDS.add(str(session.info.zid()))
             elif tc.mode == "client":
                 _CONNECT[str(session.info.zid())] = tuple(tc.connect)
+            if tc.credentials is not None:
+                _USER[str(session.info.zid())] = tc.credentials.user
             return session
         who = f" as user {tc.credentials.user!r} (check the credentials)" if tc.credentials is not None else ""
         reachable = router_reachable(tc.connect) if tc.mode == "client" else True

@@ -63,6 +63,21 @@ def wait_for_subscribers(publishers: dict[str, Any], timeout: float) -> bool:
     return any(p.matching_status.matching for p in publishers.values())
 
 
+def _encoding(payload: bytes) -> Any:
+    """The Zenoh encoding a live service gives this payload (its message type, read from the
+    envelope), or None (Zenoh's default) for a payload that is not one of ours."""
+    import msgpack
+
+    from aba_proto import registered_types
+    from aba_runtime.transport import encoding
+
+    try:
+        cls = registered_types().get(msgpack.unpackb(payload, raw=False).get("type"))
+    except Exception:  # not msgpack, not a map: replayed as it was recorded
+        return None
+    return None if cls is None else encoding(cls)
+
+
 def replay(session: Any, path: Path | str, namespace: str | None = None, rate: float = 1.0,
            stop: Callable[[], bool] = lambda: False, wait_s: float = 2.0,
            recording: Recording | None = None) -> ReplayResult:
@@ -92,7 +107,7 @@ def replay(session: Any, path: Path | str, namespace: str | None = None, rate: f
             if stop():
                 result.stopped = True
                 break
-            publishers[key].put(payload)
+            publishers[key].put(payload, encoding=_encoding(payload))
             result.messages += 1
             result.bytes += len(payload)
             result.keys[remap(key, namespace)] += 1

@@ -82,3 +82,33 @@ def test_bad_resets_and_stale_chunks_are_refused(system: Launcher, client: zenoh
         sim.close()
     st = {s.service: s for s in system.statuses()}["sim"]
     assert any("stale" in reason for reason in st.rejected)
+
+
+def test_every_payload_declares_msgpack_and_its_message_type(system: Launcher, client: zenoh.Session) -> None:
+    """What a third-party subscriber (a plain Zenoh session, no aba_proto) sees: each sample's
+    and reply's encoding names msgpack and the message type, so it can tell what it gets."""
+    from aba_proto import ActionChunk, ErrorReply, Observation, ServiceStatus, encoding_of
+    from aba_runtime.transport import client_config
+
+    plain = zenoh.open(client_config(system.endpoint).to_zenoh())
+    seen: dict[str, set[str]] = {}
+    sub = plain.declare_subscriber(f"aba/{system.namespace}/**",
+                                   lambda s: seen.setdefault(str(s.key_expr), set()).add(str(s.encoding)))
+    sim = SimClient(client, system.keys, timeout=120.0)
+    try:
+        obs = sim.reset("ep-enc", "sweep-trash", "paper", seed=3)
+        sim.execute(ActionChunk("ep-enc", obs.step, actions=np.zeros((2, 10), np.float32), n_execute=2))
+        status = list(plain.get(system.keys.status("sim", "sim-0"), timeout=10.0))
+        refused = list(plain.get(system.keys.sim_reset, payload=b"\x00", timeout=10.0))
+        deadline = time.monotonic() + 10
+        while system.keys.sim_action not in seen and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        sim.close()
+        sub.undeclare()
+        plain.close()
+    assert seen[system.keys.sim_obs] == {encoding_of(Observation)}
+    assert seen[system.keys.sim_action] == {encoding_of(ActionChunk)}
+    assert encoding_of(Observation) == "application/msgpack;aba.Observation;v=1"
+    assert [str(r.ok.encoding) for r in status] == [encoding_of(ServiceStatus)]
+    assert [str(r.err.encoding) for r in refused] == [encoding_of(ErrorReply)]

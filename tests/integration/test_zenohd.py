@@ -8,7 +8,8 @@ links, access control and user/password authentication, with secrets made at tes
 - a session without credentials, or with a wrong password, cannot connect; neither can a plain-TCP
   client, nor a TLS client that does not know the CA;
 - a session with monitor or expert credentials publishes an ActionChunk and queries sim/reset:
-  the router drops both, the sim's episode and step counts do not change;
+  the router drops both, the sim's episode and step counts do not change, and the error names the role;
+- each role declares only its own services' liveliness tokens and status queryables;
 - a router restart mid-run is survived by the next episode.
 
 Real processes, real Zenoh on 127.0.0.1 only; credentials are generated at test time; every process
@@ -17,6 +18,7 @@ is ended by its pid, every wait is bounded."""
 from __future__ import annotations
 
 import subprocess
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -26,7 +28,8 @@ import zenoh
 
 from aba.credentials import write_credentials, write_tls
 from aba.loop.rollout import run_episode
-from aba_proto import ActionChunk, Keys, ResetRequest, ServiceStatus, decode
+from aba_proto import SERVICES, ActionChunk, Keys, Observation, ResetRequest, ServiceStatus, decode
+from aba_runtime.clients import ServiceError, query
 from aba_runtime.launcher import Launcher
 from aba_runtime.retry import RetryPolicy
 from aba_runtime.supervision import RestartPolicy
@@ -168,6 +171,8 @@ def test_only_brain_commands_the_sim(system: Launcher, router: Router, creds: Pa
         replies = list(other.get(keys.sim_reset, payload=ResetRequest(f"intruder-{role}", TASK, CONDITION, 1).encode(),
                                  timeout=3.0))
         assert all(r.ok is None for r in replies), "the sim answered a reset from a non-brain role"
+        with pytest.raises(ServiceError, match=f"connected as '{role}'.*may not be allowed to query"):
+            query(other, keys.sim_reset, ResetRequest(f"intruder-{role}", TASK, CONDITION, 1), Observation, timeout=3.0)
         chunk = ActionChunk(f"intruder-{role}", 0, actions=np.zeros((4, 10), np.float32), n_execute=4)
         for _ in range(5):
             other.put(keys.sim_action, chunk.encode())
@@ -179,6 +184,52 @@ def test_only_brain_commands_the_sim(system: Launcher, router: Router, creds: Pa
     finally:
         other.close()
         brain.close()
+
+
+#: the services whose liveliness tokens and status keys each role may declare (deploy/zenohd.json5)
+OWN_SERVICES = {"robot": {"sim"}, "brain": {"policy", "detector", "matcher"}, "expert": {"expert"}, "monitor": set()}
+
+
+@pytest.mark.parametrize("role", sorted(OWN_SERVICES))
+def test_each_role_declares_only_its_own_tokens_and_status(router: Router, creds: Path, role: str) -> None:
+    """A role tries a liveliness token and a status queryable for every service (a duplicate of a
+    live sim's token among them): the router keeps only its own services', drops the rest."""
+    keys = Keys(f"acl-{role}")
+    intruder = f"intruder-{role}"
+    watcher, other = _session(router, creds, "brain"), _session(router, creds, role)
+    declared = []
+    try:
+        for service in SERVICES:
+            declared.append(other.liveliness().declare_token(keys.alive(service, intruder)))
+            declared.append(other.liveliness().declare_token(keys.alive(service, "sim-0" if service == "sim" else "0")))
+            declared.append(other.declare_queryable(keys.status(service, intruder),
+                                                    lambda q, k=keys.status(service, intruder): q.reply(k, b"forged")))
+
+        def tokens() -> set[str]:
+            return {str(r.ok.key_expr) for r in watcher.liveliness().get(keys.alive_all, timeout=3.0) if r.ok}
+
+        def answered(service: str) -> bool:
+            return any(r.ok is not None for r in watcher.get(keys.status(service, intruder), timeout=2.0))
+
+        own = OWN_SERVICES[role]
+        expected = {keys.alive(s, i) for s in own for i in (intruder, "sim-0" if s == "sim" else "0")}
+        if own:  # the control: the role's own declarations do reach the watcher (and so would the rest)
+            until(f"{role}'s own tokens seen", lambda: expected <= tokens(), 15)
+            assert all(answered(s) for s in own)
+        else:  # nothing of its own to wait for: give the router time to pass on what it would
+            time.sleep(2.0)
+        assert tokens() == expected, f"{role} declared another role's liveliness token"
+        forged = [s for s in SERVICES if s not in own and answered(s)]
+        assert forged == [], f"{role} served the status of {forged}"
+        # nor does it answer a wildcard status query (what monitors ask) for another role's service
+        wild = {str(r.ok.key_expr) for r in watcher.get(keys.status_all, target=zenoh.QueryTarget.ALL, timeout=2.0)
+                if r.ok is not None and r.ok.payload.to_bytes() == b"forged"}
+        assert wild == {keys.status(s, intruder) for s in own}
+    finally:
+        for d in declared:
+            d.undeclare()
+        other.close()
+        watcher.close()
 
 
 def test_a_zenohd_restart_is_survived_by_the_next_episode(system: Launcher, router: Router, creds: Path) -> None:

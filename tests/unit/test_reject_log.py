@@ -7,7 +7,7 @@ import logging
 
 import pytest
 
-from aba_runtime.service import RejectLog
+from aba_runtime.rejects import RejectLog
 
 
 def test_each_distinct_reason_is_logged_once_and_always_counted(caplog: pytest.LogCaptureFixture) -> None:
