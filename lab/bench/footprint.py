@@ -29,7 +29,8 @@ from typing import Any
 import typer
 
 #: the footprint targets (MiB)
-SYSTEM_TARGET_MB = 2.5 * 1024
+SYSTEM_TARGET_MB = 2.0 * 1024
+POLICY_TARGET_MB = 600.0
 EXTRA_WORKER_TARGET_MB = 400.0
 
 
@@ -89,8 +90,10 @@ def run(checkpoints: Path, task: str, condition: str, matchers: int, episodes: i
     one_worker_system = system_pss - sum(w["uss_mb"] for w in workers[1:])
     # the RSS sum counts every shared page once per process that maps it: an upper bound
     one_worker_rss = sum(r["rss_mb"] for r in rows) - sum(w["rss_mb"] for w in workers[1:])
-    checks = {"one system (one matcher worker) PSS <= 2.5 GiB": one_worker_system <= SYSTEM_TARGET_MB,
-              "one system (one matcher worker) RSS summed over processes <= 2.5 GiB": one_worker_rss <= SYSTEM_TARGET_MB}
+    policy_rss = max(r["rss_mb"] for r in rows if r["service"] == "policy")
+    checks = {"one system (one matcher worker) PSS <= 2.0 GiB": one_worker_system <= SYSTEM_TARGET_MB,
+              "one system (one matcher worker) RSS summed over processes <= 2.0 GiB": one_worker_rss <= SYSTEM_TARGET_MB,
+              "the policy process RSS <= 600 MiB": policy_rss <= POLICY_TARGET_MB}
     if extra_worker is not None:
         checks["each extra matcher worker (its private memory) <= 400 MiB"] = extra_worker <= EXTRA_WORKER_TARGET_MB
     return {

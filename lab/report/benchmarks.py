@@ -6,7 +6,8 @@ file, and a file that is missing is said to be missing.
 Targets: the distributed loop's control rate ≥ 0.95 × the in-process twin's (nominal and OOD),
 and a whole chunk's transport ≤ 10 % of its in-process time at p99; action chunk (encode + 8 DDIM
 steps) p50 ≤ 25 ms on one thread; nominal control ≥ 30 Hz including rendering; one whole system ≤
-2.5 GiB; each extra matcher worker ≤ 400 MiB; the one decoder within 2× of the fast path it replaced.
+2.0 GiB, the policy process ≤ 600 MiB; each extra matcher worker ≤ 400 MiB; the one decoder within
+2× of the fast path it replaced.
 """
 
 from __future__ import annotations
@@ -91,10 +92,12 @@ def _footprint(d: dict[str, Any]) -> tuple[list[str], list[tuple[str, str, bool 
     lines += [_row(p["instance"] if p["service"] != "controller" else "controller", p["rss_mb"], p["pss_mb"],
                    p["uss_mb"], p["peak_rss_mb"]) for p in d["processes"]]
     lines += ["", f"Total: RSS {d['total']['rss_mb']} MiB, PSS {d['total']['pss_mb']} MiB."]
-    checks = [("one whole system (one matcher worker) ≤ 2.5 GiB, PSS", f"{d['one_worker_system_pss_mb']} MiB",
-               d["one_worker_system_pss_mb"] <= 2560),
-              ("one whole system (one matcher worker) ≤ 2.5 GiB, RSS summed", f"{d['one_worker_system_rss_mb']} MiB",
-               d["one_worker_system_rss_mb"] <= 2560)]
+    policy = max(p["rss_mb"] for p in d["processes"] if p["service"] == "policy")
+    checks = [("one whole system (one matcher worker) ≤ 2.0 GiB, PSS", f"{d['one_worker_system_pss_mb']} MiB",
+               d["one_worker_system_pss_mb"] <= 2048),
+              ("one whole system (one matcher worker) ≤ 2.0 GiB, RSS summed", f"{d['one_worker_system_rss_mb']} MiB",
+               d["one_worker_system_rss_mb"] <= 2048),
+              ("the policy process ≤ 600 MiB, RSS", f"{policy} MiB", policy <= 600)]
     if d.get("extra_matcher_worker_mb") is not None:
         checks.append(("each extra matcher worker ≤ 400 MiB (its private memory)", f"{d['extra_matcher_worker_mb']} MiB",
                        d["extra_matcher_worker_mb"] <= 400))

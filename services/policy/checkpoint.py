@@ -13,58 +13,31 @@ model and raises :class:`CheckpointError` naming the file and the problem.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 from safetensors.torch import load_file, save_file
 
-from .config import PolicyConfig
+from .checkpoint_info import (
+    CONFIG_FILE,
+    FORMAT_VERSION,
+    MODEL_FILE,
+    TRAIN_STATE_FILE,
+    CheckpointError,
+    CheckpointInfo,
+    read_checkpoint_info,
+    sha256_file,
+)
 from .model import DiffusionPolicy
 
 log = logging.getLogger(__name__)
-
-MODEL_FILE = "model.safetensors"
-CONFIG_FILE = "config.json"
-TRAIN_STATE_FILE = "train_state.pt"
-FORMAT_VERSION = 1
-_REQUIRED = ("format_version", "task", "policy_config", "step", "dataset_fingerprint", "model_sha256")
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint is missing, corrupted, truncated, incompatible or for another task."""
-
-
-@dataclass(frozen=True)
-class CheckpointInfo:
-    """What ``config.json`` says about a checkpoint."""
-
-    path: Path
-    task: str
-    config: PolicyConfig
-    step: int
-    dataset_fingerprint: str
-    model_sha256: str
-    extra: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def embed_dim(self) -> int:
-        return self.config.embed_dim
-
-
-def sha256_file(path: Path) -> str:
-    """Hex sha256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
+__all__ = ["CONFIG_FILE", "FORMAT_VERSION", "MODEL_FILE", "TRAIN_STATE_FILE", "CheckpointError", "CheckpointInfo",
+           "load_policy", "load_train_state", "read_checkpoint_info", "save_checkpoint", "save_train_state",
+           "sha256_file"]
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
     tmp = path.with_name(path.name + ".tmp")
@@ -105,43 +78,6 @@ def save_checkpoint(
     _atomic_write_bytes(ckpt_dir / CONFIG_FILE, json.dumps(meta, indent=2).encode())
     return ckpt_dir
 
-
-def read_checkpoint_info(ckpt_dir: str | Path, task: str | None = None) -> CheckpointInfo:
-    """Parse and validate ``config.json`` (and the task, when given) without touching the weights."""
-    ckpt_dir = Path(ckpt_dir)
-    cfg_path = ckpt_dir / CONFIG_FILE
-    if not ckpt_dir.is_dir():
-        raise CheckpointError(f"{ckpt_dir}: checkpoint directory not found")
-    if not cfg_path.is_file():
-        raise CheckpointError(f"{cfg_path}: missing (not a policy checkpoint directory?)")
-    try:
-        meta = json.loads(cfg_path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise CheckpointError(f"{cfg_path}: not valid JSON ({exc})") from exc
-    if not isinstance(meta, dict):
-        raise CheckpointError(f"{cfg_path}: expected a JSON object")
-    missing = [k for k in _REQUIRED if k not in meta]
-    if missing:
-        raise CheckpointError(f"{cfg_path}: missing key(s) {missing}")
-    if meta["format_version"] != FORMAT_VERSION:
-        raise CheckpointError(
-            f"{cfg_path}: format_version {meta['format_version']} != supported {FORMAT_VERSION}"
-        )
-    try:
-        config = PolicyConfig.from_dict(meta["policy_config"])
-    except (TypeError, ValueError) as exc:
-        raise CheckpointError(f"{cfg_path}: invalid policy_config: {exc}") from exc
-    if task is not None and meta["task"] != task:
-        raise CheckpointError(f"{cfg_path}: checkpoint is for task {meta['task']!r}, expected {task!r}")
-    return CheckpointInfo(
-        path=ckpt_dir,
-        task=str(meta["task"]),
-        config=config,
-        step=int(meta["step"]),
-        dataset_fingerprint=str(meta["dataset_fingerprint"]),
-        model_sha256=str(meta["model_sha256"]),
-        extra=dict(meta.get("extra") or {}),
-    )
 
 
 def load_policy(

@@ -17,89 +17,39 @@ Inference only: an accelerated policy is not for training.
 
 from __future__ import annotations
 
-import importlib
 import logging
 import os
-import threading
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from torch import nn
 
-from aba_runtime.cache import cache_root
+from .exported import default_folder, write_manifest
+from .networks import RUNTIME_OF_BACKEND, RUNTIMES, NetworkSession, available
 
 log = logging.getLogger(__name__)
+__all__ = ["ACTION_TOLERANCE", "RUNTIMES", "RUNTIME_OF_BACKEND", "accelerate", "available", "default_folder", "export"]
 
 #: the largest difference (normalised-action units, and metres after unnormalising) allowed
 #: between torch's and ONNX Runtime's actions for the same embeddings and noise
 ACTION_TOLERANCE = 1e-4
 
 
-#: the runtimes that run the exported models (the policy service's ``--inference`` names them
-#: ``onnx`` and ``openvino``)
-RUNTIMES = ("onnxruntime", "openvino")
-#: the policy's inference backend names (``--inference``, ``aba bench policy --backend``) → runtime
-RUNTIME_OF_BACKEND = {"onnx": "onnxruntime", "openvino": "openvino"}
-
-
-def available(runtime: str = "onnxruntime") -> bool:
-    """Is ``runtime`` (one of :data:`RUNTIMES`) importable here?"""
-    if runtime not in RUNTIMES:
-        raise ValueError(f"runtime must be one of {', '.join(RUNTIMES)}, not {runtime!r}")
-    try:
-        importlib.import_module(runtime)
-    except ImportError:
-        return False
-    return True
-
-
 class _Session(nn.Module):
-    """A module whose forward runs an exported model on ``runtime`` (inputs and output as torch
-    tensors). Safe to call from several threads at once (the policy service serves queries on a
-    pool): an ONNX Runtime session is, and runs concurrent calls in parallel; OpenVINO gets one infer
-    request per calling thread, on one stream of ``threads`` threads, which runs one request at a
-    time: concurrent calls of one network queue there. Measured: one stream per core ran two
-    threads' calls in parallel, but a single chunk took longer (``aba bench policy``: the idle
-    streams' threads compete for the 2 cores), and the closed loop asks for one chunk at a time."""
+    """A module whose forward runs an exported model (:class:`.networks.NetworkSession`) on torch
+    tensors; thread-safe as that is."""
 
     def __init__(self, path: Path, inputs: list[str], threads: int, runtime: str = "onnxruntime") -> None:
         super().__init__()
+        self.net = NetworkSession(path, inputs, threads, runtime)
         self.inputs, self.path, self.runtime = inputs, path, runtime
-        if runtime == "openvino":
-            import openvino as ov
-
-            self.compiled = ov.Core().compile_model(str(path), "CPU", {
-                "NUM_STREAMS": 1, "INFERENCE_NUM_THREADS": threads, "PERFORMANCE_HINT": "LATENCY",
-                "INFERENCE_PRECISION_HINT": "f32"})  # f32: the same numbers as torch, not bf16's
-            self._requests = threading.local()
-        else:
-            import onnxruntime as ort
-
-            opts = ort.SessionOptions()
-            opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
-            opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-            self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         # an empty CPU parameter: the policy finds its device from its parameters, and with every
         # module swapped it would have none (the runtimes run on the CPU)
         self.anchor = nn.Parameter(torch.zeros(0), requires_grad=False)
 
     def forward(self, *args: Any) -> torch.Tensor:
-        feeds = {name: _c_float32(torch.as_tensor(a).detach().cpu().numpy())
-                 for name, a in zip(self.inputs, args, strict=True)}
-        if self.runtime == "openvino":
-            request = getattr(self._requests, "r", None)
-            if request is None:
-                request = self._requests.r = self.compiled.create_infer_request()
-            return torch.from_numpy(request.infer(feeds)[0])  # a copy (share_outputs=False): ours to keep
-        return torch.from_numpy(self.session.run(None, feeds)[0])
-
-
-def _c_float32(a: np.ndarray) -> np.ndarray:
-    """``a`` as C-contiguous float32, its shape kept (``np.ascontiguousarray`` makes a 0-d
-    timestep 1-d, which OpenVINO refuses)."""
-    return np.ascontiguousarray(a, dtype=np.float32).reshape(a.shape)
+        return torch.from_numpy(self.net(*(torch.as_tensor(a).detach().cpu().numpy() for a in args)))
 
 
 def _export(module: nn.Module, args: tuple[torch.Tensor, ...], names: list[str], dynamic: dict[str, dict[int, str]],
@@ -115,18 +65,14 @@ def _export(module: nn.Module, args: tuple[torch.Tensor, ...], names: list[str],
     os.replace(tmp, path)
 
 
-def accelerate(policy: Any, model_sha256: str, threads: int = 1, cache: Path | None = None,
-               runtime: str = "onnxruntime") -> Path:
-    """Route ``policy``'s U-Net and encoders through ``runtime`` (one of :data:`RUNTIMES`, see the
-    module docstring); the folder of the exported models. Checks each exported model against torch
-    on a random input first (a mismatch raises ``RuntimeError`` and leaves the policy as it was)."""
-    if runtime not in RUNTIMES:
-        raise ValueError(f"runtime must be one of {', '.join(RUNTIMES)}, not {runtime!r}")
+def _checked_sessions(policy: Any, folder: Path, runtime: str, threads: int) -> dict[str, _Session]:
+    """Export the U-Net and each camera's encoder into ``folder`` (those not there yet) and run
+    each on ``runtime`` against torch on a random input: ``{"unet" | "encoder-<cam>": session}``;
+    RuntimeError names the first that differs by more than :data:`ACTION_TOLERANCE`."""
     c = policy.config
-    folder = (cache or cache_root()) / "onnx" / model_sha256[:24]
     folder.mkdir(parents=True, exist_ok=True)
     g = torch.Generator().manual_seed(0)
-    swaps: list[tuple[Any, str, nn.Module]] = []
+    out: dict[str, _Session] = {}
     with torch.inference_mode(False), torch.no_grad():
         x = torch.randn(2, c.pred_horizon, c.action_dim, generator=g)
         t = torch.tensor(10, dtype=torch.float32)
@@ -135,25 +81,52 @@ def accelerate(policy: Any, model_sha256: str, threads: int = 1, cache: Path | N
         if not unet_path.is_file():
             _export(policy.unet, (x, t, cond), ["x", "t", "cond"], {"x": {0: "b"}, "cond": {0: "b"}, "out": {0: "b"}},
                     unet_path)
-        fast = _Session(unet_path, ["x", "t", "cond"], threads, runtime)
-        _same(policy.unet(x, t, cond), fast(x, t, cond), "the U-Net", runtime)
-        swaps.append((policy, "unet", fast))
+        out["unet"] = _Session(unet_path, ["x", "t", "cond"], threads, runtime)
+        _same(policy.unet(x, t, cond), out["unet"](x, t, cond), "the U-Net", runtime)
         for cam in c.cameras:
             h, w = policy._crop(torch.zeros(1, 3, *c.image_size), None).shape[-2:]
             img = torch.rand(2, 3, h, w, generator=g)
             enc_path = folder / f"encoder-{cam}.onnx"
             if not enc_path.is_file():
                 _export(policy.encoders[cam], (img,), ["image"], {"image": {0: "b"}, "out": {0: "b"}}, enc_path)
-            fast_enc = _Session(enc_path, ["image"], threads, runtime)
-            _same(policy.encoders[cam](img), fast_enc(img), f"the {cam} encoder", runtime)
-            swaps.append((policy.encoders, cam, fast_enc))
-    for owner, name, module in swaps:
-        if isinstance(owner, nn.ModuleDict):
-            owner[name] = module
-        else:
-            setattr(owner, name, module)
+            out[f"encoder-{cam}"] = _Session(enc_path, ["image"], threads, runtime)
+            _same(policy.encoders[cam](img), out[f"encoder-{cam}"](img), f"the {cam} encoder", runtime)
+    return out
+
+
+def accelerate(policy: Any, model_sha256: str, threads: int = 1, cache: Path | None = None,
+               runtime: str = "onnxruntime") -> Path:
+    """Route ``policy``'s U-Net and encoders through ``runtime`` (one of :data:`RUNTIMES`, see the
+    module docstring); the folder of the exported models. Checks each exported model against torch
+    on a random input first (a mismatch raises ``RuntimeError`` and leaves the policy as it was)."""
+    if runtime not in RUNTIMES:
+        raise ValueError(f"runtime must be one of {', '.join(RUNTIMES)}, not {runtime!r}")
+    folder = default_folder(model_sha256, cache)
+    sessions = _checked_sessions(policy, folder, runtime, threads)
+    policy.unet = sessions["unet"]
+    for cam in policy.config.cameras:
+        policy.encoders[cam] = sessions[f"encoder-{cam}"]
     log.info("policy inference through %s (%d thread(s)), models in %s", runtime, threads, folder)
     return folder
+
+
+def export(policy: Any, model_sha256: str, folder: Path, runtimes: tuple[str, ...] | None = None) -> Path:
+    """Export ``policy``'s networks into ``folder`` for serving without torch (:mod:`.exported`):
+    each checked against torch on every installed runtime of ``runtimes``, then ``manifest.json``
+    (the model's sha256, each file's sha256, the runtimes checked); the manifest's path."""
+    installed = [r for r in (runtimes or RUNTIMES) if available(r)]
+    if not installed:
+        raise RuntimeError(f"none of {', '.join(runtimes or RUNTIMES)} is installed: nothing to check the export on")
+    checked, failed = [], {}
+    for runtime in installed:
+        try:
+            _checked_sessions(policy, folder, runtime, threads=1)
+            checked.append(runtime)
+        except RuntimeError as exc:
+            failed[runtime] = str(exc)
+    if not checked:
+        raise RuntimeError("; ".join(failed.values()))
+    return write_manifest(folder, model_sha256, policy.config.cameras, checked, failed)
 
 
 def _same(ref: torch.Tensor, got: torch.Tensor, what: str, runtime: str, tol: float = 1e-4) -> None:

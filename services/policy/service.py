@@ -16,8 +16,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import torch
-
 from aba_proto.keys import SPEC
 from aba_runtime.service import Service
 from aba_runtime.transport import TransportConfig
@@ -32,9 +30,9 @@ class PolicyService(Service):
 
     def __init__(self, transport: TransportConfig, namespace: str = "sim0", instance_id: str | None = None,
                  checkpoints: Path = DEFAULT_CHECKPOINTS, device: str = "cpu", workers: int = 4,
-                 inference: str = "openvino") -> None:
+                 inference: str = "openvino", threads: int = 1) -> None:
         super().__init__(transport, namespace, instance_id, workers=workers)
-        self.runtime = PolicyRuntime(checkpoints, device, inference)
+        self.runtime = PolicyRuntime(checkpoints, device, inference, threads)
 
     def setup(self) -> None:
         self.queryable(SPEC.policy_encode, self.runtime.handle_encode)
@@ -53,13 +51,12 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                              "torch's speed) or torch; the same actions within 1e-4; a runtime that is missing "
                              "falls back to the next")
     parser.add_argument("--threads", type=int, default=1,
-                        help="torch threads per forward pass (default 1: on a shared 2-core machine one thread "
+                        help="threads per forward pass (default 1: on a shared 2-core machine one thread "
                              "per query beats two that contend)")
 
 
 def build(args: argparse.Namespace, transport: TransportConfig) -> PolicyService:
     if args.threads < 1 or args.workers < 1:
         raise ValueError("--threads and --workers must be >= 1")
-    torch.set_num_threads(args.threads)
     return PolicyService(transport, args.namespace, args.instance_id, checkpoints=args.checkpoints, device=args.device,
-                         workers=args.workers, inference=args.inference)
+                         workers=args.workers, inference=args.inference, threads=args.threads)

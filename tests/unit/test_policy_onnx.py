@@ -1,7 +1,8 @@
 """The policy through ONNX Runtime and through OpenVINO gives torch's embeddings and actions within
 the stated tolerance, for one history and for a batch (the K-means plan batch stays one call), also
-from several threads at once (the service's pool); a check that fails leaves the policy on torch;
-the runtime's backend choice and its fallback."""
+from several threads at once (the service's pool), when its modules are swapped into the torch
+policy (what ``aba bench policy`` compares); a check that fails leaves the policy on torch; the
+runtime's backend choice and its fallback."""
 
 from __future__ import annotations
 
@@ -70,6 +71,8 @@ def test_a_model_that_disagrees_with_torch_is_not_used(tmp_path: Path, runtime: 
 
 
 def test_the_runtime_says_which_backend_a_task_runs_on(monkeypatch: pytest.MonkeyPatch) -> None:
+    from services.policy import networks
+
     with pytest.raises(ValueError, match="inference must be one of"):
         PolicyRuntime(CKPT, inference="tensorrt")
     with pytest.raises(ValueError, match="runtime must be one of"):
@@ -80,22 +83,9 @@ def test_the_runtime_says_which_backend_a_task_runs_on(monkeypatch: pytest.Monke
     default = PolicyRuntime(CKPT)  # the fastest installed: OpenVINO
     default.get("object-in-cup")
     assert default.backend("object-in-cup") == ("openvino" if onnx_inference.available("openvino") else "onnx")
-    # OpenVINO missing: the next backend, ONNX Runtime
-    real = onnx_inference.available
-    monkeypatch.setattr(onnx_inference, "available", lambda runtime="onnxruntime": runtime != "openvino" and real(runtime))
+    # OpenVINO missing: the next backend, ONNX Runtime (a failed check: test_policy_exported)
+    real = networks.available
+    monkeypatch.setattr(networks, "available", lambda runtime="onnxruntime": runtime != "openvino" and real(runtime))
     fallback = PolicyRuntime(CKPT, inference="openvino")
     fallback.get("object-in-cup")
     assert fallback.backend("object-in-cup") == "onnx"
-    monkeypatch.setattr(onnx_inference, "available", real)
-    # OpenVINO installed but its check against torch fails: ONNX Runtime, whose check passes
-    accelerate_for_real = onnx_inference.accelerate
-
-    def openvino_disagrees(policy: object, sha: str, runtime: str = "onnxruntime", **kw: object) -> Path:
-        if runtime == "openvino":
-            raise RuntimeError("the U-Net on openvino differs from torch's by 1.0e+00 (> 0.0001): not used")
-        return accelerate_for_real(policy, sha, runtime=runtime, **kw)
-
-    monkeypatch.setattr(onnx_inference, "accelerate", openvino_disagrees)
-    checked = PolicyRuntime(CKPT, inference="openvino")
-    checked.get("object-in-cup")
-    assert checked.backend("object-in-cup") == "onnx"
