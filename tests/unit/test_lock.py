@@ -23,7 +23,10 @@ def _pins() -> dict[str, str]:
 
 def test_every_dependency_of_the_project_is_pinned() -> None:
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
-    wanted = [*project["dependencies"], *project["optional-dependencies"]["dev"]]
+    extras = project["optional-dependencies"]
+    wanted = [d for d in [*project["dependencies"], *(d for e in extras.values() for d in e)]
+              if not d.startswith(project["name"])]  # the dev extra names the others
+    assert set(extras) >= {"serve", "torch", "tools", "dev"}
     names = {re.sub(r"[-_.]+", "-", re.split(r"[<>=!~\[; ]", d, maxsplit=1)[0]).lower() for d in wanted}
     pins = _pins()
     assert sorted(names - set(pins)) == [], "run `make lock`: pyproject.toml names packages the lock lacks"
