@@ -7,7 +7,7 @@ Targets: the distributed loop's control rate ≥ 0.95 × the in-process twin's (
 and a whole chunk's transport ≤ 10 % of its in-process time at p99; action chunk (encode + 8 DDIM
 steps) p50 ≤ 25 ms on one thread; nominal control ≥ 30 Hz including rendering; one whole system ≤
 2.0 GiB, the policy process ≤ 600 MiB; each extra matcher worker ≤ 400 MiB; the one decoder within
-2× of the fast path it replaced.
+2× of the fast path it replaced; the slim and sim images ≤ 1 GB, the policy's ≤ 2 GB, each built in ≤ 5 min.
 """
 
 from __future__ import annotations
@@ -178,11 +178,27 @@ def _tools(d: dict[str, Any]) -> tuple[list[str], list[tuple[str, str, bool | No
     return lines, [(name, "", bool(ok)) for name, ok in d["checks"].items()]
 
 
+def _images(d: dict[str, Any]) -> tuple[list[str], list[tuple[str, str, bool | None]]]:
+    lines = [f"Built by {d['engine']} at commit {d.get('commit') or '?'}; sizes uncompressed as the engine reports "
+             "them (GB = 10⁹ bytes); build time 0: made before, not rebuilt in that run.", "",
+             _row("image", "extras", "size GB", "build s"), _row(*["---"] * 4)]
+    size = {i["tag"]: i["bytes"] / 1e9 for i in d["images"]}
+    lines += [_row(i["tag"], " ".join(i["extras"]) or "—", f"{i['bytes'] / 1e9:.2f}", i["build_s"]) for i in d["images"]]
+    builds = {i["tag"]: i["build_s"] for i in d["images"] if i["extras"]}
+    checks = [(f"{tag.split(':')[1]} image ≤ {limit:g} GB, no torch", f"{size[tag]:.2f} GB", size[tag] <= limit)
+              for tag, limit in (("localhost/aba:slim", 1), ("localhost/aba:sim", 1), ("localhost/aba:policy", 2))
+              if tag in size]
+    checks.append(("each service image built in ≤ 5 min", f"{max(builds.values())} s at most",
+                   max(builds.values()) <= 300 if builds else None))
+    return lines, checks
+
+
 #: (title, file name or glob, the command that makes it, its summariser)
 SECTIONS: list[tuple[str, str, str, Callable[[dict[str, Any]], tuple[list[str], list[tuple[str, str, bool | None]]]]]] = [
     ("The whole loop: in one process, on the hub, through zenohd", "bench-stack*.json",
      "aba bench stack --episodes 3 --out docs/results/bench-stack.json; the same with --low-latency "
      "--out docs/results/bench-stack-low-latency.json", _stack),
+    ("Container images", "bench-images.json", "deploy/images.sh --report docs/results/bench-images.json", _images),
     ("Memory per process", "bench-footprint.json",
      "aba bench footprint --matchers 2 --out docs/results/bench-footprint.json", _footprint),
     ("Policy inference", "bench-policy-*.json",

@@ -1,4 +1,5 @@
-"""compose.yaml and the Dockerfile: no Docker engine runs here, so check the files' consistency."""
+"""compose.yaml and the Dockerfile: the files' consistency (tests/integration/test_compose.py runs
+them on a real engine where podman is installed)."""
 
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ def compose() -> dict:
 
 def test_one_container_per_service_plus_the_router(compose: dict) -> None:
     assert set(compose["services"]) == {"zenohd", *SERVICES}
-    assert compose["services"]["zenohd"]["image"].startswith("eclipse/zenoh")
+    assert compose["services"]["zenohd"]["image"] == "${ABA_ZENOHD_IMAGE:-eclipse/zenoh:1.10.2}"
 
 
 def test_router_config_listens_where_services_connect(compose: dict) -> None:
@@ -34,7 +35,7 @@ def test_router_config_listens_where_services_connect(compose: dict) -> None:
     conf = (ROOT / host_path).read_text()
     port = re.search(r'"tls/\[::\]:(\d+)"', conf).group(1)  # TLS only
     assert re.search(r"multicast:\s*\{\s*enabled:\s*false", conf)
-    assert router["ports"] == [f"127.0.0.1:{port}:{port}"], "publish the router on the host's loopback only"
+    assert router["ports"] == [f"127.0.0.1:${{ABA_ZENOH_PORT:-{port}}}:{port}"], "publish on the host's loopback only"
     for name in SERVICES:
         cmd = compose["services"][name]["command"]
         assert cmd[:3] == ["python", "-m", f"services.{name}"]
@@ -45,18 +46,29 @@ def test_router_config_listens_where_services_connect(compose: dict) -> None:
             assert env[var].startswith("/run/secrets/") and env[var].removeprefix("/run/secrets/") in given, (name, var)
 
 
-def test_services_share_one_buildable_image(compose: dict) -> None:
-    images = {compose["services"][n]["image"] for n in SERVICES}
-    assert len(images) == 1
+def test_each_service_has_the_image_of_its_extras(compose: dict) -> None:
+    """One Dockerfile, three images: each service's build installs the extras its image carries
+    (what tests/integration/test_slim_services runs each service on), none of them torch."""
+    from ..integration.test_slim_services import IMAGE_EXTRAS
+
+    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]
     for name in SERVICES:
         build = compose["services"][name]["build"]
         assert (ROOT / build["context"] / build["dockerfile"]).is_file()
+        wanted = set(build["args"]["EXTRAS"].split())
+        assert wanted == IMAGE_EXTRAS[name] and "torch" not in wanted and wanted <= set(extras), name
+        assert compose["services"][name]["image"] == {"sim": "localhost/aba:sim", "policy": "localhost/aba:policy"}.get(
+            name, "localhost/aba:slim")
+        assert "${ABA_CHECKPOINTS:-./checkpoints}:/app/checkpoints:ro" in compose["services"][name]["volumes"] or \
+            name == "sim"
     dockerfile = (ROOT / "Dockerfile").read_text()
     packages = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
     folders = {p.split(".")[0] for p in packages["packages"]}
     folders = {packages["package-dir"].get(f, f) for f in folders}  # aba_runtime is runtime/, ...
     for folder in sorted(folders):  # every package the image's `pip install .` builds is in the image
         assert f"COPY {folder} ./{folder}" in dockerfile, folder
+    ignored = (ROOT / ".dockerignore").read_text().split()
+    assert {".venv/", "secrets/", "data/", ".git/"} <= set(ignored), "the build context leaves these out"
 
 
 def test_matcher_scales_out_with_unique_worker_ids(compose: dict) -> None:
