@@ -1,12 +1,11 @@
 """``aba up``: start the hub and every service as separate processes on loopback, and keep them up.
 
 The launcher process itself holds the embedded hub (a Zenoh session in router mode on
-``tcp/127.0.0.1:<port>``), or attaches as a client to an external router (``--router``). It
-spawns each service with ``python -m services.<name> --connect <hub> --namespace <ns> --id <id>``,
-streams their output with a service prefix, and waits until every instance has declared its
-liveliness token ``aba/<ns>/alive/<service>/<id>``. On stop it sends SIGTERM to the processes it
-started (by pid), waits, then SIGKILLs stragglers. Children also get ``PR_SET_PDEATHSIG`` so a
-killed launcher leaves no orphans.
+``tcp/127.0.0.1:<port>``), or attaches as a client to an external router (``--router``). It spawns each
+service with ``python -m services.<name> --connect <hub> --namespace <ns> --id <id>``, streams their
+output with a service prefix, and waits until every instance has declared its liveliness token
+``aba/<ns>/alive/<service>/<id>``. On stop it sends SIGTERM to the processes it started (by pid), waits,
+then SIGKILLs stragglers. Children also get ``PR_SET_PDEATHSIG`` so a killed launcher leaves no orphans.
 
 Supervision: a thread watches the started processes. When one exits, the launcher says why (exit
 code or signal) and, as its :class:`RestartPolicy` says, starts it again under the same instance
@@ -15,8 +14,8 @@ liveliness token is back; the others keep running. A process that exits before i
 is not restarted (a bad flag or file does not get better by retrying), nor one whose restarts
 exceed the policy's budget (a crash loop): then :attr:`Launcher.failure` says why, and the owner
 (``aba up``) stops the system — unless it is one worker of a pool (:data:`POOLED`, the matcher)
-whose other workers are still supervised: then the launcher says it gave up on that worker and
-the pool goes on without it. The specs and the restart rules are plain data in ``aba_runtime.supervision``.
+whose other workers are still supervised: then the launcher gives up on that worker and the pool
+goes on. The specs and the restart rules are plain data in ``aba_runtime.supervision``.
 """
 
 from __future__ import annotations
@@ -183,6 +182,10 @@ class Launcher:
                         child.down_since = None
             else:
                 self.alive.discard(parsed)
+                child = self._children.get(parsed[1])  # ended while it runs: a lease (10 s) of silence, or its link
+                if child is not None and child.proc.poll() is None and not self._stopping.is_set():
+                    self._event(f"{parsed[1]}'s liveliness token ended while its process (pid {child.proc.pid}) is "
+                                "still running: its session lost the router (a lease of silence, or the link)")
             self._alive_changed.notify_all()
 
     def _spawn(self, spec: ProcessSpec) -> None:

@@ -3,12 +3,16 @@ policy, the detector, one of two matcher workers or the expert in the middle of 
 an OOD condition (object-in-cup/pencil: the matcher and the expert are used) → the service is
 restarted, the episode's queries are retried, and that episode completes with every control step
 executed exactly once (audited from the sim's own observation stream); SIGKILL of the sim → that
-episode's record says "sim lost" and the next episode succeeds. Real processes, real Zenoh on
+episode's record says "sim lost" and the next episode succeeds; SIGSTOP of the sim for 4 s → it
+is slow, not dead: the episode completes; for 12 s (past the lease) → "sim lost" while its
+process runs, the launcher says so, and the same process comes back. Real processes, real Zenoh on
 127.0.0.1; every process is ended by its pid, every wait is bounded."""
 
 from __future__ import annotations
 
+import signal
 import threading
+import time
 from collections.abc import Iterator
 
 import pytest
@@ -43,7 +47,8 @@ class _Rig:
         self.session = open_session(client_config(launcher.endpoint))
         self.pool = MatcherPool(self.session, self.keys, timeout=ATTEMPT_S, retry=RETRY)
         self._lock = threading.Lock()
-        self._kill: tuple[str, int, str] | None = None  # (episode-id prefix, at step, instance id); step -1: question
+        # (episode-id prefix, at step, instance id, signal); step -1: at the episode's first question
+        self._kill: tuple[str, int, str, int] | None = None
         self.killed_at: int | None = None
         self.steps = StepAudit(self.session, self.keys, on_obs=self._on_obs)
         self._subs = [self.session.declare_subscriber(self.keys.expert_log, self._on_expert_log)]
@@ -56,22 +61,22 @@ class _Rig:
             kill = self._kill
             if kill is not None and kill[1] < 0 and msg.episode_id.startswith(kill[0]):
                 self._kill, self.killed_at = None, msg.step
-                self.launcher.kill(kill[2])  # SIGKILL while it answers (--slow-ms), a process of this launcher
+                self.launcher.kill(kill[2], kill[3])  # while it answers (--slow-ms), a process of this launcher
 
     def _on_obs(self, obs: Observation) -> None:
         with self._lock:
             kill = self._kill
             if kill is not None and kill[1] >= 0 and obs.episode_id.startswith(kill[0]) and obs.step >= kill[1]:
                 self._kill, self.killed_at = None, obs.step
-                self.launcher.kill(kill[2])  # SIGKILL, a process this test's launcher started
+                self.launcher.kill(kill[2], kill[3])  # a process this test's launcher started
 
-    def episode(self, seed: int, kill: str | None = None, at_step: int = 0) -> EpisodeRecord:
-        """One ABA episode of ``seed``; ``kill``: SIGKILL that instance once the sim published
-        ``at_step`` (-1: once the expert got the episode's first question)."""
+    def episode(self, seed: int, kill: str | None = None, at_step: int = 0, sig: int = signal.SIGKILL) -> EpisodeRecord:
+        """One ABA episode of ``seed``; ``kill``: send ``sig`` to that instance once the sim
+        published ``at_step`` (-1: once the expert got the episode's first question)."""
         self.killed_at = None
         if kill is not None:
             with self._lock:
-                self._kill = (f"{TASK}-{CONDITION}-{seed}-", at_step, kill)
+                self._kill = (f"{TASK}-{CONDITION}-{seed}-", at_step, kill, sig)
         self.pool.wait_for(1, timeout=60)
         rec = run_episode(self.session, self.keys, TASK, CONDITION, seed, "aba", pool=self.pool, timeout=ATTEMPT_S,
                           retry=RETRY)
@@ -161,3 +166,60 @@ def test_a_killed_sim_ends_its_episode_as_sim_lost_and_the_next_one_succeeds(rig
     nxt = rig.episode(seed + 1)
     _completed_once_each(rig, seed + 1, nxt)
     assert rig.launcher.restart_counts()["sim-0"] == before + 1
+
+
+def test_a_stalled_sim_is_slow_not_dead(rig: _Rig) -> None:
+    """SIGSTOP of the sim mid-chunk for 4 s (well within Zenoh's 10 s lease), then SIGCONT: its
+    token holds, the controller waits, and the episode completes with every step once. What ends
+    a live sim's token is silence for a whole lease (or its link dropping): the launcher says so
+    when it sees that happen to a process that is still running."""
+    seed = 1020
+    before = rig.launcher.restart_counts()["sim-0"]
+    resumed: list[float] = []
+
+    def resume_later() -> None:
+        until("the sim stopped", lambda: rig.killed_at is not None, 120)
+        time.sleep(4.0)
+        rig.launcher.kill("sim-0", signal.SIGCONT)
+        resumed.append(time.monotonic())
+
+    waker = threading.Thread(target=resume_later, daemon=True)
+    waker.start()
+    try:
+        rec = rig.episode(seed, kill="sim-0", at_step=6, sig=signal.SIGSTOP)
+    finally:
+        waker.join(130)
+        rig.launcher.kill("sim-0", signal.SIGCONT)  # never leave it stopped
+    assert resumed, "the sim was never resumed"
+    _completed_once_each(rig, seed, rec)
+    assert not rec.sim_lost and rig.launcher.restart_counts()["sim-0"] == before
+    assert not any("token ended while" in e for e in rig.launcher.events), list(rig.launcher.events)
+
+
+def test_a_sim_silent_for_a_whole_lease_is_taken_for_gone_and_comes_back(rig: _Rig) -> None:
+    """SIGSTOP of the sim for 12 s, past Zenoh's 10 s lease: the router ends its session, so its
+    token ends while its process still runs: the episode is "sim lost" (a controller cannot tell
+    this from a death), the launcher says the process was alive, and after SIGCONT the same
+    process reconnects (no restart) and the next episode succeeds. This is what the once-seen
+    "sim lost" under heavy load looks like, when a starved sim sent nothing for a lease."""
+    seed = 1030
+    before = rig.launcher.restart_counts()["sim-0"]
+
+    def resume_later() -> None:
+        until("the sim stopped", lambda: rig.killed_at is not None, 120)
+        time.sleep(12.0)
+        rig.launcher.kill("sim-0", signal.SIGCONT)
+
+    waker = threading.Thread(target=resume_later, daemon=True)
+    waker.start()
+    try:
+        lost = rig.episode(seed, kill="sim-0", at_step=6, sig=signal.SIGSTOP)
+    finally:
+        waker.join(130)
+        rig.launcher.kill("sim-0", signal.SIGCONT)
+    assert lost.sim_lost and lost.reason.startswith("error: sim lost:"), lost.reason
+    assert any("sim-0's liveliness token ended while its process" in e for e in rig.launcher.events)
+    until("the same sim process live again", lambda: ("sim", "sim-0") in rig.launcher.alive, 60)
+    nxt = rig.episode(seed + 1)
+    _completed_once_each(rig, seed + 1, nxt)
+    assert rig.launcher.restart_counts()["sim-0"] == before

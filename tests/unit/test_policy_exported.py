@@ -86,7 +86,7 @@ def test_an_export_that_is_not_this_checkpoints_is_refused(exports: dict[str, Pa
 
 def test_a_runtime_the_export_was_not_checked_on_is_not_used(exports: dict[str, Path], tmp_path: Path) -> None:
     ckpt = tmp_path / "object-in-cup"
-    shutil.copytree(CKPT / "object-in-cup", ckpt, ignore=shutil.ignore_patterns("*.npz", "*.png"))
+    shutil.copytree(CKPT / "object-in-cup", ckpt, ignore=shutil.ignore_patterns("*.npz", "*.png", "onnx"))
     shutil.copytree(exports["object-in-cup"], ckpt / "onnx")
     manifest = json.loads((ckpt / "onnx" / MANIFEST).read_text())
     manifest["checked_on"] = ["onnxruntime"]
