@@ -40,6 +40,7 @@ from aba_proto.codec import ProtocolError
 from aba_runtime.lifetime import load_prctl, set_pdeathsig
 from aba_runtime.supervision import (
     POOLED,
+    Child,
     NoRestart,
     ProcessSpec,
     RestartHistory,
@@ -66,21 +67,6 @@ log = logging.getLogger(__name__)
 
 class LaunchError(RuntimeError):
     """A service did not come up (names it) or the hub could not start."""
-
-
-@dataclass
-class _Child:
-    """A supervised instance: its current process and its restart bookkeeping."""
-
-    spec: ProcessSpec
-    proc: subprocess.Popen[str]
-    pump: threading.Thread
-    history: RestartHistory
-    started_at: float = field(default_factory=time.monotonic)
-    seen_up: bool = False  # its liveliness token appeared at least once (this run or an earlier one)
-    restart_at: float | None = None  # waiting to be restarted at this time
-    down_since: float | None = None  # exited, not back yet
-    done: bool = False  # exited and will not be restarted
 
 
 @dataclass
@@ -112,7 +98,7 @@ class Launcher:
         self.alive: set[tuple[str, str]] = set()
         self.failure: str | None = None  # why the system cannot go on (a service that stays down)
         self.events: collections.deque[str] = collections.deque(maxlen=200)
-        self._children: dict[str, _Child] = {}
+        self._children: dict[str, Child] = {}
         self._lock = threading.RLock()
         self._alive_changed = threading.Condition(self._lock)
         self._stopping = threading.Event()
@@ -182,10 +168,11 @@ class Launcher:
                         child.down_since = None
             else:
                 self.alive.discard(parsed)
-                child = self._children.get(parsed[1])  # ended while it runs: a lease (10 s) of silence, or its link
-                if child is not None and child.proc.poll() is None and not self._stopping.is_set():
-                    self._event(f"{parsed[1]}'s liveliness token ended while its process (pid {child.proc.pid}) is "
-                                "still running: its session lost the router (a lease of silence, or the link)")
+                child = self._children.get(parsed[1])
+                if child is not None:  # a dying process's socket closes before it can be reaped: look again in 1 s
+                    timer = threading.Timer(1.0, self._token_lost, (parsed, child.proc))
+                    timer.daemon = True
+                    timer.start()
             self._alive_changed.notify_all()
 
     def _spawn(self, spec: ProcessSpec) -> None:
@@ -209,7 +196,7 @@ class Launcher:
         pump.start()
         child = self._children.get(spec.instance_id)
         if child is None:
-            self._children[spec.instance_id] = _Child(spec, proc, pump, RestartHistory(self.restart))
+            self._children[spec.instance_id] = Child(spec, proc, pump, RestartHistory(self.restart))
         else:
             child.proc, child.pump, child.started_at, child.restart_at = proc, pump, time.monotonic(), None
 
@@ -223,6 +210,13 @@ class Launcher:
                 self.sink(name, line)
 
     # ------------------------------------------------------------------ supervision
+    def _token_lost(self, key: tuple[str, str], proc: subprocess.Popen[str]) -> None:
+        """Its token ended 1 s ago: say so if the process still runs (a lease, 10 s, of silence, or its link)."""
+        with self._lock:
+            if proc.poll() is None and key not in self.alive and not self._stopping.is_set():
+                self._event(f"{key[1]}'s liveliness token ended while its process (pid {proc.pid}) is still "
+                            "running: its session lost the router (a lease of silence, or the link)")
+
     def _event(self, message: str) -> None:
         self.events.append(message)
         if self.on_event is not None:
@@ -259,7 +253,7 @@ class Launcher:
             if rc is not None:
                 self._on_exit(child, rc, now)
 
-    def _on_exit(self, child: _Child, rc: int, now: float) -> None:
+    def _on_exit(self, child: Child, rc: int, now: float) -> None:
         iid, uptime = child.spec.instance_id, now - child.started_at
         child.pump.join(timeout=1.0)  # its last lines, for the message
         with self._tail_lock:
@@ -289,7 +283,7 @@ class Launcher:
             child.restart_at = now + delay
         self._event(f"{iid} exited ({describe_exit(rc)}) after {uptime:.1f} s up; restarting in {delay:.1f} s")
 
-    def _pool_left(self, child: _Child) -> list[str]:
+    def _pool_left(self, child: Child) -> list[str]:
         """The other instances of ``child``'s service still supervised, when that service is a
         pool (the matcher workers): one given up on does not stop the system while they serve."""
         if child.spec.service not in POOLED:

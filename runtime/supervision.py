@@ -12,6 +12,9 @@ from __future__ import annotations
 
 import collections
 import signal
+import subprocess
+import threading
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -121,3 +124,18 @@ def default_specs(matchers: int = 1, extra: dict[str, Sequence[str]] | None = No
         count = matchers if name == "matcher" else 1
         specs += [ProcessSpec(name, f"{name}-{i}", tuple(extra.get(name, ()))) for i in range(count)]
     return specs
+
+
+@dataclass
+class Child:
+    """A supervised instance (the launcher's): its current process and its restart bookkeeping."""
+
+    spec: ProcessSpec
+    proc: subprocess.Popen[str]
+    pump: threading.Thread
+    history: RestartHistory
+    started_at: float = field(default_factory=time.monotonic)
+    seen_up: bool = False  # its liveliness token appeared at least once (this run or an earlier one)
+    restart_at: float | None = None  # waiting to be restarted at this time
+    down_since: float | None = None  # exited, not back yet
+    done: bool = False  # exited and will not be restarted

@@ -166,6 +166,28 @@ def test_a_killed_sim_ends_its_episode_as_sim_lost_and_the_next_one_succeeds(rig
     nxt = rig.episode(seed + 1)
     _completed_once_each(rig, seed + 1, nxt)
     assert rig.launcher.restart_counts()["sim-0"] == before + 1
+    assert not any("token ended while" in e for e in rig.launcher.events), "a dead process was called alive"
+
+
+def _episode_with_the_sim_stopped(rig: _Rig, seed: int, seconds: float) -> tuple[EpisodeRecord, bool]:
+    """An episode whose sim gets SIGSTOP at step 6 and SIGCONT ``seconds`` later; and whether the
+    resume came from the timer (the sim is resumed in any case)."""
+    resumed: list[bool] = []
+
+    def resume_later() -> None:
+        until("the sim stopped", lambda: rig.killed_at is not None, 120)
+        time.sleep(seconds)
+        rig.launcher.kill("sim-0", signal.SIGCONT)
+        resumed.append(True)
+
+    waker = threading.Thread(target=resume_later, daemon=True)
+    waker.start()
+    try:
+        rec = rig.episode(seed, kill="sim-0", at_step=6, sig=signal.SIGSTOP)
+    finally:
+        waker.join(130)
+        rig.launcher.kill("sim-0", signal.SIGCONT)  # never leave it stopped
+    return rec, bool(resumed)
 
 
 def test_a_stalled_sim_is_slow_not_dead(rig: _Rig) -> None:
@@ -175,21 +197,7 @@ def test_a_stalled_sim_is_slow_not_dead(rig: _Rig) -> None:
     when it sees that happen to a process that is still running."""
     seed = 1020
     before = rig.launcher.restart_counts()["sim-0"]
-    resumed: list[float] = []
-
-    def resume_later() -> None:
-        until("the sim stopped", lambda: rig.killed_at is not None, 120)
-        time.sleep(4.0)
-        rig.launcher.kill("sim-0", signal.SIGCONT)
-        resumed.append(time.monotonic())
-
-    waker = threading.Thread(target=resume_later, daemon=True)
-    waker.start()
-    try:
-        rec = rig.episode(seed, kill="sim-0", at_step=6, sig=signal.SIGSTOP)
-    finally:
-        waker.join(130)
-        rig.launcher.kill("sim-0", signal.SIGCONT)  # never leave it stopped
+    rec, resumed = _episode_with_the_sim_stopped(rig, seed, 4.0)
     assert resumed, "the sim was never resumed"
     _completed_once_each(rig, seed, rec)
     assert not rec.sim_lost and rig.launcher.restart_counts()["sim-0"] == before
@@ -204,19 +212,8 @@ def test_a_sim_silent_for_a_whole_lease_is_taken_for_gone_and_comes_back(rig: _R
     "sim lost" under heavy load looks like, when a starved sim sent nothing for a lease."""
     seed = 1030
     before = rig.launcher.restart_counts()["sim-0"]
-
-    def resume_later() -> None:
-        until("the sim stopped", lambda: rig.killed_at is not None, 120)
-        time.sleep(12.0)
-        rig.launcher.kill("sim-0", signal.SIGCONT)
-
-    waker = threading.Thread(target=resume_later, daemon=True)
-    waker.start()
-    try:
-        lost = rig.episode(seed, kill="sim-0", at_step=6, sig=signal.SIGSTOP)
-    finally:
-        waker.join(130)
-        rig.launcher.kill("sim-0", signal.SIGCONT)
+    lost, resumed = _episode_with_the_sim_stopped(rig, seed, 12.0)
+    assert resumed, "the sim was never resumed"
     assert lost.sim_lost and lost.reason.startswith("error: sim lost:"), lost.reason
     assert any("sim-0's liveliness token ended while its process" in e for e in rig.launcher.events)
     until("the same sim process live again", lambda: ("sim", "sim-0") in rig.launcher.alive, 60)
