@@ -10,10 +10,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from services.policy.checkpoint import load_policy
+from services.policy.checkpoint import save_checkpoint
 from services.policy.config import PolicyConfig
 from services.policy.model import DiffusionPolicy
-from services.policy.onnx_inference import RUNTIME_OF_BACKEND, accelerate
+from services.policy.runtime import PolicyRuntime
 
 log = logging.getLogger(__name__)
 
@@ -27,47 +27,47 @@ def _percentiles(seconds: list[float]) -> dict[str, float]:
     }
 
 
-def _load_policies(ckpt: str | Path | None, config: PolicyConfig | None,
-                   backends: tuple[str, ...]) -> dict[str, DiffusionPolicy]:
-    """One policy per backend: the checkpoint's (or random weights, seed 0), accelerated for
-    ``onnx``/``openvino``."""
-    policies: dict[str, DiffusionPolicy] = {}
+def _load_policies(ckpt: str | Path | None, config: PolicyConfig | None, backends: tuple[str, ...],
+                   threads: int, scratch: Path) -> dict[str, Any]:
+    """One policy per backend, as the policy service serves it (:class:`PolicyRuntime`: torch, or
+    the exported networks on ONNX Runtime / OpenVINO without torch): the checkpoint's, or random
+    weights (seed 0) saved as a checkpoint in ``scratch``."""
+    if ckpt is None:
+        torch.manual_seed(0)
+        ckpt = save_checkpoint(DiffusionPolicy(config or PolicyConfig()).eval(), scratch / "random-weights",
+                               task="random-weights", step=0, dataset_fingerprint="random-weights-seed0")
+    ckpt = Path(ckpt)
+    from services.policy.checkpoint_info import read_checkpoint_info
+
+    task = read_checkpoint_info(ckpt).task
+    policies: dict[str, Any] = {}
     for backend in backends:
-        if ckpt is not None:
-            policy, info = load_policy(ckpt)
-            sha = info.model_sha256
-        else:
-            torch.manual_seed(0)
-            policy, sha = DiffusionPolicy(config or PolicyConfig()).eval(), "random-weights-seed0"
-        if backend in RUNTIME_OF_BACKEND:
-            accelerate(policy, sha, threads=torch.get_num_threads(), runtime=RUNTIME_OF_BACKEND[backend])
-        elif backend != "torch":
+        if backend not in ("torch", "onnx", "openvino"):
             raise ValueError(f"unknown backend {backend!r}: torch, onnx or openvino")
-        policies[backend] = policy
+        policies[backend], served = PolicyRuntime(ckpt.parent, inference=backend, threads=threads).load_checkpoint(
+            ckpt, task)
+        if served != backend:
+            raise RuntimeError(f"{backend} is not available here (the service would serve {served})")
     return policies
 
 
-def _inputs(c: PolicyConfig, batch_size: int) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-    """Random camera images and proprioception (generator seed 0), the same for every backend."""
-    g = torch.Generator().manual_seed(0)
+def _inputs(c: PolicyConfig, batch_size: int) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Random camera images and proprioception (seed 0), the same for every backend."""
+    rng = np.random.default_rng(0)
     h, w = c.image_size
-    images = {
-        cam: torch.randint(0, 256, (batch_size, c.obs_horizon, h, w, 3), generator=g, dtype=torch.uint8)
-        for cam in c.cameras
-    }
-    proprio = torch.rand(batch_size, c.obs_horizon, c.proprio_dim, generator=g)
-    return images, proprio
+    images = {cam: rng.integers(0, 256, (batch_size, c.obs_horizon, h, w, 3), dtype=np.uint8) for cam in c.cameras}
+    return images, rng.random((batch_size, c.obs_horizon, c.proprio_dim), dtype=np.float32)
 
 
 _Times = dict[str, tuple[list[float], list[float], list[float]]]
 
 
-def _time_blocks(policies: dict[str, DiffusionPolicy], images: dict[str, torch.Tensor], proprio: torch.Tensor,
-                 warmup: int, iters: int, block: int) -> tuple[_Times, dict[str, dict[int, torch.Tensor]]]:
+def _time_blocks(policies: dict[str, Any], images: dict[str, np.ndarray], proprio: np.ndarray,
+                 warmup: int, iters: int, block: int) -> tuple[_Times, dict[str, dict[int, np.ndarray]]]:
     """(total, encode, denoise) seconds per backend of each timed chunk, and each chunk's actions
     per backend (by iteration, its noise seed)."""
     times: _Times = {b: ([], [], []) for b in policies}
-    actions_of: dict[str, dict[int, torch.Tensor]] = {b: {} for b in policies}  # per iteration (its seed)
+    actions_of: dict[str, dict[int, np.ndarray]] = {b: {} for b in policies}  # per iteration (its seed)
     names = list(policies)
     # blocks of ``block`` consecutive chunks per backend, the backends' order rotating block by block:
     # drift in the machine's load falls on all alike, and each backend runs back to back as in the
@@ -80,7 +80,7 @@ def _time_blocks(policies: dict[str, DiffusionPolicy], images: dict[str, torch.T
                 t0 = time.perf_counter()
                 z = policy.encode_history(images, proprio)
                 t1 = time.perf_counter()
-                actions = policy.act_from_embeddings(z, generator=torch.Generator().manual_seed(i))
+                actions = policy.act_from_embeddings(z, seed=i)
                 t2 = time.perf_counter()
                 actions_of[backend][i] = actions
                 if i >= warmup:
@@ -91,7 +91,6 @@ def _time_blocks(policies: dict[str, DiffusionPolicy], images: dict[str, torch.T
     return times, actions_of
 
 
-@torch.no_grad()
 def run_benchmark(
     ckpt: str | Path | None = None,
     iters: int = 100,
@@ -116,16 +115,20 @@ def run_benchmark(
         numbers per backend), ``"speedup_p50"`` (first / each) and ``"max_action_diff"`` (the
         largest difference of any backend's actions from the first's).
     """
+    import tempfile
+
     from services.policy.train import cpu_count
 
-    torch.set_num_threads(num_threads or cpu_count())
-    policies = _load_policies(ckpt, config, backends)
+    threads = num_threads or cpu_count()
+    torch.set_num_threads(threads)
+    with tempfile.TemporaryDirectory() as scratch:
+        policies = _load_policies(ckpt, config, backends, threads, Path(scratch))
     c = next(iter(policies.values())).config
     images, proprio = _inputs(c, batch_size)
     times, actions_of = _time_blocks(policies, images, proprio, warmup, iters, block)
     names = list(policies)
     # the same inputs and seed through each backend: their actions against the first's
-    max_diff = max((float((a - actions_of[names[0]][i]).abs().max()) for b in names[1:] for i, a in actions_of[b].items()),
+    max_diff = max((float(np.abs(a - actions_of[names[0]][i]).max()) for b in names[1:] for i, a in actions_of[b].items()),
                    default=0.0)
     per: dict[str, dict[str, Any]] = {}
     for backend, (total, enc, den) in times.items():
@@ -135,8 +138,8 @@ def run_benchmark(
     result.update(
         ddim_steps=c.num_inference_steps,
         batch_size=batch_size,
-        threads=torch.get_num_threads(),
-        params=next(iter(policies.values())).num_parameters() if backends[0] == "torch" else None,
+        threads=threads,
+        params=policies["torch"].policy.num_parameters() if "torch" in policies else None,
         checkpoint=None if ckpt is None else str(ckpt),
         device="cpu",
         iters=iters,

@@ -63,12 +63,14 @@ class PolicyRuntime:
                     raise RequestError(f"no checkpoint for task {task!r} under {self.root} (have: {self.available_tasks()})",
                                        code="unknown-task")
                 try:
-                    self._policies[task], self._backend[task] = self._load(ckpt, task)
+                    self._policies[task], self._backend[task] = self.load_checkpoint(ckpt, task)
                 except CheckpointError as exc:
                     raise RequestError(str(exc), code="bad-checkpoint") from None
             return self._policies[task]
 
-    def _load(self, ckpt: Path, task: str) -> tuple[Any, str]:
+    def load_checkpoint(self, ckpt: Path, task: str) -> tuple[Any, str]:
+        """The policy of the checkpoint folder ``ckpt`` on this runtime's first backend that
+        serves it, and that backend's name (what :meth:`get` caches per task)."""
         info = read_checkpoint_info(ckpt, task=task)
         first = INFERENCE_BACKENDS.index(self.inference)
         for backend in INFERENCE_BACKENDS[first:-1] if str(self.device) == "cpu" else ():

@@ -1,8 +1,8 @@
 """The policy through ONNX Runtime and through OpenVINO gives torch's embeddings and actions within
 the stated tolerance, for one history and for a batch (the K-means plan batch stays one call), also
 from several threads at once (the service's pool), when its modules are swapped into the torch
-policy (what ``aba bench policy`` compares); a check that fails leaves the policy on torch; the
-runtime's backend choice and its fallback."""
+policy; a check that fails leaves the policy on torch; the runtime's backend choice and its
+fallback."""
 
 from __future__ import annotations
 
