@@ -65,16 +65,21 @@ def wait_for_subscribers(publishers: dict[str, Any], timeout: float) -> bool:
 
 def _encoding(payload: bytes) -> Any:
     """The Zenoh encoding a live service gives this payload (its message type, read from the
-    envelope), or None (Zenoh's default) for a payload that is not one of ours."""
+    envelope's first entry without unpacking the body), or None (Zenoh's default) for a payload
+    that is not one of ours."""
     import msgpack
 
     from aba_proto import registered_types
     from aba_runtime.transport import encoding
 
     try:
-        cls = registered_types().get(msgpack.unpackb(payload, raw=False).get("type"))
+        envelope = msgpack.Unpacker(raw=False)
+        envelope.feed(payload)
+        envelope.read_map_header()
+        key, mtype = envelope.unpack(), envelope.unpack()
     except Exception:  # not msgpack, not a map: replayed as it was recorded
         return None
+    cls = registered_types().get(mtype) if key == "type" and isinstance(mtype, str) else None
     return None if cls is None else encoding(cls)
 
 

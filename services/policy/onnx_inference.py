@@ -43,7 +43,6 @@ class _Session(nn.Module):
     def __init__(self, path: Path, inputs: list[str], threads: int, runtime: str = "onnxruntime") -> None:
         super().__init__()
         self.net = NetworkSession(path, inputs, threads, runtime)
-        self.inputs, self.path, self.runtime = inputs, path, runtime
         # an empty CPU parameter: the policy finds its device from its parameters, and with every
         # module swapped it would have none (the runtimes run on the CPU)
         self.anchor = nn.Parameter(torch.zeros(0), requires_grad=False)
