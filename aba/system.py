@@ -44,6 +44,28 @@ class InputError(ValueError):
     """A bad task, condition, method or user file, found before anything starts."""
 
 
+#: the policies a system can serve, and where each one's checkpoints are by default: this
+#: project's diffusion policy, or LeRobot's (served from LeRobot's own environment)
+POLICY_BACKENDS: dict[str, Path] = {"aba": Path("checkpoints"), "lerobot": Path("checkpoints") / "lerobot"}
+
+
+def policy_backend(name: str, checkpoints: Path | None = None) -> tuple[Path, str | None]:
+    """``(checkpoints folder, the policy service's interpreter)`` of a policy backend
+    (:data:`POLICY_BACKENDS`; ``None``: this interpreter); InputError for an unknown one or a
+    missing LeRobot environment."""
+    if name not in POLICY_BACKENDS:
+        raise InputError(f"unknown policy backend {name!r}: choose from {', '.join(POLICY_BACKENDS)}")
+    folder = checkpoints if checkpoints is not None else POLICY_BACKENDS[name]
+    if name == "aba":
+        return folder, None
+    from services.policy.lerobot.environment import LeRobotEnvError, lerobot_python
+
+    try:
+        return folder, str(lerobot_python())
+    except LeRobotEnvError as exc:
+        raise InputError(str(exc)) from None
+
+
 @dataclass(frozen=True)
 class SystemOptions:
     checkpoints: Path = Path("checkpoints")
@@ -60,6 +82,7 @@ class SystemOptions:
     restart: RestartPolicy = field(default_factory=RestartPolicy)  # supervision of a started system (on-failure)
     retry: RetryPolicy = field(default_factory=RetryPolicy)  # the control loop's retries of repeatable queries
     expert_args: Sequence[str] = ()  # more flags for the expert gateway (e.g. --memory FILE --confirm-proposals)
+    policy_python: str | None = None  # the policy service's interpreter (LeRobot's environment); None: this one
 
 
 def check_user_files(catalog: Sequence[Path] = (), expert_file: Sequence[Path] = ()) -> None:
@@ -120,7 +143,7 @@ class System:
         extra = {"policy": ck, "detector": ck, "sim": cat, "matcher": [*ck, *preload, *cat, *lq],
                  "expert": ["--timeout", str(o.expert_timeout), *ck,
                             *[a for f in o.expert_file for a in ("--expert-file", str(f))], *o.expert_args]}
-        return default_specs(o.matchers, extra)
+        return default_specs(o.matchers, extra, {"policy": o.policy_python} if o.policy_python else None)
 
     def __enter__(self) -> System:
         o = self.options

@@ -177,7 +177,7 @@ class Launcher:
 
     def _spawn(self, spec: ProcessSpec) -> None:
         """Start (or restart) one instance; the caller holds the lock."""
-        argv = [sys.executable, "-u", "-m", f"services.{spec.service}", "--connect", self.endpoint,
+        argv = [spec.python or sys.executable, "-u", "-m", f"services.{spec.service}", "--connect", self.endpoint,
                 "--namespace", self.namespace, "--id", spec.instance_id, *spec.extra_args]
         if self.cpus:
             argv = ["taskset", "-c", self.cpus, *argv]

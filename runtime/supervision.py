@@ -107,22 +107,27 @@ def describe_exit(returncode: int) -> str:
 
 @dataclass(frozen=True)
 class ProcessSpec:
-    """One process to start: service name, instance id, extra flags for its entry point."""
+    """One process to start: service name, instance id, extra flags for its entry point, and the
+    interpreter that runs it (default: this one's; e.g. LeRobot's environment for its policy)."""
 
     service: str
     instance_id: str
     extra_args: tuple[str, ...] = ()
+    python: str | None = None
 
 
-def default_specs(matchers: int = 1, extra: dict[str, Sequence[str]] | None = None) -> list[ProcessSpec]:
-    """One instance of each service, ``matchers`` matcher workers."""
+def default_specs(matchers: int = 1, extra: dict[str, Sequence[str]] | None = None,
+                  python: dict[str, str] | None = None) -> list[ProcessSpec]:
+    """One instance of each service, ``matchers`` matcher workers; ``python``: the interpreter
+    of the services that run in another environment."""
     if matchers < 1:
         raise ValueError("--matchers must be >= 1")
     extra = extra or {}
     specs = []
     for name in SERVICES:
         count = matchers if name == "matcher" else 1
-        specs += [ProcessSpec(name, f"{name}-{i}", tuple(extra.get(name, ()))) for i in range(count)]
+        specs += [ProcessSpec(name, f"{name}-{i}", tuple(extra.get(name, ())), (python or {}).get(name))
+                  for i in range(count)]
     return specs
 
 

@@ -39,11 +39,32 @@ class _Bank:
         return self.data / f"{self.task}.zarr"
 
 
+def _in_lerobot_env(b: _Bank, step: str) -> str | None:
+    """A LeRobot checkpoint's policy steps run in LeRobot's environment (``python -m
+    services.policy.bank_builder`` there); None for the project's own checkpoints."""
+    from services.policy.checkpoint_info import CheckpointError, read_checkpoint_info
+
+    try:
+        if read_checkpoint_info(b.ckpt, task=b.task).backend != "lerobot":
+            return None
+    except CheckpointError as exc:
+        raise typer.BadParameter(f"{b.ckpt}: not a usable checkpoint ({exc})", param_hint="--ckpt/--task") from None
+    from services.policy.lerobot.environment import LeRobotEnvError, run_in_env
+
+    try:
+        run_in_env("services.policy.bank_builder", [step, str(b.ckpt), "--data", str(b.data), "--task", b.task])
+    except LeRobotEnvError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--ckpt") from None
+    return f"{step} (LeRobot's policy, in its environment): {b.ckpt}"
+
+
 def _embeddings(b: _Bank) -> str:
     from aba_domain.replay_buffer import DatasetError
     from services.policy.bank_builder import build_bank
     from services.policy.checkpoint import CheckpointError
 
+    if (done := _in_lerobot_env(b, "embeddings")) is not None:
+        return done
     try:
         return f"embedding bank: {build_bank(b.ckpt, b.data, task=b.task)}"
     except CheckpointError as exc:
@@ -55,6 +76,8 @@ def _embeddings(b: _Bank) -> str:
 def _plans(b: _Bank) -> str:
     from services.policy.bank_builder import build_plan_bank
 
+    if (done := _in_lerobot_env(b, "plans")) is not None:
+        return done
     return f"plan bank: {build_plan_bank(b.ckpt)}"
 
 

@@ -20,7 +20,15 @@ from rich.console import Console
 
 from aba.cli.options import with_settings
 from aba.loop.episode import AbaConfig, EpisodeRecord, summarise
-from aba.system import InputError, System, SystemOptions, check_inputs, command_line
+from aba.system import (
+    POLICY_BACKENDS,
+    InputError,
+    System,
+    SystemOptions,
+    check_inputs,
+    command_line,
+    policy_backend,
+)
 from aba_domain import methods
 from aba_runtime.clients import ServiceError
 from aba_runtime.launcher import LaunchError
@@ -107,7 +115,10 @@ def rollout(
     video: Path | None = typer.Option(None, help="write a GIF of the first rollout here"),
     connect: str | None = typer.Option(None, help="use a running system (e.g. tcp/127.0.0.1:7447) instead of starting one"),
     namespace: str = typer.Option("sim0", help="key namespace of the system"),
-    checkpoints: Path = typer.Option(Path("checkpoints"), help="policy checkpoints (one folder per task), when starting the system"),
+    checkpoints: Path | None = typer.Option(None, help="policy checkpoints (one folder per task), when starting the "
+                                            "system [default: the policy backend's, checkpoints/ or checkpoints/lerobot/]"),
+    policy: str = typer.Option("aba", "--policy-backend", help=f"the policy ABA steers: {' or '.join(POLICY_BACKENDS)} "
+                               "(LeRobot's diffusion policy, served from LeRobot's environment: make lerobot-env)"),
     catalog: list[Path] | None = typer.Option(None, "--catalog", help="extra catalogue file (TOML/YAML) or folder, "
                                               "repeatable, when starting the system"),
     expert_file: list[Path] | None = typer.Option(None, "--expert-file", help="extra oracle correspondence file "
@@ -130,14 +141,18 @@ def rollout(
 
     _check_rollout_inputs(task, condition, method, catalog or [], expert_file or [], connect,
                           {"--matchers": matchers != 1, "--expert-timeout": expert_timeout != 30.0,
-                           "--restart": restart != RestartPolicy()})
+                           "--restart": restart != RestartPolicy(), "--policy-backend": policy != "aba"})
+    try:
+        checkpoints, policy_python = policy_backend(policy, checkpoints)
+    except InputError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--policy-backend") from None
     _ensure_features(method, task)
     overlay = AnnotatedVideo(checkpoints / task, task, condition, method) if video is not None else None
     options = SystemOptions(checkpoints=checkpoints, catalog=catalog or [], expert_file=expert_file or [],
                             matchers=matchers, expert_timeout=expert_timeout,
                             preload=(task,) if methods.get(method).intervenes else (), namespace=namespace,
                             connect=connect, log_path=Path("runs") / "rollout-services.log", restart=restart,
-                            retry=retry)
+                            retry=retry, policy_python=policy_python)
 
     def _interrupt(*_: object) -> None:
         raise KeyboardInterrupt  # SIGTERM stops the rollout like Ctrl-C: services ended, records kept

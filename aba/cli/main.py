@@ -8,7 +8,7 @@ from importlib.metadata import entry_points
 
 import typer
 
-from aba.cli import data, experiments, expert, system, train
+from aba.cli import data, experiments, expert, lerobot, system, train
 from aba.credentials import command as credentials
 from aba.tools import cli as tools
 from services.sim import commands as sim_commands
@@ -32,6 +32,7 @@ USER_COMMANDS = {
 for _panel, _commands in USER_COMMANDS.items():
     for _name, _fn in _commands.items():
         app.command(_name, rich_help_panel=_panel)(_fn)
+app.add_typer(lerobot.app, name="lerobot", rich_help_panel="Data and policies")
 
 
 def add_plugins(root: typer.Typer) -> list[str]:

@@ -14,7 +14,7 @@ from rich.console import Console
 
 from aba.cli.options import with_settings
 from aba.loop.episode import AbaConfig
-from aba.system import InputError, check_inputs
+from aba.system import InputError, check_inputs, policy_backend
 from aba_domain import methods
 from aba_domain.catalog import TASKS, load_catalog
 from aba_lab.eval.protocol import RECORDED_LOOP_SETTINGS, TEST_LEDGER, EvalSettings, plan_jobs, run_eval
@@ -72,7 +72,8 @@ def evaluate(
     conditions: list[str] | None = typer.Option(None, "--conditions", help="condition(s) [default: all of each task]"),
     method_names: list[str] | None = typer.Option(None, "--methods", help=f"{METHOD_HELP} [default: all]"),
     out: Path = typer.Option(Path("runs") / "eval", help="folder of records.jsonl and the services' logs"),
-    checkpoints: Path = typer.Option(Path("checkpoints"), help="checkpoints (one folder per task)"),
+    checkpoints: Path | None = typer.Option(None, help="checkpoints (one folder per task) [default: the policy "
+                                            "backend's, checkpoints/ or checkpoints/lerobot/]"),
     catalog: list[Path] | None = typer.Option(None, "--catalog", help="extra catalogue file (TOML/YAML), repeatable"),
     expert_file: list[Path] | None = typer.Option(None, "--expert-file", help="extra oracle correspondence file"),
     ledger: Path = typer.Option(TEST_LEDGER, help="the test-split ledger: each test seed once per checkpoint"),
@@ -88,6 +89,10 @@ def evaluate(
     tasks = tasks or list(TASKS)
     names = method_names or list(methods.NAMES)
     _check_eval_inputs(tasks, conditions, names, catalog or [], expert_file or [])
+    try:
+        checkpoints, _ = policy_backend(settings.policy_backend, checkpoints)
+    except InputError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--policy-backend") from None
     if expert_memory:
         _memory_eval(tasks, conditions, out, settings, checkpoints, catalog or [], expert_file or [])
         return

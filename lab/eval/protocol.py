@@ -61,6 +61,9 @@ class EvalSettings:
     max_minutes: float | None = setting(None, "stop (resumably) after this long", min=0.1)
     lambda_q: float | None = setting(None, "ablation: the matcher's proprioceptive filter radius λ_q (m) "
                                            "(unset: the matcher's)", min=0.001)
+    policy_backend: str = setting("aba", "the policy ABA steers: aba (this project's) or lerobot (LeRobot's "
+                                  "diffusion policy, served from LeRobot's environment; checkpoints/lerobot/ unless "
+                                  "--checkpoints)", choices=("aba", "lerobot"))
     record: str | None = setting(None, "keep an MCAP recording per rollout, <out>/recordings/<task>-<condition>-"
                                  "<method>-<seed>.mcap: failures (the failed ones) or all", choices=("failures", "all"))
 
@@ -146,7 +149,7 @@ def _worker(index: int, jobs: mp.Queue, results: mp.Queue, opts: dict[str, Any])
     options = SystemOptions(checkpoints=Path(opts["checkpoints"]), catalog=[Path(p) for p in opts["catalog"]],
                             expert_file=[Path(p) for p in opts["expert_file"]], preload=tuple(opts["tasks"]),
                             namespace=f"eval{index}-{os.getpid()}", log_path=Path(opts["out"]) / f"services-{index}.log",
-                            lambda_q=opts.get("lambda_q"))
+                            lambda_q=opts.get("lambda_q"), policy_python=opts.get("policy_python"))
     try:
         with System(options) as system:
             results.put(("ready", index, None))
@@ -162,6 +165,7 @@ def _worker(index: int, jobs: mp.Queue, results: mp.Queue, opts: dict[str, Any])
                         rec["recording"] = kept
                 rec.update(key=job.key, group=job.group, variant=job.method, worker=index,
                            lambda_q=opts.get("lambda_q"), policy=policy_identity(options.checkpoints / job.task),
+                           policy_backend=opts.get("policy_backend", "aba"),
                            **{k: getattr(config, k) for k in RECORDED_LOOP_SETTINGS})
                 results.put(("done", index, rec))
     except Exception as exc:  # reported to the parent, which stops the run
@@ -343,8 +347,11 @@ def run_eval(jobs: list[Job], out: Path, settings: EvalSettings | None = None, c
     settings; every record names the loop settings it ran with. Records are keyed by
     task/condition/method/seed, so give each setting its own ``out``. Test-split rollouts are
     refused when the ``ledger`` already has them for the same checkpoint, and appended to it."""
+    from aba.system import policy_backend
+
     settings = settings or EvalSettings()
     lambda_q, workers = settings.lambda_q, settings.workers
+    _, policy_python = policy_backend(settings.policy_backend, checkpoints)
     max_wall_s = None if settings.max_minutes is None else settings.max_minutes * 60
     out.mkdir(parents=True, exist_ok=True)
     path = out / RECORDS_FILE
@@ -365,7 +372,8 @@ def run_eval(jobs: list[Job], out: Path, settings: EvalSettings | None = None, c
                 "expert_file": [str(p) for p in expert_file],
                 # the matchers load a task's ID side only when a method will ask them
                 "tasks": sorted({j.task for j in pending if methods.get(j.method).intervenes}),
-                "out": str(out), "lambda_q": lambda_q, "aba": dict(loop or {}), "record": settings.record}
+                "out": str(out), "lambda_q": lambda_q, "aba": dict(loop or {}), "record": settings.record,
+                "policy_backend": settings.policy_backend, "policy_python": policy_python}
         n = max(1, min(workers, len(pending)))
         procs = [ctx.Process(target=_worker, args=(i, jq, rq, opts), daemon=True) for i in range(n)]
         for p in procs:

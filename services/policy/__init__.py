@@ -20,3 +20,11 @@ import os as _os
 # before torch is first imported, so entry points should import this package (or set the
 # variable) first; an explicit user setting wins.
 _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+def cpu_count() -> int:
+    """Cores this process may use."""
+    try:
+        return max(1, len(_os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, _os.cpu_count() or 1)

@@ -18,26 +18,43 @@ import logging
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from aba_domain.embedding_bank import BANK_FILE, EmbeddingBank, load_bank
 from aba_domain.plan_bank import PLAN_FILE, save_plans
 from aba_domain.replay_buffer import ReplayBuffer, dataset_path
 
-from .checkpoint import load_policy
-from .train import cpu_count
+from . import cpu_count
+from .checkpoint_info import CheckpointError, read_checkpoint_info
+from .contract import ServedPolicy
 
 log = logging.getLogger(__name__)
 
 
-def compute_embeddings(policy: torch.nn.Module, data: ReplayBuffer, batch_size: int = 256) -> np.ndarray:
-    """``(N, D)`` float32 embeddings of every frame (policy must be in eval mode)."""
-    out = np.empty((data.n_steps, policy.embed_dim), dtype=np.float32)
-    with torch.no_grad():
-        for lo in range(0, data.n_steps, batch_size):
-            hi = min(lo + batch_size, data.n_steps)
-            images = {cam: torch.from_numpy(data.images[cam][lo:hi]) for cam in policy.config.cameras}
-            out[lo:hi] = policy.encode(images, torch.from_numpy(data.state[lo:hi])).cpu().numpy()
+def load_served(ckpt_dir: str | Path, task: str | None = None, threads: int | None = None) -> ServedPolicy:
+    """The checkpoint's policy behind the contract, on torch: the project's own
+    (:class:`.torch_policy.TorchPolicy`) or LeRobot's (:class:`.lerobot.policy.LeRobotPolicy`,
+    which needs the LeRobot environment)."""
+    info = read_checkpoint_info(ckpt_dir, task=task)
+    threads = threads or cpu_count()
+    if info.backend == "lerobot":
+        try:
+            from .lerobot.policy import LeRobotPolicy
+        except ImportError as exc:
+            raise CheckpointError(f"{ckpt_dir}: a LeRobot policy, and LeRobot is not installed here ({exc}); "
+                                  "run this in its environment (make lerobot-env)") from None
+        return LeRobotPolicy(Path(ckpt_dir), task, threads)
+    from .torch_policy import TorchPolicy
+
+    return TorchPolicy(Path(ckpt_dir), info.task, "cpu", threads)
+
+
+def compute_embeddings(policy: ServedPolicy, data: ReplayBuffer, batch_size: int = 256) -> np.ndarray:
+    """``(N, D)`` float32 embeddings of every frame."""
+    out = np.empty((data.n_steps, policy.config.embed_dim), dtype=np.float32)
+    for lo in range(0, data.n_steps, batch_size):
+        hi = min(lo + batch_size, data.n_steps)
+        images = {cam: np.asarray(data.images[cam][lo:hi]) for cam in policy.config.cameras}
+        out[lo:hi] = policy.encode(images, np.asarray(data.state[lo:hi], np.float32))
     return out
 
 
@@ -52,8 +69,8 @@ def build_bank(
 
     ``task`` defaults to the checkpoint's and must match it (``CheckpointError`` otherwise).
     """
-    torch.set_num_threads(cpu_count())
-    policy, info = load_policy(ckpt_dir, task=task)
+    info = read_checkpoint_info(ckpt_dir, task=task)
+    policy = load_served(ckpt_dir, task)
     data = ReplayBuffer.open(dataset_path(data_dir, info.task)).load(info.config.cameras)
     fingerprint = data.fingerprint()
     if fingerprint != info.dataset_fingerprint:
@@ -77,6 +94,7 @@ def build_bank(
             "checkpoint_step": info.step,
             "obs_horizon": info.config.obs_horizon,
             "embed_dim": info.config.embed_dim,
+            "backend": info.backend,
         },
     )
     path = bank.save(Path(out_path) if out_path else Path(ckpt_dir) / BANK_FILE)
@@ -84,30 +102,27 @@ def build_bank(
     return path
 
 
-@torch.no_grad()
-def compute_plans(policy: torch.nn.Module, bank: EmbeddingBank, noise_seed: int = 0, batch_size: int = 256,
+def compute_plans(policy: ServedPolicy, bank: EmbeddingBank, noise_seed: int = 0, batch_size: int = 256,
                   progress: bool = True) -> np.ndarray:
-    """(N, Tp, 10) float16 plans of every bank row, all from the same initial noise."""
+    """(N, Tp, 10) float16 plans of every bank row, all from the same initial noise (the seed's)."""
     from rich.progress import track
 
     c = policy.config
-    g = torch.Generator().manual_seed(int(noise_seed))
-    noise = torch.randn((1, c.pred_horizon, c.action_dim), generator=g)
     n = len(bank)
     out = np.empty((n, c.pred_horizon, c.action_dim), dtype=np.float16)
     starts = range(0, n, batch_size)
     for lo in track(starts, description="plans", disable=not progress):
         hi = min(lo + batch_size, n)
         z = bank.history(np.arange(lo, hi), c.obs_horizon)
-        out[lo:hi] = policy.act_from_embeddings(z, noise=noise.expand(hi - lo, -1, -1)).cpu().numpy()
+        out[lo:hi] = policy.act_from_embeddings(z, int(noise_seed), shared_noise=True)
     return out
 
 
 def build_plan_bank(ckpt_dir: str | Path, noise_seed: int = 0, batch_size: int = 256, progress: bool = True) -> Path:
     """Plans for ``<ckpt_dir>/embedding_bank.npz``, written to ``<ckpt_dir>/plan_bank.npz``."""
-    torch.set_num_threads(cpu_count())
     ckpt_dir = Path(ckpt_dir)
-    policy, info = load_policy(ckpt_dir)
+    info = read_checkpoint_info(ckpt_dir)
+    policy = load_served(ckpt_dir)
     bank = load_bank(ckpt_dir, expect_model_sha256=info.model_sha256)
     plans = compute_plans(policy, bank, noise_seed, batch_size, progress)
     meta = {"model_sha256": info.model_sha256, "rows": len(bank), "noise_seed": int(noise_seed),
@@ -115,3 +130,17 @@ def build_plan_bank(ckpt_dir: str | Path, noise_seed: int = 0, batch_size: int =
     path = save_plans(ckpt_dir / PLAN_FILE, plans, meta)
     log.info("wrote %s: %d plans", path, len(plans))
     return path
+
+
+if __name__ == "__main__":  # the bank's policy steps in another environment: aba bank runs this there
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m services.policy.bank_builder")
+    parser.add_argument("step", choices=("embeddings", "plans"))
+    parser.add_argument("ckpt", type=Path)
+    parser.add_argument("--data", type=Path, default=Path("data"))
+    parser.add_argument("--task", default=None)
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    made = build_bank(args.ckpt, args.data, task=args.task) if args.step == "embeddings" else build_plan_bank(args.ckpt)
+    print(made)

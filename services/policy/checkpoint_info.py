@@ -3,7 +3,9 @@ without torch needs it; :mod:`.checkpoint` loads the weights).
 
 A checkpoint directory holds ``model.safetensors`` (the policy ``state_dict``) and ``config.json``:
 ``{"format_version", "task", "policy_config", "embed_dim", "step", "dataset_fingerprint",
-"model_sha256", "extra"}``.
+"model_sha256", "extra"}``, and ``"backend"`` for a policy another library wrote: ``"lerobot"`` (a
+LeRobot policy folder in ``<ckpt>/lerobot/``, whose ``model.safetensors`` ``model_sha256`` names;
+its ``policy_config`` holds only the contract's fields, docs/policy-contract.md).
 """
 
 from __future__ import annotations
@@ -20,6 +22,8 @@ MODEL_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
 TRAIN_STATE_FILE = "train_state.pt"
 FORMAT_VERSION = 1
+#: the backends a checkpoint may name: the project's own diffusion policy, or LeRobot's
+BACKENDS = ("aba", "lerobot")
 _REQUIRED = ("format_version", "task", "policy_config", "step", "dataset_fingerprint", "model_sha256")
 
 
@@ -38,6 +42,7 @@ class CheckpointInfo:
     dataset_fingerprint: str
     model_sha256: str
     extra: dict[str, Any] = field(default_factory=dict)
+    backend: str = "aba"
 
     @property
     def embed_dim(self) -> int:
@@ -78,6 +83,9 @@ def read_checkpoint_info(ckpt_dir: str | Path, task: str | None = None) -> Check
         config = PolicyConfig.from_dict(meta["policy_config"])
     except (TypeError, ValueError) as exc:
         raise CheckpointError(f"{cfg_path}: invalid policy_config: {exc}") from exc
+    backend = meta.get("backend", "aba")
+    if backend not in BACKENDS:
+        raise CheckpointError(f"{cfg_path}: backend {backend!r} is not one of {', '.join(BACKENDS)}")
     if task is not None and meta["task"] != task:
         raise CheckpointError(f"{cfg_path}: checkpoint is for task {meta['task']!r}, expected {task!r}")
     return CheckpointInfo(
@@ -88,4 +96,5 @@ def read_checkpoint_info(ckpt_dir: str | Path, task: str | None = None) -> Check
         dataset_fingerprint=str(meta["dataset_fingerprint"]),
         model_sha256=str(meta["model_sha256"]),
         extra=dict(meta.get("extra") or {}),
+        backend=str(backend),
     )

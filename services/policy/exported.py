@@ -28,6 +28,7 @@ import numpy as np
 from aba_runtime.cache import cache_root
 
 from .checkpoint_info import MODEL_FILE, CheckpointError, read_checkpoint_info, sha256_file
+from .contract import check_embeddings, encode_history
 from .networks import NetworkSession
 from .sampling import Ddim, torch_randn
 
@@ -163,27 +164,13 @@ class ExportedPolicy:
 
     def encode_history(self, images: Mapping[str, np.ndarray], proprio: np.ndarray) -> np.ndarray:
         """``{cam: (B, To, H, W, 3)}`` + ``(B, To, 10)`` → ``(B, To, D)``."""
-        q = np.asarray(proprio, np.float32)
-        if q.ndim != 3:
-            raise ValueError(f"proprio must be (B, To, {self.config.proprio_dim}), got {tuple(q.shape)}")
-        b, to = q.shape[:2]
-        flat = {}
-        for cam, img in images.items():
-            img = np.asarray(img)
-            if img.ndim != 5 or tuple(img.shape[:2]) != (b, to):
-                raise ValueError(f"images[{cam!r}] must be (B={b}, To={to}, H, W, 3), got {tuple(img.shape)}")
-            flat[cam] = img.reshape(b * to, *img.shape[2:])
-        return self.encode(flat, q.reshape(b * to, -1)).reshape(b, to, -1)
+        return encode_history(self.encode, images, proprio)
 
     def act_from_embeddings(self, z_hist: np.ndarray, seed: int, shared_noise: bool = False) -> np.ndarray:
         """``(B, To, D)`` → ``(B, Tp, 10)`` by DDIM from the seed's noise (one draw for every row
         with ``shared_noise``; otherwise one ``(B, Tp, 10)`` draw, as torch draws it)."""
         c = self.config
-        z = np.asarray(z_hist, np.float32)
-        if z.ndim == 2:
-            z = z[None]
-        if z.ndim != 3 or z.shape[1:] != (c.obs_horizon, c.embed_dim):
-            raise ValueError(f"z_hist must be (B, {c.obs_horizon}, {c.embed_dim}), got {tuple(z.shape)}")
+        z = check_embeddings(z_hist, c.obs_horizon, c.embed_dim)
         b = z.shape[0]
         if shared_noise:
             x = np.repeat(torch_randn((1, c.pred_horizon, c.action_dim), seed), b, axis=0)

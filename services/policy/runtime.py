@@ -48,7 +48,8 @@ class PolicyRuntime:
         self._lock = threading.Lock()
 
     def backend(self, task: str) -> str:
-        """The backend the task's policy runs on (one of :data:`INFERENCE_BACKENDS`), once loaded."""
+        """The backend the task's policy runs on (one of :data:`INFERENCE_BACKENDS`, or ``lerobot``
+        for a LeRobot policy folder), once loaded."""
         return self._backend.get(task, "")
 
     def available_tasks(self) -> list[str]:
@@ -72,6 +73,15 @@ class PolicyRuntime:
         """The policy of the checkpoint folder ``ckpt`` on this runtime's first backend that
         serves it, and that backend's name (what :meth:`get` caches per task)."""
         info = read_checkpoint_info(ckpt, task=task)
+        if info.backend == "lerobot":  # LeRobot's policy, on torch in LeRobot's environment
+            try:
+                from .lerobot.policy import LeRobotPolicy
+            except ImportError as exc:
+                raise CheckpointError(f"{ckpt} is a LeRobot policy and LeRobot is not installed here ({exc}): run "
+                                      "the policy service in LeRobot's environment (make lerobot-env; aba rollout "
+                                      "--policy-backend lerobot)") from None
+            log.info("%s: %s's LeRobot policy on torch", task, ckpt)
+            return LeRobotPolicy(ckpt, task, self.threads), "lerobot"
         first = INFERENCE_BACKENDS.index(self.inference)
         for backend in INFERENCE_BACKENDS[first:-1] if str(self.device) == "cpu" else ():
             runtime = RUNTIME_OF_BACKEND[backend]

@@ -22,6 +22,7 @@ import torch
 
 from aba_domain.replay_buffer import DatasetError, ReplayBuffer, dataset_path
 
+from . import cpu_count
 from .checkpoint import (
     TRAIN_STATE_FILE,
     CheckpointError,
@@ -38,14 +39,6 @@ log = logging.getLogger(__name__)
 LOSS_PLOT_FILE = "loss_curve.png"
 #: called as ``on_checkpoint(out_dir, step)`` after every checkpoint written (periodic and final)
 CheckpointHook = Callable[[Path, int], None]
-
-
-def cpu_count() -> int:
-    """Cores this process may use."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not Linux
-        return max(1, os.cpu_count() or 1)
 
 
 def _warn_if_busy() -> None:

@@ -12,7 +12,7 @@ from aba_domain.embedding_bank import load_bank
 from aba_domain.plan_bank import PLAN_FILE, PlanBankError, load_plans
 from services.matcher.errors import MatcherError
 from services.matcher.id_side import TaskSide, bank_episode_ends
-from services.policy.bank_builder import build_bank, build_plan_bank, compute_plans
+from services.policy.bank_builder import build_bank, build_plan_bank, compute_plans, load_served
 from services.policy.checkpoint import load_policy
 from services.policy.synthetic import tiny_config, write_synthetic_dataset
 from services.policy.train import train
@@ -35,7 +35,7 @@ def test_plans_for_every_row_deterministic_and_shared_noise(ckpt: Path) -> None:
     policy, info = load_policy(ckpt)
     plans = load_plans(path, expect_rows=len(bank), expect_model_sha256=info.model_sha256)
     assert plans.shape == (len(bank), info.config.pred_horizon, info.config.action_dim) and plans.dtype == np.float16
-    again = compute_plans(policy, bank, progress=False, batch_size=7)  # another batching, the same plans
+    again = compute_plans(load_served(ckpt), bank, progress=False, batch_size=7)  # another batching, the same plans
     np.testing.assert_allclose(again.astype(np.float32), plans.astype(np.float32), atol=2e-3)
     # every plan starts from the same noise (seed 0): one row recomputed alone matches its bank entry
     import torch
