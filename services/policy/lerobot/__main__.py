@@ -31,6 +31,8 @@ def main(argv: list[str] | None = None) -> int:
     tr.add_argument("--save-freq", type=int, default=250)
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--workers", type=int, default=1)
+    tr.add_argument("--policy", action="append", default=[], metavar="KEY=VALUE",
+                    help="a LeRobot --policy.KEY option over the CPU recipe (repeatable; a new run's only)")
     tr.add_argument("--package-only", action="store_true", help="write the checkpoint from the run's last save")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -48,8 +50,12 @@ def main(argv: list[str] | None = None) -> int:
 
             if args.steps < 1 or args.batch_size < 1:
                 parser.error("--steps and --batch-size must be >= 1")
+            bad = [p for p in args.policy if "=" not in p]
+            if bad:
+                parser.error(f"--policy takes KEY=VALUE, got {bad[0]!r}")
+            policy = dict(p.split("=", 1) for p in args.policy)
             last = args.run / LAST if args.package_only else train(
-                args.dataset, args.run, args.steps, args.batch_size, args.save_freq, args.seed, args.workers)
+                args.dataset, args.run, args.steps, args.batch_size, args.save_freq, args.seed, args.workers, policy)
             print(package(last, args.dataset, args.ckpt, args.task, trained_step(args.run)))
     except (FileNotFoundError, FileExistsError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)

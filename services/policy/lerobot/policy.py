@@ -5,10 +5,12 @@ ID side ``aba bank`` builds) around LeRobot's own policy folder in ``<ckpt>/lero
 (``config.json``, ``model.safetensors``, the pre- and post-processors with the dataset's
 normalisation statistics), loaded with LeRobot's ``from_pretrained``.
 
-* ``E(o)`` of one frame is the policy's global conditioning of that frame: ``[state normalised
-  (10), image features per camera (2·keypoints each)]``, as ``DiffusionModel.
-  _prepare_global_conditioning`` builds it; a history's conditioning is its frames' embeddings
-  concatenated, so ``(B, To, D)`` reshaped to ``(B, To·D)`` *is* LeRobot's global conditioning.
+* ``E(o)`` of one frame is the policy's global conditioning of that frame, which
+  ``DiffusionModel._prepare_global_conditioning`` builds as ``[state normalised (10), image
+  features per camera (2·keypoints each)]``, served in the contract's order: ``[image features…,
+  state (10)]`` (the embedding ends with the normalised proprioception). A history's
+  conditioning is its frames' conditionings concatenated, so LeRobot's global conditioning is
+  ``(B, To, D)`` put back in LeRobot's order and reshaped to ``(B, To·D)``.
 * ``act_from_embeddings`` is ``DiffusionModel.conditional_sample`` from that conditioning and the
   seed's noise (``torch.randn`` of ``torch.Generator().manual_seed(seed)``, as the project's
   backends draw it), then LeRobot's post-processor (the action's unnormalisation).
@@ -23,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from aba_proto.spaces import PROPRIO_DIM
 
 from ..checkpoint_info import CheckpointError, read_checkpoint_info, sha256_file
 from ..contract import check_embeddings, encode_history
@@ -95,8 +99,8 @@ class LeRobotPolicy:
             batch = self.pre(batch)
             frames = {STATE_KEY: batch[STATE_KEY][:, None],
                       "observation.images": torch.stack([batch[k] for k in self.image_keys], dim=-4)[:, None]}
-            z = self.policy.diffusion._prepare_global_conditioning(frames)
-        return z.numpy().astype(np.float32)
+            z = self.policy.diffusion._prepare_global_conditioning(frames).numpy()
+        return np.concatenate([z[:, PROPRIO_DIM:], z[:, :PROPRIO_DIM]], axis=-1).astype(np.float32)
 
     def encode_history(self, images: Mapping[str, np.ndarray], proprio: np.ndarray) -> np.ndarray:
         """``{cam: (B, To, H, W, 3)}`` + ``(B, To, 10)`` → ``(B, To, D)``."""
@@ -106,12 +110,12 @@ class LeRobotPolicy:
         """``(B, To, D)`` → ``(B, Tp, 10)``: conditional sampling from the given conditioning
         (one noise draw for every row with ``shared_noise``)."""
         c = self.config
-        z = torch.from_numpy(check_embeddings(z_hist, c.obs_horizon, c.embed_dim))
+        z = check_embeddings(z_hist, c.obs_horizon, c.embed_dim)
         b = z.shape[0]
+        cond = torch.from_numpy(np.concatenate([z[..., -PROPRIO_DIM:], z[..., :-PROPRIO_DIM]], axis=-1).reshape(b, -1))
         shape = (1 if shared_noise else b, c.pred_horizon, c.action_dim)
         noise = torch.randn(shape, generator=seeded(seed)).expand(b, -1, -1).contiguous()
         with torch.inference_mode():
-            x = self.policy.diffusion.conditional_sample(b, global_cond=z.reshape(b, -1), generator=seeded(seed),
-                                                         noise=noise)
+            x = self.policy.diffusion.conditional_sample(b, global_cond=cond, generator=seeded(seed), noise=noise)
             actions = self.post(x)
         return actions.numpy().astype(np.float32)

@@ -46,8 +46,9 @@ LAST = Path("checkpoints") / "last" / "pretrained_model"
 
 
 def train_command(dataset: Path, out: Path, steps: int, batch_size: int, save_freq: int, seed: int,
-                  workers: int) -> list[str]:
-    """The ``lerobot-train`` argv of a run (a resumed one when ``out`` has a last checkpoint)."""
+                  workers: int, policy: dict[str, str] | None = None) -> list[str]:
+    """The ``lerobot-train`` argv of a run (a resumed one when ``out`` has a last checkpoint);
+    ``policy``: ``--policy.*`` options over :data:`CPU_RECIPE` (a new run's only)."""
     argv = [sys.executable, "-m", "lerobot.scripts.lerobot_train"]
     last = out / LAST
     if (last / "train_config.json").is_file():
@@ -55,16 +56,16 @@ def train_command(dataset: Path, out: Path, steps: int, batch_size: int, save_fr
     else:
         argv += [f"--dataset.repo_id=local/{dataset.name}", f"--dataset.root={dataset}",
                  "--dataset.video_backend=pyav", f"--output_dir={out}", f"--seed={seed}",
-                 *(f"--policy.{k}={v}" for k, v in CPU_RECIPE.items())]
+                 *(f"--policy.{k}={v}" for k, v in {**CPU_RECIPE, **(policy or {})}.items())]
     return [*argv, f"--steps={steps}", f"--batch_size={batch_size}", f"--save_freq={save_freq}",
             f"--num_workers={workers}", "--log_freq=50", "--wandb.enable=false", "--eval_freq=0"]
 
 
 def train(dataset: Path, out: Path, steps: int, batch_size: int = 32, save_freq: int = 250, seed: int = 0,
-          workers: int = 1) -> Path:
+          workers: int = 1, policy: dict[str, str] | None = None) -> Path:
     """Run ``lerobot-train`` (resuming from ``out`` when it has a checkpoint); returns LeRobot's
     last policy folder. The child's output streams to this process's."""
-    argv = train_command(Path(dataset), Path(out), steps, batch_size, save_freq, seed, workers)
+    argv = train_command(Path(dataset), Path(out), steps, batch_size, save_freq, seed, workers, policy)
     env = dict(os.environ, HF_HUB_OFFLINE="1", WANDB_MODE="disabled")
     env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     log.info("%s", " ".join(argv))
