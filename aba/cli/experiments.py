@@ -54,11 +54,12 @@ def _ensure_features(method: str, task: str) -> None:
 
 
 def _rollout_document(task: str, condition: str, method: str, config: AbaConfig, records: list[EpisodeRecord],
-                      planned: int, error: str | None, pool: dict | None = None) -> dict:
+                      planned: int, error: str | None, pool: dict | None = None, policy: str = "aba") -> dict:
     """The ``--json`` document: every finished episode, their summary, what stopped the run early,
     and the matcher pool's accounting of its requests (``MatcherPool.accounting``)."""
     s = summarise(records)
     return {"task": task, "condition": condition, "method": method, "backend": methods.get(method).backend,
+            "policy_backend": policy,
             "command": command_line(), "config": asdict(config), "episodes": [r.to_json() for r in records],
             "planned_episodes": planned, "error": error, "matcher_pool": pool,
             "summary": {"success_rate": s.success_rate, **{f"subgoal_{k}": v for k, v in s.subgoal_rates.items()},
@@ -158,7 +159,8 @@ def rollout(
         raise KeyboardInterrupt  # SIGTERM stops the rollout like Ctrl-C: services ended, records kept
 
     signal.signal(signal.SIGTERM, _interrupt)
-    run = _Run(task, condition, method, config, episodes, seed, Console(stderr=True, highlight=False), overlay)
+    run = _Run(task, condition, method, config, episodes, seed, Console(stderr=True, highlight=False), overlay,
+               policy=policy)
     run.run(options, out_file, quiet=as_json)
     run.finish(out_file, video, as_json)
 
@@ -175,6 +177,7 @@ class _Run:
     seed: int
     out: Console
     overlay: Any = None  # the first episode's video (aba.video.AnnotatedVideo)
+    policy: str = "aba"  # the policy backend (aba.system.POLICY_BACKENDS)
     records: list[EpisodeRecord] = field(default_factory=list)
     frames: list = field(default_factory=list)
     error: str | None = None
@@ -239,7 +242,7 @@ class _Run:
             out.print(f"video: {video}")
         if as_json:
             doc = _rollout_document(self.task, self.condition, self.method, self.config, self.records,
-                                    self.episodes, self.error, self.pool)
+                                    self.episodes, self.error, self.pool, self.policy)
             sys.stdout.write(json.dumps(doc) + "\n")
             sys.stdout.flush()
         else:

@@ -14,6 +14,11 @@ pins ``torch<2.11`` and ``diffusers<0.36``, older than this project's), so these
 
 LEROBOT_VERSION = "0.4.4"
 
+#: ``<ckpt>/lerobot/``: LeRobot's policy folder (as its ``save_pretrained`` wrote it) inside an
+#: ABA checkpoint folder, and its weights file
+LEROBOT_SUBDIR = "lerobot"
+LEROBOT_MODEL = "model.safetensors"
+
 #: the LeRobot feature of each camera and of proprioception (LeRobot's own key names)
 IMAGE_KEY = "observation.images.{cam}"
 STATE_KEY = "observation.state"

@@ -25,16 +25,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+from lerobot.policies.factory import make_pre_post_processors
 
 from aba_proto.spaces import PROPRIO_DIM
 
 from ..checkpoint_info import CheckpointError, read_checkpoint_info, sha256_file
 from ..contract import check_embeddings, encode_history
-from . import IMAGE_KEY, STATE_KEY
-
-#: ``<ckpt>/lerobot/``: LeRobot's policy folder, as its ``save_pretrained`` wrote it
-LEROBOT_SUBDIR = "lerobot"
-LEROBOT_MODEL = "model.safetensors"
+from . import IMAGE_KEY, LEROBOT_MODEL, LEROBOT_SUBDIR, STATE_KEY
 
 
 def seeded(seed: int) -> torch.Generator:
@@ -46,9 +44,6 @@ class LeRobotPolicy:
     """One task's LeRobot diffusion policy, answering in numpy on the CPU."""
 
     def __init__(self, ckpt: Path, task: str | None = None, threads: int = 1) -> None:
-        from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
-        from lerobot.policies.factory import make_pre_post_processors
-
         torch.set_num_threads(threads)
         info = read_checkpoint_info(ckpt, task=task)
         if info.backend != "lerobot":

@@ -22,8 +22,7 @@ import sys
 from pathlib import Path
 
 from ..checkpoint_info import CONFIG_FILE, FORMAT_VERSION, sha256_file
-from . import ABA_META_FILE, LEROBOT_VERSION
-from .policy import LEROBOT_MODEL, LEROBOT_SUBDIR
+from . import ABA_META_FILE, LEROBOT_MODEL, LEROBOT_SUBDIR, LEROBOT_VERSION
 
 log = logging.getLogger(__name__)
 
