@@ -29,6 +29,25 @@ class ServedPolicy(Protocol):
     def act_from_embeddings(self, z_hist: np.ndarray, seed: int, shared_noise: bool = False) -> np.ndarray: ...
 
 
+def check_frames(images: Mapping[str, np.ndarray], proprio: np.ndarray, config: Any) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """``(proprio (B, 10) float32, {cam: (B, H, W, 3)} for each of the config's cameras})`` of an
+    ``encode`` request; ValueError naming what does not fit the config."""
+    q = np.asarray(proprio, np.float32)
+    if q.ndim != 2 or q.shape[-1] != config.proprio_dim:
+        raise ValueError(f"proprio must be (B, {config.proprio_dim}), got {tuple(q.shape)}")
+    missing = [cam for cam in config.cameras if cam not in images]
+    if missing:
+        raise ValueError(f"images lack camera(s) {missing}; expected {list(config.cameras)}")
+    out = {}
+    h, w = config.image_size
+    for cam in config.cameras:
+        img = np.asarray(images[cam])
+        if img.ndim != 4 or tuple(img.shape[1:3]) != (h, w) or img.shape[0] != q.shape[0]:
+            raise ValueError(f"images[{cam!r}] must be (B={q.shape[0]}, {h}, {w}, 3), got {tuple(img.shape)}")
+        out[cam] = img
+    return q, out
+
+
 def encode_history(encode: Callable[[Mapping[str, np.ndarray], np.ndarray], np.ndarray],
                    images: Mapping[str, np.ndarray], proprio: np.ndarray) -> np.ndarray:
     """``{cam: (B, To, H, W, 3)}`` + ``(B, To, 10)`` → ``(B, To, D)`` by ``encode`` on the

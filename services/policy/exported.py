@@ -28,7 +28,7 @@ import numpy as np
 from aba_runtime.cache import cache_root
 
 from .checkpoint_info import MODEL_FILE, CheckpointError, read_checkpoint_info, sha256_file
-from .contract import check_embeddings, encode_history
+from .contract import check_embeddings, check_frames, encode_history
 from .networks import NetworkSession
 from .sampling import Ddim, torch_randn
 
@@ -136,20 +136,8 @@ class ExportedPolicy:
 
     def encode(self, images: Mapping[str, np.ndarray], proprio: np.ndarray) -> np.ndarray:
         """``{cam: (B, H, W, 3)}`` uint8 + ``(B, 10)`` → ``(B, D)`` float32."""
-        c = self.config
-        q = np.asarray(proprio, np.float32)
-        if q.ndim != 2 or q.shape[-1] != c.proprio_dim:
-            raise ValueError(f"proprio must be (B, {c.proprio_dim}), got {tuple(q.shape)}")
-        missing = [cam for cam in c.cameras if cam not in images]
-        if missing:
-            raise ValueError(f"images lack camera(s) {missing}; expected {list(c.cameras)}")
-        feats = []
-        for cam in c.cameras:
-            img = np.asarray(images[cam])
-            if img.ndim != 4 or tuple(img.shape[1:3]) != tuple(c.image_size) or img.shape[0] != q.shape[0]:
-                raise ValueError(f"images[{cam!r}] must be (B={q.shape[0]}, {c.image_size[0]}, {c.image_size[1]}, 3), "
-                                 f"got {tuple(img.shape)}")
-            feats.append(self.encoders[cam](self._crop(img)))
+        q, frames = check_frames(images, proprio, self.config)
+        feats = [self.encoders[cam](self._crop(img)) for cam, img in frames.items()]
         feats.append(self._proprio.normalize(q))
         return np.concatenate(feats, axis=-1).astype(np.float32)
 

@@ -31,7 +31,7 @@ from lerobot.policies.factory import make_pre_post_processors
 from aba_proto.spaces import PROPRIO_DIM
 
 from ..checkpoint_info import CheckpointError, read_checkpoint_info, sha256_file
-from ..contract import check_embeddings, encode_history
+from ..contract import check_embeddings, check_frames, encode_history
 from . import IMAGE_KEY, LEROBOT_MODEL, LEROBOT_SUBDIR, STATE_KEY
 
 
@@ -74,27 +74,17 @@ class LeRobotPolicy:
 
     def encode(self, images: Mapping[str, np.ndarray], proprio: np.ndarray) -> np.ndarray:
         """``{cam: (B, H, W, 3)}`` uint8 + ``(B, 10)`` → ``(B, D)`` float32: each frame's global
-        conditioning (normalised state, then each camera's spatial-softmax keypoints)."""
-        c = self.config
-        q = np.asarray(proprio, np.float32)
-        if q.ndim != 2 or q.shape[-1] != c.proprio_dim:
-            raise ValueError(f"proprio must be (B, {c.proprio_dim}), got {tuple(q.shape)}")
-        missing = [cam for cam in c.cameras if cam not in images]
-        if missing:
-            raise ValueError(f"images lack camera(s) {missing}; expected {list(c.cameras)}")
+        conditioning, as ``[each camera's spatial-softmax keypoints…, normalised state (10)]``."""
+        q, frames = check_frames(images, proprio, self.config)
         batch: dict[str, torch.Tensor] = {STATE_KEY: torch.from_numpy(q)}
-        for cam in c.cameras:
-            img = np.asarray(images[cam])
-            if img.ndim != 4 or tuple(img.shape[1:3]) != tuple(c.image_size) or img.shape[0] != q.shape[0]:
-                raise ValueError(f"images[{cam!r}] must be (B={q.shape[0]}, {c.image_size[0]}, {c.image_size[1]}, 3), "
-                                 f"got {tuple(img.shape)}")
+        for cam, img in frames.items():
             x = torch.from_numpy(np.ascontiguousarray(img)).permute(0, 3, 1, 2).float()
             batch[IMAGE_KEY.format(cam=cam)] = x / 255.0 if img.dtype == np.uint8 else x
         with torch.inference_mode():
             batch = self.pre(batch)
-            frames = {STATE_KEY: batch[STATE_KEY][:, None],
-                      "observation.images": torch.stack([batch[k] for k in self.image_keys], dim=-4)[:, None]}
-            z = self.policy.diffusion._prepare_global_conditioning(frames).numpy()
+            one_step = {STATE_KEY: batch[STATE_KEY][:, None],  # each frame as a history of one
+                        "observation.images": torch.stack([batch[k] for k in self.image_keys], dim=-4)[:, None]}
+            z = self.policy.diffusion._prepare_global_conditioning(one_step).numpy()
         return np.concatenate([z[:, PROPRIO_DIM:], z[:, :PROPRIO_DIM]], axis=-1).astype(np.float32)
 
     def encode_history(self, images: Mapping[str, np.ndarray], proprio: np.ndarray) -> np.ndarray:
