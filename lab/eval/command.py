@@ -55,7 +55,9 @@ def _memory_eval(tasks: list[str], conditions: list[str] | None, out: Path, sett
         raise typer.BadParameter(str(exc)) from None
     t0, failed, records = time.monotonic(), None, []
     try:
-        records = memory_eval.run(sequences, out, checkpoints, catalog, expert_file, console=console)
+        _, policy_python = policy_backend(settings.policy_backend, checkpoints)
+        records = memory_eval.run(sequences, out, checkpoints, catalog, expert_file, console=console,
+                                  policy_python=policy_python)
     except (RuntimeError, LaunchError, TransportError, ServiceError) as exc:
         failed = str(exc)
         console.print(f"[red]error:[/] {exc}", markup=False)

@@ -79,8 +79,10 @@ def plan(tasks: Sequence[str], conditions: Sequence[str] | None, episodes: int, 
 
 
 def run(sequences: list[MemorySequence], out: Path, checkpoints: Path = Path("checkpoints"),
-        catalog: Sequence[Path] = (), expert_file: Sequence[Path] = (), console: Any = None) -> list[dict[str, Any]]:
-    """Run the sequences not yet complete in ``<out>/records.jsonl``; every record of ``sequences``."""
+        catalog: Sequence[Path] = (), expert_file: Sequence[Path] = (), console: Any = None,
+        policy_python: str | None = None) -> list[dict[str, Any]]:
+    """Run the sequences not yet complete in ``<out>/records.jsonl``; every record of ``sequences``
+    (``policy_python``: the policy service's interpreter, :func:`aba.system.policy_backend`)."""
     from aba.records import write_line
     from aba.system import System, SystemOptions
 
@@ -99,7 +101,7 @@ def run(sequences: list[MemorySequence], out: Path, checkpoints: Path = Path("ch
         args = ["--confirm-proposals", *(["--memory", str(memory)] if arm == "memory" else ["--no-memory"])]
         options = SystemOptions(checkpoints=checkpoints, catalog=list(catalog), expert_file=list(expert_file),
                                 preload=tuple(sorted({s.task for s in todo})), namespace=f"memeval-{arm}",
-                                log_path=out / f"services-{arm}.log", expert_args=args)
+                                log_path=out / f"services-{arm}.log", expert_args=args, policy_python=policy_python)
         with System(options) as system:
             for s in todo:
                 rows = []
