@@ -59,7 +59,10 @@ printf 'FROM localhost/aba-base:bookworm\nCOPY zenohd /usr/local/bin/zenohd\nEXP
 "$engine" build --quiet -t localhost/aba-zenohd:1.10.2 "$work/zenohd" >/dev/null
 
 echo "== the policy's networks, exported for serving without torch"
-"${PYTHON:-.venv/bin/python}" -m services.policy.export checkpoints/*/ --into-checkpoint
+# the project's own checkpoints (checkpoints/<task>/config.json); checkpoints/lerobot/ is LeRobot's
+# policy, served from LeRobot's environment, which no image carries
+ckpts=(); for c in checkpoints/*/config.json; do ckpts+=("$(dirname "$c")"); done
+"${PYTHON:-.venv/bin/python}" -m services.policy.export "${ckpts[@]}" --into-checkpoint
 
 secret=()
 [ -s "$ca" ] && secret=(--secret "id=pip_ca,src=$ca")
