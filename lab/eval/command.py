@@ -42,7 +42,7 @@ def _check_eval_inputs(tasks: list[str], conditions: list[str] | None, names: li
 
 
 def _memory_eval(tasks: list[str], conditions: list[str] | None, out: Path, settings: EvalSettings,
-                 checkpoints: Path, catalog: list[Path], expert_file: list[Path]) -> None:
+                 checkpoints: Path, catalog: list[Path], expert_file: list[Path], policy_python: str | None) -> None:
     """``aba lab eval --expert-memory`` (:mod:`aba_lab.eval.memory`)."""
     from aba_lab.eval import memory as memory_eval
     from aba_lab.eval.protocol import log_invocation
@@ -55,7 +55,6 @@ def _memory_eval(tasks: list[str], conditions: list[str] | None, out: Path, sett
         raise typer.BadParameter(str(exc)) from None
     t0, failed, records = time.monotonic(), None, []
     try:
-        _, policy_python = policy_backend(settings.policy_backend, checkpoints)
         records = memory_eval.run(sequences, out, checkpoints, catalog, expert_file, console=console,
                                   policy_python=policy_python)
     except (RuntimeError, LaunchError, TransportError, ServiceError) as exc:
@@ -92,11 +91,11 @@ def evaluate(
     names = method_names or list(methods.NAMES)
     _check_eval_inputs(tasks, conditions, names, catalog or [], expert_file or [])
     try:
-        checkpoints, _ = policy_backend(settings.policy_backend, checkpoints)
+        checkpoints, policy_python = policy_backend(settings.policy_backend, checkpoints)
     except InputError as exc:
         raise typer.BadParameter(str(exc), param_hint="--policy-backend") from None
     if expert_memory:
-        _memory_eval(tasks, conditions, out, settings, checkpoints, catalog or [], expert_file or [])
+        _memory_eval(tasks, conditions, out, settings, checkpoints, catalog or [], expert_file or [], policy_python)
         return
     jobs = plan_jobs(tasks, conditions, names, settings.episodes, settings.first_seed, catalog or [])
 
