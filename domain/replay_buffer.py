@@ -206,6 +206,19 @@ class ReplayBuffer:
         return list(dict.fromkeys(cat.objects[e["object"]].label for e in self.attrs.get("episodes", [])
                                   if e.get("object") in cat.objects))
 
+    def episode_conditions(self) -> list[str]:
+        """The condition of each episode (``attrs["episodes"]``, row order), (E,) names.
+
+        Raises:
+            DatasetError: the attributes do not list one entry with a condition per episode.
+        """
+        entries = self.attrs.get("episodes", [])
+        names = [e.get("condition") if isinstance(e, Mapping) else None for e in entries]
+        if len(names) != self.n_episodes or not all(isinstance(n, str) and n for n in names):
+            raise DatasetError(f"{self.path}: attrs 'episodes' does not name a condition for each of its "
+                               f"{self.n_episodes} episodes")
+        return names
+
     def episode_slice(self, i: int) -> slice:
         start = int(self.episode_ends[i - 1]) if i > 0 else 0
         return slice(start, int(self.episode_ends[i]))

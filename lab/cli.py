@@ -1,7 +1,7 @@
 """The lab's command groups, added to ``aba`` by the ``aba.commands`` entry points (pyproject.toml):
 
 * ``aba lab`` — the evaluation protocol and its bookkeeping: ``eval``, ``select``, ``report``,
-  ``release-check``, ``summary``, ``chaos``, and the pictures of the scenes (``render``,
+  ``release-check``, ``summary``, ``layouts``, ``chaos``, and the pictures of the scenes (``render``,
   ``demo-video``, ``contact-sheet``);
 * ``aba bench`` — the benchmarks behind BENCHMARKS.md, each printing (and writing) a JSON document.
 
@@ -131,6 +131,34 @@ def summary(
         typer.echo(main_json(folders) if as_json else summarize(folders))
     except FileNotFoundError as exc:
         raise typer.BadParameter(str(exc), param_hint="FOLDERS") from None
+
+
+@lab_app.command()
+def layouts(
+    folders: list[Path] = typer.Argument(..., help="record folders (records.jsonl)"),
+    task: str = typer.Option("object-in-cup", help="task of the records to read"),
+    condition: str = typer.Option(..., help="condition of the records to read"),
+    method: str = typer.Option("vanilla", help="method of the records to read"),
+    bins: int = typer.Option(5, min=1, max=50, help="bins of the object's x"),
+    out: Path | None = typer.Option(None, help="PNG: x against yaw, failures marked"),
+) -> None:
+    """Where in the layout rollouts fail: success per bin of the object's initial x (from each
+    record's seed), a scatter of x against yaw, and, from recordings, where the fingers closed."""
+    from aba_lab.report.layouts import bin_table, grasp_table, plot
+    from aba_lab.report.layouts import layouts as read_layouts
+
+    try:
+        rows = read_layouts(folders, task, condition, method)
+    except FileNotFoundError as exc:
+        raise typer.BadParameter(str(exc), param_hint="FOLDERS") from None
+    typer.echo(bin_table(rows, bins))
+    grasps = grasp_table(rows)
+    if grasps:
+        typer.echo("\nWhere the fingers closed (from the folders' recordings, `aba lab eval --record all`):\n")
+        typer.echo(grasps)
+    if out is not None:
+        plot(rows, out, f"{task} / {condition} / {method}: initial layout against success")
+        typer.echo(f"wrote {out}")
 
 
 bench_app.command("aba")(bench_aba)

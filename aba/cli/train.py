@@ -41,6 +41,22 @@ class CandidateKeeper:
             shutil.copy2(Path(ckpt_dir) / name, dest / name)
 
 
+def parse_weights(items: list[str]) -> dict[str, float]:
+    """``["pen=2", …]`` → ``{"pen": 2.0}``; a malformed item is a ``typer.BadParameter``."""
+    out: dict[str, float] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            w = float(value)
+        except ValueError:
+            w = float("nan")
+        if not sep or not name.strip() or not (w > 0 and w < float("inf")) or name.strip() in out:
+            raise typer.BadParameter(f"{item!r}: expected CONDITION=W, W a positive number, each condition once",
+                                     param_hint="--weight")
+        out[name.strip()] = w
+    return out
+
+
 def train(
     task: Annotated[str, typer.Option(help="Task name; the dataset is <data>/<task>.zarr.")],
     data: Annotated[Path, typer.Option(help="Directory holding <task>.zarr replay buffers.")] = DEFAULT_DATA,
@@ -55,6 +71,10 @@ def train(
                                                    "--ckpt-every) and the last as candidates in <out>/candidates/.")] = None,
     time_budget_min: Annotated[float | None, typer.Option(help="Stop (resumable) after this many minutes.")] = None,
     threads: Annotated[int | None, typer.Option(min=1, help="torch threads [default: all cores].")] = None,
+    weight: Annotated[list[str] | None, typer.Option(help="CONDITION=W: sample that condition's episodes W times "
+                                                     "as often (repeatable; e.g. pen=2 for a pen-heavy mix).")] = None,
+    crop: Annotated[int | None, typer.Option(min=16, help="Square crop of the images fed to the encoder, in px "
+                                             "(random in training, centred at inference) [default: 7/8 of the image].")] = None,
 ) -> None:
     """Train the diffusion policy for TASK; writes model.safetensors, config.json, train_state.pt."""
     from aba_domain.replay_buffer import DatasetError
@@ -67,13 +87,15 @@ def train(
     if keep_every is not None and keep_every % ckpt_every:
         raise typer.BadParameter(f"{keep_every} is not a multiple of --ckpt-every {ckpt_every}",
                                  param_hint="--keep-every")
+    weights = parse_weights(weight or [])
+    overrides = {} if crop is None else {"crop_size": crop}
     out = out or DEFAULT_RUNS / task
     hook = CandidateKeeper(task, out, steps, keep_every) if keep_every is not None else None
     try:
         path = run_train(
             task, data, out, steps, device=device, seed=seed, batch_size=batch_size, resume=resume,
             ckpt_every=ckpt_every, time_budget_s=None if time_budget_min is None else 60.0 * time_budget_min,
-            num_threads=threads, on_checkpoint=hook,
+            num_threads=threads, on_checkpoint=hook, condition_weights=weights, overrides=overrides,
         )  # fmt: skip
     except DatasetError as exc:
         raise typer.BadParameter(str(exc), param_hint="--data/--task") from exc

@@ -10,6 +10,8 @@ diffusion_policy convention with pad_before = To-1, pad_after = Ta-1.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import numpy as np
 import torch
 
@@ -25,7 +27,10 @@ class SequenceDataset(torch.utils.data.Dataset):
     "proprio": (To, 10) float32, "action": (Tp, 10) float32}`` (with a leading B for batch).
     """
 
-    def __init__(self, data: ReplayBuffer, config: PolicyConfig) -> None:
+    def __init__(self, data: ReplayBuffer, config: PolicyConfig,
+                 condition_weights: Mapping[str, float] | None = None) -> None:
+        """``condition_weights``: condition → relative sampling weight of its episodes' samples
+        (unnamed conditions weigh 1); ``None`` or empty draws every sample uniformly."""
         self.data, self.config = data, config
         missing = [c for c in config.cameras if c not in data.images]
         if missing:
@@ -52,6 +57,21 @@ class SequenceDataset(torch.utils.data.Dataset):
         self.anchor = np.concatenate(anchors)  # (S,) global index of the current step
         self.ep_start = np.concatenate(starts)
         self.ep_end = np.concatenate(ends)
+        self.weights = self._sample_weights(condition_weights) if condition_weights else None
+
+    def _sample_weights(self, condition_weights: Mapping[str, float]) -> torch.Tensor:
+        """(S,) float64 weight of each sample, from its episode's condition."""
+        conditions = self.data.episode_conditions()
+        unknown = sorted(set(condition_weights) - set(conditions))
+        if unknown:
+            raise DatasetError(f"{self.data.path}: no episodes of condition(s) {unknown} to weight "
+                               f"(it has {sorted(set(conditions))})")
+        bad = {k: v for k, v in condition_weights.items() if not (np.isfinite(v) and v > 0)}
+        if bad:
+            raise ValueError(f"condition weights must be positive and finite, got {bad}")
+        per_episode = np.array([float(condition_weights.get(c, 1.0)) for c in conditions])
+        episode = np.searchsorted(self.data.episode_ends, self.anchor, side="right")
+        return torch.from_numpy(per_episode[episode])
 
     def __len__(self) -> int:
         return int(self.anchor.shape[0])
@@ -78,8 +98,11 @@ class SequenceDataset(torch.utils.data.Dataset):
         }
 
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> dict[str, object]:
-        """A batch of ``batch_size`` samples drawn uniformly with replacement."""
-        ids = torch.randint(0, len(self), (batch_size,), generator=generator).numpy()
+        """A batch of ``batch_size`` samples drawn with replacement, uniformly or by the weights."""
+        if self.weights is None:
+            ids = torch.randint(0, len(self), (batch_size,), generator=generator).numpy()
+        else:
+            ids = torch.multinomial(self.weights, batch_size, replacement=True, generator=generator).numpy()
         return self.batch(ids)
 
     def __getitem__(self, i: int) -> dict[str, object]:

@@ -63,7 +63,8 @@ def write_synthetic_dataset(
             )
         n += length
         ends.append(n)
-        episodes.append({"index": ep, "length": length, "goal": goal.tolist(), "seed": seed})
+        episodes.append({"index": ep, "condition": ("toy-a", "toy-b")[ep % 2], "length": length,
+                         "goal": goal.tolist(), "seed": seed})
 
     arrays = {
         "img_front": np.stack(imgs["front"]),

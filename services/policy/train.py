@@ -100,10 +100,12 @@ def plot_losses(losses: np.ndarray, path: Path, title: str = "") -> None:
 class _Trainer:
     """State of one training run (model, EMA, optimizer, RNG, losses) and its persistence."""
 
-    def __init__(self, task: str, data: ReplayBuffer, config: PolicyConfig, device: torch.device, seed: int):
+    def __init__(self, task: str, data: ReplayBuffer, config: PolicyConfig, device: torch.device, seed: int,
+                 condition_weights: dict[str, float] | None = None):
         self.task, self.data, self.config, self.device = task, data, config, device
         self.fingerprint = data.fingerprint()
-        self.dataset = SequenceDataset(data, config)
+        self.condition_weights = dict(sorted((condition_weights or {}).items()))
+        self.dataset = SequenceDataset(data, config, self.condition_weights)
         torch.manual_seed(seed)
         self.model = DiffusionPolicy(config)
         self.model.proprio_normalizer.fit(data.state)
@@ -124,6 +126,7 @@ class _Trainer:
             "task": self.task,
             "policy_config": self.config.to_dict(),
             "dataset_fingerprint": self.fingerprint,
+            "condition_weights": self.condition_weights,
             "model": self.model.state_dict(),
             "ema": self.ema.state_dict(),
             "optimizer": self.optimizer.state_dict(),
@@ -142,6 +145,12 @@ class _Trainer:
             raise CheckpointError(
                 f"{path}: training state was made on another dataset "
                 f"(fingerprint {state.get('dataset_fingerprint')} != {self.fingerprint})"
+            )
+        saved_weights = dict(state.get("condition_weights") or {})
+        if saved_weights != self.condition_weights:
+            raise CheckpointError(
+                f"{path}: training state was made with condition weights {saved_weights or 'none'}, "
+                f"not {self.condition_weights or 'none'}"
             )
         self.model.load_state_dict(state["model"])
         self.ema.load_state_dict(state["ema"])
@@ -182,6 +191,8 @@ class _Trainer:
             "torch_threads": torch.get_num_threads(),
             "dataset_path": str(self.data.path),
         }
+        if self.condition_weights:
+            extra["condition_weights"] = self.condition_weights
         save_checkpoint(self.ema.averaged, out_dir, self.task, self.step, self.fingerprint, extra)
         save_train_state(out_dir / TRAIN_STATE_FILE, self.state_dict())
         if self.losses:
@@ -194,12 +205,16 @@ def _resolve_config(
     batch_size: int | None,
     state: dict[str, Any] | None,
     state_path: Path,
+    overrides: dict[str, Any] | None = None,
 ) -> PolicyConfig:
-    """The explicit config, else the resumed run's own config, else the dataset's default."""
+    """The explicit config, else the resumed run's own config, else the dataset's default; then
+    ``overrides`` (fields of :class:`PolicyConfig`), which a resumed run must already have."""
+    overrides = overrides or {}
     if config is not None:
-        return config if batch_size is None else config.replace(batch_size=batch_size)
+        config = config if batch_size is None else config.replace(batch_size=batch_size)
+        return config.replace(**overrides) if overrides else config
     if state is None:
-        return config_for_data(data, batch_size)
+        return config_for_data(data, batch_size, **overrides)
     try:
         saved = PolicyConfig.from_dict(state["policy_config"])
     except (TypeError, ValueError) as exc:
@@ -208,6 +223,8 @@ def _resolve_config(
         raise CheckpointError(
             f"{state_path}: run was started with batch size {saved.batch_size}, not {batch_size}"
         )
+    if overrides and saved.replace(**overrides) != saved:
+        raise CheckpointError(f"{state_path}: run was started without {overrides}")
     return saved
 
 
@@ -227,6 +244,8 @@ def train(
     time_budget_s: float | None = None,
     num_threads: int | None = None,
     on_checkpoint: CheckpointHook | None = None,
+    condition_weights: dict[str, float] | None = None,
+    overrides: dict[str, Any] | None = None,
 ) -> Path:
     """Train a diffusion policy on ``<data_dir>/<task>.zarr`` into ``out_dir``; returns ``out_dir``.
 
@@ -243,6 +262,9 @@ def train(
         num_threads: torch intra-op threads (default: all cores this process may use).
         on_checkpoint: called with ``(out_dir, step)`` after each checkpoint is written, training
             paused (e.g. keeping candidates for selection: ``aba train --keep-every``).
+        condition_weights: condition → relative weight of its episodes in the batches (a
+            pen-heavy mix: ``{"pen": 2.0}``); a resumed run must use the same.
+        overrides: :class:`PolicyConfig` fields changed from the default (``{"crop_size": 92}``).
             Not called for the interrupt checkpoint; called again for the resumed checkpoint (so
             the hook must skip work it has finished).
 
@@ -262,9 +284,9 @@ def train(
     out = Path(out_dir)
     state_path = out / TRAIN_STATE_FILE
     state = load_train_state(state_path) if resume and state_path.exists() else None
-    config = _resolve_config(data, config, batch_size, state, state_path)
+    config = _resolve_config(data, config, batch_size, state, state_path, overrides)
     out.mkdir(parents=True, exist_ok=True)
-    trainer = _Trainer(task, data, config, dev, seed)
+    trainer = _Trainer(task, data, config, dev, seed, condition_weights)
     if state is not None:
         trainer.load_state_dict(state, state_path)
         log.info("resuming %s from step %d", state_path, trainer.step)

@@ -68,6 +68,14 @@ def test_cli_bad_inputs_exit_2(trained: tuple[Path, Path], tmp_path: Path) -> No
     assert r.exit_code == 2
     r = runner.invoke(app, ["train", "--task", "toy", "--data", str(data), "--ckpt-every", "300", "--keep-every", "500"])
     assert r.exit_code == 2 and "multiple" in r.output
+    for bad in ("pen", "pen=0", "pen=x", "=2"):
+        r = runner.invoke(app, ["train", "--task", "toy", "--data", str(data), "--weight", bad])
+        assert r.exit_code == 2 and "CONDITION=W" in " ".join(r.output.replace("│", " ").split()), bad
+    r = runner.invoke(app, ["train", "--task", "toy", "--data", str(data), "--out", str(tmp_path / "w"),
+                            "--weight", "pen=2"])
+    assert r.exit_code == 2 and "no episodes of condition" in " ".join(r.output.replace("│", " ").split())
+    r = runner.invoke(app, ["train", "--task", "toy", "--data", str(data), "--crop", "8"])
+    assert r.exit_code == 2
     r = runner.invoke(app, ["lab", "select", "--task", "object-in-cup", "--run", str(tmp_path), "--val-seed", "10000"])
     assert r.exit_code == 2 and "validation" in r.output
     r = runner.invoke(app, ["bank", "--task", "sweep-trash", "--ckpt", str(ckpt), "--data", str(data)])

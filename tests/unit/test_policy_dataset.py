@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from aba_domain.replay_buffer import DatasetError, ReplayBuffer
 from services.policy.dataset import SequenceDataset
@@ -72,3 +73,27 @@ def test_missing_file(tmp_path: Path) -> None:
 def test_image_size_mismatch(zarr_path: Path) -> None:
     with pytest.raises(DatasetError, match="config expects"):
         SequenceDataset(ReplayBuffer.open(zarr_path).load(), tiny_config(image_size=48))
+
+
+def test_condition_weights_skew_the_batches(zarr_path: Path) -> None:
+    d = ReplayBuffer.open(zarr_path).load()
+    assert d.episode_conditions() == ["toy-a", "toy-b", "toy-a"]
+    ds = SequenceDataset(d, tiny_config(), {"toy-b": 1000.0})
+    ids = ds.weights.multinomial(4000, replacement=True).numpy()
+    episode = np.searchsorted(d.episode_ends, ds.anchor[ids], side="right")
+    assert (episode == 1).mean() > 0.98  # episode 1 is the only toy-b one
+    uniform = SequenceDataset(d, tiny_config())
+    assert uniform.weights is None
+    batch = ds.sample(8, torch.Generator().manual_seed(0))
+    assert batch["action"].shape == (8, 16, 10)
+
+
+def test_condition_weights_are_checked(zarr_path: Path, tmp_path: Path) -> None:
+    d = ReplayBuffer.open(zarr_path).load()
+    with pytest.raises(DatasetError, match=r"no episodes of condition\(s\) \['pen'\]"):
+        SequenceDataset(d, tiny_config(), {"pen": 2.0})
+    with pytest.raises(ValueError, match="positive"):
+        SequenceDataset(d, tiny_config(), {"toy-a": 0.0})
+    bare = ReplayBuffer(d.path, d.data, d.episode_ends, {**d.attrs, "episodes": []})
+    with pytest.raises(DatasetError, match="does not name a condition"):
+        SequenceDataset(bare, tiny_config(), {"toy-a": 2.0})

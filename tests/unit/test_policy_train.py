@@ -81,3 +81,20 @@ def test_lr_schedule() -> None:
     assert lr_factor(9, 100, 10) == pytest.approx(1.0)
     assert lr_factor(10, 100, 10) == pytest.approx(1.0)
     assert lr_factor(100, 100, 10) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_condition_weights_and_overrides_are_part_of_the_run(data_dir: Path, tmp_path: Path) -> None:
+    out = train("toy", data_dir, tmp_path / "w", steps=2, progress=False, condition_weights={"toy-b": 2.0},
+                batch_size=4, overrides={"crop_size": 30})
+    state = load_train_state(out / TRAIN_STATE_FILE)
+    assert state["condition_weights"] == {"toy-b": 2.0}
+    assert state["policy_config"]["crop_size"] == [30, 30]
+    assert load_policy(out)[1].extra["condition_weights"] == {"toy-b": 2.0}
+    with pytest.raises(CheckpointError, match="condition weights"):
+        train("toy", data_dir, out, steps=3, progress=False)
+    with pytest.raises(CheckpointError, match="without"):
+        train("toy", data_dir, out, steps=3, progress=False, condition_weights={"toy-b": 2.0},
+              overrides={"crop_size": 28})
+    train("toy", data_dir, out, steps=3, progress=False, condition_weights={"toy-b": 2.0},
+          overrides={"crop_size": 30})
+    assert load_train_state(out / TRAIN_STATE_FILE)["step"] == 3
