@@ -141,10 +141,13 @@ def layouts(
     method: str = typer.Option("vanilla", help="method of the records to read"),
     bins: int = typer.Option(5, min=1, max=50, help="bins of the object's x"),
     out: Path | None = typer.Option(None, help="PNG: x against yaw, failures marked"),
+    frames: Path | None = typer.Option(None, help="PNG: the cameras around the closing of the fingers, one "
+                                       "row per --frame-seed (needs the first folder's recordings)"),
+    frame_seed: list[int] = typer.Option([], help="seed to show in --frames (repeatable)"),
 ) -> None:
     """Where in the layout rollouts fail: success per bin of the object's initial x (from each
     record's seed), a scatter of x against yaw, and, from recordings, where the fingers closed."""
-    from aba_lab.report.layouts import bin_table, grasp_table, plot
+    from aba_lab.report.layouts import bin_table, closing_sheet, grasp_table, plot
     from aba_lab.report.layouts import layouts as read_layouts
 
     try:
@@ -159,6 +162,18 @@ def layouts(
     if out is not None:
         plot(rows, out, f"{task} / {condition} / {method}: initial layout against success")
         typer.echo(f"wrote {out}")
+    if frames is not None:
+        outcome = {r.seed: r.success for r in rows if r.folder == str(folders[0])}
+        recs = [(f"{s} {'success' if outcome.get(s) else 'failure'}",
+                 folders[0] / "recordings" / f"{task}-{condition}-{method}-{s}.mcap") for s in frame_seed]
+        missing = [str(p) for _, p in recs if not p.is_file()]
+        if not recs or missing:
+            raise typer.BadParameter(f"no recording {missing}" if missing else "name seeds with --frame-seed",
+                                     param_hint="--frames")
+        try:
+            typer.echo(f"wrote {closing_sheet(recs, frames)}")
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc), param_hint="--frame-seed") from None
 
 
 bench_app.command("aba")(bench_aba)

@@ -76,31 +76,71 @@ def layouts(folders: Sequence[Path], task: str, condition: str, method: str = "v
     return out
 
 
-def closing_tcp(recording: Path, closed_fraction: float = 0.5) -> np.ndarray | None:
-    """The TCP position (3,) (m) at the first observation whose gripper width is below
-    ``closed_fraction`` of the episode's first width (the fingers half closed), from an
-    ``aba lab eval --record`` MCAP; ``None`` if there is no such file or step."""
-    if not recording.is_file():
-        return None
+def observations(recording: Path) -> list:
+    """Every :class:`Observation` of an ``aba lab eval --record`` MCAP, in order."""
     from aba.tools.recording_reader import iter_raw
     from aba_proto.codec import ProtocolError, decode
     from aba_proto.messages import Observation
+
+    out = []
+    for _, key, payload in iter_raw(recording):
+        if key.endswith("/obs"):
+            try:
+                out.append(decode(payload, Observation))
+            except ProtocolError:  # another message type on a matching key
+                continue
+    return out
+
+
+def closing_step(obs: Sequence, closed_fraction: float = 0.5) -> int | None:
+    """Index of the first observation whose gripper width is below ``closed_fraction`` of the
+    first one's (the fingers half closed), or ``None``."""
     from aba_proto.spaces import PROPRIO_FIELDS
 
     width = PROPRIO_FIELDS["gripper_width"].start
-    first = None
-    for _, key, payload in iter_raw(recording):
-        if not key.endswith("/obs"):
-            continue
-        try:
-            obs = decode(payload, Observation)
-        except ProtocolError:  # another message type on a matching key
-            continue
-        w = float(obs.proprio[width])
-        first = w if first is None else first
-        if first > 0 and w < closed_fraction * first:
-            return np.asarray(obs.proprio[:3], dtype=np.float64)
+    first = float(obs[0].proprio[width]) if obs else 0.0
+    for i, o in enumerate(obs):
+        if first > 0 and float(o.proprio[width]) < closed_fraction * first:
+            return i
     return None
+
+
+def closing_tcp(recording: Path, closed_fraction: float = 0.5) -> np.ndarray | None:
+    """The TCP position (3,) (m) where the fingers are half closed (:func:`closing_step`), from an
+    ``aba lab eval --record`` MCAP; ``None`` if there is no such file or step."""
+    if not recording.is_file():
+        return None
+    obs = observations(recording)
+    i = closing_step(obs, closed_fraction)
+    return None if i is None else np.asarray(obs[i].proprio[:3], dtype=np.float64)
+
+
+def closing_sheet(recordings: Sequence[tuple[str, Path]], path: Path, offsets: Sequence[int] = (-3, 0, 4),
+                  scale: int = 2) -> Path:
+    """A PNG: one row per ``(label, recording)``, the front and wrist images ``offsets`` steps
+    from where the fingers are half closed, each captioned with the step and TCP height."""
+    import cv2
+
+    from aba_runtime.images import caption, upscale
+
+    rows = []
+    for label, rec in recordings:
+        obs = observations(rec)
+        i = closing_step(obs)
+        if i is None:
+            raise ValueError(f"{rec}: the fingers never close")
+        tiles = []
+        for off in offsets:
+            o = obs[min(max(i + off, 0), len(obs) - 1)]
+            for cam in sorted(o.images):
+                text = f"{label} {cam} t={o.step} z={1000 * float(o.proprio[2]):.0f}mm"
+                tiles.append(caption(upscale(np.asarray(o.images[cam]), scale), text, scale=0.35))
+        rows.append(np.concatenate(tiles, axis=1))
+    width = max(r.shape[1] for r in rows)
+    sheet = np.concatenate([np.pad(r, ((0, 2), (0, width - r.shape[1]), (0, 0))) for r in rows], axis=0)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
+    return path
 
 
 def bin_table(rows: Sequence[Layout], bins: int = 5) -> str:

@@ -40,3 +40,16 @@ def test_tables() -> None:
     grasps = grasp_table(rows)
     assert "| `f` | success | 10 | 5.0 [5.0–5.0]" in grasps and "| `f` | failure | 5 | 10.0 [10.0–10.0]" in grasps
     assert grasp_table([Layout(1, True, 0.5, 0.0, 90.0, "f")]) == ""
+
+
+def test_closing_step_is_where_the_fingers_are_half_closed() -> None:
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from aba_lab.report.layouts import closing_step
+
+    widths = [0.08, 0.08, 0.07, 0.05, 0.039, 0.01, 0.009]
+    obs = [SimpleNamespace(proprio=np.array([0, 0, 0.01, 0, 0, 0, 0, 0, 0, w])) for w in widths]
+    assert closing_step(obs) == 4
+    assert closing_step(obs[:4]) is None and closing_step([]) is None
