@@ -144,6 +144,48 @@ def _attempt(task: str, condition: str, attempt: int, seed: int, image_size: int
 
 
 # ----------------------------------------------------------------------------- main side
+def seed_parts(old: ReplayBuffer, parts: Path, cond_index: dict[str, int], key_attrs: dict) -> int:
+    """Write the episodes of a finished buffer ``old`` as finished attempts under ``parts``, and
+    the attempts between them as failed ones (a demonstration's seed fixes its outcome); returns
+    the number of attempts written. Raises ``DatasetError`` if ``old`` was collected with another
+    task, seed or image size."""
+    from aba_domain.replay_buffer import DatasetError
+
+    for k in ("task", "seed", "image_size"):
+        if old.attrs.get(k) != key_attrs[k]:
+            raise DatasetError(f"{old.path}: cannot extend a buffer collected with {k}={old.attrs.get(k)!r} "
+                               f"(this collection: {key_attrs[k]!r})")
+    entries = old.attrs.get("episodes", [])
+    if len(entries) != old.n_episodes:
+        raise DatasetError(f"{old.path}: attrs 'episodes' lists {len(entries)} of {old.n_episodes} episodes")
+    written, known = 0, {}
+    for i, meta in enumerate(entries):
+        name = meta.get("condition")
+        if name not in cond_index:
+            raise DatasetError(f"{old.path}: episode {i} has condition {name!r}, not one of {sorted(cond_index)}")
+        attempt = int(meta["seed"]) - int(key_attrs["seed"]) - SEED_STRIDE * cond_index[name]
+        if attempt < 0:
+            raise DatasetError(f"{old.path}: episode {i}'s seed {meta['seed']} is not an attempt of this collection")
+        folder = parts / name
+        folder.mkdir(parents=True, exist_ok=True)
+        known.setdefault(name, set()).add(attempt)
+        target = folder / f"{attempt:06d}.npz"
+        if target.exists():
+            continue
+        tmp = folder / f"{attempt:06d}.tmp.npz"
+        np.savez_compressed(tmp, meta=np.array(json.dumps({**meta, "attempt": attempt})), **old.episode(i))
+        os.replace(tmp, target)
+        written += 1
+    for name, attempts in known.items():
+        for a in set(range(max(attempts))) - attempts:
+            marker = parts / name / f"{a:06d}.fail.json"
+            if not marker.exists() and not (parts / name / f"{a:06d}.npz").exists():
+                _atomic_write_json(marker, {"condition": name, "attempt": a, "success": False,
+                                            "seeded_from": str(old.path)})
+                written += 1
+    return written
+
+
 def _scan(folder: Path) -> tuple[list[int], list[int]]:
     """(successful attempts, failed attempts) already stored in ``folder``; removes temp files."""
     for tmp in folder.glob("*.tmp*"):
@@ -165,11 +207,14 @@ def _finished(path: Path, attrs: dict) -> bool:
 
 def collect(task: str, episodes: int | dict[str, int] | None = None, out: Path = Path("data"), workers: int = 2,
             seed: int = 0, image_size: int = 96, catalog: Catalog | Path | list[Path] | None = None,
-            progress: bool = True, max_new_attempts: int | None = None, keep_parts: bool = False) -> CollectResult:
+            progress: bool = True, max_new_attempts: int | None = None, keep_parts: bool = False,
+            extend: Path | None = None) -> CollectResult:
     """Collect scripted demonstrations of ``task`` into ``<out>/<task>.zarr`` (see module doc).
 
     ``max_new_attempts`` stops after that many new attempts (the run is then incomplete and a
     later call resumes it). ``keep_parts`` keeps the per-attempt files after consolidation.
+    ``extend``: a finished buffer of the same task, seed and image size whose episodes count as
+    finished attempts (:func:`seed_parts`), so a larger dataset only collects what it adds.
     """
     cat = resolve_catalog(catalog)
     wanted = resolve_episodes(task, episodes, cat)
@@ -183,6 +228,8 @@ def collect(task: str, episodes: int | dict[str, int] | None = None, out: Path =
         return CollectResult(final, True, dict(wanted), dict(have.get("failed", {})))
     parts = out / f"{task}.parts"
     cond_index = {c.name: i for i, c in enumerate(cat.conditions.values())}
+    if extend is not None:
+        seed_parts(ReplayBuffer.open(extend), parts, cond_index, key_attrs)
     state: dict[str, dict[str, Any]] = {}
     for name in wanted:
         folder = parts / name

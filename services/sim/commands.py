@@ -18,6 +18,7 @@ import numpy as np
 import typer
 
 from aba_domain.catalog import Catalog, CatalogError, check_task, resolve_catalog
+from aba_domain.replay_buffer import DatasetError
 from aba_runtime.images import caption
 
 log = logging.getLogger(__name__)
@@ -172,12 +173,20 @@ def collect(task: TaskArg,
             out: Annotated[Path, typer.Option(help="output folder; writes <out>/<task>.zarr")] = Path("data"),
             workers: Annotated[int, typer.Option(help="worker processes")] = 2,
             seed: Annotated[int, typer.Option(help="base seed")] = 0,
-            catalog: CatalogOpt = None) -> None:
+            catalog: CatalogOpt = None,
+            extend: Annotated[Path | None, typer.Option(help="a finished <task>.zarr of the same --seed whose "
+                                                        "episodes are kept: only the extra ones are collected")] = None,
+            ) -> None:
     """Collect scripted demonstrations into a zarr replay buffer (resumable)."""
     from .collect import collect as run_collect
 
     cat = _check(task, None, catalog)
     if episodes is not None and episodes < 1:
         raise typer.BadParameter("must be >= 1", param_hint="--episodes")
-    res = run_collect(task, episodes, out=out, workers=workers, seed=seed, catalog=cat)
+    if extend is not None and not (extend / "zarr.json").is_file():
+        raise typer.BadParameter(f"{extend} is not a zarr replay buffer", param_hint="--extend")
+    try:
+        res = run_collect(task, episodes, out=out, workers=workers, seed=seed, catalog=cat, extend=extend)
+    except DatasetError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--extend") from None
     typer.echo(f"wrote {res.path}: {res.episodes} successful demonstrations, {res.failed} failed attempts")

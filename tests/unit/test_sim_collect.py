@@ -73,3 +73,24 @@ def test_collect_layout_and_resume(tmp_path: Path) -> None:
     # A third call finds the buffer complete and does nothing.
     third = collect("sweep-trash", 2, out=out, workers=2, image_size=32, progress=False)
     assert third.complete and third.new_attempts == 0
+
+
+def test_extend_keeps_the_old_episodes_and_collects_only_the_new(tmp_path: Path) -> None:
+    from aba_domain.replay_buffer import DatasetError
+
+    small = collect("sweep-trash", 2, out=tmp_path / "small", workers=1, image_size=32, progress=False)
+    big = collect("sweep-trash", 4, out=tmp_path / "big", workers=2, image_size=32, progress=False,
+                  extend=small.path)
+    new = big.new_attempts - sum(big.failed.values())
+    assert big.complete and big.episodes == {"paper": 2, "mms": 2} and new == 2  # only the 2 extra episodes
+    old, grown = ReplayBuffer.open(small.path).load(), ReplayBuffer.open(big.path).load()
+    assert next(e["seed"] for e in grown.attrs["episodes"] if e["condition"] == "paper") == \
+        old.attrs["episodes"][0]["seed"]
+    first = grown.episode_slice(0)
+    np.testing.assert_array_equal(grown.action[first], old.action[old.episode_slice(0)])
+    # the same collection from scratch gives the same buffer
+    fresh = collect("sweep-trash", 4, out=tmp_path / "fresh", workers=2, image_size=32, progress=False)
+    assert ReplayBuffer.open(fresh.path).load().fingerprint() == grown.fingerprint()
+    with pytest.raises(DatasetError, match="seed"):
+        collect("sweep-trash", 4, out=tmp_path / "other", workers=1, image_size=32, progress=False, seed=7,
+                extend=small.path)
