@@ -13,8 +13,12 @@ import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
+
+if TYPE_CHECKING:
+    from aba_domain.replay_buffer import ReplayBuffer
 
 DEFAULT_DATA = Path("data")
 DEFAULT_RUNS = Path("runs") / "policy"
@@ -143,11 +147,41 @@ STEPS: dict[str, tuple[Callable[[_Bank], str], bool]] = {
 SAME_DEMOS_ATOL = 1e-2
 
 
-def _own_data(b: _Bank, trained_on: str) -> None:
+def subset_of(buf: ReplayBuffer, training: Path) -> bool:
+    """Whether every episode of ``buf`` (a loaded ReplayBuffer) is an episode of the training
+    buffer at ``training``: the same condition and seed, the same states and actions (a smaller
+    ID side for a policy trained on more demonstrations, e.g. ``aba collect --extend``)."""
+    import numpy as np
+
+    from aba_domain.replay_buffer import DatasetError, ReplayBuffer
+
+    try:
+        big = ReplayBuffer.open(training)
+        where = {(e.get("condition"), e.get("seed")): i for i, e in enumerate(big.attrs.get("episodes", []))}
+        if len(where) != big.n_episodes:
+            return False  # its episodes are not told apart by condition and seed
+        mine = buf.attrs.get("episodes", [])
+        if len(mine) != buf.n_episodes or not mine:
+            return False
+        for i, e in enumerate(mine):
+            j = where.get((e.get("condition"), e.get("seed")))
+            if j is None:
+                return False
+            a, b_ = buf.episode_slice(i), big.episode_slice(j)
+            if not (np.array_equal(buf.state[a], np.asarray(big.state[b_]))
+                    and np.array_equal(buf.action[a], np.asarray(big.action[b_]))):
+                return False
+    except (DatasetError, OSError, KeyError, ValueError):
+        return False
+    return True
+
+
+def _own_data(b: _Bank, trained_on: str, trained_path: str | None = None) -> None:
     """Refuse a dataset that is not the checkpoint's demonstrations (for the steps that describe
-    them): its fingerprint is the training data's, or its rows line up with the checkpoint's
-    embedding bank (the same episodes and steps, the same proprioception within
-    :data:`SAME_DEMOS_ATOL`: the same demonstrations collected again)."""
+    them): its fingerprint is the training data's, its episodes are some of the training data's
+    (:func:`subset_of`, when the training buffer is still at ``trained_path``), or its rows line
+    up with the checkpoint's embedding bank (the same episodes and steps, the same proprioception
+    within :data:`SAME_DEMOS_ATOL`: the same demonstrations collected again)."""
     import numpy as np
 
     from aba_domain.embedding_bank import BankError, load_bank
@@ -159,6 +193,9 @@ def _own_data(b: _Bank, trained_on: str) -> None:
         raise typer.BadParameter(str(exc), param_hint="--data") from None
     got = buf.fingerprint()
     if got == trained_on:
+        return
+    if trained_path and Path(trained_path).resolve() != b.dataset.resolve() and subset_of(buf, Path(trained_path)):
+        typer.echo(f"{b.dataset}: {buf.n_episodes} of the episodes the checkpoint was trained on ({trained_path})")
         return
     try:
         bank = load_bank(b.ckpt)
@@ -195,12 +232,13 @@ def bank(
     try:
         meta = json.loads((b.ckpt / "config.json").read_text())
         trained, trained_on = meta["task"], meta["dataset_fingerprint"]
+        trained_path = (meta.get("extra") or {}).get("dataset_path")
     except (OSError, ValueError, KeyError) as exc:
         raise typer.BadParameter(f"{b.ckpt}: not a checkpoint ({exc})", param_hint="--ckpt") from None
     if trained != task:
         raise typer.BadParameter(f"{b.ckpt} is a checkpoint of {trained!r}, not {task!r}", param_hint="--task")
     steps = [s for s in STEPS if (not only or s in only) and s not in (skip or [])]
     if any(STEPS[s][1] for s in steps):
-        _own_data(b, trained_on)
+        _own_data(b, trained_on, trained_path)
     for s in steps:
         typer.echo(STEPS[s][0](b))

@@ -64,7 +64,7 @@ def write_synthetic_dataset(
         n += length
         ends.append(n)
         episodes.append({"index": ep, "condition": ("toy-a", "toy-b")[ep % 2], "length": length,
-                         "goal": goal.tolist(), "seed": seed})
+                         "goal": goal.tolist(), "seed": 1000 * seed + ep})
 
     arrays = {
         "img_front": np.stack(imgs["front"]),

@@ -100,3 +100,21 @@ def test_benchmark_reports_latency(trained: tuple[Path, Path]) -> None:
     assert res["ddim_steps"] == tiny_config().num_inference_steps
     res = run_benchmark(None, iters=2, warmup=1, config=tiny_config())
     assert res["checkpoint"] is None
+
+
+def test_subset_of_the_training_data(trained: tuple[Path, Path], tmp_path: Path) -> None:
+    from aba.cli.data import subset_of
+    from aba_domain.replay_buffer import ReplayBuffer
+
+    data, _ = trained
+    full = ReplayBuffer.open(data / "toy.zarr").load()
+    keep = [2, 0]
+    episodes = [full.episode(i) for i in keep]
+    attrs = {**full.attrs, "episodes": [full.attrs["episodes"][i] for i in keep]}
+    part = ReplayBuffer.write(tmp_path / "part" / "toy.zarr", episodes, attrs)
+    assert subset_of(ReplayBuffer.open(part.path).load(), full.path)
+    assert not subset_of(full, part.path)  # more episodes than the "training" data
+    episodes[1]["action"] = episodes[1]["action"] + 1e-3
+    changed = ReplayBuffer.write(tmp_path / "changed" / "toy.zarr", episodes, attrs)
+    assert not subset_of(ReplayBuffer.open(changed.path).load(), full.path)
+    assert not subset_of(full, tmp_path / "missing.zarr")
