@@ -44,9 +44,11 @@ PAPER_EPISODES: dict[str, dict[str, int]] = {
     "sweep-trash": {"paper": 50, "mms": 50},
     "object-in-cup": {"pen": 100, "marker": 100},
 }
-#: The default: the datasets the shipped checkpoints were trained on, twice the paper's (chosen on
-#: validation rollouts: the paper's sizes gave Vanilla 90 % on mms and 68 % on pen over 50
-#: validation rollouts, these 100 % and 88 %; docs/results/validation/README.md)
+#: The default: the datasets the shipped checkpoints' ID sides are built from, twice the paper's
+#: (chosen on validation rollouts: the paper's sizes gave Vanilla 90 % on mms and 68 % on pen over
+#: 50 validation rollouts, these 100 % and 88 %; docs/results/validation/README.md). sweep-trash's
+#: policy is trained on it too; object-in-cup's on 400 + 400, the same 200 + 200 and 400 more
+#: (``--episodes 800 --extend``; docs/results/pen/README.md).
 SHIPPED_EPISODES: dict[str, dict[str, int]] = {
     "sweep-trash": {"paper": 100, "mms": 100},
     "object-in-cup": {"pen": 200, "marker": 200},
