@@ -213,11 +213,9 @@ def collect(task: str, episodes: int | dict[str, int] | None = None, out: Path =
             extend: Path | None = None) -> CollectResult:
     """Collect scripted demonstrations of ``task`` into ``<out>/<task>.zarr`` (see module doc).
 
-    ``max_new_attempts`` stops after that many new attempts (the run is then incomplete and a
-    later call resumes it). ``keep_parts`` keeps the per-attempt files after consolidation.
-    ``extend``: a finished buffer of the same task, seed and image size whose episodes count as
-    finished attempts (:func:`seed_parts`), so a larger dataset only collects what it adds.
-    """
+    ``max_new_attempts`` stops after that many new attempts (a later call resumes). ``keep_parts``
+    keeps the per-attempt files. ``extend``: a finished buffer (same task, seed and image size)
+    whose episodes count as finished attempts (:func:`seed_parts`): only the extra ones are run."""
     cat = resolve_catalog(catalog)
     wanted = resolve_episodes(task, episodes, cat)
     catalog_files = tuple(str(p) for p in cat.sources[1:])

@@ -4,6 +4,7 @@ the oracle's confirm-proposals mode."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -131,7 +132,9 @@ def test_the_cli_refuses_a_dataset_the_checkpoint_was_not_trained_on(small_datas
 
     ckpt = tmp_path / "ckpt"
     ckpt.mkdir()
-    (ckpt / "config.json").write_text((CKPT / "sweep-trash" / "config.json").read_text())
+    meta = json.loads((CKPT / "sweep-trash" / "config.json").read_text())
+    meta["extra"]["dataset_path"] = str(tmp_path / "gone.zarr")  # its training data is not on this machine
+    (ckpt / "config.json").write_text(json.dumps(meta))
     r = CliRunner().invoke(app, ["bank", "--task", "sweep-trash", "--ckpt", str(ckpt), "--data", str(small_datasets)])
     assert r.exit_code == 2 and "is not the data" in r.output and not (ckpt / "proposal-profile.npz").exists()
     assert not (ckpt / "embedding_bank.npz").exists()  # refused before anything was built
