@@ -141,7 +141,7 @@ def layouts(
     method: str = typer.Option("vanilla", help="method of the records to read"),
     bins: int = typer.Option(5, min=1, max=50, help="bins of the object's x"),
     out: Path | None = typer.Option(None, help="PNG: x against yaw, failures marked"),
-    frames: Path | None = typer.Option(None, help="PNG: the cameras around the closing of the fingers, one "
+    frames: Path | None = typer.Option(None, help="PNG or JPEG: the cameras around the closing of the fingers, one "
                                        "row per --frame-seed (needs the first folder's recordings)"),
     frame_seed: list[int] = typer.Option([], help="seed to show in --frames (repeatable)"),
 ) -> None:
