@@ -77,7 +77,7 @@ def test_export_loads_back_with_lerobots_own_loader(python: Path, exported: dict
     err = doc["max_abs_error"]
     assert err["state"] == 0.0 and err["action"] == 0.0 and err["seg_front"] == 0.0 and err["episode_index"] == 0
     assert min(doc["psnr_db"].values()) > 30.0, doc["psnr_db"]  # lossy AV1 video, but the same frames
-    assert doc["tasks"] == ["toy: demonstration"]
+    assert sorted(doc["tasks"]) == ["toy: toy-a", "toy: toy-b"]  # each episode's task text names its condition
     back = doc["imported"]
     assert back["episode_ends_equal"] and back["state_equal"] and back["action_equal"] and back["seg_equal"]
     assert back["attrs_equal"]
