@@ -163,11 +163,12 @@ def layouts(
         plot(rows, out, f"{task} / {condition} / {method}: initial layout against success")
         typer.echo(f"wrote {out}")
     if frames is not None:
-        outcome = {r.seed: r.success for r in rows if r.folder == str(folders[0])}
-        recs = [(f"{s} {'success' if outcome.get(s) else 'failure'}",
-                 folders[0] / "recordings" / f"{task}-{condition}-{method}-{s}.mcap") for s in frame_seed]
-        missing = [str(p) for _, p in recs if not p.is_file()]
-        if not recs or missing:
+        first = {r.seed: r for r in rows if r.folder == str(folders[0])}
+        unknown = [s for s in frame_seed if s not in first]
+        recs = [(f"{s} {'success' if first[s].success else 'failure'}", first[s].recording)
+                for s in frame_seed if s in first]
+        missing = [str(p) for _, p in recs if not p.is_file()] + [f"seed {s}: no record" for s in unknown]
+        if not frame_seed or missing:
             raise typer.BadParameter(f"no recording {missing}" if missing else "name seeds with --frame-seed",
                                      param_hint="--frames")
         try:

@@ -14,7 +14,7 @@ It prints success per bin of x (the 15 cm range the object-in-cup layout draws f
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -41,18 +41,26 @@ class Layout:
     """The TCP's signed distance (mm) from the object's long axis at that step."""
     grasp_z_mm: float | None = None
     """The TCP's height (mm) above the table at that step (the pads reach 4 mm below it)."""
+    key: str = ""
+    """The record's key (``task/condition/method/seed``)."""
+
+    @property
+    def recording(self) -> Path:
+        """Where ``aba lab eval --record`` keeps this rollout's MCAP."""
+        from aba.tools.episode_recording import recording_name
+
+        return Path(self.folder) / "recordings" / recording_name(self.key)
 
 
 def layouts(folders: Sequence[Path], task: str, condition: str, method: str = "vanilla") -> list[Layout]:
     """The initial layout of every (task, condition, method) record in ``folders``, by seed."""
     from services.sim.env import AbaSimEnv
+    from services.sim.scene import TABLE_TOP_Z, object_aabb
 
     recs = [(str(f), r) for f in folders for r in read_records(Path(f) / RECORDS_FILE)
             if r["task"] == task and r["condition"] == condition and r.get("method") == method]
     if not recs:
         raise FileNotFoundError(f"no {task}/{condition}/{method} records in {[str(f) for f in folders]}")
-    from services.sim.scene import TABLE_TOP_Z, object_aabb
-
     env = AbaSimEnv(task, condition, render_segmentation=False)
     end = float(object_aabb(env.obj)[1][0])
     out = []
@@ -61,16 +69,17 @@ def layouts(folders: Sequence[Path], task: str, condition: str, method: str = "v
             env.reset(seed=int(r["seed"]))
             pos, rot = env.sim.body_pose(env.sim.scene.piece_bodies[0])
             yaw = float(np.degrees(np.arctan2(rot[1, 0], rot[0, 0])))
-            along = across = z = None
-            tcp = closing_tcp(Path(folder) / "recordings" / f"{task}-{condition}-{method}-{r['seed']}.mcap")
+            row = Layout(int(r["seed"]), bool(r["success"]), float(pos[0]), float(pos[1]), yaw, folder,
+                         key=str(r["key"]))
+            tcp = closing_tcp(row.recording)
             if tcp is not None:
                 d = tcp[:2] - pos[:2]
                 axis = rot[:2, 0] / np.linalg.norm(rot[:2, 0])
                 along = 1000 * (end - float(d @ axis))
                 across = 1000 * float(axis[0] * d[1] - axis[1] * d[0])
                 z = 1000 * (float(tcp[2]) - TABLE_TOP_Z)
-            out.append(Layout(int(r["seed"]), bool(r["success"]), float(pos[0]), float(pos[1]), yaw, folder,
-                              along, across, z))
+                row = replace(row, grasp_along_mm=along, grasp_across_mm=across, grasp_z_mm=z)
+            out.append(row)
     finally:
         env.close()
     return out

@@ -70,8 +70,8 @@ class SequenceDataset(torch.utils.data.Dataset):
         if bad:
             raise ValueError(f"condition weights must be positive and finite, got {bad}")
         per_episode = np.array([float(condition_weights.get(c, 1.0)) for c in conditions])
-        episode = np.searchsorted(self.data.episode_ends, self.anchor, side="right")
-        return torch.from_numpy(per_episode[episode])
+        episode, _ = self.data.episode_index()
+        return torch.from_numpy(per_episode[episode[self.anchor]])
 
     def __len__(self) -> int:
         return int(self.anchor.shape[0])

@@ -262,11 +262,12 @@ def train(
         num_threads: torch intra-op threads (default: all cores this process may use).
         on_checkpoint: called with ``(out_dir, step)`` after each checkpoint is written, training
             paused (e.g. keeping candidates for selection: ``aba train --keep-every``).
-        condition_weights: condition → relative weight of its episodes in the batches (a
-            pen-heavy mix: ``{"pen": 2.0}``); a resumed run must use the same.
-        overrides: :class:`PolicyConfig` fields changed from the default (``{"crop_size": 92}``).
             Not called for the interrupt checkpoint; called again for the resumed checkpoint (so
             the hook must skip work it has finished).
+        condition_weights: condition → relative weight of its episodes in the batches (a
+            pen-heavy mix: ``{"pen": 2.0}``); a resumed run must use the same.
+        overrides: :class:`PolicyConfig` fields changed from the default (``{"crop_size": 92}``);
+            a resumed run must already have them.
 
     Raises:
         DatasetError, CheckpointError, ValueError: bad inputs, named in the message.

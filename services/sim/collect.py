@@ -127,6 +127,13 @@ def _atomic_write_json(path: Path, payload: dict) -> None:
     os.replace(tmp, path)
 
 
+def _store_part(folder: Path, attempt: int, meta: dict, arrays: dict[str, np.ndarray]) -> None:
+    """A finished attempt's ``<attempt>.npz`` (its arrays and ``meta``), written through a temp file."""
+    tmp = folder / f"{attempt:06d}.tmp.npz"
+    np.savez_compressed(tmp, meta=np.array(json.dumps(meta)), **arrays)
+    os.replace(tmp, folder / f"{attempt:06d}.npz")
+
+
 def _attempt(task: str, condition: str, attempt: int, seed: int, image_size: int,
              catalog_files: tuple[str, ...], folder: str) -> tuple[str, int, bool]:
     """Worker: run one attempt and store it atomically. Returns (condition, attempt, success)."""
@@ -137,9 +144,7 @@ def _attempt(task: str, condition: str, attempt: int, seed: int, image_size: int
             "seed": seed, "success": bool(summary["success"]), "subgoals": summary["subgoals"],
             "steps": int(summary["steps"]), "attempt": attempt}
     if summary["success"]:
-        tmp = folder_p / f"{attempt:06d}.tmp.npz"
-        np.savez_compressed(tmp, meta=np.array(json.dumps(meta)), **arrays)
-        os.replace(tmp, folder_p / f"{attempt:06d}.npz")
+        _store_part(folder_p, attempt, meta, arrays)
     else:
         _atomic_write_json(folder_p / f"{attempt:06d}.fail.json", meta)
     return condition, attempt, bool(summary["success"])
@@ -171,13 +176,9 @@ def seed_parts(old: ReplayBuffer, parts: Path, cond_index: dict[str, int], key_a
         folder = parts / name
         folder.mkdir(parents=True, exist_ok=True)
         known.setdefault(name, set()).add(attempt)
-        target = folder / f"{attempt:06d}.npz"
-        if target.exists():
-            continue
-        tmp = folder / f"{attempt:06d}.tmp.npz"
-        np.savez_compressed(tmp, meta=np.array(json.dumps({**meta, "attempt": attempt})), **old.episode(i))
-        os.replace(tmp, target)
-        written += 1
+        if not (folder / f"{attempt:06d}.npz").exists():
+            _store_part(folder, attempt, {**meta, "attempt": attempt}, old.episode(i))
+            written += 1
     for name, attempts in known.items():
         for a in set(range(max(attempts))) - attempts:
             marker = parts / name / f"{a:06d}.fail.json"

@@ -28,6 +28,7 @@ def test_layout_comes_from_the_seed(tmp_path: Path) -> None:
     assert (rows[0].x, rows[0].yaw_deg) == (rows[2].x, rows[2].yaw_deg) and rows[0].x != rows[1].x  # the same seed, the same layout
     assert all(abs(r.yaw_deg - 90) < 11 for r in rows)
     assert rows[0].grasp_z_mm is None  # no recordings in the folder
+    assert rows[0].recording == folder / "recordings" / "object-in-cup-pen-vanilla-5000.mcap"
     assert closing_tcp(folder / "recordings" / "missing.mcap") is None
 
 
