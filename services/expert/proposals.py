@@ -25,7 +25,7 @@ Evidence, per camera (front and wrist):
 
 The ID objects are scored ``-d²/2 + label_weight · similarity`` and the scores turned into
 probabilities (softmax); the best one's is the proposal's ``confidence``. No proposal when the
-evidence is weak: the best is below ``min_confidence``, or the object's shape resembles no ID
+evidence is weak: the best is below ``min_confidence`` (``MIN_CONFIDENCE``), or the object's shape resembles no ID
 object's (the shape statistics' d² above ``max_d2`` for every one: a novel object is expected to
 have a novel colour, so colour ranks the ID objects but does not rule them all out), or its mask
 is not in view. An object whose label is an ID label gets
@@ -62,6 +62,10 @@ COLOUR_MIN_SCALE = 0.08  # of full scale (about 20 of OpenCV's 0–255): the col
 #: the weight of a colour statistic's squared z-score against a shape statistic's: a novel object
 #: is expected to have a novel colour, and what it does follows its shape more than its colour
 COLOUR_WEIGHT = 0.5
+#: the least confidence a proposal is made with. Chosen on the tuning objects
+#: (docs/examples/new-objects/ and the shipped OOD conditions; docs/results/proposals/), where
+#: below 0.75 the cardboard scrap went unproposed in most questions; never on the held-out objects
+MIN_CONFIDENCE = 0.6
 
 
 @dataclass(frozen=True)
@@ -299,8 +303,8 @@ def appearance_distance(ood: dict[str, np.ndarray], ref: dict[str, np.ndarray], 
     return float(np.mean(np.concatenate(z2))) if z2 else None
 
 
-def propose(task: str, request: FeedbackRequest, profile: IdProfile | None = None, min_confidence: float = 0.75,
-            max_d2: float = 12.0, label_weight: float = 4.0, step_window: int = 5) -> Proposal | None:
+def propose(task: str, request: FeedbackRequest, profile: IdProfile | None = None,
+            min_confidence: float = MIN_CONFIDENCE, max_d2: float = 12.0, label_weight: float = 4.0, step_window: int = 5) -> Proposal | None:
     """A description for the OOD object in view (see the module docstring), or None when the
     evidence is weak. ``profile``: the task's ID side (default: the process's :func:`default_proposer`'s)."""
     if profile is None:
@@ -352,7 +356,7 @@ class Proposer:
     task's :class:`IdProfile` is built on first use (a second or so) and kept. A task whose files
     are missing or unreadable gets no proposals (logged once)."""
 
-    def __init__(self, checkpoints: Path, min_confidence: float = 0.75) -> None:
+    def __init__(self, checkpoints: Path, min_confidence: float = MIN_CONFIDENCE) -> None:
         self.checkpoints = Path(checkpoints)
         self.min_confidence = min_confidence
         self._profiles: dict[str, IdProfile | None] = {}

@@ -16,6 +16,7 @@ from aba_proto import FeedbackRequest
 from services.expert.oracle import OracleExpert, load_correspondences
 from services.expert.proposals import (
     COLOUR_STATS,
+    MIN_CONFIDENCE,
     SHAPE_STATS,
     STATS,
     IdProfile,
@@ -265,7 +266,7 @@ def test_an_object_a_user_catalogue_adds_gets_a_proposal(tmp_path: Path, cup_pro
     if expected is None:  # a flat square tray looks like neither the pen nor the marker
         assert p is None
     else:
-        assert p is not None and p.text == f"match {label} with {expected}" and 0.75 <= p.confidence <= 1, p
+        assert p is not None and p.text == f"match {label} with {expected}" and MIN_CONFIDENCE <= p.confidence <= 1, p
 
 
 def test_proposer_without_files_proposes_nothing(tmp_path: Path) -> None:
