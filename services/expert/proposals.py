@@ -12,7 +12,7 @@ Evidence, per camera (front and wrist):
   question's step do (all of them when fewer than ``MIN_ROWS`` do). Each statistic is compared
   in log units, as a robust z-score against the ID frames (median, 1.4826·MAD, at least
   ``min_scale``), and the squared z-scores are averaged (a colour statistic's weighted by
-  ``COLOUR_WEIGHT``): d² (0 = typical of that ID object).
+  ``COLOUR_WEIGHT`` and capped at ``COLOUR_MAX_Z``²): d² (0 = typical of that ID object).
 * **colour statistics** of the object's pixels — median saturation and value (HSV, OpenCV's
   0–255), compared as fractions of full scale (a colour is not a size: in log units a white
   object's saturation 0 and a grey one's 17 would lie 19 deviations apart), at least
@@ -62,9 +62,13 @@ COLOUR_MIN_SCALE = 0.08  # of full scale (about 20 of OpenCV's 0–255): the col
 #: the weight of a colour statistic's squared z-score against a shape statistic's: a novel object
 #: is expected to have a novel colour, and what it does follows its shape more than its colour
 COLOUR_WEIGHT = 0.5
+#: a colour statistic counts up to this many deviations: beyond it a colour says only "not this ID
+#: object's colour". A white ID object's saturation hardly varies, so without it any coloured object
+#: lay 10 deviations from it and colour alone ruled it out (a blue bottle cap proposed as m&ms)
+COLOUR_MAX_Z = 3.0
 #: the least confidence a proposal is made with. Chosen on the tuning objects
-#: (docs/examples/new-objects/ and the shipped OOD conditions; docs/results/proposals/), where
-#: below 0.75 the cardboard scrap went unproposed in most questions; never on the held-out objects
+#: (docs/results/proposals/), where at 0.75 the cardboard scrap went unproposed in most
+#: questions; never on the objects held out for the measure
 MIN_CONFIDENCE = 0.6
 
 
@@ -279,7 +283,7 @@ def appearance_distance(ood: dict[str, np.ndarray], ref: dict[str, np.ndarray], 
                         step: int, step_window: int = 5, min_scale: float = 0.15,
                         shape_only: bool = False) -> float | None:
     """Mean squared robust z-score of the OOD object's ``STATS`` per camera (``ood[cam]``, (7,); in
-    the units of :func:`_units`, colour weighted by ``COLOUR_WEIGHT``) against an ID object's
+    the units of :func:`_units`, colour weighted by ``COLOUR_WEIGHT`` and capped) against an ID object's
     (``ref[cam]``, (N, 7)), over the statistics both sides have (a NaN column, colour without
     images, is skipped; ``shape_only``: the ``SHAPE_STATS`` alone); None when no camera compares."""
     z2: list[np.ndarray] = []
@@ -299,7 +303,8 @@ def appearance_distance(ood: dict[str, np.ndarray], ref: dict[str, np.ndarray], 
         least = np.where(np.arange(len(STATS)) < len(SHAPE_STATS), min_scale, COLOUR_MIN_SCALE)[cols]
         scale = np.maximum(1.4826 * np.median(np.abs(lr - med), axis=0), least)
         weight = np.where(np.arange(len(STATS)) < len(SHAPE_STATS), 1.0, COLOUR_WEIGHT)[cols]
-        z2.append(weight * ((lx - med) / scale) ** 2)
+        cap = np.where(np.arange(len(STATS)) < len(SHAPE_STATS), np.inf, COLOUR_MAX_Z ** 2)[cols]
+        z2.append(weight * np.minimum(((lx - med) / scale) ** 2, cap))
     return float(np.mean(np.concatenate(z2))) if z2 else None
 
 

@@ -13,6 +13,7 @@ import pytest
 from aba_domain.catalog import labels_in_view
 from aba_domain.mask_index import index_from_label_images
 from aba_proto import FeedbackRequest
+from services.expert import proposals
 from services.expert.oracle import OracleExpert, load_correspondences
 from services.expert.proposals import (
     COLOUR_STATS,
@@ -201,8 +202,9 @@ def _coloured(mask: np.ndarray, rgb: tuple[int, int, int]) -> np.ndarray:
 
 def test_colour_ranks_id_objects_alike_in_shape_and_a_novel_colour_alone_rules_nothing_out() -> None:
     """Two ID objects of one shape, white paper and red sweets: a grey scatter of that shape is
-    paired with the paper, an orange one with the sweets; a novel colour on a known shape still
-    gets a proposal, a novel shape does not."""
+    ranked nearer the paper, an orange one nearer the sweets; a novel colour on a known shape still
+    gets a ranking, a novel shape does not. Colour alone (at most ``COLOUR_MAX_Z`` deviations a
+    statistic) is weak evidence: it ranks without reaching a confident proposal."""
     blob = np.zeros((32, 32), bool)
     blob[10:16, 10:18] = True
     rows = {name: np.array([object_stats(np.roll(blob, k, axis=1), _coloured(np.roll(blob, k, axis=1), rgb))
@@ -211,12 +213,13 @@ def test_colour_ranks_id_objects_alike_in_shape_and_a_novel_colour_alone_rules_n
                         {lb: {"front": np.arange(8)} for lb in rows})
     assert profile.has_colour
 
-    def ask(mask: np.ndarray, rgb: tuple[int, int, int], label: str) -> Proposal | None:
+    def ask(mask: np.ndarray, rgb: tuple[int, int, int], label: str, least: float = 0.0) -> Proposal | None:
         req = FeedbackRequest("r", "e", 0, "sweep-trash", "no-description", images={"front": _coloured(mask, rgb)},
                               segmentation={"front": mask.astype(np.uint8) * 3},
                               label_names=["background", "paper", "sweets", label], labels=[label])
-        return propose("sweep-trash", req, profile)
+        return propose("sweep-trash", req, profile, min_confidence=least)
 
+    assert ask(blob, (185, 185, 190), "tacks", least=0.75) is None  # colour alone: not confident
     assert ask(blob, (185, 185, 190), "tacks").id_object == "paper"  # type: ignore[union-attr]
     assert ask(blob, (240, 140, 20), "chips").id_object == "sweets"  # type: ignore[union-attr]
     assert ask(blob, (20, 20, 20), "coal") is not None  # a colour neither has: still the nearer one
@@ -315,4 +318,28 @@ def test_colour_is_compared_on_its_own_scale_not_in_log_units() -> None:
     steps = {"front": np.arange(50)}
     grey = {"front": np.array([*shape, 17.0, 240.0])}
     near, far = (appearance_distance(grey, ref, steps, 0) for ref in (white, red))
-    assert near is not None and far is not None and near < 1.0 < far
+    assert near is not None and far is not None and near < 0.2 < far
+
+
+def test_a_coloured_object_of_the_white_objects_shape_is_paired_by_shape(monkeypatch: pytest.MonkeyPatch) -> None:
+    """White paper and coloured sweets, the sweets a larger blob: a blue blob of the paper's shape
+    has the sweets' kind of colour. Colour counts at most ``COLOUR_MAX_Z`` deviations, so the shape
+    decides; uncapped, the paper's constant whiteness puts the blue 10 deviations away, and colour
+    alone decides."""
+    small, large = np.zeros((32, 32), bool), np.zeros((32, 32), bool)
+    small[10:16, 10:18] = True
+    large[10:17, 9:20] = True
+    rows = {"paper": [object_stats(np.roll(small, k, 1), _coloured(np.roll(small, k, 1), (245, 245, 240 - k)))
+                      for k in range(8)],
+            "sweets": [object_stats(np.roll(large, k, 1), _coloured(np.roll(large, k, 1), (200, 30 + 10 * k, 40)))
+                       for k in range(8)]}
+    profile = IdProfile("sweep-trash", {lb: {"front": np.array(r)} for lb, r in rows.items()},
+                        {lb: {"front": np.arange(8)} for lb in rows})
+    req = FeedbackRequest("r", "e", 0, "sweep-trash", "no-description", images={"front": _coloured(small, (30, 80, 210))},
+                          segmentation={"front": small.astype(np.uint8) * 3},
+                          label_names=["background", "paper", "sweets", "bottle cap"], labels=["bottle cap"])
+    p = propose("sweep-trash", req, profile)
+    assert p is not None and p.id_object == "paper" and p.confidence >= MIN_CONFIDENCE, p
+    monkeypatch.setattr(proposals, "COLOUR_MAX_Z", float("inf"))
+    q = propose("sweep-trash", req, profile, min_confidence=0.0)
+    assert q is not None and q.id_object == "sweets", q
