@@ -102,10 +102,11 @@ def _env(task: str, condition: str, image_size: int, catalog_files: tuple[str, .
     return _ENVS[key]
 
 
-def record_demo(env: Any, seed: int, behaviour: str | None = None) -> tuple[dict[str, np.ndarray], dict]:
+def record_demo(env: Any, seed: int, behaviour: str | None = None,
+                grasp: str = "centre") -> tuple[dict[str, np.ndarray], dict]:
     """Run one scripted episode on ``env``; returns (arrays by ``ARRAYS`` name, episode summary)."""
     obs, _ = env.reset(seed=seed)
-    demo = env.demonstrator(behaviour)
+    demo = env.demonstrator(behaviour, grasp)
     rows: dict[str, list[np.ndarray]] = {k: [] for k in ARRAYS}
     while not demo.finished and env.sim.step_count < env.max_steps:
         action = demo.act()
@@ -135,10 +136,10 @@ def _store_part(folder: Path, attempt: int, meta: dict, arrays: dict[str, np.nda
 
 
 def _attempt(task: str, condition: str, attempt: int, seed: int, image_size: int,
-             catalog_files: tuple[str, ...], folder: str) -> tuple[str, int, bool]:
+             catalog_files: tuple[str, ...], folder: str, grasp: str = "centre") -> tuple[str, int, bool]:
     """Worker: run one attempt and store it atomically. Returns (condition, attempt, success)."""
     env = _env(task, condition, image_size, catalog_files)
-    arrays, summary = record_demo(env, seed)
+    arrays, summary = record_demo(env, seed, grasp=grasp)
     folder_p = Path(folder)
     meta = {"condition": condition, "object": env.obj.name, "mode_or_category": env.obj.behaviour,
             "seed": seed, "success": bool(summary["success"]), "subgoals": summary["subgoals"],
@@ -155,13 +156,15 @@ def seed_parts(old: ReplayBuffer, parts: Path, cond_index: dict[str, int], key_a
     """Write the episodes of a finished buffer ``old`` as finished attempts under ``parts``, and
     the attempts between them as failed ones (a demonstration's seed fixes its outcome); returns
     the number of attempts written. Raises ``DatasetError`` if ``old`` was collected with another
-    task, seed or image size."""
+    task, seed, image size or grasp."""
     from aba_domain.replay_buffer import DatasetError
 
-    for k in ("task", "seed", "image_size"):
-        if old.attrs.get(k) != key_attrs[k]:
-            raise DatasetError(f"{old.path}: cannot extend a buffer collected with {k}={old.attrs.get(k)!r} "
-                               f"(this collection: {key_attrs[k]!r})")
+    defaults = {"grasp": "centre"}
+    for k in ("task", "seed", "image_size", "grasp"):
+        had, want = old.attrs.get(k, defaults.get(k)), key_attrs.get(k, defaults.get(k))
+        if had != want:
+            raise DatasetError(f"{old.path}: cannot extend a buffer collected with {k}={had!r} "
+                               f"(this collection: {want!r})")
     entries = old.attrs.get("episodes", [])
     if len(entries) != old.n_episodes:
         raise DatasetError(f"{old.path}: attrs 'episodes' lists {len(entries)} of {old.n_episodes} episodes")
@@ -211,18 +214,25 @@ def _finished(path: Path, attrs: dict) -> bool:
 def collect(task: str, episodes: int | dict[str, int] | None = None, out: Path = Path("data"), workers: int = 2,
             seed: int = 0, image_size: int = 96, catalog: Catalog | Path | list[Path] | None = None,
             progress: bool = True, max_new_attempts: int | None = None, keep_parts: bool = False,
-            extend: Path | None = None) -> CollectResult:
+            extend: Path | None = None, grasp: str = "centre") -> CollectResult:
     """Collect scripted demonstrations of ``task`` into ``<out>/<task>.zarr`` (see module doc).
 
     ``max_new_attempts`` stops after that many new attempts (a later call resumes). ``keep_parts``
     keeps the per-attempt files. ``extend``: a finished buffer (same task, seed and image size)
-    whose episodes count as finished attempts (:func:`seed_parts`): only the extra ones are run."""
+    whose episodes count as finished attempts (:func:`seed_parts`): only the extra ones are run.
+    ``grasp``: the cup demonstrator's (``GRASPS`` in ``scripted``), kept in the buffer's attributes
+    when it is not the default."""
+    from .scripted import check_grasp
+
+    check_grasp(task, grasp)
     cat = resolve_catalog(catalog)
     wanted = resolve_episodes(task, episodes, cat)
     catalog_files = tuple(str(p) for p in cat.sources[1:])
     out = Path(out)
     final = out / f"{task}.zarr"
     key_attrs = {"task": task, "image_size": int(image_size), "seed": int(seed), "requested": wanted}
+    if grasp != "centre":  # the default leaves the attributes of every earlier dataset as they were
+        key_attrs["grasp"] = grasp
     if _finished(final, key_attrs):
         have = dict(zarr.open_group(str(final), mode="r").attrs)
         log.info("%s already holds the requested demonstrations", final)
@@ -261,7 +271,7 @@ def collect(task: str, episodes: int | dict[str, int] | None = None, out: Path =
                     s["inflight"] += 1
                     attempt_seed = check_demonstration_seed(seed + SEED_STRIDE * cond_index[name] + attempt)
                     fut = pool.submit(_attempt, task, name, attempt, attempt_seed, image_size, catalog_files,
-                                      str(parts / name))
+                                      str(parts / name), grasp)
                     inflight[fut] = name
             if not inflight:
                 break

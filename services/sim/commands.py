@@ -176,9 +176,13 @@ def collect(task: TaskArg,
             catalog: CatalogOpt = None,
             extend: Annotated[Path | None, typer.Option(help="a finished <task>.zarr of the same --seed whose "
                                                         "episodes are kept: only the extra ones are collected")] = None,
+            grasp: Annotated[str, typer.Option(help="object-in-cup: where the pads close, 'centre' (on the object's "
+                                                   "axis: its own height) or 'low' (as low as the table allows: one "
+                                                   "height for every object)")] = "centre",
             ) -> None:
     """Collect scripted demonstrations into a zarr replay buffer (resumable)."""
     from .collect import collect as run_collect
+    from .scripted import check_grasp
 
     cat = _check(task, None, catalog)
     if episodes is not None and episodes < 1:
@@ -186,7 +190,12 @@ def collect(task: TaskArg,
     if extend is not None and not (extend / "zarr.json").is_file():
         raise typer.BadParameter(f"{extend} is not a zarr replay buffer", param_hint="--extend")
     try:
-        res = run_collect(task, episodes, out=out, workers=workers, seed=seed, catalog=cat, extend=extend)
+        check_grasp(task, grasp)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--grasp") from None
+    try:
+        res = run_collect(task, episodes, out=out, workers=workers, seed=seed, catalog=cat, extend=extend,
+                          grasp=grasp)
     except DatasetError as exc:
         raise typer.BadParameter(str(exc), param_hint="--extend") from None
     typer.echo(f"wrote {res.path}: {res.episodes} successful demonstrations, {res.failed} failed attempts")

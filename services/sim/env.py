@@ -130,12 +130,13 @@ class AbaSimEnv(gym.Env):
             "action_clipped": False if checked is None else checked.clipped,
         }
 
-    def demonstrator(self, behaviour: str | None = None) -> Demonstrator:
+    def demonstrator(self, behaviour: str | None = None, grasp: str = "centre") -> Demonstrator:
         """A scripted demonstrator for the current episode (call right after ``reset``);
-        ``behaviour`` overrides the object's category / mode. Its noise is seeded by the episode seed."""
+        ``behaviour`` overrides the object's category / mode, ``grasp`` is the cup demonstrator's
+        (``GRASPS`` in ``scripted``). Its noise is seeded by the episode seed."""
         if self.seed_value is None:
             raise RuntimeError("call reset() before demonstrator()")
-        return make_demonstrator(self.task, self._demo_rng, behaviour)
+        return make_demonstrator(self.task, self._demo_rng, behaviour, grasp)
 
     def _why(self, subgoal: str) -> str:
         why = self.task.why_not(subgoal)

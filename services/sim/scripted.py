@@ -139,11 +139,30 @@ class SweepDemonstrator(Demonstrator):
         yield push
 
 
-class CupDemonstrator(Demonstrator):
-    """Grasp, carry and release the object in its mode (``upright`` or ``flat``)."""
+#: where the cup demonstrator closes the pads on an object: ``centre`` on its axis as far as the
+#: table allows (each object at its own height), ``low`` as low as the table allows (one TCP height
+#: for every object, so that a policy need not tell objects apart by a height its cameras miss)
+GRASPS = ("centre", "low")
 
-    def __init__(self, task: ObjectInCup, rng: np.random.Generator, mode: str | None = None) -> None:
+
+def check_grasp(task: str, grasp: str) -> str:
+    """``grasp`` when ``task``'s demonstrator has it (sweep-trash: ``centre`` only), else ValueError."""
+    have = GRASPS if task == "object-in-cup" else GRASPS[:1]
+    if grasp not in have:
+        raise ValueError(f"grasp {grasp!r}: {task} demonstrations have {', '.join(have)}")
+    return grasp
+
+
+class CupDemonstrator(Demonstrator):
+    """Grasp, carry and release the object in its mode (``upright`` or ``flat``), closing the
+    pads at ``grasp`` height (:data:`GRASPS`)."""
+
+    def __init__(self, task: ObjectInCup, rng: np.random.Generator, mode: str | None = None,
+                 grasp: str = "centre") -> None:
+        if grasp not in GRASPS:
+            raise ValueError(f"unknown grasp {grasp!r}; expected one of {GRASPS}")
         self.mode = mode or task.obj.mode
+        self.grasp = grasp
         super().__init__(task, rng)
 
     def phases(self) -> Iterator[Callable[[], list[Segment]]]:
@@ -165,8 +184,10 @@ class CupDemonstrator(Demonstrator):
             g = pos + axis * along
             self._rot_grasp = rot_z(yaw - np.pi / 2) @ task.start_rot
             self._below = along - lo[0]  # length hanging below the grasp point once upright
-            # Pads centred on the object's axis as far as the table allows (pad tips 1.5 mm above it).
-            z = max(pos[2] + 0.001, TABLE_TOP_Z + 0.0015 + PAD_BELOW_TCP)
+            # Pads centred on the object's axis as far as the table allows (pad tips 1.5 mm above it),
+            # or (low) always that low.
+            z_low = TABLE_TOP_Z + 0.0015 + PAD_BELOW_TCP
+            z = z_low if self.grasp == "low" else max(pos[2] + 0.001, z_low)
             above = np.array([g[0], g[1], z + 0.09])
             return [self.hold(3), Segment(above, self._rot_grasp, 0.0, int(12 * speed)),
                     Segment(np.array([g[0], g[1], z]), self._rot_grasp, 0.0, int(9 * speed)),
@@ -215,25 +236,34 @@ def episode_rngs(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
     return np.random.default_rng([int(seed), 0]), np.random.default_rng([int(seed), 1])
 
 
-def run_demo(task: Task, seed: int, behaviour: str | None = None, max_steps: int | None = None) -> dict:
+def run_demo(task: Task, seed: int, behaviour: str | None = None, max_steps: int | None = None,
+             grasp: str = "centre") -> dict:
     """Reset ``task`` from ``seed`` and run the scripted demonstrator without rendering.
-    Returns {"subgoals", "success", "steps"} — the same episode ``AbaSimEnv`` gives for that seed."""
+    Returns {"subgoals", "success", "steps", "actions" ((T, 10) float)} — the same episode
+    ``AbaSimEnv`` gives for that seed."""
     layout_rng, demo_rng = episode_rngs(seed)
     task.reset(layout_rng)
     task.update()
-    demo = make_demonstrator(task, demo_rng, behaviour)
+    demo = make_demonstrator(task, demo_rng, behaviour, grasp)
     limit = max_steps or task.max_steps
+    actions = []
     while not demo.finished and task.sim.step_count < limit:
-        task.sim.step(demo.act())
+        actions.append(demo.act())
+        task.sim.step(actions[-1])
         task.update()
-    return {"subgoals": dict(task.subgoals), "success": task.success(), "steps": task.sim.step_count}
+    return {"subgoals": dict(task.subgoals), "success": task.success(), "steps": task.sim.step_count,
+            "actions": np.array(actions)}
 
 
-def make_demonstrator(task: Task, rng: np.random.Generator, behaviour: str | None = None) -> Demonstrator:
+def make_demonstrator(task: Task, rng: np.random.Generator, behaviour: str | None = None,
+                      grasp: str = "centre") -> Demonstrator:
     """The scripted demonstrator for ``task``; ``behaviour`` overrides the object's
-    category (sweep-trash) or mode (object-in-cup)."""
+    category (sweep-trash) or mode (object-in-cup); ``grasp``: the cup demonstrator's
+    (:data:`GRASPS`; sweep-trash has only ``centre``)."""
     if isinstance(task, SweepTrash):
+        if grasp != "centre":
+            raise ValueError(f"sweep-trash has no grasp {grasp!r}")
         return SweepDemonstrator(task, rng, category=behaviour)
     if isinstance(task, ObjectInCup):
-        return CupDemonstrator(task, rng, mode=behaviour)
+        return CupDemonstrator(task, rng, mode=behaviour, grasp=grasp)
     raise TypeError(f"no demonstrator for {type(task).__name__}")

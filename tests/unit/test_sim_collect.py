@@ -94,3 +94,17 @@ def test_extend_keeps_the_old_episodes_and_collects_only_the_new(tmp_path: Path)
     with pytest.raises(DatasetError, match="seed"):
         collect("sweep-trash", 4, out=tmp_path / "other", workers=1, image_size=32, progress=False, seed=7,
                 extend=small.path)
+
+
+def test_a_low_grasp_collection_says_so_and_is_extended_only_by_one(tmp_path: Path) -> None:
+    from aba_domain.replay_buffer import DatasetError
+
+    low = collect("object-in-cup", 2, out=tmp_path / "low", workers=1, image_size=32, progress=False, grasp="low")
+    assert low.complete and ReplayBuffer.open(low.path).attrs["grasp"] == "low"
+    centre = collect("object-in-cup", 2, out=tmp_path / "centre", workers=1, image_size=32, progress=False)
+    assert "grasp" not in ReplayBuffer.open(centre.path).attrs  # the default leaves earlier datasets' attributes
+    with pytest.raises(DatasetError, match="grasp='low'"):
+        collect("object-in-cup", 4, out=tmp_path / "mixed", workers=1, image_size=32, progress=False,
+                extend=low.path)
+    with pytest.raises(ValueError, match="sweep-trash demonstrations have centre"):
+        collect("sweep-trash", 2, out=tmp_path / "sweep", progress=False, grasp="low")

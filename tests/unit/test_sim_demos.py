@@ -40,6 +40,35 @@ def test_correct_behaviour_works_on_ood_conditions(condition: str) -> None:
     assert rate >= 0.8
 
 
+LOW_GRASP_Z = 0.0015 + 0.004  # m: pad tips 1.5 mm above the table, the pads 4 mm below the TCP
+
+
+def _closing_height(actions: np.ndarray) -> float:
+    """The commanded TCP height (m) when the gripper command first closes."""
+    from aba_proto.spaces import ACTION_FIELDS
+
+    shut = np.nonzero(actions[:, ACTION_FIELDS["gripper"]][:, 0] > 0.5)[0][0]
+    return float(actions[shut, ACTION_FIELDS["pos"]][2])
+
+
+@pytest.mark.parametrize("condition", ["pen", "marker"])
+def test_a_low_grasp_closes_every_object_at_one_height_and_succeeds(condition: str) -> None:
+    """``grasp="low"``: the pads close as low as the table allows, the marker's 6 mm lower than its
+    centre grasp and at the pen's height, and both still go in the mug."""
+    task = _task(condition)
+    low = [run_demo(task, seed, grasp="low") for seed in range(4)]
+    assert all(r["success"] for r in low), [r["subgoals"] for r in low]
+    heights = [_closing_height(r["actions"]) for r in low]
+    centre = [_closing_height(run_demo(task, seed)["actions"]) for seed in range(4)]
+    assert abs(np.mean(heights) - LOW_GRASP_Z) < 0.0015  # one height (the demonstrator's noise aside)
+    if condition == "marker":
+        assert np.mean(centre) - np.mean(heights) > 0.005
+    else:
+        assert abs(np.mean(centre) - np.mean(heights)) < 0.0015  # the pen was already grasped that low
+    with pytest.raises(ValueError, match="grasp"):
+        run_demo(task, 0, grasp="high")
+
+
 def test_pen_dropped_flat_misses_the_mug() -> None:
     """Wrong mode: the 14.8 cm pen carried flat lands across the 9 cm mug's rim (C fails)."""
     task = _task("pen")
