@@ -5,11 +5,10 @@ Evidence, per camera (front and wrist):
 
 * **shape statistics** of the object's mask — length and width (pixels; from the second moments:
   a bar of length L has variance L²/12 along its axis), elongation (length / width), area
-  (pixels) and pieces (connected components: a scatter of m&ms is several) — compared with the
-  same statistics of each ID object's masks in the ID data (the checkpoint's mask index, one
-  row per demonstration frame). The front camera is fixed, so every ID frame compares; the wrist
-  camera moves with the arm, so only ID frames within ``step_window`` control steps of the
-  question's step do (all of them when fewer than ``MIN_ROWS`` do). Each statistic is compared
+  (pixels) and pieces (connected components: a scatter of m&ms is several) — against each ID
+  object's masks in the ID data (the checkpoint's mask index, a row per demonstration frame).
+  The front camera is fixed, so every ID frame compares; the wrist camera moves with the arm, so
+  only ID frames within ``step_window`` control steps of the question's step do (all of them when fewer than ``MIN_ROWS`` do). Each statistic is compared
   in log units, as a robust z-score against the ID frames (median, 1.4826·MAD, at least
   ``min_scale``), and the squared z-scores are averaged (a colour statistic's weighted by
   ``COLOUR_WEIGHT`` and capped at ``COLOUR_MAX_Z``²): d² (0 = typical of that ID object).
@@ -25,12 +24,11 @@ Evidence, per camera (front and wrist):
 
 The ID objects are scored ``-d²/2 + label_weight · similarity`` and the scores turned into
 probabilities (softmax); the best one's is the proposal's ``confidence``. No proposal when the
-evidence is weak: the best is below ``min_confidence`` (``MIN_CONFIDENCE``), or the object's shape resembles no ID
-object's (the shape statistics' d² above ``max_d2`` for every one: a novel object is expected to
-have a novel colour, so colour ranks the ID objects but does not rule them all out), or its mask
-is not in view. An object whose label is an ID label gets
-the identity ("match pen with pen"). The ID side needs only the mask index, so an object a
-user's catalogue adds is proposed for like any other: its masks come with the question.
+evidence is weak: the best is below ``min_confidence`` (``MIN_CONFIDENCE``), or the object's
+shape resembles no ID object's (the shape statistics' d² above ``max_d2`` for every one: a novel
+object is expected to have a novel colour, so colour ranks the ID objects but does not rule them
+all out), or its mask is not in view. An object whose label is an ID label gets the identity
+("match pen with pen"). An object a user's catalogue adds is proposed for like any other.
 """
 
 from __future__ import annotations
@@ -62,14 +60,11 @@ COLOUR_MIN_SCALE = 0.08  # of full scale (about 20 of OpenCV's 0–255): the col
 #: the weight of a colour statistic's squared z-score against a shape statistic's: a novel object
 #: is expected to have a novel colour, and what it does follows its shape more than its colour
 COLOUR_WEIGHT = 0.5
-#: a colour statistic counts up to this many deviations: beyond it a colour says only "not this ID
-#: object's colour". A white ID object's saturation hardly varies, so without it any coloured object
-#: lay 10 deviations from it and colour alone ruled it out (a blue bottle cap proposed as m&ms)
-COLOUR_MAX_Z = 3.0
-#: the least confidence a proposal is made with. Chosen on the tuning objects
-#: (docs/results/proposals/), where at 0.75 the cardboard scrap went unproposed in most
-#: questions; never on the objects held out for the measure
-MIN_CONFIDENCE = 0.6
+#: the most deviations a colour statistic counts (beyond: "not this ID object's colour"), so that a
+#: white ID object's constant whiteness does not rule out every coloured object; and the least
+#: confidence a proposal is made with. Both chosen on tuning objects (docs/results/proposals/)
+COLOUR_MAX_Z, MIN_CONFIDENCE = 3.0, 0.6
+_IS_SHAPE = np.arange(len(STATS)) < len(SHAPE_STATS)
 
 
 @dataclass(frozen=True)
@@ -300,10 +295,9 @@ def appearance_distance(ood: dict[str, np.ndarray], ref: dict[str, np.ndarray], 
             cols[len(SHAPE_STATS):] = False
         lr, lx = _units(rows)[:, cols], _units(x[None])[0, cols]
         med = np.median(lr, axis=0)
-        least = np.where(np.arange(len(STATS)) < len(SHAPE_STATS), min_scale, COLOUR_MIN_SCALE)[cols]
+        least, weight, cap = (np.where(_IS_SHAPE, a, b)[cols] for a, b in
+                              ((min_scale, COLOUR_MIN_SCALE), (1.0, COLOUR_WEIGHT), (np.inf, COLOUR_MAX_Z ** 2)))
         scale = np.maximum(1.4826 * np.median(np.abs(lr - med), axis=0), least)
-        weight = np.where(np.arange(len(STATS)) < len(SHAPE_STATS), 1.0, COLOUR_WEIGHT)[cols]
-        cap = np.where(np.arange(len(STATS)) < len(SHAPE_STATS), np.inf, COLOUR_MAX_Z ** 2)[cols]
         z2.append(weight * np.minimum(((lx - med) / scale) ** 2, cap))
     return float(np.mean(np.concatenate(z2))) if z2 else None
 

@@ -201,6 +201,17 @@ def _scan(folder: Path) -> tuple[list[int], list[int]]:
     return ok, bad
 
 
+def _key_attrs(task: str, image_size: int, seed: int, wanted: dict[str, int], grasp: str) -> dict:
+    """The attributes that say what a buffer holds; ``grasp`` only when not the default, so that
+    every earlier dataset's stay as they were. ValueError for a grasp ``task`` lacks."""
+    from .scripted import check_grasp
+
+    attrs = {"task": task, "image_size": int(image_size), "seed": int(seed), "requested": wanted}
+    if check_grasp(task, grasp) != "centre":
+        attrs["grasp"] = grasp
+    return attrs
+
+
 def _finished(path: Path, attrs: dict) -> bool:
     if not (path / "zarr.json").exists():
         return False
@@ -218,26 +229,19 @@ def collect(task: str, episodes: int | dict[str, int] | None = None, out: Path =
     """Collect scripted demonstrations of ``task`` into ``<out>/<task>.zarr`` (see module doc).
 
     ``max_new_attempts`` stops after that many new attempts (a later call resumes). ``keep_parts``
-    keeps the per-attempt files. ``extend``: a finished buffer (same task, seed and image size)
-    whose episodes count as finished attempts (:func:`seed_parts`): only the extra ones are run.
-    ``grasp``: the cup demonstrator's (``GRASPS`` in ``scripted``), kept in the buffer's attributes
-    when it is not the default."""
-    from .scripted import check_grasp
-
-    check_grasp(task, grasp)
+    keeps the per-attempt files. ``extend``: a finished buffer (same task, seed, image size and
+    grasp) whose episodes count as finished attempts (:func:`seed_parts`): only the extra ones are
+    run. ``grasp``: the cup demonstrator's (``GRASPS`` in ``scripted``)."""
     cat = resolve_catalog(catalog)
     wanted = resolve_episodes(task, episodes, cat)
     catalog_files = tuple(str(p) for p in cat.sources[1:])
-    out = Path(out)
-    final = out / f"{task}.zarr"
-    key_attrs = {"task": task, "image_size": int(image_size), "seed": int(seed), "requested": wanted}
-    if grasp != "centre":  # the default leaves the attributes of every earlier dataset as they were
-        key_attrs["grasp"] = grasp
+    final = Path(out) / f"{task}.zarr"
+    key_attrs = _key_attrs(task, image_size, seed, wanted, grasp)
     if _finished(final, key_attrs):
         have = dict(zarr.open_group(str(final), mode="r").attrs)
         log.info("%s already holds the requested demonstrations", final)
         return CollectResult(final, True, dict(wanted), dict(have.get("failed", {})))
-    parts = out / f"{task}.parts"
+    parts = Path(out) / f"{task}.parts"
     cond_index = {c.name: i for i, c in enumerate(cat.conditions.values())}
     if extend is not None:
         seed_parts(ReplayBuffer.open(extend), parts, cond_index, key_attrs)
