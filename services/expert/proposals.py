@@ -8,10 +8,11 @@ Evidence, per camera (front and wrist):
   (pixels) and pieces (connected components: a scatter of m&ms is several) — against each ID
   object's masks in the ID data (the checkpoint's mask index, a row per demonstration frame).
   The front camera is fixed, so every ID frame compares; the wrist camera moves with the arm, so
-  only ID frames within ``step_window`` control steps of the question's step do (all of them when fewer than ``MIN_ROWS`` do). Each statistic is compared
-  in log units, as a robust z-score against the ID frames (median, 1.4826·MAD, at least
-  ``min_scale``), and the squared z-scores are averaged (a colour statistic's weighted by
-  ``COLOUR_WEIGHT`` and capped at ``COLOUR_MAX_Z``²): d² (0 = typical of that ID object).
+  only ID frames within ``step_window`` control steps of the question's step do (all of them
+  when fewer than ``MIN_ROWS`` do). Each statistic is compared in log units, as a robust z-score
+  against the ID frames (median, 1.4826·MAD, at least ``min_scale``), and the squared z-scores
+  are averaged (a colour statistic's weighted by ``COLOUR_WEIGHT`` and capped at
+  ``COLOUR_MAX_Z``²): d² (0 = typical of that ID object).
 * **colour statistics** of the object's pixels — median saturation and value (HSV, OpenCV's
   0–255), compared as fractions of full scale (a colour is not a size: in log units a white
   object's saturation 0 and a grey one's 17 would lie 19 deviations apart), at least
@@ -60,9 +61,8 @@ COLOUR_MIN_SCALE = 0.08  # of full scale (about 20 of OpenCV's 0–255): the col
 #: the weight of a colour statistic's squared z-score against a shape statistic's: a novel object
 #: is expected to have a novel colour, and what it does follows its shape more than its colour
 COLOUR_WEIGHT = 0.5
-#: the most deviations a colour statistic counts (beyond: "not this ID object's colour"), so that a
-#: white ID object's constant whiteness does not rule out every coloured object; and the least
-#: confidence a proposal is made with. Both chosen on tuning objects (docs/results/proposals/)
+#: the most deviations a colour statistic counts (so a white ID object's constant whiteness rules out
+#: no coloured object), and a proposal's least confidence; chosen on tuning objects (docs/results/proposals/)
 COLOUR_MAX_Z, MIN_CONFIDENCE = 3.0, 0.6
 _IS_SHAPE = np.arange(len(STATS)) < len(SHAPE_STATS)
 
@@ -278,8 +278,8 @@ def appearance_distance(ood: dict[str, np.ndarray], ref: dict[str, np.ndarray], 
                         step: int, step_window: int = 5, min_scale: float = 0.15,
                         shape_only: bool = False) -> float | None:
     """Mean squared robust z-score of the OOD object's ``STATS`` per camera (``ood[cam]``, (7,); in
-    the units of :func:`_units`, colour weighted by ``COLOUR_WEIGHT`` and capped) against an ID object's
-    (``ref[cam]``, (N, 7)), over the statistics both sides have (a NaN column, colour without
+    the units of :func:`_units`, colour weighted by ``COLOUR_WEIGHT`` and capped) against an ID
+    object's (``ref[cam]``, (N, 7)), over the statistics both sides have (a NaN column, colour without
     images, is skipped; ``shape_only``: the ``SHAPE_STATS`` alone); None when no camera compares."""
     z2: list[np.ndarray] = []
     for cam, x in ood.items():
@@ -302,8 +302,8 @@ def appearance_distance(ood: dict[str, np.ndarray], ref: dict[str, np.ndarray], 
     return float(np.mean(np.concatenate(z2))) if z2 else None
 
 
-def propose(task: str, request: FeedbackRequest, profile: IdProfile | None = None,
-            min_confidence: float = MIN_CONFIDENCE, max_d2: float = 12.0, label_weight: float = 4.0, step_window: int = 5) -> Proposal | None:
+def propose(task: str, request: FeedbackRequest, profile: IdProfile | None = None, min_confidence: float = MIN_CONFIDENCE,
+            max_d2: float = 12.0, label_weight: float = 4.0, step_window: int = 5) -> Proposal | None:
     """A description for the OOD object in view (see the module docstring), or None when the
     evidence is weak. ``profile``: the task's ID side (default: the process's :func:`default_proposer`'s)."""
     if profile is None:
