@@ -159,10 +159,8 @@ class CupDemonstrator(Demonstrator):
 
     def __init__(self, task: ObjectInCup, rng: np.random.Generator, mode: str | None = None,
                  grasp: str = "centre") -> None:
-        if grasp not in GRASPS:
-            raise ValueError(f"unknown grasp {grasp!r}; expected one of {GRASPS}")
         self.mode = mode or task.obj.mode
-        self.grasp = grasp
+        self.grasp = check_grasp(task.name, grasp)
         super().__init__(task, rng)
 
     def phases(self) -> Iterator[Callable[[], list[Segment]]]:
@@ -259,10 +257,9 @@ def make_demonstrator(task: Task, rng: np.random.Generator, behaviour: str | Non
                       grasp: str = "centre") -> Demonstrator:
     """The scripted demonstrator for ``task``; ``behaviour`` overrides the object's
     category (sweep-trash) or mode (object-in-cup); ``grasp``: the cup demonstrator's
-    (:data:`GRASPS`; sweep-trash has only ``centre``)."""
+    (:data:`GRASPS`; sweep-trash has only ``centre``), ValueError from :func:`check_grasp`."""
+    check_grasp(task.name, grasp)
     if isinstance(task, SweepTrash):
-        if grasp != "centre":
-            raise ValueError(f"sweep-trash has no grasp {grasp!r}")
         return SweepDemonstrator(task, rng, category=behaviour)
     if isinstance(task, ObjectInCup):
         return CupDemonstrator(task, rng, mode=behaviour, grasp=grasp)
